@@ -1,0 +1,63 @@
+"""``thermocal`` command line.
+
+Each command lives in a module that exposes ``add_parser(subparsers)``; the
+parser sets ``func`` to a callable taking the parsed arguments and returning
+an exit status.  Bad input raises ``ValueError`` (or ``OSError``) with a
+one-line message naming the file, column or setting and what to do; this
+module prints it as ``error: …`` and exits 2.  Nothing else prints tracebacks
+unless ``--debug`` is given.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# Modules providing commands, in the order shown by --help.
+COMMAND_MODULES = [
+    "pipeline.commands",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="thermocal",
+        description="Temperature characterisation and magnetic calibration of IMU/compass units.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, KeyError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # last resort: still one line
+        if args.debug:
+            raise
+        print(f"error: internal error {type(exc).__name__}: {exc} (re-run with --debug and "
+              "report it)", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
