@@ -236,20 +236,28 @@ def poly_eval(coeffs: np.ndarray, dT: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- main
-def simulate_unit(config: dict | None = None, seed: int = 0) -> tuple[pd.DataFrame, dict]:
+def simulate_unit(config: dict | None = None, seed: int = 0,
+                  run: int = 0) -> tuple[pd.DataFrame, dict]:
     """Simulate one unit's recording.
 
-    Returns the samples table (contract columns plus ``chamber_c``, the air
-    temperature) and the truth dict (config, error parameters, field).
-    The per-sample truth can be regenerated with :func:`true_state`.
+    ``seed`` fixes the unit (its error parameters); ``run`` > 0 gives another
+    recording of the same unit (new motion, noise and thermal history, e.g. a
+    validation run with another config).  Returns the samples table (contract
+    columns plus ``chamber_c``, the air temperature) and the truth dict
+    (config, error parameters, field).  The per-sample truth can be
+    regenerated with :func:`true_state`.
     """
     cfg = merge_config(DEFAULT_CONFIG, config)
     rng = np.random.default_rng(seed)
     errors = draw_errors(rng, cfg["errors"])
     truth = {"format": "thermocal.sim-truth", "version": 1, "seed": int(seed),
-             "unit_id": str(cfg["unit_id"]), "config": cfg, "errors": errors}
-    df, _ = _generate(cfg, errors, rng)
+             "run": int(run), "unit_id": str(cfg["unit_id"]), "config": cfg, "errors": errors}
+    df, _ = _generate(cfg, errors, _run_rng(rng, seed, run))
     return df, truth
+
+
+def _run_rng(rng: np.random.Generator, seed: int, run: int) -> np.random.Generator:
+    return rng if not run else np.random.default_rng([int(seed), int(run)])
 
 
 def _generate(cfg: dict, errors: dict, rng: np.random.Generator):
@@ -313,7 +321,8 @@ def true_state(truth: dict) -> dict:
     """
     rng = np.random.default_rng(truth["seed"])
     errors = draw_errors(rng, truth["config"]["errors"])
-    _, state = _generate(truth["config"], errors, rng)
+    _, state = _generate(truth["config"], errors,
+                         _run_rng(rng, truth["seed"], truth.get("run", 0)))
     return state
 
 
@@ -343,11 +352,11 @@ def oracle_apply(truth: dict, df: pd.DataFrame, die_c: np.ndarray | None = None)
 
 
 def simulate_fleet(n_units: int, config: dict | None = None, seed: int = 0,
-                   prefix: str = "SIM") -> list[tuple[pd.DataFrame, dict]]:
+                   prefix: str = "SIM", run: int = 0) -> list[tuple[pd.DataFrame, dict]]:
     """``n_units`` independent units with ids ``{prefix}0001``…; seeds seed, seed+1, …"""
     out = []
     for k in range(n_units):
         cfg = merge_config(DEFAULT_CONFIG, config)
         cfg["unit_id"] = f"{prefix}{k + 1:04d}"
-        out.append(simulate_unit(cfg, seed + k))
+        out.append(simulate_unit(cfg, seed + k, run=run))
     return out

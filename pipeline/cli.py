@@ -17,6 +17,8 @@ import sys
 # Modules providing commands, in the order shown by --help.
 COMMAND_MODULES = [
     "pipeline.commands",
+    "pipeline.stages",
+    "pipeline.demo",
 ]
 
 

@@ -1,0 +1,190 @@
+"""One unit's calibration: fit everything the samples support, apply it.
+
+``fit_unit(samples, params)`` → :class:`Calibration`; ``apply_calibration(cal,
+samples)`` → (calibrated samples, summary).  The calibration round-trips
+through ``to_dict``/``from_dict`` (the versioned calibration file, see
+``docs/calibration-file.md``).
+
+Frames: after calibration every sensor is expressed in the body frame, the
+frame of the calibrated accelerometer (its correction matrix symmetric), or
+that frame rotated by the configured mounting.  Units: gyro rad/s, accel m/s²,
+mag µT scaled so |B| equals the field magnitude seen during calibration.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from . import FitError
+from .accel import AccelCalibration, fit_accel
+from .magnetic import MagCalibration, fit_magnetic
+from .segmentation import detect_static
+from .thermal import ThermalFit, fit_bias_vs_temperature
+
+FORMAT = "thermocal.calibration"
+VERSION = 1
+UNITS = {"temperature": "degC", "gyro": "rad/s", "accel": "m/s^2", "mag": "uT",
+         "time": "s", "angles": "deg"}
+AXES = ("x", "y", "z")
+COLS = {s: [f"{s}_{a}" for a in AXES] for s in ("gyro", "accel", "mag")}
+
+
+@dataclass
+class Calibration:
+    """Everything known about one unit after a fit (JSON-safe via to_dict)."""
+
+    unit_id: str
+    t_ref_c: float
+    temp_range_c: list[float] | None
+    gyro: ThermalFit | None = None
+    accel: AccelCalibration | None = None
+    mag: MagCalibration | None = None
+    static: dict[str, Any] = field(default_factory=dict)
+    qc: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def sensors(self) -> list[str]:
+        return [s for s in ("gyro", "accel", "mag") if getattr(self, s) is not None]
+
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT, "version": VERSION, "units": UNITS,
+            "unit_id": self.unit_id, "t_ref_c": self.t_ref_c,
+            "temp_range_c": self.temp_range_c,
+            "gyro": self.gyro.to_dict() if self.gyro else None,
+            "accel": self.accel.to_dict() if self.accel else None,
+            "mag": self.mag.to_dict() if self.mag else None,
+            "static": self.static, "qc": self.qc, "provenance": self.provenance,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise ValueError(f"not a thermocal calibration (format is not '{FORMAT}')")
+        if int(d.get("version", 0)) > VERSION:
+            raise ValueError(f"calibration version {d.get('version')} is newer than this "
+                             f"software reads ({VERSION}); upgrade thermocal")
+        return cls(
+            unit_id=str(d["unit_id"]), t_ref_c=float(d["t_ref_c"]),
+            temp_range_c=d.get("temp_range_c"),
+            gyro=ThermalFit.from_dict(d["gyro"]) if d.get("gyro") else None,
+            accel=AccelCalibration.from_dict(d["accel"]) if d.get("accel") else None,
+            mag=MagCalibration.from_dict(d["mag"]) if d.get("mag") else None,
+            static=d.get("static") or {}, qc=d.get("qc") or {},
+            provenance=d.get("provenance") or {})
+
+
+def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
+    cols = COLS[sensor]
+    if all(c in df.columns for c in cols):
+        return df[cols].to_numpy(dtype=float)
+    return None
+
+
+def fit_unit(samples: pd.DataFrame, params: dict | None = None) -> Calibration:
+    """Fit gyro bias(T), accelerometer and magnetometer models for one unit.
+
+    ``samples`` is one unit's samples table (several recordings concatenated
+    are fine: ``time_s`` need not be monotonic across them).  ``params`` is
+    the ``params.yaml`` content (sections ``fit``, ``segmentation``,
+    ``thermal``, ``accel``, ``mag``).  Sensors without data are skipped; a
+    sensor whose fit fails raises :class:`models.FitError`.
+    """
+    p = params or {}
+    pf = p.get("fit", {})
+    t_ref = float(pf.get("t_ref_c", 25.0))
+    ids = samples["unit_id"].astype(str).unique()
+    if len(ids) != 1:
+        raise FitError(f"samples hold {len(ids)} units ({', '.join(ids[:4])}); fit one unit at "
+                       "a time")
+    gyro, accel, mag = (_arr(samples, s) for s in ("gyro", "accel", "mag"))
+    temp = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
+    time_s = samples["time_s"].to_numpy(float)
+    if "recording" in samples.columns:  # keep each recording's time axis separate
+        time_s = _stitch_time(time_s, samples["recording"].to_numpy())
+    if gyro is None and accel is None:
+        raise FitError("samples have neither gyro nor accel columns; static detection "
+                       "needs at least one of them")
+    static = detect_static(time_s, gyro, accel, **p.get("segmentation", {}))
+    n_static = int(np.count_nonzero(static.mask))
+    temp_range = ([float(np.min(temp)), float(np.max(temp))] if temp is not None else None)
+    cal = Calibration(unit_id=str(ids[0]), t_ref_c=t_ref, temp_range_c=temp_range,
+                      static={"n_static": n_static, "n_samples": int(len(samples)),
+                              "n_segments": len(static.segments),
+                              "threshold": static.threshold})
+    tp = dict(p.get("thermal", {}))
+    if gyro is not None:
+        cal.gyro = fit_bias_vs_temperature(
+            temp if temp is not None else np.full(len(gyro), t_ref), gyro,
+            mask=static.mask, t_ref_c=t_ref, unit="rad/s", **tp)
+    accel_body = None
+    if accel is not None:
+        cal.accel = fit_accel(accel, temp, static.mask, t_ref_c=t_ref, **p.get("accel", {}))
+        accel_body = cal.accel.correct(accel, temp)
+    if mag is not None:
+        mp = dict(p.get("mag", {}))
+        method = mp.pop("method", "auto")
+        cal.mag = fit_magnetic(mag, temp, accel_body, static.mask, method=method,
+                               t_ref_c=t_ref, **mp)
+    cal.qc = _combine_qc(cal)
+    return cal
+
+
+def _stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
+    """Make time monotonic across concatenated recordings (gap of 1 s between)."""
+    out = time_s.astype(float).copy()
+    offset = 0.0
+    for r in pd.unique(rec):
+        m = rec == r
+        t = out[m]
+        out[m] = t - t[0] + offset
+        offset = out[m][-1] + 1.0
+    return out
+
+
+def _combine_qc(cal: Calibration) -> dict:
+    reasons: list[str] = []
+    for name in cal.sensors:
+        q = getattr(getattr(cal, name), "qc", None) or {}
+        if q and not q.get("pass", True):
+            reasons += [f"{name}: {r}" for r in q.get("reasons", [])] or [f"{name}: failed"]
+    return {"pass": not reasons, "reasons": reasons}
+
+
+def apply_calibration(cal: Calibration, samples: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
+    """Compensate and calibrate samples; same schema plus ``temp_extrapolated``.
+
+    Temperatures outside the calibration's validity range are clamped to it
+    and flagged.  Sensors the calibration does not cover pass through
+    unchanged and are listed in ``summary['passed_through']``.
+    """
+    out = samples.copy()
+    summary: dict[str, Any] = {"unit_id": cal.unit_id, "n_samples": int(len(samples)),
+                               "calibrated": [], "passed_through": []}
+    temp = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
+    if temp is not None and cal.temp_range_c:
+        lo, hi = cal.temp_range_c
+        extrap = (temp < lo) | (temp > hi)
+        out["temp_extrapolated"] = extrap
+        summary["n_extrapolated"] = int(extrap.sum())
+        summary["validity_range_c"] = [lo, hi]
+    for sensor in ("gyro", "accel", "mag"):
+        raw = _arr(samples, sensor)
+        if raw is None:
+            continue
+        model = getattr(cal, sensor)
+        if model is None:
+            summary["passed_through"].append(sensor)
+            continue
+        if sensor == "gyro":
+            t = temp if temp is not None else np.full(len(raw), cal.t_ref_c)
+            corrected = raw - cal.gyro.model.evaluate(t, clamp=True)
+        else:
+            corrected = model.correct(raw, temp)
+        out[COLS[sensor]] = corrected
+        summary["calibrated"].append(sensor)
+    return out, summary

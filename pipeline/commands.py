@@ -1,0 +1,194 @@
+"""Core commands: ``simulate``, ``fit``, ``apply``, ``calibrate``."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from acquisition.samples import read_samples, write_json_atomic, write_samples
+from models.calibration import Calibration, apply_calibration, fit_unit
+
+from .config import load_params, provenance
+
+log = logging.getLogger("thermocal")
+RECORDING_SUFFIXES = (".parquet", ".pq", ".csv")
+
+
+# ----------------------------------------------------------------------------- helpers
+def read_recordings(paths: list[str | Path], *, drop_nan: bool = False) -> pd.DataFrame:
+    """Read one unit's recordings and concatenate them (adds a ``recording`` column)."""
+    frames = []
+    for p in paths:
+        df = read_samples(p, drop_nan=drop_nan)
+        df["recording"] = Path(p).name
+        frames.append(df)
+    if not frames:
+        raise ValueError("no recordings given; pass one or more samples files")
+    df = pd.concat(frames, ignore_index=True)
+    units = df["unit_id"].unique()
+    if len(units) > 1:
+        raise ValueError(f"{', '.join(map(str, paths))}: recordings of {len(units)} units "
+                         f"({', '.join(units[:4])}); fit one unit at a time")
+    return df
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: calibration file not found; run 'thermocal fit' first")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); the file is corrupt") from None
+    try:
+        return Calibration.from_dict(data)
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: calibration file is missing '{exc}'; re-run 'thermocal fit'") \
+            from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def fit_files(paths: list[str | Path], params: dict) -> Calibration:
+    """Fit one unit from its recordings; provenance filled in."""
+    df = read_recordings(paths, drop_nan=bool(params["fit"].get("drop_nan")))
+    try:
+        cal = fit_unit(df, params)
+    except ValueError as exc:
+        raise ValueError(f"{', '.join(map(str, paths))}: {exc}") from None
+    cal.provenance = provenance(paths, params)
+    return cal
+
+
+def write_calibration(cal: Calibration, path: str | Path) -> None:
+    write_json_atomic(path, cal.to_dict())
+
+
+# ----------------------------------------------------------------------------- commands
+def cmd_simulate(args) -> int:
+    from acquisition.simulator import simulate_fleet
+    import yaml
+
+    cfg = {}
+    if args.config:
+        p = Path(args.config)
+        if not p.exists():
+            raise ValueError(f"{p}: simulator config not found")
+        cfg = yaml.safe_load(p.read_text()) or {}
+    cfg.setdefault("thermal", {})
+    cfg.setdefault("motion", {})
+    if args.duration is not None:
+        cfg["duration_s"] = args.duration
+    if args.rate is not None:
+        cfg["rate_hz"] = args.rate
+    if args.profile:
+        cfg["thermal"]["profile"] = args.profile
+    if args.motion:
+        cfg["motion"]["mode"] = args.motion
+    if args.quantum is not None:
+        cfg["thermal"]["quantum_c"] = args.quantum
+    out = Path(args.out)
+    for df, truth in simulate_fleet(args.units, cfg, seed=args.seed, prefix=args.prefix,
+                                    run=args.run):
+        uid = truth["unit_id"]
+        write_samples(df, out / uid / f"{args.name}.parquet")
+        write_json_atomic(out / uid / f"{args.name}.truth.json", truth)
+        print(f"{out / uid / args.name}.parquet  ({len(df)} samples)")
+    return 0
+
+
+def cmd_fit(args) -> int:
+    params = load_params(args.params)
+    if args.drop_nan:
+        params["fit"]["drop_nan"] = True
+    if args.mag_method:
+        params["mag"]["method"] = args.mag_method
+    cal = fit_files(args.samples, params)
+    write_calibration(cal, args.output)
+    status = "PASS" if cal.qc.get("pass", True) else "FAIL: " + "; ".join(cal.qc["reasons"])
+    print(f"{args.output}: unit {cal.unit_id}, sensors {', '.join(cal.sensors)}, {status}")
+    return 0
+
+
+def cmd_apply(args) -> int:
+    cal = load_calibration(args.calibration)
+    df = read_samples(args.samples, drop_nan=args.drop_nan)
+    ids = set(df["unit_id"].unique())
+    if ids != {cal.unit_id} and not args.any_unit:
+        raise ValueError(f"{args.samples}: unit {', '.join(sorted(ids))} but calibration is for "
+                         f"{cal.unit_id}; pass --any-unit to apply it anyway")
+    out, summary = apply_calibration(cal, df)
+    for s in summary["passed_through"]:
+        print(f"warning: {args.calibration} has no {s} calibration; {s} passed through "
+              "unchanged", file=sys.stderr)
+    if summary.get("n_extrapolated"):
+        lo, hi = summary["validity_range_c"]
+        print(f"warning: {summary['n_extrapolated']} samples outside the calibrated range "
+              f"{lo:.1f}..{hi:.1f} °C were clamped (column temp_extrapolated)", file=sys.stderr)
+    write_samples(out, args.output)
+    print(f"{args.output}: {len(out)} samples, calibrated {', '.join(summary['calibrated'])}")
+    return 0
+
+
+def unit_recordings(raw_dir: Path) -> dict[str, list[Path]]:
+    """Recordings under ``raw_dir``: ``<unit>/<rec>.parquet`` or ``<unit>.parquet``."""
+    if not raw_dir.is_dir():
+        raise ValueError(f"{raw_dir}: recordings folder not found")
+    units: dict[str, list[Path]] = {}
+    for p in sorted(raw_dir.rglob("*")):
+        if p.suffix.lower() in RECORDING_SUFFIXES and p.is_file() and not p.name.startswith("."):
+            rel = p.relative_to(raw_dir)
+            unit = rel.parts[0] if len(rel.parts) > 1 else p.stem
+            units.setdefault(unit, []).append(p)
+    if not units:
+        raise ValueError(f"{raw_dir}: no recordings (*.parquet, *.csv) found")
+    return units
+
+
+def add_parser(sub) -> None:
+    f = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("simulate", formatter_class=f,
+                       help="write recordings of simulated units plus their truth",
+                       description="Simulate units on the virtual rig: writes "
+                       "OUT/<unit>/<name>.parquet (samples) and <name>.truth.json.")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    p.add_argument("--units", type=int, default=3, help="number of units")
+    p.add_argument("--seed", type=int, default=1, help="random seed of the first unit")
+    p.add_argument("--prefix", default="SIM", help="unit id prefix")
+    p.add_argument("--run", type=int, default=0,
+                   help="recording number: another run of the same units (new motion/noise)")
+    p.add_argument("--name", default="sweep", help="recording file name (no suffix)")
+    p.add_argument("--duration", type=float, help="seconds (default 3000)")
+    p.add_argument("--rate", type=float, help="sample rate, Hz (default 50)")
+    p.add_argument("--profile", choices=["dryer_freezer", "chamber", "constant"])
+    p.add_argument("--motion", choices=["swing", "still"])
+    p.add_argument("--quantum", type=float, help="temperature reading quantum, °C")
+    p.add_argument("--config", help="YAML overriding simulator settings")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("fit", formatter_class=f,
+                       help="fit one unit from one or more recordings",
+                       description="Fit everything the data supports for one unit and write "
+                       "one calibration file (versioned JSON with units and provenance).")
+    p.add_argument("samples", nargs="+", help="samples files (.parquet or .csv)")
+    p.add_argument("-o", "--output", required=True, help="calibration file to write (.json)")
+    p.add_argument("--params", default=None, help="params.yaml (default: built-in settings)")
+    p.add_argument("--mag-method", help="magnetic method (see README 'Magnetic calibration')")
+    p.add_argument("--drop-nan", action="store_true", help="drop rows with NaN instead of failing")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("apply", formatter_class=f, help="compensate and calibrate samples",
+                       description="Write the samples with each sensor compensated for "
+                       "temperature and calibrated into the body (accelerometer) frame.")
+    p.add_argument("calibration", help="calibration file from 'thermocal fit'")
+    p.add_argument("samples", help="samples file (.parquet or .csv)")
+    p.add_argument("-o", "--output", required=True, help="output .parquet")
+    p.add_argument("--drop-nan", action="store_true", help="drop rows with NaN instead of failing")
+    p.add_argument("--any-unit", action="store_true",
+                   help="allow applying to samples of another unit id")
+    p.set_defaults(func=cmd_apply)

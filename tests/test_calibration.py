@@ -1,0 +1,109 @@
+"""Fit and apply one simulated unit end to end, scored against the truth."""
+import json
+
+import numpy as np
+import pytest
+
+from acquisition.samples import read_samples, write_samples
+from acquisition.simulator import true_state
+from models.calibration import Calibration, apply_calibration, fit_unit
+from pipeline.cli import main
+from pipeline.config import load_params
+from pipeline.scoring import score
+
+
+@pytest.fixture(scope="module")
+def fitted(sim_unit):
+    df, truth, vdf, vtruth = sim_unit
+    cal = fit_unit(df, load_params(None))
+    return cal, vdf, vtruth
+
+
+def test_heading_and_gyro_improve_tenfold(fitted):
+    cal, vdf, vtruth = fitted
+    state = true_state(vtruth)
+    out, summary = apply_calibration(cal, vdf)
+    raw, after = score(vdf, vtruth, state), score(out, vtruth, state)
+    assert set(summary["calibrated"]) == {"gyro", "accel", "mag"}
+    assert after["heading_rms_deg"] * 10 <= raw["heading_rms_deg"]
+    assert after["gyro_rms_dps"] * 10 <= raw["gyro_rms_dps"]
+    assert after["heading_rms_deg"] < 1.5
+
+
+def test_calibrated_field_magnitude_and_gravity(fitted):
+    cal, vdf, vtruth = fitted
+    out, _ = apply_calibration(cal, vdf)
+    state = true_state(vtruth)
+    st = ~state["moving"]
+    b = np.linalg.norm(out[["mag_x", "mag_y", "mag_z"]].to_numpy()[st], axis=1)
+    g = np.linalg.norm(out[["accel_x", "accel_y", "accel_z"]].to_numpy()[st], axis=1)
+    assert np.median(b) == pytest.approx(cal.mag.field_ut, rel=0.01)
+    assert np.std(b) < 0.02 * np.median(b)
+    assert np.median(g) == pytest.approx(9.80665, rel=0.005)
+
+
+def test_calibration_roundtrips_through_json(fitted):
+    cal, vdf, _ = fitted
+    text = json.dumps(cal.to_dict(), allow_nan=False)
+    back = Calibration.from_dict(json.loads(text))
+    a, _ = apply_calibration(cal, vdf)
+    b, _ = apply_calibration(back, vdf)
+    cols = [c for c in a.columns if c.startswith(("gyro_", "accel_", "mag_"))]
+    assert np.allclose(a[cols].to_numpy(), b[cols].to_numpy(), rtol=0, atol=1e-12)
+    assert back.to_dict()["format"] == "thermocal.calibration"
+
+
+def test_cli_fit_apply_end_to_end(sim_unit, tmp_path, capsys):
+    df, truth, vdf, vtruth = sim_unit
+    sweep = write_samples(df, tmp_path / "sweep.parquet")
+    val = write_samples(vdf, tmp_path / "val.parquet")
+    cal_path = tmp_path / "cal.json"
+    assert main(["fit", str(sweep), "-o", str(cal_path)]) == 0
+    data = json.loads(cal_path.read_text())
+    assert data["version"] == 1 and data["units"]["gyro"] == "rad/s"
+    prov = data["provenance"]
+    assert prov["inputs"][0]["sha256"] and prov["software_version"] and prov["created_utc"]
+    assert "fit" in prov["params"]
+    out_path = tmp_path / "out.parquet"
+    assert main(["apply", str(cal_path), str(val), "-o", str(out_path)]) == 0
+    out = read_samples(out_path)
+    assert list(out.columns[:12]) == list(vdf.columns[:12])
+    assert "temp_extrapolated" in out
+    assert score(out, vtruth)["heading_rms_deg"] < 1.5
+
+
+def test_apply_passes_through_uncovered_sensor_with_warning(sim_unit, tmp_path, capsys):
+    df, _, vdf, _ = sim_unit
+    no_gyro = df.drop(columns=["gyro_x", "gyro_y", "gyro_z"])
+    sweep = write_samples(no_gyro, tmp_path / "sweep.parquet")
+    cal_path = tmp_path / "cal.json"
+    assert main(["fit", str(sweep), "-o", str(cal_path)]) == 0
+    val = write_samples(vdf, tmp_path / "val.parquet")
+    capsys.readouterr()
+    assert main(["apply", str(cal_path), str(val), "-o", str(tmp_path / "o.parquet")]) == 0
+    err = capsys.readouterr().err
+    assert "no gyro calibration" in err
+    out = read_samples(tmp_path / "o.parquet")
+    assert np.array_equal(out["gyro_x"].to_numpy(), vdf["gyro_x"].to_numpy())
+
+
+def test_apply_clamps_outside_validity_range(fitted):
+    cal, vdf, _ = fitted
+    hot = vdf.assign(temp_c=vdf["temp_c"] + 200.0)
+    out, summary = apply_calibration(cal, hot)
+    assert summary["n_extrapolated"] == len(hot)
+    assert out["temp_extrapolated"].all()
+
+
+def test_apply_rejects_other_unit_and_bad_calibration(sim_unit, tmp_path, capsys):
+    df, _, _, _ = sim_unit
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    s = write_samples(df.assign(unit_id="OTHER"), tmp_path / "s.parquet")
+    assert main(["apply", str(bad), str(s), "-o", str(tmp_path / "o.parquet")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(json.dumps({"format": "something else"}))
+    assert main(["apply", str(wrong), str(s), "-o", str(tmp_path / "o.parquet")]) == 2
+    assert "not a thermocal calibration" in capsys.readouterr().err
+    assert not (tmp_path / "o.parquet").exists()

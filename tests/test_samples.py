@@ -1,0 +1,112 @@
+"""The samples contract: reading, validation and clear one-line errors."""
+import json
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from acquisition.samples import (SampleError, atomic_output, read_samples, read_units,
+                                 write_samples)
+from acquisition.simulator import simulate_unit
+from pipeline.cli import main
+
+
+@pytest.fixture()
+def small(tmp_path):
+    df, _ = simulate_unit({"duration_s": 60.0, "unit_id": "U1"}, seed=3)
+    return df
+
+
+def run_cli(argv, capsys):
+    code = main(argv)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_roundtrip_units_in_schema(small, tmp_path):
+    path = write_samples(small, tmp_path / "a.parquet")
+    back = read_samples(path)
+    pd.testing.assert_frame_equal(back, small, check_dtype=False)
+    units = read_units(path)
+    assert units["gyro_x"] == "rad/s" and units["accel_z"] == "m/s^2" and units["mag_y"] == "uT"
+    assert units["temp_c"] == "degC"
+    meta = pq.read_schema(path).metadata
+    assert json.loads(meta[b"thermocal.units"])["time_s"] == "s"
+
+
+def test_csv_accepted(small, tmp_path):
+    small.to_csv(tmp_path / "a.csv", index=False)
+    back = read_samples(tmp_path / "a.csv")
+    assert np.allclose(back["gyro_x"], small["gyro_x"])
+
+
+def test_sensor_group_absent_is_fine_extra_columns_kept(small, tmp_path):
+    df = small.drop(columns=["gyro_x", "gyro_y", "gyro_z"]).assign(extra=1.0)
+    back = read_samples(write_samples(df, tmp_path / "a.parquet"))
+    assert "extra" in back and "gyro_x" not in back
+
+
+BAD = {
+    "missing column": (lambda df: df.drop(columns=["mag_y"]), "mag_y"),
+    "missing unit_id": (lambda df: df.drop(columns=["unit_id"]), "unit_id"),
+    "accel in g": (lambda df: df.assign(**{c: df[c] / 9.80665 for c in
+                                           ["accel_x", "accel_y", "accel_z"]}), "look like g"),
+    "nan rows": (lambda df: df.assign(gyro_y=df["gyro_y"].where(df.index != 5)), "NaN"),
+    "non-monotonic time": (lambda df: df.assign(time_s=df["time_s"].where(
+        df.index != 10, 0.0)), "not strictly increasing at row 10"),
+    "gyro in deg/s": (lambda df: df.assign(**{c: np.degrees(df[c]) * 50 for c in
+                                              ["gyro_x", "gyro_y", "gyro_z"]}), "rad/s"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_one_line_error(case, small, tmp_path, capsys):
+    mutate, needle = BAD[case]
+    path = tmp_path / "bad.parquet"
+    mutate(small).to_parquet(path)
+    with pytest.raises(SampleError, match=needle):
+        read_samples(path)
+    code, out, err = run_cli(["fit", str(path), "-o", str(tmp_path / "cal.json")], capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(path) in lines[0]
+    assert "Traceback" not in err
+    assert not (tmp_path / "cal.json").exists()
+
+
+def test_empty_and_corrupt_files(tmp_path, small, capsys):
+    empty = tmp_path / "empty.parquet"
+    empty.write_bytes(b"")
+    with pytest.raises(SampleError, match="empty"):
+        read_samples(empty)
+    good = write_samples(small, tmp_path / "good.parquet")
+    corrupt = tmp_path / "corrupt.parquet"
+    corrupt.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(SampleError, match="corrupt"):
+        read_samples(corrupt)
+    empty_csv = tmp_path / "empty.csv"
+    empty_csv.write_text("time_s,unit_id,gyro_x,gyro_y,gyro_z\n")
+    with pytest.raises(SampleError, match="no rows"):
+        read_samples(empty_csv)
+    for p in (empty, corrupt, empty_csv, tmp_path / "missing.parquet"):
+        code, _, err = run_cli(["fit", str(p), "-o", str(tmp_path / "c.json")], capsys)
+        assert code == 2 and err.count("\n") == 1 and err.startswith("error: ")
+
+
+def test_nan_rows_can_be_dropped(small, tmp_path):
+    df = small.copy()
+    df.loc[[3, 4], "mag_x"] = np.nan
+    path = tmp_path / "n.parquet"
+    df.to_parquet(path)
+    assert len(read_samples(path, drop_nan=True)) == len(df) - 2
+
+
+def test_atomic_output_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    with pytest.raises(RuntimeError):
+        with atomic_output(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
