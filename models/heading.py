@@ -1,0 +1,190 @@
+"""Tilt-compensated compass heading and the 24 axis-aligned mountings.
+
+Frames: body = calibrated-accelerometer frame; world ENU (x east, y north,
+z up).  ``accel_body`` is specific force (points *up* at rest, m/s²; only its
+direction is used), ``mag_body`` the calibrated field (µT; only its direction
+is used).  Heading is the azimuth of the device's forward axis, clockwise
+from magnetic north, in degrees [0, 360).
+
+Mounting: the user names the body face that points *down* and the body face
+that points *forward* (e.g. ``("-z", "+y")``, the default: z up, y forward).
+Faces are ``"+x" "-x" "+y" "-y" "+z" "-z"``; forward must be perpendicular
+to down, giving 6 × 4 = 24 mountings (:data:`MOUNTINGS`).
+
+Near ±90° pitch the horizontal projection of the forward axis vanishes and
+its azimuth becomes noise, then flips.  Beyond ``switch_pitch_deg`` the
+heading is taken from the device's up face instead (nose up: the up face
+points backwards, so its reverse is used; nose down: the up face itself) —
+the "choose another forward axis" rule.  Set ``switch_pitch_deg=90`` to
+disable it.
+"""
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import numpy as np
+
+FACES: dict[str, np.ndarray] = {
+    "+x": np.array([1.0, 0, 0]), "-x": np.array([-1.0, 0, 0]),
+    "+y": np.array([0, 1.0, 0]), "-y": np.array([0, -1.0, 0]),
+    "+z": np.array([0, 0, 1.0]), "-z": np.array([0, 0, -1.0]),
+}
+DEFAULT_MOUNTING = ("-z", "+y")
+
+
+def _face(name: str) -> np.ndarray:
+    key = str(name).strip().lower()
+    if len(key) == 2 and key[0] in "xyz" and key[1] in "+-":
+        key = key[1] + key[0]
+    if len(key) == 1 and key in "xyz":
+        key = "+" + key
+    if key not in FACES:
+        raise ValueError(f"mounting: face '{name}' unknown; use one of "
+                         f"{', '.join(FACES)}")
+    return FACES[key]
+
+
+def mounting_axes(mounting=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(right, forward, up) unit vectors of the device, in body coordinates.
+
+    ``mounting`` is None (default ``("-z", "+y")``), a pair ``(down, forward)``
+    of face names, a dict ``{"down": ..., "forward": ...}`` or a string
+    ``"down=-z,forward=+y"``.
+    """
+    if mounting is None:
+        mounting = DEFAULT_MOUNTING
+    if isinstance(mounting, str):
+        parts = dict(p.split("=", 1) for p in mounting.replace(" ", "").split(",") if "=" in p)
+        if "down" not in parts or "forward" not in parts:
+            raise ValueError(f"mounting: '{mounting}' not understood; write "
+                             "'down=-z,forward=+y'")
+        mounting = (parts["down"], parts["forward"])
+    if isinstance(mounting, dict):
+        mounting = (mounting.get("down"), mounting.get("forward"))
+    down, fwd = _face(mounting[0]), _face(mounting[1])
+    if abs(down @ fwd) > 0.5:
+        raise ValueError(f"mounting: forward face {mounting[1]} must be perpendicular "
+                         f"to the down face {mounting[0]}")
+    up = -down
+    right = np.cross(fwd, up)
+    return right, fwd, up
+
+
+def mounting_name(mounting=None) -> str:
+    """Canonical text ``"down=-z,forward=+y"`` of a mounting."""
+    _, f, u = mounting_axes(mounting)
+    inv = {tuple(v): k for k, v in FACES.items()}
+    return f"down={inv[tuple(-u)]},forward={inv[tuple(f)]}"
+
+
+def _all_mountings() -> list[tuple[str, str]]:
+    out = []
+    for d in FACES:
+        for f in FACES:
+            if abs(FACES[d] @ FACES[f]) < 0.5:
+                out.append((d, f))
+    return out
+
+
+MOUNTINGS: list[tuple[str, str]] = _all_mountings()   # the 24 (down, forward) pairs
+
+
+def mounting_matrix(mounting=None) -> np.ndarray:
+    """3×3 rotation device → body (columns right, forward, up of the device)."""
+    r, f, u = mounting_axes(mounting)
+    return np.column_stack([r, f, u])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def heading_frame(accel_body: np.ndarray, mag_body: np.ndarray):
+    """East, north and up unit vectors (each (n,3), body coordinates)."""
+    a = np.atleast_2d(np.asarray(accel_body, float))
+    m = np.atleast_2d(np.asarray(mag_body, float))
+    if a.shape != m.shape or a.shape[-1] != 3:
+        raise ValueError(f"heading: accel_body {a.shape} and mag_body {m.shape} must both "
+                         "be (n, 3)")
+    up = _unit(a)
+    east = _unit(np.cross(m, up))
+    north = np.cross(up, east)
+    return east, north, up
+
+
+def pitch_deg(accel_body: np.ndarray, mounting=None) -> np.ndarray:
+    """Pitch of the forward axis above the horizontal (deg, nose up positive)."""
+    _, f, _ = mounting_axes(mounting)
+    up = _unit(np.atleast_2d(np.asarray(accel_body, float)))
+    return np.rad2deg(np.arcsin(np.clip(up @ f, -1, 1)))
+
+
+def tilt_compensated_heading(accel_body: np.ndarray, mag_body: np.ndarray,
+                             mounting=None, *, switch_pitch_deg: float = 70.0,
+                             return_switched: bool = False):
+    """Heading (deg, [0, 360)) of the device's forward axis, clockwise from magnetic north.
+
+    accel_body (n,3) specific force [m/s²] and mag_body (n,3) [µT], both in the
+    body frame.  Beyond ``switch_pitch_deg`` of pitch the heading comes from
+    the device's up face (see module docstring); with ``return_switched``
+    also returns the (n,) bool mask of samples where that happened.
+    """
+    east, north, up = heading_frame(accel_body, mag_body)
+    _, f, u_dev = mounting_axes(mounting)
+    sin_p = up @ f
+    switched = np.abs(sin_p) > np.sin(np.deg2rad(min(float(switch_pitch_deg), 90.0)))
+    h = np.broadcast_to(f, east.shape).copy()
+    if switched.any():
+        h[switched] = -np.sign(sin_p[switched])[:, None] * u_dev[None, :]
+    hd = np.rad2deg(np.arctan2(np.sum(h * east, axis=1), np.sum(h * north, axis=1))) % 360.0
+    hd = np.where(hd >= 360.0, 0.0, hd)
+    return (hd, switched) if return_switched else hd
+
+
+def wrap180(deg: np.ndarray) -> np.ndarray:
+    """Wrap angles (deg) into [-180, 180)."""
+    return (np.asarray(deg, float) + 180.0) % 360.0 - 180.0
+
+
+def true_heading_from_rotation(rot_body_to_world: np.ndarray, mounting=None,
+                               *, switch_pitch_deg: float = 70.0) -> np.ndarray:
+    """Reference heading (deg) from true attitudes (n,3,3 body→world, ENU), same rule.
+
+    Uses magnetic north = world +y (the simulator's convention).
+    """
+    R = np.asarray(rot_body_to_world, float).reshape(-1, 3, 3)
+    up_body = R[:, 2, :]                       # world z expressed in body
+    north_body = R[:, 1, :]
+    return tilt_compensated_heading(up_body, north_body, mounting,
+                                    switch_pitch_deg=switch_pitch_deg)
+
+
+def evaluate_mountings(correct_fn, measure_fn, rotations_world: np.ndarray,
+                       mountings: Iterable = MOUNTINGS, *,
+                       switch_pitch_deg: float = 70.0) -> dict:
+    """Orientation-independence test: calibrate once, score heading in every mounting.
+
+    ``rotations_world`` (n,3,3): attitudes of the *device* (device → world).
+    For each mounting M (device → body), the body attitude is R_dev Mᵀ;
+    ``measure_fn(R_body (n,3,3)) -> (accel_body (n,3), mag_raw (n,3), temp_c (n,) or None)``
+    simulates the readings; ``correct_fn(mag_raw, temp_c) -> mag_body``
+    applies the calibration under test.  Returns per-mounting RMS / max heading
+    error (deg) and the worst mounting.
+    """
+    Rdev = np.asarray(rotations_world, float).reshape(-1, 3, 3)
+    rows = []
+    for mt in mountings:
+        M = mounting_matrix(mt)
+        Rb = Rdev @ M.T
+        acc, raw, temp = measure_fn(Rb)
+        mb = correct_fn(raw, temp)
+        est = tilt_compensated_heading(acc, mb, mt, switch_pitch_deg=switch_pitch_deg)
+        ref = true_heading_from_rotation(Rb, mt, switch_pitch_deg=switch_pitch_deg)
+        err = wrap180(est - ref)
+        rows.append({"mounting": mounting_name(mt), "rms_deg": float(np.sqrt(np.mean(err ** 2))),
+                     "max_deg": float(np.max(np.abs(err)))})
+    worst = max(rows, key=lambda r: r["rms_deg"])
+    return {"per_mounting": rows, "worst": worst,
+            "mean_rms_deg": float(np.mean([r["rms_deg"] for r in rows]))}

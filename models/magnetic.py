@@ -1,0 +1,988 @@
+"""Magnetometer calibration: hard and soft iron, alignment to the accelerometer, temperature.
+
+Model (ΔT = T − t_ref_c, clamped to the fitted temperature range)::
+
+    b_body = A (m − h(ΔT)) / (1 + s ΔT)        h(ΔT) = h0 + h1 ΔT + …
+
+``m`` raw magnetometer (n,3) in its own axes [µT or counts], ``b_body`` the
+corrected field in the accelerometer (body) frame [same unit], scaled so that
+|det A| = 1: |b_body| is then the field magnitude seen (``field_ut``, the
+radius of the equal-volume sphere).  Magnitude-only fits cannot see a rotation
+of A, so their A is symmetric (nearest the raw axes); the accelerometer-aided
+fits recover the full A (12 parameters: matrix + offsets) from the constant
+angle between field and gravity.
+
+Methods (``method=``):
+
+``hard_iron``      offsets + radius: linear sphere fit refined geometrically (4).
+``classic``        Marchent & Foster quadric Ax²+…+Iz = 1, centre, eigen step;
+                   hyperboloid solutions are refused (9).
+``ellipsoid_dls``  ellipsoid-specific direct least squares (Li & Griffiths 2004,
+                   constraint 4J − I² = 1); always an ellipsoid (9).
+``iterative9``     Levenberg–Marquardt on offsets + symmetric matrix (9).
+``iterative12``    LM on offsets + full matrix, magnitude only (rotation gauge
+                   unobservable: stays at the symmetric start; reported).
+``accel_dot``      LM, 12 parameters, magnitude + constant dot product with
+                   gravity (Gnepf & Weilenmann), jointly (needs accel_body).
+``accel_cross``    same with constant |b × g| instead of the dot product.
+``accel_det``      same with constant det[b, g, b×g] (= |b × g|²).
+``auto``           accel_dot when accel_body is given, else iterative9.
+
+The iterative methods also fit offsets(T) (order ``offset_order``) and the
+sensitivity s jointly when ``temp_c`` spans at least ``min_temp_span_c``
+(``temp_model="auto"``; "none", "offset", "offset+sens" force it).
+Pure numerics: no I/O.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field, asdict
+from typing import Any
+
+import numpy as np
+
+from . import FitError
+from .heading import tilt_compensated_heading, wrap180
+
+METHODS = ("hard_iron", "classic", "ellipsoid_dls", "iterative9", "iterative12",
+           "accel_dot", "accel_cross", "accel_det")
+ACCEL_METHODS = ("accel_dot", "accel_cross", "accel_det")
+FORMAT = "thermocal.mag-calibration"
+VERSION = 1
+
+DEFAULT_LIMITS = {
+    "field_min_ut": 15.0, "field_max_ut": 80.0,   # Earth field 22–67 µT
+    "offset_max_ut": 1000.0,
+    "condition_max": 2.0,                          # cond(A)
+    "sv_min": 0.5, "sv_max": 2.0,                  # singular values of A (|det A| = 1)
+    "residual_max_frac": 0.02,                     # RMS |b| residual / field
+    "dip_std_max_deg": 1.0,
+    "coverage_min": 0.25,                          # fraction of sphere cells seen
+}
+
+
+# ============================================================================ result
+@dataclass
+class MagCalibration:
+    """Magnetometer calibration (see module docstring for the model and units)."""
+    method: str
+    matrix: list                      # A, 3×3, raw axes → body frame, |det| = 1
+    offset_poly: list                 # 3 × (order+1): h per axis [µT], low order first in ΔT
+    sens_tc_per_c: float = 0.0        # s [1/°C]
+    t_ref_c: float = 25.0
+    t_min_c: float | None = None      # fitted temperature range (ΔT clamped to it)
+    t_max_c: float | None = None
+    field_ut: float = float("nan")
+    dip_deg: float | None = None      # field below horizontal, down positive
+    axis_map: str | None = None       # nearest signed permutation raw → body, e.g. "+X+Y-Z"
+    residual_rms_ut: float = float("nan")
+    coverage: dict = field(default_factory=dict)
+    qc: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ apply
+    def _dT(self, temp_c, n: int) -> np.ndarray:
+        if temp_c is None:
+            return np.zeros(n)
+        T = np.asarray(temp_c, float).reshape(-1)
+        if T.size == 1:
+            T = np.full(n, float(T[0]))
+        if T.size != n:
+            raise ValueError(f"mag correct: temp_c has {T.size} values for {n} samples")
+        lo = -np.inf if self.t_min_c is None else self.t_min_c
+        hi = np.inf if self.t_max_c is None else self.t_max_c
+        T = np.where(np.isfinite(T), T, self.t_ref_c)
+        return np.clip(T, lo, hi) - self.t_ref_c
+
+    def offsets(self, temp_c=None, n: int | None = None) -> np.ndarray:
+        """Hard-iron offsets h (n,3) [µT] at ``temp_c`` (t_ref when None)."""
+        n = n if n is not None else (1 if temp_c is None else np.asarray(temp_c).size)
+        return _poly_eval(np.asarray(self.offset_poly, float), self._dT(temp_c, n))
+
+    def correct(self, mag: np.ndarray, temp_c=None) -> np.ndarray:
+        """Raw mag (n,3) → field (n,3) in the body frame [µT]; temp_c (n,) °C or None (= t_ref)."""
+        m = _as_n3(mag, "mag")
+        dT = self._dT(temp_c, len(m))
+        v = m - _poly_eval(np.asarray(self.offset_poly, float), dT)
+        return (v @ np.asarray(self.matrix, float).T) / (1.0 + self.sens_tc_per_c * dT)[:, None]
+
+    def raw_from_body(self, b_body: np.ndarray, temp_c=None) -> np.ndarray:
+        """Inverse of :meth:`correct`: body field (n,3) → raw readings (n,3)."""
+        b = _as_n3(b_body, "b_body")
+        dT = self._dT(temp_c, len(b))
+        v = (b * (1.0 + self.sens_tc_per_c * dT)[:, None]) @ np.linalg.inv(
+            np.asarray(self.matrix, float)).T
+        return v + _poly_eval(np.asarray(self.offset_poly, float), dT)
+
+    # ------------------------------------------------------------------ serialise
+    def to_dict(self) -> dict:
+        d = _jsonable(asdict(self))
+        d["format"], d["version"] = FORMAT, VERSION
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MagCalibration":
+        if d.get("format", FORMAT) != FORMAT:
+            raise ValueError(f"mag calibration: format '{d.get('format')}' is not {FORMAT}")
+        if int(d.get("version", VERSION)) > VERSION:
+            raise ValueError(f"mag calibration: version {d.get('version')} is newer than "
+                             f"{VERSION}; upgrade thermocal")
+        keys = cls.__dataclass_fields__.keys()
+        kw = {k: v for k, v in d.items() if k in keys}
+        for k in ("field_ut", "residual_rms_ut"):
+            if kw.get(k) is None:
+                kw[k] = float("nan")
+        return cls(**kw)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    return x
+
+
+# ============================================================================ helpers
+def _as_n3(a, name: str) -> np.ndarray:
+    a = np.asarray(a, float)
+    if a.ndim == 1 and a.size == 3:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (n, 3) array, got shape {a.shape}")
+    return a
+
+
+def _poly_eval(coeffs: np.ndarray, dT: np.ndarray) -> np.ndarray:
+    """coeffs (3, k) low order first, dT (n,) → (n, 3)."""
+    out = np.zeros((len(dT), 3))
+    for k in range(coeffs.shape[1] - 1, -1, -1):
+        out = out * dT[:, None] + coeffs[:, k][None, :]
+    return out
+
+
+def _sqrtm_sym(M: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh((M + M.T) / 2)
+    return (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+
+
+def signed_permutations() -> list[np.ndarray]:
+    """The 48 signed permutation matrices (24 proper, 24 improper)."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            P = np.zeros((3, 3))
+            for i, (j, s) in enumerate(zip(perm, signs)):
+                P[i, j] = s
+            out.append(P)
+    return out
+
+
+def axis_map_name(P: np.ndarray) -> str:
+    """Signed permutation P (body = P raw) as text: body x,y,z ← e.g. "+X-Z+Y" (raw axes)."""
+    s = ""
+    for i in range(3):
+        j = int(np.argmax(np.abs(P[i])))
+        s += ("+" if P[i, j] > 0 else "-") + "XYZ"[j]
+    return s
+
+
+def nearest_signed_permutation(M: np.ndarray) -> np.ndarray:
+    best = max(signed_permutations(), key=lambda P: float(np.sum(P * M)))
+    return best
+
+
+# ============================================================================ data prep
+@dataclass
+class _Data:
+    m: np.ndarray            # (k,3) raw mag points used
+    dT: np.ndarray           # (k,)
+    a: np.ndarray | None     # (k,3) unit up vectors (from accel) or None
+    w: np.ndarray            # (k,) weights, mean 1
+    n_in: int
+    kind: str                # "static_means" / "samples"
+    noise_ut: float | None   # per-sample mag noise from static holds (if any)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    m = np.asarray(mask, bool).astype(np.int8)
+    d = np.diff(np.concatenate([[0], m, [0]]))
+    starts = np.flatnonzero(d == 1)
+    stops = np.flatnonzero(d == -1)
+    return list(zip(starts.tolist(), stops.tolist()))
+
+
+def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
+    """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks)."""
+    runs = []
+    for s, e in _runs(mask):
+        if e - s > 2 * trim + 2:
+            s, e = s + trim, e - trim
+        if e - s < 2:
+            continue
+        k = max(1, int(math.ceil((e - s) / max_run)))
+        edges = np.linspace(s, e, k + 1).round().astype(int)
+        runs += [(edges[i], edges[i + 1]) for i in range(k) if edges[i + 1] - edges[i] >= 2]
+    if not runs:
+        return None
+    starts = np.array([r[0] for r in runs])
+    stops = np.array([r[1] for r in runs])
+    cnt = (stops - starts).astype(float)
+
+    def seg_mean(x):
+        c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+        return (c[stops] - c[starts]) / (cnt if x.ndim == 1 else cnt[:, None])
+
+    mm = seg_mean(m)
+    var = seg_mean(m * m) - mm * mm
+    noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1)) + 0.0))
+    Tm = seg_mean(T) if T is not None else None
+    am = seg_mean(acc) if acc is not None else None
+    return mm, Tm, am, noise
+
+
+def _sphere_cells(u: np.ndarray, n_bands: int = 8) -> tuple[np.ndarray, int]:
+    """Equal-area cell index (equal-z bands × 2·n_bands azimuth sectors) of unit vectors."""
+    nb, na = n_bands, 2 * n_bands
+    zi = np.clip(((u[:, 2] + 1) / 2 * nb).astype(int), 0, nb - 1)
+    ai = np.clip(((np.arctan2(u[:, 1], u[:, 0]) + np.pi) / (2 * np.pi) * na).astype(int), 0, na - 1)
+    return zi * na + ai, nb * na
+
+
+def _grid_weights(u: np.ndarray) -> tuple[np.ndarray, float]:
+    cell, ncell = _sphere_cells(u)
+    counts = np.bincount(cell, minlength=ncell)
+    w = 1.0 / counts[cell]
+    w *= len(w) / w.sum()
+    return w, float(np.count_nonzero(counts) / ncell)
+
+
+def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: int,
+             max_run: int = 100, trim: int = 1) -> _Data:
+    m = _as_n3(mag, "mag")
+    n = len(m)
+    T = None
+    if temp_c is not None:
+        T = np.asarray(temp_c, float).reshape(-1)
+        if T.size != n:
+            raise ValueError(f"mag fit: temp_c has {T.size} values for {n} mag samples")
+    acc = None
+    if accel is not None:
+        acc = _as_n3(accel, "accel_body")
+        if len(acc) != n:
+            raise ValueError(f"mag fit: accel_body has {len(acc)} rows for {n} mag samples")
+    ok = np.all(np.isfinite(m), axis=1)
+    if T is not None:
+        ok &= np.isfinite(T)
+    if acc is not None:
+        ok &= np.all(np.isfinite(acc), axis=1)
+    noise = None
+    if use_static and static_mask is not None:
+        mask = np.asarray(static_mask, bool).reshape(-1)
+        if mask.size != n:
+            raise ValueError(f"mag fit: static_mask has {mask.size} values for {n} samples")
+        res = _static_means(m, T, acc, mask & ok, max_run=max_run, trim=trim)
+        if res is None:
+            raise FitError("mag fit: static_mask marks no static run of ≥ 2 samples; "
+                           "record holds at several attitudes")
+        mm, Tm, am, noise = res
+        kind = "static_means"
+    else:
+        idx = np.flatnonzero(ok)
+        if len(idx) > max_points:
+            idx = idx[np.linspace(0, len(idx) - 1, max_points).round().astype(int)]
+        mm = m[idx]
+        Tm = T[idx] if T is not None else None
+        am = acc[idx] if acc is not None else None
+        kind = "samples"
+    if len(mm) < 10:
+        raise FitError(f"mag fit: only {len(mm)} usable points ({kind}); need ≥ 10 spread "
+                       "over many directions")
+    if am is not None:
+        nrm = np.linalg.norm(am, axis=1)
+        if np.any(nrm <= 0):
+            raise FitError("mag fit: accel_body has zero-length rows at static points")
+        am = am / nrm[:, None]
+    dT = np.zeros(len(mm)) if Tm is None else Tm
+    return _Data(m=mm, dT=dT, a=am, w=np.ones(len(mm)), n_in=n, kind=kind, noise_ut=noise)
+
+
+# ============================================================================ closed forms
+def _normalise_points(m: np.ndarray):
+    c = m.mean(axis=0)
+    s = float(np.sqrt(np.mean(np.sum((m - c) ** 2, axis=1))))
+    if not s > 0:
+        raise FitError("mag fit: all mag samples are identical; rotate the unit")
+    return (m - c) / s, c, s
+
+
+def check_planarity(m: np.ndarray, min_ratio: float = 0.08) -> dict:
+    """Spread of the points along their thinnest direction (PCA). Raises nothing."""
+    x = m - m.mean(axis=0)
+    sv = np.linalg.svd(x / np.sqrt(len(x)), compute_uv=False)
+    ratio = float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
+    return {"thickness_ratio": ratio, "planar": ratio < min_ratio,
+            "singular_values": sv.tolist()}
+
+
+def fit_sphere_linear(m: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Algebraic sphere fit |m|² = 2 c·m + (R² − |c|²); returns (centre, radius)."""
+    x, c0, s = _normalise_points(m)
+    w = np.ones(len(x)) if w is None else w
+    D = np.column_stack([2 * x, np.ones(len(x))]) * np.sqrt(w)[:, None]
+    y = np.sum(x * x, axis=1) * np.sqrt(w)
+    sol, *_ = np.linalg.lstsq(D, y, rcond=None)
+    c = sol[:3]
+    r2 = sol[3] + c @ c
+    if not r2 > 0:
+        raise FitError("hard_iron: sphere fit has no real radius; data do not surround a centre")
+    return c0 + s * c, float(s * np.sqrt(r2))
+
+
+def fit_quadric_classic(m: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Marchent & Foster: Ax²+By²+Cz²+Dxy+Exz+Fyz+Gx+Hy+Iz = 1.
+
+    Returns (centre (3,), T (3,3) symmetric with |T (m − c)| ≈ 1).  Raises
+    FitError for a hyperboloid or degenerate solution.
+    """
+    x, c0, s = _normalise_points(m)
+    # the "= 1" form needs the origin off the surface: shift to the centroid is inside
+    X, Y, Z = x.T
+    D = np.column_stack([X * X, Y * Y, Z * Z, X * Y, X * Z, Y * Z, X, Y, Z])
+    w = np.ones(len(x)) if w is None else w
+    sw = np.sqrt(w)
+    Dw = D * sw[:, None]
+    if np.linalg.matrix_rank(Dw, tol=1e-9 * np.linalg.norm(Dw)) < 9:
+        raise FitError("classic: the 9 quadric terms are not all determined by the data "
+                       "(too few or too coplanar directions); rotate through more attitudes")
+    p, *_ = np.linalg.lstsq(Dw, sw, rcond=None)
+    A, B, C, Dc, E, F, G, H, I = p
+    M = np.array([[A, Dc / 2, E / 2], [Dc / 2, B, F / 2], [E / 2, F / 2, C]])
+    g = np.array([G, H, I])
+    ev = np.linalg.eigvalsh(M)
+    if not (np.all(ev > 0) or np.all(ev < 0)):
+        raise FitError(f"classic: quadric is a hyperboloid (eigenvalues {np.round(ev, 4).tolist()}), "
+                       "not an ellipsoid; cover more directions or use method='ellipsoid_dls'")
+    c = -0.5 * np.linalg.solve(M, g)
+    k = 1.0 + c @ M @ c
+    Mk = M / k
+    if not np.all(np.linalg.eigvalsh(Mk) > 0):
+        raise FitError("classic: quadric is an imaginary ellipsoid (no real points); "
+                       "data do not describe an ellipsoid")
+    # eigen step: T = R^T sqrt(G) R
+    gains, R = np.linalg.eigh(Mk)
+    T = (R * np.sqrt(gains)) @ R.T
+    return c0 + s * c, T / s
+
+
+def fit_ellipsoid_dls(m: np.ndarray, w: np.ndarray | None = None, k: float = 4.0):
+    """Ellipsoid-specific direct LS (Li & Griffiths 2004), constraint kJ − I² = 1.
+
+    Solved in the numerically stable reduced form (Halir–Flusser style): the
+    4 linear terms are eliminated, leaving a 6×6 generalised eigenproblem.
+    Returns (centre, T) like :func:`fit_quadric_classic`.
+    """
+    x, c0, s = _normalise_points(m)
+    X, Y, Z = x.T
+    w = np.ones(len(x)) if w is None else w
+    sw = np.sqrt(w)[:, None]
+    D1 = np.column_stack([X * X, Y * Y, Z * Z, 2 * Y * Z, 2 * X * Z, 2 * X * Y]) * sw
+    D2 = np.column_stack([2 * X, 2 * Y, 2 * Z, np.ones(len(X))]) * sw
+    S11, S12, S22 = D1.T @ D1, D1.T @ D2, D2.T @ D2
+    try:
+        Tm = -np.linalg.solve(S22, S12.T)            # v2 = Tm v1
+    except np.linalg.LinAlgError:
+        raise FitError("ellipsoid_dls: linear terms undetermined (data degenerate)") from None
+    Mred = S11 + S12 @ Tm
+    C1 = np.zeros((6, 6))
+    C1[:3, :3] = k / 2 - 1
+    np.fill_diagonal(C1[:3, :3], -1.0)
+    C1[3:, 3:] = -k / 4 * np.eye(3)
+    ev, V = np.linalg.eig(np.linalg.solve(C1, Mred))
+    ev, V = ev.real, V.real
+    best = None
+    for j in np.argsort(-ev):
+        v1 = V[:, j]
+        if v1 @ C1 @ v1 > 0:
+            best = v1
+            break
+    if best is None:
+        raise FitError("ellipsoid_dls: no eigenvector satisfies the ellipsoid constraint; "
+                       "data degenerate")
+    v1 = best
+    v2 = Tm @ v1
+    a, b, c, f, g, h = v1
+    p, q, r, d = v2
+    M = np.array([[a, h, g], [h, b, f], [g, f, c]])
+    lin = np.array([p, q, r])                           # x^T M x + 2 lin·x + d = 0
+    if np.trace(M) < 0:
+        M, lin, d = -M, -lin, -d
+    if not np.all(np.linalg.eigvalsh(M) > 0):
+        raise FitError("ellipsoid_dls: solution not positive definite (data degenerate)")
+    cen = -np.linalg.solve(M, lin)
+    kk = cen @ M @ cen - d
+    if not kk > 0:
+        raise FitError("ellipsoid_dls: imaginary ellipsoid; data degenerate")
+    T = _sqrtm_sym(M / kk)
+    return c0 + s * cen, T / s
+
+
+# ============================================================================ LM engine
+@dataclass
+class _Spec:
+    matrix: str              # "scalar" | "sym" | "full"
+    offset_order: int        # 0 → constant offsets
+    sens: bool               # fit s
+    constraint: str | None   # None | "dot" | "cross" | "det"
+    weight_c: float = 1.0    # weight of the constraint residuals
+
+
+_SYM_IDX = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
+
+
+def _n_matrix(kind):
+    return {"scalar": 1, "sym": 6, "full": 9}[kind]
+
+
+def _pack(spec: _Spec, A, H, s, c):
+    if spec.matrix == "scalar":
+        pa = [float(np.trace(A) / 3)]
+    elif spec.matrix == "sym":
+        S = (A + A.T) / 2
+        pa = [S[i, j] for i, j in _SYM_IDX]
+    else:
+        pa = A.reshape(-1).tolist()
+    p = list(pa) + H[:, :spec.offset_order + 1].T.reshape(-1).tolist()
+    if spec.sens:
+        p.append(s)
+    if spec.constraint:
+        p.append(c)
+    return np.array(p, float)
+
+
+def _unpack(spec: _Spec, p):
+    k = _n_matrix(spec.matrix)
+    pa = p[:k]
+    if spec.matrix == "scalar":
+        A = pa[0] * np.eye(3)
+    elif spec.matrix == "sym":
+        A = np.zeros((3, 3))
+        for v, (i, j) in zip(pa, _SYM_IDX):
+            A[i, j] = A[j, i] = v
+    else:
+        A = pa.reshape(3, 3)
+    no = 3 * (spec.offset_order + 1)
+    H = p[k:k + no].reshape(spec.offset_order + 1, 3).T
+    i = k + no
+    s = 0.0
+    if spec.sens:
+        s = float(p[i])
+        i += 1
+    c = float(p[i]) if spec.constraint else 0.0
+    return A, H, s, c
+
+
+def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
+    A, H, s, cst = _unpack(spec, p)
+    dT = d.dT
+    powers = np.stack([dT ** k for k in range(spec.offset_order + 1)], axis=1)   # (n, o+1)
+    v = d.m - powers @ H.T
+    q = 1.0 / (1.0 + s * dT)
+    u = q[:, None] * (v @ A.T)
+    nu = np.linalg.norm(u, axis=1)
+    sw = np.sqrt(d.w)
+    r_list = [(nu - 1.0) * sw]
+    g_list = [u / nu[:, None]]
+    if spec.constraint:
+        a = d.a
+        if spec.constraint == "dot":
+            rc = np.sum(u * a, axis=1) - cst
+            gc = a
+        else:
+            wv = np.cross(u, a)
+            nw = np.linalg.norm(wv, axis=1)
+            if spec.constraint == "cross":
+                rc = nw - cst
+                gc = np.cross(a, wv / np.maximum(nw, 1e-12)[:, None])
+            else:   # det[u, a, u×a] = |u×a|²
+                rc = nw ** 2 - cst
+                gc = 2 * np.cross(a, wv)
+        r_list.append(rc * sw * spec.weight_c)
+        g_list.append(gc)
+    r = np.concatenate(r_list)
+    if not want_jac:
+        return r, None
+    blocks = []
+    for bi, g in enumerate(g_list):
+        wt = sw * (spec.weight_c if bi == 1 else 1.0)
+        cols = []
+        if spec.matrix == "scalar":
+            cols.append(q * np.sum(g * v, axis=1) / A[0, 0] * A[0, 0])
+        elif spec.matrix == "sym":
+            for i, j in _SYM_IDX:
+                if i == j:
+                    cols.append(q * g[:, i] * v[:, j])
+                else:
+                    cols.append(q * (g[:, i] * v[:, j] + g[:, j] * v[:, i]))
+        else:
+            for i in range(3):
+                for j in range(3):
+                    cols.append(q * g[:, i] * v[:, j])
+        Atg = g @ A                                   # (Aᵀ g) per row
+        for k in range(spec.offset_order + 1):
+            for l in range(3):
+                cols.append(-q * Atg[:, l] * powers[:, k])
+        if spec.sens:
+            cols.append(-dT * q * np.sum(g * u, axis=1))
+        if spec.constraint:
+            cols.append(np.zeros(len(q)) if bi == 0 else -np.ones(len(q)))
+        blocks.append(np.column_stack(cols) * wt[:, None])
+    if spec.matrix == "scalar":
+        # d|u|/dk with A = kI: q ĝ·v  (fix the column computed above)
+        pass
+    return r, np.vstack(blocks)
+
+
+def _lm(spec: _Spec, p0, d: _Data, *, max_iter=100, ftol=1e-12, xtol=1e-10, gtol=1e-12):
+    """Levenberg–Marquardt with analytic Jacobian; returns (p, info)."""
+    p = np.array(p0, float)
+    r, J = _residuals(spec, p, d, True)
+    cost = float(r @ r)
+    mu = 1e-3
+    info = {"converged": False, "reason": "max_iter", "iterations": 0}
+    for it in range(1, max_iter + 1):
+        g = J.T @ r
+        if np.max(np.abs(g)) < gtol * max(1.0, cost):
+            info.update(converged=True, reason="gradient", iterations=it - 1)
+            break
+        JTJ = J.T @ J
+        dg = np.diag(JTJ).copy()
+        dg = np.maximum(dg, 1e-12 * max(dg.max(), 1e-300))
+        improved = False
+        for _ in range(30):
+            try:
+                step = np.linalg.solve(JTJ + mu * np.diag(dg), -g)
+            except np.linalg.LinAlgError:
+                mu *= 10
+                continue
+            pn = p + step
+            rn = _residuals(spec, pn, d, False)[0]
+            cn = float(rn @ rn)
+            if np.isfinite(cn) and cn <= cost:
+                improved = True
+                break
+            mu *= 10
+        if not improved:
+            info.update(converged=True, reason="no further decrease", iterations=it)
+            break
+        dcost = cost - cn
+        p, cost = pn, cn
+        mu = max(mu / 10, 1e-15)
+        r, J = _residuals(spec, p, d, True)
+        small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(p) + xtol)
+        if dcost <= ftol * max(cost, 1e-300) or small_step:
+            info.update(converged=True, reason="small step" if small_step else "cost change",
+                        iterations=it)
+            break
+    info["cost"] = cost
+    info["iterations"] = info["iterations"] or max_iter
+    return p, info
+
+
+# ============================================================================ coverage
+def coverage_report(mag_centered_unit: np.ndarray, up_unit: np.ndarray | None = None,
+                    mag_body_unit: np.ndarray | None = None) -> dict:
+    """Fractions of direction cells seen: field in sensor axes, gravity in body axes,
+    and heading (12 × 30°) × tilt (6 × 30°) cells."""
+    _, frac = _grid_weights(mag_centered_unit)
+    rep = {"field_direction_fraction": frac, "n_points": int(len(mag_centered_unit))}
+    if up_unit is not None:
+        rep["gravity_direction_fraction"] = _grid_weights(up_unit)[1]
+        if mag_body_unit is not None:
+            hd = tilt_compensated_heading(up_unit, mag_body_unit, switch_pitch_deg=90.0)
+            tilt = np.rad2deg(np.arccos(np.clip(up_unit[:, 2], -1, 1)))
+            cells = (np.clip((hd // 30).astype(int), 0, 11) * 6 +
+                     np.clip((tilt // 30).astype(int), 0, 5))
+            rep["heading_tilt_fraction"] = float(np.unique(cells).size / 72)
+            rep["tilt_max_deg"] = float(np.max(tilt))
+    return rep
+
+
+# ============================================================================ main fit
+def _temp_terms(temp_model: str, d: _Data, temp_given: bool, min_span: float, offset_order: int):
+    span = float(np.ptp(d.dT)) if temp_given else 0.0
+    if temp_model == "none" or not temp_given:
+        return 0, False, span, ("temperature not given" if not temp_given else "temp_model none")
+    if temp_model == "auto":
+        if span < min_span:
+            return 0, False, span, (f"temperature span {span:.1f} °C < {min_span} °C: "
+                                    "offsets(T) not fitted")
+        return offset_order, True, span, None
+    if temp_model == "offset":
+        return offset_order, False, span, None
+    if temp_model == "offset+sens":
+        return offset_order, True, span, None
+    raise ValueError(f"mag fit: temp_model '{temp_model}' unknown; use auto, none, offset "
+                     "or offset+sens")
+
+
+def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
+                 method: str = "auto", t_ref_c: float = 25.0, temp_model: str = "auto",
+                 offset_order: int = 1, min_temp_span_c: float = 10.0,
+                 outlier_sigma: float = 4.0, even_weighting: bool = True,
+                 max_points: int = 6000, dip_sign: int | None = None,
+                 detect_axes: bool = True, limits: dict | None = None,
+                 max_iter: int = 100) -> MagCalibration:
+    """Fit a magnetometer calibration.
+
+    mag (n,3) raw [µT or counts]; temp_c (n,) °C; accel_body (n,3) calibrated
+    specific force in the body frame [m/s²]; static_mask (n,) bool (accel-aided
+    methods average each static run).  ``method`` one of :data:`METHODS` or
+    "auto".  ``dip_sign`` (+1 north / −1 south hemisphere) resolves the
+    P ↔ −P ambiguity of the axis-mapping search; None prefers a right-handed
+    mapping.  Raises FitError (one-line reason) when the data cannot
+    determine the model.
+    """
+    t0 = time.perf_counter()
+    lim = dict(DEFAULT_LIMITS, **(limits or {}))
+    method = str(method or "auto").lower()
+    if method == "auto":
+        method = "accel_dot" if accel_body is not None else "iterative9"
+    if method not in METHODS:
+        raise ValueError(f"mag fit: method '{method}' unknown; use auto or one of "
+                         f"{', '.join(METHODS)}")
+    accel_m = method in ACCEL_METHODS
+    if accel_m and accel_body is None:
+        raise FitError(f"mag fit: method '{method}' needs accel_body (calibrated accelerometer)")
+    reasons_w: list[str] = []
+    d = _prepare(mag, temp_c, accel_body if accel_m or accel_body is not None else None,
+                 static_mask, use_static=accel_m, max_points=max_points)
+    if temp_c is not None:
+        d.dT = d.dT - t_ref_c
+        t_lo, t_hi = float(np.min(d.dT) + t_ref_c), float(np.max(d.dT) + t_ref_c)
+    else:
+        t_lo = t_hi = None
+    if d.kind == "samples" and accel_m and static_mask is None:
+        reasons_w.append("no static_mask: accelerometer taken as gravity on every sample")
+
+    # ---- coverage / planarity
+    plan = check_planarity(d.m)
+    if plan["planar"]:
+        raise FitError(f"mag fit: data lie in one plane (thickness {plan['thickness_ratio']:.3f} "
+                       "of extent) so a 3-D model is undetermined; rotate the unit through "
+                       "tilts, or use a 2-D / hard-iron-in-plane calibration")
+    c_sph, R_sph = fit_sphere_linear(d.m)
+    u0 = (d.m - c_sph) / np.linalg.norm(d.m - c_sph, axis=1)[:, None]
+    if even_weighting:
+        d.w, _ = _grid_weights(u0)
+
+    # ---- closed-form start
+    info: dict[str, Any] = {}
+    if method == "hard_iron":
+        c0, T0 = fit_sphere_linear(d.m, d.w)
+        T0 = np.eye(3) / T0
+    elif method == "classic":
+        c0, T0 = fit_quadric_classic(d.m, d.w)
+    else:
+        try:
+            c0, T0 = fit_ellipsoid_dls(d.m, d.w)
+        except FitError:
+            c0, T0 = fit_sphere_linear(d.m, d.w)
+            T0 = np.eye(3) / T0
+            reasons_w.append("ellipsoid_dls start failed; started from the sphere fit")
+
+    n_o, fit_s, span, tnote = _temp_terms(temp_model, d, temp_c is not None,
+                                          min_temp_span_c, offset_order)
+    if method in ("classic", "ellipsoid_dls"):
+        n_o, fit_s = 0, False
+        if temp_c is not None and span >= min_temp_span_c:
+            tnote = f"method {method} is closed-form: no temperature terms (use an iterative method)"
+    if tnote and temp_c is not None:
+        reasons_w.append(tnote)
+
+    # ---- axis mapping (accel methods)
+    P = np.eye(3)
+    axis_scan = None
+    if accel_m:
+        u_sym = (d.m - c0) @ T0.T
+        P, axis_scan = _scan_axes(u_sym, d.a, d.w, dip_sign if detect_axes else None,
+                                  detect_axes)
+        if axis_scan.get("ambiguous"):
+            reasons_w.append(axis_scan["ambiguous"])
+        T0 = P @ T0
+
+    H0 = np.zeros((3, n_o + 1))
+    H0[:, 0] = c0
+    spec = _Spec(matrix={"hard_iron": "scalar", "classic": "sym", "ellipsoid_dls": "sym",
+                         "iterative9": "sym", "iterative12": "full"}.get(method, "full"),
+                 offset_order=n_o, sens=fit_s,
+                 constraint={"accel_dot": "dot", "accel_cross": "cross",
+                             "accel_det": "det"}.get(method))
+    c_init = 0.0
+    if spec.constraint:
+        u = (d.m - c0) @ T0.T
+        un = u / np.linalg.norm(u, axis=1)[:, None]
+        dots = np.sum(un * d.a, axis=1)
+        c_init = {"dot": float(np.mean(dots)),
+                  "cross": float(np.mean(np.sqrt(1 - dots ** 2))),
+                  "det": float(np.mean(1 - dots ** 2))}[spec.constraint]
+    p0 = _pack(spec, T0, H0, 0.0, c_init)
+
+    iterative = method not in ("classic", "ellipsoid_dls")
+    keep = np.ones(len(d.m), bool)
+    n_rej = 0
+    p = p0
+    for rnd in range(3):
+        sub = _Data(m=d.m[keep], dT=d.dT[keep], a=None if d.a is None else d.a[keep],
+                    w=d.w[keep] * keep.sum() / d.w[keep].sum(), n_in=d.n_in, kind=d.kind,
+                    noise_ut=d.noise_ut)
+        if iterative:
+            p, info = _lm(spec, p, sub, max_iter=max_iter)
+        else:
+            if rnd > 0:
+                fn = fit_quadric_classic if method == "classic" else fit_ellipsoid_dls
+                c0, T0 = fn(sub.m, sub.w)
+                H0[:, 0] = c0
+                p = _pack(spec, T0, H0, 0.0, 0.0)
+            info = {"converged": True, "reason": "closed form", "iterations": 0}
+        # outliers on full set
+        r_all = _residuals(spec, p, _Data(m=d.m, dT=d.dT, a=d.a, w=np.ones(len(d.m)),
+                                          n_in=d.n_in, kind=d.kind, noise_ut=None), False)[0]
+        nres = len(d.m)
+        rr = np.abs(r_all[:nres])
+        if spec.constraint:
+            rr = np.maximum(rr, np.abs(r_all[nres:]))
+        sig = 1.4826 * np.median(rr[keep]) + 1e-12
+        new_keep = rr <= outlier_sigma * max(sig, 1e-6)
+        if outlier_sigma <= 0 or np.array_equal(new_keep, keep) or new_keep.sum() < 0.5 * len(keep):
+            break
+        keep = new_keep
+    n_rej = int((~keep).sum())
+
+    A, H, s, cst = _unpack(spec, p)
+    # physical scale: |det A| = 1
+    detA = float(np.linalg.det(A))
+    if not np.isfinite(detA) or abs(detA) < 1e-300:
+        raise FitError(f"mag fit ({method}): singular matrix; data cannot determine the model")
+    scale = abs(detA) ** (1.0 / 3.0)
+    A_phys = A / scale
+    field_ut = 1.0 / scale
+
+    cal = MagCalibration(method=method, matrix=A_phys.tolist(), offset_poly=H.tolist(),
+                         sens_tc_per_c=float(s), t_ref_c=float(t_ref_c),
+                         t_min_c=t_lo if (n_o > 0 or fit_s) else None,
+                         t_max_c=t_hi if (n_o > 0 or fit_s) else None,
+                         field_ut=float(field_ut))
+    # ---- diagnostics on the points used
+    Tp = None if temp_c is None else d.dT + t_ref_c
+    b = cal.correct(d.m, Tp)
+    mag_res = np.linalg.norm(b, axis=1) - field_ut
+    cal.residual_rms_ut = float(np.sqrt(np.mean(mag_res[keep] ** 2)))
+    up = d.a
+    dip = None
+    dip_std = None
+    if up is not None:
+        bn = b / np.linalg.norm(b, axis=1)[:, None]
+        dips = np.rad2deg(np.arcsin(np.clip(-np.sum(bn * up, axis=1), -1, 1)))
+        dip = float(np.mean(dips[keep]))
+        dip_std = float(np.std(dips[keep]))
+        cal.dip_deg = dip
+    if accel_m:
+        M = A_phys
+        cal.axis_map = axis_map_name(nearest_signed_permutation(M @ _sqrtm_inv_sym(M)))
+    bu = b / np.linalg.norm(b, axis=1)[:, None]
+    cal.coverage = coverage_report(u0, up, bu if up is not None else None)
+    # heading sigma estimate: horizontal-plane angular residual
+    if dip is not None:
+        cosI = max(math.cos(math.radians(dip)), 0.05)
+        hsig = float(np.rad2deg(math.sqrt(cal.residual_rms_ut ** 2 +
+                                          (dip_std * math.pi / 180 * field_ut) ** 2)
+                                / (field_ut * cosI)))
+    else:
+        hsig = float(np.rad2deg(cal.residual_rms_ut / (field_ut * 0.5)))
+    cal.stats = {"n_samples": int(d.n_in), "n_points": int(len(d.m)), "points": d.kind,
+                 "n_rejected": n_rej, "iterations": int(info.get("iterations", 0)),
+                 "converged": bool(info.get("converged", False)),
+                 "stop_reason": info.get("reason"), "n_params": int(len(p)),
+                 "temperature_span_c": float(span), "offset_order": int(n_o),
+                 "sens_fitted": bool(fit_s), "dip_std_deg": dip_std,
+                 "noise_ut": d.noise_ut, "heading_sigma_est_deg": hsig,
+                 "planarity": plan["thickness_ratio"], "constraint": spec.constraint,
+                 "constraint_value": float(cst) if spec.constraint else None,
+                 "axis_scan": axis_scan, "fit_time_s": time.perf_counter() - t0}
+    if method == "iterative12":
+        reasons_w.append("iterative12 without accelerometer: the rotation part of the full "
+                         "matrix is unobservable and stays at the symmetric start")
+    cal.qc = _acceptance(cal, lim, reasons_w, info)
+    return cal
+
+
+def _sqrtm_inv_sym(M):
+    """(MᵀM)^(-1/2): M · this = the orthogonal (polar) factor of M."""
+    w, V = np.linalg.eigh(M.T @ M)
+    return (V / np.sqrt(w)) @ V.T
+
+
+def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: bool):
+    """Pick the signed permutation P making (P u)·up most constant (48 candidates)."""
+    un = u / np.linalg.norm(u, axis=1)[:, None]
+    cands = signed_permutations() if detect else [np.eye(3)]
+    scores = []
+    for P in cands:
+        c = np.sum((un @ P.T) * up, axis=1)
+        mu = np.average(c, weights=w)
+        sd = math.sqrt(np.average((c - mu) ** 2, weights=w))
+        scores.append((sd, mu, P))
+    scores.sort(key=lambda t: t[0])
+    best_sd = scores[0][0]
+    # P and −P give the same spread with opposite dip: resolve by hemisphere or handedness
+    tied = [t for t in scores if t[0] <= best_sd * 1.0001 + 1e-12]
+    note = None
+    if len(tied) > 1:
+        if dip_sign is not None:
+            pick = min(tied, key=lambda t: 0 if np.sign(-t[1]) == np.sign(dip_sign) else 1)
+        else:
+            pick = min(tied, key=lambda t: 0 if np.linalg.det(t[2]) > 0 else 1)
+            if np.linalg.det(pick[2]) > 0 and -pick[1] < 0:
+                note = ("axis mapping: chose the right-handed mapping, giving upward dip "
+                        "(southern hemisphere?); set dip_sign to confirm")
+    else:
+        pick = scores[0]
+    nxt = [t for t in scores if not np.allclose(np.abs(t[2]), np.abs(pick[2]))]
+    sep = nxt[0][0] / max(pick[0], 1e-12) if nxt else float("inf")
+    rep = {"axis_map": axis_map_name(pick[2]), "spread": float(pick[0]),
+           "next_spread": float(nxt[0][0]) if nxt else None, "separation": float(sep),
+           "proper": bool(np.linalg.det(pick[2]) > 0)}
+    if detect and sep < 2.0:
+        note = (f"axis mapping {rep['axis_map']} only {sep:.1f}× better than the next "
+                "candidate: tilt coverage too small to be sure")
+    rep["ambiguous"] = note
+    return pick[2], rep
+
+
+def _acceptance(cal: MagCalibration, lim: dict, warnings: list[str], info: dict) -> dict:
+    A = np.asarray(cal.matrix)
+    sv = np.linalg.svd(A, compute_uv=False)
+    h0 = np.asarray(cal.offset_poly)[:, 0]
+    checks = {}
+
+    def chk(name, value, ok, limit, why):
+        checks[name] = {"value": _jsonable(value), "limit": _jsonable(limit), "ok": bool(ok)}
+        if not ok:
+            reasons.append(why)
+
+    reasons: list[str] = []
+    F = cal.field_ut
+    chk("field_ut", F, lim["field_min_ut"] <= F <= lim["field_max_ut"],
+        [lim["field_min_ut"], lim["field_max_ut"]],
+        f"field {F:.3g} outside {lim['field_min_ut']}–{lim['field_max_ut']} µT (units not µT, "
+        "or a magnetic disturbance)")
+    hmax = float(np.max(np.abs(h0)))
+    chk("offset_max_ut", hmax, hmax <= lim["offset_max_ut"], lim["offset_max_ut"],
+        f"hard-iron offset {hmax:.3g} exceeds {lim['offset_max_ut']} µT")
+    cond = float(sv[0] / sv[-1])
+    chk("condition", cond, cond <= lim["condition_max"], lim["condition_max"],
+        f"matrix condition {cond:.3g} > {lim['condition_max']} (strong soft iron or bad fit)")
+    chk("singular_values", sv.tolist(), sv.min() >= lim["sv_min"] and sv.max() <= lim["sv_max"],
+        [lim["sv_min"], lim["sv_max"]],
+        f"matrix gains {np.round(sv, 3).tolist()} outside [{lim['sv_min']}, {lim['sv_max']}]")
+    rf = cal.residual_rms_ut / F if F > 0 else float("inf")
+    chk("residual_frac", rf, rf <= lim["residual_max_frac"], lim["residual_max_frac"],
+        f"residual RMS {cal.residual_rms_ut:.3g} is {100 * rf:.2f}% of the field "
+        f"(> {100 * lim['residual_max_frac']:.1f}%)")
+    cov = cal.coverage.get("field_direction_fraction", 0.0)
+    chk("coverage", cov, cov >= lim["coverage_min"], lim["coverage_min"],
+        f"only {100 * cov:.0f}% of field directions seen (< {100 * lim['coverage_min']:.0f}%): "
+        "rotate through more attitudes")
+    if cal.dip_deg is not None and cal.stats.get("dip_std_deg") is not None:
+        ds = cal.stats["dip_std_deg"]
+        chk("dip_std_deg", ds, ds <= lim["dip_std_max_deg"], lim["dip_std_max_deg"],
+            f"dip varies by {ds:.2f}° (> {lim['dip_std_max_deg']}°) across holds: "
+            "misalignment or accelerometer not calibrated")
+    chk("converged", bool(info.get("converged", False)), bool(info.get("converged", False)),
+        True, f"fit did not converge ({info.get('reason')})")
+    return {"ok": not reasons, "reasons": reasons, "warnings": list(warnings), "checks": checks}
+
+
+# ============================================================================ comparison
+COMPARE_METHODS = ("raw", "hard_iron", "classic", "ellipsoid_dls", "iterative9", "accel_dot",
+                   "accel_dot+T")
+
+
+def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
+                    methods=COMPARE_METHODS, t_ref_c: float = 25.0,
+                    headings_deg=None, reference: str | MagCalibration = "best",
+                    **fit_kw) -> dict:
+    """Fit every method on the unit's own data; heading error (deg) versus heading.
+
+    The error curve of each method is computed on synthetic level readings at
+    ``headings_deg`` (default every 5°) made raw through the *reference*
+    calibration (the accelerometer-aided temperature-aware fit when possible,
+    "best"), at t_ref_c: err(ψ) = heading(method.correct(raw_ref(ψ))) − ψ.
+    ``raw`` uses the raw readings as if calibrated.  Returns
+    ``{"headings_deg": [...], "methods": {name: {"error_deg": [...],
+    "rms_deg", "max_deg", "qc_ok", "error"(if refused)}}, "reference": name}``.
+    """
+    hd = np.arange(0.0, 360.0, 5.0) if headings_deg is None else np.asarray(headings_deg, float)
+    cals: dict[str, MagCalibration | None] = {}
+    errors: dict[str, str] = {}
+    for name in methods:
+        if name == "raw":
+            continue
+        base, _, tflag = name.partition("+")
+        try:
+            cals[name] = fit_magnetic(
+                mag, temp_c if tflag else (temp_c if base in ("classic", "ellipsoid_dls") else None),
+                accel_body if base in ACCEL_METHODS else None, static_mask,
+                method=base, t_ref_c=t_ref_c, **fit_kw)
+        except FitError as exc:
+            cals[name] = None
+            errors[name] = str(exc)
+    if isinstance(reference, MagCalibration):
+        ref, ref_name = reference, "given"
+    else:
+        order = [n for n in ("accel_dot+T", "accel_dot", "iterative9", "ellipsoid_dls",
+                             "classic", "hard_iron") if cals.get(n) is not None]
+        if not order:
+            raise FitError("compare_methods: no method could be fitted; see the individual errors")
+        ref_name = order[0]
+        ref = cals[ref_name]
+    dip = ref.dip_deg if ref.dip_deg is not None else 60.0
+    F = ref.field_ut
+    I = math.radians(dip)
+    psi = np.deg2rad(hd)
+    # level device heading psi: body = world rotated by -psi about z
+    b_world = F * np.array([0.0, math.cos(I), -math.sin(I)])
+    Bb = np.column_stack([b_world[1] * np.sin(psi), b_world[1] * np.cos(psi),
+                          np.full_like(psi, b_world[2])])
+    up = np.tile([0.0, 0.0, 1.0], (len(psi), 1))
+    raw = ref.raw_from_body(Bb, np.full(len(psi), t_ref_c))
+    out = {"headings_deg": hd.tolist(), "reference": ref_name, "dip_deg": dip,
+           "field_ut": F, "methods": {}}
+    for name in methods:
+        if name == "raw":
+            mb = raw
+        elif cals.get(name) is None:
+            out["methods"][name] = {"error": errors.get(name, "not fitted"), "error_deg": None}
+            continue
+        else:
+            mb = cals[name].correct(raw, np.full(len(psi), t_ref_c))
+        err = wrap180(tilt_compensated_heading(up, mb) - hd)
+        entry = {"error_deg": err.tolist(), "rms_deg": float(np.sqrt(np.mean(err ** 2))),
+                 "max_deg": float(np.max(np.abs(err)))}
+        if name != "raw":
+            entry["qc_ok"] = bool(cals[name].qc.get("ok"))
+            entry["residual_rms_ut"] = cals[name].residual_rms_ut
+        out["methods"][name] = entry
+    return out
