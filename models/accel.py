@@ -1,0 +1,320 @@
+"""Accelerometer calibration from multi-orientation static samples.
+
+Correction model (ΔT = T − t_ref_c, °C):
+
+    f = diag(1 / (1 + s(ΔT))) · C0 · (a − b(ΔT))
+
+a raw specific force (m/s²), f corrected specific force in the body frame,
+C0 a symmetric 3×3 matrix (the body frame is, by definition, the frame in
+which the correction is symmetric), b(ΔT) per-axis bias polynomial (m/s²),
+s(ΔT) per-axis scale-factor change (polynomial without constant term).
+Parameters are found from the gravity-magnitude constraint |f| = g over
+static points (median of each hold chunk and temperature bin), every
+temperature bin weighted equally, with a soft-L1 robust loss.
+
+Methods (``method="auto"`` picks from the orientation coverage):
+  symmetric     ≥ 9 distinct orientations spanning all axes: the full model;
+  six_position  the ±x/±y/±z poses only: the classic six-position solution
+                (bias = mean of opposite poses, matrix columns from their
+                difference, made symmetric by polar decomposition);
+  drift         fewer orientations: C0 = I, bias(T) = the drift of the static
+                reading from its value at t_ref (one-orientation sweeps).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import polar
+from scipy.optimize import least_squares
+
+from . import FitError
+from .segmentation import runs
+from .thermal import _jsonable, polyval
+
+GRAVITY = 9.80665
+
+
+@dataclass
+class AccelCalibration:
+    """Accelerometer correction; see module docstring for the model."""
+    t_ref_c: float
+    matrix: list[list[float]]                  # C0, symmetric
+    bias_coeffs: list[list[float]]             # per axis, low order first (m/s²)
+    scale_coeffs: list[list[float]]            # per axis, orders 1.. (1/°C, 1/°C², …)
+    t_min_c: float | None = None
+    t_max_c: float | None = None
+    method: str = "symmetric"
+    gravity: float = GRAVITY
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def correct(self, accel, temp_c=None) -> np.ndarray:
+        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s²."""
+        a = np.atleast_2d(np.asarray(accel, float))
+        dT = self._dT(temp_c, len(a))
+        b = polyval(np.asarray(self.bias_coeffs, float), dT)
+        f = (a - b) @ np.asarray(self.matrix, float).T
+        sc = np.asarray(self.scale_coeffs, float)
+        if sc.size:
+            s = polyval(np.concatenate([np.zeros((3, 1)), sc], axis=1), dT)
+            f = f / (1.0 + s)
+        return f
+
+    def _dT(self, temp_c, n):
+        if temp_c is None:
+            return np.zeros(n)
+        T = np.asarray(temp_c, float)
+        lo = -np.inf if self.t_min_c is None else self.t_min_c
+        hi = np.inf if self.t_max_c is None else self.t_max_c
+        T = np.where(np.isfinite(T), T, self.t_ref_c)
+        return np.clip(T, lo, hi) - self.t_ref_c
+
+    def bias(self, temp_c) -> np.ndarray:
+        """Bias b(T) (n,3) m/s² at the (clamped) temperatures."""
+        return polyval(np.asarray(self.bias_coeffs, float), self._dT(temp_c, len(np.atleast_1d(temp_c))))
+
+    def to_dict(self) -> dict:
+        return _jsonable({"t_ref_c": float(self.t_ref_c), "matrix": self.matrix,
+                          "bias_coeffs": self.bias_coeffs, "scale_coeffs": self.scale_coeffs,
+                          "t_min_c": self.t_min_c, "t_max_c": self.t_max_c,
+                          "method": self.method, "gravity": float(self.gravity),
+                          "stats": self.stats})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AccelCalibration":
+        return cls(t_ref_c=float(d["t_ref_c"]),
+                   matrix=[[float(v) for v in r] for r in d["matrix"]],
+                   bias_coeffs=[[float(v) for v in r] for r in d["bias_coeffs"]],
+                   scale_coeffs=[[float(v) for v in r] for r in d["scale_coeffs"]],
+                   t_min_c=None if d.get("t_min_c") is None else float(d["t_min_c"]),
+                   t_max_c=None if d.get("t_max_c") is None else float(d["t_max_c"]),
+                   method=str(d.get("method", "symmetric")),
+                   gravity=float(d.get("gravity", GRAVITY)), stats=dict(d.get("stats", {})))
+
+
+def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 500,
+                  min_count: int = 5):
+    """Median accel (m, 3), median temperature (m,) and sample count per hold chunk.
+
+    A chunk is at most ``max_chunk`` samples of one static run within one
+    ``bin_c`` temperature bin.
+    """
+    a = np.asarray(accel, float)
+    T = None if temp_c is None else np.asarray(temp_c, float)
+    pts, tp, cnt = [], [], []
+    for s, e in runs(mask):
+        if T is None:
+            edges = [s, e]
+        else:
+            bi = np.floor(T[s:e] / bin_c)
+            edges = [s] + (s + 1 + np.flatnonzero(np.diff(bi))).tolist() + [e]
+        for a0, a1 in zip(edges[:-1], edges[1:]):
+            nch = max(1, int(np.ceil((a1 - a0) / max_chunk)))
+            for c0, c1 in zip(np.linspace(a0, a1, nch + 1)[:-1].astype(int),
+                              np.linspace(a0, a1, nch + 1)[1:].astype(int)):
+                if c1 - c0 < min_count:
+                    continue
+                pts.append(np.median(a[c0:c1], axis=0))
+                tp.append(np.nan if T is None else float(np.median(T[c0:c1])))
+                cnt.append(c1 - c0)
+    return np.array(pts).reshape(-1, 3), np.array(tp), np.array(cnt)
+
+
+def _orientations(points: np.ndarray, tol_deg: float = 10.0):
+    """Greedy clustering of point directions; returns cluster centres (unit vectors), labels."""
+    u = points / np.linalg.norm(points, axis=1, keepdims=True)
+    centres: list[np.ndarray] = []
+    lab = np.empty(len(u), int)
+    ct = np.cos(np.deg2rad(tol_deg))
+    for i, v in enumerate(u):
+        for j, c in enumerate(centres):
+            if v @ c > ct:
+                lab[i] = j
+                break
+        else:
+            centres.append(v)
+            lab[i] = len(centres) - 1
+    return np.array(centres).reshape(-1, 3), lab
+
+
+def _is_six_position(centres: np.ndarray) -> bool:
+    if len(centres) < 6:
+        return False
+    for k in range(3):
+        for sgn in (1, -1):
+            if not np.any(sgn * centres[:, k] > np.cos(np.deg2rad(20))):
+                return False
+    return True
+
+
+def _sym_from6(p):
+    return np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+
+
+def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
+              bias_order: int = 2, scale_order: int = 1, method: str = "auto",
+              bin_c: float = 1.0, min_span_c: float = 5.0, gravity: float = GRAVITY,
+              scale_tc_prior: float = 3e-4, min_points: int = 12) -> AccelCalibration:
+    """Fit the accelerometer correction from static samples.
+
+    accel (n,3) m/s²; temp_c (n,) °C or None (no temperature terms); static_mask
+    (n,) bool (all samples when None); bias_order / scale_order: temperature
+    orders (reduced when the span < min_span_c × order); scale_tc_prior: 1-σ
+    prior on scale-change coefficients (1/°C), used only where data are silent.
+    """
+    a = np.asarray(accel, float)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise FitError("accel fit: accel must be (n, 3) m/s² (accel_x/y/z columns)")
+    n = len(a)
+    mask = np.ones(n, bool) if static_mask is None else np.asarray(static_mask, bool).copy()
+    mask &= np.all(np.isfinite(a), axis=1)
+    T = None
+    if temp_c is not None:
+        T = np.asarray(temp_c, float)
+        if not np.isfinite(T).any():
+            T = None
+        else:
+            mask &= np.isfinite(T)
+    if mask.sum() < 50:
+        raise FitError(f"accel fit: only {int(mask.sum())} static samples; need at least 50 "
+                       "(record static holds)")
+    for k, name in enumerate("xyz"):
+        if np.ptp(a[mask, k]) == 0:
+            raise FitError(f"accel fit: axis {name} is stuck at {a[mask, k][0]:.6g} m/s² "
+                           "(constant output); check the sensor")
+    med = np.median(np.linalg.norm(a[mask], axis=1))
+    if med < 3.0:
+        raise FitError(f"accel fit: static |accel| is {med:.3g}; expected about 9.81 m/s² "
+                       "(is the accelerometer in g? convert to m/s²)")
+    pts, tp, cnt = static_points(a, T, mask, bin_c=bin_c)
+    if len(pts) < 1:
+        raise FitError("accel fit: no static chunk of at least 5 samples; record static holds")
+    span = 0.0 if T is None else float(np.ptp(tp))
+    bo = 0 if T is None else int(min(bias_order, span // min_span_c))
+    so = 0 if T is None else int(min(scale_order, span // min_span_c))
+    centres, lab = _orientations(pts)
+    ev = np.linalg.eigvalsh(centres.T @ centres / max(len(centres), 1))
+    spread = float(ev[0] / max(ev[-1], 1e-12))
+    if method == "auto":
+        if len(centres) >= 9 and spread > 0.05 and len(pts) >= min_points:
+            method = "symmetric"
+        elif _is_six_position(centres):
+            method = "six_position"
+        else:
+            method = "drift"
+    t_min = None if T is None else float(np.min(tp))
+    t_max = None if T is None else float(np.max(tp))
+    dT = np.zeros(len(pts)) if T is None else tp - t_ref_c
+    # even weighting over temperature: each 1-°C bin carries the same total weight
+    if T is None:
+        w = np.ones(len(pts))
+    else:
+        bi = np.floor(tp / max(bin_c, 1e-9)).astype(int)
+        _, inv, counts = np.unique(bi, return_inverse=True, return_counts=True)
+        w = 1.0 / counts[inv]
+        w = w / w.mean()
+    info: dict[str, Any] = {"n_points": int(len(pts)), "n_orientations": int(len(centres)),
+                            "orientation_spread": spread, "bias_order": bo, "scale_order": so,
+                            "span_c": span}
+    if method == "symmetric":
+        cal = _fit_symmetric(pts, dT, w, bo, so, t_ref_c, gravity, scale_tc_prior)
+    elif method == "six_position":
+        cal = _fit_six(pts, lab, centres, gravity, t_ref_c)
+        so = 0
+    elif method == "drift":
+        cal = _fit_drift(pts, dT, w, bo, t_ref_c, gravity)
+        info["note"] = ("too few orientations for scale/cross-axis (needs >= 9 spanning all "
+                        "axes or the six poses); bias drift only")
+    else:
+        raise FitError(f"accel fit: method '{method}' unknown; use auto, symmetric, "
+                       "six_position or drift")
+    cal.t_min_c, cal.t_max_c = t_min, t_max
+    cal.method = method
+    cal.gravity = gravity
+    f = cal.correct(pts, None if T is None else tp)
+    res = np.linalg.norm(f, axis=1) - gravity
+    bias_tc = [row[1] if len(row) > 1 else 0.0 for row in cal.bias_coeffs]
+    info.update({"gravity_residual_rms": float(np.sqrt(np.mean(res ** 2))),
+                 "gravity_residual_max": float(np.max(np.abs(res))),
+                 "bias_tempco_mg_per_c": (np.array(bias_tc) * 1000 / GRAVITY).tolist(),
+                 "scale_tempco_ppm_per_c": [1e6 * (r[0] if r else 0.0) for r in cal.scale_coeffs]})
+    cal.stats = _jsonable({**info, **cal.stats})
+    return cal
+
+
+def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
+    nb, ns = 3 * (bo + 1), 3 * so
+    scale0 = g / np.median(np.linalg.norm(pts, axis=1))
+    x0 = np.concatenate([[scale0] * 3, [0.0] * 3, np.zeros(nb), np.zeros(ns)])
+    sw = np.sqrt(w)
+    # prior scale: noise of the points in m/s²
+    noise = max(1e-4, float(np.median(np.abs(np.linalg.norm(pts, axis=1) -
+                                              np.median(np.linalg.norm(pts, axis=1))))) * 0.1)
+
+    def unpack(x):
+        C = _sym_from6(x[:6])
+        b = x[6:6 + nb].reshape(3, bo + 1)
+        s = x[6 + nb:].reshape(3, so) if so else np.zeros((3, 0))
+        return C, b, s
+
+    def resid(x):
+        C, b, s = unpack(x)
+        f = (pts - polyval(b, dT)) @ C.T
+        if so:
+            f = f / (1 + polyval(np.concatenate([np.zeros((3, 1)), s], 1), dT))
+        r = (np.linalg.norm(f, axis=1) - g) * sw
+        if so:
+            pr = x[6 + nb:] / prior * noise
+            r = np.concatenate([r, pr])
+        return r
+
+    sol = least_squares(resid, x0, loss="soft_l1", f_scale=3 * noise, x_scale="jac",
+                        max_nfev=200)
+    C, b, s = unpack(sol.x)
+    stats = {}
+    try:
+        J = sol.jac
+        dof = max(1, len(pts) - len(sol.x))
+        s2 = float(np.sum(sol.fun[:len(pts)] ** 2) / dof)
+        cov = s2 * np.linalg.pinv(J.T @ J)
+        se = np.sqrt(np.clip(np.diag(cov), 0, None))
+        stats["bias_coeff_se"] = se[6:6 + nb].reshape(3, bo + 1).tolist()
+        stats["matrix_se"] = _sym_from6(se[:6]).tolist()
+        if so:
+            stats["scale_coeff_se"] = se[6 + nb:].reshape(3, so).tolist()
+    except Exception:  # noqa: BLE001 - statistics are optional
+        pass
+    return AccelCalibration(t_ref_c=float(t_ref_c), matrix=C.tolist(), bias_coeffs=b.tolist(),
+                            scale_coeffs=s.tolist(), stats=stats)
+
+
+def _fit_six(pts, lab, centres, g, t_ref_c):
+    """Six-position: opposite poses give bias and the raw→true matrix; symmetric via polar."""
+    means = np.array([np.median(pts[lab == j], axis=0) for j in range(len(centres))])
+    M = np.zeros((3, 3))
+    b = np.zeros(3)
+    for k in range(3):
+        jp = int(np.argmax(centres[:, k]))
+        ja = int(np.argmin(centres[:, k]))
+        M[:, k] = (means[jp] - means[ja]) / (2 * g)
+        b += (means[jp] + means[ja]) / 2 / 3
+    # raw = M f + b; M = U P (polar, P symmetric) -> body frame correction P^-1
+    _, P = polar(M, side="left")  # M = P U with P symmetric positive
+    C = np.linalg.inv(P)
+    C = (C + C.T) / 2
+    return AccelCalibration(t_ref_c=float(t_ref_c), matrix=C.tolist(),
+                            bias_coeffs=[[float(v)] for v in b], scale_coeffs=[[], [], []],
+                            stats={"raw_matrix": M.tolist()})
+
+
+def _fit_drift(pts, dT, w, bo, t_ref_c, g):
+    """One orientation: bias(T) = reading drift, absolute bias along the reading's direction."""
+    X = np.vander(dT, bo + 1, increasing=True)
+    sw = np.sqrt(w)
+    coef, *_ = np.linalg.lstsq(X * sw[:, None], pts * sw[:, None], rcond=None)   # (p, 3)
+    a_ref = coef[0]
+    f0 = g * a_ref / np.linalg.norm(a_ref)
+    coef[0] = a_ref - f0
+    return AccelCalibration(t_ref_c=float(t_ref_c), matrix=np.eye(3).tolist(),
+                            bias_coeffs=coef.T.tolist(), scale_coeffs=[[], [], []])

@@ -1,0 +1,238 @@
+"""Static / motion segmentation of IMU recordings.
+
+``detect_static(time_s, gyro, accel)`` marks the samples that belong to static
+holds.  Per sample it computes, over a centred window of ``window_s``:
+
+* accel: the summed per-axis moving variance (m²/s⁴) — insensitive to slow
+  thermal drift because the window's own mean is removed;
+* gyro: the summed moving mean of ``(gyro − baseline)²`` (rad²/s²), where the
+  baseline is a long running median of the gyro (the slowly drifting bias), so
+  a steady rotation counts as motion even though its variance is small.
+
+Each statistic is divided by its quiet-period level (a low quantile of the
+statistic itself), and the threshold is chosen from the data: several
+multiples of the quiet level are tried and the loosest one whose calibration
+residual stays within ``tolerance`` of the best is kept.  The residual is the
+gravity-magnitude misfit of an axis-aligned ellipsoid fitted to the hold
+medians (accel) and the within-hold scatter relative to the quiet level.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import uniform_filter1d
+
+from . import FitError
+
+GRAVITY = 9.80665  # m/s²
+DEFAULT_MULTIPLES = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
+
+
+@dataclass
+class StaticSegments:
+    """Result of :func:`detect_static`.
+
+    mask: (n,) bool, True inside static holds; segments: [(start, stop)] sample
+    ranges (stop exclusive); threshold: chosen thresholds and their evidence.
+    """
+    mask: np.ndarray
+    segments: list[tuple[int, int]]
+    threshold: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_static(self) -> int:
+        return int(self.mask.sum())
+
+    def to_dict(self) -> dict:
+        return {"n": int(len(self.mask)),
+                "segments": [[int(a), int(b)] for a, b in self.segments],
+                "threshold": _jsonable(self.threshold)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StaticSegments":
+        mask = np.zeros(int(d["n"]), bool)
+        segs = [(int(a), int(b)) for a, b in d["segments"]]
+        for a, b in segs:
+            mask[a:b] = True
+        return cls(mask=mask, segments=segs, threshold=dict(d.get("threshold", {})))
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Contiguous True runs of a bool array as [(start, stop)] (stop exclusive)."""
+    m = np.asarray(mask, bool)
+    if m.size == 0:
+        return []
+    d = np.diff(np.concatenate([[0], m.view(np.int8), [0]]))
+    starts = np.flatnonzero(d == 1)
+    stops = np.flatnonzero(d == -1)
+    return list(zip(starts.tolist(), stops.tolist()))
+
+
+def _block_running_median(x: np.ndarray, block: int, n_blocks_window: int) -> np.ndarray:
+    """Fast long running median: medians of blocks, running median of those, interpolated."""
+    n = len(x)
+    nb = max(1, n // block)
+    if nb < 3:
+        return np.broadcast_to(np.median(x, axis=0), x.shape).copy()
+    xb = np.median(x[: nb * block].reshape(nb, block, -1), axis=1)
+    half = max(1, n_blocks_window // 2)
+    from numpy.lib.stride_tricks import sliding_window_view
+    pad = np.concatenate([np.repeat(xb[:1], half, 0), xb, np.repeat(xb[-1:], half, 0)])
+    win = sliding_window_view(pad, 2 * half + 1, axis=0)     # (nb, k, 2h+1)
+    med = np.median(win, axis=-1)
+    centres = (np.arange(nb) + 0.5) * block
+    out = np.empty_like(x, dtype=float)
+    for k in range(x.shape[1]):
+        out[:, k] = np.interp(np.arange(n), centres, med[:, k])
+    return out
+
+
+def _axis_ellipsoid_residual(points: np.ndarray) -> float:
+    """RMS gravity-magnitude misfit (m/s²) of an axis-aligned ellipsoid through points."""
+    if len(points) < 7:
+        mags = np.linalg.norm(points, axis=1)
+        return float(np.sqrt(np.mean((mags - np.median(mags)) ** 2)))
+    A = np.column_stack([points ** 2, points])
+    sol, *_ = np.linalg.lstsq(A, np.ones(len(points)), rcond=None)
+    q = A @ sol
+    q = np.clip(q, 1e-9, None)
+    return float(GRAVITY * np.sqrt(np.mean((np.sqrt(q) - 1.0) ** 2)))
+
+
+def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = None,
+                  min_hold_s: float | None = None, multiples=DEFAULT_MULTIPLES,
+                  threshold: float | None = None, tolerance: float = 0.15,
+                  quiet_quantile: float = 0.1, baseline_s: float = 60.0) -> StaticSegments:
+    """Find static holds.
+
+    time_s (n,) s; gyro (n,3) rad/s and/or accel (n,3) m/s².
+    window_s: analysis window (default 0.5 s, at least 9 samples);
+    min_hold_s: shortest hold kept (default 2 × window);
+    multiples: candidate thresholds as multiples of the quiet level, or
+    ``threshold`` to force one multiple; tolerance: relative residual slack for
+    preferring a looser threshold; baseline_s: running-median span for the gyro
+    bias baseline (s).
+    """
+    t = np.asarray(time_s, float)
+    n = len(t)
+    if gyro is None and accel is None:
+        raise FitError("detect_static: give gyro (rad/s) or accel (m/s²) samples")
+    if n < 20:
+        raise FitError(f"detect_static: only {n} samples; need at least 20")
+    dt = float(np.median(np.diff(t)))
+    if not np.isfinite(dt) or dt <= 0:
+        raise FitError("detect_static: time_s must increase (check the time_s column)")
+    window_s = 0.5 if window_s is None else float(window_s)
+    w = max(9, int(round(window_s / dt)))
+    if w % 2 == 0:
+        w += 1
+    min_hold = max(w, int(round((2 * window_s if min_hold_s is None else min_hold_s) / dt)))
+
+    stats: dict[str, np.ndarray] = {}
+    quiet: dict[str, float] = {}
+    arrays: dict[str, np.ndarray] = {}
+    if accel is not None:
+        a = np.asarray(accel, float)
+        a = np.where(np.isfinite(a), a, np.nanmedian(a, axis=0))
+        m1 = uniform_filter1d(a, w, axis=0, mode="nearest")
+        m2 = uniform_filter1d(a * a, w, axis=0, mode="nearest")
+        stats["accel"] = np.clip(m2 - m1 * m1, 0, None).sum(axis=1)
+        arrays["accel"] = a
+    if gyro is not None:
+        g = np.asarray(gyro, float)
+        g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
+        base = _block_running_median(g, w, max(3, int(baseline_s / (w * dt))))
+        stats["gyro"] = uniform_filter1d((g - base) ** 2, w, axis=0, mode="nearest").sum(axis=1)
+        arrays["gyro"] = g - base
+    for k, s in stats.items():
+        q = float(np.quantile(s, quiet_quantile))
+        if q <= 0:
+            q = float(np.max(s)) * 1e-12 + 1e-30
+        quiet[k] = q
+    ratio = np.max(np.stack([stats[k] / quiet[k] for k in stats]), axis=0)
+
+    cands = [float(threshold)] if threshold is not None else sorted(float(m) for m in multiples)
+    scores = []
+    masks = []
+    for k in cands:
+        mask = _clean(ratio < k, min_hold)
+        masks.append(mask)
+        scores.append(_residual(mask, arrays, quiet, w, max(4 * w, int(round(10.0 / dt)))))
+    finite = [i for i, s in enumerate(scores) if s["n_holds"] > 0]
+    if not finite:
+        raise FitError(f"detect_static: no static hold of at least {min_hold * dt:.1f} s found; "
+                       "record still periods (or lower min_hold_s)")
+    comps = [c for c in scores[finite[0]] if c.endswith(("_scatter", "_residual_ms2"))]
+    best = {c: min(scores[i][c] for i in finite) for c in comps}
+    # slack: relative tolerance, plus an absolute floor (scatter is ~1 when quiet; the
+    # gravity misfit cannot beat the noise of a window mean)
+    floor = {c: (1.0 if c.endswith("_scatter") else
+                 3.0 * np.sqrt(quiet.get("accel", 0.0) / w)) for c in comps}
+    ok = [i for i in finite if all(scores[i][c] <= max(best[c], floor[c]) * (1 + tolerance)
+                                   for c in comps)]
+    pick = max(ok) if ok else finite[0]
+    mask = masks[pick]
+    evidence = {
+        "method": "multiple of quiet level, loosest within tolerance of least residual",
+        "window_s": w * dt, "min_hold_s": min_hold * dt, "rate_hz": 1.0 / dt,
+        "quiet_level": quiet, "multiple": cands[pick], "tolerance": tolerance,
+        "candidates": [{"multiple": c, "static_fraction": float(m.mean()), **s}
+                       for c, m, s in zip(cands, masks, scores)],
+    }
+    for k in quiet:
+        evidence[f"{k}_threshold"] = quiet[k] * cands[pick]
+    return StaticSegments(mask=mask, segments=runs(mask), threshold=_jsonable(evidence))
+
+
+def _clean(mask: np.ndarray, min_hold: int) -> np.ndarray:
+    out = np.zeros_like(mask)
+    for a, b in runs(mask):
+        if b - a >= min_hold:
+            out[a:b] = True
+    return out
+
+
+def _residual(mask, arrays, quiet, w, chunk) -> dict:
+    segs = runs(mask)
+    if not segs:
+        return {"n_holds": 0}
+    out: dict[str, Any] = {"n_holds": len(segs)}
+    for name, x in arrays.items():
+        # within-hold scatter about a linear trend (drift-free) over chunks of <= chunk
+        # samples, relative to the quiet level
+        sc = []
+        for a, b in segs:
+            for c0 in range(a, b, chunk):
+                c1 = min(b, c0 + chunk)
+                if c1 - c0 < 3:
+                    continue
+                y = x[c0:c1]
+                u = np.arange(c1 - c0) - 0.5 * (c1 - c0 - 1)
+                slope = (u @ (y - y.mean(axis=0))) / (u @ u)
+                r = y - y.mean(axis=0) - u[:, None] * slope[None, :]
+                sc.append(np.median(np.sum(r * r, axis=1)))
+        rel = float(np.sqrt(np.mean(sc) / quiet[name]))
+        out[f"{name}_scatter"] = rel
+    if "accel" in arrays:
+        pts = np.array([np.median(arrays["accel"][a:b], axis=0) for a, b in segs])
+        res = _axis_ellipsoid_residual(pts)
+        out["gravity_residual_ms2"] = res
+    return out

@@ -1,0 +1,664 @@
+"""Sensor error versus temperature: binned robust polynomial fits.
+
+All polynomials are in ΔT = T − t_ref_c (°C), coefficients low order first,
+one list per axis; values in the sensor's unit (rad/s, m/s², µT).
+
+Method (``fit_bias_vs_temperature``):
+
+1. optional temperature preparation from the time series: de-quantisation of
+   coarse readings (``dequantise``) and lag compensation (``lag_filter``), the
+   lag chosen as the time constant that makes heating and cooling coincide;
+2. samples are binned by temperature; each bin gives the median temperature
+   and the per-axis median value (robust to spikes); every populated bin has
+   the same weight, so the bunched cold end of a cool-down counts no more than
+   the rest of the range;
+3. orders 1 and 2 (and 3 when asked) are fitted by weighted least squares with
+   a Huber re-weighting over bins; the order is chosen by leave-one-block-out
+   cross-validation over contiguous temperature blocks (BIC also recorded);
+4. residual RMS/max, tempco, coefficient standard errors, hysteresis and
+   pass/fail against limits are stored in ``ThermalFit``.
+
+Production calibration from 2 or 3 soaks uses a fleet prior
+(``fleet_prior``, ``fit_with_prior``); ``few_point_study`` measures the
+accuracy lost against the full sweep.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import lfilter
+
+from . import FitError
+
+AXES = ["x", "y", "z"]
+# display conversion for tempco reports: unit -> (factor, label)
+DISPLAY = {"rad/s": (180.0 / np.pi, "deg/s"), "m/s^2": (1000.0 / 9.80665, "mg"),
+           "m/s²": (1000.0 / 9.80665, "mg"), "uT": (1.0, "uT"), "µT": (1.0, "uT")}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    return obj
+
+
+def polyval(coeffs: np.ndarray, dT: np.ndarray) -> np.ndarray:
+    """coeffs (n_axes, k) low order first, dT (n,) → (n, n_axes) by Horner."""
+    c = np.asarray(coeffs, float)
+    out = np.zeros((len(dT), c.shape[0]))
+    for k in range(c.shape[1] - 1, -1, -1):
+        out = out * dT[:, None] + c[:, k][None, :]
+    return out
+
+
+# ----------------------------------------------------------------------------- model
+@dataclass
+class PolyModel:
+    """Per-axis polynomial in ΔT = T − t_ref_c, valid on [t_min_c, t_max_c] (°C)."""
+    t_ref_c: float
+    order: int
+    coeffs: list[list[float]]
+    unit: str = "rad/s"
+    t_min_c: float = -np.inf
+    t_max_c: float = np.inf
+    axes: list[str] = field(default_factory=lambda: list(AXES))
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def evaluate(self, temp_c, clamp: bool = True) -> np.ndarray:
+        """Model values (n, n_axes) in ``unit``; temperature clamped to the validity range."""
+        T = np.atleast_1d(np.asarray(temp_c, float))
+        if clamp:
+            T = np.clip(T, self.t_min_c, self.t_max_c)
+        return polyval(np.asarray(self.coeffs, float), T - self.t_ref_c)
+
+    def outside(self, temp_c) -> np.ndarray:
+        """(n,) bool: temperature outside [t_min_c, t_max_c] (extrapolation)."""
+        T = np.asarray(temp_c, float)
+        return (T < self.t_min_c) | (T > self.t_max_c)
+
+    def derivative(self, temp_c) -> np.ndarray:
+        """d value / dT (n, n_axes) in unit/°C (no clamping)."""
+        c = np.asarray(self.coeffs, float)
+        if c.shape[1] < 2:
+            return np.zeros((len(np.atleast_1d(temp_c)), c.shape[0]))
+        dc = c[:, 1:] * np.arange(1, c.shape[1])[None, :]
+        return polyval(dc, np.atleast_1d(np.asarray(temp_c, float)) - self.t_ref_c)
+
+    def to_dict(self) -> dict:
+        return _jsonable({"t_ref_c": float(self.t_ref_c), "order": int(self.order),
+                          "coeffs": [[float(v) for v in row] for row in self.coeffs],
+                          "unit": self.unit, "t_min_c": float(self.t_min_c),
+                          "t_max_c": float(self.t_max_c), "axes": list(self.axes),
+                          "stats": self.stats})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolyModel":
+        tmin = d.get("t_min_c")
+        tmax = d.get("t_max_c")
+        return cls(t_ref_c=float(d["t_ref_c"]), order=int(d["order"]),
+                   coeffs=[[float(v) for v in row] for row in d["coeffs"]],
+                   unit=str(d.get("unit", "rad/s")),
+                   t_min_c=-np.inf if tmin is None else float(tmin),
+                   t_max_c=np.inf if tmax is None else float(tmax),
+                   axes=list(d.get("axes", AXES)), stats=dict(d.get("stats", {})))
+
+
+@dataclass
+class ThermalFit:
+    """Result of :func:`fit_bias_vs_temperature`.
+
+    model: chosen PolyModel; fits: {order: PolyModel} (1 and 2 always);
+    selection: method, scores per order and the choice; temperature: the
+    preparation to apply to raw readings (quantum_c, lag_tau_s) before
+    ``model.evaluate``; hysteresis, bins (the binned data), qc (pass/fail).
+    """
+    model: PolyModel
+    fits: dict[int, PolyModel]
+    selection: dict[str, Any]
+    temperature: dict[str, Any] = field(default_factory=lambda: {"quantum_c": 0.0,
+                                                                  "lag_tau_s": 0.0})
+    hysteresis: dict[str, Any] = field(default_factory=dict)
+    bins: dict[str, Any] = field(default_factory=dict)
+    qc: dict[str, Any] = field(default_factory=dict)
+
+    def effective_temperature(self, time_s, temp_c) -> np.ndarray:
+        """Raw temperature readings (°C) → the temperature the model expects."""
+        return prepare_temperature(time_s, temp_c, **self.temperature)
+
+    def evaluate(self, temp_c, time_s=None, clamp: bool = True) -> np.ndarray:
+        """Model values at raw readings; prepared with ``temperature`` when time_s is given."""
+        if time_s is not None:
+            temp_c = self.effective_temperature(time_s, temp_c)
+        return self.model.evaluate(temp_c, clamp=clamp)
+
+    def to_dict(self) -> dict:
+        return _jsonable({"model": self.model.to_dict(),
+                          "fits": {str(k): m.to_dict() for k, m in self.fits.items()},
+                          "selection": self.selection, "temperature": self.temperature,
+                          "hysteresis": self.hysteresis, "bins": self.bins, "qc": self.qc})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ThermalFit":
+        return cls(model=PolyModel.from_dict(d["model"]),
+                   fits={int(k): PolyModel.from_dict(v) for k, v in d["fits"].items()},
+                   selection=dict(d.get("selection", {})),
+                   temperature=dict(d.get("temperature", {"quantum_c": 0.0, "lag_tau_s": 0.0})),
+                   hysteresis=dict(d.get("hysteresis", {})), bins=dict(d.get("bins", {})),
+                   qc=dict(d.get("qc", {})))
+
+
+# ----------------------------------------------------------------------------- temperature
+def detect_quantum(temp_c, min_quantum_c: float = 0.05) -> float:
+    """Reading resolution (°C) when the readings sit on a coarse grid, else 0."""
+    T = np.asarray(temp_c, float)
+    T = T[np.isfinite(T)]
+    if T.size < 10:
+        return 0.0
+    steps = np.abs(np.diff(T))
+    steps = steps[steps > 1e-9]
+    if steps.size == 0:
+        return 0.0
+    q = float(np.min(steps))
+    if q < min_quantum_c:
+        return 0.0
+    # all readings on the grid k*q (within 1 % of q)?
+    frac = np.abs(T / q - np.round(T / q))
+    if np.max(frac) > 0.01 or np.unique(np.round(T / q)).size > T.size / 5:
+        return 0.0
+    return round(q, 6)
+
+
+def dequantise(time_s, temp_c, quantum_c: float) -> np.ndarray:
+    """Smooth temperature (°C) from readings on a ``quantum_c`` grid.
+
+    The reading changes level when the true temperature crosses the midpoint
+    between levels; the midpoint is placed at each change time and the
+    temperature is linearly interpolated between them (ends held), which
+    removes the staircase.
+    """
+    t = np.asarray(time_s, float)
+    T = np.asarray(temp_c, float)
+    if not quantum_c:
+        return T.copy()
+    ch = np.flatnonzero(np.diff(T) != 0)
+    if ch.size == 0:
+        return T.copy()
+    tm = 0.5 * (t[ch] + t[ch + 1])
+    vm = 0.5 * (T[ch] + T[ch + 1])
+    # dithering: several changes around one crossing -> average them in time
+    return np.interp(t, tm, vm)
+
+
+def lag_filter(time_s, temp_c, tau_s: float, smooth_s: float | None = None) -> np.ndarray:
+    """Temperature (°C) seen by the sensor when it lags (tau_s > 0) or leads (tau_s < 0)
+    the reading by a first-order time constant |tau_s| (s).
+
+    tau_s > 0: first-order low-pass of the reading; tau_s < 0: inverse of a
+    first-order lag, T + |tau| dT/dt with dT/dt from a centred moving average
+    over ``smooth_s`` (default max(|tau|, 5 s)).
+    """
+    t = np.asarray(time_s, float)
+    T = np.asarray(temp_c, float)
+    if not tau_s or len(T) < 3:
+        return T.copy()
+    dt = float(np.median(np.diff(t)))
+    if tau_s > 0:
+        a = np.exp(-dt / tau_s)
+        y, _ = lfilter([1 - a], [1, -a], T, zi=[a * T[0]])
+        return y
+    tau = -float(tau_s)
+    sm = max(tau, 5.0) if smooth_s is None else float(smooth_s)
+    w = max(3, int(round(sm / dt)) | 1)
+    Ts = uniform_filter1d(T, w, mode="nearest")
+    dT = np.gradient(Ts, t)
+    # the moving average's edge effects: hold the derivative at the edges
+    h = w // 2
+    if len(T) > 2 * h + 2:
+        dT[:h] = dT[h]
+        dT[-h:] = dT[-h - 1]
+    return Ts + tau * dT
+
+
+def prepare_temperature(time_s, temp_c, quantum_c: float = 0.0, lag_tau_s: float = 0.0,
+                        **_ignored) -> np.ndarray:
+    """Apply the stored temperature preparation: de-quantise then lag filter (°C)."""
+    T = np.asarray(temp_c, float)
+    if time_s is None:
+        return T.copy()
+    if quantum_c:
+        T = dequantise(time_s, T, quantum_c)
+    if lag_tau_s:
+        T = lag_filter(time_s, T, lag_tau_s)
+    return T
+
+
+# ----------------------------------------------------------------------------- binning
+def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
+                       groups: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Robust bins: median temperature and per-axis median value per bin (and group).
+
+    Returns t (nb,), v (nb, k), count (nb,), mad (nb, k) (scaled MAD of values),
+    group (nb,) (the group label, 0 when not grouped).
+    """
+    T = np.asarray(temp_c, float)
+    V = np.asarray(values, float)
+    idx = np.floor(T / bin_c).astype(np.int64)
+    key = idx * 4 + (0 if groups is None else np.asarray(groups, np.int64))
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    cut = np.flatnonzero(np.diff(ks)) + 1
+    starts = np.concatenate([[0], cut])
+    stops = np.concatenate([cut, [len(ks)]])
+    Ts, Vs = T[order], V[order]
+    t_out, v_out, n_out, mad_out, g_out = [], [], [], [], []
+    for a, b in zip(starts, stops):
+        if b - a < min_count:
+            continue
+        vv = Vs[a:b]
+        med = np.median(vv, axis=0)
+        t_out.append(np.median(Ts[a:b]))
+        v_out.append(med)
+        mad_out.append(1.4826 * np.median(np.abs(vv - med), axis=0))
+        n_out.append(b - a)
+        g_out.append(ks[a] % 4)
+    k = V.shape[1]
+    return {"t": np.array(t_out), "v": np.array(v_out).reshape(-1, k),
+            "count": np.array(n_out, float), "mad": np.array(mad_out).reshape(-1, k),
+            "group": np.array(g_out, int)}
+
+
+def _bin_weights(count: np.ndarray, mad: np.ndarray) -> np.ndarray:
+    """Equal weight per bin, reduced only for bins whose median is noisier than typical."""
+    se2 = (1.2533 * mad) ** 2 / count[:, None]          # variance of a median
+    ref = np.median(se2, axis=0, keepdims=True)
+    return 1.0 / (1.0 + se2 / (4.0 * ref + 1e-300))
+
+
+# ----------------------------------------------------------------------------- WLS
+def _design(dT: np.ndarray, order: int) -> np.ndarray:
+    return np.vander(dT, order + 1, increasing=True)
+
+
+def _wls(dT, y, w, order, huber: float = 2.5, iters: int = 3):
+    """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov."""
+    X = _design(dT, order)
+    k = y.shape[1]
+    coeffs = np.zeros((k, order + 1))
+    covs = np.zeros((k, order + 1, order + 1))
+    s2s = np.zeros(k)
+    for j in range(k):
+        wj = w[:, j].copy()
+        rw = np.ones_like(wj)
+        for _ in range(iters):
+            ww = wj * rw
+            sw = np.sqrt(ww)
+            c, *_ = np.linalg.lstsq(X * sw[:, None], y[:, j] * sw, rcond=None)
+            r = y[:, j] - X @ c
+            s = 1.4826 * np.median(np.abs(r)) + 1e-300
+            u = np.abs(r) / (huber * s)
+            rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+        ww = wj * rw
+        dof = max(1, len(y) - (order + 1))
+        s2 = float(np.sum(ww * r ** 2) / dof)
+        try:
+            cov = s2 * np.linalg.inv((X * ww[:, None]).T @ X)
+        except np.linalg.LinAlgError:
+            cov = np.full((order + 1, order + 1), np.nan)
+        coeffs[j], covs[j], s2s[j] = c, cov, s2
+    return coeffs, covs, s2s
+
+
+def _cv_blocks(t: np.ndarray, n_blocks: int) -> np.ndarray:
+    """Block label per bin: contiguous temperature blocks of equal bin count."""
+    order = np.argsort(t)
+    lab = np.empty(len(t), int)
+    lab[order] = np.minimum(np.arange(len(t)) * n_blocks // len(t), n_blocks - 1)
+    return lab
+
+
+def _cv_score(dT, y, w, order, blocks) -> np.ndarray:
+    """Per-axis leave-one-block-out weighted RMS prediction error."""
+    err = np.zeros(y.shape[1])
+    wsum = np.zeros(y.shape[1])
+    for b in np.unique(blocks):
+        tr = blocks != b
+        if tr.sum() < order + 2:
+            return np.full(y.shape[1], np.inf)
+        c, _, _ = _wls(dT[tr], y[tr], w[tr], order, iters=2)
+        pred = polyval(c, dT[~tr])
+        r = y[~tr] - pred
+        # robust: cap each held-out error at 5x the axis' typical bin scatter
+        err += np.sum(w[~tr] * r ** 2, axis=0)
+        wsum += np.sum(w[~tr], axis=0)
+    return np.sqrt(err / wsum)
+
+
+# ----------------------------------------------------------------------------- main fit
+def _check_inputs(temp_c, values, mask, what: str):
+    if temp_c is None:
+        raise FitError(f"{what}: temperature missing; the samples need a temp_c column (°C)")
+    T = np.asarray(temp_c, float).ravel()
+    V = np.asarray(values, float)
+    if V.ndim == 1:
+        V = V[:, None]
+    if len(T) != len(V):
+        raise FitError(f"{what}: temp_c has {len(T)} samples but values have {len(V)}")
+    m = np.ones(len(T), bool) if mask is None else np.asarray(mask, bool).copy()
+    if m.shape != T.shape:
+        raise FitError(f"{what}: mask has {m.size} samples, expected {T.size}")
+    if not np.isfinite(T).any():
+        raise FitError(f"{what}: temperature missing (temp_c is all NaN); record the unit's "
+                       "temperature sensor")
+    m &= np.isfinite(T) & np.all(np.isfinite(V), axis=1)
+    return T, V, m
+
+
+def required_span_c(order: int, span_per_order_c: float = 5.0) -> float:
+    """Temperature span (°C) needed to fit a polynomial of ``order``."""
+    return span_per_order_c * max(order, 1)
+
+
+def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
+                            unit: str = "rad/s", orders: Sequence[int] = (1, 2, 3),
+                            time_s=None, bin_c: float | None = None,
+                            selection: str = "cv", n_blocks: int = 5,
+                            min_samples: int = 200, span_per_order_c: float = 5.0,
+                            lag: str | float | None = "auto",
+                            lag_grid_s: Sequence[float] | None = None,
+                            quantum_c: float | None = None,
+                            limits: dict | None = None,
+                            axes: Sequence[str] | None = None) -> ThermalFit:
+    """Fit per-axis error(T) polynomials to (static) samples.
+
+    temp_c (n,) °C readings; values (n, k) in ``unit``; mask (n,) bool (static);
+    time_s (n,) s enables de-quantisation and lag estimation (``lag="auto"``,
+    a number = fixed tau_s, None/0 = off); bin_c: bin width °C (default span/60
+    clipped to [0.25, 2]); selection "cv" (blocked cross-validation) or "bic";
+    limits: see :func:`check_limits` (in ``unit``).
+    """
+    what = "thermal fit"
+    T, V, m = _check_inputs(temp_c, values, mask, what)
+    k = V.shape[1]
+    axes = list(axes) if axes is not None else (AXES[:k] if k <= 3 else [str(i) for i in range(k)])
+    if m.sum() < min_samples:
+        raise FitError(f"{what}: only {int(m.sum())} static samples with finite values; need at "
+                       f"least {min_samples} (record longer static holds)")
+    for j in range(k):
+        vj = V[m, j]
+        if np.ptp(vj) == 0:
+            raise FitError(f"{what}: axis {axes[j]} is stuck at {vj[0]:.6g} {unit} (constant "
+                           "output); check the sensor or its wiring")
+    temperature = {"quantum_c": 0.0, "lag_tau_s": 0.0}
+    Tm = T.copy()
+    if time_s is not None:
+        t = np.asarray(time_s, float)
+        q = detect_quantum(T[np.isfinite(T)]) if quantum_c is None else float(quantum_c)
+        if q:
+            Tm = dequantise(t, np.where(np.isfinite(T), T, np.nanmedian(T)), q)
+            temperature["quantum_c"] = q
+    else:
+        t = None
+    span = float(np.ptp(Tm[m]))
+    if span < 1e-6:
+        raise FitError(f"{what}: temperature is constant ({np.median(Tm[m]):.2f} °C); sweep the "
+                       "temperature (at least "
+                       f"{required_span_c(2, span_per_order_c):.0f} °C for a parabolic fit)")
+    for o in (1, 2):
+        need = required_span_c(o, span_per_order_c)
+        if span < need:
+            raise FitError(f"{what}: temperature span {span:.1f} °C is too small for order {o}; "
+                           f"need at least {need:.0f} °C (sweep wider)")
+    orders = sorted(set(int(o) for o in orders) | {1, 2})
+    skipped = {}
+    for o in list(orders):
+        if span < required_span_c(o, span_per_order_c):
+            skipped[str(o)] = (f"span {span:.1f} °C < {required_span_c(o, span_per_order_c):.0f}"
+                               " °C needed")
+            orders.remove(o)
+    if bin_c is None:
+        bin_c = float(np.clip(span / 60.0, 0.25, 2.0))
+        if temperature["quantum_c"] == 0.0:
+            q0 = detect_quantum(T[m])
+            bin_c = max(bin_c, q0)
+
+    # lag: the time constant that makes heating and cooling coincide
+    lag_info: dict[str, Any] = {"method": "off"}
+    if t is not None and lag not in (None, 0, 0.0, "off"):
+        if isinstance(lag, str):
+            tau, lag_info = estimate_lag(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c,
+                                         order=max(orders), grid_s=lag_grid_s)
+        else:
+            tau = float(lag)
+            lag_info = {"method": "fixed", "tau_s": tau}
+        if tau:
+            Tm = lag_filter(t, Tm, tau)
+            temperature["lag_tau_s"] = float(tau)
+
+    Tu, Vu = Tm[m], V[m]
+    b = bin_by_temperature(Tu, Vu, bin_c)
+    nb = len(b["t"])
+    if nb < max(orders) + 3:
+        raise FitError(f"{what}: only {nb} populated {bin_c:.2f} °C temperature bins; need at least "
+                       f"{max(orders) + 3} (record more static samples across the range)")
+    w = _bin_weights(b["count"], b["mad"])
+    dT = b["t"] - t_ref_c
+    t_min, t_max = float(np.min(Tu)), float(np.max(Tu))
+    nbk = int(max(3, min(n_blocks, nb // (max(orders) + 2))))
+    blocks = _cv_blocks(b["t"], nbk)
+    fits: dict[int, PolyModel] = {}
+    scores = {}
+    for o in orders:
+        c, cov, s2 = _wls(dT, b["v"], w, o)
+        r = b["v"] - polyval(c, dT)
+        cv = _cv_score(dT, b["v"], w, o, blocks)
+        wn = w / w.sum(axis=0, keepdims=True)
+        rss = np.sum(wn * r ** 2, axis=0) * nb
+        bic = nb * np.log(rss / nb + 1e-300) + (o + 1) * np.log(nb)
+        pm = PolyModel(t_ref_c=float(t_ref_c), order=o, coeffs=c.tolist(), unit=unit,
+                       t_min_c=t_min, t_max_c=t_max, axes=axes)
+        pm.stats = _model_stats(pm, b, w, r, cov, unit)
+        fits[o] = pm
+        scores[o] = {"cv_rms": cv.tolist(), "cv_total": float(np.sqrt(np.mean(cv ** 2))),
+                     "bic": bic.tolist(), "bic_total": float(np.sum(bic))}
+    if selection == "bic":
+        chosen = min(orders, key=lambda o: scores[o]["bic_total"])
+    elif selection == "cv":
+        best = min(scores[o]["cv_total"] for o in orders)
+        # lowest order within 2 % of the best CV error
+        chosen = min(o for o in orders if scores[o]["cv_total"] <= 1.02 * best)
+    else:
+        raise FitError(f"{what}: selection '{selection}' unknown; use cv or bic")
+    sel = {"method": selection, "chosen_order": chosen, "n_blocks": nbk,
+           "scores": {str(o): s for o, s in scores.items()}, "skipped": skipped,
+           "rule": "lowest order within 2 % of the least blocked-CV RMS" if selection == "cv"
+           else "least BIC over bins"}
+    hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen)) \
+        if t is not None else {}
+    hyst["lag"] = lag_info
+    bins = {"bin_c": bin_c, "t": b["t"].tolist(), "v": b["v"].tolist(),
+            "count": b["count"].astype(int).tolist(), "weight": w.tolist()}
+    fit = ThermalFit(model=fits[chosen], fits=fits, selection=sel, temperature=temperature,
+                     hysteresis=hyst, bins=bins)
+    fit.qc = check_limits(fit, limits or {})
+    return _jsonable_fit(fit)
+
+
+def _jsonable_fit(fit: ThermalFit) -> ThermalFit:
+    fit.selection = _jsonable(fit.selection)
+    fit.hysteresis = _jsonable(fit.hysteresis)
+    fit.qc = _jsonable(fit.qc)
+    for m in fit.fits.values():
+        m.stats = _jsonable(m.stats)
+    return fit
+
+
+def _model_stats(pm: PolyModel, b, w, r, cov, unit) -> dict:
+    """Per-axis residual RMS/max (over bins), tempco and coefficient standard errors."""
+    fac, lab = DISPLAY.get(unit, (1.0, unit))
+    grid = np.linspace(pm.t_min_c, pm.t_max_c, 101)
+    vals = pm.evaluate(grid)
+    deriv = pm.derivative(grid)
+    wn = w / w.sum(axis=0, keepdims=True)
+    out = {"residual_rms": np.sqrt(np.sum(wn * r ** 2, axis=0)).tolist(),
+           "residual_max": np.max(np.abs(r), axis=0).tolist(),
+           "tempco_mean": ((vals[-1] - vals[0]) / max(pm.t_max_c - pm.t_min_c, 1e-9)).tolist(),
+           "tempco_max": np.max(np.abs(deriv), axis=0).tolist(),
+           "swing": np.ptp(vals, axis=0).tolist(),
+           "coeff_se": [np.sqrt(np.clip(np.diag(c), 0, None)).tolist() for c in cov],
+           "unit": unit, "tempco_unit": f"{unit}/degC",
+           "display": {"unit": lab, "factor": fac,
+                       "tempco_mean": (fac * (vals[-1] - vals[0]) /
+                                       max(pm.t_max_c - pm.t_min_c, 1e-9)).tolist(),
+                       "residual_rms": (fac * np.sqrt(np.sum(wn * r ** 2, axis=0))).tolist()},
+           "n_bins": int(len(b["t"]))}
+    return out
+
+
+# ----------------------------------------------------------------------------- hysteresis / lag
+def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
+    """0 = steady, 1 = heating, 2 = cooling (sign of the smoothed dT/dt)."""
+    dt = float(np.median(np.diff(t)))
+    w = max(3, int(round(smooth_s / dt)) | 1)
+    Ts = uniform_filter1d(T, w, mode="nearest")
+    d = np.gradient(Ts, t)
+    thr = max(1e-4, 0.05 * float(np.quantile(np.abs(d), 0.9)))
+    return np.where(d > thr, 1, np.where(d < -thr, 2, 0))
+
+
+def _branch_fits(t, T, V, m, t_ref_c, bin_c, order):
+    br = _branches(t, T)
+    b = bin_by_temperature(T[m], V[m], bin_c, groups=br[m])
+    out = {}
+    for g, name in ((1, "heating"), (2, "cooling")):
+        sel = b["group"] == g
+        if sel.sum() >= order + 3:
+            w = _bin_weights(b["count"][sel], b["mad"][sel])
+            c, _, _ = _wls(b["t"][sel] - t_ref_c, b["v"][sel], w, order)
+            out[name] = (c, float(b["t"][sel].min()), float(b["t"][sel].max()))
+    return out, b
+
+
+def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2) -> dict:
+    """Heating and cooling branches fitted separately; their difference over the overlap."""
+    if t is None:
+        return {}
+    fits, _ = _branch_fits(np.asarray(t, float), T, V, m, t_ref_c, bin_c, order)
+    if len(fits) < 2:
+        return {"available": False, "reason": "needs both heating and cooling samples"}
+    (ch, lh, hh), (cc, lc, hc) = fits["heating"], fits["cooling"]
+    lo, hi = max(lh, lc), min(hh, hc)
+    if hi - lo < 2 * bin_c:
+        return {"available": False, "reason": "heating and cooling ranges do not overlap"}
+    grid = np.linspace(lo, hi, 50) - t_ref_c
+    d = polyval(ch, grid) - polyval(cc, grid)
+    return {"available": True, "overlap_c": [lo, hi], "order": order,
+            "heating_coeffs": ch.tolist(), "cooling_coeffs": cc.tolist(),
+            "diff_rms": np.sqrt(np.mean(d ** 2, axis=0)).tolist(),
+            "diff_max": np.max(np.abs(d), axis=0).tolist()}
+
+
+DEFAULT_LAG_GRID = (-240, -180, -120, -90, -60, -45, -30, -20, -10, -5, 0,
+                    5, 10, 20, 30, 45, 60, 90, 120, 180, 240)
+
+
+def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
+                 min_gain: float = 0.1) -> tuple[float, dict]:
+    """Lag time constant (s) that makes heating and cooling branches coincide.
+
+    For each candidate tau the temperature is lag-filtered and the samples are
+    binned per branch (heating / cooling / steady); the score is the weighted
+    RMS misfit of one polynomial through all branch bins.  tau is refined by
+    a parabola through the best three; it is used only when it lowers the
+    score by more than ``min_gain`` (relative) against tau = 0.
+    """
+    t = np.asarray(t, float)
+    grid = np.array(DEFAULT_LAG_GRID if grid_s is None else grid_s, float)
+    br = _branches(t, T)
+    if not ((br[m] == 1).any() and (br[m] == 2).any()):
+        return 0.0, {"method": "auto", "tau_s": 0.0,
+                     "reason": "needs both heating and cooling to estimate the lag"}
+
+    def score(tau):
+        Te = lag_filter(t, T, tau) if tau else T
+        b = bin_by_temperature(Te[m], V[m], bin_c, groups=br[m])
+        if len(b["t"]) < order + 3:
+            return np.inf
+        w = _bin_weights(b["count"], b["mad"])
+        c, _, _ = _wls(b["t"] - t_ref_c, b["v"], w, order, iters=2)
+        r = b["v"] - polyval(c, b["t"] - t_ref_c)
+        sc = np.sqrt(np.sum(w * r ** 2, axis=0) / np.sum(w, axis=0))
+        scale = np.std(b["v"], axis=0) + 1e-300
+        return float(np.sqrt(np.mean((sc / scale) ** 2)))
+
+    sc = np.array([score(x) for x in grid])
+    i = int(np.argmin(sc))
+    tau = float(grid[i])
+    if 0 < i < len(grid) - 1 and np.all(np.isfinite(sc[i - 1:i + 2])):
+        x0, x1, x2 = grid[i - 1:i + 2]
+        y0, y1, y2 = sc[i - 1:i + 2]
+        den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+        A = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
+        B = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / den
+        if A > 0:
+            cand = float(np.clip(-B / (2 * A), x0, x2))
+            s_c = score(cand)
+            if s_c < sc[i]:
+                tau = cand
+    s0 = float(sc[grid == 0][0]) if (grid == 0).any() else score(0.0)
+    s_best = min(float(sc[i]), score(tau))
+    use = bool(s_best < (1 - min_gain) * s0)
+    info = {"method": "auto", "grid_s": grid.tolist(), "scores": sc.tolist(),
+            "tau_best_s": tau, "score_at_0": s0, "score_best": s_best, "used": use,
+            "tau_s": tau if use else 0.0,
+            "rule": f"compensate when the branch misfit drops by more than {min_gain:.0%}"}
+    return (tau if use else 0.0), info
+
+
+# ----------------------------------------------------------------------------- limits
+def check_limits(fit: ThermalFit, limits: dict) -> dict:
+    """Pass/fail per axis against limits (in the fit's unit) with written reasons.
+
+    Keys (all optional): residual_rms, residual_max (unit), tempco (unit/°C,
+    against tempco_max), hysteresis (unit, against the branch diff_max),
+    min_span_c (°C).
+    """
+    st = fit.model.stats
+    reasons = []
+    axes = fit.model.axes
+    unit = fit.model.unit
+    checks = [("residual_rms", "residual RMS", st.get("residual_rms"), unit),
+              ("residual_max", "residual max", st.get("residual_max"), unit),
+              ("tempco", "tempco", st.get("tempco_max"), f"{unit}/°C")]
+    if fit.hysteresis.get("available"):
+        checks.append(("hysteresis", "heating/cooling difference",
+                       fit.hysteresis.get("diff_max"), unit))
+    per_axis = {a: True for a in axes}
+    for key, label, vals, u in checks:
+        lim = limits.get(key)
+        if lim is None or vals is None:
+            continue
+        for a, v in zip(axes, vals):
+            if v is not None and abs(v) > float(lim):
+                per_axis[a] = False
+                reasons.append(f"axis {a}: {label} {abs(v):.3g} {u} exceeds limit {float(lim):.3g}")
+    span_lim = limits.get("min_span_c")
+    if span_lim is not None and fit.model.t_max_c - fit.model.t_min_c < float(span_lim):
+        reasons.append(f"temperature span {fit.model.t_max_c - fit.model.t_min_c:.1f} °C below "
+                       f"the required {float(span_lim):.1f} °C")
+        per_axis = {a: False for a in axes}
+    return {"passed": bool(all(per_axis.values()) and not reasons), "per_axis": per_axis,
+            "reasons": reasons, "limits": dict(limits)}

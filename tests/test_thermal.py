@@ -1,0 +1,140 @@
+"""Temperature models: bias(T) fits, selection, lag, quantisation, accel, errors."""
+import json
+
+import numpy as np
+import pytest
+
+from acquisition.simulator import simulate_unit
+from models import FitError
+from models.accel import AccelCalibration, fit_accel
+from models.segmentation import detect_static
+from models.thermal import (PolyModel, ThermalFit, dequantise, fit_bias_vs_temperature,
+                            lag_filter)
+
+G_COLS = ["gyro_x", "gyro_y", "gyro_z"]
+A_COLS = ["accel_x", "accel_y", "accel_z"]
+
+
+@pytest.fixture(scope="module")
+def sweep():
+    cfg = {"thermal": {"sensor_lag_s": 30.0, "quantum_c": 1.0},
+           "spikes": {"rate": 0.002, "size": 10.0}}
+    df, truth = simulate_unit(cfg, seed=1)
+    t = df["time_s"].to_numpy()
+    g, a = df[G_COLS].to_numpy(), df[A_COLS].to_numpy()
+    seg = detect_static(t, g, a)
+    return df, truth, t, g, a, seg
+
+
+def test_gyro_fit_recovers_truth(sweep):
+    df, truth, t, g, a, seg = sweep
+    fit = fit_bias_vs_temperature(df["temp_c"].to_numpy(), g, mask=seg.mask, time_s=t,
+                                  t_ref_c=25.0, unit="rad/s")
+    assert {1, 2} <= set(fit.fits)
+    assert fit.selection["method"] == "cv" and str(fit.model.order) in fit.selection["scores"]
+    assert fit.temperature["quantum_c"] == 1.0
+    assert fit.temperature["lag_tau_s"] == pytest.approx(-30.0, abs=8.0)
+    true = np.asarray(truth["errors"]["gyro"]["bias_poly_rads"])
+    Tg = np.linspace(fit.model.t_min_c, fit.model.t_max_c, 50)
+    err = fit.model.evaluate(Tg) - np.stack([np.polyval(true[k][::-1], Tg - 25.0)
+                                             for k in range(3)], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 1.5e-4          # rad/s, about 0.009 deg/s
+    st = fit.model.stats
+    assert len(st["residual_rms"]) == 3 and len(st["coeff_se"][0]) == fit.model.order + 1
+    d = fit.to_dict()
+    json.dumps(d, allow_nan=False)
+    assert ThermalFit.from_dict(d).to_dict() == d
+
+
+def test_polymodel_clamps_and_roundtrips():
+    m = PolyModel(t_ref_c=25.0, order=1, coeffs=[[1.0, 0.1]], unit="uT", t_min_c=0.0,
+                  t_max_c=50.0, axes=["x"])
+    assert m.evaluate([-20.0, 25.0, 80.0]).ravel() == pytest.approx([-1.5, 1.0, 3.5])
+    assert m.evaluate([80.0], clamp=False).ravel() == pytest.approx([6.5])
+    assert list(m.outside([-1.0, 10.0, 51.0])) == [True, False, True]
+    assert PolyModel.from_dict(m.to_dict()).to_dict() == m.to_dict()
+
+
+def test_even_weighting_against_bunching():
+    rng = np.random.default_rng(0)
+    # 90 % of the samples bunched at the cold end; truth is parabolic
+    T = np.concatenate([rng.uniform(-10, -5, 90000), rng.uniform(-5, 50, 10000)])
+    y = (0.01 + 1e-3 * (T - 25) + 2e-5 * (T - 25) ** 2)[:, None]
+    y = y + rng.normal(0, 1e-3, y.shape)
+    fit = fit_bias_vs_temperature(T, y, orders=(1, 2))
+    assert fit.model.order == 2
+    assert fit.model.coeffs[0][2] == pytest.approx(2e-5, rel=0.05)
+
+
+def test_spikes_are_rejected():
+    rng = np.random.default_rng(1)
+    T = rng.uniform(0, 40, 20000)
+    y = np.column_stack([1e-3 * (T - 25), -2e-3 * (T - 25)]) + rng.normal(0, 1e-3, (20000, 2))
+    hit = rng.random(20000) < 0.01
+    y[hit] += rng.normal(0, 0.5, (hit.sum(), 2))
+    fit = fit_bias_vs_temperature(T, y, orders=(1, 2))
+    assert fit.fits[1].coeffs[0][1] == pytest.approx(1e-3, rel=0.02)
+    assert fit.fits[1].coeffs[1][1] == pytest.approx(-2e-3, rel=0.02)
+
+
+def test_dequantise_removes_staircase():
+    t = np.arange(0, 1000, 0.1)
+    true = 20 + 0.02 * t
+    q = np.round(true)
+    smooth = dequantise(t, q, 1.0)
+    inner = (t > 50) & (t < 950)
+    assert np.max(np.abs(smooth - true)[inner]) < 0.1
+    assert np.max(np.abs(q - true)) > 0.45
+
+
+def test_lag_filter_inverts_first_order_lag():
+    t = np.arange(0, 2000, 0.1)
+    die = 20 + 30 * np.sin(t / 300.0)
+    a = np.exp(-0.1 / 40.0)
+    from scipy.signal import lfilter
+    reading, _ = lfilter([1 - a], [1, -a], die, zi=[a * die[0]])
+    back = lag_filter(t, reading, -40.0)
+    sel = (t > 300) & (t < 1900)
+    assert np.max(np.abs(back - die)[sel]) < 0.05
+    fwd = lag_filter(t, die, 40.0)
+    assert np.max(np.abs(fwd - reading)) < 1e-9
+
+
+def test_errors_are_clear():
+    T = np.linspace(20, 22, 5000)
+    y = np.random.default_rng(0).normal(size=(5000, 3))
+    with pytest.raises(FitError, match="need at least 5 °C"):
+        fit_bias_vs_temperature(T, y)
+    with pytest.raises(FitError, match="constant"):
+        fit_bias_vs_temperature(np.full(5000, 25.0), y)
+    with pytest.raises(FitError, match="missing"):
+        fit_bias_vs_temperature(None, y)
+    with pytest.raises(FitError, match="missing"):
+        fit_bias_vs_temperature(np.full(5000, np.nan), y)
+    T2 = np.linspace(0, 40, 5000)
+    with pytest.raises(FitError, match="static samples"):
+        fit_bias_vs_temperature(T2, y, mask=np.arange(5000) < 50)
+    y2 = y.copy()
+    y2[:, 1] = 0.25
+    with pytest.raises(FitError, match="axis y is stuck"):
+        fit_bias_vs_temperature(T2, y2)
+
+
+def test_accel_fit_symmetric_body_frame(sweep):
+    df, truth, t, g, a, seg = sweep
+    T = df["temp_c"].to_numpy()
+    gfit = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t)
+    Te = gfit.effective_temperature(t, T)
+    cal = fit_accel(a, Te, seg.mask, t_ref_c=25.0)
+    assert cal.method == "symmetric"
+    C = np.asarray(cal.matrix)
+    assert np.allclose(C, C.T)
+    # correction matrix inverts the true (symmetric) error matrix
+    assert np.max(np.abs(C @ np.asarray(truth["errors"]["accel"]["matrix"]) - np.eye(3))) < 1e-3
+    tb = np.asarray(truth["errors"]["accel"]["bias_poly_ms2"])
+    assert np.max(np.abs(np.asarray(cal.bias_coeffs)[:, 0] - tb[:, 0])) < 5e-3
+    d = cal.to_dict()
+    json.dumps(d, allow_nan=False)
+    assert AccelCalibration.from_dict(d).to_dict() == d
+    f = cal.correct(a[seg.mask][:1000], Te[seg.mask][:1000])
+    assert np.median(np.abs(np.linalg.norm(f, axis=1) - 9.80665)) < 0.03
