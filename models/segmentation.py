@@ -25,6 +25,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from . import FitError
+from .thermal import _jsonable
 
 GRAVITY = 9.80665  # m/s²
 DEFAULT_MULTIPLES = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
@@ -57,22 +58,6 @@ class StaticSegments:
         for a, b in segs:
             mask[a:b] = True
         return cls(mask=mask, segments=segs, threshold=dict(d.get("threshold", {})))
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
 
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:

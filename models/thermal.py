@@ -660,5 +660,5 @@ def check_limits(fit: ThermalFit, limits: dict) -> dict:
         reasons.append(f"temperature span {fit.model.t_max_c - fit.model.t_min_c:.1f} °C below "
                        f"the required {float(span_lim):.1f} °C")
         per_axis = {a: False for a in axes}
-    return {"passed": bool(all(per_axis.values()) and not reasons), "per_axis": per_axis,
+    return {"pass": bool(all(per_axis.values()) and not reasons), "per_axis": per_axis,
             "reasons": reasons, "limits": dict(limits)}
