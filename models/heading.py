@@ -131,8 +131,23 @@ def tilt_compensated_heading(accel_body: np.ndarray, mag_body: np.ndarray,
     the device's up face (see module docstring); with ``return_switched``
     also returns the (n,) bool mask of samples where that happened.
     """
-    east, north, up = heading_frame(accel_body, mag_body)
     _, f, u_dev = mounting_axes(mounting)
+    return heading_of_axis(accel_body, mag_body, f, u_dev, switch_pitch_deg=switch_pitch_deg,
+                           return_switched=return_switched)
+
+
+def heading_of_axis(accel_body: np.ndarray, mag_body: np.ndarray, forward: np.ndarray,
+                    up_face: np.ndarray | None = None, *, switch_pitch_deg: float = 90.0,
+                    return_switched: bool = False):
+    """Heading (deg) of any body-frame direction ``forward`` (3,), e.g. a fitted pointing axis.
+
+    ``up_face`` (3,), perpendicular to ``forward``, is used beyond
+    ``switch_pitch_deg`` (see :func:`tilt_compensated_heading`).
+    """
+    east, north, up = heading_frame(accel_body, mag_body)
+    f = np.asarray(forward, float)
+    f = f / np.linalg.norm(f)
+    u_dev = f if up_face is None else np.asarray(up_face, float)
     sin_p = up @ f
     switched = np.abs(sin_p) > np.sin(np.deg2rad(min(float(switch_pitch_deg), 90.0)))
     h = np.broadcast_to(f, east.shape).copy()
@@ -188,3 +203,36 @@ def evaluate_mountings(correct_fn, measure_fn, rotations_world: np.ndarray,
     worst = max(rows, key=lambda r: r["rms_deg"])
     return {"per_mounting": rows, "worst": worst,
             "mean_rms_deg": float(np.mean([r["rms_deg"] for r in rows]))}
+
+
+def inclination_of_axis(accel_body: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Elevation (deg) of a body-frame direction above the horizontal (up positive)."""
+    up = _unit(np.atleast_2d(np.asarray(accel_body, float)))
+    a = np.asarray(axis, float)
+    return np.rad2deg(np.arcsin(np.clip(up @ (a / np.linalg.norm(a)), -1, 1)))
+
+
+def fit_pointing_axis(groups: Sequence, hint=None) -> dict:
+    """Body-frame pointing axis from groups of shots rotated about one fixed direction.
+
+    ``groups``: list of ``(accel_body (k,3), mag_body (k,3))``, each taken while
+    the device was rolled about a fixed pointing direction.  Gravity and field
+    are fixed in the world, so ``p·up`` and ``p·b̂`` are constant within a
+    group: p is the direction that minimises their within-group variance
+    (smallest right singular vector).  ``hint`` (3,) picks the sign.  Returns
+    ``{"axis": [x,y,z], "offset_deg": angle from hint, "rms": residual}``.
+    """
+    rows = []
+    for acc, mag in groups:
+        up, bn = _unit(np.asarray(acc, float)), _unit(np.asarray(mag, float))
+        if len(up) < 3:
+            raise ValueError("fit_pointing_axis: each group needs at least 3 shots")
+        rows += [up - up.mean(axis=0), bn - bn.mean(axis=0)]
+    X = np.vstack(rows)
+    _, sv, vt = np.linalg.svd(X, full_matrices=False)
+    p = vt[-1]
+    h = np.array([0.0, 1.0, 0.0]) if hint is None else np.asarray(hint, float)
+    if p @ h < 0:
+        p = -p
+    off = float(np.rad2deg(np.arccos(np.clip(p @ h / np.linalg.norm(h), -1, 1))))
+    return {"axis": p.tolist(), "offset_deg": off, "rms": float(sv[-1] / np.sqrt(len(X)))}

@@ -260,8 +260,13 @@ def _sphere_cells(u: np.ndarray, n_bands: int = 8) -> tuple[np.ndarray, int]:
     return zi * na + ai, nb * na
 
 
+def _grid_bands(n: int) -> int:
+    """Grid resolution the point count supports: ≈ 4 points per cell, 2…8 bands."""
+    return int(np.clip(round(math.sqrt(n / 8.0)), 2, 8))
+
+
 def _grid_weights(u: np.ndarray) -> tuple[np.ndarray, float]:
-    cell, ncell = _sphere_cells(u)
+    cell, ncell = _sphere_cells(u, _grid_bands(len(u)))
     counts = np.bincount(cell, minlength=ncell)
     w = 1.0 / counts[cell]
     w *= len(w) / w.sum()
@@ -446,6 +451,7 @@ class _Spec:
     sens: bool               # fit s
     constraint: str | None   # None | "dot" | "cross" | "det"
     weight_c: float = 1.0    # weight of the constraint residuals
+    unit_constraint: bool = True   # constraint on b̂ (angle only) rather than on b
 
 
 _SYM_IDX = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]
@@ -506,11 +512,12 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
     g_list = [u / nu[:, None]]
     if spec.constraint:
         a = d.a
+        uu = u / nu[:, None] if spec.unit_constraint else u
         if spec.constraint == "dot":
-            rc = np.sum(u * a, axis=1) - cst
+            rc = np.sum(uu * a, axis=1) - cst
             gc = a
         else:
-            wv = np.cross(u, a)
+            wv = np.cross(uu, a)
             nw = np.linalg.norm(wv, axis=1)
             if spec.constraint == "cross":
                 rc = nw - cst
@@ -518,6 +525,9 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
             else:   # det[u, a, u×a] = |u×a|²
                 rc = nw ** 2 - cst
                 gc = 2 * np.cross(a, wv)
+        if spec.unit_constraint:      # chain rule through û = u/|u|
+            uh = g_list[0]
+            gc = (gc - uh * np.sum(uh * gc, axis=1)[:, None]) / nu[:, None]
         r_list.append(rc * sw * spec.weight_c)
         g_list.append(gc)
     r = np.concatenate(r_list)
@@ -528,7 +538,7 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
         wt = sw * (spec.weight_c if bi == 1 else 1.0)
         cols = []
         if spec.matrix == "scalar":
-            cols.append(q * np.sum(g * v, axis=1) / A[0, 0] * A[0, 0])
+            cols.append(q * np.sum(g * v, axis=1))
         elif spec.matrix == "sym":
             for i, j in _SYM_IDX:
                 if i == j:
@@ -548,9 +558,6 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
         if spec.constraint:
             cols.append(np.zeros(len(q)) if bi == 0 else -np.ones(len(q)))
         blocks.append(np.column_stack(cols) * wt[:, None])
-    if spec.matrix == "scalar":
-        # d|u|/dk with A = kI: q ĝ·v  (fix the column computed above)
-        pass
     return r, np.vstack(blocks)
 
 
@@ -643,6 +650,7 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  outlier_sigma: float = 4.0, even_weighting: bool = True,
                  max_points: int = 6000, dip_sign: int | None = None,
                  detect_axes: bool = True, limits: dict | None = None,
+                 constraint_form: str = "angle", constraint_weight="auto",
                  max_iter: int = 100) -> MagCalibration:
     """Fit a magnetometer calibration.
 
@@ -684,7 +692,7 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                        "tilts, or use a 2-D / hard-iron-in-plane calibration")
     c_sph, R_sph = fit_sphere_linear(d.m)
     u0 = (d.m - c_sph) / np.linalg.norm(d.m - c_sph, axis=1)[:, None]
-    if even_weighting:
+    if even_weighting and len(d.m) >= 100:      # fewer points: hand-placed shots, keep equal
         d.w, _ = _grid_weights(u0)
 
     # ---- closed-form start
@@ -728,8 +736,11 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                          "iterative9": "sym", "iterative12": "full"}.get(method, "full"),
                  offset_order=n_o, sens=fit_s,
                  constraint={"accel_dot": "dot", "accel_cross": "cross",
-                             "accel_det": "det"}.get(method))
-    c_init = 0.0
+                             "accel_det": "det"}.get(method),
+                 unit_constraint=(constraint_form == "angle"))
+    if constraint_form not in ("angle", "raw"):
+        raise ValueError(f"mag fit: constraint_form '{constraint_form}' unknown; use angle or raw")
+    c_init, angle_w = 0.0, 1.0
     if spec.constraint:
         u = (d.m - c0) @ T0.T
         un = u / np.linalg.norm(u, axis=1)[:, None]
@@ -737,6 +748,15 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
         c_init = {"dot": float(np.mean(dots)),
                   "cross": float(np.mean(np.sqrt(1 - dots ** 2))),
                   "det": float(np.mean(1 - dots ** 2))}[spec.constraint]
+        # weight so that each constraint residual is an angle (rad) at the dip seen:
+        # d(sin I) = cos I dI, d(cos I) = -sin I dI, d(cos² I) = -2 sin I cos I dI
+        sI = min(abs(float(np.mean(dots))), 1.0)
+        cI = math.sqrt(max(1.0 - sI * sI, 0.0))
+        angle_w = {"dot": 1.0 / max(cI, 0.2), "cross": 1.0 / max(sI, 0.2),
+                   "det": 1.0 / max(2 * sI * cI, 0.2)}[spec.constraint]
+        if not spec.unit_constraint:
+            angle_w = 1.0
+        spec.weight_c = angle_w * (1.0 if constraint_weight == "auto" else float(constraint_weight))
     p0 = _pack(spec, T0, H0, 0.0, c_init)
 
     iterative = method not in ("classic", "ellipsoid_dls")
@@ -749,6 +769,18 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                     noise_ut=d.noise_ut)
         if iterative:
             p, info = _lm(spec, p, sub, max_iter=max_iter)
+            if spec.constraint and constraint_weight == "auto":
+                # variance components: weight angle residuals by σ_magnitude / σ_angle
+                for _ in range(4):
+                    r = _residuals(spec, p, sub, False)[0]
+                    nm = len(sub.m)
+                    rm = float(np.sqrt(np.mean(r[:nm] ** 2)))
+                    ra = float(np.sqrt(np.mean(r[nm:] ** 2))) / spec.weight_c * angle_w
+                    lam = float(np.clip(rm / max(ra, 1e-12), 0.1, 10.0))
+                    if abs(angle_w * lam / spec.weight_c - 1.0) < 0.05:
+                        break
+                    spec.weight_c = angle_w * lam
+                    p, info = _lm(spec, p, sub, max_iter=max_iter)
         else:
             if rnd > 0:
                 fn = fit_quadric_classic if method == "classic" else fit_ellipsoid_dls
@@ -820,6 +852,7 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  "noise_ut": d.noise_ut, "heading_sigma_est_deg": hsig,
                  "planarity": plan["thickness_ratio"], "constraint": spec.constraint,
                  "constraint_value": float(cst) if spec.constraint else None,
+                 "constraint_weight": float(spec.weight_c / angle_w) if spec.constraint else None,
                  "axis_scan": axis_scan, "fit_time_s": time.perf_counter() - t0}
     if method == "iterative12":
         reasons_w.append("iterative12 without accelerometer: the rotation part of the full "
