@@ -20,6 +20,7 @@ are in the same (possibly simulated) seconds as the chamber.
 """
 from __future__ import annotations
 
+import copy
 import heapq
 import logging
 import math
@@ -186,13 +187,8 @@ class RegisterMap:
             if not p.exists():
                 raise ValueError(f"chamber map '{name_or_path}' is not shipped; use one of "
                                  f"{', '.join(available_maps())} or a path to a YAML map")
-        if not p.exists():
-            raise ValueError(f"{p}: chamber map file not found")
-        try:
-            d = yaml.safe_load(p.read_text(encoding="utf-8"))
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        return cls.from_dict(d, str(p))
+        d, src = load_yaml(p, "chamber map")
+        return cls.from_dict(d, src)
 
     def to_dict(self) -> dict:
         d = {"name": self.name, "description": self.description, "table": self.table,
@@ -240,6 +236,22 @@ class RegisterMap:
     def decode(self, role: str, regs: list[int]) -> float:
         spec = self._spec(role)
         return float(self.decode_raw(role, regs)) * spec.scale + spec.offset
+
+
+def load_yaml(path_or_dict, what: str) -> tuple[dict, str]:
+    """A YAML mapping from a file (or a copy of a dict) and its name for messages."""
+    if isinstance(path_or_dict, dict):
+        return copy.deepcopy(path_or_dict), what
+    p = Path(path_or_dict)
+    if not p.exists():
+        raise ValueError(f"{p}: {what} file not found")
+    try:
+        d = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{p}: a {what} must be a YAML mapping")
+    return d, str(p)
 
 
 def available_maps() -> list[str]:
@@ -408,7 +420,7 @@ class ChamberClient:
         self.stats.failed_operations += 1
         self.stats.errors = (self.stats.errors + [{"t_s": round(self.clock.now(), 3),
                                                    "op": what, "error": last}])[-20:]
-        log.warning("chamber %s failed after %d attempts: %s", what, attempts, last)
+        log.info("chamber %s failed after %d attempts: %s", what, attempts, last)
         raise ChamberCommError(f"chamber {what} at {self.endpoint} failed after {attempts} "
                                f"attempts: {last}")
 
