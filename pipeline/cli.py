@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "pipeline.commands",
     "pipeline.stages",
     "pipeline.demo",
+    "pipeline.sweep_cli",
 ]
 
 
