@@ -97,27 +97,21 @@ def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 5
                   min_count: int = 5):
     """Median accel (m, 3), median temperature (m,) and sample count per hold chunk.
 
-    A chunk is at most ``max_chunk`` samples of one static run within one
-    ``bin_c`` temperature bin.
+    A chunk is at most ``max_chunk`` samples of one static run (``bin_c`` kept
+    for interface compatibility).
     """
     a = np.asarray(accel, float)
     T = None if temp_c is None else np.asarray(temp_c, float)
     pts, tp, cnt = [], [], []
     for s, e in runs(mask):
-        if T is None:
-            edges = [s, e]
-        else:
-            bi = np.floor(T[s:e] / bin_c)
-            edges = [s] + (s + 1 + np.flatnonzero(np.diff(bi))).tolist() + [e]
-        for a0, a1 in zip(edges[:-1], edges[1:]):
-            nch = max(1, int(np.ceil((a1 - a0) / max_chunk)))
-            for c0, c1 in zip(np.linspace(a0, a1, nch + 1)[:-1].astype(int),
-                              np.linspace(a0, a1, nch + 1)[1:].astype(int)):
-                if c1 - c0 < min_count:
-                    continue
-                pts.append(np.median(a[c0:c1], axis=0))
-                tp.append(np.nan if T is None else float(np.median(T[c0:c1])))
-                cnt.append(c1 - c0)
+        nch = max(1, int(np.ceil((e - s) / max_chunk)))
+        cuts = np.linspace(s, e, nch + 1).astype(int)
+        for c0, c1 in zip(cuts[:-1], cuts[1:]):
+            if c1 - c0 < min_count:
+                continue
+            pts.append(np.median(a[c0:c1], axis=0))
+            tp.append(np.nan if T is None else float(np.median(T[c0:c1])))
+            cnt.append(c1 - c0)
     return np.array(pts).reshape(-1, 3), np.array(tp), np.array(cnt)
 
 
@@ -270,7 +264,7 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
         return r
 
     sol = least_squares(resid, x0, loss="soft_l1", f_scale=3 * noise, x_scale="jac",
-                        max_nfev=200)
+                        max_nfev=200, tr_solver="lsmr")
     C, b, s = unpack(sol.x)
     stats = {}
     try:

@@ -157,10 +157,12 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     cands = [float(threshold)] if threshold is not None else sorted(float(m) for m in multiples)
     scores = []
     masks = []
+    prep = _prepare_residual(arrays, stats, quiet, w)
+    chunk = max(4 * w, int(round(10.0 / dt)))
     for k in cands:
         mask = _clean(ratio < k, min_hold)
         masks.append(mask)
-        scores.append(_residual(mask, arrays, quiet, w, max(4 * w, int(round(10.0 / dt)))))
+        scores.append(_residual(mask, prep, quiet, chunk))
     finite = [i for i, s in enumerate(scores) if s["n_holds"] > 0]
     if not finite:
         raise FitError(f"detect_static: no static hold of at least {min_hold * dt:.1f} s found; "
@@ -169,7 +171,8 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     best = {c: min(scores[i][c] for i in finite) for c in comps}
     # slack: relative tolerance, plus an absolute floor (scatter is ~1 when quiet; the
     # gravity misfit cannot beat the noise of a window mean)
-    floor = {c: (1.0 if c.endswith("_scatter") else
+    typical = {k: float(np.median(stats[k][ratio < cands[-1]]) / quiet[k]) for k in stats}
+    floor = {c: (typical[c[:-len("_scatter")]] if c.endswith("_scatter") else
                  3.0 * np.sqrt(quiet.get("accel", 0.0) / w)) for c in comps}
     ok = [i for i in finite if all(scores[i][c] <= max(best[c], floor[c]) * (1 + tolerance)
                                    for c in comps)]
@@ -195,29 +198,49 @@ def _clean(mask: np.ndarray, min_hold: int) -> np.ndarray:
     return out
 
 
-def _residual(mask, arrays, quiet, w, chunk) -> dict:
+def _prepare_residual(arrays, stats, quiet, w):
+    """Winsorised copies (about the window mean, ±5 σ) and their cumulative sums."""
+    prep = {}
+    for name, x in arrays.items():
+        m = uniform_filter1d(x, w, axis=0, mode="nearest")
+        lim = 5.0 * np.sqrt(quiet[name] / x.shape[1])
+        xw = m + np.clip(x - m, -lim, lim)
+        i = np.arange(len(x), dtype=float)[:, None]
+        z = np.zeros((1, x.shape[1]))
+        prep[name] = (xw, np.concatenate([z, np.cumsum(xw, 0)]),
+                      np.concatenate([z, np.cumsum(xw * xw, 0)]),
+                      np.concatenate([z, np.cumsum(i * xw, 0)]))
+    return prep
+
+
+def _residual(mask, prep, quiet, chunk) -> dict:
+    """Evidence for one candidate mask: drift-free within-hold scatter and gravity misfit.
+
+    scatter: residual variance about a straight line over chunks of <= ``chunk``
+    samples of each hold, relative to the quiet level (about 1.3 when quiet);
+    gravity_residual_ms2: RMS misfit of an axis-aligned ellipsoid through the hold means.
+    """
     segs = runs(mask)
     if not segs:
         return {"n_holds": 0}
     out: dict[str, Any] = {"n_holds": len(segs)}
-    for name, x in arrays.items():
-        # within-hold scatter about a linear trend (drift-free) over chunks of <= chunk
-        # samples, relative to the quiet level
-        sc = []
-        for a, b in segs:
-            for c0 in range(a, b, chunk):
-                c1 = min(b, c0 + chunk)
-                if c1 - c0 < 3:
-                    continue
-                y = x[c0:c1]
-                u = np.arange(c1 - c0) - 0.5 * (c1 - c0 - 1)
-                slope = (u @ (y - y.mean(axis=0))) / (u @ u)
-                r = y - y.mean(axis=0) - u[:, None] * slope[None, :]
-                sc.append(np.median(np.sum(r * r, axis=1)))
-        rel = float(np.sqrt(np.mean(sc) / quiet[name]))
-        out[f"{name}_scatter"] = rel
-    if "accel" in arrays:
-        pts = np.array([np.median(arrays["accel"][a:b], axis=0) for a, b in segs])
-        res = _axis_ellipsoid_residual(pts)
-        out["gravity_residual_ms2"] = res
+    st = np.array(segs)
+    starts = np.concatenate([np.arange(a, b, chunk) for a, b in segs])
+    stops = np.minimum(starts + chunk, np.repeat(st[:, 1], [len(range(a, b, chunk))
+                                                           for a, b in segs]))
+    keep = stops - starts >= 3
+    c0, c1 = starts[keep], stops[keep]
+    n = (c1 - c0).astype(float)[:, None]
+    for name, (xw, S1, S2, SI) in prep.items():
+        sy = S1[c1] - S1[c0]
+        syy = S2[c1] - S2[c0]
+        ctr = (c0 + c1 - 1)[:, None] / 2.0
+        suy = (SI[c1] - SI[c0]) - ctr * sy
+        suu = n * (n * n - 1) / 12.0
+        rss = syy - sy * sy / n - suy * suy / np.maximum(suu, 1e-12)
+        out[f"{name}_scatter"] = float(np.sum(rss) / np.sum(n - 2) / quiet[name])
+    if "accel" in prep:
+        xw, S1 = prep["accel"][0], prep["accel"][1]
+        pts = (S1[st[:, 1]] - S1[st[:, 0]]) / (st[:, 1] - st[:, 0])[:, None]
+        out["gravity_residual_ms2"] = _axis_ellipsoid_residual(pts)
     return out

@@ -576,7 +576,7 @@ DEFAULT_LAG_GRID = (-240, -180, -120, -90, -60, -45, -30, -20, -10, -5, 0,
 
 
 def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
-                 min_gain: float = 0.1) -> tuple[float, dict]:
+                 min_gain: float = 0.1, chunk_s: float = 2.0) -> tuple[float, dict]:
     """Lag time constant (s) that makes heating and cooling branches coincide.
 
     For each candidate tau the temperature is lag-filtered and the samples are
@@ -591,17 +591,31 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
     if not ((br[m] == 1).any() and (br[m] == 2).any()):
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
+    # equal-length chunks of static runs: median value per chunk (spike-robust), once
+    dt = float(np.median(np.diff(t)))
+    L = max(5, int(round(chunk_s / dt)))
+    from .segmentation import runs
+    starts = np.concatenate([np.arange(a, b - L + 1, L) for a, b in runs(m)] or [np.zeros(0, int)])
+    if len(starts) < 4 * (order + 3):
+        return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
+    idx = starts[:, None] + np.arange(L)[None, :]
+    Vc = np.median(V[idx], axis=1)
+    bc = br[starts + L // 2]
+    scale = np.std(Vc, axis=0) + 1e-300
 
     def score(tau):
-        Te = lag_filter(t, T, tau) if tau else T
-        b = bin_by_temperature(Te[m], V[m], bin_c, groups=br[m])
-        if len(b["t"]) < order + 3:
+        Te = (lag_filter(t, T, tau) if tau else T)[idx].mean(axis=1)
+        key = np.floor(Te / bin_c).astype(np.int64) * 4 + bc
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        tb = np.bincount(inv, Te) / cnt
+        vb = np.stack([np.bincount(inv, Vc[:, j]) / cnt for j in range(Vc.shape[1])], 1)
+        ok = cnt >= 2
+        if ok.sum() < order + 3:
             return np.inf
-        w = _bin_weights(b["count"], b["mad"])
-        c, _, _ = _wls(b["t"] - t_ref_c, b["v"], w, order, iters=2)
-        r = b["v"] - polyval(c, b["t"] - t_ref_c)
-        sc = np.sqrt(np.sum(w * r ** 2, axis=0) / np.sum(w, axis=0))
-        scale = np.std(b["v"], axis=0) + 1e-300
+        w = np.ones((ok.sum(), Vc.shape[1]))
+        c, _, _ = _wls(tb[ok] - t_ref_c, vb[ok], w, order, iters=2)
+        r = vb[ok] - polyval(c, tb[ok] - t_ref_c)
+        sc = np.sqrt(np.mean(r ** 2, axis=0))
         return float(np.sqrt(np.mean((sc / scale) ** 2)))
 
     sc = np.array([score(x) for x in grid])
