@@ -228,8 +228,9 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             raise SampleError(f"{source}: columns accel_x/y/z have median |a| = {med:.3g}, not "
                               "about 9.81 m/s²; check their unit (the contract needs m/s²)")
     if "gyro" in present:
-        rms = float(np.sqrt(np.median(df[SENSORS["gyro"]].to_numpy() ** 2)))
-        if rms > 20.0:
-            raise SampleError(f"{source}: columns gyro_x/y/z have typical magnitude {rms:.3g}; "
-                              "they look like deg/s, the contract needs rad/s (multiply by pi/180)")
+        # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s
+        peak = float(np.percentile(np.abs(df[SENSORS["gyro"]].to_numpy()), 99.9))
+        if peak > 35.0:
+            raise SampleError(f"{source}: columns gyro_x/y/z reach {peak:.3g} (99.9th percentile);"
+                              " they look like deg/s, the contract needs rad/s (multiply by pi/180)")
     return df

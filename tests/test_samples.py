@@ -55,7 +55,7 @@ BAD = {
     "nan rows": (lambda df: df.assign(gyro_y=df["gyro_y"].where(df.index != 5)), "NaN"),
     "non-monotonic time": (lambda df: df.assign(time_s=df["time_s"].where(
         df.index != 10, 0.0)), "not strictly increasing at row 10"),
-    "gyro in deg/s": (lambda df: df.assign(**{c: np.degrees(df[c]) * 50 for c in
+    "gyro in deg/s": (lambda df: df.assign(**{c: np.degrees(df[c]) for c in
                                               ["gyro_x", "gyro_y", "gyro_z"]}), "rad/s"),
 }
 
