@@ -2,6 +2,7 @@
 fit:
   t_ref_c: 25.0        # reference temperature of every polynomial, °C
   drop_nan: false      # true: drop rows with NaN instead of failing
+  mounting: null       # e.g. "down=-z,forward=+y": outputs in device axes (right, forward, up)
 segmentation: {}       # static detection (see README "Temperature models")
 thermal: {}            # bias-vs-temperature model choices and limits
 accel: {}              # accelerometer calibration

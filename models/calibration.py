@@ -21,8 +21,9 @@ import pandas as pd
 from . import FitError
 from .accel import AccelCalibration, fit_accel
 from .magnetic import MagCalibration, fit_magnetic
+from .heading import mounting_matrix, mounting_name
 from .segmentation import detect_static
-from .thermal import ThermalFit, fit_bias_vs_temperature
+from .thermal import PolyModel, ThermalFit, fit_bias_vs_temperature
 
 FORMAT = "thermocal.calibration"
 VERSION = 1
@@ -45,6 +46,7 @@ class Calibration:
     static: dict[str, Any] = field(default_factory=dict)
     qc: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
+    mounting: str | None = None     # "down=-z,forward=+y": outputs in device axes
 
     @property
     def sensors(self) -> list[str]:
@@ -58,6 +60,7 @@ class Calibration:
             "gyro": self.gyro.to_dict() if self.gyro else None,
             "accel": self.accel.to_dict() if self.accel else None,
             "mag": self.mag.to_dict() if self.mag else None,
+            "mounting": self.mounting,
             "static": self.static, "qc": self.qc, "provenance": self.provenance,
         }
 
@@ -75,7 +78,17 @@ class Calibration:
             accel=AccelCalibration.from_dict(d["accel"]) if d.get("accel") else None,
             mag=MagCalibration.from_dict(d["mag"]) if d.get("mag") else None,
             static=d.get("static") or {}, qc=d.get("qc") or {},
-            provenance=d.get("provenance") or {})
+            provenance=d.get("provenance") or {}, mounting=d.get("mounting"))
+
+    def effective_temperature(self, time_s: np.ndarray, temp_c: np.ndarray | None):
+        """Raw readings → the temperature all models expect (lag and quantum undone).
+
+        The preparation is the one the gyro fit chose (see ``models.thermal``);
+        ``None`` stays ``None``.
+        """
+        if temp_c is None or self.gyro is None:
+            return temp_c
+        return self.gyro.effective_temperature(time_s, temp_c)
 
 
 def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
@@ -109,29 +122,46 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None) -> Calibration:
     if gyro is None and accel is None:
         raise FitError("samples have neither gyro nor accel columns; static detection "
                        "needs at least one of them")
+    mounting = pf.get("mounting")
+    mounting = mounting_name(mounting) if mounting else None
     static = detect_static(time_s, gyro, accel, **p.get("segmentation", {}))
     n_static = int(np.count_nonzero(static.mask))
     temp_range = ([float(np.min(temp)), float(np.max(temp))] if temp is not None else None)
     cal = Calibration(unit_id=str(ids[0]), t_ref_c=t_ref, temp_range_c=temp_range,
-                      static={"n_static": n_static, "n_samples": int(len(samples)),
+                      mounting=mounting, static={"n_static": n_static, "n_samples": int(len(samples)),
                               "n_segments": len(static.segments),
                               "threshold": static.threshold})
     tp = dict(p.get("thermal", {}))
     if gyro is not None:
-        cal.gyro = fit_bias_vs_temperature(
-            temp if temp is not None else np.full(len(gyro), t_ref), gyro,
-            mask=static.mask, t_ref_c=t_ref, unit="rad/s", **tp)
+        if temp is None:
+            cal.gyro = _constant_bias(gyro, static.mask, t_ref)
+        else:
+            cal.gyro = fit_bias_vs_temperature(temp, gyro, mask=static.mask, t_ref_c=t_ref,
+                                               unit="rad/s", time_s=time_s, **tp)
+    t_eff = cal.effective_temperature(time_s, temp)
     accel_body = None
     if accel is not None:
-        cal.accel = fit_accel(accel, temp, static.mask, t_ref_c=t_ref, **p.get("accel", {}))
-        accel_body = cal.accel.correct(accel, temp)
+        cal.accel = fit_accel(accel, t_eff, static.mask, t_ref_c=t_ref, **p.get("accel", {}))
+        accel_body = cal.accel.correct(accel, t_eff)
     if mag is not None:
         mp = dict(p.get("mag", {}))
         method = mp.pop("method", "auto")
-        cal.mag = fit_magnetic(mag, temp, accel_body, static.mask, method=method,
+        cal.mag = fit_magnetic(mag, t_eff, accel_body, static.mask, method=method,
                                t_ref_c=t_ref, **mp)
     cal.qc = _combine_qc(cal)
     return cal
+
+
+def _constant_bias(gyro: np.ndarray, mask: np.ndarray, t_ref: float) -> ThermalFit:
+    """Gyro bias without a temperature channel: the median over static samples."""
+    if np.count_nonzero(mask) < 20:
+        raise FitError(f"gyro bias: only {int(np.count_nonzero(mask))} static samples; record "
+                       "static holds of a few seconds")
+    b = np.median(gyro[mask], axis=0)
+    model = PolyModel(t_ref_c=t_ref, order=0, coeffs=[[float(v)] for v in b], unit="rad/s",
+                      stats={"n_static": int(np.count_nonzero(mask))})
+    return ThermalFit(model=model, fits={0: model},
+                      selection={"method": "none: no temp_c column, constant bias"})
 
 
 def _stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
@@ -166,12 +196,15 @@ def apply_calibration(cal: Calibration, samples: pd.DataFrame) -> tuple[pd.DataF
     summary: dict[str, Any] = {"unit_id": cal.unit_id, "n_samples": int(len(samples)),
                                "calibrated": [], "passed_through": []}
     temp = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
+    time_s = samples["time_s"].to_numpy(float)
     if temp is not None and cal.temp_range_c:
         lo, hi = cal.temp_range_c
         extrap = (temp < lo) | (temp > hi)
         out["temp_extrapolated"] = extrap
         summary["n_extrapolated"] = int(extrap.sum())
         summary["validity_range_c"] = [lo, hi]
+    t_eff = cal.effective_temperature(time_s, temp)
+    rot = mounting_matrix(cal.mounting) if cal.mounting else None
     for sensor in ("gyro", "accel", "mag"):
         raw = _arr(samples, sensor)
         if raw is None:
@@ -181,10 +214,12 @@ def apply_calibration(cal: Calibration, samples: pd.DataFrame) -> tuple[pd.DataF
             summary["passed_through"].append(sensor)
             continue
         if sensor == "gyro":
-            t = temp if temp is not None else np.full(len(raw), cal.t_ref_c)
+            t = t_eff if t_eff is not None else np.full(len(raw), cal.t_ref_c)
             corrected = raw - cal.gyro.model.evaluate(t, clamp=True)
         else:
-            corrected = model.correct(raw, temp)
+            corrected = model.correct(raw, t_eff)
+        if rot is not None:            # body → device axes (right, forward, up)
+            corrected = corrected @ rot
         out[COLS[sensor]] = corrected
         summary["calibrated"].append(sensor)
     return out, summary

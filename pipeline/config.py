@@ -12,7 +12,7 @@ from typing import Any
 import yaml
 
 DEFAULT_PARAMS: dict[str, Any] = {
-    "fit": {"t_ref_c": 25.0, "drop_nan": False},
+    "fit": {"t_ref_c": 25.0, "drop_nan": False, "mounting": None},
     "segmentation": {},
     "thermal": {},
     "accel": {},

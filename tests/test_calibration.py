@@ -107,3 +107,24 @@ def test_apply_rejects_other_unit_and_bad_calibration(sim_unit, tmp_path, capsys
     assert main(["apply", str(wrong), str(s), "-o", str(tmp_path / "o.parquet")]) == 2
     assert "not a thermocal calibration" in capsys.readouterr().err
     assert not (tmp_path / "o.parquet").exists()
+
+
+def test_without_temperature_constant_models(sim_unit):
+    df, _, vdf, vtruth = sim_unit
+    cal = fit_unit(df.drop(columns=["temp_c", "chamber_c"]).iloc[:60000], load_params(None))
+    assert cal.gyro.model.order == 0 and cal.temp_range_c is None
+    out, summary = apply_calibration(cal, vdf.drop(columns=["temp_c"]))
+    assert "n_extrapolated" not in summary
+    raw, after = score(vdf, vtruth), score(out, vtruth)
+    assert after["heading_rms_deg"] < raw["heading_rms_deg"] / 3
+
+
+def test_mounting_rotates_outputs_into_device_axes(fitted, sim_unit):
+    cal, vdf, _ = fitted
+    body, _ = apply_calibration(cal, vdf)
+    mounted = Calibration.from_dict({**cal.to_dict(), "mounting": "down=-x,forward=+y"})
+    dev, _ = apply_calibration(mounted, vdf)
+    # device up (z) is body +x, device forward (y) is body +y, right = forward × up = -z
+    assert np.allclose(dev["accel_z"], body["accel_x"])
+    assert np.allclose(dev["mag_y"], body["mag_y"])
+    assert np.allclose(dev["gyro_x"], -body["gyro_z"])
