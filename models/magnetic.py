@@ -213,6 +213,7 @@ class _Data:
     n_in: int
     kind: str                # "static_means" / "samples"
     noise_ut: float | None   # per-sample mag noise from static holds (if any)
+    n_spikes: int = 0        # samples dropped inside static runs before averaging
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -238,18 +239,40 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
         return None
     starts = np.array([r[0] for r in runs])
     stops = np.array([r[1] for r in runs])
-    cnt = (stops - starts).astype(float)
+    good = np.asarray(mask, bool).copy()
+    m = np.where(good[:, None], m, 0.0)                 # keep NaN out of the running sums
+    T = None if T is None else np.where(good, T, 0.0)
+    acc = None if acc is None else np.where(good[:, None], acc, 0.0)
 
-    def seg_mean(x):
+    def seg_sum(x):
         c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-        return (c[stops] - c[starts]) / (cnt if x.ndim == 1 else cnt[:, None])
+        return c[stops] - c[starts]
 
-    mm = seg_mean(m)
-    var = seg_mean(m * m) - mm * mm
-    noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1)) + 0.0))
-    Tm = seg_mean(T) if T is not None else None
-    am = seg_mean(acc) if acc is not None else None
-    return mm, Tm, am, noise
+    def seg_mean(x, wt):
+        cnt = np.maximum(seg_sum(wt), 1e-300)
+        xw = x * (wt if x.ndim == 1 else wt[:, None])
+        return seg_sum(xw) / (cnt if x.ndim == 1 else cnt[:, None])
+
+    wt = good.astype(float)
+    mm = seg_mean(m, wt)
+    # spikes: drop samples far from their run mean (robust scale over all runs), re-average
+    seg_id = np.full(len(m), -1)
+    for k, (a, b) in enumerate(runs):
+        seg_id[a:b] = k
+    inrun = seg_id >= 0
+    dev = np.zeros(len(m))
+    dev[inrun] = np.linalg.norm(m[inrun] - mm[seg_id[inrun]], axis=1)
+    scale = 1.4826 * np.median(dev[inrun]) + 1e-12
+    spikes = inrun & (dev > 6.0 * scale)
+    n_spikes = int(spikes.sum())
+    if n_spikes:
+        wt = wt * ~spikes
+        mm = seg_mean(m, wt)
+    var = seg_mean(m * m, wt) - mm * mm
+    noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
+    Tm = seg_mean(T, wt) if T is not None else None
+    am = seg_mean(acc, wt) if acc is not None else None
+    return mm, Tm, am, noise, n_spikes
 
 
 def _sphere_cells(u: np.ndarray, n_bands: int = 8) -> tuple[np.ndarray, int]:
@@ -292,7 +315,7 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         ok &= np.isfinite(T)
     if acc is not None:
         ok &= np.all(np.isfinite(acc), axis=1)
-    noise = None
+    noise, n_spikes = None, 0
     if use_static and static_mask is not None:
         mask = np.asarray(static_mask, bool).reshape(-1)
         if mask.size != n:
@@ -301,7 +324,7 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         if res is None:
             raise FitError("mag fit: static_mask marks no static run of ≥ 2 samples; "
                            "record holds at several attitudes")
-        mm, Tm, am, noise = res
+        mm, Tm, am, noise, n_spikes = res
         kind = "static_means"
     else:
         idx = np.flatnonzero(ok)
@@ -320,7 +343,8 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
             raise FitError("mag fit: accel_body has zero-length rows at static points")
         am = am / nrm[:, None]
     dT = np.zeros(len(mm)) if Tm is None else Tm
-    return _Data(m=mm, dT=dT, a=am, w=np.ones(len(mm)), n_in=n, kind=kind, noise_ut=noise)
+    return _Data(m=mm, dT=dT, a=am, w=np.ones(len(mm)), n_in=n, kind=kind, noise_ut=noise,
+                 n_spikes=n_spikes)
 
 
 # ============================================================================ closed forms
@@ -844,7 +868,7 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
     else:
         hsig = float(np.rad2deg(cal.residual_rms_ut / (field_ut * 0.5)))
     cal.stats = {"n_samples": int(d.n_in), "n_points": int(len(d.m)), "points": d.kind,
-                 "n_rejected": n_rej, "iterations": int(info.get("iterations", 0)),
+                 "n_rejected": n_rej, "n_spike_samples": int(d.n_spikes), "iterations": int(info.get("iterations", 0)),
                  "converged": bool(info.get("converged", False)),
                  "stop_reason": info.get("reason"), "n_params": int(len(p)),
                  "temperature_span_c": float(span), "offset_order": int(n_o),

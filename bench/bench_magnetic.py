@@ -1,0 +1,266 @@
+"""Benchmark of the magnetometer calibration methods on simulated units.
+
+    .venv/bin/python bench/bench_magnetic.py [--units 20] [--seed 4000]
+
+Per unit (simulator seed s): a calibration recording (default config: 3000 s
+at 50 Hz = 150,000 samples, swing over the whole sphere, dryer → freezer) and
+three validation recordings of the *same unit* (same seed → same error draw,
+checked) at constant air temperature −10, 20 and 50 °C, tilt ≤ 40°, all
+headings.  Every method is fitted on the calibration recording with the
+oracle-corrected accelerometer and the true static mask (so only the
+magnetometer model is compared) and scored by the heading error of the
+forward (+y) axis on the static validation samples; the oracle is the true
+error model inverted.  Also: fit time on one core, the orientation-
+independence test (24 mountings), axis-mapping detection with permuted
+magnetometer axes, and the PyPI package ``magcal`` as a peer.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from acquisition.simulator import oracle_apply, poly_eval, simulate_unit, true_state  # noqa: E402
+from models import FitError  # noqa: E402
+from models.heading import (MOUNTINGS, evaluate_mountings, tilt_compensated_heading,  # noqa: E402
+                            true_heading_from_rotation, wrap180)
+from models.magnetic import fit_magnetic, signed_permutations, axis_map_name  # noqa: E402
+
+MAG = ["mag_x", "mag_y", "mag_z"]
+ACC = ["accel_x", "accel_y", "accel_z"]
+VAL_TEMPS = (-10.0, 20.0, 50.0)
+
+# name: (method, use temperature, use accel)
+ROWS = {
+    "hard_iron": ("hard_iron", False, False),
+    "classic (9)": ("classic", False, False),
+    "ellipsoid_dls (9)": ("ellipsoid_dls", False, False),
+    "iterative9": ("iterative9", False, False),
+    "iterative9 + T": ("iterative9", True, False),
+    "iterative12 (mag only)": ("iterative12", False, False),
+    "accel_dot (12)": ("accel_dot", False, True),
+    "accel_dot (12) + T": ("accel_dot", True, True),
+    "accel_cross (12) + T": ("accel_cross", True, True),
+    "accel_det (12) + T": ("accel_det", True, True),
+}
+
+
+def magcal_peer(mag: np.ndarray, max_points: int = 6000):
+    """The PyPI package magcal's ellipsoid method (None when not installed)."""
+    try:
+        import contextlib
+        import io
+        with contextlib.redirect_stdout(io.StringIO()):
+            from magcal import MagnetometerCalibrator
+    except Exception:          # noqa: BLE001 - any import failure means "not available"
+        return None
+    idx = np.linspace(0, len(mag) - 1, min(max_points, len(mag))).round().astype(int)
+    c = MagnetometerCalibrator()
+    p = c.ellipsoid_fit(mag[idx])
+    T = np.asarray(p["transform_matrix"], float)
+    ctr = np.asarray(p["center"], float)
+    return lambda m, t=None: (m - ctr) @ T.T
+
+
+def heading_scores(acc, mag_body, R, static):
+    ref = true_heading_from_rotation(R[static])
+    err = wrap180(tilt_compensated_heading(acc[static], mag_body[static]) - ref)
+    return err
+
+
+def hold_means(err, static):
+    """Mean heading error per static hold (circular mean not needed: errors are small)."""
+    idx = np.flatnonzero(static)
+    breaks = np.flatnonzero(np.diff(idx) > 1) + 1
+    return np.array([g.mean() for g in np.split(err, breaks) if len(g) > 10])
+
+
+def run(n_units: int, seed0: int, out=print):
+    rows = {k: [] for k in list(ROWS) + ["magcal (ellipsoid)", "raw", "oracle"]}
+    holds = {k: [] for k in rows}
+    times = {k: [] for k in rows}
+    worst_mount, mount_rms, axis_ok, axis_ratio = [], [], 0, []
+    perms = [P for P in signed_permutations() if np.linalg.det(P) > 0]
+    rng = np.random.default_rng(seed0)
+    t_all = time.perf_counter()
+    for u in range(n_units):
+        seed = seed0 + u
+        df, truth = simulate_unit({"unit_id": f"B{u:03d}"}, seed=seed)
+        st = true_state(truth)
+        orc = oracle_apply(truth, df)
+        mag = df[MAG].to_numpy()
+        temp = df["temp_c"].to_numpy()
+        acc = orc[ACC].to_numpy()
+        static = ~st["moving"]
+        # validation recordings of the same unit
+        vals = []
+        for Tv in VAL_TEMPS:
+            vdf, vtruth = simulate_unit({"unit_id": f"B{u:03d}", "duration_s": 500.0,
+                                         "thermal": {"profile": "constant", "room_c": Tv},
+                                         "motion": {"max_tilt_deg": 40.0}}, seed=seed)
+            assert vtruth["errors"] == truth["errors"], "validation unit differs"
+            vst = true_state(vtruth)
+            vorc = oracle_apply(vtruth, vdf)
+            vals.append((vdf[MAG].to_numpy(), vdf["temp_c"].to_numpy(), vorc[ACC].to_numpy(),
+                         vst["rot"].as_matrix(), ~vst["moving"], vorc[MAG].to_numpy()))
+
+        def score(name, correct):
+            errs, hm = [], []
+            for vm, vt, va, vR, vs, _ in vals:
+                e = heading_scores(va, correct(vm, vt), vR, vs)
+                errs.append(e)
+                hm.append(hold_means(e, vs))
+            e = np.concatenate(errs)
+            rows[name].append(float(np.sqrt(np.mean(e ** 2))))
+            holds[name].append(float(np.sqrt(np.mean(np.concatenate(hm) ** 2))))
+
+        cals = {}
+        for name, (meth, use_t, use_a) in ROWS.items():
+            t0 = time.perf_counter()
+            try:
+                cal = fit_magnetic(mag, temp if use_t else None, acc if use_a else None, static,
+                                   method=meth)
+            except FitError as exc:
+                out(f"unit {u}: {name} refused: {exc}")
+                rows[name].append(np.nan)
+                holds[name].append(np.nan)
+                continue
+            times[name].append(time.perf_counter() - t0)
+            cals[name] = cal
+            score(name, lambda m, t, c=cal, ut=use_t: c.correct(m, t if ut else None))
+        t0 = time.perf_counter()
+        peer = magcal_peer(mag)
+        if peer is not None:
+            times["magcal (ellipsoid)"].append(time.perf_counter() - t0)
+            score("magcal (ellipsoid)", peer)
+        score("raw", lambda m, t: m)
+        # oracle: validation mag corrected with the truth
+        errs, hm = [], []
+        for vm, vt, va, vR, vs, vo in vals:
+            e = heading_scores(va, vo, vR, vs)
+            errs.append(e)
+            hm.append(hold_means(e, vs))
+        e = np.concatenate(errs)
+        rows["oracle"].append(float(np.sqrt(np.mean(e ** 2))))
+        holds["oracle"].append(float(np.sqrt(np.mean(np.concatenate(hm) ** 2))))
+
+        # orientation independence: the accel-aided + T calibration in all 24 mountings
+        best = cals.get("accel_dot (12) + T")
+        if best is not None:
+            res = evaluate_mountings(lambda m, t, c=best: c.correct(m, t),
+                                     _measure_fn(truth, np.random.default_rng(seed)),
+                                     _device_attitudes(), MOUNTINGS)
+            worst_mount.append(res["worst"]["rms_deg"])
+            mount_rms.append(res["mean_rms_deg"])
+        # axis mapping: permute the magnetometer axes, must be found and undone
+        P = perms[rng.integers(len(perms))]
+        calp = fit_magnetic(mag @ P.T, temp, acc, static, method="accel_dot")
+        want = axis_map_name(P.T)
+        axis_ok += int(calp.axis_map == want)
+        vm, vt, va, vR, vs, _ = vals[1]
+        e_p = heading_scores(va, calp.correct(vm @ P.T, vt), vR, vs)
+        axis_ratio.append(float(np.sqrt(np.mean(e_p ** 2)) / rows["accel_dot (12) + T"][-1]))
+
+    elapsed = time.perf_counter() - t_all
+    oracle = np.asarray(rows["oracle"])
+    out(f"\n{n_units} simulated units (seeds {seed0}…{seed0 + n_units - 1}), validation: "
+        f"{len(VAL_TEMPS)} recordings × 500 s at {', '.join(f'{t:g}' for t in VAL_TEMPS)} °C air, "
+        "tilt ≤ 40°, static samples, forward-axis heading error\n")
+    out("| method | heading RMS [deg] (pooled) | worst unit | ratio to oracle (median / max) "
+        "| hold-mean RMS [deg] | fit time [ms] |")
+    out("|---|---|---|---|---|---|")
+    for name in rows:
+        v = np.asarray(rows[name], float)
+        if not np.isfinite(v).any():
+            out(f"| {name} | not available | | | | |")
+            continue
+        ratio = v / oracle
+        pooled = float(np.sqrt(np.nanmean(v ** 2)))
+        ms = f"{1000 * np.median(times[name]):.1f}" if times[name] else "–"
+        out(f"| {name} | {pooled:.3f} | {np.nanmax(v):.3f} | {np.nanmedian(ratio):.3f} / "
+            f"{np.nanmax(ratio):.3f} | {np.sqrt(np.nanmean(np.asarray(holds[name]) ** 2)):.3f} "
+            f"| {ms} |")
+    if worst_mount:
+        out(f"\norientation independence (accel_dot + T, 24 mountings, tilt ≤ 40°, "
+            f"0–50 °C): mean RMS {np.mean(mount_rms):.3f}°, worst mounting of the worst unit "
+            f"{np.max(worst_mount):.3f}°")
+    out(f"axis mapping: {axis_ok}/{n_units} random proper signed permutations of the mag "
+        f"axes detected; heading RMS with permuted axes / without: median "
+        f"{np.median(axis_ratio):.3f}, max {np.max(axis_ratio):.3f}")
+    out(f"total {elapsed:.1f} s")
+    return rows
+
+
+def _device_attitudes():
+    """Device attitudes (device → world): headings every 15°, tilts 0/20/40° in 4 directions."""
+    from scipy.spatial.transform import Rotation
+    mats = []
+    for yaw in range(0, 360, 15):
+        for tilt, az in [(0, 0)] + [(t, a) for t in (20, 40) for a in (0, 90, 180, 270)]:
+            ax = np.array([np.cos(np.deg2rad(az)), np.sin(np.deg2rad(az)), 0.0])
+            r = Rotation.from_euler("z", yaw, degrees=True) * \
+                Rotation.from_rotvec(np.deg2rad(tilt) * ax)
+            mats.append(r.as_matrix())
+    return np.array(mats)
+
+
+def _measure_fn(truth: dict, rng: np.random.Generator):
+    """Readings of the simulated unit at given body attitudes (truth error model, noise)."""
+    cfg, e = truth["config"], truth["errors"]["mag"]
+    F, I = cfg["field"]["total_ut"], np.deg2rad(cfg["field"]["dip_deg"])
+    b_world = F * np.array([0.0, np.cos(I), -np.sin(I)])
+    W = np.asarray(e["matrix"])
+
+    def measure(Rb):
+        n = len(Rb)
+        bb = np.einsum("nji,j->ni", Rb, b_world)           # Rᵀ b_world
+        up = Rb[:, 2, :] * 9.80665
+        T = rng.uniform(0.0, 50.0, n)
+        dT = T - cfg["t_ref_c"]
+        m = (bb @ W.T) * (1 + e["sens_tc_per_c"] * dT)[:, None] + poly_eval(e["hard_poly_ut"], dT)
+        m += rng.normal(0, cfg["noise"]["mag_ut"], m.shape)
+        return up, m, T
+    return measure
+
+
+def speed(n_rep: int = 5, out=print):
+    df, truth = simulate_unit({}, seed=99)
+    st = true_state(truth)
+    acc = oracle_apply(truth, df)[ACC].to_numpy()
+    mag, temp, static = df[MAG].to_numpy(), df["temp_c"].to_numpy(), ~st["moving"]
+    res = {}
+    for label, kw in [("accel_dot + T (12 + offsets(T) + s)", dict(temp_c=temp, accel_body=acc,
+                                                                 method="accel_dot")),
+                      ("classic", dict(method="classic"))]:
+        ts = []
+        for _ in range(n_rep):
+            t0 = time.perf_counter()
+            fit_magnetic(mag, static_mask=static, **kw)
+            ts.append(time.perf_counter() - t0)
+        res[label] = min(ts)
+    out(f"\nspeed on {len(mag):,} samples, one thread (best of {n_rep}): " +
+        "; ".join(f"{k}: {1000 * v:.1f} ms" for k, v in res.items()))
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--units", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=4000)
+    a = ap.parse_args(argv)
+    run(a.units, a.seed)
+    speed()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
