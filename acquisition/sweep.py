@@ -74,6 +74,11 @@ RUN_RECORD = "run.json"
 RUN_RECORD_SCHEMA = 1
 
 
+# run-record events also written into the recorder's own event log (``mark``)
+MARKED_EVENTS = {"step_start", "ramp_done", "stable", "soak_reset", "step_done", "comms_lost",
+                 "comms_restored", "safe_state"}
+
+
 class RecorderLike(Protocol):
     """What the sweep runner needs from a recorder."""
 
@@ -186,6 +191,10 @@ class Profile:
                    mode=mode, dryer_freezer=DryerFreezer(**df), source=src)
         if not prof.poll_s > 0:
             raise ValueError(f"{src}: poll_s must be > 0")
+        if mode == "chamber" and prof.stability.slope_window_s < 2 * prof.poll_s:
+            raise ValueError(f"{src}: stability.slope_window_s "
+                             f"({prof.stability.slope_window_s:g} s) must be at least 2 x poll_s "
+                             f"({prof.poll_s:g} s) to fit a slope")
         return prof
 
     def to_dict(self) -> dict:
@@ -254,7 +263,10 @@ class Rig:
             return path_or_dict
         d, src = load_yaml(path_or_dict, "rig")
         units = []
-        for i, u in enumerate(d.get("units") or [], 1):
+        raw_units = d.get("units") or []
+        if isinstance(raw_units, dict):          # {node: unit_id}, as the recorder accepts
+            raw_units = list(raw_units.values())
+        for i, u in enumerate(raw_units, 1):
             if isinstance(u, (str, int)):
                 units.append(UnitSpec(str(u)))
                 continue
@@ -301,9 +313,11 @@ def _utc() -> str:
 class RunRecord:
     """The run record JSON, rewritten atomically after every event."""
 
-    def __init__(self, out_dir: Path, clock, **header):
+    def __init__(self, out_dir: Path, clock, *, on_event: Callable[[dict], Any] | None = None,
+                 **header):
         self.path = Path(out_dir) / RUN_RECORD
         self.clock = clock
+        self.on_event = on_event
         self.t0 = clock.now()
         self.data: dict[str, Any] = {
             "schema": RUN_RECORD_SCHEMA, "status": "running", "started_utc": _utc(),
@@ -318,6 +332,11 @@ class RunRecord:
         self.data["events"].append(e)
         log.info("%s %s", name, " ".join(f"{k}={v}" for k, v in info.items()))
         self.save()
+        if self.on_event is not None:
+            try:
+                self.on_event(e)
+            except Exception as exc:  # noqa: BLE001 - a marker must never stop the run
+                log.info("event marker failed: %s", exc)
         return e
 
     def fault(self, kind: str, message: str, **info) -> None:
@@ -427,7 +446,9 @@ class UnitTracker:
                 temp = float(temp)
                 h = self.hist.setdefault(uid, deque())
                 h.append((t, temp))
-                while h and h[0][0] < t - self.window_s:
+                # keep one point at or before the window start, so the fit spans the
+                # whole window even when polls are sparse relative to it
+                while len(h) > 1 and h[1][0] <= t - self.window_s:
                     h.popleft()
                 self.latest[uid] = temp
                 self.tmin[uid] = min(self.tmin.get(uid, temp), temp)
@@ -605,8 +626,14 @@ class SweepRunner:
     def run(self) -> dict:
         prof, saf = self.profile, self.safety
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        mark = getattr(self.recorder, "mark", None)   # the CAN recorder's events.jsonl
+
+        def on_event(e: dict) -> None:
+            if callable(mark) and e["event"] in MARKED_EVENTS:
+                mark(e["event"], **{k: v for k, v in e.items()
+                                    if k not in ("event", "utc") and not isinstance(v, dict)})
         self.rec = RunRecord(
-            self.out_dir, self.clock, mode="chamber", rig=self.rig.to_dict(),
+            self.out_dir, self.clock, on_event=on_event, mode="chamber", rig=self.rig.to_dict(),
             operator=self.operator, unit_ids=[u.id for u in self.rig.units],
             profile=prof.to_dict(), allowed_setpoint_c=list(self.allowed),
             chamber={"endpoint": self.chamber.endpoint, "map": self.chamber.map.name},
@@ -902,7 +929,8 @@ class SimulatedRecorder:
     Passive: samples (``rate_hz`` on the run clock) are generated up to
     ``clock.now()`` whenever :meth:`status` or :meth:`stop` is called, so it
     needs no thread and is deterministic on a :class:`VirtualClock`.  ``stop()``
-    writes one samples file per unit (``<unit_id>.parquet``, the samples
+    writes one samples file per unit (``samples/<unit_id>.parquet`` as the CAN
+    recorder does, the samples
     contract, with ``chamber_c``) and returns their paths.  ``motion="swing"``
     changes each unit's attitude every few seconds (orientation coverage).
     """
@@ -1006,7 +1034,7 @@ class SimulatedRecorder:
                 continue
             df = pd.DataFrame(self._rows[k], columns=cols)
             df.insert(1, "unit_id", uid)
-            files[uid] = str(write_samples(df, self.out_dir / f"{uid}.parquet"))
+            files[uid] = str(write_samples(df, self.out_dir / "samples" / f"{uid}.parquet"))
         return {"kind": "simulated", "files": files,
                 "samples": {u: len(r) for u, r in zip(self.unit_ids, self._rows)}}
 

@@ -73,7 +73,9 @@ def _make_recorder(rig, out_dir: Path):
     except ImportError as exc:
         raise ValueError(f"the CAN recorder (acquisition.recorder) is not available ({exc}); "
                          "use --virtual for the virtual rig") from None
-    return Recorder(rig.raw, out_dir)
+    src = Path(rig.source)
+    # the file itself, so the recorder resolves a relative dbc: path against it
+    return Recorder(src if src.is_file() else rig.raw, out_dir)
 
 
 def run_sweep(args) -> int:

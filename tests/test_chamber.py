@@ -306,7 +306,7 @@ def test_virtual_sweep_demo_profile_is_deterministic(tmp_path):
     assert a["unit_ids"] == ["SIM0001", "SIM0002"] and a["operator"] == "demo"
     assert a["rig"]["name"] == "virtual" and a["profile"]["name"] == DEMO_PROFILE["name"]
     assert a["started_utc"] and a["ended_utc"]
-    df = read_samples(tmp_path / "a" / "SIM0001.parquet")
+    df = read_samples(tmp_path / "a" / "samples" / "SIM0001.parquet")
     assert {"temp_c", "chamber_c", "gyro_x", "accel_z", "mag_x"} <= set(df.columns)
     assert df["temp_c"].max() > 80 and df["temp_c"].min() < -35     # the units followed the air
     assert df["chamber_c"].max() == pytest.approx(85.0, abs=0.5)
@@ -343,7 +343,7 @@ def test_dryer_freezer_session_reaches_span_and_coverage(tmp_path):
     names = [e["event"] for e in record["events"]]
     assert names.index("hot_reached") < names.index("run_end")
     assert [e["text"][:4] for e in record["events"] if e["event"] == "prompt"] == ["Heat", "Hot "]
-    assert len(read_samples(tmp_path / "SIM0001.parquet")) > 100
+    assert len(read_samples(tmp_path / "samples" / "SIM0001.parquet")) > 100
 
 
 def test_dryer_freezer_ctrl_c_keeps_the_recording(tmp_path):
@@ -363,7 +363,7 @@ def test_dryer_freezer_ctrl_c_keeps_the_recording(tmp_path):
     record = sw.DryerFreezerSession(recorder, prof, rig, tmp_path, clock=clock, prompt=prompt,
                                     on_phase=air.phase, progress="off").run()
     assert record["status"] == "interrupted"
-    assert len(read_samples(tmp_path / "SIM0001.parquet")) > 10
+    assert len(read_samples(tmp_path / "samples" / "SIM0001.parquet")) > 10
     assert json.loads((tmp_path / "run.json").read_text())["status"] == "interrupted"
 
 
@@ -405,3 +405,30 @@ def test_cli_virtual_sweep(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"steps": [{"setpoint_c": 200}]}))
     assert main(["sweep", "--rig", str(rig), "--profile", str(bad), "-o", str(out)]) == 2
+
+
+def test_runner_drives_the_can_recorder_on_a_virtual_bus(tmp_path):
+    """The real acquisition.recorder.Recorder (simulated units on a python-can virtual bus)."""
+    recorder_mod = pytest.importorskip("acquisition.recorder")
+    from acquisition.chamber import RealClock
+    clock = RealClock(speed=100.0)        # the recorder runs on wall time
+    rig_d = {"rig": "can-virtual", "interface": "virtual", "channel": f"sweep-{id(tmp_path)}",
+             "raw_log": "none", "min_free_mb": 0,
+             "units": [{"id": "SIM01", "node": 0, "rated_temp_c": [-40, 85]}],
+             "simulate": {"units": ["SIM01"], "duration_s": 30.0, "rate_hz": 50.0},
+             "chamber": {"map": "generic", "setpoint_limits_c": [-45, 90]},
+             "safety": {"safe_setpoint_c": 25.0}}
+    prof = {"name": "one-step", "poll_s": 20.0,
+            "stability": {"pv_tolerance_c": 0.5, "unit_slope_c_per_min": 1000.0,
+                          "slope_window_s": 60.0},
+            "steps": [{"setpoint_c": 30.0, "soak_s": 60.0}]}
+    with ChamberSimServer("generic", physics={"start_c": 29.0, "lag_s": 10,
+                                              "max_rate_c_per_min": 30}, clock=clock) as server:
+        rec = recorder_mod.Recorder(rig_d, tmp_path)
+        record = SweepRunner(client_for(server), rec, prof, Rig.load(rig_d), tmp_path,
+                             clock=clock, progress="off").run()
+    assert record["status"] == "completed", record["faults"]
+    assert "SIM01" in record["units_final"]
+    assert record["recorder"]["samples"]["SIM01"].endswith("SIM01.parquet")
+    marks = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert any(m.get("text") == "step_done" for m in marks)
