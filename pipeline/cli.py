@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "pipeline.stages",
     "pipeline.demo",
     "pipeline.sweep_cli",
+    "pipeline.acquire",
 ]
 
 

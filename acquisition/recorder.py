@@ -1,0 +1,911 @@
+"""Record thermocal units from any python-can interface.
+
+A rig configuration (YAML, see ``docs/rig-example.yaml``) names the python-can
+``interface`` and ``channel`` (socketcan, pcan, kvaser, vector, virtual, ...),
+the node id -> unit serial map and the recording options.  The recorder writes
+into its output folder::
+
+    raw.blf | raw.asc        every frame as received (python-can writer), flushed each second
+    chunks/chunk-NNNNNN.parquet   decoded samples, one chunk per flush (<= 1 s)
+    samples/<unit_id>.parquet     final per-unit tables in the samples contract (on stop)
+    events.jsonl                  start/stop, sequence gaps, error frames, bus-off, silent units
+    status.json                   latest status (rewritten each second)
+    recording.json                summary written on stop
+
+Decoded samples follow ``acquisition/samples.py``: one row per IMU sample
+(an IMU_GYRO frame paired with the IMU_ACCEL frame of the same ``seq``),
+``time_s`` from the first frame of the recording.  The slower channels are
+held (last value received at or before the IMU sample) and their age is
+recorded in ``mag_age_s`` / ``temp_age_s``; ``seq`` and ``status`` (OR of the
+gyro and accel status bytes) are carried as extra columns.  Rows before a
+unit's first magnetometer and temperature frames are dropped.
+
+Crash safety: chunks are written to a temporary name and renamed, at least
+once per ``flush_interval_s`` (<= 1 s), so a ``kill -9`` loses at most the last
+second; :func:`read_recording` reads a folder whether or not the recorder
+stopped cleanly and :func:`finalize_recording` merges the chunks of a crashed
+run into ``samples/``.
+
+Python API (used by the chamber sweep runner)::
+
+    from acquisition.recorder import Recorder, load_rig
+    from acquisition.can_node import start_virtual_units
+
+    rig = load_rig("rig.yaml")            # or a dict with the same keys
+    with Recorder(rig, "out/run1") as rec:    # start() on enter, stop() on exit
+        ...
+        st = rec.status()   # {unit_id: {"temp_c", "accel", "rows", "gaps", "lost_frames",
+                            #            "silent", "last_time_s", "frames", "node", ...}}
+        rec.summary()       # {"running", "error", "time_s", "frames", "error_frames",
+                            #  "bus_errors", "bus_reopens", "units": rec.status()}
+        rec.mark("setpoint", chamber_c=40.0)   # an event in events.jsonl at the current time_s
+    summary = rec.stop()    # idempotent; the final summary() plus output paths
+
+    # simulated units on a virtual bus, recorded by the same code:
+    sim = start_virtual_units(frames, "sim0", speed=10.0)   # frames: samples DataFrames
+    rec = Recorder({"interface": "virtual", "channel": "sim0", "units": sim.units}, "out/sim")
+
+``Recorder.start()`` raises ValueError before recording if the output folder
+cannot be written or has less than ``min_free_mb`` free.  A write error or free
+space below ``min_free_mb / 2`` during the run stops it cleanly: ``summary()
+["error"]`` says why and everything flushed so far is kept.  Error frames are
+counted; a bus that raises or reports bus-off is shut down and reopened with
+back-off.  A unit that sends nothing for ``silent_after_s`` (default 1 s) is
+flagged silent within 2 s (status and an event).
+"""
+from __future__ import annotations
+
+import contextlib
+import difflib
+import errno
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from acquisition.can_codec import (ACCEL, GYRO, MAG, MAX_NODES, NODE_MASK, TEMP, CanCodec,
+                                   CodecError, messages_to_arrays)
+from acquisition.samples import SENSORS, atomic_output, to_arrow, validate_samples, write_json_atomic
+
+LOG = logging.getLogger(__name__)
+
+CHANNELS = {"gyro": GYRO, "accel": ACCEL, "mag": MAG, "temp": TEMP}
+CHANNEL_COLUMNS = {GYRO: SENSORS["gyro"], ACCEL: SENSORS["accel"], MAG: SENSORS["mag"],
+                   TEMP: ["temp_c"]}
+SAMPLE_COLUMNS = (["time_s", "unit_id", "temp_c"] + SENSORS["gyro"] + SENSORS["accel"]
+                  + SENSORS["mag"] + ["seq", "status", "mag_age_s", "temp_age_s"])
+RAW_LOG_FORMATS = ("blf", "asc", "none")
+# sections of a shared rig file that belong to other tools (chamber sweep runner)
+FOREIGN_SECTIONS = {"rig", "name", "chamber", "safety", "operator", "virtual", "profile", "notes"}
+_CHUNK_RE = re.compile(r"^chunk-(\d{6})\.parquet$")
+
+
+class RecorderError(ValueError):
+    """Bad rig configuration or output folder; the message names the setting and the fix."""
+
+
+# --------------------------------------------------------------------------- config
+@dataclass
+class RigConfig:
+    """A rig: which CAN interface to open and how to record it."""
+    interface: str
+    channel: Any = None
+    bitrate: int | None = None
+    bus_kwargs: dict = field(default_factory=dict)
+    dbc: str | None = None
+    units: dict[int, str] = field(default_factory=dict)
+    channels: list[str] = field(default_factory=lambda: ["gyro", "accel", "mag", "temp"])
+    raw_log: str = "blf"
+    flush_interval_s: float = 0.5
+    silent_after_s: float = 1.0
+    min_free_mb: float = 100.0
+    holdback_s: float = 0.1
+    simulate: dict | None = None
+    source: str = "rig"
+
+    def unit_id(self, node: int) -> str:
+        return self.units.get(int(node), f"node{int(node):02d}")
+
+
+def load_rig(rig: str | os.PathLike | dict | RigConfig) -> RigConfig:
+    """A :class:`RigConfig` from a YAML file, a dict with the same keys, or itself."""
+    if isinstance(rig, RigConfig):
+        return rig
+    base = None
+    if isinstance(rig, (str, os.PathLike)):
+        import yaml
+
+        path = Path(rig)
+        if not path.exists():
+            raise RecorderError(f"{path}: rig file not found; see docs/rig-example.yaml")
+        try:
+            raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except yaml.YAMLError as exc:
+            line = getattr(getattr(exc, "problem_mark", None), "line", None)
+            where = f" at line {line + 1}" if line is not None else ""
+            raise RecorderError(f"{path}: not valid YAML{where}; fix the rig file") from None
+        source, base = str(path), path.parent
+    else:
+        raw, source = dict(rig), "rig config"
+    if not isinstance(raw, dict):
+        raise RecorderError(f"{source}: the rig file must be a mapping with 'interface' and "
+                            "'channel'; see docs/rig-example.yaml")
+    if isinstance(raw.get("can"), dict):      # a shared rig file may nest the CAN settings
+        raw = {**{k: v for k, v in raw.items() if k != "can"}, **raw["can"]}
+    known = set(RigConfig.__dataclass_fields__) - {"source"}
+    unknown = sorted(set(raw) - known - FOREIGN_SECTIONS)
+    for key in unknown:
+        close = difflib.get_close_matches(key, known, n=1, cutoff=0.8)
+        if close:
+            raise RecorderError(f"{source}: unknown setting '{key}'; did you mean '{close[0]}'?")
+    if unknown:
+        LOG.info("%s: ignoring settings not used by the recorder: %s", source, ", ".join(unknown))
+    raw = {k: v for k, v in raw.items() if k in known}
+    if not raw.get("interface"):
+        raise RecorderError(f"{source}: setting 'interface' is missing; give a python-can "
+                            "interface such as socketcan, pcan, kvaser, vector or virtual")
+    cfg = RigConfig(**{k: v for k, v in raw.items() if v is not None or k in ("channel", "dbc")},
+                    source=source)
+    cfg.interface = str(cfg.interface)
+    cfg.units = _parse_units(cfg.units, source)
+    bad = [c for c in cfg.channels if c not in CHANNELS]
+    if bad or "gyro" not in cfg.channels:
+        raise RecorderError(f"{source}: setting 'channels' must include gyro and only use "
+                            f"{', '.join(CHANNELS)} (got {bad[0] if bad else cfg.channels!r})")
+    cfg.raw_log = str(cfg.raw_log).lower()
+    if cfg.raw_log not in RAW_LOG_FORMATS:
+        raise RecorderError(f"{source}: setting 'raw_log' is {cfg.raw_log!r}; use blf, asc or none")
+    for name, lo, hi in (("flush_interval_s", 0.05, 1.0), ("silent_after_s", 0.1, 60.0),
+                         ("min_free_mb", 0.0, 1e9), ("holdback_s", 0.0, 5.0)):
+        try:
+            val = float(getattr(cfg, name))
+        except (TypeError, ValueError):
+            raise RecorderError(f"{source}: setting '{name}' must be a number") from None
+        if not lo <= val <= hi:
+            raise RecorderError(f"{source}: setting '{name}' = {val} out of range; use {lo}..{hi}")
+        setattr(cfg, name, val)
+    if not isinstance(cfg.bus_kwargs, dict):
+        raise RecorderError(f"{source}: setting 'bus_kwargs' must be a mapping of can.Bus arguments")
+    if cfg.dbc and base is not None and not Path(cfg.dbc).is_absolute():
+        cfg.dbc = str(base / cfg.dbc)
+    if cfg.simulate is not None:
+        if not isinstance(cfg.simulate, dict):
+            raise RecorderError(f"{source}: setting 'simulate' must be a mapping (units, speed, "
+                                "duration_s, seed, rates)")
+        if cfg.interface != "virtual":
+            raise RecorderError(f"{source}: setting 'simulate' needs interface: virtual (simulated "
+                                f"units only exist on a virtual bus), not {cfg.interface!r}")
+    return cfg
+
+
+def _parse_units(spec, source: str) -> dict[int, str]:
+    """``units``: a mapping node id -> unit id, or a list whose items are unit
+    ids (node = position) or mappings with ``id`` and optional ``node``."""
+    units: dict[int, str] = {}
+    if spec is None:
+        return units
+    if isinstance(spec, dict):
+        items = list(spec.items())
+    elif isinstance(spec, list):
+        items = []
+        for i, u in enumerate(spec):
+            if isinstance(u, dict):
+                uid = u.get("id", u.get("unit_id"))
+                if uid is None:
+                    raise RecorderError(f"{source}: units[{i}] has no 'id'; give the unit serial")
+                items.append((u.get("node", i), uid))
+            else:
+                items.append((i, u))
+    else:
+        raise RecorderError(f"{source}: setting 'units' must map node ids to unit ids "
+                            "(e.g. {0: U001}) or list the unit ids")
+    for node, uid in items:
+        try:
+            n = int(node)
+        except (TypeError, ValueError):
+            raise RecorderError(f"{source}: units node id {node!r} is not a number; use 0..15") from None
+        if not 0 <= n < MAX_NODES:
+            raise RecorderError(f"{source}: units node id {n} out of range; use 0..{MAX_NODES - 1}")
+        if n in units:
+            raise RecorderError(f"{source}: setting 'units' gives node {n} twice")
+        units[n] = str(uid)
+    if len(set(units.values())) != len(units):
+        raise RecorderError(f"{source}: setting 'units' gives one unit id to two nodes; "
+                            "make the unit ids unique")
+    return units
+
+
+def open_bus(cfg: RigConfig):
+    """``can.Bus`` for a rig; errors become one-line RecorderErrors."""
+    import can
+
+    kwargs = dict(cfg.bus_kwargs)
+    if cfg.bitrate and cfg.interface != "virtual":
+        kwargs.setdefault("bitrate", int(cfg.bitrate))
+    try:
+        return can.Bus(interface=cfg.interface, channel=cfg.channel, ignore_config=True, **kwargs)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RecorderError(f"{cfg.source}: cannot open CAN interface '{cfg.interface}' channel "
+                            f"{cfg.channel!r} ({first}); check 'interface', 'channel' and the "
+                            "adapter driver") from None
+
+
+# --------------------------------------------------------------------------- assembly
+class _Stream:
+    """Decoded frames of one message from one node not yet consumed."""
+    __slots__ = ("t", "v", "seq", "st")
+
+    def __init__(self, k: int):
+        self.t = np.zeros(0)
+        self.v = np.zeros((0, k))
+        self.seq = np.zeros(0, dtype=np.int64)
+        self.st = np.zeros(0, dtype=np.int64)
+
+    def append(self, t, v, seq, st):
+        self.t = np.concatenate([self.t, t])
+        self.v = np.concatenate([self.v, v])
+        self.seq = np.concatenate([self.seq, seq])
+        self.st = np.concatenate([self.st, st])
+
+    def keep_from(self, i: int):
+        self.t, self.v, self.seq, self.st = self.t[i:], self.v[i:], self.seq[i:], self.st[i:]
+
+
+@dataclass
+class UnitState:
+    node: int
+    unit_id: str
+    frames: dict = field(default_factory=lambda: {m: 0 for m in CHANNEL_COLUMNS})
+    last_seq: dict = field(default_factory=dict)
+    gaps: int = 0
+    lost_frames: int = 0
+    duplicates: int = 0
+    rows: int = 0
+    dropped_unpaired: int = 0
+    dropped_warmup: int = 0
+    dropped_nonmonotonic: int = 0
+    status_bits: int = 0
+    temp_c: float = math.nan
+    accel: tuple | None = None
+    max_t: float = -math.inf
+    last_emit_t: float = -math.inf
+    last_seen_wall: float | None = None
+    silent: bool = False
+    streams: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"node": self.node, "unit_id": self.unit_id, "frames": dict(self.frames),
+                "rows": self.rows, "gaps": self.gaps, "lost_frames": self.lost_frames,
+                "duplicates": self.duplicates, "dropped_unpaired": self.dropped_unpaired,
+                "dropped_warmup": self.dropped_warmup,
+                "dropped_nonmonotonic": self.dropped_nonmonotonic,
+                "status_bits": self.status_bits,
+                "temp_c": None if math.isnan(self.temp_c) else round(self.temp_c, 4),
+                "accel": None if self.accel is None else [round(a, 4) for a in self.accel],
+                "last_time_s": None if self.last_emit_t == -math.inf else self.last_emit_t,
+                "silent": self.silent}
+
+
+class SampleAssembler:
+    """Decoded CAN frames -> samples rows, incrementally (recorder) or at once (ingest).
+
+    :meth:`feed` takes arrays from :func:`acquisition.can_codec.messages_to_arrays`;
+    :meth:`emit` returns the rows that are complete (IMU samples older than the
+    newest frame of their unit by ``holdback_s``; all of them with
+    ``final=True``).  Both paths share this code, so a live recording and an
+    ingest of its raw log give the same samples.
+    """
+
+    def __init__(self, codec: CanCodec, units: dict[int, str] | None = None,
+                 channels=("gyro", "accel", "mag", "temp"), holdback_s: float = 0.1,
+                 pair_window_s: float = 0.25, t0: float | None = None):
+        self.codec = codec
+        self.unit_names = dict(units or {})
+        self.channels = [CHANNELS[c] for c in channels]
+        self.holdback_s = holdback_s
+        self.pair_window_s = pair_window_s
+        self.t0 = t0
+        self.units: dict[int, UnitState] = {}
+        self.error_frames = 0
+        self.foreign_frames = 0
+        self.frames = 0
+        for msg in CHANNEL_COLUMNS:
+            have = {s.name for s in codec.message(msg).signals}
+            need = set(CHANNEL_COLUMNS[msg]) | {"seq", "status"}
+            if need - have:
+                raise CodecError(f"{codec.path}: message {msg} lacks signal "
+                                 f"'{sorted(need - have)[0]}'; the recorder needs "
+                                 f"{', '.join(sorted(need))}")
+
+    def unit(self, node: int) -> UnitState:
+        st = self.units.get(node)
+        if st is None:
+            st = UnitState(node, self.unit_names.get(node, f"node{node:02d}"))
+            st.streams = {m: _Stream(len(CHANNEL_COLUMNS[m])) for m in CHANNEL_COLUMNS}
+            self.units[node] = st
+        return st
+
+    def feed(self, arrays: dict[str, np.ndarray], wall: float | None = None) -> dict:
+        """Add frames; returns {"gaps": [(unit_id, message, lost), ...], "error_frames": n}."""
+        ts, err = arrays["timestamp"], arrays["is_error"]
+        n = len(ts)
+        self.frames += n
+        events = {"gaps": [], "error_frames": int(err.sum())}
+        if n == 0:
+            return events
+        self.error_frames += events["error_frames"]
+        if self.t0 is None and (~err).any():
+            self.t0 = float(ts[~err][0])
+        blocks = self.codec.decode_bulk(arrays["arbitration_id"], arrays["data"],
+                                        np.where(err, -1, arrays["dlc"]), arrays["is_extended"])
+        self.foreign_frames += int((~err).sum()) - sum(len(b) for b in blocks.values())
+        for name, block in blocks.items():
+            if name not in CHANNEL_COLUMNS or not len(block):
+                continue
+            cols = CHANNEL_COLUMNS[name]
+            for node in np.unique(block.node):
+                sel = block.node == node
+                u = self.unit(int(node))
+                idx = block.index[sel]
+                t = np.round(ts[idx] - self.t0, 6)   # µs, the resolution of BLF/ASC logs
+                v = np.column_stack([block.signals[c][sel] for c in cols])
+                seq = block.signals["seq"][sel].astype(np.int64)
+                stb = block.signals["status"][sel].astype(np.int64)
+                prev = u.last_seq.get(name)
+                d = np.diff(seq if prev is None else np.concatenate([[prev], seq])) % 256
+                lost = int((d[d > 1] - 1).sum())
+                if lost:
+                    u.gaps += int((d > 1).sum())
+                    u.lost_frames += lost
+                    events["gaps"].append((u.unit_id, name, lost))
+                u.duplicates += int((d == 0).sum())
+                u.last_seq[name] = int(seq[-1])
+                u.frames[name] += len(t)
+                u.status_bits |= int(np.bitwise_or.reduce(stb))
+                u.max_t = max(u.max_t, float(t.max()))
+                if name == TEMP:
+                    u.temp_c = float(v[-1, 0])
+                elif name == ACCEL:
+                    u.accel = tuple(float(a) for a in v[-1])
+                if wall is not None and u.last_seen_wall is None:
+                    u.last_seen_wall = wall
+                u.streams[name].append(t, v, seq, stb)
+        return events
+
+    def emit(self, final: bool = False) -> pd.DataFrame | None:
+        """Rows complete so far for all units (None when there are none)."""
+        parts = [p for node in sorted(self.units) if (p := self._emit_unit(self.units[node], final))
+                 is not None]
+        if not parts:
+            return None
+        return pd.concat(parts, ignore_index=True)
+
+    def _emit_unit(self, u: UnitState, final: bool) -> pd.DataFrame | None:
+        G = u.streams[GYRO]
+        horizon = math.inf if final else u.max_t - self.holdback_s
+        ng = int(np.searchsorted(G.t, horizon, side="right"))
+        if ng == 0:
+            return None
+        tg = G.t[:ng]
+        ok = np.ones(ng, dtype=bool)
+        cols: dict[str, np.ndarray] = {"time_s": tg}
+        status = G.st[:ng].copy()
+        for c, j in zip(CHANNEL_COLUMNS[GYRO], range(3)):
+            cols[c] = G.v[:ng, j]
+        if ACCEL in self.channels:
+            A = u.streams[ACCEL]
+            best = np.full(ng, -1, dtype=np.int64)
+            if len(A.t):
+                pos = np.searchsorted(A.t, tg)
+                bestdt = np.full(ng, np.inf)
+                for off in (0, -1, 1, -2):
+                    k = np.clip(pos + off, 0, len(A.t) - 1)
+                    dt = np.abs(A.t[k] - tg)
+                    good = ((pos + off >= 0) & (pos + off < len(A.t)) & (A.seq[k] == G.seq[:ng])
+                            & (dt <= self.pair_window_s) & (dt < bestdt))
+                    best[good], bestdt[good] = k[good], dt[good]
+            paired = best >= 0
+            u.dropped_unpaired += int((~paired).sum())
+            ok &= paired
+            kb = np.clip(best, 0, None)
+            for c, j in zip(CHANNEL_COLUMNS[ACCEL], range(3)):
+                cols[c] = A.v[kb, j] if len(A.t) else np.full(ng, np.nan)
+            if len(A.t):
+                status |= np.where(paired, A.st[kb], 0)
+            if final:
+                A.keep_from(len(A.t))
+            else:
+                A.keep_from(int(np.searchsorted(A.t, horizon - self.pair_window_s, side="right")))
+        warm = np.ones(ng, dtype=bool)
+        for name, age_col in ((MAG, "mag_age_s"), (TEMP, "temp_age_s")):
+            if name not in self.channels:
+                continue
+            S = u.streams[name]
+            im = np.searchsorted(S.t, tg, side="right") - 1
+            have = im >= 0
+            warm &= have
+            k = np.clip(im, 0, None)
+            for c, j in zip(CHANNEL_COLUMNS[name], range(len(CHANNEL_COLUMNS[name]))):
+                cols[c] = S.v[k, j] if len(S.t) else np.full(ng, np.nan)
+            cols[age_col] = tg - S.t[k] if len(S.t) else np.full(ng, np.nan)
+            # keep the last frame at or before the horizon: it is held for later rows
+            S.keep_from(max(0, int(np.searchsorted(S.t, horizon, side="right")) - 1))
+        u.dropped_warmup += int((ok & ~warm).sum())
+        ok &= warm
+        # strictly increasing time per unit
+        tk = np.where(ok, tg, -np.inf)
+        runmax = np.maximum.accumulate(np.concatenate([[u.last_emit_t], tk]))[:-1]
+        mono = tg > runmax
+        u.dropped_nonmonotonic += int((ok & ~mono).sum())
+        ok &= mono
+        cols["seq"] = G.seq[:ng]
+        cols["status"] = status
+        G.keep_from(ng)
+        if not ok.any():
+            return None
+        df = pd.DataFrame({c: v[ok] for c, v in cols.items()})
+        df.insert(1, "unit_id", u.unit_id)
+        df = df[[c for c in SAMPLE_COLUMNS if c in df.columns]]
+        u.rows += len(df)
+        u.last_emit_t = float(df["time_s"].iloc[-1])
+        return df
+
+
+# --------------------------------------------------------------------------- folder I/O
+def _chunk_files(folder: Path) -> list[Path]:
+    d = folder / "chunks"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if _CHUNK_RE.match(p.name))
+
+
+def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
+    """Per-unit samples of a recording folder: the final ``samples/*.parquet``
+    when the run stopped cleanly, otherwise whatever chunks were flushed
+    (after a crash or kill -9).  Temporary files of an interrupted write are
+    ignored."""
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    out: dict[str, pd.DataFrame] = {}
+    sdir = folder / "samples"
+    if sdir.is_dir():
+        for p in sorted(sdir.glob("*.parquet")):
+            out[p.stem] = pd.read_parquet(p)
+    chunks = _chunk_files(folder)
+    if chunks:
+        df = pd.concat([pq.read_table(p).to_pandas() for p in chunks], ignore_index=True)
+        for uid, part in df.groupby("unit_id", sort=True):
+            if uid not in out:
+                out[str(uid)] = part.reset_index(drop=True)
+    if not out and not (folder / "recording.json").exists() and not chunks:
+        raise RecorderError(f"{folder}: no recording here (no samples/ or chunks/); give the "
+                            "folder passed to thermocal acquire -o")
+    return out
+
+
+def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
+    """Merge the chunks of a folder into ``samples/<unit_id>.parquet`` (streaming,
+    one unit at a time) and remove the chunks; returns unit_id -> path.  Used
+    on stop and to recover a crashed run."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    chunks = _chunk_files(folder)
+    if not chunks:
+        return {}
+    sdir = folder / "samples"
+    sdir.mkdir(exist_ok=True)
+    units = sorted({u for p in chunks for u in pq.read_table(p, columns=["unit_id"])
+                   .column("unit_id").unique().to_pylist()})
+    written: dict[str, Path] = {}
+    for uid in units:
+        dest = sdir / f"{_safe_name(uid)}.parquet"
+        with atomic_output(dest) as tmp:
+            writer = None
+            last_t = -math.inf
+            try:
+                for p in chunks:
+                    part = pq.read_table(p, filters=[("unit_id", "=", uid)]).to_pandas()
+                    if not len(part):
+                        continue
+                    part = part[part["time_s"] > last_t]
+                    if not len(part):
+                        continue
+                    part = validate_samples(part, f"{p} unit {uid}")
+                    last_t = float(part["time_s"].iloc[-1])
+                    table = to_arrow(part)
+                    if writer is None:
+                        writer = pq.ParquetWriter(tmp, table.schema)
+                    writer.write_table(table.cast(writer.schema) if table.schema != writer.schema
+                                       else table)
+            finally:
+                if writer is not None:
+                    writer.close()
+            if writer is None:
+                pq.write_table(pa.table({"time_s": pa.array([], pa.float64())}), tmp)
+        written[uid] = dest
+    for p in chunks:
+        p.unlink()
+    with contextlib.suppress(OSError):
+        (folder / "chunks").rmdir()
+    return written
+
+
+def _safe_name(uid: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(uid)) or "unit"
+
+
+def _disk_free_mb(folder: Path) -> float:
+    return shutil.disk_usage(folder).free / 1e6
+
+
+def preflight(folder: str | os.PathLike, min_free_mb: float) -> Path:
+    """Check an output folder before recording; ValueError naming the problem."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RecorderError(f"{folder}: cannot create the output folder ({exc.strerror or exc}); "
+                            "choose a writable folder with -o") from None
+    if (folder / "recording.json").exists() or _chunk_files(folder) or (folder / "status.json").exists():
+        raise RecorderError(f"{folder}: already holds a recording; choose a new output folder")
+    probe = folder / f".write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"x" * 4096)
+        probe.unlink()
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+        raise RecorderError(f"{folder}: output folder is not writable ({exc.strerror or exc}); "
+                            "choose a writable folder with -o") from None
+    free = _disk_free_mb(folder)
+    if free < min_free_mb:
+        raise RecorderError(f"{folder}: only {free:.0f} MB free, the rig needs min_free_mb = "
+                            f"{min_free_mb:.0f}; free disk space or record elsewhere")
+    return folder
+
+
+# --------------------------------------------------------------------------- recorder
+class Recorder:
+    """Record a rig into a folder; see the module docstring for the API."""
+
+    def __init__(self, rig, out_dir: str | os.PathLike, *,
+                 bus_factory: Callable[[RigConfig], Any] | None = None,
+                 on_event: Callable[[dict], None] | None = None):
+        self.rig = load_rig(rig)
+        self.out_dir = Path(out_dir)
+        self.codec = CanCodec(self.rig.dbc)
+        if self.rig.simulate is not None:
+            from acquisition.can_node import assign_simulated_units
+
+            assign_simulated_units(self.rig)
+        self._bus_factory = bus_factory or open_bus
+        self._on_event = on_event
+        self.assembler = SampleAssembler(self.codec, self.rig.units, self.rig.channels,
+                                         holdback_s=self.rig.holdback_s)
+        for node in self.rig.units:
+            self.assembler.unit(node)
+        self._lock = threading.Lock()
+        self._pending: list = []
+        self._stop_evt = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._bus = None
+        self._raw_writer = None
+        self._events_file = None
+        self._chunk_no = 0
+        self._started = False
+        self._stopped = False
+        self._summary: dict | None = None
+        self.error: str | None = None
+        self.bus_reopens = 0
+        self.bus_errors = 0
+        self.sim = None
+        self.start_epoch: float | None = None
+        self._t_start_wall = 0.0
+        self.cpu_s = {"reader": 0.0, "writer": 0.0}
+        self._last_rx: list[float | None] = [None] * MAX_NODES
+
+    # -- lifecycle ----------------------------------------------------------
+    def __enter__(self) -> "Recorder":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._started and not self._stopped and not self._stop_evt.is_set()
+
+    def start(self) -> "Recorder":
+        if self._started:
+            raise RecorderError(f"{self.out_dir}: recorder already started; make a new Recorder")
+        preflight(self.out_dir, self.rig.min_free_mb)
+        self._bus = self._bus_factory(self.rig)
+        self._started = True
+        self._t_start_wall = time.monotonic()
+        self.start_epoch = time.time()
+        try:
+            self._events_file = open(self.out_dir / "events.jsonl", "a", encoding="utf-8")
+            if self.rig.raw_log != "none":
+                import can
+
+                path = self.out_dir / f"raw.{self.rig.raw_log}"
+                self._raw_writer = (can.BLFWriter(path) if self.rig.raw_log == "blf"
+                                    else can.ASCWriter(path))
+            (self.out_dir / "chunks").mkdir(exist_ok=True)
+            write_json_atomic(self.out_dir / "status.json", self.summary())
+        except OSError as exc:
+            self._bus.shutdown()
+            raise RecorderError(f"{self.out_dir}: cannot write the output folder "
+                                f"({exc.strerror or exc}); choose a writable folder") from None
+        self._event("start", interface=self.rig.interface, channel=str(self.rig.channel),
+                    units={str(k): v for k, v in self.rig.units.items()})
+        self._threads = [threading.Thread(target=self._reader, name="thermocal-can-reader",
+                                          daemon=True),
+                         threading.Thread(target=self._writer, name="thermocal-can-writer",
+                                          daemon=True)]
+        for t in self._threads:
+            t.start()
+        if self.rig.simulate is not None:
+            from acquisition.can_node import start_simulated_rig
+
+            self.sim = start_simulated_rig(self.rig)
+        return self
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the simulated units have sent everything (True) or the
+        run stopped on an error or timeout (False).  Without simulated units
+        it just waits for ``timeout`` or an error stop."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._stop_evt.is_set():
+            if self.sim is not None and self.sim.done:
+                time.sleep(max(2 * self.rig.flush_interval_s, 0.2))   # let the last frames land
+                return True
+            if end is not None and time.monotonic() >= end:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def stop(self) -> dict:
+        """Stop recording, flush everything, merge chunks into samples/; idempotent."""
+        if self._summary is not None:
+            return self._summary
+        if not self._started:
+            raise RecorderError(f"{self.out_dir}: recorder was never started")
+        if self.sim is not None:
+            self.sim.stop()
+        self._stop_evt.set()
+        for t in self._threads:
+            t.join(timeout=30)
+        self._stopped = True
+        with contextlib.suppress(Exception):
+            self._bus.shutdown()
+        samples: dict[str, str] = {}
+        try:
+            samples = {u: str(p) for u, p in finalize_recording(self.out_dir).items()}
+        except (OSError, ValueError) as exc:
+            msg = f"merging chunks into samples/ failed ({exc}); the chunks are kept"
+            self.error = msg if self.error is None else f"{self.error}; {msg}"
+        self._event("stop", error=self.error)
+        summary = self.summary()
+        summary.update({"output": str(self.out_dir), "samples": samples,
+                        "raw_log": None if self.rig.raw_log == "none"
+                        else str(self.out_dir / f"raw.{self.rig.raw_log}"),
+                        "start_epoch": self.start_epoch, "cpu_s": dict(self.cpu_s),
+                        "wall_s": time.monotonic() - self._t_start_wall,
+                        "rig": {"interface": self.rig.interface, "channel": str(self.rig.channel),
+                                "source": self.rig.source}})
+        with contextlib.suppress(OSError, ValueError):
+            write_json_atomic(self.out_dir / "recording.json", summary)
+            write_json_atomic(self.out_dir / "status.json", summary)
+        if self._events_file is not None:
+            with contextlib.suppress(OSError):
+                self._events_file.close()
+        self._summary = summary
+        return summary
+
+    # -- status / events ----------------------------------------------------
+    def status(self) -> dict[str, dict]:
+        """Per unit: {unit_id: {"temp_c", "accel", "rows", "gaps", "lost_frames", "silent",
+        "last_time_s", "frames", "node", ...}} (what the sweep runner polls)."""
+        with self._lock:
+            return {u.unit_id: u.summary() for u in self.assembler.units.values()}
+
+    def summary(self) -> dict:
+        """Recorder-level status: running, error, time_s, frame counts, bus errors, units."""
+        units = self.status()
+        return {"running": self.running, "error": self.error,
+                "time_s": max([u["last_time_s"] or 0.0 for u in units.values()] or [0.0]),
+                "frames": self.assembler.frames, "error_frames": self.assembler.error_frames,
+                "foreign_frames": self.assembler.foreign_frames,
+                "bus_errors": self.bus_errors, "bus_reopens": self.bus_reopens,
+                "chunks_written": self._chunk_no, "t0_epoch": self.assembler.t0, "units": units}
+
+    def mark(self, text: str, **fields) -> None:
+        """Write an event (e.g. a chamber setpoint) at the current recording time."""
+        self._event("mark", text=str(text), time_s=self.summary()["time_s"], **fields)
+
+    def _event(self, kind: str, **fields) -> None:
+        ev = {"event": kind, "wall_s": round(time.monotonic() - self._t_start_wall, 3),
+              "epoch": round(time.time(), 3), **fields}
+        if kind in ("gap", "error_frames", "bus_error", "silent", "disk", "write_error"):
+            LOG.warning("%s: %s", kind, {k: v for k, v in fields.items()})
+        if self._events_file is not None and not self._events_file.closed:
+            with contextlib.suppress(OSError, ValueError):
+                self._events_file.write(json.dumps(ev, default=str) + "\n")
+                self._events_file.flush()
+        if self._on_event is not None:
+            with contextlib.suppress(Exception):
+                self._on_event(ev)
+
+    # -- threads ------------------------------------------------------------
+    def _reader(self) -> None:
+        import can
+
+        backoff = 0.1
+        recv_timeout = 0.05
+        ours = set(self.codec.tables)
+        last_rx = self._last_rx
+        try:
+            while not self._stop_evt.is_set():
+                try:
+                    msg = self._bus.recv(timeout=recv_timeout)
+                    if msg is None:
+                        if getattr(self._bus, "state", None) == can.BusState.ERROR:
+                            raise can.CanOperationError("bus-off reported by the interface")
+                        continue
+                    batch = [msg]
+                    # drain what is queued without blocking
+                    while len(batch) < 4096:
+                        m = self._bus.recv(timeout=0.0)
+                        if m is None:
+                            break
+                        batch.append(m)
+                    now = time.monotonic()
+                    for m in batch:
+                        if m.arbitration_id & ~NODE_MASK in ours:
+                            last_rx[m.arbitration_id & NODE_MASK] = now
+                    with self._lock:
+                        self._pending.extend(batch)
+                    backoff = 0.1
+                except can.CanError as exc:
+                    self.bus_errors += 1
+                    self._event("bus_error", message=str(exc).splitlines()[0] if str(exc) else
+                                type(exc).__name__)
+                    with contextlib.suppress(Exception):
+                        self._bus.shutdown()
+                    while not self._stop_evt.is_set():
+                        self._stop_evt.wait(backoff)
+                        backoff = min(2 * backoff, 2.0)
+                        try:
+                            self._bus = self._bus_factory(self.rig)
+                            self.bus_reopens += 1
+                            self._event("bus_reopened", reopens=self.bus_reopens)
+                            break
+                        except (ValueError, can.CanError, OSError) as exc2:
+                            self._event("bus_error", message=f"reopen failed: {exc2}")
+        finally:
+            self.cpu_s["reader"] = time.thread_time()
+
+    def _writer(self) -> None:
+        tick = min(0.25, self.rig.flush_interval_s)
+        next_flush = time.monotonic() + self.rig.flush_interval_s
+        next_status = time.monotonic() + 1.0
+        try:
+            while True:
+                stopping = self._stop_evt.wait(tick)
+                now = time.monotonic()
+                self._check_silent(now)
+                if stopping or now >= next_flush:
+                    try:
+                        self._flush(final=stopping)
+                        free = _disk_free_mb(self.out_dir)
+                        if free < self.rig.min_free_mb / 2:
+                            self._fail(f"only {free:.0f} MB left on the disk of {self.out_dir} "
+                                       f"(below min_free_mb/2 = {self.rig.min_free_mb / 2:.0f}); "
+                                       "recording stopped, data so far kept", "disk")
+                    except OSError as exc:
+                        what = ("disk full" if exc.errno == errno.ENOSPC
+                                else exc.strerror or type(exc).__name__)
+                        self._fail(f"writing {self.out_dir} failed ({what}); recording stopped, "
+                                   "data flushed before is kept", "write_error")
+                    next_flush = now + self.rig.flush_interval_s
+                if now >= next_status or stopping:
+                    with contextlib.suppress(OSError, ValueError):
+                        write_json_atomic(self.out_dir / "status.json", self.summary())
+                    next_status = now + 1.0
+                if stopping:
+                    break
+        finally:
+            self.cpu_s["writer"] = time.thread_time()
+
+    def _fail(self, message: str, kind: str) -> None:
+        if self.error is None:
+            self.error = message
+            self._event(kind, message=message)
+        self._stop_evt.set()
+
+    def _flush(self, final: bool = False) -> None:
+        with self._lock:
+            batch, self._pending = self._pending, []
+        wall = time.monotonic()
+        if self._raw_writer is not None and (batch or final):
+            for m in batch:
+                self._raw_writer.on_message_received(m)
+            if hasattr(self._raw_writer, "_flush"):
+                self._raw_writer._flush()     # BLF: close the current container
+            self._raw_writer.file.flush()
+            if final:
+                self._raw_writer.stop()
+                self._raw_writer = None
+        arrays = messages_to_arrays(batch)
+        with self._lock:
+            ev = self.assembler.feed(arrays, wall=wall)
+            rows = self.assembler.emit(final=final)
+        for uid, name, lost in ev["gaps"]:
+            self._event("gap", unit_id=uid, message=name, lost_frames=lost)
+        if ev["error_frames"]:
+            self._event("error_frames", count=ev["error_frames"])
+        if rows is not None and len(rows):
+            self._write_chunk(rows)
+
+    def _write_chunk(self, rows: pd.DataFrame) -> None:
+        import pyarrow.parquet as pq
+
+        self._chunk_no += 1
+        path = self.out_dir / "chunks" / f"chunk-{self._chunk_no:06d}.parquet"
+        with atomic_output(path) as tmp:
+            pq.write_table(to_arrow(rows), tmp)
+
+    def _check_silent(self, now: float) -> None:
+        limit = self.rig.silent_after_s
+        with self._lock:
+            units = list(self.assembler.units.values())
+        for u in units:
+            u.last_seen_wall = self._last_rx[u.node]
+            seen = u.last_seen_wall if u.last_seen_wall is not None else self._t_start_wall
+            quiet = now - seen
+            if quiet > limit and not u.silent:
+                u.silent = True
+                self._event("silent", unit_id=u.unit_id, node=u.node, quiet_s=round(quiet, 3),
+                            never_seen=u.last_seen_wall is None)
+            elif u.silent and quiet <= limit:
+                u.silent = False
+                self._event("resumed", unit_id=u.unit_id, node=u.node)
+
+
+def record(rig, out_dir, duration_s: float | None = None,
+           stop_event: threading.Event | None = None) -> dict:
+    """Record for ``duration_s`` seconds (or until the simulated units finish,
+    ``stop_event`` is set or Ctrl-C); returns the summary of :meth:`Recorder.stop`."""
+    rec = Recorder(rig, out_dir)
+    rec.start()
+    try:
+        end = None if duration_s is None else time.monotonic() + float(duration_s)
+        while rec.running:
+            if stop_event is not None and stop_event.is_set():
+                break
+            if end is not None and time.monotonic() >= end:
+                break
+            if end is None and rec.sim is not None and rec.sim.done:
+                rec.wait(0)
+                break
+            time.sleep(0.05)
+    except KeyboardInterrupt:      # Ctrl-C ends the recording cleanly
+        pass
+    finally:
+        summary = rec.stop()
+    return summary

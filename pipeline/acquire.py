@@ -1,0 +1,106 @@
+"""``thermocal acquire`` (record a CAN rig) and ``thermocal ingest`` (CAN logs -> samples).
+
+    thermocal acquire --rig RIG.yaml -o DIR [--duration S] [--simulate N] [--speed X]
+    thermocal ingest LOG... -o DIR [--rig RIG.yaml] [--dbc FILE]
+
+``acquire`` records until ``--duration`` seconds have passed, the simulated
+units have finished, or Ctrl-C / SIGTERM (all stop cleanly and merge the
+samples).  See ``acquisition/recorder.py`` for the output folder layout and
+``docs/rig-example.yaml`` for the rig file.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("acquire", help="record units over CAN (any python-can interface)",
+                       description="Record thermocal units from the CAN interface of a rig file: "
+                                   "raw frames to BLF/ASC and per-unit samples tables.")
+    p.add_argument("--rig", required=True, help="rig YAML (interface, channel, units, ...)")
+    p.add_argument("-o", "--out", required=True, help="output folder (must be new or empty)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="stop after this many seconds (default: until the simulated units finish "
+                        "or Ctrl-C)")
+    p.add_argument("--simulate", type=int, default=None, metavar="N",
+                   help="start N simulated units in-process (virtual interface only)")
+    p.add_argument("--speed", type=float, default=None,
+                   help="simulated time per wall second for --simulate (default 1)")
+    p.set_defaults(func=run_acquire)
+
+    q = sub.add_parser("ingest", help="turn CAN logs (BLF, ASC, candump .log, CSV) into samples",
+                       description="Decode recorded CAN logs into per-unit samples tables "
+                                   "DIR/<log name>/<unit_id>.parquet with an ingest.json report.")
+    q.add_argument("logs", nargs="+", metavar="LOG", help=".blf, .asc, .log (candump) or .csv")
+    q.add_argument("-o", "--out", required=True, help="output folder")
+    q.add_argument("--rig", default=None, help="rig YAML for the node id -> unit id map")
+    q.add_argument("--dbc", default=None, help="DBC file (default: the packaged thermocal.dbc)")
+    q.set_defaults(func=run_ingest)
+
+
+def _unit_lines(units: dict) -> list[str]:
+    lines = []
+    for uid, u in sorted(units.items()):
+        flags = " SILENT" if u.get("silent") else ""
+        lines.append(f"  {uid:<12} node {u['node']:>2}  rows {u['rows']:>8}  gaps {u['gaps']:>4}  "
+                     f"lost {u['lost_frames']:>5}  temp {u['temp_c']} degC{flags}")
+    return lines
+
+
+def run_acquire(args) -> int:
+    from acquisition.recorder import RecorderError, load_rig, record
+
+    rig = load_rig(args.rig)
+    if args.simulate is not None or args.speed is not None:
+        if rig.interface != "virtual":
+            raise RecorderError(f"{args.rig}: --simulate needs interface: virtual, the rig has "
+                                f"{rig.interface!r}")
+        sim = dict(rig.simulate or {})
+        if args.simulate is not None:
+            sim["units"] = args.simulate
+        if args.speed is not None:
+            sim["speed"] = args.speed
+        if args.duration is not None:
+            sim.setdefault("duration_s", args.duration * float(sim.get("speed", 1.0)))
+        rig.simulate = sim
+    stop = threading.Event()
+
+    def _on_signal(signum, frame):
+        stop.set()
+
+    try:
+        old = signal.signal(signal.SIGTERM, _on_signal)
+    except ValueError:            # not the main thread (e.g. called from a runner)
+        old = None
+    print(f"recording {rig.interface}:{rig.channel} into {args.out}", file=sys.stderr)
+    try:
+        summary = record(rig, args.out, args.duration, stop)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+    print(f"recorded {summary['frames']} frames ({summary['error_frames']} error frames, "
+          f"{summary['bus_reopens']} bus reopens) into {summary['output']}")
+    print("\n".join(_unit_lines(summary["units"])))
+    if summary["error"]:
+        print(f"error: {summary['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_ingest(args) -> int:
+    from acquisition.ingest import ingest
+
+    reports = ingest(args.logs, args.out, rig=args.rig, dbc=args.dbc)
+    bad = 0
+    for r in reports:
+        state = "complete" if r["complete"] else f"STOPPED at {r['stopped_at']}: {r['reason']}"
+        print(f"{r['log']}: {r['frames']} frames, {len(r['samples'])} units, {state}")
+        print("\n".join(_unit_lines(r["units"])))
+        if r.get("note"):
+            print(f"  note: {r['note']}")
+        bad += not r["complete"]
+    if bad:
+        print(f"warning: {bad} log(s) were damaged; what was readable was kept", file=sys.stderr)
+    return 0
