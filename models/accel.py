@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import polar
-from scipy.optimize import least_squares
 
 from . import FitError
 from .segmentation import runs
@@ -252,25 +251,27 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
         s = x[6 + nb:].reshape(3, so) if so else np.zeros((3, 0))
         return C, b, s
 
+    Vb = np.vander(dT, bo + 1, increasing=True)              # (m, bo+1)
+    Vs = np.vander(dT, so + 1, increasing=True)[:, 1:]        # (m, so)
+
     def resid(x):
         C, b, s = unpack(x)
-        f = (pts - polyval(b, dT)) @ C.T
+        f = (pts - Vb @ b.T) @ C.T
         if so:
-            f = f / (1 + polyval(np.concatenate([np.zeros((3, 1)), s], 1), dT))
-        r = (np.linalg.norm(f, axis=1) - g) * sw
+            f = f / (1 + Vs @ s.T)
+        r = (np.sqrt(np.einsum("ij,ij->i", f, f)) - g) * sw
         if so:
             pr = x[6 + nb:] / prior * noise
             r = np.concatenate([r, pr])
         return r
 
-    sol = least_squares(resid, x0, loss="soft_l1", f_scale=3 * noise, x_scale="jac",
-                        max_nfev=200, tr_solver="lsmr")
-    C, b, s = unpack(sol.x)
+    x, fun, jac = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts))
+    C, b, s = unpack(x)
     stats = {}
     try:
-        J = sol.jac
-        dof = max(1, len(pts) - len(sol.x))
-        s2 = float(np.sum(sol.fun[:len(pts)] ** 2) / dof)
+        J = jac
+        dof = max(1, len(pts) - len(x))
+        s2 = float(np.sum(fun[:len(pts)] ** 2) / dof)
         cov = s2 * np.linalg.pinv(J.T @ J)
         se = np.sqrt(np.clip(np.diag(cov), 0, None))
         stats["bias_coeff_se"] = se[6:6 + nb].reshape(3, bo + 1).tolist()
@@ -281,6 +282,59 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
         pass
     return AccelCalibration(t_ref_c=float(t_ref_c), matrix=C.tolist(), bias_coeffs=b.tolist(),
                             scale_coeffs=s.tolist(), stats=stats)
+
+
+def _robust_lm(fun, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
+               tol: float = 1e-9):
+    """Levenberg–Marquardt with soft-L1 IRLS weights on the first ``n_data`` residuals.
+
+    Returns x, residuals at x and the (unweighted) forward-difference Jacobian.
+    """
+    x = np.asarray(x0, float).copy()
+    lam = 1e-3
+
+    def cost_w(r):
+        z = (r[:n_data] / f_scale) ** 2
+        rho = 2 * f_scale ** 2 * (np.sqrt(1 + z) - 1)
+        return float(np.sum(rho) + np.sum(r[n_data:] ** 2)), 1.0 / np.sqrt(np.sqrt(1 + z))
+
+    r = fun(x)
+    cost, sw = cost_w(r)
+    J = None
+    for _ in range(max_iter):
+        h = 1e-7 * np.maximum(1.0, np.abs(x))
+        J = np.empty((len(r), len(x)))
+        for i in range(len(x)):
+            xp = x.copy()
+            xp[i] += h[i]
+            J[:, i] = (fun(xp) - r) / h[i]
+        wv = np.concatenate([sw, np.ones(len(r) - n_data)])
+        Jw, rw = J * wv[:, None], r * wv
+        d = np.sqrt(np.sum(Jw * Jw, axis=0)) + 1e-300
+        Js = Jw / d                                    # column-scaled normal equations
+        H = np.einsum("ij,ik->jk", Js, Js)
+        gr = np.einsum("ij,i->j", Js, rw)
+        improved = False
+        for _ in range(12):
+            try:
+                step = -np.linalg.solve(H + lam * np.eye(len(x)), gr) / d
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            xn = x + step
+            rn = fun(xn)
+            cn, swn = cost_w(rn)
+            if cn < cost:
+                improved = True
+                x, r, sw = xn, rn, swn
+                rel = (cost - cn) / max(cost, 1e-300)
+                cost = cn
+                lam = max(lam / 10, 1e-12)
+                break
+            lam *= 10
+        if not improved or rel < tol:
+            break
+    return x, r, J
 
 
 def _fit_six(pts, lab, centres, g, t_ref_c):

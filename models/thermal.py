@@ -162,6 +162,34 @@ class ThermalFit:
 
 
 # ----------------------------------------------------------------------------- temperature
+def _pieces(t: np.ndarray, gap_factor: float = 5.0) -> list[tuple[int, int]]:
+    """Contiguous recordings: split where time jumps back or by > gap_factor × median dt."""
+    if len(t) < 3:
+        return [(0, len(t))]
+    d = np.diff(t)
+    dt = float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
+    cut = np.flatnonzero((d <= 0) | (d > gap_factor * dt)) + 1
+    edges = [0] + cut.tolist() + [len(t)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _piecewise(fn):
+    """Apply a time-series temperature function to each contiguous recording separately."""
+    def wrapper(time_s, temp_c, *args, **kw):
+        t = np.asarray(time_s, float)
+        T = np.asarray(temp_c, float)
+        pieces = _pieces(t)
+        if len(pieces) == 1:
+            return fn(t, T, *args, **kw)
+        out = np.empty_like(T)
+        for a, b in pieces:
+            out[a:b] = fn(t[a:b], T[a:b], *args, **kw) if b - a > 2 else T[a:b]
+        return out
+    wrapper.__doc__ = fn.__doc__
+    wrapper.__name__ = fn.__name__
+    return wrapper
+
+
 def detect_quantum(temp_c, min_quantum_c: float = 0.05) -> float:
     """Reading resolution (°C) when the readings sit on a coarse grid, else 0."""
     T = np.asarray(temp_c, float)
@@ -182,13 +210,15 @@ def detect_quantum(temp_c, min_quantum_c: float = 0.05) -> float:
     return round(q, 6)
 
 
+@_piecewise
 def dequantise(time_s, temp_c, quantum_c: float) -> np.ndarray:
     """Smooth temperature (°C) from readings on a ``quantum_c`` grid.
 
     The reading changes level when the true temperature crosses the midpoint
     between levels; the midpoint is placed at each change time and the
     temperature is linearly interpolated between them (ends held), which
-    removes the staircase.
+    removes the staircase.  Each contiguous recording (split at time gaps) is
+    handled separately, as in :func:`lag_filter`.
     """
     t = np.asarray(time_s, float)
     T = np.asarray(temp_c, float)
@@ -203,6 +233,7 @@ def dequantise(time_s, temp_c, quantum_c: float) -> np.ndarray:
     return np.interp(t, tm, vm)
 
 
+@_piecewise
 def lag_filter(time_s, temp_c, tau_s: float, smooth_s: float | None = None) -> np.ndarray:
     """Temperature (°C) seen by the sensor when it lags (tau_s > 0) or leads (tau_s < 0)
     the reading by a first-order time constant |tau_s| (s).
@@ -531,12 +562,17 @@ def _model_stats(pm: PolyModel, b, w, r, cov, unit) -> dict:
 # ----------------------------------------------------------------------------- hysteresis / lag
 def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
     """0 = steady, 1 = heating, 2 = cooling (sign of the smoothed dT/dt)."""
+    return _branch_codes(t, T, smooth_s).astype(int)
+
+
+@_piecewise
+def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     dt = float(np.median(np.diff(t)))
     w = max(3, int(round(smooth_s / dt)) | 1)
     Ts = uniform_filter1d(T, w, mode="nearest")
     d = np.gradient(Ts, t)
     thr = max(1e-4, 0.05 * float(np.quantile(np.abs(d), 0.9)))
-    return np.where(d > thr, 1, np.where(d < -thr, 2, 0))
+    return np.where(d > thr, 1.0, np.where(d < -thr, 2.0, 0.0))
 
 
 def _branch_fits(t, T, V, m, t_ref_c, bin_c, order):
