@@ -1021,7 +1021,7 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     psi = np.deg2rad(hd)
     # level device heading psi: body = world rotated by -psi about z
     b_world = F * np.array([0.0, math.cos(I), -math.sin(I)])
-    Bb = np.column_stack([b_world[1] * np.sin(psi), b_world[1] * np.cos(psi),
+    Bb = np.column_stack([-b_world[1] * np.sin(psi), b_world[1] * np.cos(psi),
                           np.full_like(psi, b_world[2])])
     up = np.tile([0.0, 0.0, 1.0], (len(psi), 1))
     raw = ref.raw_from_body(Bb, np.full(len(psi), t_ref_c))
