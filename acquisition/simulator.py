@@ -260,6 +260,46 @@ def _run_rng(rng: np.random.Generator, seed: int, run: int) -> np.random.Generat
     return rng if not run else np.random.default_rng([int(seed), int(run)])
 
 
+def sensor_outputs(errors: dict, cfg: dict, die_c: np.ndarray, omega: np.ndarray,
+                   f_body: np.ndarray, b_body: np.ndarray, rng: np.random.Generator):
+    """Raw gyro (rad/s), accel (m/s²) and mag (µT) readings, each (n,3).
+
+    The sensor model of the module docstring applied to true die temperature
+    ``die_c`` (n,) °C, body rates ``omega``, specific force ``f_body`` and field
+    ``b_body`` (all (n,3), body frame), with the unit's ``errors``
+    (:func:`draw_errors`) and ``cfg`` noise/spike settings.  Usable on any
+    stretch of samples, e.g. by a live virtual rig generating chunk by chunk.
+    """
+    n = len(die_c)
+    dT = np.asarray(die_c, float) - cfg["t_ref_c"]
+    g, a, m = errors["gyro"], errors["accel"], errors["mag"]
+    nz = cfg["noise"]
+    gyro = omega @ np.asarray(g["matrix"]).T + poly_eval(g["bias_poly_rads"], dT)
+    gyro += rng.normal(0, nz["gyro_rads"], (n, 3))
+    accel = (f_body @ np.asarray(a["matrix"]).T) * (1 + a["scale_tc_per_c"] * dT)[:, None]
+    accel += poly_eval(a["bias_poly_ms2"], dT) + rng.normal(0, nz["accel_ms2"], (n, 3))
+    mag = (b_body @ np.asarray(m["matrix"]).T) * (1 + m["sens_tc_per_c"] * dT)[:, None]
+    mag += poly_eval(m["hard_poly_ut"], dT) + rng.normal(0, nz["mag_ut"], (n, 3))
+    sp = cfg["spikes"]
+    if sp["rate"]:
+        for arr, sig in ((gyro, nz["gyro_rads"]), (accel, nz["accel_ms2"]), (mag, nz["mag_ut"])):
+            hit = rng.random(n) < sp["rate"]
+            arr[hit] += rng.normal(0, sp["size"] * 10 * sig, (int(hit.sum()), 3))
+    return gyro, accel, mag
+
+
+def unit_errors(config: dict | None = None, seed: int = 0) -> tuple[dict, dict]:
+    """(merged config, error parameters) of the unit ``seed`` — as :func:`simulate_unit` draws."""
+    cfg = merge_config(DEFAULT_CONFIG, config)
+    return cfg, draw_errors(np.random.default_rng(seed), cfg["errors"])
+
+
+def earth_field_world(cfg: dict) -> np.ndarray:
+    """Earth field (3,) µT in the world frame (ENU) for the config's total and dip."""
+    F, I = cfg["field"]["total_ut"], np.deg2rad(cfg["field"]["dip_deg"])
+    return F * np.array([0.0, np.cos(I), -np.sin(I)])
+
+
 def _generate(cfg: dict, errors: dict, rng: np.random.Generator):
     dt = 1.0 / float(cfg["rate_hz"])
     n = int(round(float(cfg["duration_s"]) * cfg["rate_hz"]))
@@ -280,25 +320,10 @@ def _generate(cfg: dict, errors: dict, rng: np.random.Generator):
     lin = cfg["motion"]["linear_accel"]
     if lin:
         fb = fb + moving[:, None] * rng.normal(0, lin, (n, 3))
-    F, I = cfg["field"]["total_ut"], np.deg2rad(cfg["field"]["dip_deg"])
-    b_world = F * np.array([0.0, np.cos(I), -np.sin(I)])
+    b_world = earth_field_world(cfg)
     bb = rot.inv().apply(b_world)
 
-    dT = die - cfg["t_ref_c"]
-    g, a, m = errors["gyro"], errors["accel"], errors["mag"]
-    nz = cfg["noise"]
-    gyro = omega @ np.asarray(g["matrix"]).T + poly_eval(g["bias_poly_rads"], dT)
-    gyro += rng.normal(0, nz["gyro_rads"], (n, 3))
-    accel = (fb @ np.asarray(a["matrix"]).T) * (1 + a["scale_tc_per_c"] * dT)[:, None]
-    accel += poly_eval(a["bias_poly_ms2"], dT) + rng.normal(0, nz["accel_ms2"], (n, 3))
-    mag = (bb @ np.asarray(m["matrix"]).T) * (1 + m["sens_tc_per_c"] * dT)[:, None]
-    mag += poly_eval(m["hard_poly_ut"], dT) + rng.normal(0, nz["mag_ut"], (n, 3))
-
-    sp = cfg["spikes"]
-    if sp["rate"]:
-        for arr, sig in ((gyro, nz["gyro_rads"]), (accel, nz["accel_ms2"]), (mag, nz["mag_ut"])):
-            hit = rng.random(n) < sp["rate"]
-            arr[hit] += rng.normal(0, sp["size"] * 10 * sig, (int(hit.sum()), 3))
+    gyro, accel, mag = sensor_outputs(errors, cfg, die, omega, fb, bb, rng)
 
     df = pd.DataFrame({"time_s": t, "unit_id": str(cfg["unit_id"]), "temp_c": reading})
     for k, name in enumerate("xyz"):
