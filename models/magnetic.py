@@ -26,6 +26,8 @@ Methods (``method=``):
                    gravity (Gnepf & Weilenmann), jointly (needs accel_body).
 ``accel_cross``    same with constant |b × g| instead of the dot product.
 ``accel_det``      same with constant det[b, g, b×g] (= |b × g|²).
+``planar2d``       data in one plane (turned level only): 2-D hard + soft iron in
+                   that plane; headings valid only with the unit in that plane.
 ``auto``           accel_dot when accel_body is given, else iterative9.
 
 The iterative methods also fit offsets(T) (order ``offset_order``) and the
@@ -47,7 +49,7 @@ from . import FitError
 from .heading import tilt_compensated_heading, wrap180
 
 METHODS = ("hard_iron", "classic", "ellipsoid_dls", "iterative9", "iterative12",
-           "accel_dot", "accel_cross", "accel_det")
+           "accel_dot", "accel_cross", "accel_det", "planar2d")
 ACCEL_METHODS = ("accel_dot", "accel_cross", "accel_det")
 FORMAT = "thermocal.mag-calibration"
 VERSION = 1
@@ -710,10 +712,12 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
 
     # ---- coverage / planarity
     plan = check_planarity(d.m)
+    if method == "planar2d":
+        return _fit_planar2d(d, plan, t_ref_c, lim, reasons_w, t0)
     if plan["planar"]:
         raise FitError(f"mag fit: data lie in one plane (thickness {plan['thickness_ratio']:.3f} "
                        "of extent) so a 3-D model is undetermined; rotate the unit through "
-                       "tilts, or use a 2-D / hard-iron-in-plane calibration")
+                       "tilts, or use method='planar2d' (hard + soft iron in that plane only)")
     c_sph, R_sph = fit_sphere_linear(d.m)
     u0 = (d.m - c_sph) / np.linalg.norm(d.m - c_sph, axis=1)[:, None]
     if even_weighting and len(d.m) >= 100:      # fewer points: hand-placed shots, keep equal
@@ -882,6 +886,66 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
         reasons_w.append("iterative12 without accelerometer: the rotation part of the full "
                          "matrix is unobservable and stays at the symmetric start")
     cal.qc = _acceptance(cal, lim, reasons_w, info)
+    return cal
+
+
+def fit_ellipse_2d(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Algebraic ellipse fit a x² + b xy + c y² + d x + e y = 1 on (n,2) points.
+
+    Returns (centre (2,), T (2,2) symmetric with |T (p − c)| ≈ 1); FitError for
+    a hyperbola or too few directions.
+    """
+    x, c0, s = _normalise_points(p)
+    X, Y = x.T
+    D = np.column_stack([X * X, X * Y, Y * Y, X, Y])
+    if np.linalg.matrix_rank(D, tol=1e-9 * np.linalg.norm(D)) < 5:
+        raise FitError("planar2d: too few directions in the plane; turn the unit a full circle")
+    a, b, c, dd, e = np.linalg.lstsq(D, np.ones(len(X)), rcond=None)[0]
+    M = np.array([[a, b / 2], [b / 2, c]])
+    if np.linalg.det(M) <= 0:
+        raise FitError("planar2d: conic is a hyperbola, not an ellipse; turn the unit a full circle")
+    cen = -0.5 * np.linalg.solve(M, [dd, e])
+    k = 1.0 + cen @ M @ cen
+    if not np.all(np.linalg.eigvalsh(M / k) > 0):
+        raise FitError("planar2d: imaginary ellipse; data degenerate")
+    return c0 + s * cen, _sqrtm_sym(M / k) / s
+
+
+def _fit_planar2d(d: _Data, plan: dict, t_ref_c: float, lim: dict, warnings: list, t0: float):
+    """2-D hard + soft iron in the plane of the data; the normal axis is only scaled.
+
+    Headings are right only while the unit stays in (is levelled to) that plane."""
+    x = d.m - d.m.mean(axis=0)
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    E, nrm = vt[:2].T, vt[2]                                    # in-plane basis, normal
+    c2, T2 = fit_ellipse_2d(d.m @ E)
+    g = math.sqrt(np.linalg.det(T2))
+    B = np.column_stack([E, nrm])
+    A = B @ np.block([[T2, np.zeros((2, 1))], [np.zeros((1, 2)), np.array([[g]])]]) @ B.T
+    h = E @ c2 + nrm * float(np.mean(d.m @ nrm))               # normal offset: plane height
+    scale = abs(np.linalg.det(A)) ** (1 / 3)
+    cal = MagCalibration(method="planar2d", matrix=(A / scale).tolist(),
+                         offset_poly=h[:, None].tolist(), t_ref_c=float(t_ref_c),
+                         field_ut=1.0 / scale)
+    b = cal.correct(d.m)
+    r = np.linalg.norm(b, axis=1) - cal.field_ut
+    cal.residual_rms_ut = float(np.sqrt(np.mean(r ** 2)))
+    ang = np.arctan2(d.m @ E[:, 1] - c2[1], d.m @ E[:, 0] - c2[0])
+    cal.coverage = {"circle_fraction": float(np.unique((np.rad2deg(ang) + 180) // 15).size / 24),
+                    "n_points": int(len(d.m))}
+    cal.stats = {"n_samples": int(d.n_in), "n_points": int(len(d.m)), "points": d.kind,
+                 "converged": True, "stop_reason": "closed form", "iterations": 0,
+                 "plane_normal": nrm.tolist(), "planarity": plan["thickness_ratio"],
+                 "fit_time_s": time.perf_counter() - t0}
+    warnings = list(warnings) + ["planar2d: the field magnitude is that of the plane "
+                                 "components plus the mean normal offset; headings valid only "
+                                 "with the unit in the calibration plane"]
+    qc = {"ok": True, "reasons": [], "warnings": warnings, "checks": {}}
+    if cal.coverage["circle_fraction"] < 0.75:
+        qc["ok"] = False
+        qc["reasons"].append(f"only {100 * cal.coverage['circle_fraction']:.0f}% of the circle "
+                             "seen; turn the unit a full circle")
+    cal.qc = qc
     return cal
 
 

@@ -14,6 +14,7 @@ from models.heading import (MOUNTINGS, tilt_compensated_heading, true_heading_fr
 from models.magnetic import METHODS, MagCalibration, fit_magnetic
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared/data/real"
+METHODS_3D = [m for m in METHODS if m != "planar2d"]
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +61,7 @@ def test_auto_accel_aided_reaches_oracle_and_roundtrips(unit):
     np.testing.assert_allclose(np.asarray(cal.offset_poly)[:, 1], h[:, 1], atol=0.01)
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", METHODS_3D)
 def test_every_method_fits(unit, method):
     cal = fit_magnetic(unit["mag"], unit["temp"], unit["acc"], unit["static"], method=method)
     assert cal.stats["converged"]
@@ -74,8 +75,19 @@ def test_planar_data_refused():
     rng = np.random.default_rng(0)
     a = rng.uniform(0, 2 * np.pi, 500)
     mag = np.column_stack([30 * np.cos(a) + 5, 30 * np.sin(a) - 3, np.full(500, 10.0)])
-    with pytest.raises(FitError, match="plane"):
+    with pytest.raises(FitError, match="planar2d"):
         fit_magnetic(mag, method="iterative9")
+    # the 2-D model: level unit turned a full circle, heading right while level
+    W2 = np.array([[1.1, 0.05], [0.05, 0.9]])
+    psi = np.deg2rad(np.arange(0, 360, 2.0))
+    hz = 25.0 * np.column_stack([-np.sin(psi), np.cos(psi)])           # level, heading psi
+    raw = np.column_stack([hz @ W2.T + [7.0, -4.0], np.full(len(psi), -43.0 + 9.0)])
+    raw += rng.normal(0, 0.05, raw.shape)
+    cal = fit_magnetic(raw, method="planar2d")
+    assert cal.qc["ok"], cal.qc["reasons"]
+    up = np.tile([0, 0, 9.8], (len(psi), 1))
+    err = wrap180(tilt_compensated_heading(up, cal.correct(raw)) - np.rad2deg(psi))
+    assert np.sqrt(np.mean(err ** 2)) < 0.3
 
 
 def test_heading_basic_and_mountings():
@@ -359,7 +371,7 @@ def test_sap6_accel_aided_beats_9param_and_stored(run):
 
 
 @pytest.mark.skipif(not (REAL / "mag_counts/mag_out.txt").exists(), reason="no mag_counts")
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", METHODS_3D)
 def test_mag_counts_every_method_converges_or_refuses(method):
     m = np.loadtxt(REAL / "mag_counts/mag_out.txt")
     try:
