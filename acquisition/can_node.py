@@ -146,6 +146,7 @@ class VirtualRig:
         self.frames_sent = 0
         self.frames_total = sum(len(x[2]) for p in plans for x in p.plan)
         self.error: str | None = None
+        self.cpu_s = 0.0          # CPU time of the sending thread (encode + bus send)
         self._plans = plans
         kwargs = dict(bus_kwargs or {})
         if interface == "virtual":
@@ -197,6 +198,7 @@ class VirtualRig:
         except Exception as exc:  # reported through .error; the thread must not die silently
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
+            self.cpu_s = time.thread_time()
             self._done.set()
             self._bus.shutdown()
 
