@@ -310,6 +310,10 @@ def serve(register_map: str = "generic", host: str = "127.0.0.1", port: int = 50
           f"device id {sim.device_id}, speed x{speed:g}; "
           f"SP register {m.registers['setpoint'].address}, PV register "
           f"{m.registers['process_value'].address}; Ctrl-C to stop", file=out, flush=True)
+    if "run" in m.registers:
+        r = m.registers["run"]
+        print(f"controller is stopped: write {r.run_value} to register {r.address} to run "
+              "(ChamberClient.start(); the sweep runner does this)", file=out, flush=True)
     try:
         while True:
             time.sleep(report_s)

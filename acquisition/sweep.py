@@ -380,9 +380,14 @@ class Progress:
         self._last = -math.inf
         self._bar = None
         if mode == "tqdm":
+            import shutil
             from tqdm import tqdm
+            term = shutil.get_terminal_size((0, 0))     # a pty may report 0 x 0
+            size = {"dynamic_ncols": True} if term.columns >= 60 else {"ncols": 120}
+            if term.lines < 2:
+                size["nrows"] = 24
             self._bar = tqdm(total=max(1, int(total_s)), unit="s", file=self.stream,
-                             dynamic_ncols=True, bar_format="{l_bar}{bar}| {postfix}")
+                             bar_format="{l_bar}{bar:20}| {postfix}", **size)
 
     def update(self, elapsed_s: float, left_s: float, text: str, force: bool = False) -> None:
         line = f"{text}  left ~{_fmt_s(left_s)}"
@@ -420,7 +425,7 @@ def _units_text(temps: dict[str, float]) -> str:
     if not v:
         return "units n/a"
     if len(v) <= 3:
-        return "units " + " ".join(f"{t:.1f}" for t in v)
+        return "units " + " ".join(f"{t:.1f}" for t in v) + " °C"
     return f"units {min(v):.1f}..{max(v):.1f} °C ({len(v)})"
 
 

@@ -119,5 +119,6 @@ def run_chamber_sim(args) -> int:
     physics = {"start_c": args.start_c, "ambient_c": args.start_c,
                "max_rate_c_per_min": args.rate, "lag_s": args.lag_s,
                "overshoot": args.overshoot, "noise_c": args.noise}
-    return serve(args.map, host=args.host, port=args.port, speed=args.speed, physics=physics,
-                 framer=args.framer, report_s=args.report_s)
+    with _sigterm_as_interrupt():
+        return serve(args.map, host=args.host, port=args.port, speed=args.speed,
+                     physics=physics, framer=args.framer, report_s=args.report_s)
