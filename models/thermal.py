@@ -712,3 +712,232 @@ def check_limits(fit: ThermalFit, limits: dict) -> dict:
         per_axis = {a: False for a in axes}
     return {"pass": bool(all(per_axis.values()) and not reasons), "per_axis": per_axis,
             "reasons": reasons, "limits": dict(limits)}
+
+
+# ----------------------------------------------------------------------------- production
+@dataclass
+class FleetPrior:
+    """Population of temperature coefficients from fully swept units.
+
+    mean (n_axes, order): mean of c1..c_order per axis (slope, curvature, …) in
+    unit/°C^j; cov (n_axes, order, order): their covariance; the offset c0 is
+    never taken from the prior.  Polynomials in ΔT = T − t_ref_c.
+    """
+    t_ref_c: float
+    order: int
+    mean: list[list[float]]
+    cov: list[list[list[float]]]
+    n_units: int
+    unit: str = "rad/s"
+    axes: list[str] = field(default_factory=lambda: list(AXES))
+    t_min_c: float = -np.inf
+    t_max_c: float = np.inf
+
+    @property
+    def std(self) -> np.ndarray:
+        """(n_axes, order) population spread of c1..c_order."""
+        return np.sqrt(np.stack([np.diag(np.asarray(c)) for c in self.cov]))
+
+    def to_dict(self) -> dict:
+        return _jsonable({"t_ref_c": float(self.t_ref_c), "order": int(self.order),
+                          "mean": self.mean, "cov": self.cov, "n_units": int(self.n_units),
+                          "unit": self.unit, "axes": list(self.axes),
+                          "std": self.std.tolist(),
+                          "t_min_c": float(self.t_min_c), "t_max_c": float(self.t_max_c)})
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FleetPrior":
+        return cls(t_ref_c=float(d["t_ref_c"]), order=int(d["order"]),
+                   mean=[[float(v) for v in r] for r in d["mean"]],
+                   cov=[[[float(v) for v in r] for r in c] for c in d["cov"]],
+                   n_units=int(d["n_units"]), unit=str(d.get("unit", "rad/s")),
+                   axes=list(d.get("axes", AXES)),
+                   t_min_c=-np.inf if d.get("t_min_c") is None else float(d["t_min_c"]),
+                   t_max_c=np.inf if d.get("t_max_c") is None else float(d["t_max_c"]))
+
+
+def _coeffs_at(model: PolyModel, order: int, t_ref_c: float) -> np.ndarray:
+    """A model's coefficients re-expanded about t_ref_c, padded/truncated to ``order``."""
+    c = np.asarray(model.coeffs, float)
+    if model.t_ref_c != t_ref_c:
+        # exact re-expansion: sample and refit (polynomials of the same order)
+        g = np.linspace(-1, 1, c.shape[1] + 3) * 20.0 + t_ref_c
+        X = np.vander(g - t_ref_c, c.shape[1], increasing=True)
+        c = np.linalg.lstsq(X, model.evaluate(g, clamp=False), rcond=None)[0].T
+    out = np.zeros((c.shape[0], order + 1))
+    k = min(order + 1, c.shape[1])
+    out[:, :k] = c[:, :k]
+    return out
+
+
+def fleet_prior(models: Sequence, *, order: int = 2, t_ref_c: float | None = None,
+                min_units: int = 3) -> FleetPrior:
+    """Fleet prior from fully swept units (PolyModel or ThermalFit, one per unit).
+
+    Uses each unit's fit of ``order`` when available (ThermalFit.fits), else its
+    chosen model padded/truncated.  Needs at least ``min_units`` units.
+    """
+    ms = []
+    for m in models:
+        if isinstance(m, ThermalFit):
+            m = m.fits.get(order, m.model)
+        ms.append(m)
+    if len(ms) < min_units:
+        raise FitError(f"fleet prior: {len(ms)} swept units; need at least {min_units} fully "
+                       "swept units for a population mean and spread")
+    t_ref = float(ms[0].t_ref_c if t_ref_c is None else t_ref_c)
+    C = np.stack([_coeffs_at(m, order, t_ref) for m in ms])      # (u, axes, order+1)
+    hi = C[:, :, 1:]
+    mean = hi.mean(axis=0)
+    cov = np.stack([np.atleast_2d(np.cov(hi[:, j, :], rowvar=False)) for j in range(hi.shape[1])])
+    # never a zero spread: floor at 1 % of the mean magnitude; a small ridge keeps the
+    # covariance invertible when there are few units (rank deficient)
+    for j in range(cov.shape[0]):
+        fl = (0.01 * np.abs(mean[j])) ** 2 + 1e-30
+        cov[j] = cov[j] + np.diag(np.maximum(fl - np.diag(cov[j]), 0))
+        cov[j] = cov[j] + np.diag(1e-3 * np.diag(cov[j]))
+    return FleetPrior(t_ref_c=t_ref, order=order, mean=mean.tolist(), cov=cov.tolist(),
+                      n_units=len(ms), unit=ms[0].unit, axes=list(ms[0].axes),
+                      t_min_c=float(np.median([m.t_min_c for m in ms])),
+                      t_max_c=float(np.median([m.t_max_c for m in ms])))
+
+
+def fit_with_prior(temp_c, values, prior: FleetPrior, *, noise=None,
+                   t_min_c: float | None = None, t_max_c: float | None = None) -> PolyModel:
+    """Production fit from a few soak points (k ≥ 1) and a fleet prior (MAP estimate).
+
+    temp_c (k,) °C soak temperatures; values (k, n_axes) soak means in the
+    prior's unit; noise: 1-σ of each soak mean (scalar, (k,) or (k, n_axes));
+    default 1e-3 × the prior's slope spread × 10 °C (points nearly exact).  The
+    offset is free; slope, curvature, … are drawn to the prior where the
+    points do not determine them.  Validity range: the prior's (the
+    characterisation sweep's) unless given.
+    """
+    T = np.atleast_1d(np.asarray(temp_c, float))
+    V = np.asarray(values, float).reshape(len(T), -1)
+    if len(T) < 1 or not np.all(np.isfinite(T)):
+        raise FitError("production fit: need at least one soak with a finite temperature")
+    o = prior.order
+    mean = np.asarray(prior.mean, float)
+    cov = np.asarray(prior.cov, float)
+    if V.shape[1] != mean.shape[0]:
+        raise FitError(f"production fit: values have {V.shape[1]} axes, the prior "
+                       f"{mean.shape[0]}")
+    if noise is None:
+        noise = 1e-3 * 10.0 * np.sqrt(cov[:, 0, 0])[None, :] + 1e-30
+    sig = np.broadcast_to(np.asarray(noise, float).reshape(
+        (-1, 1) if np.ndim(noise) == 1 else np.shape(noise) or (1, 1)), V.shape)
+    X = np.vander(T - prior.t_ref_c, o + 1, increasing=True)
+    coeffs = np.zeros((V.shape[1], o + 1))
+    ses = []
+    for j in range(V.shape[1]):
+        w = 1.0 / np.maximum(sig[:, j], 1e-30) ** 2
+        P = np.zeros((o + 1, o + 1))
+        P[1:, 1:] = np.linalg.pinv(cov[j], rcond=1e-12, hermitian=True)
+        mu = np.concatenate([[0.0], mean[j]])
+        A = (X * w[:, None]).T @ X + P
+        A[0, 0] += 1e-30 + 1e-12 * A[0, 0]
+        rhs = (X * w[:, None]).T @ V[:, j] + P @ mu
+        cj = np.linalg.solve(A, rhs)
+        coeffs[j] = cj
+        ses.append(np.sqrt(np.clip(np.diag(np.linalg.inv(A)), 0, None)).tolist())
+    lo = prior.t_min_c if t_min_c is None else t_min_c
+    hi = prior.t_max_c if t_max_c is None else t_max_c
+    return PolyModel(t_ref_c=prior.t_ref_c, order=o, coeffs=coeffs.tolist(), unit=prior.unit,
+                     t_min_c=float(lo), t_max_c=float(hi), axes=list(prior.axes),
+                     stats=_jsonable({"method": f"{len(T)}-point with fleet prior",
+                                      "soaks_c": T.tolist(), "coeff_se": ses,
+                                      "prior_units": prior.n_units}))
+
+
+def soak_points(temp_c, values, mask=None, soaks_c: Sequence[float] = (0.0, 25.0, 50.0),
+                width_c: float = 1.0, min_count: int = 50):
+    """Soak points from a swept unit: median of static samples within ±width_c of each soak.
+
+    Returns (T (k,), V (k, n_axes), se (k, n_axes)); soaks without ``min_count``
+    samples are dropped.
+    """
+    T, V, m = _check_inputs(temp_c, values, mask, "soak points")
+    out_t, out_v, out_se = [], [], []
+    for s in soaks_c:
+        sel = m & (np.abs(T - s) <= width_c)
+        if sel.sum() < min_count:
+            continue
+        v = V[sel]
+        med = np.median(v, axis=0)
+        out_t.append(float(np.median(T[sel])))
+        out_v.append(med)
+        out_se.append(1.2533 * 1.4826 * np.median(np.abs(v - med), axis=0) / np.sqrt(sel.sum()))
+    return np.array(out_t), np.array(out_v).reshape(-1, V.shape[1]), \
+        np.array(out_se).reshape(-1, V.shape[1])
+
+
+def few_point_study(fits: Sequence[ThermalFit], *, soaks_2: Sequence[float] = (0.0, 50.0),
+                    soaks_3: Sequence[float] = (0.0, 25.0, 50.0), truths: Sequence | None = None,
+                    prior_order: int = 3, grid_n: int = 61) -> dict:
+    """Accuracy lost by 2-point, 3-point and full-sweep calibration (leave one unit out).
+
+    fits: one full-sweep ThermalFit per unit (its ``bins`` hold the binned data).
+    For each unit the prior comes from the other units; the soak points are
+    the unit's own bins nearest each soak temperature (held out of nothing
+    else).  Error reference: ``truths`` ((n_axes, k) true coefficients per unit
+    in ΔT about the fits' t_ref, e.g. from the simulator) evaluated over the
+    unit's range, else the unit's own bin medians (noise included).
+    Methods: full, 3pt+prior, 2pt+prior, 3pt (parabola through points), 2pt (line
+    through points), none.  Returns {"rows": [...], "summary": {method: {...}}}.
+    """
+    if len(fits) < 4:
+        raise FitError(f"few-point study: {len(fits)} swept units; need at least 4 (3 for the "
+                       "prior plus one held out)")
+    rows = []
+    for i, f in enumerate(fits):
+        others = [g for k, g in enumerate(fits) if k != i]
+        prior = fleet_prior(others, order=prior_order, t_ref_c=f.model.t_ref_c)
+        tb = np.asarray(f.bins["t"], float)
+        vb = np.asarray(f.bins["v"], float)
+        if truths is not None:
+            ref_t = np.linspace(f.model.t_min_c, f.model.t_max_c, grid_n)
+            ref_v = polyval(np.asarray(truths[i], float), ref_t - f.model.t_ref_c)
+        else:
+            ref_t, ref_v = tb, vb
+        models = {"full": f.model}
+        for name, soaks in (("3pt+prior", soaks_3), ("2pt+prior", soaks_2)):
+            pt, pv = _nearest_bins(tb, vb, soaks)
+            models[name] = fit_with_prior(pt, pv, prior, t_min_c=f.model.t_min_c,
+                                          t_max_c=f.model.t_max_c)
+        for name, soaks, o in (("3pt", soaks_3, 2), ("2pt", soaks_2, 1)):
+            pt, pv = _nearest_bins(tb, vb, soaks)
+            c = np.linalg.solve(np.vander(pt - f.model.t_ref_c, o + 1, increasing=True), pv).T
+            models[name] = PolyModel(t_ref_c=f.model.t_ref_c, order=o, coeffs=c.tolist(),
+                                     unit=f.model.unit, t_min_c=f.model.t_min_c,
+                                     t_max_c=f.model.t_max_c, axes=f.model.axes)
+        models["none"] = PolyModel(t_ref_c=f.model.t_ref_c, order=0,
+                                   coeffs=[[0.0]] * vb.shape[1], unit=f.model.unit,
+                                   axes=f.model.axes)
+        for name, m in models.items():
+            err = ref_v - m.evaluate(ref_t)
+            for j, ax in enumerate(f.model.axes):
+                rows.append({"unit": i, "method": name, "axis": ax,
+                             "rms": float(np.sqrt(np.mean(err[:, j] ** 2))),
+                             "max": float(np.max(np.abs(err[:, j])))})
+    summary = {}
+    for name in ("full", "3pt+prior", "2pt+prior", "3pt", "2pt", "none"):
+        r = [x for x in rows if x["method"] == name]
+        rms = np.array([x["rms"] for x in r])
+        mx = np.array([x["max"] for x in r])
+        summary[name] = {"rms": float(np.sqrt(np.mean(rms ** 2))), "max": float(mx.max()),
+                         "p95_max": float(np.quantile(mx, 0.95))}
+    base = summary["full"]["rms"]
+    for name in summary:
+        summary[name]["x_full"] = summary[name]["rms"] / base if base > 0 else None
+    return {"rows": rows, "summary": summary,
+            "soaks_2": list(soaks_2), "soaks_3": list(soaks_3), "prior_order": prior_order,
+            "reference": "truth" if truths is not None else "bin medians"}
+
+
+def _nearest_bins(tb, vb, soaks):
+    idx = [int(np.argmin(np.abs(tb - s))) for s in soaks]
+    if len(set(idx)) < len(idx):
+        raise FitError(f"few-point study: soak temperatures {list(soaks)} fall in the same "
+                       "bin; choose soaks further apart within the swept range")
+    return tb[idx], vb[idx]

@@ -138,3 +138,137 @@ def test_accel_fit_symmetric_body_frame(sweep):
     assert AccelCalibration.from_dict(d).to_dict() == d
     f = cal.correct(a[seg.mask][:1000], Te[seg.mask][:1000])
     assert np.median(np.abs(np.linalg.norm(f, axis=1) - 9.80665)) < 0.03
+
+
+# ----------------------------------------------------------------------------- limits, hysteresis
+def test_limits_pass_fail_with_reasons(sweep):
+    df, truth, t, g, a, seg = sweep
+    T = df["temp_c"].to_numpy()
+    ok = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t,
+                                 limits={"residual_rms": 1e-3, "tempco": 1e-2})
+    assert ok.qc["pass"] and ok.qc["reasons"] == []
+    bad = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t, lag=None,
+                                  limits={"residual_max": 1e-7, "tempco": 1e-7})
+    assert not bad.qc["pass"]
+    assert any("residual max" in r and "exceeds limit" in r for r in bad.qc["reasons"])
+    assert any(r.startswith("axis ") and "tempco" in r for r in bad.qc["reasons"])
+
+
+def test_hysteresis_branches_and_lag(sweep):
+    df, truth, t, g, a, seg = sweep
+    T = df["temp_c"].to_numpy()
+    raw = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t, lag=None)
+    comp = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t)
+    assert raw.hysteresis["available"] and comp.hysteresis["available"]
+    # lagging reading shows as a heating/cooling difference; compensation removes most
+    assert max(comp.hysteresis["diff_max"]) < 0.5 * max(raw.hysteresis["diff_max"])
+    lag = comp.hysteresis["lag"]
+    assert lag["used"] and lag["score_best"] < lag["score_at_0"]
+    # apply path: the same preparation from raw readings
+    Te = comp.effective_temperature(t, T)
+    assert np.allclose(comp.evaluate(T, time_s=t), comp.model.evaluate(Te))
+
+
+def test_quantised_readings_no_staircase(sweep):
+    df, truth, t, g, a, seg = sweep
+    T = df["temp_c"].to_numpy()
+    fit = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t)
+    corr = fit.evaluate(T, time_s=t)
+    # compensation changes smoothly in time: no jumps of a whole-degree step
+    step = np.abs(np.diff(corr[:, 0]))
+    slope = max(abs(fit.model.stats["tempco_max"][0]), 1e-12)
+    assert np.max(step) < 0.05 * slope     # far below one 1 °C step
+
+
+# ----------------------------------------------------------------------------- production
+def _synthetic_fits(n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    fits, truths = [], []
+    for _ in range(n):
+        c = np.column_stack([rng.normal(0, 1e-3, 3), rng.uniform(1e-4, 3e-4, 3),
+                             rng.uniform(2e-6, 6e-6, 3), np.zeros(3)])
+        T = rng.uniform(-10, 60, 30000)
+        y = np.stack([np.polyval(c[k][::-1], T - 25) for k in range(3)], 1)
+        y = y + rng.normal(0, 2e-4, y.shape)
+        fits.append(fit_bias_vs_temperature(T, y, orders=(1, 2, 3)))
+        truths.append(c.tolist())
+    return fits, truths
+
+
+def test_fleet_prior_and_few_point_fit():
+    from models.thermal import FleetPrior, fit_with_prior, fleet_prior
+    fits, truths = _synthetic_fits()
+    prior = fleet_prior(fits[1:], order=2)
+    assert FleetPrior.from_dict(prior.to_dict()).to_dict() == prior.to_dict()
+    assert np.all(np.asarray(prior.mean)[:, 1] > 0)          # curvature shared by the fleet
+    c = np.asarray(truths[0])
+    pts = np.array([0.0, 50.0])
+    vals = np.stack([np.polyval(c[k][::-1], pts - 25) for k in range(3)], 1)
+    m = fit_with_prior(pts, vals, prior)
+    assert np.allclose(m.evaluate(pts, clamp=False), vals, atol=1e-6)   # passes the soaks
+    grid = np.linspace(-5, 55, 30)
+    true = np.stack([np.polyval(c[k][::-1], grid - 25) for k in range(3)], 1)
+    line = vals[0] + (vals[1] - vals[0]) * ((grid - 0) / 50.0)[:, None]
+    assert np.sqrt(np.mean((m.evaluate(grid) - true) ** 2)) < \
+        np.sqrt(np.mean((line - true) ** 2))
+    with pytest.raises(FitError, match="at least 3"):
+        fleet_prior(fits[:2])
+
+
+def test_few_point_study_orders_methods():
+    from models.thermal import few_point_study
+    fits, truths = _synthetic_fits(6)
+    res = few_point_study(fits, truths=truths)
+    s = res["summary"]
+    assert s["full"]["rms"] < s["3pt+prior"]["rms"] <= s["2pt+prior"]["rms"] < s["none"]["rms"]
+    assert s["2pt+prior"]["rms"] < s["2pt"]["rms"]
+    assert {r["method"] for r in res["rows"]} == set(s)
+
+
+def test_study_cli_writes_table_and_figure(tmp_path):
+    from pipeline.cli import main
+    rc = main(["study", "--units", "4", "--duration-s", "1500", "--rate-hz", "10",
+               "--out", str(tmp_path)])
+    assert rc == 0
+    import pandas as pd
+    tab = pd.read_csv(tmp_path / "study.csv")
+    assert list(tab["method"])[:3] == ["full", "3pt+prior", "2pt+prior"]
+    assert (tmp_path / "study.png").stat().st_size > 1000
+    assert main(["study", "--units", "2", "--out", str(tmp_path)]) == 2
+
+
+# ----------------------------------------------------------------------------- real data
+def test_accel_six_position_real_session():
+    import json as _json
+    from pathlib import Path
+    import pandas as pd
+    real = Path(__file__).resolve().parents[1].parent / "shared/data/real/imu_six_position"
+    if not (real / "session.csv").exists():
+        pytest.skip("real data not available")
+    d = pd.read_csv(real / "session.csv")
+    ann = _json.loads((real / "segments.json").read_text())
+    t = d["n_samples"].to_numpy() / 204.8
+    g = np.deg2rad(d[["gyr_x", "gyr_y", "gyr_z"]].to_numpy())
+    acc = d[["acc_x", "acc_y", "acc_z"]].to_numpy()
+    seg = detect_static(t, g, acc)
+    poses = np.zeros(len(t), bool)
+    for name, r in ann.items():
+        if not name.endswith("_rot"):
+            poses[r["start"]:r["end"]] = True
+    cal = fit_accel(acc, None, seg.mask & poses)
+    assert cal.method == "six_position"
+    C = np.asarray(cal.matrix)
+    assert np.allclose(C, C.T)
+    g0 = 9.80665
+    for name, r in ann.items():
+        f = cal.correct(acc[r["start"]:r["end"]])
+        raw = np.linalg.norm(acc[r["start"]:r["end"]], axis=1)
+        err = np.median(np.abs(np.linalg.norm(f, axis=1) - g0))
+        if name.endswith("_rot"):
+            # held-out orientations during the rotations: magnitude closer to g than raw
+            assert err < np.median(np.abs(raw - g0)), name
+        else:
+            assert err < 0.02, name
+            up = np.median(f, axis=0)
+            k = "xyz".index(name[0])
+            assert abs(up[k]) > 0.99 * g0 and np.sign(up[k]) == (1 if name[2] == "p" else -1)
