@@ -17,6 +17,7 @@ import sys
 # Modules providing commands, in the order shown by --help.
 COMMAND_MODULES = [
     "pipeline.commands",
+    "pipeline.study",
     "pipeline.stages",
     "pipeline.demo",
     "pipeline.sweep_cli",
