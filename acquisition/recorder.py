@@ -87,7 +87,7 @@ SAMPLE_COLUMNS = (["time_s", "unit_id", "temp_c"] + SENSORS["gyro"] + SENSORS["a
 RAW_LOG_FORMATS = ("blf", "asc", "none")
 # sections of a shared rig file that belong to other tools (chamber sweep runner)
 FOREIGN_SECTIONS = {"rig", "name", "chamber", "safety", "operator", "virtual", "profile", "notes"}
-_CHUNK_RE = re.compile(r"^chunk-(\d{6})\.parquet$")
+_CHUNK_RE = re.compile(r"^(?:chunk-(\d{6})|seg-(\d{6})-(\d{6}))\.parquet$")
 
 
 class RecorderError(ValueError):
@@ -110,6 +110,7 @@ class RigConfig:
     silent_after_s: float = 1.0
     min_free_mb: float = 100.0
     holdback_s: float = 0.1
+    compact_every: int = 120
     simulate: dict | None = None
     source: str = "rig"
 
@@ -174,6 +175,12 @@ def load_rig(rig: str | os.PathLike | dict | RigConfig) -> RigConfig:
         if not lo <= val <= hi:
             raise RecorderError(f"{source}: setting '{name}' = {val} out of range; use {lo}..{hi}")
         setattr(cfg, name, val)
+    try:
+        cfg.compact_every = int(cfg.compact_every)
+    except (TypeError, ValueError):
+        raise RecorderError(f"{source}: setting 'compact_every' must be a whole number") from None
+    if cfg.compact_every < 2:
+        raise RecorderError(f"{source}: setting 'compact_every' = {cfg.compact_every}; use >= 2")
     if not isinstance(cfg.bus_kwargs, dict):
         raise RecorderError(f"{source}: setting 'bus_kwargs' must be a mapping of can.Bus arguments")
     if cfg.dbc and base is not None and not Path(cfg.dbc).is_absolute():
@@ -464,10 +471,41 @@ class SampleAssembler:
 
 # --------------------------------------------------------------------------- folder I/O
 def _chunk_files(folder: Path) -> list[Path]:
+    """Chunk and segment files of a folder in recording order.  A chunk already
+    copied into a segment (a crash between compaction and clean-up) is skipped."""
     d = folder / "chunks"
     if not d.is_dir():
         return []
-    return sorted(p for p in d.iterdir() if _CHUNK_RE.match(p.name))
+    pieces = []
+    for p in d.iterdir():
+        m = _CHUNK_RE.match(p.name)
+        if m:
+            first, last = int(m.group(1) or m.group(2)), int(m.group(3) or m.group(1) or m.group(2))
+            pieces.append((first, last, p))
+    segs = [(a, b) for a, b, p in pieces if p.name.startswith("seg-")]
+    keep = [(a, b, p) for a, b, p in pieces
+            if p.name.startswith("seg-") or not any(x <= a <= y for x, y in segs)]
+    return [p for _, _, p in sorted(keep, key=lambda t: (t[0], -t[1]))]
+
+
+def compact_chunks(folder: str | os.PathLike, chunks: list[Path]) -> Path | None:
+    """Copy consecutive ``chunks`` into one segment file (temp + rename), then
+    delete them.  Safe to interrupt at any point."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    chunks = [p for p in chunks if p.name.startswith("chunk-")]
+    if len(chunks) < 2:
+        return None
+    nums = [int(_CHUNK_RE.match(p.name).group(1)) for p in chunks]
+    dest = Path(folder) / "chunks" / f"seg-{nums[0]:06d}-{nums[-1]:06d}.parquet"
+    tables = [pq.read_table(p) for p in chunks]
+    table = pa.concat_tables(tables, promote_options="default")
+    with atomic_output(dest) as tmp:
+        pq.write_table(table, tmp)
+    for p in chunks:
+        p.unlink()
+    return dest
 
 
 def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
@@ -487,7 +525,7 @@ def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
     if chunks:
         df = pd.concat([pq.read_table(p).to_pandas() for p in chunks], ignore_index=True)
         for uid, part in df.groupby("unit_id", sort=True):
-            if uid not in out:
+            if _safe_name(uid) not in out:
                 out[str(uid)] = part.reset_index(drop=True)
     if not out and not (folder / "recording.json").exists() and not chunks:
         raise RecorderError(f"{folder}: no recording here (no samples/ or chunks/); give the "
@@ -496,10 +534,9 @@ def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
 
 
 def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
-    """Merge the chunks of a folder into ``samples/<unit_id>.parquet`` (streaming,
-    one unit at a time) and remove the chunks; returns unit_id -> path.  Used
-    on stop and to recover a crashed run."""
-    import pyarrow as pa
+    """Merge the chunks of a folder into ``samples/<unit_id>.parquet`` (one pass,
+    streaming: every chunk is read once) and remove the chunks; returns
+    unit_id -> path.  Used on stop and to recover a crashed run."""
     import pyarrow.parquet as pq
 
     folder = Path(folder)
@@ -508,37 +545,40 @@ def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
         return {}
     sdir = folder / "samples"
     sdir.mkdir(exist_ok=True)
-    units = sorted({u for p in chunks for u in pq.read_table(p, columns=["unit_id"])
-                   .column("unit_id").unique().to_pylist()})
-    written: dict[str, Path] = {}
-    for uid in units:
-        dest = sdir / f"{_safe_name(uid)}.parquet"
-        with atomic_output(dest) as tmp:
-            writer = None
-            last_t = -math.inf
-            try:
-                for p in chunks:
-                    part = pq.read_table(p, filters=[("unit_id", "=", uid)]).to_pandas()
-                    if not len(part):
-                        continue
-                    part = part[part["time_s"] > last_t]
-                    if not len(part):
-                        continue
-                    part = validate_samples(part, f"{p} unit {uid}")
-                    last_t = float(part["time_s"].iloc[-1])
-                    table = to_arrow(part)
-                    if writer is None:
-                        writer = pq.ParquetWriter(tmp, table.schema)
-                    writer.write_table(table.cast(writer.schema) if table.schema != writer.schema
-                                       else table)
-            finally:
-                if writer is not None:
-                    writer.close()
-            if writer is None:
-                pq.write_table(pa.table({"time_s": pa.array([], pa.float64())}), tmp)
-        written[uid] = dest
-    for p in chunks:
-        p.unlink()
+    writers: dict[str, list] = {}          # uid -> [ParquetWriter, tmp path, last time_s]
+    try:
+        for p in chunks:
+            df = pq.read_table(p).to_pandas()
+            for uid, part in df.groupby("unit_id", sort=False):
+                uid = str(uid)
+                w = writers.get(uid)
+                part = part[part["time_s"] > (w[2] if w else -math.inf)]
+                if not len(part):
+                    continue
+                part = validate_samples(part.reset_index(drop=True), f"{p} unit {uid}")
+                table = to_arrow(part)
+                if w is None:
+                    tmp = sdir / f".{_safe_name(uid)}.parquet.{os.getpid()}.tmp"
+                    w = writers[uid] = [pq.ParquetWriter(tmp, table.schema), tmp, -math.inf]
+                w[0].write_table(table.cast(w[0].schema) if table.schema != w[0].schema else table)
+                w[2] = float(part["time_s"].iloc[-1])
+        for w in writers.values():
+            w[0].close()
+        written: dict[str, Path] = {}
+        for uid, w in writers.items():
+            dest = sdir / f"{_safe_name(uid)}.parquet"
+            os.replace(w[1], dest)
+            written[uid] = dest
+    except BaseException:
+        for w in writers.values():
+            with contextlib.suppress(Exception):
+                w[0].close()
+            with contextlib.suppress(OSError):
+                w[1].unlink()
+        raise
+    for p in (folder / "chunks").iterdir():     # also copies skipped as already in a segment
+        if _CHUNK_RE.match(p.name):
+            p.unlink()
     with contextlib.suppress(OSError):
         (folder / "chunks").rmdir()
     return written
@@ -606,6 +646,7 @@ class Recorder:
         self._raw_writer = None
         self._events_file = None
         self._chunk_no = 0
+        self._uncompacted: list[Path] = []
         self._started = False
         self._stopped = False
         self._summary: dict | None = None
@@ -781,7 +822,7 @@ class Recorder:
                     with self._lock:
                         self._pending.extend(batch)
                     backoff = 0.1
-                except can.CanError as exc:
+                except Exception as exc:     # CanError, or a driver failing otherwise
                     self.bus_errors += 1
                     self._event("bus_error", message=str(exc).splitlines()[0] if str(exc) else
                                 type(exc).__name__)
@@ -795,7 +836,7 @@ class Recorder:
                             self.bus_reopens += 1
                             self._event("bus_reopened", reopens=self.bus_reopens)
                             break
-                        except (ValueError, can.CanError, OSError) as exc2:
+                        except Exception as exc2:
                             self._event("bus_error", message=f"reopen failed: {exc2}")
         finally:
             self.cpu_s["reader"] = time.thread_time()
@@ -822,6 +863,10 @@ class Recorder:
                                 else exc.strerror or type(exc).__name__)
                         self._fail(f"writing {self.out_dir} failed ({what}); recording stopped, "
                                    "data flushed before is kept", "write_error")
+                    except Exception as exc:     # never die silently: stop and say why
+                        LOG.exception("recorder writer failed")
+                        self._fail(f"internal error {type(exc).__name__}: {exc}; recording "
+                                   "stopped, data flushed before is kept", "write_error")
                     next_flush = now + self.rig.flush_interval_s
                 if now >= next_status or stopping:
                     with contextlib.suppress(OSError, ValueError):
@@ -869,6 +914,10 @@ class Recorder:
         path = self.out_dir / "chunks" / f"chunk-{self._chunk_no:06d}.parquet"
         with atomic_output(path) as tmp:
             pq.write_table(to_arrow(rows), tmp)
+        self._uncompacted.append(path)
+        if len(self._uncompacted) >= self.rig.compact_every:
+            compact_chunks(self.out_dir, self._uncompacted)
+            self._uncompacted = []
 
     def _check_silent(self, now: float) -> None:
         limit = self.rig.silent_after_s

@@ -362,6 +362,28 @@ def test_disk_full_during_run_stops_cleanly_keeping_data(tmp_path, monkeypatch):
     assert events[-1]["event"] == "stop" and "disk full" in events[-1]["error"]
 
 
+def test_chunks_compacted_during_run_and_crash_leftovers_not_doubled(tmp_path):
+    ch = channel()
+    rig = {"interface": "virtual", "channel": ch, "units": {0: "U000"}, "flush_interval_s": 0.1,
+           "compact_every": 3, "raw_log": "none"}
+    out = tmp_path / "rec"
+    data = frames(1, 3.0)
+    with Recorder(rig, out) as rec:
+        sim = start_virtual_units(data, ch, speed=3.0)
+        assert wait_until(lambda: list((out / "chunks").glob("seg-*.parquet")), timeout=10)
+        segs = sorted((out / "chunks").glob("seg-*.parquet"))
+        # a crash between writing a segment and deleting its chunks leaves copies behind
+        import shutil
+        shutil.copy(segs[0], out / "chunks" / f"chunk-{int(segs[0].name[4:10]):06d}.parquet")
+        mid = read_recording(out)["U000"]
+        assert (np.diff(mid.time_s) > 0).all()
+        assert sim.wait(10)
+        assert wait_until(lambda: rec.summary()["frames"] >= sim.frames_sent)
+    df = read_recording(out)["U000"]
+    assert len(df) == 600 and (np.diff(df.seq) % 256 == 1).all()
+    assert not (out / "chunks").exists()
+
+
 def test_kill_9_loses_at_most_the_last_second(tmp_path):
     rig = tmp_path / "rig.yaml"
     rig.write_text(f"interface: virtual\nchannel: kill-{os.getpid()}\nraw_log: blf\n"
