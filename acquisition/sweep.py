@@ -442,10 +442,17 @@ class UnitTracker:
         self.tmin: dict[str, float] = {}
         self.tmax: dict[str, float] = {}
         self.cells: dict[str, set] = {}
+        self.silent: set[str] = set()
         self.nb, self.ns = sphere_bands, sphere_sectors
 
     def update(self, t: float, status: dict[str, dict]) -> None:
         for uid, st in (status or {}).items():
+            if isinstance(st, dict) and st.get("silent"):
+                # a silent unit's last value is stale: it must not look flat
+                self.silent.add(uid)
+                self.hist.pop(uid, None)
+                continue
+            self.silent.discard(uid)
             temp = st.get("temp_c") if isinstance(st, dict) else None
             if temp is not None and math.isfinite(float(temp)):
                 temp = float(temp)
@@ -726,13 +733,24 @@ class SweepRunner:
                     sp_cmd, ramping, t_hold = step.target_c, False, now
                     best_err, t_ref = math.inf, now
                     self.rec.event("ramp_done", step=i + 1, target_c=step.target_c)
+                # a ramp starting from a PV outside the allowed range starts at its edge
+                sp_cmd = min(max(sp_cmd, self.allowed[0]), self.allowed[1])
             if self._sp_written is None or abs(sp_cmd - self._sp_written) > 0.05 or self._resync:
                 if self._write_sp(sp_cmd):
                     self._resync = False
             pv = self._comm("read pv", self.chamber.read_pv)
             status = self.recorder.status() or {}
+            if getattr(self.recorder, "running", True) is False:
+                raise SweepAbort("the recorder stopped during the run: "
+                                 f"{getattr(self.recorder, 'error', None) or 'no reason given'}")
+            silent_before = set(tracker.silent)
             tracker.update(now, status)
-            temps = {u: tracker.latest[u] for u in status if u in tracker.latest}
+            for u in tracker.silent - silent_before:
+                self.rec.event("unit_silent", step=i + 1, unit=u)
+            for u in silent_before - tracker.silent:
+                self.rec.event("unit_back", step=i + 1, unit=u)
+            temps = {u: tracker.latest[u] for u in status
+                     if u in tracker.latest and u not in tracker.silent}
             self._check_units(temps)
             if pv is None:       # outage: no stability decision without PV
                 if stable_since is not None:

@@ -432,3 +432,33 @@ def test_runner_drives_the_can_recorder_on_a_virtual_bus(tmp_path):
     assert record["recorder"]["samples"]["SIM01"].endswith("SIM01.parquet")
     marks = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert any(m.get("text") == "step_done" for m in marks)
+
+
+def test_silent_unit_blocks_stability_and_a_dead_recorder_aborts(sim, tmp_path):
+    class SilentU2(FakeRecorder):
+        def status(self):
+            st = super().status()
+            st["U2"]["silent"] = True          # stale value: must not look flat
+            return st
+
+    prof = {**SHORT, "steps": [{"setpoint_c": 30.0, "soak_s": 60.0}]}
+    record = SweepRunner(client_for(sim), SilentU2(sim.physics.advance), prof,
+                         rig_for(settle_timeout_s=900.0), tmp_path / "a", clock=sim.clock,
+                         progress="off").run()
+    assert record["status"] == "aborted"
+    assert "no temperature from U2" in record["faults"][0]["message"]
+    assert [e["unit"] for e in record["events"] if e["event"] == "unit_silent"] == ["U2"]
+
+    class Dies(FakeRecorder):
+        running = True
+        error = None
+
+        def status(self):
+            if self.calls == 5:
+                self.running, self.error = False, "disk full"
+            return super().status()
+
+    record = SweepRunner(client_for(sim), Dies(sim.physics.advance), prof, rig_for(),
+                         tmp_path / "b", clock=sim.clock, progress="off").run()
+    assert record["status"] == "aborted"
+    assert "recorder stopped during the run: disk full" in record["faults"][0]["message"]
