@@ -5,10 +5,11 @@
 Per unit (simulator seed s): a calibration recording (default config: 3000 s
 at 50 Hz = 150,000 samples, swing over the whole sphere, dryer → freezer) and
 three validation recordings of the *same unit* (same seed → same error draw,
-checked) at constant air temperature −10, 20 and 50 °C, tilt ≤ 40°, all
+checked; ``run`` = 1, 2, 3 → new motion and noise) at constant air temperature −10, 20 and 50 °C, tilt ≤ 40°, all
 headings.  Every method is fitted on the calibration recording with the
 oracle-corrected accelerometer and the true static mask (so only the
-magnetometer model is compared) and scored by the heading error of the
+magnetometer model is compared; one extra row runs the pipeline's own
+static detection and accelerometer fit instead) and scored by the heading error of the
 forward (+y) axis on the static validation samples; the oracle is the true
 error model inverted.  Also: fit time on one core, the orientation-
 independence test (24 mountings), axis-mapping detection with permuted
@@ -17,6 +18,7 @@ magnetometer axes, and the PyPI package ``magcal`` as a peer.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -33,10 +35,13 @@ from acquisition.simulator import oracle_apply, poly_eval, simulate_unit, true_s
 from models import FitError  # noqa: E402
 from models.heading import (MOUNTINGS, evaluate_mountings, tilt_compensated_heading,  # noqa: E402
                             true_heading_from_rotation, wrap180)
-from models.magnetic import fit_magnetic, signed_permutations, axis_map_name  # noqa: E402
+from models.magnetic import (axis_map_name, fit_ellipsoid_dls, fit_magnetic,  # noqa: E402
+                             signed_permutations)
 
 MAG = ["mag_x", "mag_y", "mag_z"]
 ACC = ["accel_x", "accel_y", "accel_z"]
+GYR = ["gyro_x", "gyro_y", "gyro_z"]
+PIPE = "accel_dot (12) + T, detect_static + fit_accel"
 VAL_TEMPS = (-10.0, 20.0, 50.0)
 
 # name: (method, use temperature, use accel)
@@ -85,7 +90,8 @@ def hold_means(err, static):
 
 
 def run(n_units: int, seed0: int, out=print):
-    rows = {k: [] for k in list(ROWS) + ["magcal (ellipsoid)", "raw", "oracle"]}
+    rows = {k: [] for k in list(ROWS) + [PIPE, "magcal (ellipsoid)", "raw", "oracle"]}
+    est = []
     holds = {k: [] for k in rows}
     times = {k: [] for k in rows}
     worst_mount, mount_rms, axis_ok, axis_ratio = [], [], 0, []
@@ -102,14 +108,16 @@ def run(n_units: int, seed0: int, out=print):
         acc = orc[ACC].to_numpy()
         static = ~st["moving"]
         # validation recordings of the same unit
-        vals = []
-        for Tv in VAL_TEMPS:
+        vals, vals_raw_acc = [], []
+        for k, Tv in enumerate(VAL_TEMPS):
             vdf, vtruth = simulate_unit({"unit_id": f"B{u:03d}", "duration_s": 500.0,
                                          "thermal": {"profile": "constant", "room_c": Tv},
-                                         "motion": {"max_tilt_deg": 40.0}}, seed=seed)
+                                         "motion": {"max_tilt_deg": 40.0}}, seed=seed,
+                                        run=k + 1)
             assert vtruth["errors"] == truth["errors"], "validation unit differs"
             vst = true_state(vtruth)
             vorc = oracle_apply(vtruth, vdf)
+            vals_raw_acc.append(vdf[ACC].to_numpy())
             vals.append((vdf[MAG].to_numpy(), vdf["temp_c"].to_numpy(), vorc[ACC].to_numpy(),
                          vst["rot"].as_matrix(), ~vst["moving"], vorc[MAG].to_numpy()))
 
@@ -137,6 +145,31 @@ def run(n_units: int, seed0: int, out=print):
             times[name].append(time.perf_counter() - t0)
             cals[name] = cal
             score(name, lambda m, t, c=cal, ut=use_t: c.correct(m, t if ut else None))
+        # pipeline-realistic: static mask from detect_static, accelerometer from fit_accel
+        try:
+            from models.accel import fit_accel
+            from models.segmentation import detect_static
+            sm = detect_static(df["time_s"].to_numpy(), df[GYR].to_numpy(),
+                               df[ACC].to_numpy()).mask
+            acal = fit_accel(df[ACC].to_numpy(), temp, sm)
+            t0 = time.perf_counter()
+            pcal = fit_magnetic(mag, temp, acal.correct(df[ACC].to_numpy(), temp), sm,
+                                method="accel_dot")
+            times[PIPE].append(time.perf_counter() - t0)
+            errs, hm = [], []
+            for (vm, vt, va, vR, vs, _), vraw in zip(vals, vals_raw_acc):
+                e = heading_scores(acal.correct(vraw, vt), pcal.correct(vm, vt), vR, vs)
+                errs.append(e)
+                hm.append(hold_means(e, vs))
+            e = np.concatenate(errs)
+            rows[PIPE].append(float(np.sqrt(np.mean(e ** 2))))
+            holds[PIPE].append(float(np.sqrt(np.mean(np.concatenate(hm) ** 2))))
+        except (ImportError, ValueError) as exc:
+            out(f"unit {u}: pipeline row skipped: {exc}")
+            rows[PIPE].append(np.nan)
+            holds[PIPE].append(np.nan)
+        if "accel_dot (12) + T" in cals:
+            est.append(cals["accel_dot (12) + T"].stats["heading_sigma_est_deg"])
         t0 = time.perf_counter()
         peer = magcal_peer(mag)
         if peer is not None:
@@ -186,8 +219,8 @@ def run(n_units: int, seed0: int, out=print):
         ratio = v / oracle
         pooled = float(np.sqrt(np.nanmean(v ** 2)))
         ms = f"{1000 * np.median(times[name]):.1f}" if times[name] else "–"
-        out(f"| {name} | {pooled:.3f} | {np.nanmax(v):.3f} | {np.nanmedian(ratio):.3f} / "
-            f"{np.nanmax(ratio):.3f} | {np.sqrt(np.nanmean(np.asarray(holds[name]) ** 2)):.3f} "
+        out(f"| {name} | {pooled:.3f} | {np.nanmax(v):.3f} | {np.nanmedian(ratio):.4f} / "
+            f"{np.nanmax(ratio):.4f} | {np.sqrt(np.nanmean(np.asarray(holds[name]) ** 2)):.3f} "
             f"| {ms} |")
     if worst_mount:
         out(f"\norientation independence (accel_dot + T, 24 mountings, tilt ≤ 40°, "
@@ -196,6 +229,10 @@ def run(n_units: int, seed0: int, out=print):
     out(f"axis mapping: {axis_ok}/{n_units} random proper signed permutations of the mag "
         f"axes detected; heading RMS with permuted axes / without: median "
         f"{np.median(axis_ratio):.3f}, max {np.max(axis_ratio):.3f}")
+    if est:
+        out(f"heading error estimate in the calibration (stats.heading_sigma_est_deg, "
+            f"accel_dot + T): median {np.median(est):.3f}° vs measured hold-mean RMS "
+            f"{np.sqrt(np.mean(np.asarray(holds['accel_dot (12) + T']) ** 2)):.3f}°")
     out(f"total {elapsed:.1f} s")
     return rows
 
@@ -252,13 +289,116 @@ def speed(n_rep: int = 5, out=print):
     return res
 
 
+# ----------------------------------------------------------------------------- real data
+REAL = Path(__file__).resolve().parents[1].parent / "shared/data/real"
+SAP6 = REAL / "cave_survey_mag_grav" / "SAP6"
+G1, G2 = slice(8, 16), slice(16, 24)      # shots rolled about one fixed pointing direction
+
+
+def _axes_fix(axes: str, d: np.ndarray) -> np.ndarray:
+    """SAP6 axis string ("+X+Y-Z": device x,y,z from sensor axes) applied to (n,3)."""
+    out = np.zeros_like(d)
+    for i in range(3):
+        out[:, i] = (1 if axes[2 * i] == "+" else -1) * d[:, "XYZ".index(axes[2 * i + 1])]
+    return out
+
+
+def _stored_apply(c: dict, d: np.ndarray) -> np.ndarray:
+    """The instrument's stored calibration: axes, centre, radial-basis terms, transform."""
+    x = _axes_fix(c["axes"], d) - np.asarray(c["centre"])
+    tr = np.asarray(c["transform"])
+    if c.get("rbfs"):
+        scale = tr[0, 0]
+        y = x.copy()
+        for ax, p in enumerate(c["rbfs"]):
+            p = np.asarray(p, float).reshape(-1)
+            if p.size == 0 or not np.any(p):
+                continue
+            offs, eps = (np.array([0.0]), 0.5) if p.size == 1 else \
+                (np.linspace(-1, 1, p.size), 1.5 / p.size)
+            g = np.exp(-(((x[:, ax] * scale)[None, :] - offs[:, None]) / eps) ** 2)
+            y[:, ax] += (g.T @ p) / scale
+        x = y
+    return x @ tr
+
+
+def _spreads(mag_body, up):
+    F = np.linalg.norm(mag_body, axis=1)
+    upn = up / np.linalg.norm(up, axis=1)[:, None]
+    dip = np.rad2deg(np.arcsin(-np.sum(mag_body * upn, axis=1) / F))
+    return float(F.std() / F.mean()), float(dip.std())
+
+
+def _grav_to_accel(grav: np.ndarray) -> np.ndarray:
+    """Simple ellipsoid calibration of the SAP6 gravity vector, as specific force."""
+    c, T = fit_ellipsoid_dls(grav)
+    return -(grav - c) @ T.T * 9.80665        # SAP6 'grav' points down; specific force up
+
+
+def sap6_table(out=print):
+    """SAP6: spread of |B| and dip over the 24 shots; inclination spread in the rolled groups."""
+    from models.heading import fit_pointing_axis, inclination_of_axis
+    out("\nSAP6 (24 static shots per run): std of |B| [% of mean] and of dip [deg]; "
+        "std of the pointing-axis inclination within shots 8–15 / 16–23 [deg]\n")
+    out("| run | \\|B\\| 12+accel | \\|B\\| 9 | \\|B\\| stored | dip 12+accel | dip 9 | "
+        "dip stored | dip [deg] | inclination 12+accel | inclination stored |")
+    out("|---|---|---|---|---|---|---|---|---|---|")
+    for f in sorted(SAP6.glob("*.json")):
+        d = json.loads(f.read_text())
+        cfg = json.loads((SAP6 / f"{f.stem.split('_')[0]}.cfg").read_text())["calib"]
+        mag, grav = np.asarray(d["mag"], float), np.asarray(d["grav"], float)
+        acc = _grav_to_accel(grav)
+        cal = fit_magnetic(mag, None, acc, None, method="accel_dot")
+        mb = cal.correct(mag)
+        f12, d12 = _spreads(mb, acc)
+        mag_dev = _axes_fix(cfg["mag"]["axes"], mag)
+        acc_dev = _grav_to_accel(_axes_fix(cfg["grav"]["axes"], grav))
+        f9, d9 = _spreads(fit_magnetic(mag_dev, None, acc_dev, None,
+                                       method="iterative9").correct(mag_dev), acc_dev)
+        ms, gs = _stored_apply(cfg["mag"], mag), -_stored_apply(cfg["grav"], grav)
+        fst, dst = _spreads(ms, gs)
+        p = fit_pointing_axis([(acc[G1], mb[G1]), (acc[G2], mb[G2])], hint=[-1, 0, 0])["axis"]
+        inc = [inclination_of_axis(acc[g], p).std() for g in (G1, G2)]
+        inc_st = [inclination_of_axis(gs[g], [0, 1, 0]).std() for g in (G1, G2)]
+        out(f"| {f.stem} | {100 * f12:.3f} | {100 * f9:.3f} | {100 * fst:.3f} | {d12:.3f} | "
+            f"{d9:.3f} | {dst:.3f} | {cal.dip_deg:.2f} | {inc[0]:.2f} / {inc[1]:.2f} | "
+            f"{inc_st[0]:.2f} / {inc_st[1]:.2f} |")
+
+
+def mag_counts_table(out=print):
+    """mag_counts: every method on the raw counts; |m| spread before and after."""
+    from models.magnetic import METHODS
+    m = np.loadtxt(REAL / "mag_counts/mag_out.txt")
+    F = np.linalg.norm(m, axis=1)
+    out(f"\nmag_counts ({len(m)} raw readings, counts): raw |m| spread "
+        f"{100 * F.std() / F.mean():.1f} %\n")
+    out("| method | result | iterations | \\|B\\| spread [%] | qc reasons |")
+    out("|---|---|---|---|---|")
+    for meth in METHODS:
+        try:
+            cal = fit_magnetic(m, method=meth)
+        except FitError as exc:
+            out(f"| {meth} | refused: {exc} | | | |")
+            continue
+        b = np.linalg.norm(cal.correct(m), axis=1)
+        out(f"| {meth} | {'converged' if cal.stats['converged'] else 'NOT converged'} "
+            f"({cal.stats['stop_reason']}) | {cal.stats['iterations']} | "
+            f"{100 * b.std() / b.mean():.2f} | {'; '.join(cal.qc['reasons'])} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--units", type=int, default=20)
     ap.add_argument("--seed", type=int, default=4000)
+    ap.add_argument("--real-only", action="store_true", help="only the real-data tables")
     a = ap.parse_args(argv)
-    run(a.units, a.seed)
-    speed()
+    if not a.real_only:
+        run(a.units, a.seed)
+        speed()
+    if SAP6.exists():
+        sap6_table()
+    if (REAL / "mag_counts/mag_out.txt").exists():
+        mag_counts_table()
     return 0
 
 

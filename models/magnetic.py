@@ -941,6 +941,10 @@ def _fit_planar2d(d: _Data, plan: dict, t_ref_c: float, lim: dict, warnings: lis
                                  "components plus the mean normal offset; headings valid only "
                                  "with the unit in the calibration plane"]
     qc = {"ok": True, "reasons": [], "warnings": warnings, "checks": {}}
+    if not plan["planar"]:
+        qc["ok"] = False
+        qc["reasons"].append(f"data are not planar (thickness {plan['thickness_ratio']:.2f} of "
+                             "extent): the 2-D model ignores tilt; use a 3-D method")
     if cal.coverage["circle_fraction"] < 0.75:
         qc["ok"] = False
         qc["reasons"].append(f"only {100 * cal.coverage['circle_fraction']:.0f}% of the circle "

@@ -298,45 +298,8 @@ SAP6_RUNS = sorted(p.stem for p in SAP6.glob("*.json")) if SAP6.exists() else []
 G1, G2 = slice(8, 16), slice(16, 24)      # shots rolled about one fixed pointing direction
 
 
-def _axes_fix(axes: str, d: np.ndarray) -> np.ndarray:
-    """SAP6 axis string ("+X+Y-Z": device x,y,z from sensor axes) applied to (n,3)."""
-    out = np.zeros_like(d)
-    for i in range(3):
-        out[:, i] = (1 if axes[2 * i] == "+" else -1) * d[:, "XYZ".index(axes[2 * i + 1])]
-    return out
-
-
-def _stored_apply(c: dict, d: np.ndarray) -> np.ndarray:
-    """The instrument's stored calibration: axes, centre, radial-basis terms, transform."""
-    x = _axes_fix(c["axes"], d) - np.asarray(c["centre"])
-    tr = np.asarray(c["transform"])
-    if c.get("rbfs"):
-        scale = tr[0, 0]
-        y = x.copy()
-        for ax, p in enumerate(c["rbfs"]):
-            p = np.asarray(p, float).reshape(-1)
-            if p.size == 0 or not np.any(p):
-                continue
-            offs, eps = (np.array([0.0]), 0.5) if p.size == 1 else \
-                (np.linspace(-1, 1, p.size), 1.5 / p.size)
-            g = np.exp(-(((x[:, ax] * scale)[None, :] - offs[:, None]) / eps) ** 2)
-            y[:, ax] += (g.T @ p) / scale
-        x = y
-    return x @ tr
-
-
-def _spreads(mag_body, up):
-    F = np.linalg.norm(mag_body, axis=1)
-    upn = up / np.linalg.norm(up, axis=1)[:, None]
-    dip = np.rad2deg(np.arcsin(-np.sum(mag_body * upn, axis=1) / F))
-    return float(F.std() / F.mean()), float(dip.std())
-
-
-def _grav_to_accel(grav: np.ndarray) -> np.ndarray:
-    """Simple ellipsoid calibration of the SAP6 gravity vector, as specific force."""
-    from models.magnetic import fit_ellipsoid_dls
-    c, T = fit_ellipsoid_dls(grav)
-    return -(grav - c) @ T.T * 9.80665        # SAP6 'grav' points down; specific force up
+from bench.bench_magnetic import (_axes_fix, _grav_to_accel, _spreads,  # noqa: E402
+                                  _stored_apply)
 
 
 @pytest.mark.skipif(not SAP6_RUNS, reason="SAP6 real data not present")
