@@ -4,7 +4,15 @@ fit:
   drop_nan: false      # true: drop rows with NaN instead of failing
   mounting: null       # e.g. "down=-z,forward=+y": outputs in device axes (right, forward, up)
 segmentation: {}       # static detection (see README "Temperature models")
-thermal: {}            # bias-vs-temperature model choices and limits
+thermal:               # bias-vs-temperature model choices and limits (README "Temperature models")
+  orders: [1, 2, 3]    # 1 and 2 always fitted; order chosen by blocked CV over temperature
+  selection: cv        # cv (leave-one-temperature-block-out) or bic
+  lag: auto            # auto: time constant making heating/cooling coincide; 0 = off; or seconds
+  limits:              # per-axis pass/fail of the gyro model, rad/s (reasons written in qc)
+    residual_rms: 5.0e-4     # 0.029 °/s, binned residual after compensation
+    residual_max: 2.0e-3     # 0.11 °/s
+    tempco: 2.0e-3           # rad/s/°C (0.11 °/s/°C), steepest slope over the range
+    hysteresis: 2.0e-3       # heating vs cooling branch difference (after lag compensation)
 accel: {}              # accelerometer calibration
 mag:
   method: auto         # magnetic method (see README "Magnetic calibration")
