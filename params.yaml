@@ -16,5 +16,9 @@ thermal:               # bias-vs-temperature model choices and limits (README "T
 accel: {}              # accelerometer calibration
 mag:
   method: auto         # magnetic method (see README "Magnetic calibration")
+  temp_model: auto     # offsets(T) + sensitivity when temp spans >= min_temp_span_c
+  offset_order: 1      # order of the hard-iron offset polynomial in dT
+  outlier_sigma: 4.0   # reject points beyond this many robust sigma (0: off)
+  dip_sign: null       # +1 north / -1 south: resolves mirrored axis mappings
 tables:
   grid_step_c: 1.0     # compensation-table temperature grid, °C
