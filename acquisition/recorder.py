@@ -195,6 +195,11 @@ def load_rig(rig: str | os.PathLike | dict | RigConfig) -> RigConfig:
     return cfg
 
 
+def _first(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def _parse_units(spec, source: str) -> dict[int, str]:
     """``units``: a mapping node id -> unit id, or a list whose items are unit
     ids (node = position) or mappings with ``id`` and optional ``node``."""
@@ -236,15 +241,24 @@ def open_bus(cfg: RigConfig):
     """``can.Bus`` for a rig; errors become one-line RecorderErrors."""
     import can
 
+    if cfg.interface == "modbus":           # units polled over Modbus, see modbus_units.py
+        from acquisition.modbus_units import ModbusUnitsBus
+
+        try:
+            return ModbusUnitsBus(cfg)
+        except ValueError:
+            raise
+        except Exception as exc:
+            raise RecorderError(f"{cfg.source}: cannot reach the Modbus units at {cfg.channel!r} "
+                                f"({_first(exc)}); check 'channel' and the wiring") from None
     kwargs = dict(cfg.bus_kwargs)
     if cfg.bitrate and cfg.interface != "virtual":
         kwargs.setdefault("bitrate", int(cfg.bitrate))
     try:
         return can.Bus(interface=cfg.interface, channel=cfg.channel, ignore_config=True, **kwargs)
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise RecorderError(f"{cfg.source}: cannot open CAN interface '{cfg.interface}' channel "
-                            f"{cfg.channel!r} ({first}); check 'interface', 'channel' and the "
+                            f"{cfg.channel!r} ({_first(exc)}); check 'interface', 'channel' and the "
                             "adapter driver") from None
 
 

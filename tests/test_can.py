@@ -423,6 +423,29 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path):
     assert len(tables["K01"]) >= len(data["K01"]) - 250
 
 
+def test_modbus_polled_units_feed_the_same_recorder(tmp_path):
+    from acquisition.modbus_units import ModbusUnitsServer
+
+    data = {f"M{i}": synthetic_samples(f"M{i}", 5.0, 50.0, seed=i) for i in range(2)}
+    with ModbusUnitsServer(data, speed=1.0) as srv:
+        rig = srv.rig(bus_kwargs={"poll_hz": 100}, raw_log="asc")
+        with Recorder(rig, tmp_path / "rec") as rec:
+            assert wait_until(lambda: min(u["rows"] for u in rec.status().values()) >= 40, 15)
+        port = srv.port
+    out = read_recording(tmp_path / "rec")
+    for uid, df in out.items():
+        assert len(df) >= 40
+        k = df.seq.to_numpy()                       # sample counter = row of the source table
+        src = data[uid]
+        for g in ("gyro", "accel"):
+            err = np.abs(df[SENSORS[g]].to_numpy() - src[SENSORS[g]].to_numpy()[k])
+            assert err.max() <= LSB[g] / 2 + 1e-9
+    tables, report = ingest_log(tmp_path / "rec" / "raw.asc", rig)    # raw log as for CAN
+    assert report["complete"] and sorted(tables) == ["M0", "M1"]
+    with pytest.raises(RecorderError, match="cannot reach the Modbus units"):
+        Recorder({**rig, "channel": f"127.0.0.1:{port}"}, tmp_path / "down").start()
+
+
 # ----------------------------------------------------------------------------- ingest
 def write_log(path, writer, msgs, **kwargs):
     w = writer(path, **kwargs)
