@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "pipeline.demo",
     "pipeline.sweep_cli",
     "pipeline.acquire",
+    "pipeline.report_cli",
 ]
 
 

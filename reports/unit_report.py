@@ -1,13 +1,21 @@
-"""Minimal per-unit HTML report from a calibration file (dict).
+"""Per-unit calibration report: one self-contained HTML page, and the same as PDF.
 
-Self-contained: figures are inline PNG (base64).  Computes nothing the models
-own: curves are evaluated from the stored polynomial coefficients.
+``write_unit_report(report_data, html_path, pdf_path=None)`` renders the
+plain dict built by :func:`pipeline.report_data.unit_report_data` (format
+``thermocal.report.unit``; the shape is documented there).  Every number and
+curve comes from that dict: this module draws and lays out, it evaluates no
+model.  A bare calibration file dict (format ``thermocal.calibration``) is
+accepted too and gives a summary-only page (no samples, so no figures).
+
+Sections: summary (pass/fail with reasons, models chosen, validity range),
+temperature models per sensor axis (bias vs temperature with heating and
+cooling branches and the linear and parabolic fits, residual after
+compensation, hysteresis), magnetic calibration (raw and calibrated samples on
+xy/xz/yz with the fitted ellipse, direction coverage, heading error versus
+heading per method, orientation-independence table) and acquisition quality.
 """
 from __future__ import annotations
 
-import base64
-import html
-import io
 from pathlib import Path
 
 import matplotlib
@@ -18,75 +26,419 @@ import numpy as np  # noqa: E402
 
 from acquisition.samples import write_text_atomic  # noqa: E402
 
+from .page import (COLORS, CYCLE, FigureSink, badge, esc, fmt, kv_table, no_data,  # noqa: E402
+                   page, pdf_pages, table, text_page)
 
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return base64.b64encode(buf.getvalue()).decode()
-
-
-def _poly(coeffs, dT):
-    return np.polyval(list(reversed(coeffs)), dT)
+FORMAT = "thermocal.report.unit"
+SENSOR_TITLES = {"gyro": "Gyroscope", "accel": "Accelerometer", "mag": "Magnetometer"}
+PLANES = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
+METHOD_COLORS = {"raw": COLORS["raw"], "hard iron": COLORS["hard iron"],
+                 "9-parameter": COLORS["9-parameter"], "12-parameter": COLORS["12-parameter"]}
 
 
-def gyro_figure(cal: dict) -> str | None:
-    g = cal.get("gyro")
-    if not g or not cal.get("temp_range_c"):
-        return None
-    lo, hi = cal["temp_range_c"]
-    T = np.linspace(lo, hi, 200)
-    fits = g.get("fits") or {}
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2), sharex=True)
-    for k, (ax, a) in enumerate(zip(axes, "xyz")):
-        for order, style in (("1", "--"), ("2", "-")):
-            m = fits.get(order) or fits.get(int(order))
-            if m:
-                ax.plot(T, np.degrees(_poly(m["coeffs"][k], T - m["t_ref_c"])), style,
-                        label="linear" if order == "1" else "parabolic")
-        ax.set_title(f"gyro {a} bias vs temperature")
-        ax.set_xlabel("unit temperature (°C)")
-        ax.set_ylabel("bias (°/s)")
-        ax.legend()
-    return _png(fig)
+def _a(x) -> np.ndarray:
+    return np.asarray(x if x is not None else [], dtype=float)
 
 
-def render_unit_report(cal: dict) -> str:
+# ----------------------------------------------------------------------------- figures
+def thermal_figure(sensor: str, th: dict):
+    """Rows = axes; columns: bias vs T (branches + fits), residual, hysteresis."""
+    axes_names = list(th.get("axes") or th["per_axis"].keys())
+    unit = th.get("unit", "")
+    fig, grid = plt.subplots(len(axes_names), 3, figsize=(12.5, 2.9 * len(axes_names) + 0.6),
+                             squeeze=False, constrained_layout=True)
+    fig.suptitle(f"{SENSOR_TITLES.get(sensor, sensor)}: bias versus unit temperature",
+                 fontsize=13, weight="bold")
+    for row, name in zip(grid, axes_names):
+        d = th["per_axis"][name]
+        ax0, ax1, ax2 = row
+        for branch in ("heating", "cooling"):
+            b = d.get(branch) or {}
+            if len(b.get("temp_c") or []):
+                ax0.plot(b["temp_c"], b["value"], "o", ms=3.5, color=COLORS[branch],
+                         label=f"{branch} (binned median)", alpha=.85)
+        chosen = d.get("chosen")
+        for fit_name, style in (("linear", "--"), ("parabolic", "-"), ("cubic", ":"),
+                                ("model", "-")):
+            f = (d.get("fits") or {}).get(fit_name)
+            if f and len(f.get("temp_c") or []):
+                label = ("calibration model" if fit_name == "model" else
+                         fit_name + (" (chosen)" if fit_name == chosen else ""))
+                ax0.plot(f["temp_c"], f["value"], style, lw=2 if fit_name == chosen else 1.4,
+                         color=COLORS.get(fit_name, "k"), label=label)
+        ax0.set_title(f"{sensor} {name}: bias vs temperature")
+        ax0.set_xlabel("unit temperature (°C)")
+        ax0.set_ylabel(f"bias ({unit})")
+        ax0.legend(fontsize=7.5, loc="best")
+        ax0.grid(alpha=.3)
+        res = d.get("residual") or {}
+        for branch in ("heating", "cooling"):
+            b = res.get(branch) or {}
+            if len(b.get("temp_c") or []):
+                ax1.plot(b["temp_c"], b["value"], "o-", ms=3, lw=.8, color=COLORS[branch],
+                         label=branch)
+        ax1.axhline(0, color="k", lw=.7)
+        ax1.set_title(f"{sensor} {name}: residual after compensation "
+                      f"(RMS {fmt(d.get('residual_rms'), 2)} {unit})")
+        ax1.set_xlabel("unit temperature (°C)")
+        ax1.set_ylabel(f"residual ({unit})")
+        ax1.grid(alpha=.3)
+        if ax1.lines[1:]:
+            ax1.legend(fontsize=7.5, loc="best")
+        hy = d.get("hysteresis") or {}
+        if len(hy.get("temp_c") or []):
+            ax2.plot(hy["temp_c"], hy["value"], "s-", ms=3, color=COLORS["parabolic"],
+                     label="heating − cooling")
+            ax2.legend(fontsize=7.5, loc="best")
+        else:
+            ax2.text(.5, .5, "no overlap of heating\nand cooling branches",
+                     ha="center", va="center", transform=ax2.transAxes, color="#777")
+        ax2.axhline(0, color="k", lw=.7)
+        ax2.set_title(f"{sensor} {name}: hysteresis (max {fmt(d.get('hysteresis_max'), 2)} "
+                      f"{unit})")
+        ax2.set_xlabel("unit temperature (°C)")
+        ax2.set_ylabel(f"heating − cooling ({unit})")
+        ax2.grid(alpha=.3)
+    return fig
+
+
+def projections_figure(mag: dict):
+    unit = mag.get("unit", "µT")
+    samples, ell = mag.get("samples") or {}, mag.get("ellipse") or {}
+    kinds = [k for k in ("raw", "calibrated") if len(samples.get(k) or [])]
+    fig, grid = plt.subplots(len(kinds), 3, figsize=(12.5, 4.1 * len(kinds) + .5),
+                             squeeze=False, constrained_layout=True)
+    fig.suptitle("Magnetometer samples projected on the coordinate planes",
+                 fontsize=13, weight="bold")
+    for row, kind in zip(grid, kinds):
+        pts = _a(samples[kind])
+        for ax, (plane, i, j) in zip(row, PLANES):
+            ax.plot(pts[:, i], pts[:, j], ".", ms=2, alpha=.45,
+                    color=COLORS["raw" if kind == "raw" else "calibrated"],
+                    label=f"{kind} samples")
+            e = (ell.get(kind) or {}).get(plane)
+            if e:
+                ax.plot(e[0], e[1], "-", lw=1.8, color=COLORS["fit"],
+                        label="fitted ellipse" if kind == "raw" else "sphere |B| = field")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_title(f"{kind}: {plane} plane")
+            ax.set_xlabel(f"{'mag' if kind == 'raw' else 'body'} {plane[0]} ({unit})")
+            ax.set_ylabel(f"{'mag' if kind == 'raw' else 'body'} {plane[1]} ({unit})")
+            ax.grid(alpha=.3)
+            ax.legend(fontsize=7.5, loc="upper right")
+    return fig
+
+
+def coverage_figure(cov: dict):
+    counts = _a(cov["counts"])
+    az, sel = _a(cov["az_edges_deg"]), _a(cov["sin_el_edges"])
+    fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
+    shown = np.where(counts > 0, counts, np.nan)
+    mesh = ax.pcolormesh(az, sel, shown.T, cmap="viridis", shading="flat")
+    cb = fig.colorbar(mesh, ax=ax)
+    cb.set_label(f"samples per cell ({cov.get('what', 'samples')})")
+    ax.set_xlabel("azimuth of the field in the body frame (°)")
+    ax.set_ylabel("sin(elevation)  (equal-area)")
+    ax.set_title(f"Direction coverage: {fmt(100 * float(cov.get('fraction', 0)), 3)} % of the "
+                 f"sphere seen (empty cells white)")
+    ax.set_xlim(az[0], az[-1])
+    ax.set_ylim(sel[0], sel[-1])
+    ax.plot([], [], "s", color=plt.get_cmap("viridis")(0.7), label="direction seen")
+    ax.legend(fontsize=8, loc="lower right")
+    return fig
+
+
+def heading_figure(hd: dict):
+    """All methods on top; below, the same without 'raw' (zoomed on the calibrated ones)."""
+    methods = [(k, m) for k, m in (hd.get("methods") or {}).items()
+               if len(m.get("heading_deg") or [])]
+    fig, axs = plt.subplots(2, 1, figsize=(11, 7.2), sharex=True, constrained_layout=True,
+                            gridspec_kw={"height_ratios": [1, 1]})
+    fig.suptitle(f"Heading error versus heading per calibration method "
+                 f"(reference: {hd.get('reference', '?')})", fontsize=12, weight="bold")
+    for ax, with_raw in zip(axs, (True, False)):
+        for k, (name, m) in enumerate(methods):
+            if name == "raw" and not with_raw:
+                continue
+            color = METHOD_COLORS.get(name, CYCLE[k % len(CYCLE)])
+            ax.plot(m["heading_deg"], m["error_deg"], "o", ms=3, alpha=.55, color=color)
+            if len(m.get("curve_heading_deg") or []):
+                ax.plot(m["curve_heading_deg"], m["curve_error_deg"], "-", lw=1.8, color=color)
+            ax.plot([], [], "o-", color=color, label=f"{name} (RMS {fmt(m.get('rms_deg'), 2)}°)")
+        ax.axhline(0, color="k", lw=.7)
+        ax.set_xlim(0, 360)
+        ax.set_xticks(range(0, 361, 45))
+        ax.set_ylabel("heading error (°)")
+        ax.set_title("all methods" if with_raw else "calibrated methods only (zoom)",
+                     fontsize=10)
+        ax.grid(alpha=.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axs[-1].set_xlabel("heading (° clockwise from magnetic north)")
+    return fig
+
+
+def acquisition_figure(acq: dict):
+    s = acq["series"]
+    t = _a(s["time_s"])
+    scale, tunit = (60.0, "min") if t.size and t[-1] > 600 else (1.0, "s")
+    rows = [k for k in ("temp_c", "temp_rate_c_per_min", "sample_rate_hz") if len(s.get(k) or [])]
+    fig, axs = plt.subplots(len(rows), 1, figsize=(11, 2.5 * len(rows) + .5), sharex=True,
+                            squeeze=False, constrained_layout=True)
+    fig.suptitle("Acquisition: temperature and rates versus time", fontsize=13, weight="bold")
+    for ax, key in zip(axs[:, 0], rows):
+        if key == "temp_c":
+            ax.plot(t / scale, s["temp_c"], color=COLORS["heating"], lw=1.2,
+                    label="unit temperature")
+            if len(s.get("chamber_c") or []):
+                ax.plot(t / scale, s["chamber_c"], color="#777", lw=1, ls="--",
+                        label="chamber / air")
+            ax.set_ylabel("temperature (°C)")
+            ax.set_title("temperature")
+        elif key == "temp_rate_c_per_min":
+            ax.plot(t / scale, s[key], color=COLORS["cooling"], lw=1.1,
+                    label="dT/dt (smoothed)")
+            ax.axhline(0, color="k", lw=.6)
+            ax.set_ylabel("rate (°C/min)")
+            ax.set_title("temperature rate of change")
+        else:
+            tr = _a(s.get("sample_rate_time_s") or s["time_s"])
+            ax.plot(tr / scale, s[key], color=COLORS["linear"], lw=1.1, label="sample rate")
+            ax.set_ylabel("rate (Hz)")
+            ax.set_title("sample rate (dips = dropped frames)")
+        for b in s.get("recording_starts_s") or []:
+            if b > 0:
+                ax.axvline(b / scale, color="#aaa", lw=.8, ls=":")
+        ax.grid(alpha=.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axs[-1, 0].set_xlabel(f"time ({tunit})")
+    return fig
+
+
+# ----------------------------------------------------------------------------- sections
+def _summary_html(d: dict) -> str:
+    s = d.get("summary") or {}
+    ok = s.get("pass")
+    vr = s.get("validity_range_c")
+    rows = [("unit", esc(d.get("unit_id"))), ("result", badge(ok)),
+            ("validity range", esc(f"{vr[0]:.1f} … {vr[1]:.1f} °C" if vr else "–")),
+            ("reference temperature T_ref", esc(f"{s['t_ref_c']:.1f} °C"
+                                                if s.get("t_ref_c") is not None else "–")),
+            ("sensors calibrated", esc(", ".join(s.get("sensors") or []) or "none")),
+            ("recordings", esc(", ".join(s.get("recordings") or []) or "–"))]
+    out = [kv_table(rows, raw_html=True)]
+    reasons = s.get("reasons") or []
+    if reasons:
+        out.append("<h3>Reasons for failure</h3><ul>" +
+                   "".join(f'<li class="bad">{esc(r)}</li>' for r in reasons) + "</ul>")
+    elif ok:
+        out.append('<p class="good">Every acceptance check passed.</p>')
+    models = s.get("models") or []
+    if models:
+        out.append("<h3>Models chosen</h3>")
+        out.append(table(["sensor", "model", "evidence"],
+                         [(m.get("sensor"), m.get("model"), m.get("evidence")) for m in models]))
+    checks = s.get("checks") or []
+    if checks:
+        out.append("<h3>Acceptance checks</h3>")
+        out.append(table(["sensor", "check", "value", "limit", "result"],
+                         [(c.get("sensor"), c.get("check"), c.get("value"), c.get("limit"),
+                           badge(c.get("pass"))) for c in checks],
+                         numeric=[False, False, True, False, False], raw_html=True))
+    return "\n".join(out)
+
+
+def _thermal_table(sensor: str, th: dict) -> str:
+    unit = th.get("unit", "")
+    rows = []
+    for name, d in th["per_axis"].items():
+        rows.append((f"{sensor} {name}", d.get("chosen"), d.get("tempco"),
+                     d.get("residual_rms"), d.get("residual_max"), d.get("hysteresis_max")))
+    return table(["axis", "model", f"tempco at T_ref ({unit}/°C)",
+                  f"residual RMS ({unit})", f"residual max ({unit})",
+                  f"hysteresis max ({unit})"], rows,
+                 numeric=[False, False, True, True, True, True])
+
+
+def _magnetic_html(mag: dict, sink: FigureSink) -> str:
+    out = []
+    rows = [("method", mag.get("method")), ("field magnitude seen (µT)", mag.get("field_ut")),
+            ("dip angle seen (°)", mag.get("dip_deg")),
+            ("residual |B| RMS after calibration (µT)", mag.get("residual_rms_ut"))]
+    out.append(kv_table([r for r in rows if r[1] is not None]))
+    if mag.get("samples"):
+        out.append(sink.add(projections_figure(mag),
+                            "magnetometer raw and calibrated samples on xy, xz, yz",
+                            f"{mag.get('n_shown', '')} of {mag.get('n_samples', '')} samples "
+                            "shown (evenly subsampled). Raw: the fitted ellipsoid's outline at "
+                            f"{fmt(mag.get('ellipse_temp_c'), 3)} °C; calibrated: the sphere "
+                            "of the field magnitude."))
+    if mag.get("coverage"):
+        out.append("<h3>Direction coverage</h3>")
+        out.append(sink.add(coverage_figure(mag["coverage"]),
+                            "coverage of field directions in the body frame",
+                            mag["coverage"].get("note")))
+    hd = mag.get("heading")
+    out.append("<h3>Heading error versus heading</h3>")
+    if hd and hd.get("methods"):
+        out.append(sink.add(heading_figure(hd), "heading error versus heading per method",
+                            hd.get("note")))
+        out.append(table(["method", "heading RMS error (°)", "max |error| (°)", "points"],
+                         [(k, m.get("rms_deg"), m.get("max_deg"), len(m.get("error_deg") or []))
+                          for k, m in hd["methods"].items()],
+                         numeric=[False, True, True, True]))
+    else:
+        out.append(no_data((hd or {}).get("note") or "no heading comparison available"))
+    oi = mag.get("orientation")
+    out.append("<h3>Orientation independence</h3>")
+    if oi and oi.get("rows"):
+        worst = oi.get("worst") or {}
+        out.append(f"<p>Calibrated once, heading evaluated in each of the {len(oi['rows'])} "
+                   f"axis-aligned mountings without recalibrating "
+                   f"(reference: {esc(oi.get('reference'))}). Worst mounting: "
+                   f"<b>{esc(worst.get('mounting'))}</b>, RMS {esc(fmt(worst.get('rms_deg')))}°; "
+                   f"mean RMS {esc(fmt(oi.get('mean_rms_deg')))}°.</p>")
+        out.append(table(["mounting", "heading RMS error (°)", "max |error| (°)"],
+                         [(r["mounting"], r["rms_deg"], r["max_deg"]) for r in oi["rows"]],
+                         numeric=[False, True, True], sortable=True, table_id="orientation"))
+    else:
+        out.append(no_data((oi or {}).get("note") or "no orientation-independence test "
+                           "available"))
+    return "\n".join(out)
+
+
+def _acquisition_html(acq: dict, sink: FigureSink) -> str:
+    span = acq.get("temp_span_c")
+    rows = [("samples", acq.get("n_samples")), ("duration (s)", acq.get("duration_s")),
+            ("median sample rate (Hz)", acq.get("rate_hz")),
+            ("dropped frames (estimated from time gaps)", acq.get("dropped_frames")),
+            ("gaps (> 1.5 sample periods)", acq.get("gaps")),
+            ("largest gap (s)", acq.get("largest_gap_s")),
+            ("temperature span (°C)",
+             f"{span[0]:.1f} … {span[1]:.1f} ({span[1] - span[0]:.1f} °C)" if span else None),
+            ("static samples (fraction)", acq.get("static_fraction"))]
+    out = [kv_table([r for r in rows if r[1] is not None])]
+    recs = acq.get("recordings") or []
+    if len(recs) > 1:
+        out.append(table(["recording", "samples", "duration (s)", "rate (Hz)", "dropped",
+                          "T min (°C)", "T max (°C)"],
+                         [(r.get("name"), r.get("n_samples"), r.get("duration_s"),
+                           r.get("rate_hz"), r.get("dropped_frames"), r.get("temp_min_c"),
+                           r.get("temp_max_c")) for r in recs],
+                         numeric=[False] + [True] * 6))
+    if acq.get("series"):
+        out.append(sink.add(acquisition_figure(acq), "temperature and rates versus time",
+                            "Dotted vertical lines: start of the next recording."))
+    return "\n".join(out)
+
+
+def _from_calibration(cal: dict) -> dict:
+    """A summary-only report dict read straight from a calibration file dict."""
     qc = cal.get("qc") or {}
-    status = "PASS" if qc.get("pass", True) else "FAIL"
-    reasons = "".join(f"<li>{html.escape(r)}</li>" for r in qc.get("reasons", []))
-    rows = [("unit", cal["unit_id"]), ("status", status),
-            ("validity range (°C)", "–".join(f"{v:.1f}" for v in cal.get("temp_range_c") or [])),
-            ("reference temperature (°C)", f"{cal['t_ref_c']:.1f}"),
-            ("sensors", ", ".join(s for s in ("gyro", "accel", "mag") if cal.get(s)))]
+    models = []
     if cal.get("gyro"):
-        rows.append(("gyro model order", str(cal["gyro"]["model"]["order"])))
+        order = ((cal["gyro"].get("model") or {}).get("order"))
+        models.append({"sensor": "gyro", "model": f"bias(T) polynomial order {order}",
+                       "evidence": ""})
     if cal.get("mag"):
-        m = cal["mag"]
-        rows.append(("magnetic method", str(m.get("method"))))
-        if m.get("field_ut") is not None:
-            rows.append(("field magnitude seen (µT)", f"{m['field_ut']:.2f}"))
-    table = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
-                    for k, v in rows)
-    img = gyro_figure(cal)
-    fig = (f'<img alt="gyro bias versus temperature" src="data:image/png;base64,{img}">'
-           if img else "")
+        models.append({"sensor": "mag", "model": str(cal["mag"].get("method")), "evidence": ""})
     prov = cal.get("provenance") or {}
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8">
-<title>thermocal unit {html.escape(cal['unit_id'])}</title>
-<style>body{{font-family:sans-serif;margin:2em}} th{{text-align:left;padding-right:1em}}
-img{{max-width:100%}}</style></head><body>
-<h1>Calibration report: unit {html.escape(cal['unit_id'])}</h1>
-<table>{table}</table>
-{f'<h2>Reasons</h2><ul>{reasons}</ul>' if reasons else ''}
-<h2>Gyro bias versus temperature</h2>
-{fig}
-<p>thermocal {html.escape(str(prov.get('software_version', '')))},
-created {html.escape(str(prov.get('created_utc', '')))}</p>
-</body></html>
-"""
+    return {"format": FORMAT, "version": 1, "unit_id": cal.get("unit_id"),
+            "created_utc": prov.get("created_utc"),
+            "software_version": prov.get("software_version"),
+            "summary": {"pass": qc.get("pass", True), "reasons": qc.get("reasons", []),
+                        "t_ref_c": cal.get("t_ref_c"), "validity_range_c": cal.get("temp_range_c"),
+                        "sensors": [s for s in ("gyro", "accel", "mag") if cal.get(s)],
+                        "models": models},
+            "note": "Summary only: built from the calibration file without its recordings. "
+                    "Run 'thermocal report unit CAL.json SAMPLES... -o OUT.html' for the "
+                    "figures."}
 
 
-def write_unit_report(cal: dict, path: str | Path) -> None:
-    write_text_atomic(path, render_unit_report(cal))
+def render_unit_report(data: dict, pdf=None) -> str:
+    """HTML of the per-unit report; figures also go to ``pdf`` (a PdfPages) if given."""
+    if isinstance(data, dict) and data.get("format") == "thermocal.calibration":
+        data = _from_calibration(data)
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise ValueError(f"unit report: expected a '{FORMAT}' dict (from "
+                         "pipeline.report_data.unit_report_data) or a calibration file dict")
+    sink = FigureSink(pdf)
+    uid = str(data.get("unit_id"))
+    _pdf_summary(pdf, data)
+    sections = [("summary", "Summary", _summary_html(data))]
+    if data.get("note"):
+        sections[0] = ("summary", "Summary", sections[0][2] + no_data(data["note"]))
+    thermal = data.get("thermal") or {}
+    if thermal:
+        parts = []
+        for sensor, th in thermal.items():
+            parts.append(f"<h3>{esc(SENSOR_TITLES.get(sensor, sensor))}</h3>")
+            parts.append(_thermal_table(sensor, th))
+            parts.append(sink.add(thermal_figure(sensor, th),
+                                  f"{sensor} bias versus temperature per axis",
+                                  th.get("note")))
+        sections.append(("thermal", "Temperature models", "\n".join(parts)))
+    if data.get("magnetic"):
+        sections.append(("magnetic", "Magnetic calibration", _magnetic_html(data["magnetic"],
+                                                                           sink)))
+    if data.get("acquisition"):
+        sections.append(("acquisition", "Acquisition quality",
+                         _acquisition_html(data["acquisition"], sink)))
+    body = [f"<h1>Calibration report: unit {esc(uid)} "
+            f"{badge(((data.get('summary') or {}).get('pass')))}</h1>"]
+    for anchor, title, html_ in sections:
+        body.append(f'<section id="{anchor}"><h2>{esc(title)}</h2>\n{html_}</section>')
+    footer = (f"thermocal {esc(data.get('software_version') or '')} · report created "
+              f"{esc(data.get('created_utc') or '')} · calibration file "
+              f"{esc(data.get('calibration_file') or '–')}")
+    return page(f"thermocal unit {uid}", "\n".join(body), footer=footer,
+                toc=[(a, t) for a, t, _ in sections])
+
+
+def _pdf_summary(pdf, data: dict) -> None:
+    if pdf is None:
+        return
+    s = data.get("summary") or {}
+    vr = s.get("validity_range_c")
+    lines = [f"# Result: {'PASS' if s.get('pass') else 'FAIL'}"]
+    lines += [f"  • {r}" for r in s.get("reasons") or []]
+    lines += ["", "# Validity", f"  temperature range: "
+              f"{f'{vr[0]:.1f} … {vr[1]:.1f} °C' if vr else '–'};  T_ref "
+              f"{fmt(s.get('t_ref_c'))} °C",
+              f"  sensors: {', '.join(s.get('sensors') or [])}",
+              f"  recordings: {', '.join(s.get('recordings') or [])}", "", "# Models chosen"]
+    lines += [f"  {m.get('sensor')}: {m.get('model')}" + (f"  ({m['evidence']})"
+                                                          if m.get("evidence") else "")
+              for m in s.get("models") or []]
+    for sensor, th in (data.get("thermal") or {}).items():
+        lines += ["", f"# {SENSOR_TITLES.get(sensor, sensor)} ({th.get('unit')})"]
+        for name, d in th["per_axis"].items():
+            lines.append(f"  {name}: {d.get('chosen')}, tempco {fmt(d.get('tempco'))}/°C, "
+                         f"residual RMS {fmt(d.get('residual_rms'))}, max "
+                         f"{fmt(d.get('residual_max'))}, hysteresis max "
+                         f"{fmt(d.get('hysteresis_max'))}")
+    mag = data.get("magnetic") or {}
+    if mag:
+        lines += ["", "# Magnetic", f"  method {mag.get('method')}, field "
+                  f"{fmt(mag.get('field_ut'))} µT, dip {fmt(mag.get('dip_deg'))}°"]
+        for k, m in ((mag.get("heading") or {}).get("methods") or {}).items():
+            lines.append(f"  heading RMS error {k}: {fmt(m.get('rms_deg'))}°")
+        worst = (mag.get("orientation") or {}).get("worst")
+        if worst:
+            lines.append(f"  worst mounting {worst['mounting']}: RMS {fmt(worst['rms_deg'])}°")
+    acq = data.get("acquisition") or {}
+    if acq:
+        lines += ["", "# Acquisition", f"  {acq.get('n_samples')} samples, "
+                  f"{fmt(acq.get('duration_s'))} s at {fmt(acq.get('rate_hz'))} Hz, "
+                  f"{acq.get('dropped_frames')} dropped frames"]
+    lines += ["", f"thermocal {data.get('software_version') or ''}, created "
+              f"{data.get('created_utc') or ''}"]
+    text_page(pdf, f"Calibration report: unit {data.get('unit_id')}", lines)
+
+
+def write_unit_report(report_data: dict, html_path: str | Path,
+                      pdf_path: str | Path | None = None) -> None:
+    """Write the HTML report (and the PDF when ``pdf_path`` is given), atomically."""
+    uid = (report_data or {}).get("unit_id")
+    with pdf_pages(pdf_path, f"thermocal calibration report, unit {uid}") as pdf:
+        text = render_unit_report(report_data, pdf)
+    write_text_atomic(html_path, text)

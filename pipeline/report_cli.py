@@ -1,0 +1,176 @@
+"""``thermocal report unit|fleet|drift``: self-contained HTML (and PDF) reports.
+
+    thermocal report unit CAL.json SAMPLES... -o OUT.html [--pdf OUT.pdf]
+    thermocal report fleet CAL.json|DIR... -o fleet.html
+    thermocal report drift RUN1.json RUN2.json... -o drift.html [--samples RUN=FILE]
+
+The data each report shows is gathered by :mod:`pipeline.report_data`; the
+HTML/PDF is drawn by :mod:`reports`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .commands import load_calibration, read_recordings
+from .config import load_params
+
+
+def _truth_for(paths: list[str], mode: str) -> dict | None:
+    """Simulator truth beside each recording (``<stem>.truth.json``), keyed by file name."""
+    if mode == "none":
+        return None
+    out = {}
+    for p in map(Path, paths):
+        tp = p.with_name(p.stem + ".truth.json")
+        if not tp.exists():
+            if mode == "require":
+                raise ValueError(f"{tp}: truth file not found (--truth require); pass "
+                                 "--truth auto to go without")
+            return None
+        try:
+            out[p.name] = json.loads(tp.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{tp}: not valid JSON ({exc}); regenerate it or pass --truth none") \
+                from None
+    return out or None
+
+
+def _params(args) -> dict:
+    return load_params(args.params)
+
+
+def _write_json(args, data: dict) -> None:
+    if args.json:
+        from acquisition.samples import write_json_atomic
+        write_json_atomic(args.json, data)
+
+
+def cmd_unit(args) -> int:
+    from reports.unit_report import write_unit_report
+
+    from .report_data import unit_report_data
+
+    params = _params(args)
+    cal = load_calibration(args.calibration)
+    df = read_recordings(args.samples, drop_nan=args.drop_nan)
+    data = unit_report_data(cal, df, params, truth=_truth_for(args.samples, args.truth),
+                            calibration_file=str(args.calibration))
+    _write_json(args, data)
+    write_unit_report(data, args.output, args.pdf)
+    status = "PASS" if data["summary"]["pass"] else "FAIL"
+    print(f"{args.output}: unit {cal.unit_id} report ({status})"
+          + (f", PDF {args.pdf}" if args.pdf else ""))
+    return 0
+
+
+def calibration_files(items: list[str]) -> list[Path]:
+    """Calibration JSON files from files and folders (folders searched recursively)."""
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            for f in sorted(p.rglob("*.json")):
+                try:
+                    head = json.loads(f.read_text(encoding="utf-8"))
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    continue
+                if isinstance(head, dict) and head.get("format") == "thermocal.calibration":
+                    out.append(f)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise ValueError(f"{p}: calibration file or folder not found")
+    if not out:
+        raise ValueError(f"{', '.join(items)}: no calibration files (format "
+                         "thermocal.calibration) found")
+    return out
+
+
+def cmd_fleet(args) -> int:
+    from reports.fleet_report import write_fleet_report
+
+    from .report_data import fleet_report_data
+
+    files = calibration_files(args.calibrations)
+    cals = [(load_calibration(f), str(f)) for f in files]
+    data = fleet_report_data(cals, _params(args), title=args.title,
+                             source=", ".join(args.calibrations))
+    _write_json(args, data)
+    write_fleet_report(data, args.output)
+    print(f"{args.output}: {data['n_units']} units, yield {100 * data['yield']:.1f} %, "
+          f"{len(data['failed'])} failed")
+    return 0
+
+
+def cmd_drift(args) -> int:
+    from reports.drift_report import write_drift_report
+
+    from .report_data import drift_report_data
+
+    files = calibration_files(args.calibrations)
+    cals = [(load_calibration(f), str(f)) for f in files]
+    samples = {}
+    for item in args.samples or []:
+        run, sep, paths = item.partition("=")
+        if not sep or not paths:
+            raise ValueError(f"--samples {item}: write RUN=FILE[,FILE...] (RUN is the "
+                             "calibration file name without .json)")
+        samples[run] = read_recordings(paths.split(","))
+    known = {Path(f).stem for f in files} | {str((c.provenance or {}).get("run_id"))
+                                             for c, _ in cals}
+    for run in samples:
+        if run not in known:
+            raise ValueError(f"--samples {run}=…: no calibration of run '{run}' given (runs: "
+                             f"{', '.join(sorted(Path(f).stem for f in files))})")
+    data = drift_report_data(cals, samples or None, _params(args))
+    _write_json(args, data)
+    write_drift_report(data, args.output)
+    print(f"{args.output}: unit {data['unit_id']}, {len(data['runs'])} runs")
+    return 0
+
+
+def add_parser(sub) -> None:
+    f = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("report", help="per-unit, fleet and drift reports (self-contained HTML)",
+                       description="Write self-contained HTML reports (figures inline, readable "
+                       "offline); the per-unit report also as PDF.")
+    rs = p.add_subparsers(dest="report", metavar="KIND")
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+    u = rs.add_parser("unit", formatter_class=f, help="one unit's calibration report",
+                      description="Summary (pass/fail, reasons, models, validity range), "
+                      "bias vs temperature per axis, magnetic figures, acquisition quality.")
+    u.add_argument("calibration", help="calibration file from 'thermocal fit'")
+    u.add_argument("samples", nargs="+", help="the recordings it was fitted on")
+    u.add_argument("-o", "--output", required=True, help="HTML file to write")
+    u.add_argument("--pdf", help="also write the report as PDF here")
+    u.add_argument("--params", help="params.yaml used for the fit (default: built-in)")
+    u.add_argument("--truth", choices=["auto", "none", "require"], default="auto",
+                   help="use simulator truth files (<recording>.truth.json) when present")
+    u.add_argument("--json", help="also write the report data (JSON) here")
+    u.add_argument("--drop-nan", action="store_true", help="drop rows with NaN instead of failing")
+    u.set_defaults(func=cmd_unit)
+
+    fl = rs.add_parser("fleet", formatter_class=f, help="fleet report over many units",
+                       description="Distributions of key coefficients with limits and outliers, "
+                       "yield, and a sortable table of failed units with reasons.")
+    fl.add_argument("calibrations", nargs="+", help="calibration files or folders of them")
+    fl.add_argument("-o", "--output", required=True, help="HTML file to write")
+    fl.add_argument("--params", help="params.yaml (acceptance limits)")
+    fl.add_argument("--title", default="Fleet report", help="report title")
+    fl.add_argument("--json", help="also write the report data (JSON) here")
+    fl.set_defaults(func=cmd_fleet)
+
+    d = rs.add_parser("drift", formatter_class=f, help="one unit across its calibration runs",
+                      description="Parameter changes across runs with their uncertainty and, "
+                      "given each run's recordings, the cross-apply test.")
+    d.add_argument("calibrations", nargs="+", help="calibration files of one unit (one per run)")
+    d.add_argument("-o", "--output", required=True, help="HTML file to write")
+    d.add_argument("--samples", action="append", metavar="RUN=FILE[,FILE]",
+                   help="recordings of a run (RUN = calibration file name without .json); "
+                   "repeat per run")
+    d.add_argument("--params", help="params.yaml")
+    d.add_argument("--json", help="also write the report data (JSON) here")
+    d.set_defaults(func=cmd_drift)

@@ -1,0 +1,909 @@
+"""Everything a report shows, gathered into plain dicts (the reports only draw them).
+
+Three builders, each returning a JSON-safe dict (lists, floats, str, bool,
+None) that :mod:`reports` renders without evaluating any model:
+
+``unit_report_data(cal, samples, params=None, truth=None)``  format ``thermocal.report.unit``
+``fleet_report_data(cals, params=None)``                     format ``thermocal.report.fleet``
+``drift_report_data(cals, samples=None, params=None)``       format ``thermocal.report.drift``
+
+The numbers come from the models (``models.thermal``, ``models.accel``,
+``models.magnetic``, ``models.heading``, ``models.segmentation``); this module
+bins, subsamples and converts to display units (gyro °/s, accel mg, mag µT).
+
+Unit report dict (``thermocal.report.unit``, version 1)::
+
+    unit_id, created_utc, software_version, calibration_file
+    summary:  pass, reasons [str], t_ref_c, validity_range_c [lo, hi], sensors [str],
+              recordings [str], models [{sensor, model, evidence}],
+              checks [{sensor, check, value, limit, pass}]
+    thermal:  {sensor: {unit, axes [str], note, per_axis: {axis: {
+                 heating|cooling|steady: {temp_c [..], value [..]}   binned medians
+                 fits: {linear|parabolic|cubic|model: {temp_c [..], value [..]}}
+                 chosen: fit name drawn as the model
+                 residual: {heating|cooling|steady: {temp_c, value}}  after compensation
+                 residual_rms, residual_max, tempco (unit/°C at T_ref)
+                 hysteresis: {temp_c, value} (heating − cooling), hysteresis_max}}}}
+    magnetic: unit, method, field_ut, dip_deg, residual_rms_ut, n_samples, n_shown,
+              samples {raw|calibrated: [[x, y, z], ...]},
+              ellipse {raw|calibrated: {xy|xz|yz: [[u...], [v...]]}}, ellipse_temp_c,
+              coverage {az_edges_deg, sin_el_edges, counts [[..]], fraction, what, note},
+              heading {reference, note, methods {name: {heading_deg, error_deg,
+                       curve_heading_deg, curve_error_deg, rms_deg, max_deg}}},
+              orientation {reference, rows [{mounting, rms_deg, max_deg}], worst,
+                           mean_rms_deg} or {note}
+    acquisition: n_samples, duration_s, rate_hz, dropped_frames, gaps, largest_gap_s,
+              temp_span_c [lo, hi], static_fraction,
+              recordings [{name, n_samples, duration_s, rate_hz, dropped_frames,
+                           temp_min_c, temp_max_c}],
+              series {time_s, temp_c, chamber_c, temp_rate_c_per_min, sample_rate_hz,
+                      recording_starts_s}
+
+Fleet dict (``thermocal.report.fleet``): title, n_units, n_pass, yield, source,
+run_rule, outlier_rule, reason_counts {reason: n},
+coefficients [{name, label, group, unit, unit_ids, values, limits [lo, hi] | None,
+median, robust_sigma, min, max, outliers [unit_id]}],
+failed [{unit_id, run_id, time, reasons}].
+
+Drift dict (``thermocal.report.drift``): unit_id, runs [{run_id, time, pass,
+reasons, software_version}], parameters [{name, label, group, unit, values
+[per run], sigma [per run] | None, first, last, change, change_sigma, z,
+max_step}], cross_apply [{cal_run, data_run, heading_rms_deg,
+gyro_bias_rms_dps}] | None, cross_apply_note, summary {..}.
+"""
+from __future__ import annotations
+
+import math
+import re
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+from models import FitError
+from models import heading as mheading
+from models import magnetic as mmag
+from models import thermal as mthermal
+from models.calibration import COLS, Calibration, _stitch_time, apply_calibration
+from models.segmentation import detect_static
+from models.thermal import _jsonable as _clean  # JSON-safe: numpy → Python, NaN → None
+
+from .config import software_version
+
+AXES = ("x", "y", "z")
+DISPLAY = {"gyro": (180.0 / np.pi, "°/s"), "accel": (1000.0 / 9.80665, "mg"),
+           "mag": (1.0, "µT")}
+HEADING_METHODS = (("hard iron", "hard_iron"), ("9-parameter", "iterative9"),
+                   ("12-parameter", "accel_dot"))
+FIT_NAMES = {1: "linear", 2: "parabolic", 3: "cubic"}
+MAX_POINTS = 1500        # samples drawn per scatter
+SERIES_POINTS = 1200     # points per time series
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _r(x, nd: int = 6):
+    """Round arrays for compact JSON (significant digits are kept by relative rounding)."""
+    a = np.asarray(x, float)
+    return [None if not math.isfinite(v) else float(f"{v:.{nd}g}") for v in a.ravel()]
+
+
+def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
+    cols = COLS[sensor]
+    return df[cols].to_numpy(float) if all(c in df.columns for c in cols) else None
+
+
+def stitched_time(df: pd.DataFrame) -> np.ndarray:
+    """Time axis running on across concatenated recordings (as the fit sees it)."""
+    t = df["time_s"].to_numpy(float)
+    return _stitch_time(t, df["recording"].to_numpy()) if "recording" in df.columns else t.copy()
+
+
+def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """0 steady, 1 heating, 2 cooling: the thermal model's own branch split."""
+    fn = getattr(mthermal, "branches", None) or getattr(mthermal, "_branches")
+    return np.asarray(fn(t, T), int)
+
+
+# ----------------------------------------------------------------------------- thermal
+def _binned(T, V, mask, br, bin_c, factor) -> dict:
+    b = mthermal.bin_by_temperature(T[mask], V[mask], bin_c, groups=br[mask])
+    out = {}
+    for g, name in ((1, "heating"), (2, "cooling"), (0, "steady")):
+        sel = b["group"] == g
+        if sel.any():
+            order = np.argsort(b["t"][sel])
+            out[name] = {"temp_c": _r(b["t"][sel][order]),
+                         "value": [_r(factor * b["v"][sel][order][:, k]) for k in range(V.shape[1])]}
+    return out
+
+
+def _per_axis(binned: dict, k: int) -> dict:
+    return {name: {"temp_c": d["temp_c"], "value": d["value"][k]} for name, d in binned.items()}
+
+
+def _curve(model, grid, k, factor) -> dict:
+    return {"temp_c": _r(grid), "value": _r(factor * model.evaluate(grid, clamp=False)[:, k])}
+
+
+def _default_bin(T: np.ndarray) -> float:
+    return float(np.clip(np.ptp(T) / 60.0, 0.25, 2.0))
+
+
+def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: float) -> np.ndarray:
+    """Per-sample bias seen through a magnitude-constrained correction.
+
+    ``model.correct(x, T)`` is affine in x at fixed T: correct(x) = L (x − b).
+    The observed bias is the raw reading minus L⁻¹ of the corrected reading
+    scaled to the known magnitude (gravity, or the field): b_obs = x − L⁻¹ f̂.
+    It equals the model bias plus the magnitude misfit along the sensed
+    direction (the only component a magnitude constraint can see).
+    """
+    n = len(raw)
+    zero = model.correct(np.zeros((n, 3)), T)
+    L = np.empty((n, 3, 3))
+    for i in range(3):
+        e = np.zeros((n, 3))
+        e[:, i] = 1.0
+        L[:, :, i] = model.correct(e, T) - zero
+    f = model.correct(raw, T)
+    fhat = magnitude * f / np.linalg.norm(f, axis=1, keepdims=True)
+    return raw - np.linalg.solve(L, fhat[:, :, None])[:, :, 0]
+
+
+def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, model_curve,
+                     residual_V, stats: dict, hyst: dict, bin_c: float, note: str) -> dict:
+    factor, unit = DISPLAY[sensor]
+    br = _branches(t, T)
+    lo, hi = float(np.min(T[mask])), float(np.max(T[mask]))
+    grid = np.linspace(lo, hi, 80)
+    binned = _binned(T, V, mask, br, bin_c, factor)
+    res_b = _binned(T, residual_V, mask, br, bin_c, factor)
+    per_axis = {}
+    for k, a in enumerate(AXES):
+        f = {name: _curve(m, grid, k, factor) for name, m in fits.items()}
+        if model_curve is not None:
+            f["model"] = {"temp_c": _r(grid), "value": _r(factor * model_curve(grid)[:, k])}
+        d = {**_per_axis(binned, k), "fits": f, "chosen": chosen,
+             "residual": _per_axis(res_b, k),
+             "residual_rms": factor * stats["residual_rms"][k],
+             "residual_max": factor * stats["residual_max"][k],
+             "tempco": factor * stats["tempco"][k]}
+        if hyst.get("available"):
+            hg = np.linspace(*hyst["overlap_c"], 40)
+            dT = hg - hyst["t_ref_c"]
+            diff = (mthermal.polyval(np.asarray(hyst["heating_coeffs"]), dT) -
+                    mthermal.polyval(np.asarray(hyst["cooling_coeffs"]), dT))[:, k]
+            d["hysteresis"] = {"temp_c": _r(hg), "value": _r(factor * diff)}
+            d["hysteresis_max"] = factor * hyst["diff_max"][k]
+        per_axis[a] = d
+    return {"unit": unit, "axes": list(AXES), "per_axis": per_axis, "note": note,
+            "bin_c": bin_c}
+
+
+def _residual_stats(R: np.ndarray, T: np.ndarray, mask: np.ndarray, bin_c: float) -> dict:
+    b = mthermal.bin_by_temperature(T[mask], R[mask], bin_c)
+    return {"residual_rms": np.sqrt(np.mean(b["v"] ** 2, axis=0)).tolist(),
+            "residual_max": np.max(np.abs(b["v"]), axis=0).tolist()}
+
+
+def _hysteresis(t, T, V, mask, t_ref, bin_c, order=2) -> dict:
+    h = mthermal.branch_difference(t, T, V, mask, t_ref_c=t_ref, bin_c=bin_c, order=order)
+    if h.get("available"):
+        h["t_ref_c"] = t_ref
+    return h
+
+
+def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
+    g = cal.gyro
+    Te = g.effective_temperature(t, T) if any(g.temperature.values()) else T
+    bin_c = float(g.bins.get("bin_c") or _default_bin(Te[mask]))
+    fits = {FIT_NAMES.get(o, f"order {o}"): m for o, m in sorted(g.fits.items())}
+    st = g.model.stats
+    stats = {"residual_rms": st["residual_rms"], "residual_max": st["residual_max"],
+             "tempco": g.model.derivative([cal.t_ref_c])[0].tolist()}
+    hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order))
+    resid = gyro - g.model.evaluate(Te)
+    lag = g.temperature.get("lag_tau_s") or 0.0
+    note = (f"Static samples binned by {bin_c:.2g} °C (median per bin). Fits from the "
+            f"calibration file; order {g.model.order} chosen by "
+            f"{g.selection.get('method', '?')} ({g.selection.get('rule', '')})."
+            + (f" Temperature lag-compensated with tau = {lag:.0f} s." if lag else ""))
+    return _thermal_section("gyro", t, Te, gyro, mask, fits=fits,
+                            chosen=FIT_NAMES.get(g.model.order, f"order {g.model.order}"),
+                            model_curve=None, residual_V=resid, stats=stats, hyst=hyst,
+                            bin_c=bin_c, note=note)
+
+
+def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, magnitude,
+                              bias_fn, label: str) -> dict:
+    obs = _observed_bias(cal_model, raw, T, magnitude)
+    bin_c = _default_bin(T[mask])
+    unit_si = "m/s^2" if sensor == "accel" else "uT"
+    fit = mthermal.fit_bias_vs_temperature(T, obs, mask, t_ref_c=t_ref, unit=unit_si,
+                                           orders=(1, 2), lag=None, bin_c=bin_c)
+    fits = {FIT_NAMES[o]: m for o, m in sorted(fit.fits.items())}
+    resid = obs - bias_fn(T)
+    rs = _residual_stats(resid, T, mask, bin_c)
+    eps = 0.5
+    tempco = ((bias_fn(np.array([t_ref + eps])) - bias_fn(np.array([t_ref - eps])))[0]
+              / (2 * eps)).tolist()
+    stats = {**rs, "tempco": tempco}
+    hyst = _hysteresis(t, T, obs, mask, t_ref, bin_c, 2)
+    note = (f"Observed bias = raw − (correction)⁻¹ of the corrected reading scaled to "
+            f"|{'g' if sensor == 'accel' else 'B'}| = {magnitude:.4g} "
+            f"{'m/s²' if sensor == 'accel' else 'µT'} (static samples, {bin_c:.2g} °C bins); "
+            f"linear and parabolic fits of it for comparison; 'model' is the calibration's "
+            f"{label}.")
+    return _thermal_section(sensor, t, T, obs, mask, fits=fits, chosen="model",
+                            model_curve=bias_fn, residual_V=resid, stats=stats, hyst=hyst,
+                            bin_c=bin_c, note=note)
+
+
+# ----------------------------------------------------------------------------- magnetic
+def _subsample(n: int, k: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(n, k)).astype(int))
+
+
+def _outline(center: np.ndarray, M: np.ndarray, i: int, j: int, npts: int = 120) -> list:
+    """Outline of the projection of {center + M u : |u| = 1} on the (i, j) plane."""
+    P = M[[i, j], :]
+    C = P @ P.T
+    w, V = np.linalg.eigh(C)
+    L = V * np.sqrt(np.clip(w, 0, None))
+    th = np.linspace(0, 2 * np.pi, npts)
+    pts = center[[i, j], None] + L @ np.vstack([np.cos(th), np.sin(th)])
+    return [_r(pts[0], 5), _r(pts[1], 5)]
+
+
+def _coverage(mag_body: np.ndarray, n_bands: int = 8) -> dict:
+    u = mag_body / np.linalg.norm(mag_body, axis=1, keepdims=True)
+    na = 2 * n_bands
+    az = np.degrees(np.arctan2(u[:, 1], u[:, 0]))
+    counts, ae, ze = np.histogram2d(az, u[:, 2], bins=[na, n_bands],
+                                    range=[[-180, 180], [-1, 1]])
+    return {"az_edges_deg": _r(ae), "sin_el_edges": _r(ze), "counts": counts.tolist(),
+            "fraction": float(np.count_nonzero(counts) / counts.size),
+            "what": "calibrated samples"}
+
+
+def _hold_medians(mask: np.ndarray, *arrays, max_hold: int = 500):
+    from models.segmentation import runs
+
+    out = [[] for _ in arrays]
+    idx = []
+    for a, b in runs(mask):
+        if b - a < 5:
+            continue
+        for c0 in range(a, b, max_hold):
+            c1 = min(b, c0 + max_hold)
+            if c1 - c0 < 5:
+                continue
+            idx.append((c0 + c1) // 2)
+            for o, arr in zip(out, arrays):
+                o.append(np.median(arr[c0:c1], axis=0))
+    return np.array(idx, int), [np.asarray(o) for o in out]
+
+
+def _curve_by_heading(hd, err, width=20.0):
+    """Circular binned median of error vs heading (for the line in the figure)."""
+    centers = np.arange(0.0, 360.0, width) + width / 2
+    out_h, out_e = [], []
+    for c in centers:
+        d = np.abs(mheading.wrap180(hd - c))
+        sel = d <= width / 2
+        if sel.sum() >= 2:
+            out_h.append(c)
+            out_e.append(float(np.median(err[sel])))
+    return out_h, out_e
+
+
+def _method_cals(mag, T, acc, mask, t_ref, mp: dict) -> tuple[dict, dict]:
+    cals, errors = {}, {}
+    kw = {k: v for k, v in mp.items() if k not in ("method",)}
+    for label, method in HEADING_METHODS:
+        try:
+            cals[label] = mmag.fit_magnetic(mag, None, acc if method in mmag.ACCEL_METHODS
+                                            else None, mask, method=method, t_ref_c=t_ref, **kw)
+        except (FitError, ValueError, TypeError) as exc:
+            errors[label] = str(exc)
+    return cals, errors
+
+
+def _truth_rotations(df: pd.DataFrame, truth: dict | None):
+    """Body→world rotation matrices (n,3,3) per sample from simulator truth, or None."""
+    if not truth:
+        return None
+    from acquisition.simulator import true_state
+
+    recs = df["recording"].to_numpy() if "recording" in df.columns else None
+    names = list(pd.unique(recs)) if recs is not None else [None]
+    R = np.full((len(df), 3, 3), np.nan)
+    for name in names:
+        tr = truth.get(name) if isinstance(truth, dict) and "errors" not in truth else truth
+        if tr is None:
+            return None
+        sel = (recs == name) if recs is not None else np.ones(len(df), bool)
+        st = true_state(tr)
+        # samples ↔ truth by time (dropped frames leave holes, never shift the rest)
+        i = np.round(df["time_s"].to_numpy(float)[sel] * float(tr["config"]["rate_hz"]))
+        if i.min() < 0 or i.max() >= len(st["die_c"]):
+            return None
+        R[sel] = st["rot"].as_matrix()[i.astype(int)]
+    return R
+
+
+def _one_truth(truth) -> dict | None:
+    if not truth:
+        return None
+    if "errors" in truth:
+        return truth
+    vals = [v for v in truth.values() if v]
+    return vals[0] if vals else None
+
+
+def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth) -> dict:
+    mp = dict((params or {}).get("mag") or {})
+    cals, errors = _method_cals(mag, T, acc, mask, cal.t_ref_c, mp)
+    chosen_label = f"calibration ({cal.mag.method})"
+    idx, (acc_h, mag_h, T_h) = _hold_medians(mask, acc, mag, T if T is not None else
+                                             np.zeros(len(mag)))
+    if len(idx) < 4:
+        return {"note": "too few static holds for a heading comparison"}
+    R = _truth_rotations(df, truth)
+    out: dict[str, Any] = {"methods": {}}
+    if R is not None:
+        ref = mheading.true_heading_from_rotation(R[idx])
+        out["reference"] = "simulator truth"
+        out["note"] = ("Each point is one static hold (median): tilt-compensated heading "
+                       "from the calibrated accelerometer and each magnetic calibration, minus "
+                       "the true heading. Lines: median over 20° of heading.")
+    else:
+        ref = mheading.tilt_compensated_heading(acc_h, cal.mag.correct(mag_h, T_h))
+        out["reference"] = f"this unit's calibration ({cal.mag.method})"
+        out["note"] = ("No truth for these recordings: the reference heading of each static "
+                       "hold is the one from the unit's own calibration, so its error is zero "
+                       "by construction and the others show how far each simpler model "
+                       "is from it.")
+    items = [("raw", None)] + [(k, cals.get(k)) for k, _ in HEADING_METHODS]
+    if R is not None:
+        items.append((chosen_label, cal.mag))
+    for name, mc in items:
+        if mc is None and name != "raw":
+            out["methods"][name] = {"error": errors.get(name, "not fitted"), "heading_deg": [],
+                                    "error_deg": []}
+            continue
+        mb = mag_h if mc is None else mc.correct(mag_h, T_h if mc is cal.mag else None)
+        est = mheading.tilt_compensated_heading(acc_h, mb)
+        err = mheading.wrap180(est - ref)
+        ch, ce = _curve_by_heading(ref, err)
+        out["methods"][name] = {"heading_deg": _r(ref, 5), "error_deg": _r(err, 5),
+                                "curve_heading_deg": ch, "curve_error_deg": ce,
+                                "rms_deg": float(np.sqrt(np.mean(err ** 2))),
+                                "max_deg": float(np.max(np.abs(err)))}
+    return out
+
+
+def orientation_section(cal: Calibration, df, T, mask, truth) -> dict:
+    """Calibrate in one mounting, evaluate heading in all 24 (needs the simulator's truth)."""
+    tr = _one_truth(truth)
+    R = _truth_rotations(df, truth)
+    if tr is None or R is None:
+        return {"note": "The orientation-independence test needs a reference for the sensor "
+                        "errors (simulated units: the truth file beside the recording). Not "
+                        "available for these recordings."}
+    from acquisition.simulator import poly_eval
+
+    idx, _ = _hold_medians(mask, np.zeros((len(df), 1)))
+    idx = idx[:: max(1, len(idx) // 60)]
+    e = tr["errors"]["mag"]
+    F, dip = tr["config"]["field"]["total_ut"], math.radians(tr["config"]["field"]["dip_deg"])
+    b_world = F * np.array([0.0, math.cos(dip), -math.sin(dip)])
+    W = np.asarray(e["matrix"], float)
+    t_ref = tr["config"]["t_ref_c"]
+    Th = T[idx] if T is not None else np.full(len(idx), t_ref)
+
+    def measure(Rb):
+        bb = np.einsum("nji,j->ni", Rb, b_world)                # world → body
+        dT = Th - t_ref
+        raw = (bb @ W.T) * (1 + e["sens_tc_per_c"] * dT)[:, None] + \
+            poly_eval(e["hard_poly_ut"], dT)
+        acc = Rb[:, 2, :] * 9.80665
+        return acc, raw, Th
+
+    res = mheading.evaluate_mountings(lambda raw, temp: cal.mag.correct(raw, temp), measure,
+                                      R[idx])
+    return {"reference": "simulator truth (true attitudes of the static holds, true "
+                         "magnetometer errors)",
+            "rows": res["per_mounting"], "worst": res["worst"],
+            "mean_rms_deg": res["mean_rms_deg"], "n_attitudes": int(len(idx))}
+
+
+def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, truth) -> dict:
+    mc = cal.mag
+    n = len(mag)
+    sub = _subsample(n, MAX_POINTS)
+    Tm = float(np.median(T)) if T is not None else cal.t_ref_c
+    body = mc.correct(mag, T)
+    F = float(mc.field_ut)
+    # ellipsoid of the raw readings at the median temperature: raw = h + M u, |u| = 1
+    z = mc.raw_from_body(np.zeros((1, 3)), np.array([Tm]))[0]
+    M = np.column_stack([mc.raw_from_body(F * np.eye(3)[[i]], np.array([Tm]))[0] - z
+                         for i in range(3)])
+    planes = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
+    ell = {"raw": {p: _outline(z, M, i, j) for p, i, j in planes},
+           "calibrated": {p: _outline(np.zeros(3), F * np.eye(3), i, j) for p, i, j in planes}}
+    cov = _coverage(body)
+    mcov = mc.coverage or {}
+    cov["note"] = ("Field direction in the body frame, equal-area cells (8 bands of "
+                   "sin(elevation) × 16 azimuth sectors). The acceptance check uses the "
+                   f"fit's own coverage: {100 * float(mcov.get('field_direction_fraction', 0)):.0f} % "
+                   "of field directions"
+                   + (f", {100 * float(mcov['heading_tilt_fraction']):.0f} % of heading × tilt "
+                      "cells" if mcov.get("heading_tilt_fraction") is not None else "") + ".")
+    out = {"unit": "µT", "method": mc.method, "field_ut": F, "dip_deg": mc.dip_deg,
+           "axis_map": mc.axis_map, "residual_rms_ut": mc.residual_rms_ut,
+           "n_samples": int(n), "n_shown": int(len(sub)),
+           "samples": {"raw": np.round(mag[sub], 3).tolist(),
+                       "calibrated": np.round(body[sub], 3).tolist()},
+           "ellipse": ell, "ellipse_temp_c": Tm, "coverage": cov}
+    if acc_body is not None:
+        out["heading"] = heading_section(cal, df, T, mag, acc_body, mask, params, truth)
+        out["orientation"] = orientation_section(cal, df, T, mask, truth)
+    else:
+        out["heading"] = {"note": "no accelerometer: heading needs tilt"}
+    return out
+
+
+# ----------------------------------------------------------------------------- acquisition
+def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | None) -> dict:
+    recs = df["recording"].to_numpy() if "recording" in df.columns else np.array(["samples"] *
+                                                                                 len(df))
+    per, dropped_total, gaps_total, largest = [], 0, 0, 0.0
+    starts = []
+    rate_t, rate_v = [], []
+    for name in pd.unique(recs):
+        sel = recs == name
+        t = df["time_s"].to_numpy(float)[sel]
+        starts.append(float(t_st[sel][0]))
+        dt = np.diff(t)
+        med = float(np.median(dt)) if len(dt) else float("nan")
+        gap = dt > 1.5 * med
+        dropped = int(np.sum(np.round(dt[gap] / med) - 1)) if gap.any() else 0
+        dropped_total += dropped
+        gaps_total += int(gap.sum())
+        largest = max(largest, float(dt.max()) if len(dt) else 0.0)
+        Tn = df["temp_c"].to_numpy(float)[sel] if "temp_c" in df.columns else None
+        per.append({"name": str(name), "n_samples": int(sel.sum()),
+                    "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
+                    "rate_hz": 1.0 / med if med > 0 else None, "dropped_frames": dropped,
+                    "temp_min_c": float(np.nanmin(Tn)) if Tn is not None else None,
+                    "temp_max_c": float(np.nanmax(Tn)) if Tn is not None else None})
+        # sample rate over chunks of consecutive samples: a dropped frame lengthens its
+        # chunk's time span, so the rate dips
+        ts = t_st[sel]
+        if len(ts) > 2:
+            k = int(max(2, min(len(ts) - 1, round(2.0 / med) if med > 0 else 50)))
+            i0 = np.arange(0, len(ts) - k, k)
+            span = ts[i0 + k] - ts[i0]
+            rate_t.append((ts[i0] + ts[i0 + k]) / 2)
+            rate_v.append(k / np.where(span > 0, span, np.nan))
+    sub = _subsample(len(df), SERIES_POINTS)
+    series: dict[str, Any] = {"time_s": _r(t_st[sub]), "recording_starts_s": starts}
+    out: dict[str, Any] = {"n_samples": int(len(df)), "recordings": per,
+                           "dropped_frames": int(dropped_total), "gaps": int(gaps_total),
+                           "largest_gap_s": largest,
+                           "duration_s": float(sum(p["duration_s"] for p in per)),
+                           "rate_hz": float(np.median([p["rate_hz"] for p in per
+                                                       if p["rate_hz"]]))}
+    if "temp_c" in df.columns:
+        T = df["temp_c"].to_numpy(float)
+        series["temp_c"] = _r(T[sub], 5)
+        # smoothed rate of change per recording, °C/min
+        rate = np.zeros(len(T))
+        for name in pd.unique(recs):
+            sel = recs == name
+            tt, TT = t_st[sel], T[sel]
+            if len(tt) > 3:
+                dt = float(np.median(np.diff(tt)))
+                w = max(3, int(round(30.0 / dt)) | 1)
+                from scipy.ndimage import uniform_filter1d
+
+                rate[sel] = np.gradient(uniform_filter1d(TT, w, mode="nearest"), tt) * 60.0
+        series["temp_rate_c_per_min"] = _r(rate[sub], 4)
+        out["temp_span_c"] = [float(np.nanmin(T)), float(np.nanmax(T))]
+    if "chamber_c" in df.columns:
+        series["chamber_c"] = _r(df["chamber_c"].to_numpy(float)[sub], 5)
+    if rate_t:
+        rt, rv = np.concatenate(rate_t), np.concatenate(rate_v)
+        k = _subsample(len(rt), SERIES_POINTS)
+        series["sample_rate_time_s"] = _r(rt[k])
+        series["sample_rate_hz"] = _r(rv[k], 5)
+    if mask is not None:
+        out["static_fraction"] = float(np.mean(mask))
+    out["series"] = series
+    return out
+
+
+# ----------------------------------------------------------------------------- summary
+def _models_and_checks(cal: Calibration) -> tuple[list, list]:
+    models, checks = [], []
+    if cal.gyro is not None:
+        g = cal.gyro
+        sc = g.selection.get("scores") or {}
+        ev = ", ".join(f"order {o}: CV RMS {np.degrees(s.get('cv_total', float('nan'))):.3g} °/s"
+                       for o, s in sorted(sc.items()))
+        lag = g.temperature.get("lag_tau_s") or 0
+        models.append({"sensor": "gyro",
+                       "model": f"bias(T): {FIT_NAMES.get(g.model.order, g.model.order)} "
+                                f"(order {g.model.order}) in T − {cal.t_ref_c:g} °C"
+                                + (f", lag tau {lag:.0f} s" if lag else ""),
+                       "evidence": f"{g.selection.get('rule', '')}; {ev}"})
+        for reason in (g.qc or {}).get("reasons", []):
+            checks.append({"sensor": "gyro", "check": reason, "value": None, "limit": None,
+                           "pass": False})
+    if cal.accel is not None:
+        a = cal.accel
+        st = a.stats or {}
+        models.append({"sensor": "accel",
+                       "model": f"{a.method}: symmetric matrix, bias order "
+                                f"{st.get('bias_order', '?')}, scale order "
+                                f"{st.get('scale_order', '?')}",
+                       "evidence": f"{st.get('n_orientations', '?')} orientations, "
+                                   f"{st.get('n_points', '?')} static points, |g| residual RMS "
+                                   f"{1000 * float(st.get('gravity_residual_rms', float('nan'))) / 9.80665:.3g} mg"})
+    if cal.mag is not None:
+        m = cal.mag
+        st = m.stats or {}
+        models.append({"sensor": "mag",
+                       "model": f"{m.method}" + (f", axis map {m.axis_map}" if m.axis_map else "")
+                                + (f", offsets(T) order {st.get('offset_order')}"
+                                   if st.get("offset_order") else "")
+                                + (", sensitivity(T)" if st.get("sens_fitted") else ""),
+                       "evidence": f"|B| residual RMS {m.residual_rms_ut:.3g} µT, "
+                                   f"{st.get('iterations', '?')} iterations, converged "
+                                   f"{st.get('converged')}, est. heading σ "
+                                   f"{float(st.get('heading_sigma_est_deg') or float('nan')):.2g}°"})
+        for name, c in ((m.qc or {}).get("checks") or {}).items():
+            val = c.get("value")
+            lim = c.get("limit")
+            checks.append({"sensor": "mag", "check": name,
+                           "value": val if isinstance(val, (int, float)) else
+                           (", ".join(f"{v:.3g}" for v in val) if isinstance(val, list) else val),
+                           "limit": (" … ".join(f"{v:g}" for v in lim) if isinstance(lim, list)
+                                     else (f"{lim:g}" if isinstance(lim, (int, float))
+                                           and not isinstance(lim, bool) else str(lim))),
+                           "pass": bool(c.get("ok"))})
+    return models, checks
+
+
+def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | None = None,
+                     truth: dict | None = None, calibration_file: str | None = None) -> dict:
+    """Gather the per-unit report dict from a calibration and the recordings it came from.
+
+    ``samples``: the unit's recordings concatenated (``pipeline.commands.read_recordings``;
+    column ``recording`` optional); ``params``: the params used for the fit (static
+    detection is repeated with them); ``truth``: simulator truth, one dict or
+    {recording name: truth dict}, enabling truth-referenced heading and the
+    orientation-independence test.
+    """
+    params = params or {}
+    ids = samples["unit_id"].astype(str).unique()
+    if cal.unit_id not in ids:
+        raise ValueError(f"samples are of unit {', '.join(ids[:3])} but the calibration is of "
+                         f"{cal.unit_id}; pass the recordings the calibration was fitted on")
+    t = stitched_time(samples)
+    gyro, accel, mag = (_arr(samples, s) for s in ("gyro", "accel", "mag"))
+    T = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
+    mask = None
+    if gyro is not None or accel is not None:
+        mask = detect_static(t, gyro, accel, **(params.get("segmentation") or {})).mask
+    models, checks = _models_and_checks(cal)
+    prov = cal.provenance or {}
+    recs = [str(r) for r in pd.unique(samples["recording"])] if "recording" in samples else []
+    data: dict[str, Any] = {
+        "format": "thermocal.report.unit", "version": 1, "unit_id": cal.unit_id,
+        "created_utc": _now(), "software_version": software_version(),
+        "calibration_file": calibration_file,
+        "calibration_created_utc": prov.get("created_utc"),
+        "summary": {"pass": bool(cal.qc.get("pass", True)), "reasons": list(cal.qc.get("reasons",
+                                                                                       [])),
+                    "t_ref_c": cal.t_ref_c, "validity_range_c": cal.temp_range_c,
+                    "sensors": cal.sensors, "recordings": recs, "models": models,
+                    "checks": checks},
+        "thermal": {}}
+    if T is not None and mask is not None and mask.sum() > 50:
+        if cal.gyro is not None and gyro is not None:
+            data["thermal"]["gyro"] = gyro_section(cal, t, T, gyro, mask)
+        if cal.accel is not None and accel is not None:
+            a = cal.accel
+            try:
+                data["thermal"]["accel"] = _magnitude_sensor_section(
+                    "accel", a, t, T, accel, mask, cal.t_ref_c, float(a.gravity), a.bias,
+                    f"bias(T) ({a.method}, fitted jointly with scale and cross-axis)")
+            except FitError as exc:
+                data["thermal"]["accel_note"] = str(exc)
+        if cal.mag is not None and mag is not None:
+            mc = cal.mag
+            try:
+                data["thermal"]["mag"] = _magnitude_sensor_section(
+                    "mag", mc, t, T, mag, mask, cal.t_ref_c, float(mc.field_ut),
+                    lambda TT: mc.offsets(TT), "hard-iron offsets(T)")
+            except FitError as exc:
+                data["thermal"]["mag_note"] = str(exc)
+    data["thermal"] = {k: v for k, v in data["thermal"].items() if not k.endswith("_note")}
+    if cal.mag is not None and mag is not None:
+        acc_body = cal.accel.correct(accel, T) if (cal.accel is not None and accel is not None) \
+            else None
+        data["magnetic"] = magnetic_section(cal, samples, t, T, mag, acc_body,
+                                            mask if mask is not None else np.ones(len(mag), bool),
+                                            params, truth)
+    data["acquisition"] = acquisition_section(samples, t, mask)
+    return _clean(data)
+
+
+# ----------------------------------------------------------------------------- flatten
+def key_coefficients(cal: Calibration) -> list[dict]:
+    """Key scalars of one calibration: name, label, group, unit, value, sigma (display units)."""
+    out = []
+
+    def add(name, label, group, unit, value, sigma=None):
+        out.append({"name": name, "label": label, "group": group, "unit": unit,
+                    "value": None if value is None else float(value),
+                    "sigma": None if sigma is None else float(sigma)})
+
+    d = 180.0 / np.pi
+    if cal.gyro is not None:
+        m = cal.gyro.fits.get(2) or cal.gyro.model
+        se = m.stats.get("coeff_se") or []
+        for k, a in enumerate(AXES):
+            c = m.coeffs[k]
+            s = se[k] if k < len(se) else []
+            add(f"gyro_bias_{a}", f"gyro {a} bias at T_ref", "gyro", "°/s", d * c[0],
+                d * s[0] if len(s) > 0 else None)
+            add(f"gyro_tempco_{a}", f"gyro {a} tempco at T_ref", "gyro", "°/s/°C", d * c[1],
+                d * s[1] if len(s) > 1 else None)
+            add(f"gyro_curv_{a}", f"gyro {a} curvature", "gyro", "°/s/°C²",
+                d * c[2] if len(c) > 2 else None, d * s[2] if len(s) > 2 else None)
+        st = cal.gyro.model.stats
+        for k, a in enumerate(AXES):
+            add(f"gyro_tempco_max_{a}", f"gyro {a} max |tempco| over the range", "gyro",
+                "°/s/°C", d * st["tempco_max"][k] if st.get("tempco_max") else None)
+        for k, a in enumerate(AXES):
+            add(f"gyro_resid_rms_{a}", f"gyro {a} residual RMS", "gyro", "°/s",
+                d * st["residual_rms"][k])
+    if cal.accel is not None:
+        A = cal.accel
+        mg = 1000.0 / 9.80665
+        bse = (A.stats or {}).get("bias_coeff_se") or []
+        for k, a in enumerate(AXES):
+            c = A.bias_coeffs[k]
+            s = bse[k] if k < len(bse) and isinstance(bse[k], list) else []
+            add(f"accel_bias_{a}", f"accel {a} bias at T_ref", "accel", "mg", mg * c[0],
+                mg * s[0] if len(s) > 0 else None)
+            add(f"accel_tempco_{a}", f"accel {a} bias tempco", "accel", "mg/°C",
+                mg * c[1] if len(c) > 1 else 0.0, mg * s[1] if len(s) > 1 else None)
+            add(f"accel_scale_{a}", f"accel {a} scale error", "accel", "%",
+                100 * (A.matrix[k][k] - 1.0))
+    if cal.mag is not None:
+        M = cal.mag
+        for k, a in enumerate(AXES):
+            add(f"mag_offset_{a}", f"mag {a} hard iron at T_ref", "mag", "µT",
+                M.offset_poly[k][0])
+        add("mag_field_ut", "field magnitude seen", "mag", "µT", M.field_ut)
+        if M.dip_deg is not None:
+            add("mag_dip_deg", "dip angle seen", "mag", "°", M.dip_deg)
+        add("mag_resid_rms_ut", "mag |B| residual RMS", "mag", "µT", M.residual_rms_ut)
+        sv = np.linalg.svd(np.asarray(M.matrix, float), compute_uv=False)
+        add("mag_condition", "mag matrix condition", "mag", "–", sv[0] / sv[-1])
+    return out
+
+
+def _limits(params: dict | None) -> dict[str, list]:
+    """Acceptance limits per key coefficient, in display units (from params.yaml)."""
+    p = params or {}
+    d = 180.0 / np.pi
+    lim: dict[str, list] = {}
+    tl = (p.get("thermal") or {}).get("limits") or {}
+    if tl.get("residual_rms") is not None:
+        for a in AXES:
+            lim[f"gyro_resid_rms_{a}"] = [None, d * float(tl["residual_rms"])]
+    if tl.get("tempco") is not None:
+        for a in AXES:
+            lim[f"gyro_tempco_max_{a}"] = [None, d * float(tl["tempco"])]
+    ml = {**mmag.DEFAULT_LIMITS, **((p.get("mag") or {}).get("limits") or {})}
+    lim["mag_field_ut"] = [ml["field_min_ut"], ml["field_max_ut"]]
+    for a in AXES:
+        lim[f"mag_offset_{a}"] = [-ml["offset_max_ut"], ml["offset_max_ut"]]
+    lim["mag_condition"] = [None, ml["condition_max"]]
+    return lim
+
+
+def _run_id(cal: Calibration, path: str | None) -> str:
+    prov = cal.provenance or {}
+    if prov.get("run_id"):
+        return str(prov["run_id"])
+    if path:
+        return Path(path).stem
+    return str(prov.get("created_utc") or "run")
+
+
+def fleet_report_data(cals: Sequence[tuple[Calibration, str | None]], params: dict | None = None,
+                      *, title: str = "Fleet report", z_outlier: float = 4.0,
+                      source: str | None = None) -> dict:
+    """Fleet dict from calibrations (one per unit: the latest run of each is used)."""
+    latest: dict[str, tuple[Calibration, str | None]] = {}
+    for cal, path in cals:
+        prev = latest.get(cal.unit_id)
+        key = str((cal.provenance or {}).get("created_utc") or "")
+        if prev is None or key >= str((prev[0].provenance or {}).get("created_utc") or ""):
+            latest[cal.unit_id] = (cal, path)
+    units = sorted(latest)
+    if not units:
+        raise ValueError("fleet report: no calibrations given; pass calibration files or a "
+                         "folder of them")
+    lims = _limits(params)
+    table: dict[str, dict] = {}
+    for u in units:
+        for c in key_coefficients(latest[u][0]):
+            e = table.setdefault(c["name"], {**{k: c[k] for k in ("name", "label", "group",
+                                                                   "unit")},
+                                            "unit_ids": [], "values": []})
+            e["unit_ids"].append(u)
+            e["values"].append(c["value"])
+    coeffs = []
+    for name, e in table.items():
+        v = np.array([np.nan if x is None else x for x in e["values"]], float)
+        ok = np.isfinite(v)
+        if not ok.any():
+            continue
+        med = float(np.median(v[ok]))
+        rs = float(1.4826 * np.median(np.abs(v[ok] - med)))
+        lim = lims.get(name)
+        out_ids = []
+        for u, x in zip(e["unit_ids"], v):
+            if not np.isfinite(x):
+                continue
+            robust = rs > 0 and abs(x - med) > z_outlier * rs and ok.sum() >= 5
+            beyond = lim is not None and ((lim[0] is not None and x < lim[0]) or
+                                          (lim[1] is not None and x > lim[1]))
+            if robust or beyond:
+                out_ids.append(u)
+        coeffs.append({**e, "median": med, "robust_sigma": rs, "min": float(v[ok].min()),
+                       "max": float(v[ok].max()), "limits": lim, "outliers": out_ids})
+    failed, reason_counts = [], {}
+    n_pass = 0
+    for u in units:
+        cal, path = latest[u]
+        if cal.qc.get("pass", True):
+            n_pass += 1
+            continue
+        reasons = list(cal.qc.get("reasons") or ["failed"])
+        failed.append({"unit_id": u, "run_id": _run_id(cal, path),
+                       "time": (cal.provenance or {}).get("created_utc"), "reasons": reasons})
+        for r in reasons:
+            key = re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", r)[:80]
+            reason_counts[key] = reason_counts.get(key, 0) + 1
+    return _clean({"format": "thermocal.report.fleet", "version": 1, "title": title,
+                   "created_utc": _now(), "software_version": software_version(),
+                   "source": source, "run_rule": "latest calibration of each unit",
+                   "n_units": len(units), "n_pass": n_pass,
+                   "yield": n_pass / len(units), "reason_counts": reason_counts,
+                   "outlier_rule": f"Outlier: more than {z_outlier:g} robust σ (1.4826 × MAD) "
+                                   "from the fleet median (with ≥ 5 units), or outside the "
+                                   "acceptance limit.",
+                   "coefficients": coeffs, "failed": failed})
+
+
+# ----------------------------------------------------------------------------- drift
+def _static_gyro_rms(cal_a: Calibration, df: pd.DataFrame, params: dict) -> float | None:
+    g = _arr(df, "gyro")
+    if cal_a.gyro is None or g is None or "temp_c" not in df.columns:
+        return None
+    t = stitched_time(df)
+    mask = detect_static(t, g, _arr(df, "accel"), **(params.get("segmentation") or {})).mask
+    out, _ = apply_calibration(cal_a, df)
+    r = out[COLS["gyro"]].to_numpy(float)[mask]
+    return float(np.degrees(np.sqrt(np.mean(r ** 2)))) if len(r) else None
+
+
+def _heading_rms_between(cal_a: Calibration, cal_b: Calibration, df: pd.DataFrame,
+                         params: dict) -> float | None:
+    """Heading difference on run B's static holds: calibration A versus B's own."""
+    acc, mag = _arr(df, "accel"), _arr(df, "mag")
+    if acc is None or mag is None or cal_a.mag is None or cal_b.mag is None or \
+            cal_a.accel is None or cal_b.accel is None:
+        return None
+    T = df["temp_c"].to_numpy(float) if "temp_c" in df.columns else None
+    t = stitched_time(df)
+    mask = detect_static(t, _arr(df, "gyro"), acc, **(params.get("segmentation") or {})).mask
+    idx, (acc_h, mag_h, T_h) = _hold_medians(mask, acc, mag,
+                                             T if T is not None else np.zeros(len(df)))
+    if len(idx) < 2:
+        return None
+    ha = mheading.tilt_compensated_heading(cal_a.accel.correct(acc_h, T_h),
+                                           cal_a.mag.correct(mag_h, T_h))
+    hb = mheading.tilt_compensated_heading(cal_b.accel.correct(acc_h, T_h),
+                                           cal_b.mag.correct(mag_h, T_h))
+    return float(np.sqrt(np.mean(mheading.wrap180(ha - hb) ** 2)))
+
+
+def drift_report_data(cals: Sequence[tuple[Calibration, str | None]],
+                      samples: dict[str, pd.DataFrame] | None = None,
+                      params: dict | None = None) -> dict:
+    """Drift dict for one unit from its calibrations (one per run), oldest first.
+
+    ``samples``: {run_id: recordings of that run} enables the cross-apply
+    test (run A's calibration applied to run B's data): gyro bias RMS on B's
+    static samples, and the heading difference against B's own calibration.
+    """
+    if len(cals) < 1:
+        raise ValueError("drift report: no calibrations given; pass two or more calibration "
+                         "files of one unit")
+    ids = sorted({c.unit_id for c, _ in cals})
+    if len(ids) != 1:
+        raise ValueError(f"drift report: calibrations of {len(ids)} units ({', '.join(ids[:4])});"
+                         " pass the runs of one unit")
+    runs = sorted(cals, key=lambda cp: str((cp[0].provenance or {}).get("created_utc") or
+                                           _run_id(*cp)))
+    run_ids = [_run_id(c, p) for c, p in runs]
+    if len(set(run_ids)) != len(run_ids):
+        run_ids = [f"{r}#{i + 1}" for i, r in enumerate(run_ids)]
+    per_run = [{c["name"]: c for c in key_coefficients(cal)} for cal, _ in runs]
+    names = list(dict.fromkeys(n for pr in per_run for n in pr))
+    params_out = []
+    for name in names:
+        entries = [pr.get(name) for pr in per_run]
+        first = next(e for e in entries if e)
+        vals = [None if e is None else e["value"] for e in entries]
+        sig = [None if e is None else e["sigma"] for e in entries]
+        finite = [(v, s) for v, s in zip(vals, sig) if v is not None]
+        p = {"name": name, "label": first["label"], "group": first["group"],
+             "unit": first["unit"], "values": vals,
+             "sigma": sig if any(s is not None for s in sig) else None}
+        if len(finite) >= 2:
+            (v0, s0), (v1, s1) = finite[0], finite[-1]
+            p["first"], p["last"], p["change"] = v0, v1, v1 - v0
+            if s0 is not None and s1 is not None:
+                p["change_sigma"] = math.hypot(s0, s1)
+                p["z"] = (v1 - v0) / p["change_sigma"] if p["change_sigma"] > 0 else None
+            steps = np.diff([v for v, _ in finite])
+            p["max_step"] = float(steps[np.argmax(np.abs(steps))])
+        params_out.append(p)
+    ca, note = None, None
+    if samples:
+        ca = []
+        p = params or {}
+        for (cal_a, _), ra in zip(runs, run_ids):
+            for (cal_b, _), rb in zip(runs, run_ids):
+                df = samples.get(rb)
+                if df is None:
+                    continue
+                ca.append({"cal_run": ra, "data_run": rb,
+                           "gyro_bias_rms_dps": _static_gyro_rms(cal_a, df, p),
+                           "heading_rms_deg": _heading_rms_between(cal_a, cal_b, df, p)})
+        note = ("heading: RMS difference on the data run's static holds between the "
+                "calibration run's calibration and the data run's own")
+    else:
+        note = "cross-apply needs each run's recordings (--samples RUN=FILES)"
+    moved = [p for p in params_out if p.get("z") is not None and abs(p["z"]) > 3]
+    summary = {"runs": len(runs), "parameters compared": len(params_out),
+               "changed by more than 3σ": ", ".join(p["name"] for p in moved) or "none"}
+    if ca:
+        off = [r["heading_rms_deg"] for r in ca if r["heading_rms_deg"] is not None
+               and r["cal_run"] != r["data_run"]]
+        if off:
+            summary["worst cross-apply heading RMS (°)"] = max(off)
+    return _clean({"format": "thermocal.report.drift", "version": 1, "unit_id": ids[0],
+                   "created_utc": _now(), "software_version": software_version(),
+                   "runs": [{"run_id": r, "time": (c.provenance or {}).get("created_utc"),
+                             "pass": bool(c.qc.get("pass", True)),
+                             "reasons": list(c.qc.get("reasons") or []),
+                             "software_version": (c.provenance or {}).get("software_version")}
+                            for (c, _), r in zip(runs, run_ids)],
+                   "parameters": params_out, "cross_apply": ca, "cross_apply_note": note,
+                   "summary": summary})

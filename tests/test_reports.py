@@ -1,0 +1,336 @@
+"""Reports: per-unit (HTML + PDF), fleet and drift, rendered for simulated units and
+opened in headless Chromium (every image loaded, no console errors, screenshot not blank).
+
+Chromium is Debian's ``chromium`` package (``.ci/run`` installs it).  Without it
+the browser tests skip, except on CI (``CI=true``) where they fail.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.samples import write_samples
+from acquisition.simulator import simulate_unit
+from models.calibration import Calibration, fit_unit
+from pipeline.config import load_params
+from pipeline.report_data import drift_report_data, fleet_report_data, unit_report_data
+from reports.drift_report import write_drift_report
+from reports.fleet_report import write_fleet_report
+from reports.unit_report import write_unit_report
+
+# short, fast sweeps: hair dryer to ~57 °C then freezer, 10 min at 25 Hz
+SHORT = {"duration_s": 600.0, "rate_hz": 25.0,
+         "thermal": {"dryer_s": 200.0, "dryer_tau_s": 50.0, "freezer_tau_s": 200.0}}
+CHROME_FLAGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-quic", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update",
+                "--disable-sync", "--hide-scrollbars", "--enable-logging=stderr", "--v=0",
+                "--host-resolver-rules=MAP * ~NOTFOUND"]   # offline: any network fetch fails
+ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+# Injected at the top of <head> of a copy of the report: records script errors,
+# failed resource loads and console.error/warn, then, on load, every image's
+# naturalWidth, into <pre id="__probe"> (read back with --dump-dom).
+PROBE = """<script>
+window.__probe = {errors: [], actions: {}};
+window.addEventListener("error", function (e) {
+  var t = e.target || {};
+  window.__probe.errors.push(e.message ? ("script: " + e.message)
+                             : ("resource: " + (t.src || t.href || t.tagName)));
+}, true);
+["error", "warn"].forEach(function (k) {
+  var f = console[k];
+  console[k] = function () {
+    window.__probe.errors.push("console." + k + ": " + Array.prototype.join.call(arguments, " "));
+    return f.apply(console, arguments);
+  };
+});
+window.addEventListener("load", function () {
+  try { %ACTIONS% } catch (e) { window.__probe.errors.push("probe: " + e); }
+  var imgs = Array.prototype.map.call(document.images, function (i) {
+    return {w: i.naturalWidth, h: i.naturalHeight, alt: i.alt, complete: i.complete};
+  });
+  var pre = document.createElement("pre");
+  pre.id = "__probe";
+  pre.textContent = JSON.stringify({images: imgs, errors: window.__probe.errors,
+                                    actions: window.__probe.actions});
+  document.body.appendChild(pre);
+});
+</script>"""
+
+# Click a sortable table's first header twice; record the first column after each click.
+SORT_ACTION = """
+var th = document.querySelector("table#%ID% thead th");
+var col = function () { return Array.prototype.map.call(
+  document.querySelectorAll("table#%ID% tbody tr td:first-child"),
+  function (c) { return c.textContent.trim(); }); };
+window.__probe.actions.before = col();
+th.click(); window.__probe.actions.asc = col();
+th.click(); window.__probe.actions.desc = col();
+"""
+
+
+def chromium() -> str:
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe:
+        return exe
+    msg = ("chromium not found: install Debian's 'chromium' package "
+           "(apt-get install -y chromium; .ci/run does this)")
+    if ON_CI:
+        pytest.fail(msg + " — required on CI")
+    pytest.skip(msg)
+
+
+def open_in_browser(html_path: Path, tmp: Path, actions: str = "",
+                    size: tuple[int, int] = (1280, 2400)) -> dict:
+    """Load a copy of the page (with the probe) in headless Chromium; return the probe."""
+    exe = chromium()
+    text = html_path.read_text(encoding="utf-8")
+    probed = tmp / f"probe_{html_path.name}"
+    probed.write_text(text.replace("<head>", "<head>" + PROBE.replace("%ACTIONS%", actions), 1),
+                      encoding="utf-8")
+    shot = tmp / f"{html_path.stem}.png"
+    profile = tempfile.mkdtemp(prefix="chromium-", dir=tmp)
+    proc = subprocess.run(
+        [exe, *CHROME_FLAGS, f"--user-data-dir={profile}", f"--window-size={size[0]},{size[1]}",
+         "--virtual-time-budget=10000", f"--screenshot={shot}", "--dump-dom",
+         probed.resolve().as_uri()],
+        capture_output=True, text=True, timeout=120)
+    m = re.search(r'<pre id="__probe">(.*?)</pre>', proc.stdout, re.S)
+    assert m, f"chromium gave no probe result (rc {proc.returncode}): {proc.stderr[-2000:]}"
+    import html as _html
+    probe = json.loads(_html.unescape(m.group(1)))
+    probe["console"] = [ln for ln in proc.stderr.splitlines() if ":CONSOLE" in ln]
+    probe["screenshot"] = shot
+    return probe
+
+
+def assert_page_ok(probe: dict, n_images: int) -> None:
+    imgs = probe["images"]
+    assert len(imgs) == n_images, f"{len(imgs)} images in the DOM, {n_images} in the HTML"
+    bad = [i["alt"] for i in imgs if not (i["w"] > 0 and i["h"] > 0)]
+    assert not bad, f"images not loaded: {bad}"
+    assert not probe["errors"], f"page errors: {probe['errors']}"
+    assert not probe["console"], f"console messages: {probe['console']}"
+    assert_not_blank(probe["screenshot"])
+
+
+def assert_not_blank(png: Path) -> None:
+    import matplotlib.image as mpimg
+
+    assert png.exists() and png.stat().st_size > 0, "no screenshot written"
+    img = mpimg.imread(png)[..., :3]
+    nonwhite = np.mean(np.any(img < 0.9, axis=-1))
+    assert nonwhite > 0.03, f"screenshot nearly blank ({100 * nonwhite:.1f} % non-white pixels)"
+    assert img.std() > 0.05, "screenshot has (almost) one colour"
+
+
+def assert_self_contained(html: str) -> int:
+    """No network or file references; every image inline. Returns the number of <img>."""
+    assert not re.search(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:|//|file:)""", html, re.I)
+    assert "@import" not in html and not re.search(r"url\(\s*['\"]?https?:", html)
+    assert not re.search(r"<link[^>]+stylesheet", html, re.I)
+    srcs = re.findall(r"<img[^>]*\ssrc=\"([^\"]*)\"", html)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    return len(srcs)
+
+
+def figure_titles_ok(html: str) -> None:
+    assert all(re.search(r'alt="[^"]+"', tag) for tag in re.findall(r"<img[^>]*>", html))
+
+
+# ----------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def unit(tmp_path_factory):
+    """One simulated unit: sweep with a few dropped frames, its truth, calibration, report data."""
+    d = tmp_path_factory.mktemp("unit")
+    df, truth = simulate_unit({"unit_id": "RPT001", **SHORT}, seed=11)
+    drop = np.arange(3000, 3000 + 7 * 40, 40)          # 7 isolated dropped frames
+    df = df.drop(index=drop).reset_index(drop=True)
+    df["recording"] = "sweep.parquet"
+    params = load_params(None)
+    cal = fit_unit(df.drop(columns="recording"), params)
+    data = unit_report_data(cal, df, params, truth={"sweep.parquet": truth})
+    return {"dir": d, "df": df, "truth": truth, "cal": cal, "data": data, "params": params,
+            "n_dropped": len(drop)}
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    """Eight simulated units; a tight gyro tempco limit (0.02 °/s/°C) fails some of them."""
+    params = load_params(None)
+    params["thermal"]["limits"] = {"tempco": float(np.radians(0.02))}
+    params["mag"]["limits"] = {"offset_max_ut": 22.0}
+    cals = []
+    for k in range(8):
+        df, _ = simulate_unit({"unit_id": f"FL{k + 1:03d}", **SHORT}, seed=100 + k)
+        cals.append((fit_unit(df, params), None))
+    return cals, params
+
+
+# ----------------------------------------------------------------------------- unit report
+def test_unit_report_data_holds_what_the_report_shows(unit):
+    d = unit["data"]
+    json.dumps(d, allow_nan=False)                      # plain, JSON-safe
+    assert d["format"] == "thermocal.report.unit"
+    s = d["summary"]
+    assert s["pass"] in (True, False) and s["validity_range_c"][1] - s["validity_range_c"][0] > 40
+    assert {m["sensor"] for m in s["models"]} == {"gyro", "accel", "mag"}
+    for sensor in ("gyro", "accel", "mag"):
+        th = d["thermal"][sensor]
+        for axis in "xyz":
+            ax = th["per_axis"][axis]
+            assert len(ax["heating"]["temp_c"]) >= 5 and len(ax["cooling"]["temp_c"]) >= 5
+            assert {"linear", "parabolic"} <= set(ax["fits"])
+            assert ax["residual_rms"] is not None and ax["residual_rms"] >= 0
+            assert len(ax["hysteresis"]["temp_c"]) > 5
+    # compensation flattens the gyro: residual far below the bias swing
+    g = d["thermal"]["gyro"]["per_axis"]["y"]
+    swing = np.ptp(g["fits"]["parabolic"]["value"])
+    assert g["residual_rms"] < 0.25 * swing + 0.02
+    m = d["magnetic"]
+    assert {"raw", "hard iron", "9-parameter", "12-parameter"} <= set(m["heading"]["methods"])
+    he = {k: v["rms_deg"] for k, v in m["heading"]["methods"].items()}
+    assert he["12-parameter"] < he["raw"] and he["hard iron"] < he["raw"]
+    assert len(m["orientation"]["rows"]) == 24
+    assert m["orientation"]["worst"]["rms_deg"] < 2.0
+    assert len(m["samples"]["raw"]) <= 1500 and set(m["ellipse"]["raw"]) == {"xy", "xz", "yz"}
+    assert 0.5 < m["coverage"]["fraction"] <= 1.0
+    a = d["acquisition"]
+    assert a["dropped_frames"] == unit["n_dropped"] and a["gaps"] == unit["n_dropped"]
+    assert a["temp_span_c"][1] - a["temp_span_c"][0] > 40
+    assert len(a["series"]["temp_c"]) == len(a["series"]["time_s"])
+
+
+def test_unit_report_html_and_pdf_in_browser(unit, tmp_path):
+    html_path, pdf_path = tmp_path / "unit.html", tmp_path / "unit.pdf"
+    write_unit_report(unit["data"], html_path, pdf_path)
+    html = html_path.read_text(encoding="utf-8")
+    n = assert_self_contained(html)
+    assert n >= 6                       # 3 thermal, projections, coverage, heading, acquisition
+    figure_titles_ok(html)
+    for text in ("PASS" if unit["data"]["summary"]["pass"] else "FAIL", "Models chosen",
+                 "validity range", "Orientation independence", "dropped frames"):
+        assert text in html
+    pdf = pdf_path.read_bytes()
+    assert pdf.startswith(b"%PDF") and len(re.findall(rb"/Type\s*/Page[^s]", pdf)) == n + 1
+    probe = open_in_browser(html_path, tmp_path)
+    assert_page_ok(probe, n)
+
+
+def test_failed_unit_lists_reasons_and_calibration_dict_still_renders(unit, tmp_path):
+    cal = Calibration.from_dict(unit["cal"].to_dict())
+    cal.qc = {"pass": False, "reasons": ["mag: field 12 outside 15–80 µT"]}
+    data = unit_report_data(cal, unit["df"], unit["params"])          # no truth
+    assert data["magnetic"]["orientation"].get("rows") is None
+    assert "truth" in data["magnetic"]["orientation"]["note"]
+    assert "unit's calibration" in data["magnetic"]["heading"]["reference"]
+    # the old entry point: a bare calibration dict gives a summary-only page
+    p = tmp_path / "summary.html"
+    write_unit_report(cal.to_dict(), p)
+    html = p.read_text(encoding="utf-8")
+    assert "FAIL" in html and "field 12 outside" in html and "<img" not in html
+    with pytest.raises(ValueError, match="expected a 'thermocal.report.unit'"):
+        write_unit_report({"format": "nope"}, tmp_path / "x.html")
+    assert not (tmp_path / "x.html").exists()
+
+
+# ----------------------------------------------------------------------------- fleet report
+def test_fleet_report_in_browser_with_sortable_failed_table(fleet, tmp_path):
+    cals, params = fleet
+    data = fleet_report_data(cals, params, title="Test fleet")
+    json.dumps(data, allow_nan=False)
+    n_fail = sum(not c.qc["pass"] for c, _ in cals)
+    assert 0 < n_fail < len(cals), "fixture should give some failing units"
+    assert data["n_units"] == 8 and data["n_pass"] == 8 - n_fail
+    assert data["yield"] == pytest.approx((8 - n_fail) / 8)
+    assert len(data["failed"]) == n_fail and all(f["reasons"] for f in data["failed"])
+    off = {c["name"]: c for c in data["coefficients"]}
+    flagged = set()
+    for a in "xyz":                      # limits drawn and units beyond them marked
+        c = off[f"mag_offset_{a}"]
+        assert c["limits"] == [-22.0, 22.0]
+        beyond = {u for u, v in zip(c["unit_ids"], c["values"]) if abs(v) > 22.0}
+        assert beyond <= set(c["outliers"])
+        c = off[f"gyro_tempco_max_{a}"]
+        assert c["limits"] == [None, pytest.approx(0.02)]
+        flagged |= set(c["outliers"])
+    assert {f["unit_id"] for f in data["failed"]} <= flagged
+    html_path = tmp_path / "fleet.html"
+    write_fleet_report(data, html_path)
+    html = html_path.read_text(encoding="utf-8")
+    n = assert_self_contained(html)
+    figure_titles_ok(html)
+    probe = open_in_browser(html_path, tmp_path, SORT_ACTION.replace("%ID%", "failed"))
+    assert_page_ok(probe, n)
+    act = probe["actions"]
+    ids = sorted(f["unit_id"] for f in data["failed"])
+    assert act["asc"] == ids and act["desc"] == ids[::-1]
+
+
+# ----------------------------------------------------------------------------- drift report
+def test_drift_report_two_runs_with_cross_apply(tmp_path):
+    params = load_params(None)
+    cals, samples = [], {}
+    for run in (0, 1):
+        df, _ = simulate_unit({"unit_id": "DR001", **SHORT}, seed=5, run=run)
+        cal = fit_unit(df, params)
+        cal.provenance = {"created_utc": f"2026-01-0{run + 1}T00:00:00Z", "run_id": f"run{run}"}
+        cals.append((cal, None))
+        samples[f"run{run}"] = df
+    data = drift_report_data(cals, samples, params)
+    json.dumps(data, allow_nan=False)
+    assert [r["run_id"] for r in data["runs"]] == ["run0", "run1"]
+    p = {q["name"]: q for q in data["parameters"]}
+    assert p["gyro_bias_x"]["change"] is not None and p["gyro_bias_x"]["change_sigma"] > 0
+    # the same unit recorded twice: its bias barely moves (well under the bias itself)
+    assert abs(p["gyro_bias_x"]["change"]) < 0.05
+    assert len(data["cross_apply"]) == 4
+    diag = [r for r in data["cross_apply"] if r["cal_run"] == r["data_run"]]
+    assert all(r["heading_rms_deg"] == pytest.approx(0, abs=1e-9) for r in diag)
+    assert all(r["gyro_bias_rms_dps"] < 0.5 for r in data["cross_apply"])
+    html_path = tmp_path / "drift.html"
+    write_drift_report(data, html_path)
+    html = html_path.read_text(encoding="utf-8")
+    n = assert_self_contained(html)
+    figure_titles_ok(html)
+    assert_page_ok(open_in_browser(html_path, tmp_path), n)
+
+
+# ----------------------------------------------------------------------------- CLI
+def test_cli_report_commands(unit, fleet, tmp_path, capsys):
+    from pipeline.cli import main
+
+    rec = tmp_path / "RPT001" / "sweep.parquet"
+    write_samples(unit["df"].drop(columns="recording"), rec)
+    (rec.with_name("sweep.truth.json")).write_text(json.dumps(unit["truth"]))
+    cal_path = tmp_path / "cal" / "RPT001.json"
+    cal_path.parent.mkdir()
+    cal_path.write_text(json.dumps(unit["cal"].to_dict()))
+    for c, _ in fleet[0][:3]:
+        (tmp_path / "cal" / f"{c.unit_id}.json").write_text(json.dumps(c.to_dict()))
+    out = tmp_path / "out"
+    assert main(["report", "unit", str(cal_path), str(rec), "-o", str(out / "u.html"),
+                 "--json", str(out / "u.json")]) == 0
+    assert (out / "u.html").exists() and not (out / "u.pdf").exists()
+    data = json.loads((out / "u.json").read_text())
+    assert data["magnetic"]["heading"]["reference"] == "simulator truth"   # found beside it
+    assert main(["report", "fleet", str(tmp_path / "cal"), "-o", str(out / "f.html")]) == 0
+    assert "4 units" in capsys.readouterr().out
+    assert main(["report", "drift", str(cal_path), "-o", str(out / "d.html")]) == 0
+    # bad input: one line naming the file, non-zero, nothing written
+    assert main(["report", "unit", str(tmp_path / "missing.json"), str(rec),
+                 "-o", str(out / "bad.html")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "missing.json" in err[0]
+    assert not (out / "bad.html").exists()
+    assert main(["report", "drift", str(cal_path), "-o", str(out / "d2.html"),
+                 "--samples", "nosuchrun=" + str(rec)]) == 2
+    assert "nosuchrun" in capsys.readouterr().err
