@@ -954,7 +954,8 @@ class SimulatedRecorder:
     needs no thread and is deterministic on a :class:`VirtualClock`.  ``stop()``
     writes one samples file per unit (``samples/<unit_id>.parquet`` as the CAN
     recorder does, the samples
-    contract, with ``chamber_c``) and returns their paths.  ``motion="swing"``
+    contract, with ``chamber_c``) and returns their paths and the units' truth
+    (bias = b0 + b1 (T - 25 °C) per axis, thermal lag).  ``motion="swing"``
     changes each unit's attitude every few seconds (orientation coverage).
     """
 
@@ -1058,7 +1059,15 @@ class SimulatedRecorder:
             df = pd.DataFrame(self._rows[k], columns=cols)
             df.insert(1, "unit_id", uid)
             files[uid] = str(write_samples(df, self.out_dir / "samples" / f"{uid}.parquet"))
-        return {"kind": "simulated", "files": files,
+        truth = {uid: {"tau_s": float(self.tau[k]), "self_heat_c": self.self_heat, "t_ref_c": 25.0,
+                       "gyro_bias_rad_s": self.gyro_b0[k].tolist(),
+                       "gyro_slope_rad_s_per_c": self.gyro_b1[k].tolist(),
+                       "accel_bias_m_s2": self.acc_b0[k].tolist(),
+                       "accel_slope_m_s2_per_c": self.acc_b1[k].tolist(),
+                       "mag_hard_iron_ut": self.mag_b0[k].tolist(),
+                       "mag_hard_iron_slope_ut_per_c": self.mag_b1[k].tolist()}
+                 for k, uid in enumerate(self.unit_ids)}
+        return {"kind": "simulated", "files": files, "truth": truth,
                 "samples": {u: len(r) for u, r in zip(self.unit_ids, self._rows)}}
 
 

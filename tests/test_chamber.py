@@ -310,6 +310,8 @@ def test_virtual_sweep_demo_profile_is_deterministic(tmp_path):
     assert {"temp_c", "chamber_c", "gyro_x", "accel_z", "mag_x"} <= set(df.columns)
     assert df["temp_c"].max() > 80 and df["temp_c"].min() < -35     # the units followed the air
     assert df["chamber_c"].max() == pytest.approx(85.0, abs=0.5)
+    truth = a["recorder"]["truth"]["SIM0001"]
+    assert 90 <= truth["tau_s"] <= 180 and len(truth["gyro_slope_rad_s_per_c"]) == 3
 
 
 def test_stability_waits_for_the_units_not_just_the_air(tmp_path):
