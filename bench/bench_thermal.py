@@ -112,11 +112,12 @@ def run_unit(seed: int, motion: str, rng: np.random.Generator, keep=False):
     T = df["temp_c"].to_numpy()
     g, a = df[G].to_numpy(), df[A].to_numpy()
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     seg = detect_static(t, g, a)
     gf = fit_bias_vs_temperature(T, g, mask=seg.mask, time_s=t, t_ref_c=T_REF)
     Te = gf.effective_temperature(t, T)
     af = fit_accel(a, Te, seg.mask, t_ref_c=T_REF)
+    own_s = time.process_time() - c0
     try:
         from models.magnetic import fit_magnetic
         fit_magnetic(df[M].to_numpy(), Te, af.correct(a, Te), seg.mask, t_ref_c=T_REF)
@@ -124,6 +125,7 @@ def run_unit(seed: int, motion: str, rng: np.random.Generator, keep=False):
     except Exception:  # noqa: BLE001 - timing only
         with_mag = False
     fit_s = time.perf_counter() - t0
+    cpu_s = time.process_time() - c0
     af1 = fit_accel(a, Te, seg.mask, t_ref_c=T_REF, bias_order=1)
     af_static = fit_accel(a, None, seg.mask, t_ref_c=T_REF)
 
@@ -150,7 +152,7 @@ def run_unit(seed: int, motion: str, rng: np.random.Generator, keep=False):
     res["oracle"] = hold_errors(orc[G].to_numpy(), orc[A].to_numpy(), fb, holds)
     ord_ = oracle_apply(vtruth, vdf, die_c=vst["die_c"])
     res["oracle-die"] = hold_errors(ord_[G].to_numpy(), ord_[A].to_numpy(), fb, holds)
-    info = {"fit_s": fit_s, "n": len(df), "order": gf.model.order,
+    info = {"fit_s": fit_s, "cpu_s": cpu_s, "own_cpu_s": own_s, "n": len(df), "order": gf.model.order,
             "tau_s": gf.temperature["lag_tau_s"], "true_lag_s": cfg["thermal"]["sensor_lag_s"],
             "accel_method": af.method, "with_mag": with_mag, "static": float(seg.mask.mean())}
     if keep:
@@ -201,11 +203,15 @@ def main(argv=None) -> int:
             print(f"{m:<11} {gv * DEG:>15.5f} {gv / o_g:>9.2f} {av * 1000 / 9.80665:>14.3f} "
                   f"{av / o_a:>9.2f}")
         fit_s = np.array([i["fit_s"] for i in infos])
+        cpu_s = np.array([i["cpu_s"] for i in infos])
+        own_s = np.array([i["own_cpu_s"] for i in infos])
         orders = np.bincount([i["order"] for i in infos], minlength=4)
         lag_err = np.array([-i["tau_s"] - i["true_lag_s"] for i in infos])
         print(f"fit time per unit (segmentation + gyro + accel"
-              f"{' + mag' if infos[0]['with_mag'] else ''}): median {np.median(fit_s):.3f} s, "
-              f"max {fit_s.max():.3f} s")
+              f"{' + mag' if infos[0]['with_mag'] else ''}), one thread: wall median "
+              f"{np.median(fit_s):.3f} s, max {fit_s.max():.3f} s; CPU median "
+              f"{np.median(cpu_s):.3f} s, max {cpu_s.max():.3f} s "
+              f"(without mag: CPU median {np.median(own_s):.3f} s, max {own_s.max():.3f} s)")
         print(f"orders chosen: linear {orders[1]}, parabolic {orders[2]}, cubic {orders[3]}; "
               f"lag estimate error (s): median {np.median(lag_err):+.1f}, "
               f"max |{np.max(np.abs(lag_err)):.1f}|; accel methods "

@@ -144,7 +144,8 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     if gyro is not None:
         g = np.asarray(gyro, float)
         g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
-        base = _block_running_median(g, w, max(3, int(baseline_s / (w * dt))))
+        blk = max(w, int(round(1.0 / dt)))
+        base = _block_running_median(g, blk, max(3, int(baseline_s / (blk * dt))))
         stats["gyro"] = uniform_filter1d((g - base) ** 2, w, axis=0, mode="nearest").sum(axis=1)
         arrays["gyro"] = g - base
     for k, s in stats.items():

@@ -575,24 +575,63 @@ def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     return np.where(d > thr, 1.0, np.where(d < -thr, 2.0, 0.0))
 
 
-def _branch_fits(t, T, V, m, t_ref_c, bin_c, order):
-    br = _branches(t, T)
-    b = bin_by_temperature(T[m], V[m], bin_c, groups=br[m])
-    out = {}
-    for g, name in ((1, "heating"), (2, "cooling")):
-        sel = b["group"] == g
-        if sel.sum() >= order + 3:
-            w = _bin_weights(b["count"][sel], b["mad"][sel])
-            c, _, _ = _wls(b["t"][sel] - t_ref_c, b["v"][sel], w, order)
-            out[name] = (c, float(b["t"][sel].min()), float(b["t"][sel].max()))
-    return out, b
+def _static_chunks(t, m, V, chunk_s: float = 2.0):
+    """Equal-length chunks of static runs: (start indices, length, per-chunk median values)."""
+    from .segmentation import runs
+    dt = float(np.median(np.diff(t)))
+    L = max(5, int(round(chunk_s / dt)))
+    starts = np.concatenate([np.arange(a, b - L + 1, L) for a, b in runs(m)] or
+                            [np.zeros(0, int)]).astype(int)
+    if len(starts) == 0:
+        return starts, L, np.zeros((0, V.shape[1]))
+    idx = starts[:, None] + np.arange(L)[None, :]
+    return starts, L, np.median(V[idx], axis=1)
 
 
-def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2) -> dict:
-    """Heating and cooling branches fitted separately; their difference over the overlap."""
+def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):
+    """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series."""
+    dt = float(np.median(np.diff(t)))
+    D = max(1, int(round(decimate_s / dt)))
+    if D > 1:
+        n = len(T) // D * D
+        Td = T[:n].reshape(-1, D).mean(axis=1)
+        td = t[:n].reshape(-1, D).mean(axis=1)
+    else:
+        Td, td = T, t
+    Te = lag_filter(td, Td, tau) if tau else Td
+    pos = (starts + 0.5 * (L - 1) - 0.5 * (D - 1)) / D
+    return np.interp(pos, np.arange(len(Te)), Te)
+
+
+def _bin_means(Tc, Vc, bin_c, groups):
+    key = np.floor(Tc / bin_c).astype(np.int64) * 4 + groups
+    uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    tb = np.bincount(inv, Tc) / cnt
+    vb = np.stack([np.bincount(inv, Vc[:, j]) / cnt for j in range(Vc.shape[1])], 1)
+    return tb, vb, cnt, (uk % 4).astype(int)
+
+
+def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0) -> dict:
+    """Heating and cooling branches fitted separately; their difference over the overlap.
+
+    Uses chunk medians of the static samples (spike-robust) averaged per
+    temperature bin and branch (equal weight per bin).  Values in V's unit.
+    """
     if t is None:
         return {}
-    fits, _ = _branch_fits(np.asarray(t, float), T, V, m, t_ref_c, bin_c, order)
+    t = np.asarray(t, float)
+    starts, L, Vc = _static_chunks(t, m, V, chunk_s)
+    if len(starts) < 2 * (order + 3):
+        return {"available": False, "reason": "too few static chunks"}
+    br = _branches(t, T)[starts + L // 2]
+    Tc = _chunk_temperature(t, T, starts, L)
+    tb, vb, cnt, gb = _bin_means(Tc, Vc, bin_c, br)
+    fits = {}
+    for g, name in ((1, "heating"), (2, "cooling")):
+        sel = (gb == g) & (cnt >= 2)
+        if sel.sum() >= order + 3:
+            c, _, _ = _wls(tb[sel] - t_ref_c, vb[sel], np.ones((sel.sum(), vb.shape[1])), order)
+            fits[name] = (c, float(tb[sel].min()), float(tb[sel].max()))
     if len(fits) < 2:
         return {"available": False, "reason": "needs both heating and cooling samples"}
     (ch, lh, hh), (cc, lc, hc) = fits["heating"], fits["cooling"]
@@ -628,31 +667,21 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
     # equal-length chunks of static runs: median value per chunk (spike-robust), once
-    dt = float(np.median(np.diff(t)))
-    L = max(5, int(round(chunk_s / dt)))
-    from .segmentation import runs
-    starts = np.concatenate([np.arange(a, b - L + 1, L) for a, b in runs(m)] or [np.zeros(0, int)])
+    starts, L, Vc = _static_chunks(t, m, V, chunk_s)
     if len(starts) < 4 * (order + 3):
         return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
-    idx = starts[:, None] + np.arange(L)[None, :]
-    Vc = np.median(V[idx], axis=1)
     bc = br[starts + L // 2]
-    scale = np.std(Vc, axis=0) + 1e-300
 
     def score(tau):
-        Te = (lag_filter(t, T, tau) if tau else T)[idx].mean(axis=1)
-        key = np.floor(Te / bin_c).astype(np.int64) * 4 + bc
-        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-        tb = np.bincount(inv, Te) / cnt
-        vb = np.stack([np.bincount(inv, Vc[:, j]) / cnt for j in range(Vc.shape[1])], 1)
+        Te = _chunk_temperature(t, T, starts, L, tau)
+        tb, vb, cnt, _ = _bin_means(Te, Vc, bin_c, bc)
         ok = cnt >= 2
         if ok.sum() < order + 3:
             return np.inf
         w = np.ones((ok.sum(), Vc.shape[1]))
         c, _, _ = _wls(tb[ok] - t_ref_c, vb[ok], w, order, iters=2)
         r = vb[ok] - polyval(c, tb[ok] - t_ref_c)
-        sc = np.sqrt(np.mean(r ** 2, axis=0))
-        return float(np.sqrt(np.mean((sc / scale) ** 2)))
+        return float(np.sqrt(np.mean(r ** 2)))
 
     sc = np.array([score(x) for x in grid])
     i = int(np.argmin(sc))
