@@ -417,7 +417,7 @@ def test_runner_drives_the_can_recorder_on_a_virtual_bus(tmp_path):
     rig_d = {"rig": "can-virtual", "interface": "virtual", "channel": f"sweep-{id(tmp_path)}",
              "raw_log": "none", "min_free_mb": 0,
              "units": [{"id": "SIM01", "node": 0, "rated_temp_c": [-40, 85]}],
-             "simulate": {"units": ["SIM01"], "duration_s": 30.0, "rate_hz": 50.0},
+             "simulate": {"units": ["SIM01"], "duration_s": 120.0, "rate_hz": 50.0},
              "chamber": {"map": "generic", "setpoint_limits_c": [-45, 90]},
              "safety": {"safe_setpoint_c": 25.0}}
     prof = {"name": "one-step", "poll_s": 20.0,
