@@ -289,6 +289,56 @@ def speed(n_rep: int = 5, out=print):
     return res
 
 
+# ----------------------------------------------------------------------------- stress
+STRESS = {
+    "default": {},
+    "temperature reading lags 20 s": {"thermal": {"sensor_lag_s": 20.0}},
+    "temperature quantised to 1 °C": {"thermal": {"quantum_c": 1.0}},
+    "linear accel 0.5 m/s² + spikes": {"motion": {"linear_accel": 0.5},
+                                       "spikes": {"rate": 0.002, "size": 10.0}},
+    "soft iron ±30 %": {"errors": {"mag_soft_scale": 0.3, "mag_soft_cross": 0.15}},
+    "hard iron curvature 0.002 µT/°C²": {"errors": {"mag_hard_curv_ut_c2": 0.002}},
+    "chamber profile, 6000 s": {"thermal": {"profile": "chamber"}, "duration_s": 6000.0},
+    "short: 600 s": {"duration_s": 600.0, "thermal": {"dryer_s": 200.0, "freezer_tau_s": 150.0}},
+}
+
+
+def stress_table(n_units: int = 3, seed0: int = 5000, out=print):
+    """accel_dot + T against the oracle under harder simulated conditions."""
+    out(f"\nstress: accel_dot + T vs oracle, {n_units} units each, same validation as above\n")
+    out("| condition | oracle RMS [deg] | fit RMS [deg] | max ratio | offset order | qc ok |")
+    out("|---|---|---|---|---|---|")
+    for label, cfg in STRESS.items():
+        o_rms, f_rms, orders, oks = [], [], [], []
+        for u in range(n_units):
+            seed = seed0 + u
+            df, truth = simulate_unit(cfg, seed=seed)
+            st = true_state(truth)
+            acc = oracle_apply(truth, df)[ACC].to_numpy()
+            cal = fit_magnetic(df[MAG].to_numpy(), df["temp_c"].to_numpy(), acc, ~st["moving"],
+                               method="accel_dot")
+            orders.append(cal.stats["offset_order"])
+            oks.append(cal.qc["ok"])
+            th = {k: v for k, v in cfg.get("thermal", {}).items()
+                  if k in ("quantum_c", "sensor_lag_s")}
+            eo, ef = [], []
+            for k, Tv in enumerate(VAL_TEMPS):
+                vcfg = {"duration_s": 300.0, "thermal": {"profile": "constant", "room_c": Tv, **th},
+                        "motion": {"max_tilt_deg": 40.0}, "errors": cfg.get("errors", {})}
+                vdf, vtruth = simulate_unit(vcfg, seed=seed, run=k + 1)
+                vst = true_state(vtruth)
+                vo = oracle_apply(vtruth, vdf)
+                R, vs, va = vst["rot"].as_matrix(), ~vst["moving"], vo[ACC].to_numpy()
+                eo.append(heading_scores(va, vo[MAG].to_numpy(), R, vs))
+                ef.append(heading_scores(va, cal.correct(vdf[MAG].to_numpy(),
+                                                         vdf["temp_c"].to_numpy()), R, vs))
+            o_rms.append(float(np.sqrt(np.mean(np.concatenate(eo) ** 2))))
+            f_rms.append(float(np.sqrt(np.mean(np.concatenate(ef) ** 2))))
+        o, f = np.asarray(o_rms), np.asarray(f_rms)
+        out(f"| {label} | {np.sqrt(np.mean(o ** 2)):.3f} | {np.sqrt(np.mean(f ** 2)):.3f} | "
+            f"{np.max(f / o):.3f} | {', '.join(map(str, orders))} | {sum(oks)}/{len(oks)} |")
+
+
 # ----------------------------------------------------------------------------- real data
 REAL = Path(__file__).resolve().parents[1].parent / "shared/data/real"
 SAP6 = REAL / "cave_survey_mag_grav" / "SAP6"
@@ -391,10 +441,13 @@ def main(argv=None) -> int:
     ap.add_argument("--units", type=int, default=20)
     ap.add_argument("--seed", type=int, default=4000)
     ap.add_argument("--real-only", action="store_true", help="only the real-data tables")
+    ap.add_argument("--no-stress", action="store_true", help="skip the stress table")
     a = ap.parse_args(argv)
     if not a.real_only:
         run(a.units, a.seed)
         speed()
+        if not a.no_stress:
+            stress_table()
     if SAP6.exists():
         sap6_table()
     if (REAL / "mag_counts/mag_out.txt").exists():

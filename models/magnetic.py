@@ -40,7 +40,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, field, asdict
+from dataclasses import dataclass, field, asdict, replace
 from typing import Any
 
 import numpy as np
@@ -672,7 +672,8 @@ def _temp_terms(temp_model: str, d: _Data, temp_given: bool, min_span: float, of
 
 def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  method: str = "auto", t_ref_c: float = 25.0, temp_model: str = "auto",
-                 offset_order: int = 1, min_temp_span_c: float = 10.0,
+                 offset_order: int | str = "auto", max_offset_order: int = 2,
+                 min_temp_span_c: float = 10.0,
                  outlier_sigma: float = 4.0, even_weighting: bool = True,
                  max_points: int = 6000, dip_sign: int | None = None,
                  detect_axes: bool = True, limits: dict | None = None,
@@ -738,8 +739,9 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
             T0 = np.eye(3) / T0
             reasons_w.append("ellipsoid_dls start failed; started from the sphere fit")
 
+    auto_order = offset_order == "auto"
     n_o, fit_s, span, tnote = _temp_terms(temp_model, d, temp_c is not None,
-                                          min_temp_span_c, offset_order)
+                                          min_temp_span_c, 1 if auto_order else int(offset_order))
     if method in ("classic", "ellipsoid_dls"):
         n_o, fit_s = 0, False
         if temp_c is not None and span >= min_temp_span_c:
@@ -758,76 +760,102 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
             reasons_w.append(axis_scan["ambiguous"])
         T0 = P @ T0
 
-    H0 = np.zeros((3, n_o + 1))
-    H0[:, 0] = c0
-    spec = _Spec(matrix={"hard_iron": "scalar", "classic": "sym", "ellipsoid_dls": "sym",
-                         "iterative9": "sym", "iterative12": "full"}.get(method, "full"),
-                 offset_order=n_o, sens=fit_s,
-                 constraint={"accel_dot": "dot", "accel_cross": "cross",
-                             "accel_det": "det"}.get(method),
-                 unit_constraint=(constraint_form == "angle"))
     if constraint_form not in ("angle", "raw"):
         raise ValueError(f"mag fit: constraint_form '{constraint_form}' unknown; use angle or raw")
-    c_init, angle_w = 0.0, 1.0
-    if spec.constraint:
-        u = (d.m - c0) @ T0.T
-        un = u / np.linalg.norm(u, axis=1)[:, None]
-        dots = np.sum(un * d.a, axis=1)
-        c_init = {"dot": float(np.mean(dots)),
-                  "cross": float(np.mean(np.sqrt(1 - dots ** 2))),
-                  "det": float(np.mean(1 - dots ** 2))}[spec.constraint]
-        # weight so that each constraint residual is an angle (rad) at the dip seen:
-        # d(sin I) = cos I dI, d(cos I) = -sin I dI, d(cos² I) = -2 sin I cos I dI
-        sI = min(abs(float(np.mean(dots))), 1.0)
-        cI = math.sqrt(max(1.0 - sI * sI, 0.0))
-        angle_w = {"dot": 1.0 / max(cI, 0.2), "cross": 1.0 / max(sI, 0.2),
-                   "det": 1.0 / max(2 * sI * cI, 0.2)}[spec.constraint]
-        if not spec.unit_constraint:
-            angle_w = 1.0
-        spec.weight_c = angle_w * (1.0 if constraint_weight == "auto" else float(constraint_weight))
-    p0 = _pack(spec, T0, H0, 0.0, c_init)
-
     iterative = method not in ("classic", "ellipsoid_dls")
-    keep = np.ones(len(d.m), bool)
-    n_rej = 0
-    p = p0
-    for rnd in range(3):
-        sub = _Data(m=d.m[keep], dT=d.dT[keep], a=None if d.a is None else d.a[keep],
-                    w=d.w[keep] * keep.sum() / d.w[keep].sum(), n_in=d.n_in, kind=d.kind,
-                    noise_ut=d.noise_ut)
-        if iterative:
-            p, info = _lm(spec, p, sub, max_iter=max_iter)
-            if spec.constraint and constraint_weight == "auto":
-                # variance components: weight angle residuals by σ_magnitude / σ_angle
-                for _ in range(4):
-                    r = _residuals(spec, p, sub, False)[0]
-                    nm = len(sub.m)
-                    rm = float(np.sqrt(np.mean(r[:nm] ** 2)))
-                    ra = float(np.sqrt(np.mean(r[nm:] ** 2))) / spec.weight_c * angle_w
-                    lam = float(np.clip(rm / max(ra, 1e-12), 0.1, 10.0))
-                    if abs(angle_w * lam / spec.weight_c - 1.0) < 0.05:
-                        break
-                    spec.weight_c = angle_w * lam
-                    p, info = _lm(spec, p, sub, max_iter=max_iter)
-        else:
-            if rnd > 0:
-                fn = fit_quadric_classic if method == "classic" else fit_ellipsoid_dls
-                c0, T0 = fn(sub.m, sub.w)
-                H0[:, 0] = c0
-                p = _pack(spec, T0, H0, 0.0, 0.0)
-            info = {"converged": True, "reason": "closed form", "iterations": 0}
-        # outliers on full set
-        r_all = _residuals(spec, p, _Data(m=d.m, dT=d.dT, a=d.a, w=np.ones(len(d.m)),
-                                          n_in=d.n_in, kind=d.kind, noise_ut=None), False)[0]
-        nres = len(d.m)
-        rr = np.abs(r_all[:nres])
+
+    def solve(n_o: int):
+        """Fit with offset order n_o: LM (or closed form) + outlier rounds."""
+        c0, T0 = c0_start, T0_start
+        H0 = np.zeros((3, n_o + 1))
+        H0[:, 0] = c0
+        spec = _Spec(matrix={"hard_iron": "scalar", "classic": "sym", "ellipsoid_dls": "sym",
+                             "iterative9": "sym", "iterative12": "full"}.get(method, "full"),
+                     offset_order=n_o, sens=fit_s,
+                     constraint={"accel_dot": "dot", "accel_cross": "cross",
+                                 "accel_det": "det"}.get(method),
+                     unit_constraint=(constraint_form == "angle"))
+        c_init, angle_w = 0.0, 1.0
         if spec.constraint:
-            rr = np.maximum(rr, np.abs(r_all[nres:]))
-        sig = 1.4826 * np.median(rr[keep]) + 1e-12
-        new_keep = rr <= outlier_sigma * max(sig, 1e-6)
-        if outlier_sigma <= 0 or np.array_equal(new_keep, keep) or new_keep.sum() < 0.5 * len(keep):
-            break
-        keep = new_keep
+            u = (d.m - c0) @ T0.T
+            un = u / np.linalg.norm(u, axis=1)[:, None]
+            dots = np.sum(un * d.a, axis=1)
+            c_init = {"dot": float(np.mean(dots)),
+                      "cross": float(np.mean(np.sqrt(1 - dots ** 2))),
+                      "det": float(np.mean(1 - dots ** 2))}[spec.constraint]
+            # weight so that each constraint residual is an angle (rad) at the dip seen:
+            # d(sin I) = cos I dI, d(cos I) = -sin I dI, d(cos² I) = -2 sin I cos I dI
+            sI = min(abs(float(np.mean(dots))), 1.0)
+            cI = math.sqrt(max(1.0 - sI * sI, 0.0))
+            angle_w = {"dot": 1.0 / max(cI, 0.2), "cross": 1.0 / max(sI, 0.2),
+                       "det": 1.0 / max(2 * sI * cI, 0.2)}[spec.constraint]
+            if not spec.unit_constraint:
+                angle_w = 1.0
+            spec.weight_c = angle_w * (1.0 if constraint_weight == "auto" else float(constraint_weight))
+        p = _pack(spec, T0, H0, 0.0, c_init)
+
+        keep = np.ones(len(d.m), bool)
+        info: dict[str, Any] = {}
+        for rnd in range(3):
+            sub = _Data(m=d.m[keep], dT=d.dT[keep], a=None if d.a is None else d.a[keep],
+                        w=d.w[keep] * keep.sum() / d.w[keep].sum(), n_in=d.n_in, kind=d.kind,
+                        noise_ut=d.noise_ut)
+            if iterative:
+                p, info = _lm(spec, p, sub, max_iter=max_iter)
+                if spec.constraint and constraint_weight == "auto":
+                    # variance components: weight angle residuals by σ_magnitude / σ_angle
+                    for _ in range(4):
+                        r = _residuals(spec, p, sub, False)[0]
+                        nm = len(sub.m)
+                        rm = float(np.sqrt(np.mean(r[:nm] ** 2)))
+                        ra = float(np.sqrt(np.mean(r[nm:] ** 2))) / spec.weight_c * angle_w
+                        lam = float(np.clip(rm / max(ra, 1e-12), 0.1, 10.0))
+                        if abs(angle_w * lam / spec.weight_c - 1.0) < 0.05:
+                            break
+                        spec.weight_c = angle_w * lam
+                        p, info = _lm(spec, p, sub, max_iter=max_iter)
+            else:
+                if rnd > 0:
+                    fn = fit_quadric_classic if method == "classic" else fit_ellipsoid_dls
+                    c0, T0 = fn(sub.m, sub.w)
+                    H0[:, 0] = c0
+                    p = _pack(spec, T0, H0, 0.0, 0.0)
+                info = {"converged": True, "reason": "closed form", "iterations": 0}
+            # outliers on full set
+            r_all = _residuals(spec, p, _Data(m=d.m, dT=d.dT, a=d.a, w=np.ones(len(d.m)),
+                                              n_in=d.n_in, kind=d.kind, noise_ut=None), False)[0]
+            nres = len(d.m)
+            rr = np.abs(r_all[:nres])
+            if spec.constraint:
+                rr = np.maximum(rr, np.abs(r_all[nres:]))
+            sig = 1.4826 * np.median(rr[keep]) + 1e-12
+            new_keep = rr <= outlier_sigma * max(sig, 1e-6)
+            if outlier_sigma <= 0 or np.array_equal(new_keep, keep) or new_keep.sum() < 0.5 * len(keep):
+                break
+            keep = new_keep
+        return spec, p, info, keep, angle_w
+
+    c0_start, T0_start = c0, T0
+    spec, p, info, keep, angle_w = solve(n_o)
+    order_sel = None
+    if auto_order and n_o >= 1 and iterative:
+        # offsets(T) order on evidence: BIC over the common kept points, orders 1..max
+        fits = {n_o: (spec, p, info, keep, angle_w)}
+        for k in range(n_o + 1, max_offset_order + 1):
+            fits[k] = solve(k)
+        common = np.logical_and.reduce([f[3] for f in fits.values()])
+        dall = _Data(m=d.m[common], dT=d.dT[common], a=None if d.a is None else d.a[common],
+                     w=np.ones(int(common.sum())), n_in=d.n_in, kind=d.kind, noise_ut=None)
+        order_sel = {}
+        w_ref = fits[n_o][0].weight_c                 # one residual scale for all orders
+        for k, f in fits.items():
+            r = _residuals(replace(f[0], weight_c=w_ref), f[1], dall, False)[0]
+            nr = len(r)
+            order_sel[k] = float(nr * math.log(max(float(r @ r), 1e-300) / nr) +
+                                 len(f[1]) * math.log(nr))
+        best = min(order_sel, key=order_sel.get)
+        spec, p, info, keep, angle_w = fits[best]
+        n_o = best
     n_rej = int((~keep).sum())
 
     A, H, s, cst = _unpack(spec, p)
@@ -876,6 +904,7 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  "converged": bool(info.get("converged", False)),
                  "stop_reason": info.get("reason"), "n_params": int(len(p)),
                  "temperature_span_c": float(span), "offset_order": int(n_o),
+                 "offset_order_bic": order_sel,
                  "sens_fitted": bool(fit_s), "dip_std_deg": dip_std,
                  "noise_ut": d.noise_ut, "heading_sigma_est_deg": hsig,
                  "planarity": plan["thickness_ratio"], "constraint": spec.constraint,

@@ -36,7 +36,7 @@ CASES = {
     "accel_cross": ("accel_cross", True, True),
     "accel_det": ("accel_det", True, True),
 }
-OPTIONS = {"even_weighting": False, "outlier_sigma": 0.0, "t_ref_c": 25.0,
+OPTIONS = {"even_weighting": False, "outlier_sigma": 0.0, "t_ref_c": 25.0, "offset_order": 1,
            "min_temp_span_c": 10.0}
 
 
