@@ -241,9 +241,10 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
     scale0 = g / np.median(np.linalg.norm(pts, axis=1))
     x0 = np.concatenate([[scale0] * 3, [0.0] * 3, np.zeros(nb), np.zeros(ns)])
     sw = np.sqrt(w)
-    # prior scale: noise of the points in m/s²
-    noise = max(1e-4, float(np.median(np.abs(np.linalg.norm(pts, axis=1) -
-                                              np.median(np.linalg.norm(pts, axis=1))))) * 0.1)
+    # the robust loss scale is set from a first pass; the scale-change prior then counts
+    # like the whole point set deviating by one noise sigma per prior sigma
+    noise = 0.01
+    prior_w = [1e6]
 
     def unpack(x):
         C = _sym_from6(x[:6])
@@ -261,11 +262,14 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
             f = f / (1 + Vs @ s.T)
         r = (np.sqrt(np.einsum("ij,ij->i", f, f)) - g) * sw
         if so:
-            pr = x[6 + nb:] / prior * noise
-            r = np.concatenate([r, pr])
+            r = np.concatenate([r, x[6 + nb:] / prior * prior_w[0]])
         return r
 
-    x, fun, jac = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts))
+    x, fun, _ = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15)
+    r0 = fun[:len(pts)]
+    noise = max(1e-4, 1.4826 * float(np.median(np.abs(r0 - np.median(r0)))))
+    prior_w[0] = noise * np.sqrt(len(pts))
+    x, fun, jac = _robust_lm(resid, x, f_scale=3 * noise, n_data=len(pts))
     C, b, s = unpack(x)
     stats = {}
     try:

@@ -98,8 +98,9 @@ def write_outputs(out: Path, result: dict, meta: dict) -> pd.DataFrame:
     ax.set_xticks(x, METHODS)
     ax.set_yscale("log")
     ax.set_ylabel("residual gyro bias [deg/s]")
-    ax.set_title(f"few-point calibration, {meta['n_units']} units ({meta['source']}); "
-                 f"soaks {meta['soaks_2']} / {meta['soaks_3']} °C", fontsize=9)
+    ax.set_title(f"few-point calibration, {meta['n_units']} units ({meta['source']})\n"
+                 f"2-point soaks {meta['soaks_2']} °C, 3-point soaks {meta['soaks_3']} °C",
+                 fontsize=9)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8)
     fig.tight_layout()
