@@ -36,7 +36,7 @@ from models import FitError  # noqa: E402
 from models.heading import (MOUNTINGS, evaluate_mountings, tilt_compensated_heading,  # noqa: E402
                             true_heading_from_rotation, wrap180)
 from models.magnetic import (axis_map_name, fit_ellipsoid_dls, fit_magnetic,  # noqa: E402
-                             signed_permutations)
+                             fit_quadric_classic, signed_permutations)
 
 MAG = ["mag_x", "mag_y", "mag_z"]
 ACC = ["accel_x", "accel_y", "accel_z"]
@@ -277,15 +277,25 @@ def speed(n_rep: int = 5, out=print):
     res = {}
     for label, kw in [("accel_dot + T (12 + offsets(T) + s)", dict(temp_c=temp, accel_body=acc,
                                                                  method="accel_dot")),
-                      ("classic", dict(method="classic"))]:
-        ts = []
+                      ("classic (fit_magnetic, all checks)", dict(method="classic"))]:
+        ts, cpu = [], []
         for _ in range(n_rep):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fit_magnetic(mag, static_mask=static, **kw)
             ts.append(time.perf_counter() - t0)
-        res[label] = min(ts)
-    out(f"\nspeed on {len(mag):,} samples, one thread (best of {n_rep}): " +
-        "; ".join(f"{k}: {1000 * v:.1f} ms" for k, v in res.items()))
+            cpu.append(time.process_time() - c0)
+        res[label] = (min(cpu), min(ts))
+    sub = mag[::25]
+    ts, cpu = [], []
+    for _ in range(n_rep):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fit_quadric_classic(sub)
+        ts.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    res[f"classic quadric alone on {len(sub)} points"] = (min(cpu), min(ts))
+    out(f"\nspeed on {len(mag):,} samples, one thread (best of {n_rep}; CPU time of this "
+        "process, wall time in brackets — the machine is shared): " +
+        "; ".join(f"{k}: {1000 * c:.1f} ms ({1000 * w:.1f} ms)" for k, (c, w) in res.items()))
     return res
 
 

@@ -731,6 +731,8 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
         T0 = np.eye(3) / T0
     elif method == "classic":
         c0, T0 = fit_quadric_classic(d.m, d.w)
+    elif method == "ellipsoid_dls":
+        c0, T0 = fit_ellipsoid_dls(d.m, d.w)
     else:
         try:
             c0, T0 = fit_ellipsoid_dls(d.m, d.w)

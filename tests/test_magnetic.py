@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,10 @@ from models.heading import (MOUNTINGS, tilt_compensated_heading, true_heading_fr
                             wrap180, mounting_axes)
 from models.magnetic import METHODS, MagCalibration, fit_magnetic
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared/data/real"
+REPO = Path(__file__).resolve().parents[1]
+REAL = REPO.parent / "shared/data/real"
+if str(REPO) not in sys.path:          # bench/ holds the simulator-side helpers shared with tests
+    sys.path.insert(0, str(REPO))
 METHODS_3D = [m for m in METHODS if m != "planar2d"]
 
 
