@@ -687,8 +687,15 @@ class Recorder:
     def start(self) -> "Recorder":
         if self._started:
             raise RecorderError(f"{self.out_dir}: recorder already started; make a new Recorder")
+        existed = self.out_dir.exists()
         preflight(self.out_dir, self.rig.min_free_mb)
-        self._bus = self._bus_factory(self.rig)
+        try:
+            self._bus = self._bus_factory(self.rig)
+        except BaseException:
+            if not existed:                     # leave no empty folder behind
+                with contextlib.suppress(OSError):
+                    self.out_dir.rmdir()
+            raise
         self._started = True
         self._t_start_wall = time.monotonic()
         self.start_epoch = time.time()

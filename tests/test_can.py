@@ -279,7 +279,7 @@ def test_error_frames_counted_and_bus_off_recovered(tmp_path):
     made = []
 
     def factory(cfg):
-        made.append(FlakyBus(cfg, fail_after=300 if not made else 10**9))
+        made.append(FlakyBus(cfg, fail_after=100 if not made else 10**9))
         return made[-1]
 
     rig = {"interface": "virtual", "channel": ch, "units": {0: "U000"}}
@@ -289,9 +289,9 @@ def test_error_frames_counted_and_bus_off_recovered(tmp_path):
             for _ in range(3):
                 noise.send(can.Message(is_error_frame=True, arbitration_id=0x20000004,
                                        is_extended_id=True, data=bytes(8)))
-        sim = start_virtual_units(data, ch, speed=6.0)
+        sim = start_virtual_units(data, ch, speed=2.0)
         assert sim.wait(30)
-        assert wait_until(lambda: rec.summary()["frames"] > 1000)
+        assert wait_until(lambda: (rec.status()["U000"]["last_time_s"] or 0) > 2.5)
     s = rec.stop()
     assert s["error_frames"] == 3
     assert s["bus_errors"] == 1 and s["bus_reopens"] == 1
