@@ -316,7 +316,7 @@ STRESS = {
 def stress_table(n_units: int = 3, seed0: int = 5000, out=print):
     """accel_dot + T against the oracle under harder simulated conditions."""
     out(f"\nstress: accel_dot + T vs oracle, {n_units} units each, same validation as above\n")
-    out("| condition | oracle RMS [deg] | fit RMS [deg] | max ratio | offset order | qc ok |")
+    out("| condition | oracle RMS [deg] | fit RMS [deg] | max ratio | offset order | qc pass |")
     out("|---|---|---|---|---|---|")
     for label, cfg in STRESS.items():
         o_rms, f_rms, orders, oks = [], [], [], []
@@ -328,7 +328,7 @@ def stress_table(n_units: int = 3, seed0: int = 5000, out=print):
             cal = fit_magnetic(df[MAG].to_numpy(), df["temp_c"].to_numpy(), acc, ~st["moving"],
                                method="accel_dot")
             orders.append(cal.stats["offset_order"])
-            oks.append(cal.qc["ok"])
+            oks.append(cal.qc["pass"])
             th = {k: v for k, v in cfg.get("thermal", {}).items()
                   if k in ("quantum_c", "sensor_lag_s")}
             eo, ef = [], []

@@ -906,7 +906,8 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  "converged": bool(info.get("converged", False)),
                  "stop_reason": info.get("reason"), "n_params": int(len(p)),
                  "temperature_span_c": float(span), "offset_order": int(n_o),
-                 "offset_order_bic": order_sel,
+                 "offset_order_bic": (None if order_sel is None else
+                                      {str(k): v for k, v in order_sel.items()}),
                  "sens_fitted": bool(fit_s), "dip_std_deg": dip_std,
                  "noise_ut": d.noise_ut, "heading_sigma_est_deg": hsig,
                  "planarity": plan["thickness_ratio"], "constraint": spec.constraint,
@@ -971,13 +972,13 @@ def _fit_planar2d(d: _Data, plan: dict, t_ref_c: float, lim: dict, warnings: lis
     warnings = list(warnings) + ["planar2d: the field magnitude is that of the plane "
                                  "components plus the mean normal offset; headings valid only "
                                  "with the unit in the calibration plane"]
-    qc = {"ok": True, "reasons": [], "warnings": warnings, "checks": {}}
+    qc = {"pass": True, "ok": True, "reasons": [], "warnings": warnings, "checks": {}}
     if not plan["planar"]:
-        qc["ok"] = False
+        qc["pass"] = qc["ok"] = False
         qc["reasons"].append(f"data are not planar (thickness {plan['thickness_ratio']:.2f} of "
                              "extent): the 2-D model ignores tilt; use a 3-D method")
     if cal.coverage["circle_fraction"] < 0.75:
-        qc["ok"] = False
+        qc["pass"] = qc["ok"] = False
         qc["reasons"].append(f"only {100 * cal.coverage['circle_fraction']:.0f}% of the circle "
                              "seen; turn the unit a full circle")
     cal.qc = qc
@@ -1068,7 +1069,9 @@ def _acceptance(cal: MagCalibration, lim: dict, warnings: list[str], info: dict)
             "misalignment or accelerometer not calibrated")
     chk("converged", bool(info.get("converged", False)), bool(info.get("converged", False)),
         True, f"fit did not converge ({info.get('reason')})")
-    return {"ok": not reasons, "reasons": reasons, "warnings": list(warnings), "checks": checks}
+    # "pass" is what models/calibration.py reads; "ok" kept as an alias
+    return {"pass": not reasons, "ok": not reasons, "reasons": reasons,
+            "warnings": list(warnings), "checks": checks}
 
 
 # ============================================================================ comparison
@@ -1138,7 +1141,7 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
         entry = {"error_deg": err.tolist(), "rms_deg": float(np.sqrt(np.mean(err ** 2))),
                  "max_deg": float(np.max(np.abs(err)))}
         if name != "raw":
-            entry["qc_ok"] = bool(cals[name].qc.get("ok"))
+            entry["qc_pass"] = bool(cals[name].qc.get("pass"))
             entry["residual_rms_ut"] = cals[name].residual_rms_ut
         out["methods"][name] = entry
     return out

@@ -50,7 +50,7 @@ def _heading_rms(u, mag_body, max_tilt=40.0):
 def test_auto_accel_aided_reaches_oracle_and_roundtrips(unit):
     cal = fit_magnetic(unit["mag"], unit["temp"], unit["acc"], unit["static"])
     assert cal.method == "accel_dot"
-    assert cal.qc["ok"], cal.qc["reasons"]
+    assert cal.qc["pass"], cal.qc["reasons"]
     oracle = _heading_rms(unit, unit["oracle_mag"])
     mine = _heading_rms(unit, cal.correct(unit["mag"], unit["temp"]))
     assert mine <= 1.1 * oracle + 0.02
@@ -88,7 +88,7 @@ def test_planar_data_refused():
     raw = np.column_stack([hz @ W2.T + [7.0, -4.0], np.full(len(psi), -43.0 + 9.0)])
     raw += rng.normal(0, 0.05, raw.shape)
     cal = fit_magnetic(raw, method="planar2d")
-    assert cal.qc["ok"], cal.qc["reasons"]
+    assert cal.qc["pass"], cal.qc["reasons"]
     up = np.tile([0, 0, 9.8], (len(psi), 1))
     err = wrap180(tilt_compensated_heading(up, cal.correct(raw)) - np.rad2deg(psi))
     assert np.sqrt(np.mean(err ** 2)) < 0.3
@@ -157,7 +157,7 @@ def test_spikes_rejected():
     assert cal.stats["n_spike_samples"] > 0
     cal9 = fit_magnetic(mag, method="iterative9")
     assert cal9.stats["n_rejected"] > 0
-    assert cal.qc["ok"], cal.qc["reasons"]
+    assert cal.qc["pass"], cal.qc["reasons"]
 
 
 def test_hyperboloid_refused_and_dls_is_ellipsoid():
@@ -194,7 +194,7 @@ def test_qc_reasons_for_bad_units():
     u = rng.normal(size=(2000, 3))
     u /= np.linalg.norm(u, axis=1)[:, None]
     cal = fit_magnetic(u * 400.0 + 5.0, method="iterative9")    # 400 "µT": counts, not µT
-    assert not cal.qc["ok"]
+    assert not cal.qc["pass"]
     assert any("field" in r for r in cal.qc["reasons"])
     assert cal.qc["checks"]["coverage"]["ok"]
 
@@ -352,4 +352,4 @@ def test_mag_counts_every_method_converges_or_refuses(method):
     # raw |m| spread 37 %; hard iron leaves the (strong) soft iron: 4.3 %; matrices ~2.1 %
     factor = 0.15 if method == "hard_iron" else 0.07
     assert F.std() / F.mean() < factor * F_raw.std() / F_raw.mean()
-    assert not cal.qc["ok"] and any("field" in r for r in cal.qc["reasons"])   # counts, not µT
+    assert not cal.qc["pass"] and any("field" in r for r in cal.qc["reasons"])   # counts, not µT
