@@ -30,9 +30,13 @@ Methods (``method=``):
                    that plane; headings valid only with the unit in that plane.
 ``auto``           accel_dot when accel_body is given, else iterative9.
 
-The iterative methods also fit offsets(T) (order ``offset_order``) and the
-sensitivity s jointly when ``temp_c`` spans at least ``min_temp_span_c``
-(``temp_model="auto"``; "none", "offset", "offset+sens" force it).
+The iterative methods also fit offsets(T) and the sensitivity s jointly when
+``temp_c`` spans at least ``min_temp_span_c`` (``temp_model="auto"``; "none",
+"offset", "offset+sens" force it); the offset order is 1…``max_offset_order``
+chosen by BIC (``offset_order="auto"``) or fixed.  Accelerometer-aided fits use
+the mean of each static run (``static_mask``), constraint residuals are angles
+of b̂ weighted against the magnitude residuals by their own scatter.
+``qc`` = {"pass", "ok" (alias), "reasons", "warnings", "checks"}.
 Pure numerics: no I/O.
 """
 from __future__ import annotations
@@ -693,7 +697,21 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
     lim = dict(DEFAULT_LIMITS, **(limits or {}))
     method = str(method or "auto").lower()
     if method == "auto":
-        method = "accel_dot" if accel_body is not None else "iterative9"
+        kw = dict(t_ref_c=t_ref_c, temp_model=temp_model, offset_order=offset_order,
+                  max_offset_order=max_offset_order, min_temp_span_c=min_temp_span_c,
+                  outlier_sigma=outlier_sigma, even_weighting=even_weighting,
+                  max_points=max_points, dip_sign=dip_sign, detect_axes=detect_axes,
+                  limits=limits, constraint_form=constraint_form,
+                  constraint_weight=constraint_weight, max_iter=max_iter)
+        if accel_body is None:
+            return fit_magnetic(mag, temp_c, None, static_mask, method="iterative9", **kw)
+        try:
+            return fit_magnetic(mag, temp_c, accel_body, static_mask, method="accel_dot", **kw)
+        except FitError as exc:
+            cal = fit_magnetic(mag, temp_c, accel_body, static_mask, method="iterative9", **kw)
+            cal.qc["warnings"].insert(0, f"auto: accel_dot refused ({exc}); fell back to "
+                                         "iterative9 (mag-to-accel rotation not calibrated)")
+            return cal
     if method not in METHODS:
         raise ValueError(f"mag fit: method '{method}' unknown; use auto or one of "
                          f"{', '.join(METHODS)}")

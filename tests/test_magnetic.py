@@ -353,3 +353,12 @@ def test_mag_counts_every_method_converges_or_refuses(method):
     factor = 0.15 if method == "hard_iron" else 0.07
     assert F.std() / F.mean() < factor * F_raw.std() / F_raw.mean()
     assert not cal.qc["pass"] and any("field" in r for r in cal.qc["reasons"])   # counts, not µT
+
+
+def test_auto_falls_back_without_static_holds(unit):
+    mask = np.zeros(len(unit["mag"]), bool)
+    cal = fit_magnetic(unit["mag"], unit["temp"], unit["acc"], mask)
+    assert cal.method == "iterative9"
+    assert "fell back" in cal.qc["warnings"][0]
+    with pytest.raises(FitError, match="static"):
+        fit_magnetic(unit["mag"], unit["temp"], unit["acc"], mask, method="accel_dot")
