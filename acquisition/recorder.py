@@ -784,7 +784,11 @@ class Recorder:
         """Per unit: {unit_id: {"temp_c", "accel", "rows", "gaps", "lost_frames", "silent",
         "last_time_s", "frames", "node", ...}} (what the sweep runner polls)."""
         with self._lock:
-            return {u.unit_id: u.summary() for u in self.assembler.units.values()}
+            units = {u.unit_id: u.summary() for u in self.assembler.units.values()}
+        if self.error is not None:      # a run stopped on an error: nothing is being recorded
+            for d in units.values():
+                d.update(silent=True, error=self.error)
+        return units
 
     def summary(self) -> dict:
         """Recorder-level status: running, error, time_s, frame counts, bus errors, units."""
@@ -826,7 +830,7 @@ class Recorder:
                 try:
                     msg = self._bus.recv(timeout=recv_timeout)
                     if msg is None:
-                        if getattr(self._bus, "state", None) == can.BusState.ERROR:
+                        if _bus_off(self._bus):
                             raise can.CanOperationError("bus-off reported by the interface")
                         continue
                     batch = [msg]
@@ -955,6 +959,16 @@ class Recorder:
             elif u.silent and quiet <= limit:
                 u.silent = False
                 self._event("resumed", unit_id=u.unit_id, node=u.node)
+
+
+def _bus_off(bus) -> bool:
+    """True when the interface reports bus-off (``BusState.ERROR``); False if it cannot say."""
+    import can
+
+    try:
+        return bus.state == can.BusState.ERROR
+    except Exception:
+        return False
 
 
 def record(rig, out_dir, duration_s: float | None = None,

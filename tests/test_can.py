@@ -302,6 +302,27 @@ def test_error_frames_counted_and_bus_off_recovered(tmp_path):
     assert s["units"]["U000"]["rows"] == len(df)
 
 
+def test_bus_off_state_reported_by_interface_reopens_bus(tmp_path):
+    class QuietBus:
+        def __init__(self, state):
+            self.state = state
+
+        def recv(self, timeout=None):
+            time.sleep(timeout or 0)
+            return None
+
+        def shutdown(self):
+            pass
+
+    buses = iter([QuietBus(can.BusState.ERROR)] + [QuietBus(can.BusState.ACTIVE)] * 5)
+    rig = {"interface": "virtual", "channel": channel(), "raw_log": "none"}
+    with Recorder(rig, tmp_path / "rec", bus_factory=lambda cfg: next(buses)) as rec:
+        assert wait_until(lambda: rec.bus_reopens == 1, timeout=5)
+        time.sleep(0.3)
+    s = rec.stop()
+    assert s["bus_errors"] == 1 and s["bus_reopens"] == 1 and s["error"] is None
+
+
 def test_silent_unit_flagged_within_two_seconds(tmp_path):
     ch = channel()
     short = synthetic_samples("QUIET", 0.3, 200.0)
@@ -354,6 +375,7 @@ def test_disk_full_during_run_stops_cleanly_keeping_data(tmp_path, monkeypatch):
     sim = start_virtual_units(frames(1, 30.0), ch, speed=4.0)
     assert wait_until(lambda: not rec.running, timeout=15)
     sim.stop()
+    assert all(u["silent"] and "disk full" in u["error"] for u in rec.status().values())
     s = rec.stop()
     assert "disk full" in s["error"]
     df = read_recording(tmp_path / "rec")["U000"]
