@@ -362,3 +362,36 @@ def test_auto_falls_back_without_static_holds(unit):
     assert "fell back" in cal.qc["warnings"][0]
     with pytest.raises(FitError, match="static"):
         fit_magnetic(unit["mag"], unit["temp"], unit["acc"], mask, method="accel_dot")
+
+
+@pytest.mark.parametrize("matrix,constraint,unit_c", [
+    ("scalar", None, True), ("sym", None, True), ("full", "dot", True), ("full", "cross", True),
+    ("full", "det", True), ("full", "dot", False), ("full", "cross", False)])
+def test_analytic_jacobian_matches_finite_differences(matrix, constraint, unit_c):
+    from models.magnetic import _Data, _Spec, _pack, _residuals
+    rng = np.random.default_rng(0)
+    n = 40
+    d = _Data(m=rng.normal(0, 40, (n, 3)) + 10, dT=rng.uniform(-30, 30, n),
+              a=rng.normal(size=(n, 3)), w=rng.uniform(0.5, 2, n), n_in=n, kind="samples",
+              noise_ut=None)
+    d.a /= np.linalg.norm(d.a, axis=1)[:, None]
+    spec = _Spec(matrix=matrix, offset_order=2, sens=True, constraint=constraint,
+                 weight_c=1.7, unit_constraint=unit_c)
+    A = np.eye(3) / 45 + rng.normal(0, 1e-3, (3, 3))
+    H = rng.normal(0, 5, (3, 3))
+    p = _pack(spec, A, H, 3e-4, 0.3)
+    _, J = _residuals(spec, p, d, True)
+    Jn = np.zeros_like(J)
+    for k in range(len(p)):
+        h = 1e-6 * max(1.0, abs(p[k]))
+        e = np.zeros_like(p)
+        e[k] = h
+        Jn[:, k] = (_residuals(spec, p + e, d, False)[0] - _residuals(spec, p - e, d, False)[0]) / (2 * h)
+    np.testing.assert_allclose(J, Jn, rtol=1e-5, atol=1e-7)
+
+
+def test_non_convergence_is_reported(unit):
+    cal = fit_magnetic(unit["mag"], unit["temp"], unit["acc"], unit["static"], max_iter=1,
+                       offset_order=1)
+    assert not cal.stats["converged"]
+    assert not cal.qc["pass"] and any("converge" in r for r in cal.qc["reasons"])
