@@ -1,8 +1,9 @@
 """``thermocal report unit|fleet|drift``: self-contained HTML (and PDF) reports.
 
     thermocal report unit CAL.json SAMPLES... -o OUT.html [--pdf OUT.pdf]
-    thermocal report fleet CAL.json|DIR... -o fleet.html
+    thermocal report fleet CAL.json|DIR... | --store STORE -o fleet.html
     thermocal report drift RUN1.json RUN2.json... -o drift.html [--samples RUN=FILE]
+    thermocal report drift --store STORE --unit UNIT -o drift.html
 
 The data each report shows is gathered by :mod:`pipeline.report_data`; the
 HTML/PDF is drawn by :mod:`reports`.
@@ -88,15 +89,39 @@ def calibration_files(items: list[str]) -> list[Path]:
     return out
 
 
+def _store(path: str):
+    from .fleet import FleetStore
+
+    p = Path(path)
+    if not p.is_dir():
+        raise ValueError(f"{p}: fleet store folder not found (see 'thermocal fleet add')")
+    return FleetStore(p)
+
+
+def _cals_from_store(store) -> list:
+    from models.calibration import Calibration
+
+    df = store.latest()
+    if df.empty or "calibration_json" not in df.columns:
+        raise ValueError(f"{store.root}: fleet store is empty; run 'thermocal fleet add' first")
+    return [(Calibration.from_dict(json.loads(c)), None) for c in df["calibration_json"]]
+
+
 def cmd_fleet(args) -> int:
     from reports.fleet_report import write_fleet_report
 
     from .report_data import fleet_report_data
 
-    files = calibration_files(args.calibrations)
-    cals = [(load_calibration(f), str(f)) for f in files]
+    if not args.calibrations and not args.store:
+        raise ValueError("report fleet: give calibration files/folders or --store STORE")
+    cals = []
+    if args.calibrations:
+        cals += [(load_calibration(f), str(f)) for f in calibration_files(args.calibrations)]
+    if args.store:
+        cals += _cals_from_store(_store(args.store))
     data = fleet_report_data(cals, _params(args), title=args.title,
-                             source=", ".join(args.calibrations))
+                             source=", ".join(args.calibrations + ([args.store] if args.store
+                                                                   else [])))
     _write_json(args, data)
     write_fleet_report(data, args.output)
     print(f"{args.output}: {data['n_units']} units, yield {100 * data['yield']:.1f} %, "
@@ -104,27 +129,53 @@ def cmd_fleet(args) -> int:
     return 0
 
 
+def _drift_doc(items: list[str]) -> dict | None:
+    """A drift study document (thermocal drift --output) given instead of calibrations."""
+    if len(items) != 1 or not Path(items[0]).is_file():
+        return None
+    try:
+        d = json.loads(Path(items[0]).read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return d if isinstance(d, dict) and d.get("format") == "thermocal.drift" else None
+
+
 def cmd_drift(args) -> int:
     from reports.drift_report import write_drift_report
 
     from .report_data import drift_report_data
 
-    files = calibration_files(args.calibrations)
-    cals = [(load_calibration(f), str(f)) for f in files]
-    samples = {}
-    for item in args.samples or []:
-        run, sep, paths = item.partition("=")
-        if not sep or not paths:
-            raise ValueError(f"--samples {item}: write RUN=FILE[,FILE...] (RUN is the "
-                             "calibration file name without .json)")
-        samples[run] = read_recordings(paths.split(","))
-    known = {Path(f).stem for f in files} | {str((c.provenance or {}).get("run_id"))
-                                             for c, _ in cals}
-    for run in samples:
-        if run not in known:
-            raise ValueError(f"--samples {run}=…: no calibration of run '{run}' given (runs: "
-                             f"{', '.join(sorted(Path(f).stem for f in files))})")
-    data = drift_report_data(cals, samples or None, _params(args))
+    doc = _drift_doc(args.calibrations)
+    if args.store:
+        from .fleet import drift_study
+
+        if not args.unit:
+            raise ValueError("report drift --store: name the unit with --unit UNIT")
+        store = _store(args.store)
+        bases = [Path(b) for b in (args.base or [])] + [Path.cwd(), store.root.parent]
+        doc = drift_study(store, args.unit, cross_apply=not args.no_cross_apply, bases=bases)
+    if doc is not None:
+        data = drift_report_data(doc)
+    else:
+        if not args.calibrations:
+            raise ValueError("report drift: give a unit's calibration files, a drift document "
+                             "or --store STORE --unit UNIT")
+        files = calibration_files(args.calibrations)
+        cals = [(load_calibration(f), str(f)) for f in files]
+        samples = {}
+        for item in args.samples or []:
+            run, sep, paths = item.partition("=")
+            if not sep or not paths:
+                raise ValueError(f"--samples {item}: write RUN=FILE[,FILE...] (RUN is the "
+                                 "calibration file name without .json)")
+            samples[run] = read_recordings(paths.split(","))
+        known = {Path(f).stem for f in files} | {str((c.provenance or {}).get("run_id"))
+                                                 for c, _ in cals}
+        for run in samples:
+            if run not in known:
+                raise ValueError(f"--samples {run}=…: no calibration of run '{run}' given "
+                                 f"(runs: {', '.join(sorted(Path(f).stem for f in files))})")
+        data = drift_report_data(cals, samples or None, _params(args))
     _write_json(args, data)
     write_drift_report(data, args.output)
     print(f"{args.output}: unit {data['unit_id']}, {len(data['runs'])} runs")
@@ -156,7 +207,8 @@ def add_parser(sub) -> None:
     fl = rs.add_parser("fleet", formatter_class=f, help="fleet report over many units",
                        description="Distributions of key coefficients with limits and outliers, "
                        "yield, and a sortable table of failed units with reasons.")
-    fl.add_argument("calibrations", nargs="+", help="calibration files or folders of them")
+    fl.add_argument("calibrations", nargs="*", help="calibration files or folders of them")
+    fl.add_argument("--store", help="fleet parameter store (newest run of every unit)")
     fl.add_argument("-o", "--output", required=True, help="HTML file to write")
     fl.add_argument("--params", help="params.yaml (acceptance limits)")
     fl.add_argument("--title", default="Fleet report", help="report title")
@@ -166,7 +218,15 @@ def add_parser(sub) -> None:
     d = rs.add_parser("drift", formatter_class=f, help="one unit across its calibration runs",
                       description="Parameter changes across runs with their uncertainty and, "
                       "given each run's recordings, the cross-apply test.")
-    d.add_argument("calibrations", nargs="+", help="calibration files of one unit (one per run)")
+    d.add_argument("calibrations", nargs="*",
+                   help="calibration files of one unit (one per run), or one drift document "
+                   "from 'thermocal drift --output'")
+    d.add_argument("--store", help="fleet parameter store: study the runs of --unit there")
+    d.add_argument("--unit", help="unit id (with --store)")
+    d.add_argument("--base", action="append",
+                   help="folder the store's recording paths are relative to (repeatable)")
+    d.add_argument("--no-cross-apply", action="store_true",
+                   help="with --store: skip the cross-apply test")
     d.add_argument("-o", "--output", required=True, help="HTML file to write")
     d.add_argument("--samples", action="append", metavar="RUN=FILE[,FILE]",
                    help="recordings of a run (RUN = calibration file name without .json); "

@@ -97,10 +97,18 @@ def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
     return df[cols].to_numpy(float) if all(c in df.columns for c in cols) else None
 
 
+def recording_labels(df: pd.DataFrame) -> np.ndarray:
+    """Recording of each row: the ``recording`` column, else one per time reset."""
+    if "recording" in df.columns:
+        return df["recording"].astype(str).to_numpy()
+    t = df["time_s"].to_numpy(float)
+    k = np.concatenate([[0], np.cumsum(np.diff(t) <= 0)])
+    return np.array([f"recording {i + 1}" for i in k]) if k[-1] else np.full(len(t), "samples")
+
+
 def stitched_time(df: pd.DataFrame) -> np.ndarray:
     """Time axis running on across concatenated recordings (as the fit sees it)."""
-    t = df["time_s"].to_numpy(float)
-    return _stitch_time(t, df["recording"].to_numpy()) if "recording" in df.columns else t.copy()
+    return _stitch_time(df["time_s"].to_numpy(float), recording_labels(df))
 
 
 def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -321,6 +329,8 @@ def _truth_rotations(df: pd.DataFrame, truth: dict | None):
     from acquisition.simulator import true_state
 
     recs = df["recording"].to_numpy() if "recording" in df.columns else None
+    if recs is None and isinstance(truth, dict) and "errors" not in truth and len(truth) == 1:
+        recs = np.full(len(df), next(iter(truth)))       # one recording, one truth
     names = list(pd.unique(recs)) if recs is not None else [None]
     R = np.full((len(df), 3, 3), np.nan)
     for name in names:
@@ -461,8 +471,7 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
 
 # ----------------------------------------------------------------------------- acquisition
 def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | None) -> dict:
-    recs = df["recording"].to_numpy() if "recording" in df.columns else np.array(["samples"] *
-                                                                                 len(df))
+    recs = recording_labels(df)
     per, dropped_total, gaps_total, largest = [], 0, 0, 0.0
     starts = []
     rate_t, rate_v = [], []
@@ -604,7 +613,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
         mask = detect_static(t, gyro, accel, **(params.get("segmentation") or {})).mask
     models, checks = _models_and_checks(cal)
     prov = cal.provenance or {}
-    recs = [str(r) for r in pd.unique(samples["recording"])] if "recording" in samples else []
+    recs = [str(r) for r in pd.unique(recording_labels(samples))]
     data: dict[str, Any] = {
         "format": "thermocal.report.unit", "version": 1, "unit_id": cal.unit_id,
         "created_utc": _now(), "software_version": software_version(),
@@ -832,15 +841,36 @@ def _heading_rms_between(cal_a: Calibration, cal_b: Calibration, df: pd.DataFram
     return float(np.sqrt(np.mean(mheading.wrap180(ha - hb) ** 2)))
 
 
-def drift_report_data(cals: Sequence[tuple[Calibration, str | None]],
-                      samples: dict[str, pd.DataFrame] | None = None,
+def drift_from_study(doc: dict) -> dict:
+    """Drift dict from a drift study of the fleet store (``pipeline.fleet.drift_unit``).
+
+    That document already holds runs, parameters (values, σ, change, z) and the
+    cross-apply rows in the shape the report draws; this only labels it.
+    """
+    if doc.get("format") != "thermocal.drift":
+        raise ValueError("drift report: expected a 'thermocal.drift' document (thermocal "
+                         "drift … --output) or calibration files")
+    out = {k: v for k, v in doc.items() if k not in ("format", "version")}
+    out["parameters"] = [{**p, "sigma": p.get("sigma") if any(
+        x is not None for x in (p.get("sigma") or [])) else None}
+        for p in doc.get("parameters") or []]
+    out["summary"] = {k.replace("_", " "): v for k, v in (doc.get("summary") or {}).items()}
+    out.setdefault("created_utc", _now())
+    return _clean({"format": "thermocal.report.drift", "version": 1, **out})
+
+
+def drift_report_data(cals, samples: dict[str, pd.DataFrame] | None = None,
                       params: dict | None = None) -> dict:
     """Drift dict for one unit from its calibrations (one per run), oldest first.
 
+    ``cals``: [(Calibration, path or None)], or a drift study document of the
+    fleet store (format ``thermocal.drift``, see :func:`drift_from_study`).
     ``samples``: {run_id: recordings of that run} enables the cross-apply
     test (run A's calibration applied to run B's data): gyro bias RMS on B's
     static samples, and the heading difference against B's own calibration.
     """
+    if isinstance(cals, dict):
+        return drift_from_study(cals)
     if len(cals) < 1:
         raise ValueError("drift report: no calibrations given; pass two or more calibration "
                          "files of one unit")

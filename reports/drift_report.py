@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 from acquisition.samples import write_text_atomic  # noqa: E402
 
 from .page import (COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page,  # noqa: E402
-                   small_multiples, table)
+                   small_multiples, table, tidy_axis)
 
 FORMAT = "thermocal.report.drift"
 PER_FIGURE = 9
@@ -43,6 +43,7 @@ def parameters_figure(params: list[dict], run_labels: list[str], title: str):
         ax.set_title(p.get("label") or p["name"], fontsize=9.5)
         ax.set_xlabel("run")
         ax.set_ylabel(f"{p['name']} ({p.get('unit') or '–'})", fontsize=8)
+        tidy_axis(ax.yaxis)
         ax.tick_params(axis="y", labelsize=8)
         ax.grid(alpha=.3)
         ax.legend(fontsize=7, loc="best")
@@ -92,12 +93,15 @@ def render_drift_report(data: dict) -> str:
     params = data.get("parameters") or []
     parts = []
     if params and len(runs) >= 2:
-        for i in range(0, len(params), PER_FIGURE):
-            chunk = params[i:i + PER_FIGURE]
-            parts.append(sink.add(parameters_figure(chunk, labels,
-                                                    f"Parameters across runs "
-                                                    f"({chunk[0].get('group') or 'all'})"),
-                                  "parameters across runs"))
+        groups: dict[str, list] = {}
+        for p in params:
+            groups.setdefault(p.get("group") or "parameters", []).append(p)
+        for group, items in groups.items():
+            for i in range(0, len(items), PER_FIGURE):
+                chunk = items[i:i + PER_FIGURE]
+                parts.append(sink.add(parameters_figure(chunk, labels,
+                                                        f"{group} parameters across runs"),
+                                      f"{group} parameters across runs"))
         parts.append(table(
             ["parameter", "unit", "first", "last", "change", "σ of change", "change / σ",
              "largest step"],

@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from acquisition.samples import write_text_atomic  # noqa: E402
 
 from .page import (COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page,  # noqa: E402
-                   small_multiples, table)
+                   small_multiples, table, tidy_axis)
 
 FORMAT = "thermocal.report.fleet"
 PER_FIGURE = 9
@@ -54,7 +54,8 @@ def coefficient_figure(coeffs: list[dict], title: str):
             ax.axvline(c["median"], color="k", lw=.8, ls=":", label="median")
         ax.set_title(c.get("label") or c["name"], fontsize=9.5)
         ax.set_xlabel(f"{c['name']} ({c.get('unit') or '–'})", fontsize=8.5)
-        ax.set_ylabel("units")
+        ax.set_ylabel("number of units")
+        tidy_axis(ax.xaxis)
         ax.tick_params(labelsize=8)
         ax.grid(alpha=.3)
         ax.legend(fontsize=7, loc="upper right")
@@ -97,11 +98,15 @@ def render_fleet_report(data: dict) -> str:
     coeffs = data.get("coefficients") or []
     parts = []
     if coeffs:
-        for i in range(0, len(coeffs), PER_FIGURE):
-            chunk = coeffs[i:i + PER_FIGURE]
-            group = chunk[0].get("group") or "coefficients"
-            parts.append(sink.add(coefficient_figure(chunk, f"Distribution of {group}"),
-                                  f"distributions of {', '.join(c['name'] for c in chunk)}"))
+        groups: dict[str, list] = {}
+        for c in coeffs:
+            groups.setdefault(c.get("group") or "coefficients", []).append(c)
+        for group, items in groups.items():
+            for i in range(0, len(items), PER_FIGURE):
+                chunk = items[i:i + PER_FIGURE]
+                parts.append(sink.add(coefficient_figure(chunk, f"Distribution of {group} "
+                                                                "coefficients over the fleet"),
+                                      f"distributions of {', '.join(c['name'] for c in chunk)}"))
         parts.append(table(
             ["coefficient", "unit", "median", "robust σ", "min", "max", "limits", "outliers"],
             [(c["name"], c.get("unit"), c.get("median"), c.get("robust_sigma"), c.get("min"),

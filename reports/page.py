@@ -173,6 +173,16 @@ def small_multiples(n: int, title: str, *, height: float = 3.0, extra: float = .
     return fig, list(axs.flat)[:n]
 
 
+def tidy_axis(axis, nbins: int = 5) -> None:
+    """Few ticks, no offset text, scientific notation only for very small/large values."""
+    from matplotlib.ticker import MaxNLocator, ScalarFormatter
+
+    axis.set_major_locator(MaxNLocator(nbins))
+    f = ScalarFormatter(useOffset=False)
+    f.set_powerlimits((-5, 5))
+    axis.set_major_formatter(f)
+
+
 def img_tag(png_b64: str, alt: str) -> str:
     return f'<img alt="{esc(alt)}" src="data:image/png;base64,{png_b64}">'
 

@@ -331,6 +331,29 @@ def _acquisition_html(acq: dict, sink: FigureSink) -> str:
     return "\n".join(out)
 
 
+def _validation_html(v: dict) -> str:
+    """The validate stage's verdict and metrics (own recordings and validation recordings)."""
+    out = [f"<p>Acceptance: {badge(v.get('pass'))}</p>"]
+    if v.get("reasons"):
+        out.append("<ul>" + "".join(f'<li class="bad">{esc(r)}</li>' for r in v["reasons"]) +
+                   "</ul>")
+    groups = [(k, v[k]) for k in ("self", "validation") if isinstance(v.get(k), dict)]
+    names = list(dict.fromkeys(n for _, g in groups for n, x in g.items()
+                               if isinstance(x, (int, float)) and not isinstance(x, bool)))
+    if names:
+        heads = {"self": "on the calibration recordings", "validation": "on validation "
+                 "recordings"}
+        out.append(table(["metric"] + [heads[k] for k, _ in groups],
+                         [(n, *[g.get(n) for _, g in groups]) for n in names],
+                         numeric=[False] + [True] * len(groups)))
+    extra = [(k, x) for k, x in v.items() if k not in ("self", "validation", "pass", "reasons",
+                                                       "unit_id")
+             and isinstance(x, (int, float, str)) and not isinstance(x, bool)]
+    if extra:
+        out.append(kv_table(extra))
+    return "\n".join(out)
+
+
 def _from_calibration(cal: dict) -> dict:
     """A summary-only report dict read straight from a calibration file dict."""
     qc = cal.get("qc") or {}
@@ -380,6 +403,8 @@ def render_unit_report(data: dict, pdf=None) -> str:
     if data.get("magnetic"):
         sections.append(("magnetic", "Magnetic calibration", _magnetic_html(data["magnetic"],
                                                                            sink)))
+    if isinstance(data.get("validation"), dict):
+        sections.append(("validation", "Validation", _validation_html(data["validation"])))
     if data.get("acquisition"):
         sections.append(("acquisition", "Acquisition quality",
                          _acquisition_html(data["acquisition"], sink)))

@@ -209,14 +209,34 @@ def test_unit_report_data_holds_what_the_report_shows(unit):
     assert len(a["series"]["temp_c"]) == len(a["series"]["time_s"])
 
 
-def test_unit_report_html_and_pdf_in_browser(unit, tmp_path):
-    html_path, pdf_path = tmp_path / "unit.html", tmp_path / "unit.pdf"
-    write_unit_report(unit["data"], html_path, pdf_path)
+@pytest.fixture(scope="module")
+def unit_cli(unit):
+    """The unit's recording, truth and calibration as files, and its report made by the CLI."""
+    from pipeline.cli import main
+
+    d = unit["dir"]
+    rec = d / "RPT001" / "sweep.parquet"
+    write_samples(unit["df"].drop(columns="recording"), rec)
+    rec.with_name("sweep.truth.json").write_text(json.dumps(unit["truth"]))
+    cal_path = d / "cal" / "RPT001.json"
+    cal_path.parent.mkdir()
+    cal_path.write_text(json.dumps(unit["cal"].to_dict()))
+    out = d / "out"
+    assert main(["report", "unit", str(cal_path), str(rec), "-o", str(out / "unit.html"),
+                 "--pdf", str(out / "unit.pdf"), "--json", str(out / "unit.json")]) == 0
+    return {"rec": rec, "cal": cal_path, "out": out}
+
+
+def test_unit_report_html_and_pdf_in_browser(unit_cli, tmp_path):
+    html_path, pdf_path = unit_cli["out"] / "unit.html", unit_cli["out"] / "unit.pdf"
+    data = json.loads((unit_cli["out"] / "unit.json").read_text())
+    # the CLI found the truth file beside the recording
+    assert data["magnetic"]["heading"]["reference"] == "simulator truth"
     html = html_path.read_text(encoding="utf-8")
     n = assert_self_contained(html)
-    assert n >= 6                       # 3 thermal, projections, coverage, heading, acquisition
+    assert n >= 7           # gyro, accel, mag, projections, coverage, heading, acquisition
     figure_titles_ok(html)
-    for text in ("PASS" if unit["data"]["summary"]["pass"] else "FAIL", "Models chosen",
+    for text in ("PASS" if data["summary"]["pass"] else "FAIL", "Models chosen",
                  "validity range", "Orientation independence", "dropped frames"):
         assert text in html
     pdf = pdf_path.read_bytes()
@@ -259,10 +279,11 @@ def test_fleet_report_in_browser_with_sortable_failed_table(fleet, tmp_path):
         assert c["limits"] == [-22.0, 22.0]
         beyond = {u for u, v in zip(c["unit_ids"], c["values"]) if abs(v) > 22.0}
         assert beyond <= set(c["outliers"])
+        flagged |= set(c["outliers"])
         c = off[f"gyro_tempco_max_{a}"]
         assert c["limits"] == [None, pytest.approx(0.02)]
         flagged |= set(c["outliers"])
-    assert {f["unit_id"] for f in data["failed"]} <= flagged
+    assert {f["unit_id"] for f in data["failed"]} <= flagged    # failures are visible
     html_path = tmp_path / "fleet.html"
     write_fleet_report(data, html_path)
     html = html_path.read_text(encoding="utf-8")
@@ -305,27 +326,23 @@ def test_drift_report_two_runs_with_cross_apply(tmp_path):
 
 
 # ----------------------------------------------------------------------------- CLI
-def test_cli_report_commands(unit, fleet, tmp_path, capsys):
+def test_cli_report_commands(unit_cli, fleet, tmp_path, capsys):
     from pipeline.cli import main
 
-    rec = tmp_path / "RPT001" / "sweep.parquet"
-    write_samples(unit["df"].drop(columns="recording"), rec)
-    (rec.with_name("sweep.truth.json")).write_text(json.dumps(unit["truth"]))
-    cal_path = tmp_path / "cal" / "RPT001.json"
-    cal_path.parent.mkdir()
-    cal_path.write_text(json.dumps(unit["cal"].to_dict()))
+    rec, cal_path = unit_cli["rec"], unit_cli["cal"]
+    cdir = tmp_path / "cal"
+    cdir.mkdir()
+    shutil.copy(cal_path, cdir / cal_path.name)
     for c, _ in fleet[0][:3]:
-        (tmp_path / "cal" / f"{c.unit_id}.json").write_text(json.dumps(c.to_dict()))
+        (cdir / f"{c.unit_id}.json").write_text(json.dumps(c.to_dict()))
+    (cdir / "notes.json").write_text("{}")                  # not a calibration: ignored
     out = tmp_path / "out"
-    assert main(["report", "unit", str(cal_path), str(rec), "-o", str(out / "u.html"),
-                 "--json", str(out / "u.json")]) == 0
-    assert (out / "u.html").exists() and not (out / "u.pdf").exists()
-    data = json.loads((out / "u.json").read_text())
-    assert data["magnetic"]["heading"]["reference"] == "simulator truth"   # found beside it
-    assert main(["report", "fleet", str(tmp_path / "cal"), "-o", str(out / "f.html")]) == 0
+    assert main(["report", "fleet", str(cdir), "-o", str(out / "f.html")]) == 0
     assert "4 units" in capsys.readouterr().out
     assert main(["report", "drift", str(cal_path), "-o", str(out / "d.html")]) == 0
+    assert "fewer than two runs" in (out / "d.html").read_text(encoding="utf-8")
     # bad input: one line naming the file, non-zero, nothing written
+    capsys.readouterr()
     assert main(["report", "unit", str(tmp_path / "missing.json"), str(rec),
                  "-o", str(out / "bad.html")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -334,3 +351,37 @@ def test_cli_report_commands(unit, fleet, tmp_path, capsys):
     assert main(["report", "drift", str(cal_path), "-o", str(out / "d2.html"),
                  "--samples", "nosuchrun=" + str(rec)]) == 2
     assert "nosuchrun" in capsys.readouterr().err
+    assert main(["report", "fleet", "-o", str(out / "f2.html")]) == 2
+    assert "--store" in capsys.readouterr().err
+
+
+def test_drift_report_from_a_fleet_store_drift_document(tmp_path):
+    """The fleet store's drift study (pipeline.fleet.drift_unit) renders as it is."""
+    doc = {"format": "thermocal.drift", "version": 1, "unit_id": "U9",
+           "runs": [{"run_id": "a1", "time": "2026-01-01T00:00:00+00:00", "pass": True,
+                     "reasons": [], "software_version": "0.1.0"},
+                    {"run_id": "b2", "time": "2026-02-01T00:00:00+00:00", "pass": False,
+                     "reasons": ["gyro: axis x: residual"], "software_version": "0.1.0"}],
+           "parameters": [{"name": "gyro_bias_c0_x", "group": "gyro", "unit": "°/s",
+                           "label": "gyro bias c0 x", "values": [0.31, 0.33],
+                           "sigma": [0.004, 0.004], "first": 0.31, "last": 0.33,
+                           "change": 0.02, "change_sigma": 0.0057, "z": 3.5, "max_step": 0.02},
+                          {"name": "mag_field_ut", "group": "mag", "unit": "µT",
+                           "label": "mag field ut", "values": [50.1, 50.0], "sigma": [None, None],
+                           "first": 50.1, "last": 50.0, "change": -0.1, "change_sigma": None,
+                           "z": None, "max_step": -0.1}],
+           "cross_apply": [{"cal_run": "a1", "data_run": "b2", "heading_rms_deg": 0.4,
+                            "gyro_bias_rms_dps": 0.02},
+                           {"cal_run": "b2", "data_run": "a1", "heading_rms_deg": 0.5,
+                            "gyro_bias_rms_dps": 0.021}],
+           "summary": {"n_runs": 2, "max_abs_z": 3.5}}
+    p = tmp_path / "doc.json"
+    p.write_text(json.dumps(doc))
+    from pipeline.cli import main
+
+    assert main(["report", "drift", str(p), "-o", str(tmp_path / "d.html")]) == 0
+    html = (tmp_path / "d.html").read_text(encoding="utf-8")
+    assert "gyro_bias_c0_x" in html and "FAIL" in html and "max abs z" in html
+    assert assert_self_contained(html) == 4   # gyro, mag parameters; heading, gyro-bias maps
+    data = drift_report_data(doc)
+    assert data["parameters"][1]["sigma"] is None
