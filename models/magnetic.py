@@ -877,6 +877,10 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
         spec, p, info, keep, angle_w = fits[best]
         n_o = best
     n_rej = int((~keep).sum())
+    pstd = _param_uncertainty(spec, p, _Data(
+        m=d.m[keep], dT=d.dT[keep], a=None if d.a is None else d.a[keep],
+        w=d.w[keep] * keep.sum() / d.w[keep].sum(), n_in=d.n_in, kind=d.kind, noise_ut=None),
+        method) if iterative else None
 
     A, H, s, cst = _unpack(spec, p)
     # physical scale: |det A| = 1
@@ -931,7 +935,8 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                  "planarity": plan["thickness_ratio"], "constraint": spec.constraint,
                  "constraint_value": float(cst) if spec.constraint else None,
                  "constraint_weight": float(spec.weight_c / angle_w) if spec.constraint else None,
-                 "axis_scan": axis_scan, "fit_time_s": time.perf_counter() - t0}
+                 "axis_scan": axis_scan, "param_std": pstd,
+                 "fit_time_s": time.perf_counter() - t0}
     if method == "iterative12":
         reasons_w.append("iterative12 without accelerometer: the rotation part of the full "
                          "matrix is unobservable and stays at the symmetric start")
@@ -1001,6 +1006,47 @@ def _fit_planar2d(d: _Data, plan: dict, t_ref_c: float, lim: dict, warnings: lis
                              "seen; turn the unit a full circle")
     cal.qc = qc
     return cal
+
+
+def _param_names(spec: _Spec) -> list[str]:
+    names = {"scalar": ["k"], "sym": [f"A{i}{j}" for i, j in _SYM_IDX],
+             "full": [f"A{i}{j}" for i in range(3) for j in range(3)]}[spec.matrix]
+    names += [f"h{k}_{ax}" for k in range(spec.offset_order + 1) for ax in "xyz"]
+    if spec.sens:
+        names.append("sens")
+    if spec.constraint:
+        names.append(spec.constraint)
+    return names
+
+
+def _param_uncertainty(spec: _Spec, p, d: _Data, method: str) -> dict:
+    """1-σ standard errors from (JᵀJ)⁻¹ σ²; FitError when a parameter is undetermined.
+
+    For ``iterative12`` (magnitude only) the three rotation directions are
+    unobservable by construction and are projected out instead of refused.
+    """
+    r, J = _residuals(spec, p, d, True)
+    m, k = J.shape
+    sig2 = float(r @ r) / max(m - k, 1)
+    nrm = np.sqrt(np.sum(J * J, axis=0))
+    nrm[nrm == 0] = 1.0
+    Jn = J / nrm
+    w, V = np.linalg.eigh(Jn.T @ Jn)
+    tol = 1e-10 * w.max()
+    bad = w < tol
+    names = _param_names(spec)
+    n_gauge = 3 if (method == "iterative12" and not spec.constraint) else 0
+    if bad.sum() > n_gauge:
+        j = int(np.argmax(np.abs(V[:, np.flatnonzero(bad)[n_gauge]])))
+        raise FitError(f"mag fit ({method}): the data cannot determine parameter {names[j]} "
+                       "(coverage of directions or temperatures too narrow); rotate through "
+                       "more attitudes / temperatures or choose a simpler method")
+    winv = np.where(bad, 0.0, 1.0 / np.where(bad, 1.0, w))
+    cov = (V * winv) @ V.T * sig2 / np.outer(nrm, nrm)
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    out = {n: float(v) for n, v in zip(names, sd)}
+    out["condition"] = float(w.max() / max(w[~bad].min(), 1e-300))
+    return out
 
 
 def _sqrtm_inv_sym(M):

@@ -395,3 +395,13 @@ def test_non_convergence_is_reported(unit):
                        offset_order=1)
     assert not cal.stats["converged"]
     assert not cal.qc["pass"] and any("converge" in r for r in cal.qc["reasons"])
+
+
+def test_undetermined_parameter_refused(unit):
+    # offsets(T) forced on a recording at one temperature: h1 is not determined
+    T = np.full(len(unit["mag"]), 40.0)
+    with pytest.raises(FitError, match="cannot determine parameter h"):
+        fit_magnetic(unit["mag"], T, unit["acc"], unit["static"], method="accel_dot",
+                     temp_model="offset", offset_order=1)
+    cal = fit_magnetic(unit["mag"], unit["temp"], unit["acc"], unit["static"])
+    assert 0 < cal.stats["param_std"]["h0_x"] < 0.05          # µT
