@@ -21,4 +21,27 @@ mag:
   outlier_sigma: 4.0   # reject points beyond this many robust sigma (0: off)
   dip_sign: null       # +1 north / -1 south: resolves mirrored axis mappings
 tables:
-  grid_step_c: 1.0     # compensation-table temperature grid, °C
+  grid_step_c: 1.0     # compensation-table temperature grid, °C (coarsest step allowed)
+  interp_tolerance:    # linear interpolation vs fitted model, max (step refined to meet it)
+    gyro: 1.0e-5       # rad/s (0.0006 °/s)
+    accel: 1.0e-4      # m/s² (0.01 mg)
+    mag: 0.01          # µT
+    scale: 1.0e-6      # relative (scale divisors k(T))
+acceptance:            # pass/fail limits of the validate stage (besides each model's own QC)
+  min_temp_span_c: 20.0
+  gyro_resid_max_dps: 0.05          # RMS of calibrated gyro on static holds
+  accel_gravity_err_max_mg: 5.0     # RMS of |f| - g on static holds
+  mag_field_spread_max_pct: 1.0     # std(|B|) / mean(|B|) on static holds
+  dip_std_max_deg: 0.5              # std of the field-gravity angle on static holds
+  heading_rms_max_deg: 1.5          # against a reference heading (simulator truth)
+  require_model_qc: true
+report:
+  pdf: false           # also write out/reports/<unit>.pdf
+  fleet: true          # fleet stage renders out/fleet_report.html
+fleet:
+  partition: date      # fleet store partitions: date (of the calibration) or batch
+  batch: ""            # batch name stored with each row (partition key with partition: batch)
+  fail_on_unit_errors: true   # fleet stage exits 1 when any unit failed in any stage
+parallel:
+  workers: auto        # per-unit processes (auto = all cores); not a DVC dependency
+  scheduler: null      # tcp://host:8786 to run on an existing Dask cluster

@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "pipeline.commands",
     "pipeline.study",
     "pipeline.stages",
+    "pipeline.fleet",
     "pipeline.demo",
     "pipeline.sweep_cli",
     "pipeline.acquire",

@@ -1,111 +1,888 @@
-"""Batch stage: every unit under a recordings folder → calibrations, tables, reports.
+"""The pipeline stages (``dvc.yaml``): ingest → fit → validate → export → report → fleet.
 
-``thermocal calibrate data/raw -o out`` writes ``out/cal/<unit>.json``,
-``out/tables/<unit>.csv``, ``out/reports/<unit>.html`` and ``out/metrics.json``.
-A unit whose calibration is newer than its recordings and params is skipped
-(so adding one unit's recording recomputes only that unit).
+Each stage is a ``thermocal stage NAME`` command working on a project folder
+(defaults: recordings ``data/raw/<unit>/*.parquet|csv``, optional validation
+recordings ``data/validation/<unit>/*.parquet`` with simulator truth
+``*.truth.json`` beside them, outputs under ``out/``):
+
+=========  =====================================  ==========================================
+stage      reads                                  writes
+=========  =====================================  ==========================================
+ingest     data/raw                               out/samples/<unit>.parquet + .json manifest
+fit        out/samples, params                    out/cal/<unit>.json
+validate   out/cal, out/samples, data/validation  out/validate/<unit>.json, out/plots/…,
+                                                  out/metrics/<unit>.json, out/metrics.json
+export     out/cal, params.tables                 out/tables/<unit>.csv|.json, out/firmware/…
+report     out/cal, out/samples, out/validate     out/reports/<unit>.html
+fleet      out/cal, out/validate                  out/fleet/ (Parquet store), out/fleet.csv,
+                                                  out/fleet_summary.json, out/fleet_report.html
+=========  =====================================  ==========================================
+
+Incremental per unit: every stage keeps ``<its output folder>/.thermocal-state.json``
+with, per unit, a key hashing exactly what that unit's output depends on (input
+file SHA-256s, the params sections used, the software version).  DVC reruns a
+stage when any of its dependencies changes (a new unit's recording changes
+``data/raw``), but the outputs are ``persist: true`` and the stage recomputes
+only the units whose key changed; units that disappeared are removed.  The
+state's ``last_run`` lists what was computed and what was skipped.
+
+Per-unit work runs in parallel (:mod:`pipeline.parallel`): all cores by
+default, ``--workers N``, or a Dask cluster with ``--scheduler tcp://…``.  A
+unit that fails is reported with its reason and skipped; the others
+complete.  Each stage exits 1 when a unit failed in it, unless
+``--keep-going`` (used in dvc.yaml so the fleet completes); the fleet stage
+exits 1 when any unit failed in any stage (``fleet.fail_on_unit_errors``).
+
+``thermocal calibrate RAW -o OUT`` runs all stages in order without DVC.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import sys
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
 
-from acquisition.samples import atomic_output, write_json_atomic
+from acquisition.samples import atomic_output, write_json_atomic, write_samples
 
-from .commands import fit_files, load_calibration, unit_recordings, write_calibration
-from .config import file_sha256, load_params
+from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
+from .config import file_sha256, load_params, software_version
+from .parallel import run_units
 
 log = logging.getLogger("thermocal")
 
-
-def compensation_table(cal, step_c: float = 1.0) -> pd.DataFrame:
-    """Bias per sensor axis on a temperature grid over the validity range."""
-    lo, hi = cal.temp_range_c or (cal.t_ref_c, cal.t_ref_c)
-    grid = np.arange(np.floor(lo), np.ceil(hi) + step_c / 2, step_c)
-    table = pd.DataFrame({"temp_c": grid})
-    if cal.gyro is not None:
-        b = cal.gyro.model.evaluate(grid, clamp=True)
-        for k, a in enumerate("xyz"):
-            table[f"gyro_bias_{a}_rads"] = b[:, k]
-    for sensor, unit in (("accel", "ms2"), ("mag", "uT")):
-        model = getattr(cal, sensor)
-        fn = getattr(model, "bias_at", None) if model is not None else None
-        if fn is not None:
-            b = np.asarray(fn(grid))
-            for k, a in enumerate("xyz"):
-                table[f"{sensor}_bias_{a}_{unit}"] = b[:, k]
-    return table
+STATE_NAME = ".thermocal-state.json"
+STAGES = ("ingest", "fit", "validate", "export", "report", "fleet")
+FIT_SECTIONS = ("fit", "segmentation", "thermal", "accel", "mag")
+GRAVITY = 9.80665
+RAD2DEG = 180.0 / np.pi
+DEFAULT_ACCEPTANCE = {
+    "min_temp_span_c": 20.0,          # °C of unit temperature seen
+    "gyro_resid_max_dps": 0.05,       # RMS of calibrated gyro on static holds, °/s
+    "accel_gravity_err_max_mg": 5.0,  # RMS of |f| − g on static holds, mg
+    "mag_field_spread_max_pct": 1.0,  # std(|B|)/mean(|B|) on static holds, %
+    "dip_std_max_deg": 0.5,           # std of the field-gravity angle on static holds
+    "heading_rms_max_deg": 1.5,       # against a reference heading (simulator truth)
+    "require_model_qc": True,         # each sensor's own QC must pass
+}
 
 
-def unit_metrics(cal) -> dict:
-    m = {"pass": bool(cal.qc.get("pass", True)), "reasons": list(cal.qc.get("reasons", []))}
-    if cal.gyro is not None:
-        m["gyro_order"] = int(cal.gyro.model.order)
-    if cal.temp_range_c:
-        m["temp_min_c"], m["temp_max_c"] = cal.temp_range_c
-    if cal.mag is not None:
-        m["mag_method"] = cal.mag.method
-        m["mag_field_ut"] = float(cal.mag.field_ut)
+# ============================================================================ layout & state
+class Layout:
+    """Paths of one project: raw recordings, validation recordings, outputs."""
+
+    def __init__(self, raw="data/raw", validation="data/validation", out="out"):
+        self.raw, self.validation, self.out = Path(raw), Path(validation), Path(out)
+
+    def __getattr__(self, name):  # out sub-folders: samples, cal, validate, …
+        if name in ("samples", "cal", "validate", "tables", "firmware", "reports", "plots",
+                    "fleet", "metrics"):
+            return self.out / name
+        raise AttributeError(name)
+
+
+def _hash(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class State:
+    """Per-unit input keys of one stage's outputs (``<dir>/.thermocal-state.json``)."""
+
+    def __init__(self, folder: Path, stage: str):
+        self.path = Path(folder) / STATE_NAME
+        self.stage = stage
+        try:
+            self.data = json.loads(self.path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            self.data = {}
+        self.data.setdefault("units", {})
+        self.data.setdefault("files", {})
+        self.data["stage"] = stage
+
+    def fresh(self, unit: str, key: str, outputs: list[Path], force: bool = False) -> bool:
+        return (not force and self.data["units"].get(unit, {}).get("key") == key
+                and all(p.exists() for p in outputs))
+
+    def set(self, unit: str, key: str) -> None:
+        self.data["units"][unit] = {"key": key}
+
+    def drop(self, unit: str) -> None:
+        self.data["units"].pop(unit, None)
+
+    def file_sha(self, path: Path) -> str:
+        """SHA-256 of a file, cached on (size, mtime)."""
+        st = path.stat()
+        k = str(path)
+        c = self.data["files"].get(k)
+        if c and c[0] == st.st_size and c[1] == st.st_mtime_ns:
+            return c[2]
+        sha = file_sha256(path)
+        self.data["files"][k] = [st.st_size, st.st_mtime_ns, sha]
+        return sha
+
+    def save(self, computed, skipped, failed: dict, removed=()) -> None:
+        self.data["last_run"] = {"computed": sorted(computed), "skipped": sorted(skipped),
+                                 "failed": dict(sorted(failed.items())),
+                                 "removed": sorted(removed)}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.path, self.data)
+
+    @property
+    def failed(self) -> dict:
+        return (self.data.get("last_run") or {}).get("failed", {})
+
+
+def _remove(paths: list[Path]) -> None:
+    import shutil
+
+    for p in paths:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        elif p.exists():
+            p.unlink()
+
+
+def _params_key(params: dict, sections) -> dict:
+    return {s: params.get(s) for s in sections}
+
+
+def _exec(params: dict, args) -> dict:
+    """Parallel settings: CLI over params.yaml ``parallel`` section."""
+    p = dict(params.get("parallel") or {})
+    if getattr(args, "workers", None) is not None:
+        p["workers"] = args.workers
+    if getattr(args, "scheduler", None):
+        p["scheduler"] = args.scheduler
+    w = p.get("workers")
+    return {"workers": None if w in (None, "auto", 0) else int(w),
+            "scheduler": p.get("scheduler") or None}
+
+
+def _report(stage: str, computed, skipped, failed: dict) -> None:
+    print(f"{stage}: {len(computed)} computed, {len(skipped)} up to date"
+          + (f", {len(failed)} failed" if failed else ""))
+    for unit, why in failed.items():
+        print(f"error: unit {unit}: {why}")
+
+
+def _run(func: Callable, jobs: list[dict], ex: dict) -> tuple[dict, dict]:
+    return run_units(func, jobs, key=lambda j: j["unit"], workers=ex["workers"],
+                     scheduler=ex["scheduler"])
+
+
+# ============================================================================ ingest
+def recordings_by_unit(raw_dir: Path) -> dict[str, list[Path]]:
+    """``<raw>/<unit>/<rec>.parquet|csv`` or ``<raw>/<unit>.parquet``; truth files ignored."""
+    if not raw_dir.is_dir():
+        raise ValueError(f"{raw_dir}: recordings folder not found; put recordings under "
+                         f"{raw_dir}/<unit>/*.parquet")
+    units: dict[str, list[Path]] = {}
+    for p in sorted(raw_dir.rglob("*")):
+        if (p.suffix.lower() in RECORDING_SUFFIXES and p.is_file()
+                and not p.name.startswith(".")):
+            rel = p.relative_to(raw_dir)
+            unit = rel.parts[0] if len(rel.parts) > 1 else p.stem
+            units.setdefault(unit, []).append(p)
+    return units
+
+
+def _ingest_job(job: dict) -> dict:
+    df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
+    ids = df["unit_id"].astype(str).unique()
+    recs = []
+    for name, g in df.groupby("recording", sort=False):
+        t = g["time_s"].to_numpy(float)
+        dt = np.diff(t)
+        med = float(np.median(dt)) if len(dt) else float("nan")
+        recs.append({"name": str(name), "n_samples": int(len(g)),
+                     "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
+                     "rate_hz": 1.0 / med if med > 0 else None,
+                     "dropped_frames": int(np.sum(np.round(dt / med) - 1)) if med > 0 else 0,
+                     "temp_min_c": float(g["temp_c"].min()) if "temp_c" in g else None,
+                     "temp_max_c": float(g["temp_c"].max()) if "temp_c" in g else None})
+    write_samples(df, job["out"])
+    manifest = {"unit_id": str(ids[0]), "folder_unit": job["unit"], "key": job["key"],
+                "inputs": job["inputs"], "n_samples": int(len(df)), "recordings": recs,
+                "columns": list(df.columns)}
+    write_json_atomic(job["manifest"], manifest)
+    return manifest
+
+
+def stage_ingest(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    units = recordings_by_unit(lay.raw)
+    state = State(lay.samples, "ingest")
+    jobs, skipped = [], []
+    for unit, paths in units.items():
+        inputs = [{"path": str(p), "sha256": state.file_sha(p)} for p in paths]
+        key = _hash(inputs, params["fit"].get("drop_nan"))
+        out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
+        if state.fresh(unit, key, [out, man], force):
+            skipped.append(unit)
+            continue
+        jobs.append({"unit": unit, "paths": [str(p) for p in paths], "inputs": inputs,
+                     "key": key, "out": str(out), "manifest": str(man),
+                     "drop_nan": bool(params["fit"].get("drop_nan"))})
+    results, failed = _run(_ingest_job, jobs, ex)
+    _commit(state, results, failed)
+    for unit in failed:
+        _remove([lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"])
+    removed = _prune(lay.samples, state, set(units), (".parquet", ".json"))
+    state.save(results, skipped, failed, removed)
+    return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+def _prune(folder: Path, state: State, keep: set, suffixes) -> list[str]:
+    """Remove outputs (and state) of units no longer upstream."""
+    removed = []
+    for unit in list(state.data["units"]):
+        if unit not in keep:
+            state.drop(unit)
+            removed.append(unit)
+    if folder.exists():
+        for p in folder.iterdir():
+            if p.name.startswith("."):
+                continue
+            name = p.name
+            for s in suffixes:
+                if name.endswith(s):
+                    name = name[: -len(s)]
+                    break
+            else:
+                if not p.is_dir():
+                    continue
+            if name not in keep:
+                _remove([p])
+                if name not in removed:
+                    removed.append(name)
+    return removed
+
+
+def _cal_units(lay: Layout) -> list[str]:
+    """Units with a calibration file (the fit stage's outputs)."""
+    if not lay.cal.exists():
+        return []
+    return sorted(p.stem for p in lay.cal.glob("*.json") if not p.name.startswith("."))
+
+
+def _commit(state: State, results: dict, failed: dict) -> None:
+    """Record the keys of the units computed; forget the failed ones (retried next run)."""
+    for unit, r in results.items():
+        state.set(unit, r["key"])
+    for unit in failed:
+        state.drop(unit)
+
+
+def _manifests(lay: Layout) -> dict[str, dict]:
+    out = {}
+    if lay.samples.exists():
+        for p in sorted(lay.samples.glob("*.json")):
+            if p.name.startswith("."):
+                continue
+            try:
+                out[p.stem] = json.loads(p.read_text())
+            except json.JSONDecodeError:
+                continue
+    return out
+
+
+# ============================================================================ fit
+def _fit_job(job: dict) -> dict:
+    from models.calibration import fit_unit
+
+    from .config import provenance
+
+    df = pd.read_parquet(job["samples"])
+    try:
+        cal = fit_unit(df, job["params"])
+    except ValueError as exc:
+        raise ValueError(f"{', '.join(i['path'] for i in job['inputs'])}: {exc}") from None
+    prov = provenance([], job["params"])
+    prov["inputs"] = job["inputs"]
+    cal.provenance = prov
+    write_json_atomic(job["out"], cal.to_dict())
+    return {"key": job["key"], "pass": bool(cal.qc.get("pass", True))}
+
+
+def stage_fit(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    mans = _manifests(lay)
+    state = State(lay.cal, "fit")
+    pkey = _params_key(params, FIT_SECTIONS)
+    jobs, skipped = [], []
+    for unit, man in mans.items():
+        key = _hash(man["key"], pkey, software_version())
+        out = lay.cal / f"{unit}.json"
+        if state.fresh(unit, key, [out], force):
+            skipped.append(unit)
+            continue
+        jobs.append({"unit": unit, "samples": str(lay.samples / f"{unit}.parquet"),
+                     "inputs": man["inputs"], "params": params, "key": key, "out": str(out)})
+    results, failed = _run(_fit_job, jobs, ex)
+    _commit(state, results, failed)
+    for unit in failed:
+        _remove([lay.cal / f"{unit}.json"])
+    removed = _prune(lay.cal, state, set(mans), (".json",))
+    state.save(results, skipped, failed, removed)
+    return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+# ============================================================================ validate
+def _static(df: pd.DataFrame, params: dict) -> np.ndarray:
+    from models.calibration import _stitch_time
+    from models.segmentation import detect_static
+
+    t = df["time_s"].to_numpy(float)
+    if "recording" in df.columns:
+        t = _stitch_time(t, df["recording"].to_numpy())
+    g = df[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float) if "gyro_x" in df else None
+    a = df[["accel_x", "accel_y", "accel_z"]].to_numpy(float) if "accel_x" in df else None
+    if g is None and a is None:
+        return np.ones(len(df), bool)
+    return detect_static(t, g, a, **(params.get("segmentation") or {})).mask
+
+
+def _hold_means(static: np.ndarray, arr: np.ndarray, min_len: int = 5) -> np.ndarray:
+    """Mean of ``arr`` over each static hold (runs of True), (n_holds, 3)."""
+    from models.segmentation import runs
+
+    segs = [(a, b) for a, b in runs(np.asarray(static, bool)) if b - a >= min_len]
+    if not segs:
+        return np.zeros((0, arr.shape[1]))
+    c = np.concatenate([np.zeros((1, arr.shape[1])), np.cumsum(arr, axis=0)])
+    return np.array([(c[b] - c[a]) / (b - a) for a, b in segs])
+
+
+def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray) -> dict:
+    """Self-consistency after calibration, per static hold (hold means: noise averaged out).
+
+    gyro: RMS of |hold-mean rate| (true rate 0), °/s; accel: RMS of |f| − g over
+    hold means, mg; mag: spread of |B| over holds, % of the mean; dip: std of the
+    angle between field and gravity over holds, °.  No reference needed.
+    """
+    from models.calibration import apply_calibration
+
+    out, summary = apply_calibration(cal, df)
+    st = np.asarray(static, bool)
+    m: dict[str, Any] = {"n_static": int(st.sum())}
+    cols = {s: [f"{s}_{a}" for a in "xyz"] for s in ("gyro", "accel", "mag")}
+    have = summary["calibrated"]
+    means = {s: _hold_means(st, out[cols[s]].to_numpy(float)) for s in have}
+    if not means or len(next(iter(means.values()))) < 3:
+        return m
+    m["n_holds"] = int(len(next(iter(means.values()))))
+    if "gyro" in have:
+        g = means["gyro"]
+        m["gyro_resid_rms_dps"] = float(np.degrees(np.sqrt(np.mean(np.sum(g ** 2, axis=1)))))
+    if "accel" in have:
+        f = means["accel"]
+        e = np.linalg.norm(f, axis=1) - float(getattr(cal.accel, "gravity", GRAVITY))
+        m["accel_gravity_err_rms_mg"] = float(np.sqrt(np.mean(e ** 2)) / GRAVITY * 1000)
+    if "mag" in have:
+        b = means["mag"]
+        nb = np.linalg.norm(b, axis=1)
+        m["mag_field_spread_pct"] = float(np.std(nb) / np.mean(nb) * 100)
+        m["mag_field_ut"] = float(np.mean(nb))
+        if "accel" in have:
+            f = means["accel"]
+            c = np.sum(f * b, axis=1) / (np.linalg.norm(f, axis=1) * nb)
+            dip = np.degrees(np.arcsin(np.clip(-c, -1, 1)))
+            m["dip_deg"] = float(np.mean(dip))
+            m["dip_std_deg"] = float(np.std(dip))
+    if summary.get("n_extrapolated"):
+        m["n_extrapolated"] = int(summary["n_extrapolated"])
     return m
 
 
-def calibrate_dir(raw_dir: Path, out: Path, params: dict, params_path: Path | None,
-                  force: bool = False) -> dict:
+def _truth_for(path: Path) -> dict | None:
+    t = path.with_name(path.stem + ".truth.json")
+    if t.exists():
+        try:
+            return json.loads(t.read_text())
+        except json.JSONDecodeError:
+            return None
+    return None
+
+
+def _heading_curve(cal, vdf: pd.DataFrame, truth: dict | None, static, n_max: int = 400):
+    """Per static sample (subsampled): heading, error vs truth, dip and field error."""
+    from models.calibration import apply_calibration
+    from models.heading import pitch_deg, tilt_compensated_heading
+
+    out, _ = apply_calibration(cal, vdf)
+    A = out[["accel_x", "accel_y", "accel_z"]].to_numpy(float)
+    B = out[["mag_x", "mag_y", "mag_z"]].to_numpy(float)
+    st = np.asarray(static, bool) & (np.abs(pitch_deg(A)) < 60.0)
+    ref = None
+    if truth is not None:
+        try:
+            from acquisition.simulator import true_state
+            from models.heading import true_heading_from_rotation
+
+            state = true_state(truth)
+            if len(state["die_c"]) == len(vdf):
+                ref = np.asarray(true_heading_from_rotation(state["rot"].as_matrix()), float)
+                st &= ~state["moving"]
+        except Exception as exc:  # noqa: BLE001 - truth optional
+            log.info("truth not usable: %s", exc)
+    idx = np.flatnonzero(st)
+    if len(idx) == 0:
+        return None, {}
+    h = tilt_compensated_heading(A[idx], B[idx])
+    nb = np.linalg.norm(B[idx], axis=1)
+    c = np.sum(A[idx] * B[idx], axis=1) / (np.linalg.norm(A[idx], axis=1) * nb)
+    dip = np.degrees(np.arcsin(np.clip(-c, -1, 1)))
+    curve = pd.DataFrame({"heading_deg": h, "dip_error_deg": dip - np.mean(dip),
+                          "field_error_ut": nb - float(cal.mag.field_ut)})
+    metrics = {}
+    if ref is not None:
+        err = (h - ref[idx] + 180.0) % 360.0 - 180.0
+        curve["heading_error_deg"] = err
+        metrics = {"heading_rms_deg": float(np.sqrt(np.mean(err ** 2))),
+                   "heading_max_deg": float(np.max(np.abs(err)))}
+        raw_h = tilt_compensated_heading(
+            vdf[["accel_x", "accel_y", "accel_z"]].to_numpy(float)[idx],
+            vdf[["mag_x", "mag_y", "mag_z"]].to_numpy(float)[idx])
+        raw_err = (raw_h - ref[idx] + 180.0) % 360.0 - 180.0
+        metrics["heading_rms_raw_deg"] = float(np.sqrt(np.mean(raw_err ** 2)))
+    else:
+        curve["heading_error_deg"] = np.nan
+    curve = curve.sort_values("heading_deg")
+    if len(curve) > n_max:
+        curve = curve.iloc[np.linspace(0, len(curve) - 1, n_max).astype(int)]
+    return curve, metrics
+
+
+def _bias_curve(cal) -> pd.DataFrame:
+    """Bias versus temperature of each sensor (display units) on a 1 °C grid."""
+    lo, hi = cal.temp_range_c or [cal.t_ref_c - 1, cal.t_ref_c + 1]
+    T = np.arange(np.floor(lo), np.ceil(hi) + 0.5, 1.0)
+    df = pd.DataFrame({"temp_c": T})
+    if cal.gyro is not None:
+        b = cal.gyro.model.evaluate(T, clamp=True) * RAD2DEG
+        for k, a in enumerate("xyz"):
+            df[f"gyro_{a}_dps"] = b[:, k]
+    if cal.accel is not None:
+        b = cal.accel.bias(T) * 1000.0 / GRAVITY
+        for k, a in enumerate("xyz"):
+            df[f"accel_{a}_mg"] = b[:, k]
+    if cal.mag is not None:
+        b = cal.mag.offsets(T)
+        for k, a in enumerate("xyz"):
+            df[f"mag_{a}_ut"] = b[:, k]
+    return df
+
+
+def acceptance(cal, metrics: dict, limits: dict) -> tuple[bool, list[str]]:
+    """Pass/fail of one unit with the reasons (model QC + params.yaml acceptance limits)."""
+    lim = {**DEFAULT_ACCEPTANCE, **(limits or {})}
+    reasons: list[str] = []
+    if lim.get("require_model_qc", True):
+        reasons += list(cal.qc.get("reasons", []))
+        for s in cal.sensors:
+            q = getattr(getattr(cal, s), "qc", None) or {}
+            ok = q.get("pass", q.get("passed", q.get("ok", True)))
+            if not ok:
+                rs = [r for r in q.get("reasons", []) if f"{s}: {r}" not in reasons]
+                reasons += [f"{s}: {r}" for r in rs] or [f"{s}: model QC failed"]
+    span = (cal.temp_range_c[1] - cal.temp_range_c[0]) if cal.temp_range_c else 0.0
+    if cal.gyro is not None and span < lim["min_temp_span_c"]:
+        reasons.append(f"temperature span {span:.1f} °C < {lim['min_temp_span_c']} °C "
+                       "(acceptance.min_temp_span_c)")
+    checks = (("gyro_resid_rms_dps", "gyro_resid_max_dps", "gyro residual RMS", "°/s"),
+              ("accel_gravity_err_rms_mg", "accel_gravity_err_max_mg", "accel |g| error RMS",
+               "mg"),
+              ("mag_field_spread_pct", "mag_field_spread_max_pct", "field magnitude spread", "%"),
+              ("dip_std_deg", "dip_std_max_deg", "dip angle std", "°"),
+              ("heading_rms_deg", "heading_rms_max_deg", "heading RMS error", "°"))
+    for where in ("self", "validation"):
+        m = metrics.get(where) or {}
+        for key, lkey, label, unit in checks:
+            v, L = m.get(key), lim.get(lkey)
+            if v is not None and L is not None and v > L:
+                reasons.append(f"{label} {v:.3g} {unit} > {L:g} {unit} on the {where} data "
+                               f"(acceptance.{lkey})")
+    return not reasons, reasons
+
+
+def _validate_job(job: dict) -> dict:
+    cal = load_calibration(job["cal"])
+    params = job["params"]
+    df = pd.read_parquet(job["samples"])
+    metrics: dict[str, Any] = {"unit_id": cal.unit_id}
+    metrics["self"] = residual_metrics(cal, df, _static(df, params))
+    curve = None
+    if job["validation"]:
+        vdf = read_recordings(job["validation"])
+        vst = _static(vdf, params)
+        metrics["validation"] = residual_metrics(cal, vdf, vst)
+        truth = _truth_for(Path(job["validation"][0])) if len(job["validation"]) == 1 else None
+        if cal.mag is not None and cal.accel is not None:
+            curve, hm = _heading_curve(cal, vdf, truth, vst)
+            metrics["validation"].update(hm)
+    elif cal.mag is not None and cal.accel is not None:
+        curve, _ = _heading_curve(cal, df, None, _static(df, params))
+    ok, reasons = acceptance(cal, metrics, params.get("acceptance") or {})
+    metrics["pass"], metrics["reasons"] = ok, reasons
+    if cal.mag is not None:
+        metrics["heading_sigma_est_deg"] = (cal.mag.stats or {}).get("heading_sigma_est_deg")
+    if cal.gyro is not None:
+        metrics["gyro_order"] = int(cal.gyro.model.order)
+    if cal.temp_range_c:
+        metrics["temp_span_c"] = float(cal.temp_range_c[1] - cal.temp_range_c[0])
+    bias = _bias_curve(cal)
+    for a in "xyz":   # one file per axis: dvc plots draws one series per file
+        cols = {"temp_c": "temp_c", f"gyro_{a}_dps": "gyro_bias_dps",
+                f"accel_{a}_mg": "accel_bias_mg", f"mag_{a}_ut": "mag_offset_ut"}
+        part = bias[[c for c in cols if c in bias.columns]].rename(columns=cols)
+        with atomic_output(Path(job["bias_plot"]) / f"{job['unit']}_{a}.csv") as tmp:
+            part.to_csv(tmp, index=False, float_format="%.6g")
+    if curve is not None:
+        with atomic_output(job["heading_plot"]) as tmp:
+            curve.to_csv(tmp, index=False, float_format="%.6g")
+    write_json_atomic(job["out"], _json_safe(metrics))
+    return {"key": job["key"], "metrics": metrics}
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
+
+
+def validation_recordings(lay: Layout, unit: str) -> list[Path]:
+    d = lay.validation / unit
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if p.suffix.lower() in RECORDING_SUFFIXES
+                  and not p.name.startswith("."))
+
+
+def metrics_table(lay: Layout) -> dict:
+    """``out/metrics.json``: fleet counts plus each unit's numeric metrics (dvc metrics show)."""
+    units = {}
+    for p in sorted(lay.validate.glob("*.json")) if lay.validate.exists() else []:
+        if p.name.startswith("."):
+            continue
+        m = json.loads(p.read_text())
+        flat = {"pass": bool(m.get("pass"))}
+        for where in ("self", "validation"):
+            for k, v in (m.get(where) or {}).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "n_static":
+                    flat[f"{where}_{k}"] = v
+        for k in ("gyro_order", "temp_span_c", "heading_sigma_est_deg"):
+            if m.get(k) is not None:
+                flat[k] = m[k]
+        flat["n_reasons"] = len(m.get("reasons") or [])
+        units[p.stem] = flat
+    return {"n_units": len(units), "n_pass": sum(u["pass"] for u in units.values()),
+            "units": units}
+
+
+def stage_validate(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    cals = _cal_units(lay)
+    state = State(lay.validate, "validate")
+    fstate = State(lay.cal, "fit")
+    acc = params.get("acceptance") or {}
+    jobs, skipped = [], []
+    for unit in cals:
+        cal_p = lay.cal / f"{unit}.json"
+        val = validation_recordings(lay, unit)
+        truth = [t for v in val for t in [v.with_name(v.stem + ".truth.json")] if t.exists()]
+        key = _hash(fstate.file_sha(cal_p), [fstate.file_sha(v) for v in val + truth], acc,
+                    params.get("segmentation"), software_version())
+        outs = [lay.validate / f"{unit}.json", lay.plots / "bias" / f"{unit}_x.csv",
+                lay.metrics / f"{unit}.json"]
+        if state.fresh(unit, key, outs, force):
+            skipped.append(unit)
+            continue
+        jobs.append({"unit": unit, "cal": str(cal_p), "samples": str(lay.samples /
+                                                                      f"{unit}.parquet"),
+                     "validation": [str(v) for v in val], "params": params, "key": key,
+                     "out": str(outs[0]), "bias_plot": str(lay.plots / "bias"),
+
+                     "heading_plot": str(lay.plots / "heading" / f"{unit}.csv")})
+    results, failed = _run(_validate_job, jobs, ex)
+    _commit(state, results, failed)
+    for unit in failed:
+        _remove([lay.validate / f"{unit}.json"])
+    keep = set(cals) - set(failed)
+    removed = _prune(lay.validate, state, keep, (".json",))
+    _prune_files(lay.plots / "heading", keep, ".csv")
+    _prune_files(lay.metrics, keep, ".json")
+    _prune_files(lay.plots / "bias", {f"{u}_{a}" for u in keep for a in "xyz"}, ".csv")
+    _ensure_plot_dirs(lay)
+    table = metrics_table(lay)
+    for unit, flat in table["units"].items():
+        p = lay.metrics / f"{unit}.json"
+        if not p.exists() or json.loads(p.read_text()) != flat:
+            write_json_atomic(p, flat)
+    write_json_atomic(lay.out / "metrics.json", {k: v for k, v in table.items()
+                                                 if k != "units"})
+    state.save(results, skipped, failed, removed)
+    return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+def _ensure_plot_dirs(lay: Layout) -> None:
+    for sub in ("bias", "heading"):
+        (lay.plots / sub).mkdir(parents=True, exist_ok=True)
+
+
+def _prune_files(folder: Path, keep: set, suffix: str) -> None:
+    if folder.exists():
+        for p in folder.glob(f"*{suffix}"):
+            if p.stem not in keep:
+                p.unlink()
+
+
+# ============================================================================ export
+def _export_job(job: dict) -> dict:
+    from .exports import export_unit
+
+    cal = load_calibration(job["cal"])
+    s = export_unit(cal, Path(job["out"]), job["params"])
+    return {"key": job["key"], "summary": s}
+
+
+def stage_export(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    cals = _cal_units(lay)
+    state = State(lay.tables, "export")
+    fstate = State(lay.cal, "fit")
+    jobs, skipped = [], []
+    for unit in cals:
+        cal_p = lay.cal / f"{unit}.json"
+        key = _hash(fstate.file_sha(cal_p), params.get("tables"), software_version())
+        outs = [lay.tables / f"{unit}.csv", lay.tables / f"{unit}.json",
+                lay.firmware / unit / "export.json"]
+        if state.fresh(unit, key, outs, force):
+            skipped.append(unit)
+            continue
+        jobs.append({"unit": unit, "cal": str(cal_p), "out": str(lay.out), "params": params,
+                     "key": key})
+    # exports are light (tens of ms): in this process unless a cluster was asked for
+    results, failed = _run(_export_job, jobs, ex if ex["scheduler"] else {**ex, "workers": 1})
+    _commit(state, results, failed)
+    keep = set(cals) - set(failed)
+    removed = _prune(lay.tables, state, keep, (".csv", ".json"))
+    if lay.firmware.exists():
+        for p in lay.firmware.iterdir():
+            if p.is_dir() and p.name not in keep:
+                _remove([p])
+    if not (lay.firmware / "thermocal_apply.c").exists():
+        from .exports import copy_c_sources
+        copy_c_sources(lay.firmware)
+    state.save(results, skipped, failed, removed)
+    return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+# ============================================================================ report
+def _report_job(job: dict) -> dict:
+    cal = load_calibration(job["cal"])
     from reports.unit_report import write_unit_report
 
-    units = unit_recordings(raw_dir)
-    metrics, failed = {}, {}
-    for unit, paths in units.items():
-        cal_path = out / "cal" / f"{unit}.json"
-        stamp = [*paths] + ([params_path] if params_path else [])
-        fresh = (cal_path.exists() and not force and
-                 cal_path.stat().st_mtime >= max(p.stat().st_mtime for p in stamp))
-        try:
-            if fresh:
-                cal = load_calibration(cal_path)
-                log.info("%s: up to date", unit)
-            else:
-                cal = fit_files(paths, params)
-                write_calibration(cal, cal_path)
-                table = compensation_table(cal, float(params["tables"]["grid_step_c"]))
-                with atomic_output(out / "tables" / f"{unit}.csv") as tmp:
-                    table.to_csv(tmp, index=False)
-                write_unit_report(cal.to_dict(), out / "reports" / f"{unit}.html")
-            metrics[unit] = unit_metrics(cal)
-        except ValueError as exc:
-            failed[unit] = str(exc)
-            metrics[unit] = {"pass": False, "reasons": [f"fit failed: {exc}"]}
-            log.warning("%s: %s", unit, exc)
-    summary = {"n_units": len(units), "n_pass": sum(m["pass"] for m in metrics.values()),
-               "units": metrics}
-    write_json_atomic(out / "metrics.json", summary)
-    return {"summary": summary, "failed": failed}
+    try:
+        from .report_data import unit_report_data
+    except ImportError:  # reports without a data builder: summary from the calibration
+        unit_report_data = None
+    if unit_report_data is not None and Path(job["samples"]).exists():
+        df = pd.read_parquet(job["samples"])
+        data = unit_report_data(cal, df, job["params"], None, calibration_file=job["cal"])
+        if job.get("validate") and Path(job["validate"]).exists():
+            data["validation"] = json.loads(Path(job["validate"]).read_text())
+        pdf = job["out"][:-5] + ".pdf" if job.get("pdf") else None
+        write_unit_report(data, job["out"], pdf) if pdf else write_unit_report(data, job["out"])
+    else:
+        write_unit_report(cal.to_dict(), job["out"])
+    return {"key": job["key"]}
+
+
+def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    cals = _cal_units(lay)
+    state = State(lay.reports, "report")
+    fstate = State(lay.cal, "fit")
+    rp = params.get("report") or {}
+    jobs, skipped = [], []
+    for unit in cals:
+        cal_p = lay.cal / f"{unit}.json"
+        vp = lay.validate / f"{unit}.json"
+        key = _hash(fstate.file_sha(cal_p), fstate.file_sha(vp) if vp.exists() else None, rp,
+                    params.get("segmentation"), software_version())
+        out = lay.reports / f"{unit}.html"
+        if state.fresh(unit, key, [out], force):
+            skipped.append(unit)
+            continue
+        jobs.append({"unit": unit, "cal": str(cal_p), "samples": str(lay.samples /
+                                                                      f"{unit}.parquet"),
+                     "validate": str(vp), "params": params, "key": key, "out": str(out),
+                     "pdf": bool(rp.get("pdf", False))})
+    results, failed = _run(_report_job, jobs, ex)
+    _commit(state, results, failed)
+    keep = set(cals)
+    removed = _prune(lay.reports, state, keep, (".html", ".pdf"))
+    state.save(results, skipped, failed, removed)
+    return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+# ============================================================================ fleet
+def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    from .fleet import FleetStore, fleet_summary, flatten_calibration
+
+    fp = params.get("fleet") or {}
+    store = FleetStore(Path(fp.get("store") or lay.fleet), fp.get("partition", "date"))
+    cals = sorted(p for p in lay.cal.glob("*.json") if not p.name.startswith(".")) \
+        if lay.cal.exists() else []
+    rows = []
+    for p in cals:
+        cal = json.loads(p.read_text())
+        vp = lay.validate / p.name
+        metrics = json.loads(vp.read_text()) if vp.exists() else None
+        flat = None
+        if metrics:
+            flat = {"pass": metrics.get("pass"), "reasons": metrics.get("reasons", [])}
+            for where in ("self", "validation"):
+                for k, v in (metrics.get(where) or {}).items():
+                    flat[f"{where}_{k}" if where == "self" else k] = v
+        rows.append(flatten_calibration(cal, flat, batch=str(fp.get("batch") or "")))
+    added = store.append(rows)
+    n = store.export_csv(lay.out / "fleet.csv")
+    summary = fleet_summary(store)
+    # failures of the last run of every stage
+    failed: dict[str, str] = {}
+    for stage, folder in (("ingest", lay.samples), ("fit", lay.cal),
+                          ("validate", lay.validate), ("export", lay.tables),
+                          ("report", lay.reports)):
+        for unit, why in State(folder, stage).failed.items():
+            failed.setdefault(unit, f"{stage}: {why}")
+    summary["unit_errors"] = failed
+    summary["n_unit_errors"] = len(failed)
+    summary["rows_added"] = added
+    summary["rows_updated"] = store.last_replaced
+    write_json_atomic(lay.out / "fleet_summary.json", _json_safe(summary))
+    _fleet_report(lay, params, cals)
+    print(f"fleet: {added} new row(s), {store.last_replaced} updated in {store.root} "
+          f"({n} rows in {lay.out / 'fleet.csv'}); "
+          f"{summary['n_pass']}/{summary['n_units']} units pass")
+    return {"computed": [], "skipped": [], "failed": failed, "summary": summary}
+
+
+def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
+    """out/fleet_report.html (reports.fleet_report); a short placeholder when disabled."""
+    from acquisition.samples import write_text_atomic
+
+    path = lay.out / "fleet_report.html"
+
+    def placeholder(why: str) -> None:
+        write_text_atomic(path, "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+                          f"<title>thermocal fleet report</title></head><body><p>{why}</p>"
+                          "<p>The fleet table is out/fleet.csv.</p></body></html>\n")
+
+    if not (params.get("report") or {}).get("fleet", True):
+        return placeholder("Fleet report disabled (params.yaml report.fleet: false).")
+    try:
+        from reports.fleet_report import write_fleet_report
+
+        from .report_data import fleet_report_data
+    except ImportError:
+        return placeholder("Fleet report renderer not installed.")
+    from models.calibration import Calibration
+
+    items = [(Calibration.from_dict(json.loads(p.read_text())), str(p)) for p in cals]
+    if not items:
+        return placeholder("No calibrated units yet.")
+    try:
+        data = fleet_report_data(items, params, source=str(lay.cal))
+        write_fleet_report(data, path)
+    except Exception as exc:  # noqa: BLE001 - the store and summary are already written
+        log.warning("fleet report failed: %s", exc)
+        print(f"warning: fleet report not rendered ({type(exc).__name__}: {exc})",
+              file=sys.stderr)
+        placeholder(f"Fleet report failed: {type(exc).__name__}: {exc}")
+
+
+# ============================================================================ CLI
+RUNNERS = {"ingest": stage_ingest, "fit": stage_fit, "validate": stage_validate,
+           "export": stage_export, "report": stage_report, "fleet": stage_fleet}
+
+
+def run_stage(name: str, lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
+    return RUNNERS[name](lay, params, ex, force)
+
+
+def cmd_stage(args) -> int:
+    params = load_params(args.params)
+    lay = Layout(args.raw, args.validation, args.out)
+    ex = _exec(params, args)
+    res = run_stage(args.stage, lay, params, ex, args.force)
+    if args.stage != "fleet":
+        _report(args.stage, res["computed"], res["skipped"], res["failed"])
+        return 1 if res["failed"] and not args.keep_going else 0
+    for unit, why in res["failed"].items():
+        print(f"error: unit {unit}: {why}")
+    fail = (params.get("fleet") or {}).get("fail_on_unit_errors", True)
+    return 1 if res["failed"] and fail and not args.keep_going else 0
 
 
 def cmd_calibrate(args) -> int:
-    params_path = Path(args.params) if args.params else None
-    params = load_params(params_path)
-    res = calibrate_dir(Path(args.raw), Path(args.out), params, params_path, force=args.force)
-    s = res["summary"]
+    params = load_params(args.params)
+    lay = Layout(args.raw, args.validation, args.out)
+    ex = _exec(params, args)
+    failed: dict[str, str] = {}
+    for name in STAGES:
+        res = run_stage(name, lay, params, ex, args.force)
+        if name != "fleet":
+            _report(name, res["computed"], res["skipped"], res["failed"])
+        for u, why in res["failed"].items():
+            failed.setdefault(u, why if name == "fleet" else f"{name}: {why}")
+    s = json.loads((lay.out / "fleet_summary.json").read_text())
     print(f"{args.out}: {s['n_units']} units, {s['n_pass']} pass")
-    for unit, why in res["failed"].items():
+    for unit, why in failed.items():
         print(f"error: unit {unit}: {why}")
-    return 1 if res["failed"] else 0
+    return 1 if failed else 0
+
+
+def _common(p) -> None:
+    p.add_argument("--params", default=None, help="params.yaml (default: built-in settings)")
+    p.add_argument("--validation", default="data/validation",
+                   help="validation recordings folder (<unit>/*.parquet, optional)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel worker processes (default: all cores; 1 = in this process)")
+    p.add_argument("--scheduler", default=None,
+                   help="run per-unit work on this Dask cluster (tcp://host:8786)")
+    p.add_argument("--force", action="store_true", help="recompute units that are up to date")
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("calibrate", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                       help="calibrate every unit under a recordings folder",
-                       description="Fit every unit under RAW (RAW/<unit>/*.parquet or "
-                       "RAW/<unit>.parquet); write OUT/cal, OUT/tables, OUT/reports and "
-                       "OUT/metrics.json. Units already up to date are skipped.")
+    f = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("stage", formatter_class=f, help="run one pipeline stage (dvc.yaml)",
+                       description="Run one stage of the pipeline over every unit; only units "
+                       "whose inputs changed are recomputed (see README 'Pipeline, exports and "
+                       "fleet store').")
+    p.add_argument("stage", choices=STAGES)
+    p.add_argument("--raw", default="data/raw", help="recordings folder (<unit>/*.parquet)")
+    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--keep-going", action="store_true",
+                   help="exit 0 even if some units failed (they are reported and skipped)")
+    _common(p)
+    p.set_defaults(func=cmd_stage)
+
+    p = sub.add_parser("calibrate", formatter_class=f,
+                       help="calibrate every unit under a recordings folder (all stages)",
+                       description="Run ingest, fit, validate, export, report and fleet over "
+                       "RAW (RAW/<unit>/*.parquet or RAW/<unit>.parquet) into OUT, without DVC. "
+                       "Units already up to date are skipped; a unit that fails is reported "
+                       "and skipped, and the exit status is 1.")
     p.add_argument("raw", help="recordings folder")
     p.add_argument("-o", "--out", required=True, help="output folder")
-    p.add_argument("--params", default=None, help="params.yaml")
-    p.add_argument("--force", action="store_true", help="refit units that are up to date")
+    _common(p)
     p.set_defaults(func=cmd_calibrate)

@@ -1,0 +1,799 @@
+"""Compensation tables and firmware exports of one unit's calibration.
+
+Every sensor of a calibration is brought to one correction form (°C, SI)::
+
+    y = R · (M · (x − b(T)) ⊘ k(T))    T clamped to [t_min_c, t_max_c]
+
+x raw (3,), y corrected in the body frame, M a 3×3 matrix, b(T) the per-axis
+bias polynomial in ΔT = T − t_ref_c (low order first) and k(T) the per-axis
+scale divisor polynomial (constant term 1), ⊘ element-wise division, R the
+output rotation (identity, or body → device axes when a mounting is set):
+
+* gyro:  M = I, b = the chosen thermal model, k = 1;
+* accel: M = C0 (symmetric), b = bias(T), k = 1 + s(T) (scale tempco);
+* mag:   M = A (full, |det| = 1, into the accelerometer frame), b = hard-iron
+  offsets(T), k = 1 + s·ΔT (sensitivity tempco).
+
+This is exactly what the models' ``correct`` methods compute (checked by
+:func:`check_form`), so the exports need no maths of their own.
+
+Outputs (:func:`export_unit`):
+
+* ``tables/<unit>.csv`` and ``.json``: b(T) and k(T) on a uniform grid per
+  sensor, the step chosen so that linear interpolation stays within the
+  stated tolerance of the fitted model (the error achieved is computed on a
+  fine grid and written out), plus the polynomial coefficients and M;
+* ``firmware/<unit>/<unit>_cal.h``: static const coefficients, tables and M
+  for the reference C implementation ``firmware/thermocal_apply.[ch]``
+  (polynomial or table interpolation, same clamping);
+* ``firmware/<unit>/<unit>.px4.params``: PX4 TC_G0/TC_A0/TC_M0 + CAL_ACC0/
+  CAL_MAG0 (QGroundControl parameter file);
+* ``firmware/<unit>/<unit>.ardupilot.parm``: INS_TCAL1_*, INS_ACC*, INS_GYR*,
+  COMPASS_*;
+  each with a note of what the format cannot represent and the error that
+  costs, computed by re-applying the exported values the way the autopilot
+  does (:func:`px4_apply`, :func:`ardupilot_apply`).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.linalg import polar
+
+from acquisition.samples import atomic_output, write_json_atomic, write_text_atomic
+from models.heading import tilt_compensated_heading
+from models.thermal import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
+
+SENSORS = ("gyro", "accel", "mag")
+UNITS = {"gyro": "rad/s", "accel": "m/s^2", "mag": "uT"}
+TABLE_FORMAT = "thermocal.compensation-table"
+TABLE_VERSION = 1
+# default interpolation tolerances (params.yaml tables.interp_tolerance)
+DEFAULT_TOLERANCE = {"gyro": 1e-5, "accel": 1e-4, "mag": 0.01, "scale": 1e-6}
+STEPS_C = (5.0, 4.0, 2.5, 2.0, 1.0, 0.5, 0.25, 0.2, 0.1, 0.05, 0.02)
+GRAVITY = 9.80665
+AP_TEMP_REFERENCE = 35.0   # ArduPilot INS_TCAL fixed reference temperature, °C
+AP_SCALE = 1.0e6           # ArduPilot stores INS_TCAL coefficients × 1e6
+
+
+# ============================================================================ the common form
+def _finite(v, default):
+    return float(v) if v is not None and np.isfinite(v) else float(default)
+
+
+def sensor_forms(cal, with_mounting: bool = True) -> dict[str, dict]:
+    """{sensor: form} for the sensors of a :class:`~models.calibration.Calibration`.
+
+    form: unit, t_ref_c, t_min_c, t_max_c, matrix (3×3), bias_coeffs (3×k, ΔT,
+    low first), scale_coeffs (3×m, k(ΔT) with constant term 1), model (text).
+    """
+    lo_c, hi_c = (cal.temp_range_c or [cal.t_ref_c, cal.t_ref_c])
+    forms: dict[str, dict] = {}
+    if cal.gyro is not None:
+        m = cal.gyro.model
+        forms["gyro"] = {
+            "t_ref_c": float(m.t_ref_c), "t_min_c": _finite(m.t_min_c, lo_c),
+            "t_max_c": _finite(m.t_max_c, hi_c), "matrix": np.eye(3).tolist(),
+            "bias_coeffs": np.asarray(m.coeffs, float).tolist(),
+            "scale_coeffs": [[1.0]] * 3, "order": int(m.order),
+            "model": f"gyro bias polynomial order {m.order} (selection: "
+                     f"{cal.gyro.selection.get('method', '?')})"}
+    if cal.accel is not None:
+        a = cal.accel
+        sc = np.asarray(a.scale_coeffs, float).reshape(3, -1)
+        forms["accel"] = {
+            "t_ref_c": float(a.t_ref_c), "t_min_c": _finite(a.t_min_c, lo_c),
+            "t_max_c": _finite(a.t_max_c, hi_c), "matrix": np.asarray(a.matrix, float).tolist(),
+            "bias_coeffs": np.asarray(a.bias_coeffs, float).tolist(),
+            "scale_coeffs": np.concatenate([np.ones((3, 1)), sc], axis=1).tolist(),
+            "order": int(np.asarray(a.bias_coeffs).shape[1] - 1),
+            "model": f"accel {a.method}: f = diag(1/(1+s(dT))) C0 (a - b(dT))"}
+    if cal.mag is not None:
+        g = cal.mag
+        s = float(g.sens_tc_per_c or 0.0)
+        forms["mag"] = {
+            "t_ref_c": float(g.t_ref_c), "t_min_c": _finite(g.t_min_c, lo_c),
+            "t_max_c": _finite(g.t_max_c, hi_c), "matrix": np.asarray(g.matrix, float).tolist(),
+            "bias_coeffs": np.asarray(g.offset_poly, float).tolist(),
+            "scale_coeffs": [[1.0, s]] * 3,
+            "order": int(np.asarray(g.offset_poly).shape[1] - 1),
+            "field_ut": _finite(g.field_ut, float("nan")) if g.field_ut is not None else None,
+            "model": f"mag {g.method}: b = A (m - h(dT)) / (1 + s dT)"}
+    rot = _mounting(cal) if with_mounting else None
+    prep = dict((cal.gyro.temperature or {}) if cal.gyro is not None else {})
+    for name, f in forms.items():
+        f["unit"] = UNITS[name]
+        if not f["t_max_c"] > f["t_min_c"]:
+            f["t_max_c"] = f["t_min_c"] + 1e-6
+        f["rotation"] = np.eye(3).tolist()
+        if rot is not None:  # outputs in device axes: y_device = rotᵀ y_body
+            f["rotation"] = rot.T.tolist()
+            f["mounting"] = cal.mounting
+        if any(float(v or 0) for v in prep.values() if isinstance(v, (int, float))):
+            f["temperature_prep"] = prep
+    return forms
+
+
+def _mounting(cal):
+    if not getattr(cal, "mounting", None):
+        return None
+    from models.heading import mounting_matrix
+
+    return np.asarray(mounting_matrix(cal.mounting), float)
+
+
+def model_correct(cal, sensor: str, raw: np.ndarray, temp_c) -> np.ndarray:
+    """The models' own correction at a given (already prepared) temperature, as apply does."""
+    if sensor == "gyro":
+        y = raw - cal.gyro.model.evaluate(temp_c, clamp=True)
+    else:
+        y = getattr(cal, sensor).correct(raw, temp_c)
+    rot = _mounting(cal)
+    return y @ rot if rot is not None else y
+
+
+def _clamp(form: dict, temp_c) -> np.ndarray:
+    return np.clip(np.asarray(temp_c, float), form["t_min_c"], form["t_max_c"])
+
+
+def form_bias(form: dict, temp_c) -> np.ndarray:
+    T = _clamp(form, np.atleast_1d(temp_c))
+    return _poly(form["bias_coeffs"], T - form["t_ref_c"])
+
+
+def form_scale(form: dict, temp_c) -> np.ndarray:
+    T = _clamp(form, np.atleast_1d(temp_c))
+    return _poly(form["scale_coeffs"], T - form["t_ref_c"])
+
+
+def apply_form(form: dict, raw: np.ndarray, temp_c) -> np.ndarray:
+    """y = M (x − b(T)) ⊘ k(T) with the polynomials (what the C ``tc_apply_poly`` does)."""
+    x = np.atleast_2d(np.asarray(raw, float))
+    T = np.broadcast_to(np.asarray(temp_c, float), (len(x),))
+    y = ((x - form_bias(form, T)) @ np.asarray(form["matrix"]).T) / form_scale(form, T)
+    return y @ np.asarray(form.get("rotation", np.eye(3))).T
+
+
+def apply_table(table: dict, raw: np.ndarray, temp_c) -> np.ndarray:
+    """Same with b and k interpolated linearly in the table (C ``tc_apply_table``)."""
+    x = np.atleast_2d(np.asarray(raw, float))
+    T = np.broadcast_to(np.asarray(temp_c, float), (len(x),))
+    b, k = interp_table(table, T)
+    y = ((x - b) @ np.asarray(table["matrix"]).T) / k
+    return y @ np.asarray(table.get("rotation", np.eye(3))).T
+
+
+def interp_table(table: dict, temp_c) -> tuple[np.ndarray, np.ndarray]:
+    t0, dt, n = table["grid"]["t0_c"], table["grid"]["step_c"], table["grid"]["n"]
+    bias, scale = np.asarray(table["bias"], float), np.asarray(table["scale"], float)
+    T = np.clip(np.asarray(temp_c, float), t0, t0 + (n - 1) * dt)
+    u = (T - t0) / dt
+    i = np.clip(np.floor(u).astype(int), 0, n - 2)
+    f = (u - i)[:, None]
+    return bias[i] + f * (bias[i + 1] - bias[i]), scale[i] + f * (scale[i + 1] - scale[i])
+
+
+def check_form(cal, forms: dict | None = None, n: int = 64, seed: int = 0) -> dict:
+    """Max relative difference between ``apply_form`` and each model's own correct()."""
+    forms = forms or sensor_forms(cal)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, f in forms.items():
+        T = rng.uniform(f["t_min_c"] - 5, f["t_max_c"] + 5, n)
+        x = rng.normal(0, {"gyro": 0.5, "accel": 9.8, "mag": 50.0}[name], (n, 3))
+        ref = model_correct(cal, name, x, T)
+        got = apply_form(f, x, T)
+        out[name] = float(np.max(np.abs(got - ref)) / max(np.max(np.abs(ref)), 1e-30))
+    return out
+
+
+# ============================================================================ tables
+def _grid(lo: float, hi: float, step: float) -> tuple[float, float, int]:
+    n = max(2, int(math.ceil((hi - lo) / step - 1e-9)) + 1)
+    return lo, (hi - lo) / (n - 1), n
+
+
+def _interp_error(form: dict, t0: float, dt: float, n: int, sub: int = 16) -> tuple:
+    grid = t0 + dt * np.arange(n)
+    fine = t0 + dt * np.arange((n - 1) * sub + 1) / sub
+    tab = {"grid": {"t0_c": t0, "step_c": dt, "n": n}, "bias": form_bias(form, grid),
+           "scale": form_scale(form, grid)}
+    b, k = interp_table(tab, fine)
+    eb = np.max(np.abs(b - form_bias(form, fine)), axis=0)
+    ek = np.max(np.abs(k - form_scale(form, fine)) / np.abs(form_scale(form, fine)), axis=0)
+    return eb, ek, tab
+
+
+def build_table(form: dict, tolerance: dict, max_step_c: float = 1.0) -> dict:
+    """Uniform grid over the sensor's validity range, coarsest step meeting the tolerance.
+
+    Returns the table dict (grid, temp_c, bias, scale, matrix, coefficients,
+    interp_error: max |interpolated − model| over a 16× finer grid).
+    """
+    name_tol = float(tolerance[form["sensor"]])
+    scale_tol = float(tolerance.get("scale", DEFAULT_TOLERANCE["scale"]))
+    lo, hi = form["t_min_c"], form["t_max_c"]
+    steps = sorted({s for s in STEPS_C if s <= max_step_c} | {float(max_step_c)}, reverse=True)
+    chosen = None
+    for step in steps:
+        t0, dt, n = _grid(lo, hi, step)
+        eb, ek, tab = _interp_error(form, t0, dt, n)
+        chosen = (step, t0, dt, n, eb, ek, tab)
+        if np.all(eb <= name_tol) and np.all(ek <= scale_tol):
+            break
+    step, t0, dt, n, eb, ek, tab = chosen
+    met = bool(np.all(eb <= name_tol) and np.all(ek <= scale_tol))
+    grid = t0 + dt * np.arange(n)
+    return {
+        "sensor": form["sensor"], "unit": form["unit"], "model": form["model"],
+        "t_ref_c": form["t_ref_c"], "t_min_c": lo, "t_max_c": hi,
+        "matrix": form["matrix"], "rotation": form.get("rotation", np.eye(3).tolist()),
+        "bias_coeffs": form["bias_coeffs"],
+        "scale_coeffs": form["scale_coeffs"],
+        "grid": {"t0_c": float(t0), "step_c": float(dt), "n": int(n)},
+        "temp_c": grid.tolist(), "bias": tab["bias"].tolist(), "scale": tab["scale"].tolist(),
+        "interp_error": {"bias_max": eb.tolist(), "scale_rel_max": ek.tolist(),
+                         "bias_unit": form["unit"], "tolerance": name_tol,
+                         "scale_tolerance": scale_tol, "met": met,
+                         "method": "max |linear interpolation - model| over a 16x finer grid"},
+        **({"temperature_prep": form["temperature_prep"]} if form.get("temperature_prep")
+           else {}),
+        **({"mounting": form["mounting"]} if form.get("mounting") else {}),
+    }
+
+
+def compensation_tables(cal, tolerance: dict | None = None, max_step_c: float = 1.0) -> dict:
+    """The JSON compensation-table document of one calibration."""
+    tol = {**DEFAULT_TOLERANCE, **(tolerance or {})}
+    forms = sensor_forms(cal)
+    tables = {}
+    for name, f in forms.items():
+        tables[name] = build_table({**f, "sensor": name}, tol, max_step_c)
+    return {"format": TABLE_FORMAT, "version": TABLE_VERSION, "unit_id": cal.unit_id,
+            "correction": "y = R (M (x - b(T)) / k(T) per axis); T clamped to [t_min_c, t_max_c]; "
+                          "b, k polynomials in dT = T - t_ref_c (low order first) or linear "
+                          "interpolation in the table",
+            "units": {"temperature": "degC", **UNITS, "scale": "1"},
+            "temperature_input": _temperature_input(forms),
+            "sensors": tables, "form_check_rel": check_form(cal, forms),
+            "software_version": (cal.provenance or {}).get("software_version")}
+
+
+def _temperature_input(forms: dict) -> str:
+    prep = next(iter(forms.values()), {}).get("temperature_prep") or {}
+    parts = []
+    if float(prep.get("lag_tau_s") or 0):
+        parts.append(f"the reading passed through a first-order lag of "
+                     f"{float(prep['lag_tau_s']):.2f} s")
+    if float(prep.get("quantum_c") or 0):
+        parts.append(f"de-quantised ({float(prep['quantum_c']):g} degC steps)")
+    return ("the unit's temperature reading, " + " and ".join(parts)) if parts else \
+        "the unit's temperature reading as recorded"
+
+
+def tables_frame(doc: dict) -> pd.DataFrame:
+    """Long CSV: one row per sensor and grid temperature."""
+    rows = []
+    for name, t in doc["sensors"].items():
+        b, k = np.asarray(t["bias"]), np.asarray(t["scale"])
+        for i, T in enumerate(t["temp_c"]):
+            rows.append({"sensor": name, "temp_c": T, "bias_x": b[i, 0], "bias_y": b[i, 1],
+                         "bias_z": b[i, 2], "scale_x": k[i, 0], "scale_y": k[i, 1],
+                         "scale_z": k[i, 2], "bias_unit": t["unit"]})
+    return pd.DataFrame(rows, columns=["sensor", "temp_c", "bias_x", "bias_y", "bias_z",
+                                       "scale_x", "scale_y", "scale_z", "bias_unit"])
+
+
+def write_tables(doc: dict, csv_path: Path, json_path: Path) -> None:
+    lines = [f"# thermocal compensation table, unit {doc['unit_id']}: {doc['correction']}"]
+    for name, t in doc["sensors"].items():
+        e = t["interp_error"]
+        lines.append(f"# {name}: grid {t['grid']['t0_c']:.3f} degC step "
+                     f"{t['grid']['step_c']:.4f} n {t['grid']['n']}; linear interpolation "
+                     f"error max {max(e['bias_max']):.3g} {t['unit']} (tolerance "
+                     f"{e['tolerance']:.3g}), scale {max(e['scale_rel_max']):.3g} relative; "
+                     f"M = {json.dumps(t['matrix'])}; bias coeffs (dT = T - {t['t_ref_c']}) "
+                     f"{json.dumps(t['bias_coeffs'])}; scale coeffs {json.dumps(t['scale_coeffs'])}")
+    with atomic_output(csv_path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            fh.write("\n".join(lines) + "\n")
+            tables_frame(doc).to_csv(fh, index=False, float_format="%.10g")
+    write_json_atomic(json_path, doc)
+
+
+def read_tables_csv(path) -> pd.DataFrame:
+    return pd.read_csv(path, comment="#")
+
+
+# ============================================================================ C export
+C_FILES = ("thermocal_apply.h", "thermocal_apply.c", "tc_vectors.c")
+
+
+def c_identifier(unit_id: str) -> str:
+    s = re.sub(r"[^0-9A-Za-z_]", "_", str(unit_id))
+    return s if re.match(r"[A-Za-z_]", s) else "U" + s
+
+
+def _c_num(v: float) -> str:
+    return repr(float(v)) if np.isfinite(v) else "0.0"
+
+
+def _c_array(vals) -> str:
+    return "{" + ", ".join(_c_num(v) for v in np.ravel(vals)) + "}"
+
+
+def c_header(doc: dict) -> str:
+    """Per-unit header: one ``tc_sensor_t`` per sensor (see firmware/thermocal_apply.h)."""
+    uid = doc["unit_id"]
+    ident = c_identifier(uid).upper()
+    out = [f"/* thermocal calibration of unit {uid} - generated, do not edit.",
+           f" * {doc['correction']}",
+           " * Units: temperature degC, gyro rad/s, accel m/s^2, mag uT (body frame).",
+           f" * Temperature input: {doc.get('temperature_input', '')}.",
+           " * Use with thermocal_apply.c: tc_apply_poly(&TC_<SENSOR>, temp_c, raw, out) or",
+           " * tc_apply_table(...). */",
+           f"#ifndef TC_CAL_{ident}_H", f"#define TC_CAL_{ident}_H", "",
+           '#include "thermocal_apply.h"', "",
+           f'#define TC_UNIT_ID "{uid}"']
+    for name in SENSORS:
+        t = doc["sensors"].get(name)
+        up = name.upper()
+        if t is None:
+            out.append(f"#define TC_HAS_{up} 0")
+            continue
+        out.append(f"#define TC_HAS_{up} 1")
+        bc = np.asarray(t["bias_coeffs"], float)
+        sc = np.asarray(t["scale_coeffs"], float)
+        if bc.shape[1] > 8 or sc.shape[1] > 8:
+            raise ValueError(f"unit {uid}: {name} polynomial order above 7; the C export "
+                             "supports up to TC_MAX_COEFFS = 8 coefficients")
+        pad = lambda c: np.concatenate([c, np.zeros((3, 8 - c.shape[1]))], axis=1)  # noqa: E731
+        e = t["interp_error"]
+        g = t["grid"]
+        out += ["", f"/* {name}: {t['model']}; table step {g['step_c']:.4f} degC, linear",
+                f" * interpolation error <= {max(e['bias_max']):.3g} {t['unit']} bias, "
+                f"{max(e['scale_rel_max']):.3g} relative scale */",
+                f"static const double TC_{up}_BIAS_TABLE[{g['n']}][3] = {{",
+                ",\n".join("    " + _c_array(r) for r in t["bias"]), "};",
+                f"static const double TC_{up}_SCALE_TABLE[{g['n']}][3] = {{",
+                ",\n".join("    " + _c_array(r) for r in t["scale"]), "};",
+                f"static const tc_sensor_t TC_{up} = {{",
+                f"    {_c_num(t['t_ref_c'])}, {_c_num(t['t_min_c'])}, {_c_num(t['t_max_c'])},",
+                f"    {_c_array(t['matrix'])},",
+                f"    {_c_array(t.get('rotation', np.eye(3)))},",
+                f"    {bc.shape[1]}, {{{', '.join(_c_array(r) for r in pad(bc))}}},",
+                f"    {sc.shape[1]}, {{{', '.join(_c_array(r) for r in pad(sc))}}},",
+                f"    {_c_num(g['t0_c'])}, {_c_num(g['step_c'])}, {g['n']},",
+                f"    &TC_{up}_BIAS_TABLE[0][0], &TC_{up}_SCALE_TABLE[0][0]",
+                "};"]
+    out += ["", f"#endif /* TC_CAL_{ident}_H */", ""]
+    return "\n".join(out)
+
+
+def firmware_source_dir() -> Path:
+    """Folder of the shipped C sources (package data ``pipeline/firmware``)."""
+    return Path(str(resources.files("pipeline") / "firmware"))
+
+
+def copy_c_sources(dest: Path) -> list[Path]:
+    dest.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name in C_FILES:
+        src = firmware_source_dir() / name
+        with atomic_output(dest / name) as tmp:
+            shutil.copyfile(src, tmp)
+        out.append(dest / name)
+    return out
+
+
+def test_vectors(cal, doc: dict, n: int = 40, seed: int = 0) -> pd.DataFrame:
+    """Raw inputs → expected outputs for the C implementation (and any other port).
+
+    mode ``p``: expected = the model's own ``correct`` (gyro: raw − bias model);
+    mode ``t``: expected = table interpolation (:func:`apply_table`).
+    Temperatures span the validity range and 5 °C beyond it (clamped).
+    """
+    rng = np.random.default_rng(seed)
+    rows = []
+    scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
+    for name, t in doc["sensors"].items():
+        T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
+        T[:3] = [t["t_min_c"], t["t_max_c"], t["t_ref_c"]]
+        x = rng.normal(0.0, scale[name], (n, 3))
+        exact = model_correct(cal, name, x, T)
+        table = apply_table(t, x, T)
+        clamped = (T < t["t_min_c"]) | (T > t["t_max_c"])
+        for mode, y in (("p", exact), ("t", table)):
+            for i in range(n):
+                rows.append({"sensor": name, "mode": mode, "temp_c": T[i], "x": x[i, 0],
+                             "y": x[i, 1], "z": x[i, 2], "expected_x": y[i, 0],
+                             "expected_y": y[i, 1], "expected_z": y[i, 2],
+                             "clamped": int(clamped[i])})
+    return pd.DataFrame(rows)
+
+
+# ============================================================================ autopilot formats
+def _shift_poly(coeffs: np.ndarray, shift: float) -> np.ndarray:
+    """Coefficients of p(u + shift) in u (low order first), per row."""
+    c = np.asarray(coeffs, float)
+    k = c.shape[1]
+    out = np.zeros_like(c)
+    for j in range(k):
+        for i in range(j, k):
+            out[:, j] += c[:, i] * math.comb(i, j) * shift ** (i - j)
+    return out
+
+
+def _pad(c, k):
+    c = np.asarray(c, float)
+    return np.concatenate([c, np.zeros((c.shape[0], max(0, k - c.shape[1])))], axis=1)
+
+
+def _f32(x):
+    return np.asarray(x, dtype=np.float32).astype(float)
+
+
+def _test_points(form: dict, n_dir: int = 26, n_temp: int = 13):
+    """Directions (unit vectors, golden spiral) × temperatures over the range."""
+    k = np.arange(n_dir) + 0.5
+    z = 1 - 2 * k / n_dir
+    r = np.sqrt(1 - z ** 2)
+    phi = k * math.pi * (3 - math.sqrt(5))
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    T = np.linspace(form["t_min_c"], form["t_max_c"], n_temp)
+    return np.repeat(dirs, n_temp, axis=0), np.tile(T, n_dir)
+
+
+def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Invert y = M (x − b) ⊘ k (body frame; autopilot forms have no output rotation)."""
+    return (y * form_scale(form, T)) @ np.linalg.inv(np.asarray(form["matrix"])).T + \
+        form_bias(form, T)
+
+
+def _heading_error(form_mag: dict, apply_fn, T, dirs_up) -> float:
+    """Max heading error (deg) of ``apply_fn`` against the full model, level ±30° tilts."""
+    from scipy.spatial.transform import Rotation
+
+    F, dip = (form_mag.get("field_ut") or 50.0), math.radians(60.0)
+    b_world = F * np.array([0.0, math.cos(dip), -math.sin(dip)])
+    rots = [Rotation.from_euler("zyx", [h, p, r], degrees=True)
+            for h in range(0, 360, 15) for p in (-30, 0, 30) for r in (-30, 0, 30)]
+    R = Rotation.concatenate(rots)
+    worst = 0.0
+    for temp in np.linspace(form_mag["t_min_c"], form_mag["t_max_c"], 5):
+        bb = R.inv().apply(b_world)
+        fb = R.inv().apply(np.array([0.0, 0.0, GRAVITY]))
+        Tn = np.full(len(bb), temp)
+        raw = _raw_from_body(form_mag, bb, Tn)
+        h_true = tilt_compensated_heading(fb, bb)
+        h_rep = tilt_compensated_heading(fb, apply_fn(raw, Tn))
+        err = (h_rep - h_true + 180.0) % 360.0 - 180.0
+        worst = max(worst, float(np.max(np.abs(err))))
+    return worst
+
+
+def _mag_symmetric(form: dict) -> tuple[np.ndarray, np.ndarray, float]:
+    """A = U P (polar): the symmetric part P autopilots store and the dropped rotation."""
+    A = np.asarray(form["matrix"], float)
+    U, P = polar(A)   # A = U @ P, U orthogonal, P symmetric positive
+    ang = math.degrees(math.acos(np.clip((np.trace(U) - 1) / 2, -1, 1))) \
+        if np.linalg.det(U) > 0 else float("nan")
+    return P, U, ang
+
+
+def _prep_notes(forms: dict, who: str) -> list[str]:
+    f = next(iter(forms.values()), {})
+    out = []
+    prep = f.get("temperature_prep") or {}
+    if float(prep.get("lag_tau_s") or 0):
+        out.append(f"temperature: the models expect the reading lagged by "
+                   f"{float(prep['lag_tau_s']):.1f} s (first-order filter); {who} uses the "
+                   "raw reading")
+    if float(prep.get("quantum_c") or 0):
+        out.append(f"temperature: readings quantised to {float(prep['quantum_c']):g} degC are "
+                   f"de-quantised in thermocal; {who} uses the raw steps")
+    if f.get("mounting"):
+        out.append(f"mounting {f['mounting']}: set the autopilot's board rotation instead; "
+                   "these values are in the sensor's body frame")
+    return out
+
+
+def _generator(doc: dict) -> str:
+    v = doc.get("software_version")
+    return f"thermocal {v}" if v else "thermocal"
+
+
+def px4_params(doc: dict, forms: dict) -> tuple[str, dict]:
+    """PX4 QGroundControl parameter file and its representation errors."""
+    uid = doc["unit_id"]
+    rows: list[tuple[str, float, int]] = []
+    notes: list[str] = []
+    err: dict[str, Any] = {}
+    rep: dict[str, dict] = {}
+
+    def add(name, value, typ=9):
+        rows.append((name, value, typ))
+
+    def tc(prefix, form, coeffs, sensor):
+        c = np.asarray(coeffs, float)
+        if c.shape[1] > 4:
+            notes.append(f"{sensor}: order {c.shape[1] - 1} polynomial; PX4 TC holds a cubic "
+                         "- terms above 3 dropped")
+        c = _pad(c, 4)[:, :4]
+        add(f"{prefix}_ID", 0, 6)
+        add(f"{prefix}_TREF", form["t_ref_c"])
+        add(f"{prefix}_TMIN", form["t_min_c"])
+        add(f"{prefix}_TMAX", form["t_max_c"])
+        for k in (3, 2, 1, 0):
+            for ax in range(3):
+                add(f"{prefix}_X{k}_{ax}", c[ax, k])
+        return c
+
+    g = forms.get("gyro")
+    if g:
+        add("TC_G_ENABLE", 1, 6)
+        c = tc("TC_G0", g, g["bias_coeffs"], "gyro")
+        add("CAL_GYRO0_XOFF", 0.0)
+        add("CAL_GYRO0_YOFF", 0.0)
+        add("CAL_GYRO0_ZOFF", 0.0)
+        rep["gyro"] = {"coeffs": _f32(c), **g}
+
+        def gyro_px4(x, T, c=_f32(c), g=g):
+            Tc = np.clip(T, _f32(g["t_min_c"]), _f32(g["t_max_c"]))
+            return x - _poly(c, Tc - float(_f32(g["t_ref_c"])))
+        d, T = _test_points(g)
+        x = _raw_from_body(g, 0.5 * d, T)
+        err["gyro_max_rads"] = float(np.max(np.abs(gyro_px4(x, T) - apply_form(g, x, T))))
+    a = forms.get("accel")
+    if a:
+        add("TC_A_ENABLE", 1, 6)
+        c = tc("TC_A0", a, a["bias_coeffs"], "accel")
+        M = np.asarray(a["matrix"], float)
+        diag = np.diag(M)
+        for ax, n in enumerate("XYZ"):
+            add(f"CAL_ACC0_{n}OFF", 0.0)
+        for ax, n in enumerate("XYZ"):
+            add(f"CAL_ACC0_{n}SCALE", diag[ax])
+        off = float(np.max(np.abs(M - np.diag(diag))))
+        notes.append(f"accel: cross-axis terms of C0 (largest {off:.2e}) and the scale "
+                     f"tempco (k(T) - 1 up to "
+                     f"{float(np.max(np.abs(form_scale(a, np.linspace(a['t_min_c'], a['t_max_c'], 50)) - 1))):.2e}) "
+                     "cannot be represented: PX4 holds TC offsets and a diagonal scale only")
+
+        def accel_px4(x, T, c=_f32(c), a=a, s=_f32(diag)):
+            Tc = np.clip(T, _f32(a["t_min_c"]), _f32(a["t_max_c"]))
+            return (x - _poly(c, Tc - float(_f32(a["t_ref_c"])))) * s
+        d, T = _test_points(a)
+        x = _raw_from_body(a, GRAVITY * d, T)
+        err["accel_max_ms2"] = float(np.max(np.linalg.norm(accel_px4(x, T) - apply_form(a, x, T),
+                                                           axis=1)))
+        err["accel_max_mg"] = err["accel_max_ms2"] / GRAVITY * 1000
+    m = forms.get("mag")
+    if m:
+        P, U, ang = _mag_symmetric(m)
+        h = np.asarray(m["bias_coeffs"], float)
+        # constant term in CAL_MAG0_*OFF (gauss), temperature-varying part in TC_M0
+        add("TC_M_ENABLE", 1 if h.shape[1] > 1 else 0, 6)
+        tc_h = h.copy()
+        tc_h[:, 0] = 0.0
+        c = tc("TC_M0", m, tc_h / 100.0, "mag")
+        add("CAL_MAG0_ID", 0, 6)
+        add("CAL_MAG0_ROT", 0, 6)
+        for ax, n in enumerate("XYZ"):
+            add(f"CAL_MAG0_{n}OFF", h[ax, 0] / 100.0)
+        for ax, n in enumerate("XYZ"):
+            add(f"CAL_MAG0_{n}SCALE", P[ax, ax])
+        add("CAL_MAG0_XODIAG", P[0, 1])
+        add("CAL_MAG0_YODIAG", P[0, 2])
+        add("CAL_MAG0_ZODIAG", P[1, 2])
+        notes.append(f"mag: the {ang:.2f} deg rotation of the magnetometer into the "
+                     "accelerometer frame cannot be represented (CAL_MAG0 holds a symmetric "
+                     "matrix; CAL_MAG0_ROT only 45-degree steps); the sensitivity tempco "
+                     f"({m['scale_coeffs'][0][1]:.2e}/degC) cannot either (it changes |B|, "
+                     "not the heading). Offsets are in gauss (1 G = 100 uT).")
+
+        def mag_px4(x, T, c=_f32(c), P=_f32(P), h0=_f32(h[:, 0] / 100.0), m=m):
+            Tc = np.clip(T, _f32(m["t_min_c"]), _f32(m["t_max_c"]))
+            g_ = x / 100.0 - _poly(c, Tc - float(_f32(m["t_ref_c"])))
+            return ((g_ - h0) @ P.T) * 100.0
+        err["mag_heading_max_deg"] = _heading_error(m, mag_px4, None, None)
+        err["mag_rotation_dropped_deg"] = ang
+    notes.append("device IDs (TC_*_ID, CAL_MAG0_ID) are 0: set them to the sensor's "
+                 "device id on the vehicle; CAL_MAG0_ROT assumes the sensor is mounted "
+                 "aligned with the board")
+    notes += _prep_notes(forms, "PX4")
+    lines = [f"# Onboard parameters for thermocal unit {uid} (generated by {_generator(doc)})",
+             "# Load with QGroundControl (Parameters > Tools > Load from file).",
+             "# Notes (what PX4 parameters cannot represent, how values were mapped):"]
+    lines += [f"#  - {n}" for n in notes]
+    lines += [f"# Error of this file against the full model over the validity range: "
+              f"{json.dumps({k: round(v, 6) for k, v in err.items()})}",
+              "#", "# Vehicle-Id\tComponent-Id\tName\tValue\tType"]
+    for name, value, typ in rows:
+        val = str(int(value)) if typ == 6 else f"{float(value):.9g}"
+        lines.append(f"1\t1\t{name}\t{val}\t{typ}")
+    return "\n".join(lines) + "\n", {"errors": err, "notes": notes, "params": {
+        n: v for n, v, _ in rows}}
+
+
+def ardupilot_params(doc: dict, forms: dict) -> tuple[str, dict]:
+    """ArduPilot .parm (INS_TCAL1_*, INS_ACC*/INS_GYR* offsets, COMPASS_*) and its errors."""
+    uid = doc["unit_id"]
+    rows: list[tuple[str, float]] = []
+    notes: list[str] = []
+    err: dict[str, Any] = {}
+    add = lambda n, v: rows.append((n, float(v)))  # noqa: E731
+    g, a, m = forms.get("gyro"), forms.get("accel"), forms.get("mag")
+    imu = [f for f in (g, a) if f]
+    if imu:
+        tmin = max(f["t_min_c"] for f in imu)
+        tmax = min(f["t_max_c"] for f in imu)
+        tmin, tmax = max(tmin, -70.0), min(tmax, 80.0)
+        if tmax < tmin + 10.0:
+            notes.append(f"INS_TCAL1 range {tmin:.1f}..{tmax:.1f} degC is under 10 degC")
+        t_cal = float(np.clip(imu[0]["t_ref_c"], tmin, tmax))
+        add("INS_TCAL1_ENABLE", 1)
+        add("INS_TCAL1_TMIN", tmin)
+        add("INS_TCAL1_TMAX", tmax)
+
+    def tcal(form, key, sensor):
+        c = np.asarray(form["bias_coeffs"], float)
+        if c.shape[1] > 4:
+            notes.append(f"{sensor}: order {c.shape[1] - 1}; INS_TCAL holds a cubic")
+        d = _shift_poly(_pad(c, 4)[:, :4], AP_TEMP_REFERENCE - form["t_ref_c"])
+        for k in (1, 2, 3):
+            for ax, n in enumerate("XYZ"):
+                add(f"INS_TCAL1_{key}{k}_{n}", d[ax, k] * AP_SCALE)
+        return d
+
+    def tcal_apply(x, T, d, off, scale):
+        d = _f32(d[:, 1:] * AP_SCALE) / AP_SCALE
+        Tc = np.clip(T, tmin, tmax)
+
+        def p(u):
+            return _poly(np.concatenate([np.zeros((3, 1)), d], axis=1), u)
+        v = x - p(Tc - AP_TEMP_REFERENCE) + p(np.full(len(T), t_cal) - AP_TEMP_REFERENCE)
+        return (v - _f32(off)) * _f32(scale)
+
+    if g:
+        d = tcal(g, "GYR", "gyro")
+        off = form_bias(g, t_cal)[0]
+        for ax, n in enumerate("XYZ"):
+            add(f"INS_GYROFFS_{n}", off[ax])
+        add("INS_GYR1_CALTEMP", t_cal)
+        dd, T = _test_points(g)
+        x = _raw_from_body(g, 0.5 * dd, T)
+        ref = apply_form(g, x, np.clip(T, tmin, tmax))
+        err["gyro_max_rads"] = float(np.max(np.abs(tcal_apply(x, T, d, off, np.ones(3)) - ref)))
+        notes.append("gyro: INS_GYROFFS_* is re-measured at boot when INS_GYR_CAL = 1 (the "
+                     "temperature calibration then corrects relative to the boot temperature, "
+                     "as intended)")
+    if a:
+        d = tcal(a, "ACC", "accel")
+        M = np.asarray(a["matrix"], float)
+        off = form_bias(a, t_cal)[0]
+        for ax, n in enumerate("XYZ"):
+            add(f"INS_ACCOFFS_{n}", off[ax])
+        for ax, n in enumerate("XYZ"):
+            add(f"INS_ACCSCAL_{n}", M[ax, ax])
+        add("INS_ACC1_CALTEMP", t_cal)
+        dd, T = _test_points(a)
+        x = _raw_from_body(a, GRAVITY * dd, T)
+        ref = apply_form(a, x, np.clip(T, tmin, tmax))
+        e = np.linalg.norm(tcal_apply(x, T, d, off, np.diag(M)) - ref, axis=1)
+        err["accel_max_ms2"] = float(np.max(e))
+        err["accel_max_mg"] = err["accel_max_ms2"] / GRAVITY * 1000
+        notes.append(f"accel: cross-axis terms of C0 (largest "
+                     f"{float(np.max(np.abs(M - np.diag(np.diag(M))))):.2e}) and the scale "
+                     "tempco cannot be represented (INS_ACCSCAL is diagonal, INS_TCAL holds "
+                     "offsets only); the constant term goes into INS_ACCOFFS at "
+                     f"INS_ACC1_CALTEMP = {t_cal:.1f} degC")
+    if imu:
+        notes.append(f"INS_TCAL1 clamps to {tmin:.1f}..{tmax:.1f} degC (the common range of "
+                     "gyro and accel, limited to -70..80), polynomials re-expanded about "
+                     "ArduPilot's fixed 35 degC reference, x 1e6")
+    if m:
+        P, U, ang = _mag_symmetric(m)
+        h0 = form_bias(m, m["t_ref_c"])[0]
+        for ax, n in enumerate("XYZ"):
+            add(f"COMPASS_OFS_{n}", -h0[ax] * 10.0)   # mGauss, added to the raw field
+        add("COMPASS_DIA_X", P[0, 0])
+        add("COMPASS_DIA_Y", P[1, 1])
+        add("COMPASS_DIA_Z", P[2, 2])
+        add("COMPASS_ODI_X", P[0, 1])
+        add("COMPASS_ODI_Y", P[0, 2])
+        add("COMPASS_ODI_Z", P[1, 2])
+        add("COMPASS_SCALE", 1.0)
+        add("COMPASS_ORIENT", 0)
+        drift = float(np.max(np.abs(form_bias(m, np.linspace(m["t_min_c"], m["t_max_c"], 50))
+                                    - h0)))
+        notes.append(f"compass: no temperature model in COMPASS_* (offsets at "
+                     f"{m['t_ref_c']:.1f} degC; hard-iron drift over the range up to "
+                     f"{drift:.2f} uT and the sensitivity tempco are lost); the {ang:.2f} deg "
+                     "rotation into the accelerometer frame cannot be represented (symmetric "
+                     "DIA/ODI matrix, COMPASS_ORIENT in 45-degree steps); offsets in milligauss, "
+                     "added to the raw field")
+
+        def mag_ap(x, T, P=_f32(P), o=_f32(-h0 * 10.0)):
+            return ((x * 10.0 + o) @ P.T) / 10.0
+        err["mag_heading_max_deg"] = _heading_error(m, mag_ap, None, None)
+        err["mag_rotation_dropped_deg"] = ang
+    notes += _prep_notes(forms, "ArduPilot")
+    lines = [f"# ArduPilot parameters for thermocal unit {uid} (generated by {_generator(doc)})",
+             "# Load with MAVProxy 'param load' or Mission Planner (Config > Full Parameter "
+             "List > Load).", "# Notes (what ArduPilot parameters cannot represent, how values were mapped):"]
+    lines += [f"#  - {n}" for n in notes]
+    lines.append(f"# Error of this file against the full model over the validity range: "
+                 f"{json.dumps({k: round(v, 6) for k, v in err.items()})}")
+    for name, value in rows:
+        lines.append(f"{name},{value:.9g}")
+    return "\n".join(lines) + "\n", {"errors": err, "notes": notes,
+                                     "params": dict(rows)}
+
+
+def parse_px4_params(text: str) -> dict[str, float]:
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        _, _, name, value, _ = line.split("\t")
+        out[name] = float(value)
+    return out
+
+
+def parse_ardupilot_parm(text: str) -> dict[str, float]:
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        name, value = re.split(r"[,\s]+", line.strip(), maxsplit=1)
+        out[name] = float(value)
+    return out
+
+
+# ============================================================================ one unit
+def export_unit(cal, out: Path, params: dict | None = None) -> dict:
+    """Write tables and firmware exports of one calibration under ``out``.
+
+    Files: out/tables/<unit>.csv|.json, out/firmware/<unit>/<unit>_cal.h,
+    <unit>.px4.params, <unit>.ardupilot.parm, export.json (errors and notes),
+    and the reference C sources in out/firmware/.  Returns the summary.
+    """
+    p = (params or {}).get("tables", {})
+    tol = {**DEFAULT_TOLERANCE, **(p.get("interp_tolerance") or {})}
+    doc = compensation_tables(cal, tol, float(p.get("grid_step_c", 1.0)))
+    uid = cal.unit_id
+    out = Path(out)
+    write_tables(doc, out / "tables" / f"{uid}.csv", out / "tables" / f"{uid}.json")
+    forms = sensor_forms(cal, with_mounting=False)
+    fw = out / "firmware" / uid
+    write_text_atomic(fw / f"{c_identifier(uid)}_cal.h", c_header(doc))
+    px4_text, px4 = px4_params(doc, forms)
+    write_text_atomic(fw / f"{uid}.px4.params", px4_text)
+    ap_text, ap = ardupilot_params(doc, forms)
+    write_text_atomic(fw / f"{uid}.ardupilot.parm", ap_text)
+    with atomic_output(fw / f"{uid}_vectors.csv") as tmp:
+        test_vectors(cal, doc).to_csv(tmp, index=False, float_format="%.17g")
+    copy_c_sources(out / "firmware")
+    summary = {
+        "unit_id": uid,
+        "interp_error": {s: {"bias_max": max(t["interp_error"]["bias_max"]),
+                             "unit": t["unit"],
+                             "scale_rel_max": max(t["interp_error"]["scale_rel_max"]),
+                             "step_c": t["grid"]["step_c"], "n": t["grid"]["n"],
+                             "met": t["interp_error"]["met"]}
+                         for s, t in doc["sensors"].items()},
+        "px4": {"errors": px4["errors"], "notes": px4["notes"]},
+        "ardupilot": {"errors": ap["errors"], "notes": ap["notes"]},
+        "form_check_rel": doc["form_check_rel"],
+    }
+    write_json_atomic(fw / "export.json", summary)
+    return summary

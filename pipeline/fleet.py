@@ -1,0 +1,713 @@
+"""Fleet parameter store and drift studies.
+
+Store
+-----
+A Parquet dataset, hive-partitioned by calibration date (``date=YYYY-MM-DD``)
+or by batch (``batch=<name>``), one row per unit and calibration run::
+
+    <root>/date=2026-12-12/part-<hash>.parquet
+
+Row key: ``(unit_id, run_id)``.  ``run_id`` is a hash of the unit id, the
+SHA-256 of every input recording, the fit parameters and the software
+version, so re-running the same inputs adds no row (idempotent); changed data,
+settings or software make a new run.  Columns (stable names, see
+:func:`flatten_calibration`): identity and provenance, QC metrics, pass/fail
+and reasons, every coefficient flattened (polynomials padded to cubic so the
+columns do not depend on the order chosen), standard errors where the models
+give them, and ``calibration_json`` (the whole calibration, for cross-apply).
+
+Drift
+-----
+:func:`drift_unit` compares a unit's runs in time order: each parameter's
+values, their 1σ, first→last change, its σ and z = change/σ, the largest
+step; and the cross-apply test — run A's calibration applied to run B's
+recordings against B's own calibration — giving the heading and bias errors
+the drift would have caused in service.
+
+Commands: ``thermocal fleet add|show|export`` and ``thermocal drift``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import math
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import pandas as pd
+
+from acquisition.samples import atomic_output, write_json_atomic
+
+log = logging.getLogger("thermocal")
+
+AXES = ("x", "y", "z")
+MAT = ("xx", "xy", "xz", "yx", "yy", "yz", "zx", "zy", "zz")
+N_POLY = 4   # bias polynomials padded to c0..c3
+KEY = ("unit_id", "run_id")
+FIT_SECTIONS = ("fit", "segmentation", "thermal", "accel", "mag")   # what a run depends on
+DRIFT_FORMAT = "thermocal.drift"
+FLEET_DRIFT_FORMAT = "thermocal.fleet-drift"
+RAD2DEG = 180.0 / math.pi
+GRAVITY = 9.80665
+
+
+# ============================================================================ rows
+def _canon(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def run_id_of(cal_dict: dict) -> str:
+    """Stable id of a calibration run: unit, input hashes, fit settings, software version."""
+    prov = cal_dict.get("provenance") or {}
+    inputs = sorted(str(i.get("sha256")) for i in prov.get("inputs") or [])
+    if inputs:
+        params = prov.get("params") or {}
+        basis = {"unit": cal_dict.get("unit_id"), "inputs": inputs,
+                 "params": {k: params.get(k) for k in FIT_SECTIONS},
+                 "software": prov.get("software_version")}
+    else:  # no provenance: the calibration content itself (minus creation time)
+        basis = {k: v for k, v in cal_dict.items() if k != "provenance"}
+    return hashlib.sha256(_canon(basis).encode()).hexdigest()[:16]
+
+
+def _get(d, *path, default=None):
+    for p in path:
+        if not isinstance(d, dict) or p not in d or d[p] is None:
+            return default
+        d = d[p]
+    return d
+
+
+def _poly_cols(row: dict, prefix: str, coeffs, se=None, first: int = 0, n: int = N_POLY):
+    c = np.asarray(coeffs, float) if coeffs is not None else np.full((3, 0), np.nan)
+    s = np.asarray(se, float) if se is not None else None
+    width = max(n, c.shape[1] + first)
+    for k in range(first, width):
+        for i, a in enumerate(AXES):
+            j = k - first
+            row[f"{prefix}_c{k}_{a}"] = float(c[i, j]) if j < c.shape[1] else 0.0
+            if s is not None and s.ndim == 2:
+                row[f"{prefix}_se_c{k}_{a}"] = float(s[i, j]) if j < s.shape[1] else 0.0
+
+
+def _mat_cols(row: dict, prefix: str, m, se=None):
+    m = np.asarray(m, float).reshape(3, 3)
+    s = np.asarray(se, float).reshape(3, 3) if se is not None else None
+    for i, name in enumerate(MAT):
+        row[f"{prefix}_{name}"] = float(m.flat[i])
+        if s is not None:
+            row[f"{prefix}_se_{name}"] = float(s.flat[i])
+
+
+def _qc_pass(q: dict | None) -> bool:
+    if not q:
+        return True
+    for k in ("pass", "passed", "ok"):
+        if k in q:
+            return bool(q[k])
+    return True
+
+
+def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = "") -> dict:
+    """One store row from a calibration dict (and optional validation metrics).
+
+    Column names: ``gyro_bias_c{k}_{axis}`` (rad/s/°C^k), ``accel_bias_c{k}_{axis}``
+    (m/s²/°C^k), ``accel_scale_c{k}_{axis}`` (k ≥ 1, 1/°C^k), ``accel_m_{ij}``,
+    ``mag_offset_c{k}_{axis}`` (µT/°C^k), ``mag_m_{ij}``, ``mag_sens_tc_per_c``,
+    ``*_se_*`` the standard errors; QC: ``temp_*``, ``gyro_resid_rms_{axis}``,
+    ``accel_gravity_resid_rms``, ``mag_residual_rms_ut``, ``mag_field_ut``,
+    ``mag_dip_deg``, ``mag_coverage``; validation metrics as ``val_<name>``.
+    """
+    prov = cal.get("provenance") or {}
+    created = prov.get("created_utc") or datetime.now(timezone.utc).isoformat(timespec="seconds")
+    metrics = metrics or {}
+    reasons = list(metrics.get("reasons", (cal.get("qc") or {}).get("reasons", [])))
+    passed = bool(metrics.get("pass", _qc_pass(cal.get("qc"))))
+    tr = cal.get("temp_range_c") or [None, None]
+    row: dict[str, Any] = {
+        "unit_id": str(cal["unit_id"]), "run_id": run_id_of(cal),
+        "time_utc": str(created), "date": str(created)[:10], "batch": str(batch or ""),
+        "software_version": str(prov.get("software_version") or ""),
+        "inputs": _canon([i.get("path") for i in prov.get("inputs") or []]),
+        "inputs_sha256": ",".join(str(i.get("sha256")) for i in prov.get("inputs") or []),
+        "t_ref_c": float(cal.get("t_ref_c", float("nan"))),
+        "temp_min_c": float(tr[0]) if tr[0] is not None else float("nan"),
+        "temp_max_c": float(tr[1]) if tr[1] is not None else float("nan"),
+        "n_samples": int(_get(cal, "static", "n_samples", default=0)),
+        "n_static": int(_get(cal, "static", "n_static", default=0)),
+        "pass": passed, "reasons": "; ".join(reasons), "n_reasons": len(reasons),
+        "sensors": ",".join(s for s in ("gyro", "accel", "mag") if cal.get(s)),
+    }
+    row["temp_span_c"] = row["temp_max_c"] - row["temp_min_c"]
+    g = cal.get("gyro")
+    if g:
+        m = g["model"]
+        row["gyro_order"] = int(m["order"])
+        _poly_cols(row, "gyro_bias", m["coeffs"], _get(m, "stats", "coeff_se"))
+        for i, a in enumerate(AXES):
+            rr = _get(m, "stats", "residual_rms")
+            row[f"gyro_resid_rms_{a}"] = float(rr[i]) if rr and rr[i] is not None else float("nan")
+        row["gyro_pass"] = _qc_pass(g.get("qc"))
+    a = cal.get("accel")
+    if a:
+        st = a.get("stats") or {}
+        row["accel_method"] = str(a.get("method"))
+        _poly_cols(row, "accel_bias", a["bias_coeffs"], st.get("bias_coeff_se"))
+        sc = np.asarray(a.get("scale_coeffs") or [[]] * 3, float).reshape(3, -1)
+        _poly_cols(row, "accel_scale", sc, st.get("scale_coeff_se"), first=1, n=N_POLY - 1)
+        _mat_cols(row, "accel_m", a["matrix"], st.get("matrix_se"))
+        row["accel_gravity_resid_rms"] = float(st.get("gravity_residual_rms", float("nan")))
+        row["accel_pass"] = _qc_pass(a.get("qc"))
+    mg = cal.get("mag")
+    if mg:
+        st = mg.get("stats") or {}
+        se = st.get("offset_se")
+        if se is None:  # approximate: residual / sqrt(points) per axis, constant term only
+            n = max(int(st.get("n_points") or 0), 1)
+            r = mg.get("residual_rms_ut")
+            if r is not None and np.isfinite(r):
+                k = len(mg["offset_poly"][0])
+                se = [[float(r) * math.sqrt(3.0 / n)] + [float("nan")] * (k - 1)] * 3
+        row["mag_method"] = str(mg.get("method"))
+        _poly_cols(row, "mag_offset", mg["offset_poly"], se)
+        _mat_cols(row, "mag_m", mg["matrix"])
+        row["mag_sens_tc_per_c"] = float(mg.get("sens_tc_per_c") or 0.0)
+        for k in ("field_ut", "dip_deg", "residual_rms_ut"):
+            v = mg.get(k)
+            row[f"mag_{k}"] = float(v) if v is not None else float("nan")
+        row["mag_coverage"] = float(_get(mg, "coverage", "field_direction_fraction",
+                                         default=float("nan")))
+        row["mag_heading_sigma_deg"] = float(st.get("heading_sigma_est_deg", float("nan")))
+        row["mag_axis_map"] = str(mg.get("axis_map") or "")
+        row["mag_pass"] = _qc_pass(mg.get("qc"))
+    for k, v in metrics.items():
+        if k in ("pass", "reasons"):
+            continue
+        if isinstance(v, (bool, np.bool_)):
+            row[f"val_{k}"] = bool(v)
+        elif isinstance(v, (int, float, np.integer, np.floating)) and v is not None:
+            row[f"val_{k}"] = float(v)
+        elif isinstance(v, str):
+            row[f"val_{k}"] = v
+    row["calibration_json"] = json.dumps(cal, separators=(",", ":"), allow_nan=True)
+    row["content_sha256"] = hashlib.sha256(_canon(row).encode()).hexdigest()
+    return row
+
+
+# ============================================================================ store
+class FleetStore:
+    """The Parquet dataset under ``root`` (see the module docstring)."""
+
+    def __init__(self, root: str | Path, partition: str = "date"):
+        if partition not in ("date", "batch"):
+            raise ValueError(f"fleet.partition: '{partition}' unknown; use 'date' or 'batch'")
+        self.root = Path(root)
+        self.partition = partition
+
+    # ---------------------------------------------------------------- reading
+    def files(self) -> list[Path]:
+        if not self.root.exists():
+            return []
+        return sorted(p for p in self.root.glob("*=*/*.parquet") if not p.name.startswith("."))
+
+    def read(self, columns: list[str] | None = None) -> pd.DataFrame:
+        """All rows (partition column restored), sorted by time, unit."""
+        frames = []
+        for f in self.files():
+            try:
+                df = pd.read_parquet(f)
+            except Exception as exc:  # noqa: BLE001 - name the broken file
+                raise ValueError(f"{f}: fleet store file unreadable ({exc}); remove it and "
+                                 "re-run the fleet stage") from None
+            key, _, val = f.parent.name.partition("=")
+            if key not in df.columns:
+                df[key] = val
+            frames.append(df)
+        if not frames:
+            return pd.DataFrame(columns=list(KEY))
+        df = pd.concat(frames, ignore_index=True, sort=False)
+        df = df.drop_duplicates(subset=list(KEY), keep="first")
+        df = df.sort_values(["time_utc", "unit_id"], kind="stable").reset_index(drop=True)
+        if columns:
+            df = df[[c for c in columns if c in df.columns]]
+        return df
+
+    def keys(self) -> dict[tuple[str, str], tuple[str, Path]]:
+        """{(unit_id, run_id): (content_sha256, file)} of the stored rows."""
+        keys: dict = {}
+        for f in self.files():
+            k = pd.read_parquet(f, columns=[*KEY, "content_sha256"])
+            for u, r, c in zip(k["unit_id"].astype(str), k["run_id"].astype(str),
+                               k["content_sha256"].astype(str)):
+                keys.setdefault((u, r), (c, f))
+        return keys
+
+    # ---------------------------------------------------------------- writing
+    @contextlib.contextmanager
+    def _lock(self):
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".lock", "w") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def append(self, rows: Iterable[dict]) -> int:
+        """Add rows whose (unit_id, run_id) is not stored yet; returns how many were added.
+
+        A stored run whose content changed (e.g. re-validated with other acceptance
+        limits) is replaced in place, not duplicated; an identical one is left alone.
+        """
+        rows = list(rows)
+        self.last_replaced = 0
+        if not rows:
+            return 0
+        with self._lock():
+            have = self.keys()
+            new, seen, replace = [], set(), {}
+            for r in rows:
+                k = (str(r["unit_id"]), str(r["run_id"]))
+                if k in seen:
+                    continue
+                seen.add(k)
+                if k in have:
+                    if have[k][0] == str(r.get("content_sha256")):
+                        continue
+                    replace.setdefault(have[k][1], set()).add(k)
+                new.append(r)
+            self.last_replaced = sum(len(k) for k in replace.values())
+            if not new:
+                return 0
+            for f, ks in replace.items():   # drop the outdated versions of replaced runs
+                old = pd.read_parquet(f)
+                keep = [(str(u), str(r)) not in ks for u, r in zip(old["unit_id"], old["run_id"])]
+                if any(keep):
+                    with atomic_output(f) as tmp:
+                        old[keep].to_parquet(tmp, index=False)
+                else:
+                    f.unlink()
+            df = pd.DataFrame(new)
+            part = self.partition
+            for val, grp in df.groupby(part, sort=True):
+                val = str(val) or "none"
+                h = hashlib.sha256("".join(sorted(grp["content_sha256"])).encode())
+                path = self.root / f"{part}={_safe(val)}" / f"part-{h.hexdigest()[:16]}.parquet"
+                with atomic_output(path) as tmp:
+                    grp.drop(columns=[part]).to_parquet(tmp, index=False)
+            return len(new) - sum(len(k) for k in replace.values())
+
+    def export_csv(self, path: str | Path, *, with_calibration: bool = False) -> int:
+        """Write every row to CSV (for a factory database); returns the row count."""
+        df = self.read()
+        if not with_calibration and "calibration_json" in df.columns:
+            df = df.drop(columns=["calibration_json"])
+        front = [c for c in ("unit_id", "run_id", "time_utc", "date", "batch",
+                             "software_version", "pass", "reasons") if c in df.columns]
+        df = df[front + [c for c in df.columns if c not in front]]
+        with atomic_output(path) as tmp:
+            df.to_csv(tmp, index=False, float_format="%.10g")
+        return len(df)
+
+    def latest(self) -> pd.DataFrame:
+        """The newest run of each unit."""
+        df = self.read()
+        if df.empty:
+            return df
+        return df.groupby("unit_id", sort=True).tail(1).reset_index(drop=True)
+
+
+def _safe(v: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in v)
+
+
+def fleet_summary(store: FleetStore) -> dict:
+    """Yield and key numbers of the newest run per unit (DVC metrics)."""
+    df = store.latest()
+    if df.empty:
+        return {"n_units": 0, "n_pass": 0, "yield": None, "n_runs": 0}
+    allrows = store.read(columns=list(KEY))
+    out = {"n_units": int(len(df)), "n_pass": int(df["pass"].astype(bool).sum()),
+           "n_runs": int(len(allrows))}
+    out["yield"] = out["n_pass"] / out["n_units"]
+    for col in ("val_heading_rms_deg", "val_gyro_resid_rms_dps", "mag_residual_rms_ut",
+                "accel_gravity_resid_rms"):
+        if col in df.columns:
+            v = pd.to_numeric(df[col], errors="coerce").dropna()
+            if len(v):
+                out[f"{col}_median"] = float(v.median())
+                out[f"{col}_max"] = float(v.max())
+    out["failed"] = ({str(u): str(r) for u, p, r in zip(df["unit_id"], df["pass"],
+                                                          df["reasons"]) if not bool(p)}
+                     if "pass" in df.columns else {})
+    return out
+
+
+# ============================================================================ drift
+# parameters followed across runs: (column pattern, group, unit, display factor, display unit)
+DRIFT_GROUPS = (
+    ("gyro_bias_c0_", "gyro", "°/s", RAD2DEG),
+    ("gyro_bias_c1_", "gyro", "°/s/°C", RAD2DEG),
+    ("accel_bias_c0_", "accel", "mg", 1000.0 / GRAVITY),
+    ("accel_bias_c1_", "accel", "mg/°C", 1000.0 / GRAVITY),
+    ("accel_m_", "accel", "1", 1.0),
+    ("mag_offset_c0_", "mag", "µT", 1.0),
+    ("mag_offset_c1_", "mag", "µT/°C", 1.0),
+    ("mag_m_", "mag", "1", 1.0),
+    ("mag_field_ut", "mag", "µT", 1.0),
+    ("mag_dip_deg", "mag", "°", 1.0),
+)
+
+
+def _param_columns(df: pd.DataFrame) -> list[tuple[str, str, str, float]]:
+    out = []
+    for prefix, group, unit, f in DRIFT_GROUPS:
+        for c in df.columns:
+            if c.startswith(prefix) and "_se_" not in c and (c == prefix or c[len(prefix):]
+                                                            .replace("_", "").isalnum()):
+                if prefix.endswith("_m_") and not c[len(prefix):] in MAT:
+                    continue
+                if pd.to_numeric(df[c], errors="coerce").notna().any():
+                    out.append((c, group, unit, f))
+    return out
+
+
+def _se_column(col: str) -> str | None:
+    for mid in ("_c0_", "_c1_", "_c2_", "_c3_"):
+        if mid in col:
+            head, tail = col.split(mid, 1)
+            return f"{head}_se{mid}{tail}"
+    for prefix in ("accel_m_", "mag_m_"):
+        if col.startswith(prefix):
+            return prefix + "se_" + col[len(prefix):]
+    return None
+
+
+def _f(v):
+    v = float(v) if v is not None else float("nan")
+    return v if math.isfinite(v) else None
+
+
+def parameter_drift(runs: pd.DataFrame) -> list[dict]:
+    """Per parameter: values and σ per run, first→last change, σ of it, z, largest step."""
+    out = []
+    for col, group, unit, f in _param_columns(runs):
+        v = pd.to_numeric(runs[col], errors="coerce").to_numpy(float) * f
+        sec = _se_column(col)
+        s = (pd.to_numeric(runs[sec], errors="coerce").to_numpy(float) * f
+             if sec and sec in runs.columns else np.full(len(v), np.nan))
+        change = v[-1] - v[0]
+        sig = math.sqrt(s[0] ** 2 + s[-1] ** 2) if np.isfinite(s[[0, -1]]).all() else float("nan")
+        steps = np.diff(v)
+        out.append({
+            "name": col, "group": group, "unit": unit, "label": col.replace("_", " "),
+            "values": [_f(x) for x in v], "sigma": [_f(x) for x in s],
+            "first": _f(v[0]), "last": _f(v[-1]), "change": _f(change),
+            "change_sigma": _f(sig), "z": _f(change / sig) if sig and sig > 0 else None,
+            "max_step": _f(steps[np.nanargmax(np.abs(steps))]) if len(steps) and
+            np.isfinite(steps).any() else None})
+    return out
+
+
+def _resolve(path: str, bases: list[Path]) -> Path | None:
+    p = Path(path)
+    if p.is_absolute():
+        return p if p.exists() else None
+    for b in bases:
+        if (b / p).exists():
+            return b / p
+    return None
+
+
+def _load_run_data(row, bases: list[Path]):
+    from .commands import read_recordings
+
+    paths = json.loads(row["inputs"]) if isinstance(row.get("inputs"), str) else []
+    found = [_resolve(p, bases) for p in paths]
+    if not paths or any(f is None for f in found):
+        return None
+    return read_recordings(found)
+
+
+def _static_mask(df: pd.DataFrame, cal) -> np.ndarray:
+    """Static samples of a recording (the models' detector, thresholds from the data)."""
+    from models.calibration import _stitch_time
+    from models.segmentation import detect_static
+
+    t = df["time_s"].to_numpy(float)
+    if "recording" in df.columns:
+        t = _stitch_time(t, df["recording"].to_numpy())
+    gyro = df[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float) if "gyro_x" in df else None
+    acc = df[["accel_x", "accel_y", "accel_z"]].to_numpy(float) if "accel_x" in df else None
+    try:
+        return detect_static(t, gyro, acc).mask
+    except ValueError:
+        return np.ones(len(df), bool)
+
+
+def cross_apply_errors(cal_a, cal_b, data_b: pd.DataFrame, static: np.ndarray | None = None,
+                       max_pitch_deg: float = 60.0) -> dict:
+    """Errors of calibration A on run B's data, against B's own calibration.
+
+    heading (tilt-compensated, static samples, |pitch| < max_pitch_deg): RMS and
+    max of the difference; gyro bias: RMS/max of |ω_A − ω_B| (°/s); accel:
+    RMS/max |f_A − f_B| (mg); mag: RMS |B_A − B_B| (µT).
+    """
+    from models.calibration import apply_calibration
+    from models.heading import pitch_deg, tilt_compensated_heading
+
+    out_a, _ = apply_calibration(cal_a, data_b)
+    out_b, _ = apply_calibration(cal_b, data_b)
+    st = np.ones(len(data_b), bool) if static is None else np.asarray(static, bool)
+    res: dict[str, Any] = {"n_static": int(st.sum())}
+    cols = {s: [f"{s}_{a}" for a in AXES] for s in ("gyro", "accel", "mag")}
+
+    def diff(s):
+        return out_a[cols[s]].to_numpy(float)[st] - out_b[cols[s]].to_numpy(float)[st]
+
+    if cal_a.gyro is not None and cal_b.gyro is not None:
+        d = np.linalg.norm(diff("gyro"), axis=1) * RAD2DEG
+        res["gyro_bias_rms_dps"] = float(np.sqrt(np.mean(d ** 2)))
+        res["gyro_bias_max_dps"] = float(np.max(d))
+    if cal_a.accel is not None and cal_b.accel is not None:
+        d = np.linalg.norm(diff("accel"), axis=1) * 1000.0 / GRAVITY
+        res["accel_bias_rms_mg"] = float(np.sqrt(np.mean(d ** 2)))
+        res["accel_bias_max_mg"] = float(np.max(d))
+    if all(c.mag is not None and c.accel is not None for c in (cal_a, cal_b)):
+        d = np.linalg.norm(diff("mag"), axis=1)
+        res["mag_error_rms_ut"] = float(np.sqrt(np.mean(d ** 2)))
+        fa, fb = out_a[cols["accel"]].to_numpy(float)[st], out_b[cols["accel"]].to_numpy(float)[st]
+        level = np.abs(pitch_deg(fb)) < max_pitch_deg
+        ha = tilt_compensated_heading(fa[level], out_a[cols["mag"]].to_numpy(float)[st][level])
+        hb = tilt_compensated_heading(fb[level], out_b[cols["mag"]].to_numpy(float)[st][level])
+        e = (ha - hb + 180.0) % 360.0 - 180.0
+        if len(e):
+            res["heading_rms_deg"] = float(np.sqrt(np.mean(e ** 2)))
+            res["heading_max_deg"] = float(np.max(np.abs(e)))
+    return res
+
+
+def drift_unit(runs: pd.DataFrame, *, cross_apply: bool = True,
+               bases: list[Path] | None = None) -> dict:
+    """Drift study of one unit's runs (rows of the store, any order)."""
+    from models.calibration import Calibration
+
+    runs = runs.sort_values("time_utc", kind="stable").reset_index(drop=True)
+    uid = str(runs["unit_id"].iloc[0])
+    doc: dict[str, Any] = {
+        "format": DRIFT_FORMAT, "version": 1, "unit_id": uid,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "runs": [{"run_id": str(r["run_id"]), "time": str(r["time_utc"]),
+                  "pass": bool(r["pass"]),
+                  "reasons": [x for x in str(r.get("reasons") or "").split("; ") if x],
+                  "software_version": str(r.get("software_version") or "")}
+                 for _, r in runs.iterrows()],
+        "parameters": parameter_drift(runs) if len(runs) >= 2 else [],
+        "cross_apply": [],
+    }
+    try:
+        from . import config
+        doc["software_version"] = config.software_version()
+    except Exception:  # noqa: BLE001
+        doc["software_version"] = ""
+    notes = []
+    if cross_apply and len(runs) >= 2:
+        cals = [Calibration.from_dict(json.loads(r["calibration_json"]))
+                for _, r in runs.iterrows()]
+        bases = bases or [Path.cwd()]
+        for j, (_, rb) in enumerate(runs.iterrows()):
+            data = _load_run_data(rb, bases)
+            if data is None:
+                notes.append(f"run {rb['run_id']}: recordings not found "
+                             f"({', '.join(json.loads(rb['inputs']) or ['none stored'])})")
+                continue
+            static = _static_mask(data, cals[j])
+            for i in range(len(runs)):
+                if i == j:
+                    continue
+                e = cross_apply_errors(cals[i], cals[j], data, static)
+                doc["cross_apply"].append({"cal_run": doc["runs"][i]["run_id"],
+                                           "data_run": doc["runs"][j]["run_id"], **e})
+    elif len(runs) < 2:
+        notes.append("fewer than two runs: nothing to compare")
+    if notes:
+        doc["cross_apply_note"] = "; ".join(notes)
+    zs = [abs(p["z"]) for p in doc["parameters"] if p.get("z") is not None]
+    worst = max(doc["parameters"], key=lambda p: abs(p["z"] or 0), default=None)
+    ca = doc["cross_apply"]
+    doc["summary"] = {
+        "n_runs": len(runs),
+        "max_abs_z": max(zs) if zs else None,
+        "most_significant": worst["name"] if worst and worst.get("z") is not None else None,
+        "cross_apply_heading_rms_max_deg": max((r["heading_rms_deg"] for r in ca
+                                                if "heading_rms_deg" in r), default=None),
+        "cross_apply_gyro_bias_rms_max_dps": max((r["gyro_bias_rms_dps"] for r in ca
+                                                  if "gyro_bias_rms_dps" in r), default=None),
+    }
+    return doc
+
+
+def drift_study(store: FleetStore, unit: str | None = None, *, cross_apply: bool = True,
+                bases: list[Path] | None = None) -> dict:
+    """Drift of one unit (its drift doc) or of every unit with ≥ 2 runs (fleet doc)."""
+    df = store.read()
+    if df.empty:
+        raise ValueError(f"{store.root}: fleet store is empty; run 'thermocal fleet add' or the "
+                         "DVC fleet stage first")
+    if unit is not None:
+        runs = df[df["unit_id"].astype(str) == str(unit)]
+        if runs.empty:
+            raise ValueError(f"{store.root}: unit {unit} not in the fleet store "
+                             f"({df['unit_id'].nunique()} units stored)")
+        return drift_unit(runs, cross_apply=cross_apply, bases=bases)
+    units = []
+    for uid, runs in df.groupby("unit_id", sort=True):
+        if len(runs) >= 2:
+            units.append(drift_unit(runs, cross_apply=cross_apply, bases=bases))
+    return {"format": FLEET_DRIFT_FORMAT, "version": 1,
+            "n_units": int(df["unit_id"].nunique()), "n_units_with_runs": len(units),
+            "units": units}
+
+
+# ============================================================================ CLI
+def _store_from(args) -> FleetStore:
+    return FleetStore(args.store, getattr(args, "partition", "date") or "date")
+
+
+def cmd_fleet_add(args) -> int:
+    store = _store_from(args)
+    rows = []
+    for p in args.calibrations:
+        p = Path(p)
+        try:
+            cal = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ValueError(f"{p}: calibration file not found") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{p}: not valid JSON ({exc})") from None
+        if cal.get("format") != "thermocal.calibration":
+            raise ValueError(f"{p}: not a thermocal calibration file")
+        metrics = None
+        if args.metrics:
+            mp = Path(args.metrics) / f"{cal['unit_id']}.json"
+            if mp.exists():
+                metrics = json.loads(mp.read_text())
+        rows.append(flatten_calibration(cal, metrics, batch=args.batch or ""))
+    n = store.append(rows)
+    print(f"{store.root}: {n} new row(s), {store.last_replaced} updated, "
+          f"{len(rows) - n - store.last_replaced} already stored")
+    return 0
+
+
+def cmd_fleet_show(args) -> int:
+    df = _store_from(args).read()
+    if df.empty:
+        print(f"{args.store}: empty")
+        return 0
+    cols = [c for c in ("unit_id", "run_id", "time_utc", "pass", "gyro_order",
+                        "mag_field_ut", "val_heading_rms_deg", "reasons") if c in df.columns]
+    with pd.option_context("display.width", 160, "display.max_rows", 500):
+        print(df[cols].to_string(index=False))
+    return 0
+
+
+def cmd_fleet_export(args) -> int:
+    n = _store_from(args).export_csv(args.output, with_calibration=args.with_calibration)
+    print(f"{args.output}: {n} rows")
+    return 0
+
+
+def _print_drift(doc: dict) -> None:
+    s = doc["summary"]
+    z = "–" if s["max_abs_z"] is None else f"{s['max_abs_z']:.1f}"
+    which = f" ({s['most_significant']})" if s["most_significant"] else ""
+    print(f"unit {doc['unit_id']}: {s['n_runs']} runs; largest |change/σ| {z}{which}")
+    big = sorted((p for p in doc["parameters"] if p.get("z") is not None),
+                 key=lambda p: -abs(p["z"]))[:6]
+    for p in big:
+        print(f"  {p['name']:<22} {p['first']:>12.5g} → {p['last']:<12.5g} {p['unit']:<7} "
+              f"change {p['change']:+.3g} ± {p['change_sigma']:.2g} (z {p['z']:+.1f})")
+    for r in doc["cross_apply"]:
+        h, g = r.get("heading_rms_deg"), r.get("gyro_bias_rms_dps")
+        hs = "–" if h is None else f"{h:.3f}°"
+        gs = "–" if g is None else f"{g:.4f}°/s"
+        print(f"  cal {r['cal_run']} on data {r['data_run']}: heading RMS {hs}, "
+              f"gyro bias RMS {gs}")
+    if doc.get("cross_apply_note"):
+        print(f"  note: {doc['cross_apply_note']}")
+
+
+def cmd_drift(args) -> int:
+    store = _store_from(args)
+    bases = [Path(b) for b in (args.base or [])] + [Path.cwd(), store.root.parent]
+    doc = drift_study(store, args.unit, cross_apply=not args.no_cross_apply, bases=bases)
+    if args.output:
+        write_json_atomic(args.output, json.loads(json.dumps(doc, default=_f)))
+    docs = [doc] if doc["format"] == DRIFT_FORMAT else doc["units"]
+    if not docs:
+        print(f"{args.store}: no unit has two or more runs yet")
+    for d in docs:
+        _print_drift(d)
+    if args.report and doc["format"] == DRIFT_FORMAT:
+        try:
+            from reports.drift_report import write_drift_report
+            try:
+                from .report_data import drift_report_data
+                data = drift_report_data(doc)
+            except ImportError:
+                data = {**doc, "format": "thermocal.report.drift"}
+            write_drift_report(data, args.report)
+            print(f"{args.report}: drift report")
+        except ImportError:
+            print("warning: reports.drift_report not available; no HTML written",
+                  file=sys.stderr)
+    return 0
+
+
+def add_parser(sub) -> None:
+    f = argparse.ArgumentDefaultsHelpFormatter
+    p = sub.add_parser("fleet", formatter_class=f, help="fleet parameter store (Parquet)",
+                       description="Append calibrations to the fleet parameter store (one row "
+                       "per unit and run; re-adding the same run adds nothing), list it, or "
+                       "export it to CSV.")
+    fs = p.add_subparsers(dest="fleet_command", metavar="ACTION")
+    a = fs.add_parser("add", formatter_class=f, help="append calibration files")
+    a.add_argument("store", help="store folder (Parquet dataset)")
+    a.add_argument("calibrations", nargs="+", help="calibration files (thermocal fit)")
+    a.add_argument("--metrics", help="folder of <unit>.json validation metrics (validate stage)")
+    a.add_argument("--batch", help="batch name stored with the rows")
+    a.add_argument("--partition", choices=["date", "batch"], default="date")
+    a.set_defaults(func=cmd_fleet_add)
+    s = fs.add_parser("show", help="list the stored runs")
+    s.add_argument("store")
+    s.set_defaults(func=cmd_fleet_show)
+    e = fs.add_parser("export", formatter_class=f, help="write the store as CSV")
+    e.add_argument("store")
+    e.add_argument("-o", "--output", required=True, help="CSV file")
+    e.add_argument("--with-calibration", action="store_true",
+                   help="include the calibration_json column")
+    e.set_defaults(func=cmd_fleet_export)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+    d = sub.add_parser("drift", formatter_class=f,
+                       help="drift of a unit (or the fleet) over its calibration runs",
+                       description="Parameter changes between a unit's runs with their "
+                       "uncertainty, and the cross-apply test: run A's calibration applied "
+                       "to run B's recordings, giving the heading and bias error the drift "
+                       "would have caused.")
+    d.add_argument("store", help="fleet store folder")
+    d.add_argument("--unit", help="one unit id (default: every unit with two or more runs)")
+    d.add_argument("-o", "--output", help="write the study as JSON")
+    d.add_argument("--report", help="write the drift report HTML (one unit)")
+    d.add_argument("--no-cross-apply", action="store_true",
+                   help="skip the cross-apply test (no recordings needed)")
+    d.add_argument("--base", action="append",
+                   help="folder relative recording paths are resolved against (repeatable)")
+    d.set_defaults(func=cmd_drift)

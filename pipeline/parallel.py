@@ -1,0 +1,151 @@
+"""Per-unit work in parallel: local processes (default) or an existing Dask cluster.
+
+``run_units(func, items)`` calls ``func(item)`` for every item and returns
+``(results, failures)``: ``results`` maps each item's key to its return value,
+``failures`` maps the key to a one-line reason.  A unit whose work raises is
+reported and skipped; the others complete.  ``func`` must be a picklable
+top-level function (it runs in other processes or on Dask workers).
+
+Executors:
+  * ``workers=None`` (default): one process per core (``os.cpu_count()``);
+  * ``workers=1``: in this process, no pool (debugging, tiny fleets);
+  * ``scheduler="tcp://host:8786"``: submit to that Dask cluster (its workers
+    need thermocal installed and the input paths reachable); a
+    ``distributed.Client`` object is accepted too.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Callable, Iterable
+
+log = logging.getLogger("thermocal")
+
+EXPECTED = (ValueError, OSError, KeyError)
+
+
+def _reason(exc: BaseException) -> str:
+    """One line saying why a unit failed."""
+    msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if isinstance(exc, EXPECTED):
+        return msg or type(exc).__name__
+    return f"internal error {type(exc).__name__}: {msg}" if msg else \
+        f"internal error {type(exc).__name__}"
+
+
+def _guarded(func: Callable, item: Any) -> tuple[bool, Any]:
+    """Run ``func(item)``; return (True, result) or (False, reason). Never raises."""
+    try:
+        return True, func(item)
+    except Exception as exc:  # noqa: BLE001 - every failure becomes a reported reason
+        log.debug("unit failed:\n%s", traceback.format_exc())
+        return False, _reason(exc)
+
+
+class _Call:
+    """Picklable ``functools.partial(_guarded, func)``."""
+
+    def __init__(self, func: Callable):
+        self.func = func
+
+    def __call__(self, item):
+        return _guarded(self.func, item)
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _check_scheduler(address: str) -> str:
+    if not isinstance(address, str) or "://" not in address:
+        raise ValueError(f"--scheduler {address!r}: expected a Dask scheduler address like "
+                         "tcp://host:8786")
+    return address
+
+
+def run_units(func: Callable, items: Iterable, *, key: Callable = lambda x: x,
+              workers: int | None = None, scheduler: Any = None,
+              progress: Callable | None = None) -> tuple[dict, dict]:
+    """Run ``func`` over ``items`` in parallel; see the module docstring.
+
+    ``key(item)`` names an item in the result dicts (default: the item).
+    ``progress(key, ok, result_or_reason)`` is called as each unit finishes.
+    """
+    items = list(items)
+    results: dict = {}
+    failures: dict = {}
+
+    def record(item, ok, value):
+        k = key(item)
+        if ok:
+            results[k] = value
+        else:
+            failures[k] = value
+            log.warning("%s: %s", k, value)
+        if progress:
+            progress(k, ok, value)
+
+    if not items:
+        return results, failures
+    call = _Call(func)
+    if scheduler is not None:
+        _run_dask(call, items, scheduler, record)
+    else:
+        n = default_workers() if workers is None else int(workers)
+        if n < 1:
+            raise ValueError(f"--workers {workers}: need at least 1 worker")
+        n = min(n, len(items))
+        if n == 1:
+            for item in items:
+                record(item, *call(item))
+        else:
+            with ProcessPoolExecutor(max_workers=n) as pool:
+                futs = {pool.submit(call, item): item for item in items}
+                for fut in as_completed(futs):
+                    item = futs[fut]
+                    try:
+                        ok, value = fut.result()
+                    except Exception as exc:  # worker died (e.g. killed, out of memory)
+                        ok, value = False, f"worker process failed: {_reason(exc)}"
+                    record(item, ok, value)
+    # keep the input order in the returned dicts
+    order = {key(i): n for n, i in enumerate(items)}
+    return (dict(sorted(results.items(), key=lambda kv: order[kv[0]])),
+            dict(sorted(failures.items(), key=lambda kv: order[kv[0]])))
+
+
+def _run_dask(call: _Call, items: list, scheduler: Any, record: Callable) -> None:
+    try:
+        from distributed import Client, as_completed as dask_completed
+    except ImportError:  # pragma: no cover - optional dependency
+        raise ValueError("--scheduler needs dask.distributed; pip install "
+                         "'thermocal[pipeline]'") from None
+    own = False
+    if isinstance(scheduler, Client):
+        client = scheduler
+    else:
+        address = _check_scheduler(scheduler)
+        try:
+            client = Client(address, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise ValueError(f"--scheduler {address}: cannot connect to the Dask scheduler "
+                             f"({exc}); is it running?") from None
+        own = True
+    try:
+        futs = client.map(call, items, pure=False)
+        index = {f.key: item for f, item in zip(futs, items)}
+        for fut in dask_completed(futs):
+            item = index[fut.key]
+            try:
+                ok, value = fut.result()
+            except Exception as exc:  # noqa: BLE001 - worker lost, unpicklable result …
+                ok, value = False, f"dask worker failed: {_reason(exc)}"
+            record(item, ok, value)
+    finally:
+        if own:
+            client.close()

@@ -1,0 +1,144 @@
+"""Compensation tables, the reference C implementation and the autopilot parameter files."""
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from acquisition.simulator import simulate_unit
+from models.calibration import Calibration, apply_calibration, fit_unit
+from pipeline import exports
+from pipeline.config import load_params
+
+SMALL = {"duration_s": 3000.0, "rate_hz": 10.0}
+
+
+@pytest.fixture(scope="module")
+def cal():
+    df, _ = simulate_unit({"unit_id": "EXP-01", **SMALL}, seed=11)
+    return fit_unit(df, load_params(None))
+
+
+@pytest.fixture(scope="module")
+def exported(cal, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    summary = exports.export_unit(cal, out, load_params(None))
+    return out, summary
+
+
+def test_form_is_exactly_the_models_correction(cal):
+    """y = R (M (x - b(T)) / k(T)) reproduces every model's own correct()."""
+    assert max(exports.check_form(cal).values()) < 1e-12
+    mounted = Calibration.from_dict({**cal.to_dict(), "mounting": "down=+x,forward=+y"})
+    assert max(exports.check_form(mounted).values()) < 1e-12
+
+
+def test_table_interpolation_error_is_stated_and_met(cal, exported):
+    out, summary = exported
+    doc = json.loads((out / "tables" / "EXP-01.json").read_text())
+    assert doc["format"] == "thermocal.compensation-table"
+    for name, t in doc["sensors"].items():
+        e = t["interp_error"]
+        assert e["met"], name
+        assert max(e["bias_max"]) <= e["tolerance"]
+        # independent check on a random dense set of temperatures
+        form = {**exports.sensor_forms(cal)[name], "sensor": name}
+        T = np.random.default_rng(0).uniform(t["t_min_c"], t["t_max_c"], 5000)
+        b, k = exports.interp_table(t, T)
+        err = np.max(np.abs(b - exports.form_bias(form, T)))
+        assert err <= max(e["bias_max"]) * 1.0001 + 1e-15
+        assert t["bias_coeffs"] == form["bias_coeffs"]           # coefficients shipped too
+    assert summary["interp_error"]["gyro"]["bias_max"] > 0
+    csv = exports.read_tables_csv(out / "tables" / "EXP-01.csv")
+    assert set(csv["sensor"]) == {"gyro", "accel", "mag"}
+    assert {"temp_c", "bias_x", "scale_z"} <= set(csv.columns)
+    header = (out / "tables" / "EXP-01.csv").read_text().splitlines()[1]
+    assert "linear interpolation error max" in header
+
+
+def test_tighter_tolerance_refines_the_grid(cal):
+    loose = exports.compensation_tables(cal, {"gyro": 1e-3}, max_step_c=5.0)
+    tight = exports.compensation_tables(cal, {"gyro": 1e-7}, max_step_c=5.0)
+    assert tight["sensors"]["gyro"]["grid"]["step_c"] < loose["sensors"]["gyro"]["grid"]["step_c"]
+    assert max(tight["sensors"]["gyro"]["interp_error"]["bias_max"]) <= 1e-7
+
+
+def _run_c(exe: Path, vectors: pd.DataFrame) -> np.ndarray:
+    lines = "".join(f"{r.sensor[0]} {r.mode} {r.temp_c!r} {r.x!r} {r.y!r} {r.z!r}\n"
+                    for r in vectors.itertuples())
+    res = subprocess.run([str(exe)], input=lines, capture_output=True, text=True, check=True,
+                         timeout=30)
+    return np.array([[float(v) for v in line.split()] for line in res.stdout.splitlines()])
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no system C compiler (cc)")
+def test_reference_c_agrees_with_python(cal, exported, tmp_path):
+    out, _ = exported
+    fw = out / "firmware"
+    exe = tmp_path / "tc_vectors"
+    subprocess.run(["cc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                    "-DTC_CAL_HEADER=\"EXP_01_cal.h\"", f"-I{fw}", f"-I{fw / 'EXP-01'}",
+                    str(fw / "tc_vectors.c"), str(fw / "thermocal_apply.c"), "-lm",
+                    "-o", str(exe)], check=True, capture_output=True, timeout=60)
+    vec = pd.read_csv(fw / "EXP-01" / "EXP-01_vectors.csv", float_precision="round_trip")
+    assert {"p", "t"} == set(vec["mode"]) and len(vec) >= 200
+    got = _run_c(exe, vec)
+    exp = vec[["expected_x", "expected_y", "expected_z"]].to_numpy()
+    rel = np.abs(got[:, :3] - exp) / np.maximum(np.abs(exp), 1e-9)
+    assert rel.max() < 1e-5, rel.max()
+    assert np.array_equal(got[:, 3].astype(int), vec["clamped"].to_numpy())
+    # the polynomial vectors are the Python apply itself (raw samples → calibrated)
+    g = vec[(vec.sensor == "mag") & (vec["mode"] == "p")]
+    samples = pd.DataFrame({"time_s": np.arange(len(g), dtype=float), "unit_id": "EXP-01",
+                            "temp_c": g["temp_c"].to_numpy(),
+                            "mag_x": g["x"].to_numpy(), "mag_y": g["y"].to_numpy(),
+                            "mag_z": g["z"].to_numpy()})
+    plain = Calibration.from_dict({**cal.to_dict(), "gyro": None})   # no lag filter
+    ref, _ = apply_calibration(plain, samples)
+    np.testing.assert_allclose(ref[["mag_x", "mag_y", "mag_z"]].to_numpy(), exp[vec.index.isin(
+        g.index)], rtol=1e-12, atol=1e-12)
+
+
+def test_px4_params_reapplied_like_px4(cal, exported):
+    out, summary = exported
+    text = (out / "firmware" / "EXP-01" / "EXP-01.px4.params").read_text()
+    p = exports.parse_px4_params(text)
+    g = cal.gyro.model
+    # TC_G0 coefficients are the fitted cubic (PX4 offset = sum X_k dT^k, subtracted)
+    for ax in range(3):
+        for k in range(g.order + 1):
+            assert p[f"TC_G0_X{k}_{ax}"] == pytest.approx(g.coeffs[ax][k], rel=1e-6, abs=1e-12)
+    assert p["TC_G0_TREF"] == pytest.approx(g.t_ref_c)
+    assert p["TC_G_ENABLE"] == 1 and p["TC_A_ENABLE"] == 1
+    # offsets in gauss: 1 G = 100 µT
+    assert p["CAL_MAG0_XOFF"] == pytest.approx(cal.mag.offset_poly[0][0] / 100.0, rel=1e-6)
+    assert "Notes (what PX4 parameters cannot represent" in text
+    e = summary["px4"]["errors"]
+    assert e["gyro_max_rads"] < 1e-6              # cubic gyro model maps exactly
+    assert e["mag_heading_max_deg"] > 0            # the dropped rotation is quantified
+    assert any("cannot be represented" in n for n in summary["px4"]["notes"])
+
+
+def test_ardupilot_parm_reapplied_like_ardupilot(cal, exported):
+    out, summary = exported
+    text = (out / "firmware" / "EXP-01" / "EXP-01.ardupilot.parm").read_text()
+    p = exports.parse_ardupilot_parm(text)
+    assert p["INS_TCAL1_ENABLE"] == 1
+    # ArduPilot: v -= poly(T-35) - poly(Tcal-35) (no constant, ×1e6), then -= INS_*OFFS
+    T = np.linspace(p["INS_TCAL1_TMIN"], p["INS_TCAL1_TMAX"], 7)
+    c = np.array([[p[f"INS_TCAL1_GYR{k}_{a}"] for k in (1, 2, 3)] for a in "XYZ"]) * 1e-6
+
+    def poly(u):
+        return (c[:, 0] * u[:, None] + c[:, 1] * u[:, None] ** 2 + c[:, 2] * u[:, None] ** 3)
+    tcal = np.full(len(T), p["INS_GYR1_CALTEMP"])
+    offs = np.array([p[f"INS_GYROFFS_{a}"] for a in "XYZ"])
+    ap_bias = poly(T - 35.0) - poly(tcal - 35.0) + offs
+    np.testing.assert_allclose(ap_bias, cal.gyro.model.evaluate(T), rtol=1e-5, atol=1e-9)
+    # compass offsets are milligauss and *added* to the raw field
+    assert p["COMPASS_OFS_X"] == pytest.approx(-cal.mag.offsets(cal.mag.t_ref_c)[0, 0] * 10,
+                                               rel=1e-6)
+    assert summary["ardupilot"]["errors"]["gyro_max_rads"] < 1e-6
+    assert any("compass: no temperature model" in n for n in summary["ardupilot"]["notes"])

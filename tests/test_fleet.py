@@ -1,0 +1,148 @@
+"""Fleet parameter store, drift studies and scale-out on a Dask LocalCluster."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from acquisition.samples import write_samples
+from acquisition.simulator import simulate_unit
+from pipeline.cli import main
+from pipeline.commands import fit_files
+from pipeline.config import load_params
+from pipeline.fleet import FleetStore, drift_study, flatten_calibration, run_id_of
+from pipeline.parallel import run_units
+
+SMALL = {"duration_s": 3000.0, "rate_hz": 10.0}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Unit D1: run A, run B with +2 µT hard-iron drift on mag x, run C without drift."""
+    d = tmp_path_factory.mktemp("runs")
+    params = load_params(None)
+    cals, paths = {}, {}
+    for name, run, shift in (("A", 0, 0.0), ("B", 1, 2.0), ("C", 2, 0.0)):
+        df, _ = simulate_unit({"unit_id": "D1", **SMALL}, seed=21, run=run)
+        df["mag_x"] += shift
+        p = write_samples(df, d / name / "sweep.parquet")
+        cal = fit_files([p], params)
+        cal.provenance["created_utc"] = f"2026-0{run + 1}-15T10:00:00+00:00"
+        cals[name], paths[name] = cal, p
+    return cals, paths, d
+
+
+def test_store_rows_are_idempotent_flat_and_exportable(runs, tmp_path):
+    cals, _, _ = runs
+    store = FleetStore(tmp_path / "fleet")
+    rows = [flatten_calibration(c.to_dict()) for c in cals.values()]
+    assert store.append(rows) == 3
+    assert store.append(rows) == 0                       # same inputs: nothing added
+    assert store.append(rows[:1] + rows[:1]) == 0
+    df = store.read()
+    assert len(df) == 3 and df["run_id"].is_unique
+    # partitioned by calibration date, hive style
+    assert sorted(p.parent.name for p in store.files()) == \
+        ["date=2026-01-15", "date=2026-02-15", "date=2026-03-15"]
+    # stable column names whatever polynomial order was chosen (padded to cubic)
+    for col in ("gyro_bias_c0_x", "gyro_bias_c3_z", "gyro_bias_se_c1_y", "accel_bias_c2_y",
+                "accel_m_xy", "mag_offset_c0_x", "mag_offset_c3_z", "mag_m_zx",
+                "mag_field_ut", "pass", "reasons", "software_version", "time_utc"):
+        assert col in df.columns, col
+    assert df["unit_id"].eq("D1").all()
+    n = store.export_csv(tmp_path / "fleet.csv")
+    csv = pd.read_csv(tmp_path / "fleet.csv")
+    assert n == 3 and "calibration_json" not in csv.columns
+    assert list(csv.columns[:3]) == ["unit_id", "run_id", "time_utc"]
+
+
+def test_changed_metrics_replace_the_run_not_duplicate(runs, tmp_path):
+    cals, _, _ = runs
+    store = FleetStore(tmp_path / "fleet", partition="batch")
+    d = cals["A"].to_dict()
+    store.append([flatten_calibration(d, {"pass": True, "reasons": []}, batch="lot7")])
+    store.append([flatten_calibration(d, {"pass": False, "reasons": ["too noisy"]},
+                                      batch="lot7")])
+    df = store.read()
+    assert len(df) == 1 and not df["pass"].iloc[0] and df["reasons"].iloc[0] == "too noisy"
+    assert [p.parent.name for p in store.files()] == ["batch=lot7"]
+    assert run_id_of(d) == df["run_id"].iloc[0]
+
+
+def test_drift_parameter_changes_and_cross_apply(runs, tmp_path):
+    cals, paths, base = runs
+    store = FleetStore(tmp_path / "fleet")
+    store.append([flatten_calibration(cals[k].to_dict()) for k in "ABC"])
+    doc = drift_study(store, "D1", bases=[base])
+    assert [r["time"][:7] for r in doc["runs"]] == ["2026-01", "2026-02", "2026-03"]
+    par = {p["name"]: p for p in doc["parameters"]}
+    mx = par["mag_offset_c0_x"]
+    assert mx["values"][1] - mx["values"][0] == pytest.approx(2.0, abs=0.2)
+    assert abs(mx["change"]) < 0.2                  # run C is back where A was
+    assert mx["change_sigma"] > 0
+    gx = par["gyro_bias_c0_x"]
+    assert gx["z"] is not None and abs(gx["z"]) < 6   # no gyro drift: change within noise
+    ca = {(r["cal_run"], r["data_run"]): r for r in doc["cross_apply"]}
+    ids = [r["run_id"] for r in doc["runs"]]
+    assert len(ca) == 6
+    drifted = ca[(ids[0], ids[1])]["heading_rms_deg"]    # A's cal on B's data
+    steady = ca[(ids[0], ids[2])]["heading_rms_deg"]     # A's cal on C's data
+    assert drifted > 1.0 and steady < 0.5 and drifted > 5 * steady
+    assert ca[(ids[0], ids[2])]["gyro_bias_rms_dps"] < 0.05
+    # fleet-wide form and the CLI
+    fleet = drift_study(store, None, cross_apply=False)
+    assert fleet["n_units_with_runs"] == 1 and fleet["units"][0]["cross_apply"] == []
+    out = tmp_path / "drift.json"
+    assert main(["drift", str(store.root), "--unit", "D1", "-o", str(out),
+                 "--base", str(base)]) == 0
+    assert json.loads(out.read_text())["format"] == "thermocal.drift"
+
+
+def _square(x):
+    if x == 3:
+        raise ValueError("unit 3: no static holds; record longer holds")
+    return x * x
+
+
+def test_parallel_reports_failures_and_completes_the_rest():
+    res, failed = run_units(_square, range(6), workers=2)
+    assert res == {0: 0, 1: 1, 2: 4, 4: 16, 5: 25}
+    assert failed == {3: "unit 3: no static holds; record longer holds"}
+    res1, failed1 = run_units(_square, range(6), workers=1)
+    assert res1 == res and failed1 == failed
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    c = distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                 dashboard_address=None)
+    yield c
+    c.close()
+
+
+def test_dask_cluster_runs_the_fleet_and_skips_a_failing_unit(cluster, tmp_path, capsys):
+    res, failed = run_units(_square, range(5), scheduler=cluster.scheduler_address)
+    assert res == {0: 0, 1: 1, 2: 4, 4: 16} and list(failed) == [3]
+    raw = tmp_path / "data" / "raw"
+    for k, uid in enumerate(("G1", "G2")):
+        df, _ = simulate_unit({"unit_id": uid, **SMALL}, seed=30 + k)
+        write_samples(df, raw / uid / "sweep.parquet")
+    bad, _ = simulate_unit({"unit_id": "BAD", "duration_s": 30.0, "rate_hz": 10.0}, seed=3)
+    write_samples(bad, raw / "BAD" / "sweep.parquet")
+    out = tmp_path / "out"
+    params = tmp_path / "params.yaml"
+    params.write_text("report: {fleet: false}\n")      # keep the test fast
+    args = ["--raw", str(raw), "--out", str(out), "--validation", str(tmp_path / "none"),
+            "--scheduler", cluster.scheduler_address, "--params", str(params)]
+    assert main(["stage", "ingest", *args]) == 0
+    capsys.readouterr()
+    assert main(["stage", "fit", *args]) == 1                 # a unit failed: non-zero
+    text = capsys.readouterr().out
+    assert "error: unit BAD:" in text and "static samples" in text
+    assert sorted(p.name for p in (out / "cal").glob("[!.]*.json")) == ["G1.json", "G2.json"]
+    assert main(["stage", "fit", *args, "--keep-going"]) == 0
+    assert main(["stage", "fleet", *args]) == 1                # the fleet says some failed
+    s = json.loads((out / "fleet_summary.json").read_text())
+    assert s["n_units"] == 2 and "BAD" in s["unit_errors"]
+    assert np.isfinite(pd.read_csv(out / "fleet.csv")["gyro_bias_c0_x"]).all()
