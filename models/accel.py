@@ -148,13 +148,15 @@ def _sym_from6(p):
 def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
               bias_order: int = 2, scale_order: int = 1, method: str = "auto",
               bin_c: float = 1.0, min_span_c: float = 5.0, gravity: float = GRAVITY,
-              scale_tc_prior: float = 3e-4, min_points: int = 12) -> AccelCalibration:
+              scale_tc_prior: float = 3e-4, prior_gain: float = 0.2,
+              min_points: int = 12) -> AccelCalibration:
     """Fit the accelerometer correction from static samples.
 
     accel (n,3) m/s²; temp_c (n,) °C or None (no temperature terms); static_mask
     (n,) bool (all samples when None); bias_order / scale_order: temperature
     orders (reduced when the span < min_span_c × order); scale_tc_prior: 1-σ
-    prior on scale-change coefficients (1/°C), used only where data are silent.
+    prior on scale-change coefficients (1/°C), used only where data are silent;
+    prior_gain: its weight, 1 = as strong as the whole point set off by one noise σ.
     """
     a = np.asarray(accel, float)
     if a.ndim != 2 or a.shape[1] != 3:
@@ -211,7 +213,7 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
                             "orientation_spread": spread, "bias_order": bo, "scale_order": so,
                             "span_c": span}
     if method == "symmetric":
-        cal = _fit_symmetric(pts, dT, w, bo, so, t_ref_c, gravity, scale_tc_prior)
+        cal = _fit_symmetric(pts, dT, w, bo, so, t_ref_c, gravity, scale_tc_prior, prior_gain)
     elif method == "six_position":
         cal = _fit_six(pts, lab, centres, gravity, t_ref_c)
         so = 0
@@ -236,13 +238,13 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     return cal
 
 
-def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
+def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):
     nb, ns = 3 * (bo + 1), 3 * so
     scale0 = g / np.median(np.linalg.norm(pts, axis=1))
     x0 = np.concatenate([[scale0] * 3, [0.0] * 3, np.zeros(nb), np.zeros(ns)])
     sw = np.sqrt(w)
     # the robust loss scale is set from a first pass; the scale-change prior then counts
-    # like the whole point set deviating by one noise sigma per prior sigma
+    # like prior_gain × the whole point set deviating by one noise sigma per prior sigma
     noise = 0.01
     prior_w = [1e6]
 
@@ -268,7 +270,7 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior):
     x, fun, _ = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15)
     r0 = fun[:len(pts)]
     noise = max(1e-4, 1.4826 * float(np.median(np.abs(r0 - np.median(r0)))))
-    prior_w[0] = noise * np.sqrt(len(pts))
+    prior_w[0] = noise * np.sqrt(len(pts)) * prior_gain
     x, fun, jac = _robust_lm(resid, x, f_scale=3 * noise, n_data=len(pts))
     C, b, s = unpack(x)
     stats = {}
