@@ -17,7 +17,7 @@ accel: {}              # accelerometer calibration
 mag:
   method: auto         # magnetic method (see README "Magnetic calibration")
   temp_model: auto     # offsets(T) + sensitivity when temp spans >= min_temp_span_c
-  offset_order: 1      # order of the hard-iron offset polynomial in dT
+  offset_order: auto   # hard-iron offset order in dT: auto (BIC, 1..2) or 1, 2, ...
   outlier_sigma: 4.0   # reject points beyond this many robust sigma (0: off)
   dip_sign: null       # +1 north / -1 south: resolves mirrored axis mappings
 tables:

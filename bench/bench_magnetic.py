@@ -133,7 +133,7 @@ def run(n_units: int, seed0: int, out=print):
 
         cals = {}
         for name, (meth, use_t, use_a) in ROWS.items():
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 cal = fit_magnetic(mag, temp if use_t else None, acc if use_a else None, static,
                                    method=meth)
@@ -142,7 +142,7 @@ def run(n_units: int, seed0: int, out=print):
                 rows[name].append(np.nan)
                 holds[name].append(np.nan)
                 continue
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(time.process_time() - t0)
             cals[name] = cal
             score(name, lambda m, t, c=cal, ut=use_t: c.correct(m, t if ut else None))
         # pipeline-realistic: static mask from detect_static, accelerometer from fit_accel
@@ -152,10 +152,10 @@ def run(n_units: int, seed0: int, out=print):
             sm = detect_static(df["time_s"].to_numpy(), df[GYR].to_numpy(),
                                df[ACC].to_numpy()).mask
             acal = fit_accel(df[ACC].to_numpy(), temp, sm)
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             pcal = fit_magnetic(mag, temp, acal.correct(df[ACC].to_numpy(), temp), sm,
                                 method="accel_dot")
-            times[PIPE].append(time.perf_counter() - t0)
+            times[PIPE].append(time.process_time() - t0)
             errs, hm = [], []
             for (vm, vt, va, vR, vs, _), vraw in zip(vals, vals_raw_acc):
                 e = heading_scores(acal.correct(vraw, vt), pcal.correct(vm, vt), vR, vs)
@@ -170,10 +170,10 @@ def run(n_units: int, seed0: int, out=print):
             holds[PIPE].append(np.nan)
         if "accel_dot (12) + T" in cals:
             est.append(cals["accel_dot (12) + T"].stats["heading_sigma_est_deg"])
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         peer = magcal_peer(mag)
         if peer is not None:
-            times["magcal (ellipsoid)"].append(time.perf_counter() - t0)
+            times["magcal (ellipsoid)"].append(time.process_time() - t0)
             score("magcal (ellipsoid)", peer)
         score("raw", lambda m, t: m)
         # oracle: validation mag corrected with the truth
@@ -209,7 +209,7 @@ def run(n_units: int, seed0: int, out=print):
         f"{len(VAL_TEMPS)} recordings × 500 s at {', '.join(f'{t:g}' for t in VAL_TEMPS)} °C air, "
         "tilt ≤ 40°, static samples, forward-axis heading error\n")
     out("| method | heading RMS [deg] (pooled) | worst unit | ratio to oracle (median / max) "
-        "| hold-mean RMS [deg] | fit time [ms] |")
+        "| hold-mean RMS [deg] | fit CPU time [ms] |")
     out("|---|---|---|---|---|---|")
     for name in rows:
         v = np.asarray(rows[name], float)
