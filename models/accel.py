@@ -47,6 +47,7 @@ class AccelCalibration:
     method: str = "symmetric"
     gravity: float = GRAVITY
     stats: dict[str, Any] = field(default_factory=dict)
+    qc: dict[str, Any] = field(default_factory=dict)
 
     def correct(self, accel, temp_c=None) -> np.ndarray:
         """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s²."""
@@ -78,7 +79,7 @@ class AccelCalibration:
                           "bias_coeffs": self.bias_coeffs, "scale_coeffs": self.scale_coeffs,
                           "t_min_c": self.t_min_c, "t_max_c": self.t_max_c,
                           "method": self.method, "gravity": float(self.gravity),
-                          "stats": self.stats})
+                          "stats": self.stats, "qc": self.qc})
 
     @classmethod
     def from_dict(cls, d: dict) -> "AccelCalibration":
@@ -89,7 +90,8 @@ class AccelCalibration:
                    t_min_c=None if d.get("t_min_c") is None else float(d["t_min_c"]),
                    t_max_c=None if d.get("t_max_c") is None else float(d["t_max_c"]),
                    method=str(d.get("method", "symmetric")),
-                   gravity=float(d.get("gravity", GRAVITY)), stats=dict(d.get("stats", {})))
+                   gravity=float(d.get("gravity", GRAVITY)), stats=dict(d.get("stats", {})),
+                   qc=dict(d.get("qc", {})))
 
 
 def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 500,
@@ -149,14 +151,15 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
               bias_order: int = 2, scale_order: int = 1, method: str = "auto",
               bin_c: float = 1.0, min_span_c: float = 5.0, gravity: float = GRAVITY,
               scale_tc_prior: float = 3e-4, prior_gain: float = 0.2,
-              min_points: int = 12) -> AccelCalibration:
+              min_points: int = 12, limits: dict | None = None) -> AccelCalibration:
     """Fit the accelerometer correction from static samples.
 
     accel (n,3) m/s²; temp_c (n,) °C or None (no temperature terms); static_mask
     (n,) bool (all samples when None); bias_order / scale_order: temperature
     orders (reduced when the span < min_span_c × order); scale_tc_prior: 1-σ
     prior on scale-change coefficients (1/°C), used only where data are silent;
-    prior_gain: its weight, 1 = as strong as the whole point set off by one noise σ.
+    prior_gain: its weight, 1 = as strong as the whole point set off by one noise σ;
+    limits: see :func:`check_accel_limits` (result in ``qc``).
     """
     a = np.asarray(accel, float)
     if a.ndim != 2 or a.shape[1] != 3:
@@ -235,7 +238,33 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
                  "bias_tempco_mg_per_c": (np.array(bias_tc) * 1000 / GRAVITY).tolist(),
                  "scale_tempco_ppm_per_c": [1e6 * (r[0] if r else 0.0) for r in cal.scale_coeffs]})
     cal.stats = _jsonable({**info, **cal.stats})
+    cal.qc = _jsonable(check_accel_limits(cal, limits or {}))
     return cal
+
+
+def check_accel_limits(cal: AccelCalibration, limits: dict) -> dict:
+    """Pass/fail against limits with written reasons.
+
+    Keys (optional): gravity_residual_rms, gravity_residual_max (m/s²),
+    bias_tempco_mg_per_c (per axis, |value|), scale_tempco_ppm_per_c (per axis).
+    """
+    st = cal.stats
+    reasons = []
+    for key in ("gravity_residual_rms", "gravity_residual_max"):
+        lim = limits.get(key)
+        if lim is not None and st.get(key) is not None and st[key] > float(lim):
+            reasons.append(f"{key.replace('_', ' ')} {st[key]:.3g} m/s² exceeds limit "
+                           f"{float(lim):.3g}")
+    for key, unit in (("bias_tempco_mg_per_c", "mg/°C"), ("scale_tempco_ppm_per_c", "ppm/°C")):
+        lim = limits.get(key)
+        if lim is None:
+            continue
+        for ax, v in zip("xyz", st.get(key, [])):
+            if abs(v) > float(lim):
+                reasons.append(f"axis {ax}: {key.split('_per')[0].replace('_', ' ')} "
+                               f"{abs(v):.3g} {unit} exceeds limit {float(lim):.3g}")
+    return {"pass": not reasons, "reasons": reasons, "limits": dict(limits),
+            "method": cal.method}
 
 
 def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):

@@ -226,7 +226,19 @@ def test_few_point_study_orders_methods():
 
 
 def test_study_cli_writes_table_and_figure(tmp_path):
-    from pipeline.cli import main
+    import argparse
+    from pipeline.cli import COMMAND_MODULES
+    from pipeline.study import add_parser
+    assert "pipeline.study" in COMMAND_MODULES
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers())
+
+    def main(argv):
+        args = ap.parse_args(argv)
+        try:
+            return args.func(args)
+        except ValueError:
+            return 2
     rc = main(["study", "--units", "4", "--duration-s", "1500", "--rate-hz", "10",
                "--out", str(tmp_path)])
     assert rc == 0
@@ -272,3 +284,39 @@ def test_accel_six_position_real_session():
             up = np.median(f, axis=0)
             k = "xyz".index(name[0])
             assert abs(up[k]) > 0.99 * g0 and np.sign(up[k]) == (1 if name[2] == "p" else -1)
+
+
+def test_accel_limits_and_single_orientation():
+    df, _ = simulate_unit({"duration_s": 1500.0, "rate_hz": 20.0, "motion": {"mode": "still"}},
+                          seed=2)
+    a, T = df[A_COLS].to_numpy(), df["temp_c"].to_numpy()
+    cal = fit_accel(a, T, None, limits={"gravity_residual_rms": 1e-9,
+                                        "bias_tempco_mg_per_c": 1e-6})
+    assert cal.method == "drift" and not cal.qc["pass"]
+    assert any("exceeds limit" in r for r in cal.qc["reasons"])
+    f = cal.correct(a, T)
+    assert np.median(np.abs(np.linalg.norm(f, axis=1) - 9.80665)) < 0.03
+    with pytest.raises(FitError, match="stuck"):
+        a2 = a.copy()
+        a2[:, 0] = 1.0
+        fit_accel(a2, T)
+    with pytest.raises(FitError, match="in g"):
+        fit_accel(a / 9.80665, T)
+
+
+def test_study_on_recorded_units(tmp_path):
+    from acquisition.samples import write_samples
+    from acquisition.simulator import simulate_fleet
+    from pipeline.study import add_parser
+    import argparse
+    for df, _ in simulate_fleet(4, {"duration_s": 1500.0, "rate_hz": 10.0,
+                                    "motion": {"mode": "still"}}, seed=7):
+        write_samples(df, tmp_path / "in" / f"{df['unit_id'].iloc[0]}.parquet")
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers())
+    args = ap.parse_args(["study", "--samples", str(tmp_path / "in"), "--soaks-2", "5", "45",
+                          "--soaks-3", "5", "25", "45", "--out", str(tmp_path / "out")])
+    assert args.func(args) == 0
+    import pandas as pd
+    tab = pd.read_csv(tmp_path / "out" / "study.csv")
+    assert tab["n_units"].iloc[0] == 4 and "bin medians" in tab["source"].iloc[0]
