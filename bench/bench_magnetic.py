@@ -395,14 +395,22 @@ def _grav_to_accel(grav: np.ndarray) -> np.ndarray:
     return -(grav - c) @ T.T * 9.80665        # SAP6 'grav' points down; specific force up
 
 
+def _circ_std(deg: np.ndarray) -> float:
+    """Circular standard deviation (deg) of angles in degrees."""
+    a = np.deg2rad(np.asarray(deg, float))
+    R = np.hypot(np.cos(a).mean(), np.sin(a).mean())
+    return float(np.rad2deg(np.sqrt(-2.0 * np.log(min(R, 1.0)))))
+
+
 def sap6_table(out=print):
     """SAP6: spread of |B| and dip over the 24 shots; inclination spread in the rolled groups."""
-    from models.heading import fit_pointing_axis, inclination_of_axis
+    from models.heading import fit_pointing_axis, heading_of_axis, inclination_of_axis
     out("\nSAP6 (24 static shots per run): std of |B| [% of mean] and of dip [deg]; "
-        "std of the pointing-axis inclination within shots 8–15 / 16–23 [deg]\n")
+        "std of the pointing-axis inclination and azimuth within shots 8–15 / 16–23 [deg]\n")
     out("| run | \\|B\\| 12+accel | \\|B\\| 9 | \\|B\\| stored | dip 12+accel | dip 9 | "
-        "dip stored | dip [deg] | inclination 12+accel | inclination stored |")
-    out("|---|---|---|---|---|---|---|---|---|---|")
+        "dip stored | dip [deg] | inclination 12+accel | inclination stored | "
+        "azimuth 12+accel | azimuth stored |")
+    out("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for f in sorted(SAP6.glob("*.json")):
         d = json.loads(f.read_text())
         cfg = json.loads((SAP6 / f"{f.stem.split('_')[0]}.cfg").read_text())["calib"]
@@ -420,9 +428,12 @@ def sap6_table(out=print):
         p = fit_pointing_axis([(acc[G1], mb[G1]), (acc[G2], mb[G2])], hint=[-1, 0, 0])["axis"]
         inc = [inclination_of_axis(acc[g], p).std() for g in (G1, G2)]
         inc_st = [inclination_of_axis(gs[g], [0, 1, 0]).std() for g in (G1, G2)]
+        az = [_circ_std(heading_of_axis(acc[g], mb[g], p)) for g in (G1, G2)]
+        az_st = [_circ_std(heading_of_axis(gs[g], ms[g], [0, 1, 0])) for g in (G1, G2)]
         out(f"| {f.stem} | {100 * f12:.3f} | {100 * f9:.3f} | {100 * fst:.3f} | {d12:.3f} | "
             f"{d9:.3f} | {dst:.3f} | {cal.dip_deg:.2f} | {inc[0]:.2f} / {inc[1]:.2f} | "
-            f"{inc_st[0]:.2f} / {inc_st[1]:.2f} |")
+            f"{inc_st[0]:.2f} / {inc_st[1]:.2f} | {az[0]:.2f} / {az[1]:.2f} | "
+            f"{az_st[0]:.2f} / {az_st[1]:.2f} |")
 
 
 def mag_counts_table(out=print):
