@@ -535,9 +535,17 @@ def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
     if sdir.is_dir():
         for p in sorted(sdir.glob("*.parquet")):
             out[p.stem] = pd.read_parquet(p)
-    chunks = _chunk_files(folder)
+    for attempt in range(5):      # a live recorder may compact chunks while we read
+        chunks = _chunk_files(folder)
+        try:
+            tables = [pq.read_table(p).to_pandas() for p in chunks]
+            break
+        except FileNotFoundError:
+            if attempt == 4:
+                raise
+            time.sleep(0.05)
     if chunks:
-        df = pd.concat([pq.read_table(p).to_pandas() for p in chunks], ignore_index=True)
+        df = pd.concat(tables, ignore_index=True)
         for uid, part in df.groupby("unit_id", sort=True):
             if _safe_name(uid) not in out:
                 out[str(uid)] = part.reset_index(drop=True)
