@@ -1181,7 +1181,8 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
             raise FitError("compare_methods: no method could be fitted; see the individual errors")
         ref_name = order[0]
         ref = cals[ref_name]
-    dip = ref.dip_deg if ref.dip_deg is not None else 60.0
+    dip_assumed = ref.dip_deg is None
+    dip = 60.0 if dip_assumed else ref.dip_deg          # no accelerometer: a typical dip
     F = ref.field_ut
     I = math.radians(dip)
     psi = np.deg2rad(hd)
@@ -1192,6 +1193,7 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     up = np.tile([0.0, 0.0, 1.0], (len(psi), 1))
     raw = ref.raw_from_body(Bb, np.full(len(psi), t_ref_c))
     out = {"headings_deg": hd.tolist(), "reference": ref_name, "dip_deg": dip,
+           "dip_assumed": dip_assumed, "errors": errors,
            "field_ut": F, "methods": {}}
     for name in methods:
         if name == "raw":

@@ -259,6 +259,11 @@ def test_compare_methods(unit):
     assert m["iterative9"]["rms_deg"] > 5 * m["accel_dot"]["rms_deg"] or \
         m["iterative9"]["rms_deg"] > 0.5
     json.dumps(res)
+    res2 = compare_methods(unit["mag"][::10], methods=("raw", "hard_iron", "iterative9",
+                                                       "accel_dot"))
+    assert res2["reference"] == "iterative9" and res2["dip_assumed"]
+    assert res2["methods"]["accel_dot"]["error_deg"] is None
+    assert "accel_body" in res2["methods"]["accel_dot"]["error"]
 
 
 # ----------------------------------------------------------------------------- vectors
