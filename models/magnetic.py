@@ -1146,16 +1146,19 @@ COMPARE_METHODS = ("raw", "hard_iron", "classic", "ellipsoid_dls", "iterative9",
 def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
                     methods=COMPARE_METHODS, t_ref_c: float = 25.0,
                     headings_deg=None, reference: str | MagCalibration = "best",
-                    **fit_kw) -> dict:
+                    temps_c=None, **fit_kw) -> dict:
     """Fit every method on the unit's own data; heading error (deg) versus heading.
 
     The error curve of each method is computed on synthetic level readings at
     ``headings_deg`` (default every 5°) made raw through the *reference*
     calibration (the accelerometer-aided temperature-aware fit when possible,
-    "best"), at t_ref_c: err(ψ) = heading(method.correct(raw_ref(ψ))) − ψ.
-    ``raw`` uses the raw readings as if calibrated.  Returns
-    ``{"headings_deg": [...], "methods": {name: {"error_deg": [...],
-    "rms_deg", "max_deg", "qc_ok", "error"(if refused)}}, "reference": name}``.
+    "best"): err(ψ) = heading(method.correct(raw_ref(ψ, T), T)) − ψ, at t_ref_c,
+    or at each of ``temps_c`` (list, or "range" = the reference's t_min, t_ref,
+    t_max; then ``error_deg`` is one row per temperature).  ``raw`` uses the
+    raw readings as if calibrated.  Returns ``{"headings_deg": [...],
+    "temps_c": [...], "methods": {name: {"error_deg": [...], "rms_deg",
+    "max_deg", "qc_pass", "residual_rms_ut" | "error" (if refused)}},
+    "reference": name, "dip_deg", "dip_assumed", "field_ut", "errors"}``.
     """
     hd = np.arange(0.0, 360.0, 5.0) if headings_deg is None else np.asarray(headings_deg, float)
     cals: dict[str, MagCalibration | None] = {}
@@ -1191,20 +1194,30 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     Bb = np.column_stack([-b_world[1] * np.sin(psi), b_world[1] * np.cos(psi),
                           np.full_like(psi, b_world[2])])
     up = np.tile([0.0, 0.0, 1.0], (len(psi), 1))
-    raw = ref.raw_from_body(Bb, np.full(len(psi), t_ref_c))
+    if temps_c is None:
+        temps = [float(t_ref_c)]
+    elif isinstance(temps_c, str) and temps_c == "range":
+        lo = ref.t_min_c if ref.t_min_c is not None else t_ref_c
+        hi = ref.t_max_c if ref.t_max_c is not None else t_ref_c
+        temps = sorted({float(lo), float(t_ref_c), float(hi)})
+    else:
+        temps = [float(t) for t in temps_c]
     out = {"headings_deg": hd.tolist(), "reference": ref_name, "dip_deg": dip,
-           "dip_assumed": dip_assumed, "errors": errors,
+           "dip_assumed": dip_assumed, "errors": errors, "temps_c": temps,
            "field_ut": F, "methods": {}}
     for name in methods:
-        if name == "raw":
-            mb = raw
-        elif cals.get(name) is None:
+        if name != "raw" and cals.get(name) is None:
             out["methods"][name] = {"error": errors.get(name, "not fitted"), "error_deg": None}
             continue
-        else:
-            mb = cals[name].correct(raw, np.full(len(psi), t_ref_c))
-        err = wrap180(tilt_compensated_heading(up, mb) - hd)
-        entry = {"error_deg": err.tolist(), "rms_deg": float(np.sqrt(np.mean(err ** 2))),
+        per_t = []
+        for T in temps:
+            tt = np.full(len(psi), T)
+            raw = ref.raw_from_body(Bb, tt)
+            mb = raw if name == "raw" else cals[name].correct(raw, tt)
+            per_t.append(wrap180(tilt_compensated_heading(up, mb) - hd))
+        err = np.array(per_t)
+        entry = {"error_deg": err.tolist() if len(temps) > 1 else err[0].tolist(),
+                 "rms_deg": float(np.sqrt(np.mean(err ** 2))),
                  "max_deg": float(np.max(np.abs(err)))}
         if name != "raw":
             entry["qc_pass"] = bool(cals[name].qc.get("pass"))

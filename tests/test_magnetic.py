@@ -259,6 +259,10 @@ def test_compare_methods(unit):
     assert m["iterative9"]["rms_deg"] > 5 * m["accel_dot"]["rms_deg"] or \
         m["iterative9"]["rms_deg"] > 0.5
     json.dumps(res)
+    res3 = compare_methods(unit["mag"], unit["temp"], unit["acc"], unit["static"],
+                           methods=("accel_dot", "accel_dot+T"), temps_c="range")
+    assert len(res3["temps_c"]) == 3 and len(res3["methods"]["accel_dot"]["error_deg"]) == 3
+    assert res3["methods"]["accel_dot"]["rms_deg"] > 3 * res3["methods"]["accel_dot+T"]["rms_deg"]
     res2 = compare_methods(unit["mag"][::10], methods=("raw", "hard_iron", "iterative9",
                                                        "accel_dot"))
     assert res2["reference"] == "iterative9" and res2["dip_assumed"]
