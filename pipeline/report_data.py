@@ -126,7 +126,8 @@ def _binned(T, V, mask, br, bin_c, factor) -> dict:
         if sel.any():
             order = np.argsort(b["t"][sel])
             out[name] = {"temp_c": _r(b["t"][sel][order]),
-                         "value": [_r(factor * b["v"][sel][order][:, k]) for k in range(V.shape[1])]}
+                         "value": [_r(factor * b["v"][sel][order][:, k])
+                                   for k in range(V.shape[1])]}
     return out
 
 
@@ -164,7 +165,8 @@ def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: floa
 
 
 def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, model_curve,
-                     residual_V, stats: dict, hyst: dict, bin_c: float, note: str) -> dict:
+                     residual_V, stats: dict, hyst: dict, bin_c: float, note: str,
+                     chosen_label: str | None = None) -> dict:
     factor, unit = DISPLAY[sensor]
     br = _branches(t, T)
     lo, hi = float(np.min(T[mask])), float(np.max(T[mask]))
@@ -177,6 +179,7 @@ def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, mod
         if model_curve is not None:
             f["model"] = {"temp_c": _r(grid), "value": _r(factor * model_curve(grid)[:, k])}
         d = {**_per_axis(binned, k), "fits": f, "chosen": chosen,
+             "chosen_label": chosen_label or chosen,
              "residual": _per_axis(res_b, k),
              "residual_rms": factor * stats["residual_rms"][k],
              "residual_max": factor * stats["residual_max"][k],
@@ -228,7 +231,7 @@ def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
 
 
 def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, magnitude,
-                              bias_fn, label: str) -> dict:
+                              bias_fn, label: str, short: str) -> dict:
     obs = _observed_bias(cal_model, raw, T, magnitude)
     bin_c = _default_bin(T[mask])
     unit_si = "m/s^2" if sensor == "accel" else "uT"
@@ -249,7 +252,7 @@ def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, ma
             f"{label}.")
     return _thermal_section(sensor, t, T, obs, mask, fits=fits, chosen="model",
                             model_curve=bias_fn, residual_V=resid, stats=stats, hyst=hyst,
-                            bin_c=bin_c, note=note)
+                            bin_c=bin_c, note=note, chosen_label=short)
 
 
 # ----------------------------------------------------------------------------- magnetic
@@ -356,7 +359,43 @@ def _one_truth(truth) -> dict | None:
     return vals[0] if vals else None
 
 
+def heading_by_model(cal: Calibration, T, mag, acc, mask, params: dict) -> dict | None:
+    """Without truth: the magnetic model's own comparison (``compare_methods``).
+
+    Each method is fitted on the unit's data and evaluated on level readings
+    every 5° of heading, made raw through the unit's calibration at T_ref.
+    """
+    mp = {k: v for k, v in ((params or {}).get("mag") or {}).items() if k != "method"}
+    names = [("raw", "raw")] + [(label, m) for label, m in HEADING_METHODS]
+    try:
+        res = mmag.compare_methods(mag, T, acc, mask, methods=[m for _, m in names],
+                                   t_ref_c=cal.t_ref_c, reference=cal.mag, **mp)
+    except (FitError, TypeError) as exc:
+        return {"note": f"no model comparison: {exc}"}
+    hd = res["headings_deg"]
+    out = {"reference": f"this unit's calibration ({cal.mag.method}), level, at "
+                        f"{cal.t_ref_c:g} °C",
+           "note": "No truth for these recordings: each method is fitted on the unit's own data "
+                   "and scored on level readings every 5° of heading synthesised through the "
+                   "unit's calibration (models.magnetic.compare_methods).",
+           "methods": {}}
+    for label, m in names:
+        e = res["methods"].get(m) or {}
+        if e.get("error_deg") is None:
+            out["methods"][label] = {"error": e.get("error", "not fitted"), "heading_deg": [],
+                                     "error_deg": []}
+            continue
+        out["methods"][label] = {"heading_deg": _r(hd, 5), "error_deg": _r(e["error_deg"], 5),
+                                 "curve_heading_deg": _r(hd, 5),
+                                 "curve_error_deg": _r(e["error_deg"], 5),
+                                 "rms_deg": e["rms_deg"], "max_deg": e["max_deg"]}
+    return out
+
+
 def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth) -> dict:
+    R = _truth_rotations(df, truth)
+    if R is None:
+        return heading_by_model(cal, T, mag, acc, mask, params)
     mp = dict((params or {}).get("mag") or {})
     cals, errors = _method_cals(mag, T, acc, mask, cal.t_ref_c, mp)
     chosen_label = f"calibration ({cal.mag.method})"
@@ -364,24 +403,14 @@ def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth
                                              np.zeros(len(mag)))
     if len(idx) < 4:
         return {"note": "too few static holds for a heading comparison"}
-    R = _truth_rotations(df, truth)
     out: dict[str, Any] = {"methods": {}}
-    if R is not None:
-        ref = mheading.true_heading_from_rotation(R[idx])
-        out["reference"] = "simulator truth"
-        out["note"] = ("Each point is one static hold (median): tilt-compensated heading "
-                       "from the calibrated accelerometer and each magnetic calibration, minus "
-                       "the true heading. Lines: median over 20° of heading.")
-    else:
-        ref = mheading.tilt_compensated_heading(acc_h, cal.mag.correct(mag_h, T_h))
-        out["reference"] = f"this unit's calibration ({cal.mag.method})"
-        out["note"] = ("No truth for these recordings: the reference heading of each static "
-                       "hold is the one from the unit's own calibration, so its error is zero "
-                       "by construction and the others show how far each simpler model "
-                       "is from it.")
+    ref = mheading.true_heading_from_rotation(R[idx])
+    out["reference"] = "simulator truth"
+    out["note"] = ("Each point is one static hold (median): tilt-compensated heading "
+                   "from the calibrated accelerometer and each magnetic calibration, minus "
+                   "the true heading. Lines: median over 20° of heading.")
     items = [("raw", None)] + [(k, cals.get(k)) for k, _ in HEADING_METHODS]
-    if R is not None:
-        items.append((chosen_label, cal.mag))
+    items.append((chosen_label, cal.mag))
     for name, mc in items:
         if mc is None and name != "raw":
             out["methods"][name] = {"error": errors.get(name, "not fitted"), "heading_deg": [],
@@ -451,7 +480,8 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
     mcov = mc.coverage or {}
     cov["note"] = ("Field direction in the body frame, equal-area cells (8 bands of "
                    "sin(elevation) × 16 azimuth sectors). The acceptance check uses the "
-                   f"fit's own coverage: {100 * float(mcov.get('field_direction_fraction', 0)):.0f} % "
+                   "fit's own coverage: "
+                   f"{100 * float(mcov.get('field_direction_fraction', 0)):.0f} % "
                    "of field directions"
                    + (f", {100 * float(mcov['heading_tilt_fraction']):.0f} % of heading × tilt "
                       "cells" if mcov.get("heading_tilt_fraction") is not None else "") + ".")
@@ -558,16 +588,18 @@ def _models_and_checks(cal: Calibration) -> tuple[list, list]:
     if cal.accel is not None:
         a = cal.accel
         st = a.stats or {}
+        g_mg = 1000 * float(st.get("gravity_residual_rms", float("nan"))) / 9.80665
         models.append({"sensor": "accel",
                        "model": f"{a.method}: symmetric matrix, bias order "
                                 f"{st.get('bias_order', '?')}, scale order "
                                 f"{st.get('scale_order', '?')}",
                        "evidence": f"{st.get('n_orientations', '?')} orientations, "
                                    f"{st.get('n_points', '?')} static points, |g| residual RMS "
-                                   f"{1000 * float(st.get('gravity_residual_rms', float('nan'))) / 9.80665:.3g} mg"})
+                                   f"{g_mg:.3g} mg"})
     if cal.mag is not None:
         m = cal.mag
         st = m.stats or {}
+        hs = float(st.get("heading_sigma_est_deg") or float("nan"))
         models.append({"sensor": "mag",
                        "model": f"{m.method}" + (f", axis map {m.axis_map}" if m.axis_map else "")
                                 + (f", offsets(T) order {st.get('offset_order')}"
@@ -576,7 +608,7 @@ def _models_and_checks(cal: Calibration) -> tuple[list, list]:
                        "evidence": f"|B| residual RMS {m.residual_rms_ut:.3g} µT, "
                                    f"{st.get('iterations', '?')} iterations, converged "
                                    f"{st.get('converged')}, est. heading σ "
-                                   f"{float(st.get('heading_sigma_est_deg') or float('nan')):.2g}°"})
+                                   f"{hs:.2g}°"})
         for name, c in ((m.qc or {}).get("checks") or {}).items():
             val = c.get("value")
             lim = c.get("limit")
@@ -633,7 +665,8 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
             try:
                 data["thermal"]["accel"] = _magnitude_sensor_section(
                     "accel", a, t, T, accel, mask, cal.t_ref_c, float(a.gravity), a.bias,
-                    f"bias(T) ({a.method}, fitted jointly with scale and cross-axis)")
+                    f"bias(T) ({a.method}, fitted jointly with scale and cross-axis)",
+                    f"bias(T) order {len(a.bias_coeffs[0]) - 1}, joint fit")
             except FitError as exc:
                 data["thermal"]["accel_note"] = str(exc)
         if cal.mag is not None and mag is not None:
@@ -641,7 +674,8 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
             try:
                 data["thermal"]["mag"] = _magnitude_sensor_section(
                     "mag", mc, t, T, mag, mask, cal.t_ref_c, float(mc.field_ut),
-                    lambda TT: mc.offsets(TT), "hard-iron offsets(T)")
+                    lambda TT: mc.offsets(TT), "hard-iron offsets(T)",
+                    f"offsets(T) order {len(mc.offset_poly[0]) - 1}")
             except FitError as exc:
                 data["thermal"]["mag_note"] = str(exc)
     data["thermal"] = {k: v for k, v in data["thermal"].items() if not k.endswith("_note")}

@@ -25,7 +25,8 @@ PNG_DPI = 96
 
 # Colours used consistently across figures (colour-blind-safe Okabe–Ito set).
 COLORS = {"heating": "#D55E00", "cooling": "#0072B2", "linear": "#009E73",
-          "parabolic": "#CC79A7", "cubic": "#000000", "model": "#000000", "chosen": "#000000", "raw": "#999999",
+          "parabolic": "#CC79A7", "cubic": "#000000", "model": "#000000", "chosen": "#000000",
+          "raw": "#999999",
           "calibrated": "#0072B2", "fit": "#D55E00", "limit": "#D55E00",
           "outlier": "#D55E00", "ok": "#0072B2", "hard iron": "#E69F00",
           "9-parameter": "#56B4E9", "12-parameter": "#009E73", "fail": "#D55E00"}
@@ -234,15 +235,23 @@ def text_page(pdf, title: str, lines: Sequence[str]) -> None:
     """A PDF page of plain text lines (the summary page of a PDF report)."""
     if pdf is None:
         return
+    import textwrap
+
+    wrapped: list[str] = []
+    for line in lines:
+        if line.startswith("# ") or len(line) <= 112:
+            wrapped.append(line)
+        else:
+            indent = " " * (len(line) - len(line.lstrip()) + 4)
+            wrapped += textwrap.wrap(line, 112, subsequent_indent=indent) or [""]
     fig = plt.figure(figsize=(8.27, 11.69))        # A4 portrait
     fig.text(0.07, 0.95, title, fontsize=16, weight="bold", va="top")
     y = 0.91
-    for line in lines:
+    for line in wrapped:
         bold = line.startswith("# ")
-        fig.text(0.07, y, line[2:] if bold else line, fontsize=10.5 if bold else 9.5,
-                 weight="bold" if bold else "normal", va="top", family="DejaVu Sans",
-                 wrap=True)
-        y -= 0.024 if bold else 0.019
+        fig.text(0.07, y, line[2:] if bold else line, fontsize=10.5 if bold else 9,
+                 weight="bold" if bold else "normal", va="top", family="DejaVu Sans")
+        y -= 0.022 if bold else 0.0165
         if y < 0.05:
             pdf.savefig(fig)
             plt.close(fig)

@@ -251,7 +251,8 @@ def _thermal_table(sensor: str, th: dict) -> str:
     unit = th.get("unit", "")
     rows = []
     for name, d in th["per_axis"].items():
-        rows.append((f"{sensor} {name}", d.get("chosen"), d.get("tempco"),
+        rows.append((f"{sensor} {name}", d.get("chosen_label") or d.get("chosen"),
+                     d.get("tempco"),
                      d.get("residual_rms"), d.get("residual_max"), d.get("hysteresis_max")))
     return table(["axis", "model", f"tempco at T_ref ({unit}/°C)",
                   f"residual RMS ({unit})", f"residual max ({unit})",
@@ -437,7 +438,8 @@ def _pdf_summary(pdf, data: dict) -> None:
     for sensor, th in (data.get("thermal") or {}).items():
         lines += ["", f"# {SENSOR_TITLES.get(sensor, sensor)} ({th.get('unit')})"]
         for name, d in th["per_axis"].items():
-            lines.append(f"  {name}: {d.get('chosen')}, tempco {fmt(d.get('tempco'))}/°C, "
+            lines.append(f"  {name}: {d.get('chosen_label') or d.get('chosen')}, "
+                         f"tempco {fmt(d.get('tempco'))}/°C, "
                          f"residual RMS {fmt(d.get('residual_rms'))}, max "
                          f"{fmt(d.get('residual_max'))}, hysteresis max "
                          f"{fmt(d.get('hysteresis_max'))}")

@@ -240,7 +240,8 @@ def test_unit_report_html_and_pdf_in_browser(unit_cli, tmp_path):
                  "validity range", "Orientation independence", "dropped frames"):
         assert text in html
     pdf = pdf_path.read_bytes()
-    assert pdf.startswith(b"%PDF") and len(re.findall(rb"/Type\s*/Page[^s]", pdf)) == n + 1
+    pages = len(re.findall(rb"/Type\s*/Page[^s]", pdf))
+    assert pdf.startswith(b"%PDF") and n + 1 <= pages <= n + 3     # summary page(s) + figures
     probe = open_in_browser(html_path, tmp_path)
     assert_page_ok(probe, n)
 
@@ -251,7 +252,11 @@ def test_failed_unit_lists_reasons_and_calibration_dict_still_renders(unit, tmp_
     data = unit_report_data(cal, unit["df"], unit["params"])          # no truth
     assert data["magnetic"]["orientation"].get("rows") is None
     assert "truth" in data["magnetic"]["orientation"]["note"]
-    assert "unit's calibration" in data["magnetic"]["heading"]["reference"]
+    hd = data["magnetic"]["heading"]          # the magnetic model's own comparison
+    assert "unit's calibration" in hd["reference"]
+    assert {"raw", "hard iron", "9-parameter", "12-parameter"} <= set(hd["methods"])
+    assert len(hd["methods"]["raw"]["heading_deg"]) == 72           # every 5°
+    assert hd["methods"]["12-parameter"]["rms_deg"] < hd["methods"]["raw"]["rms_deg"]
     # the old entry point: a bare calibration dict gives a summary-only page
     p = tmp_path / "summary.html"
     write_unit_report(cal.to_dict(), p)
