@@ -361,21 +361,23 @@ def _cv_blocks(t: np.ndarray, n_blocks: int) -> np.ndarray:
     return lab
 
 
-def _cv_score(dT, y, w, order, blocks) -> np.ndarray:
-    """Per-axis leave-one-block-out weighted RMS prediction error."""
+def _cv_score(dT, y, w, order, blocks):
+    """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean)."""
     err = np.zeros(y.shape[1])
     wsum = np.zeros(y.shape[1])
+    per_block = []
     for b in np.unique(blocks):
         tr = blocks != b
         if tr.sum() < order + 2:
-            return np.full(y.shape[1], np.inf)
+            return np.full(y.shape[1], np.inf), np.full(len(np.unique(blocks)), np.inf)
         c, _, _ = _wls(dT[tr], y[tr], w[tr], order, iters=2)
-        pred = polyval(c, dT[~tr])
-        r = y[~tr] - pred
-        # robust: cap each held-out error at 5x the axis' typical bin scatter
-        err += np.sum(w[~tr] * r ** 2, axis=0)
-        wsum += np.sum(w[~tr], axis=0)
-    return np.sqrt(err / wsum)
+        r = y[~tr] - polyval(c, dT[~tr])
+        e = np.sum(w[~tr] * r ** 2, axis=0)
+        ws = np.sum(w[~tr], axis=0)
+        err += e
+        wsum += ws
+        per_block.append(float(np.mean(e / ws)))
+    return np.sqrt(err / wsum), np.array(per_block)
 
 
 # ----------------------------------------------------------------------------- main fit
@@ -495,7 +497,7 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
     for o in orders:
         c, cov, s2 = _wls(dT, b["v"], w, o)
         r = b["v"] - polyval(c, dT)
-        cv = _cv_score(dT, b["v"], w, o, blocks)
+        cv, cv_blocks = _cv_score(dT, b["v"], w, o, blocks)
         wn = w / w.sum(axis=0, keepdims=True)
         rss = np.sum(wn * r ** 2, axis=0) * nb
         bic = nb * np.log(rss / nb + 1e-300) + (o + 1) * np.log(nb)
@@ -504,18 +506,30 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
         pm.stats = _model_stats(pm, b, w, r, cov, unit)
         fits[o] = pm
         scores[o] = {"cv_rms": cv.tolist(), "cv_total": float(np.sqrt(np.mean(cv ** 2))),
+                     "cv_block_mse": cv_blocks.tolist(),
                      "bic": bic.tolist(), "bic_total": float(np.sum(bic))}
     if selection == "bic":
         chosen = min(orders, key=lambda o: scores[o]["bic_total"])
     elif selection == "cv":
-        best = min(scores[o]["cv_total"] for o in orders)
-        # lowest order within 2 % of the best CV error
-        chosen = min(o for o in orders if scores[o]["cv_total"] <= 1.02 * best)
+        best_o = min(orders, key=lambda o: scores[o]["cv_total"])
+        best = scores[best_o]["cv_total"]
+        # lowest order not worse than the best: within 2 %, or its paired per-block
+        # excess error not above one standard error (one-standard-error rule)
+        bb = np.asarray(scores[best_o]["cv_block_mse"])
+
+        def not_worse(o):
+            d = np.asarray(scores[o]["cv_block_mse"]) - bb
+            se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+            scores[o]["cv_excess_mean"], scores[o]["cv_excess_se"] = float(d.mean()), float(se)
+            return scores[o]["cv_total"] <= 1.02 * best or (np.all(np.isfinite(d)) and
+                                                            d.mean() <= se)
+        chosen = min(o for o in orders if o == best_o or not_worse(o))
     else:
         raise FitError(f"{what}: selection '{selection}' unknown; use cv or bic")
     sel = {"method": selection, "chosen_order": chosen, "n_blocks": nbk,
            "scores": {str(o): s for o, s in scores.items()}, "skipped": skipped,
-           "rule": "lowest order within 2 % of the least blocked-CV RMS" if selection == "cv"
+           "rule": "lowest order whose blocked-CV error is within 2 % of the least, or whose "
+                   "paired per-block excess is within one standard error" if selection == "cv"
            else "least BIC over bins"}
     hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen)) \
         if t is not None else {}

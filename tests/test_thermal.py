@@ -320,3 +320,15 @@ def test_study_on_recorded_units(tmp_path):
     import pandas as pd
     tab = pd.read_csv(tmp_path / "out" / "study.csv")
     assert tab["n_units"].iloc[0] == 4 and "bin medians" in tab["source"].iloc[0]
+
+
+@pytest.mark.parametrize("true, order", [([0.01, 1e-3, 0, 0], 1), ([0.01, 1e-3, 3e-5, 0], 2),
+                                         ([0.01, 1e-3, 2e-5, 3e-7], 3)])
+def test_order_selection_by_blocked_cv(true, order):
+    rng = np.random.default_rng(4)
+    T = np.concatenate([rng.uniform(-10, -5, 30000), rng.uniform(-5, 55, 20000)])
+    y = np.polyval(true[::-1], T - 25)[:, None] + rng.normal(0, 2e-3, (50000, 1))
+    fit = fit_bias_vs_temperature(T, y, axes=["x"])
+    assert fit.model.order == order
+    assert set(fit.selection["scores"]) == {"1", "2", "3"}
+    assert fit.selection["scores"]["3"]["bic"]
