@@ -30,7 +30,7 @@ import heapq
 import math
 import threading
 import time
-from typing import Iterable, Iterator
+from typing import Iterator
 
 import numpy as np
 import pandas as pd

@@ -6,7 +6,8 @@ the node id -> unit serial map and the recording options.  The recorder writes
 into its output folder::
 
     raw.blf | raw.asc        every frame as received (python-can writer), flushed each second
-    chunks/chunk-NNNNNN.parquet   decoded samples, one chunk per flush (<= 1 s)
+    chunks/chunk-NNNNNN.parquet   decoded samples, one chunk per flush (<= 1 s); every
+                                  ``compact_every`` chunks are merged into seg-AAAAAA-BBBBBB.parquet
     samples/<unit_id>.parquet     final per-unit tables in the samples contract (on stop)
     events.jsonl                  start/stop, sequence gaps, error frames, bus-off, silent units
     status.json                   latest status (rewritten each second)
@@ -980,14 +981,20 @@ def _bus_off(bus) -> bool:
 
 
 def record(rig, out_dir, duration_s: float | None = None,
-           stop_event: threading.Event | None = None) -> dict:
+           stop_event: threading.Event | None = None,
+           progress: Callable[[dict], None] | None = None, progress_s: float = 10.0) -> dict:
     """Record for ``duration_s`` seconds (or until the simulated units finish,
-    ``stop_event`` is set or Ctrl-C); returns the summary of :meth:`Recorder.stop`."""
+    ``stop_event`` is set or Ctrl-C); returns the summary of :meth:`Recorder.stop`.
+    ``progress(summary)`` is called every ``progress_s`` seconds."""
     rec = Recorder(rig, out_dir)
     rec.start()
     try:
         end = None if duration_s is None else time.monotonic() + float(duration_s)
+        next_progress = time.monotonic() + progress_s
         while rec.running:
+            if progress is not None and time.monotonic() >= next_progress:
+                progress(rec.summary())
+                next_progress += progress_s
             if stop_event is not None and stop_event.is_set():
                 break
             if end is not None and time.monotonic() >= end:

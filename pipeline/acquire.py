@@ -1,6 +1,7 @@
 """``thermocal acquire`` (record a CAN rig) and ``thermocal ingest`` (CAN logs -> samples).
 
     thermocal acquire --rig RIG.yaml -o DIR [--duration S] [--simulate N] [--speed X]
+    thermocal acquire --recover -o DIR          # merge the chunks of a crashed recording
     thermocal ingest LOG... -o DIR [--rig RIG.yaml] [--dbc FILE]
 
 ``acquire`` records until ``--duration`` seconds have passed, the simulated
@@ -19,8 +20,11 @@ def add_parser(sub) -> None:
     p = sub.add_parser("acquire", help="record units over CAN (any python-can interface)",
                        description="Record thermocal units from the CAN interface of a rig file: "
                                    "raw frames to BLF/ASC and per-unit samples tables.")
-    p.add_argument("--rig", required=True, help="rig YAML (interface, channel, units, ...)")
+    p.add_argument("--rig", help="rig YAML (interface, channel, units, ...)")
     p.add_argument("-o", "--out", required=True, help="output folder (must be new or empty)")
+    p.add_argument("--recover", action="store_true",
+                   help="do not record: merge the chunks of a crashed recording in -o into "
+                        "samples/")
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many seconds (default: until the simulated units finish "
                         "or Ctrl-C)")
@@ -49,9 +53,29 @@ def _unit_lines(units: dict) -> list[str]:
     return lines
 
 
-def run_acquire(args) -> int:
-    from acquisition.recorder import RecorderError, load_rig, record
+def _progress(summary: dict) -> None:
+    units = summary["units"].values()
+    silent = [u["unit_id"] for u in units if u["silent"]]
+    print(f"t {summary['time_s']:9.1f} s  frames {summary['frames']:>9}  rows "
+          f"{sum(u['rows'] for u in units):>9}  lost {sum(u['lost_frames'] for u in units):>5}  "
+          f"error frames {summary['error_frames']}"
+          + (f"  SILENT: {', '.join(silent)}" if silent else ""), file=sys.stderr, flush=True)
 
+
+def run_acquire(args) -> int:
+    from acquisition.recorder import (RecorderError, finalize_recording, load_rig, read_recording,
+                                      record)
+
+    if args.recover:
+        data = read_recording(args.out)
+        paths = finalize_recording(args.out)
+        for uid, df in sorted(data.items()):
+            print(f"  {uid:<12} rows {len(df):>8}  last time_s {df['time_s'].iloc[-1]:.3f}")
+        print(f"recovered {len(paths)} unit(s) into {args.out}/samples" if paths else
+              f"{args.out}: nothing to recover (no chunks left)")
+        return 0
+    if not args.rig:
+        raise RecorderError("acquire: --rig RIG.yaml is required (see docs/rig-example.yaml)")
     rig = load_rig(args.rig)
     if args.simulate is not None or args.speed is not None:
         if rig.interface != "virtual":
@@ -76,7 +100,7 @@ def run_acquire(args) -> int:
         old = None
     print(f"recording {rig.interface}:{rig.channel} into {args.out}", file=sys.stderr)
     try:
-        summary = record(rig, args.out, args.duration, stop)
+        summary = record(rig, args.out, args.duration, stop, progress=_progress)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)

@@ -21,8 +21,8 @@ from acquisition import recorder as recmod
 from acquisition.can_codec import (ACCEL, GYRO, MAG, TEMP, CanCodec, CodecError,
                                    messages_to_arrays)
 from acquisition.can_node import encode_frames, start_virtual_units, synthetic_samples
-from acquisition.ingest import ingest, ingest_log
-from acquisition.recorder import (Recorder, RecorderError, SampleAssembler, finalize_recording,
+from acquisition.ingest import ingest_log
+from acquisition.recorder import (Recorder, RecorderError, SampleAssembler,
                                   load_rig, read_recording)
 from acquisition.samples import SENSORS, read_samples
 
@@ -437,9 +437,11 @@ def test_kill_9_loses_at_most_the_last_second(tmp_path):
         assert (np.diff(df.seq) % 256 == 1).all()    # nothing missing before the kill
         lost = killed_at - (t0 + df.time_s.iloc[-1])
         assert lost <= 1.0, f"{uid}: lost {lost:.2f} s"
-    paths = finalize_recording(out)                  # recover the crashed run
-    for uid, p in paths.items():
-        assert len(read_samples(p)) == len(data[uid])
+    from pipeline import acquire                     # recover the crashed run
+    import argparse
+    assert acquire.run_acquire(argparse.Namespace(recover=True, out=str(out))) == 0
+    for uid in data:
+        assert len(read_samples(out / "samples" / f"{uid}.parquet")) == len(data[uid])
     tables, report = ingest_log(out / "raw.blf", rig)  # the raw log up to the kill
     assert not report["complete"] and "never finalised" in report["reason"]
     assert len(tables["K01"]) >= len(data["K01"]) - 250
