@@ -603,18 +603,26 @@ def _static_chunks(t, m, V, chunk_s: float = 2.0):
 
 
 def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):
-    """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series."""
+    """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series,
+    each contiguous recording separately."""
     dt = float(np.median(np.diff(t)))
     D = max(1, int(round(decimate_s / dt)))
-    if D > 1:
-        n = len(T) // D * D
-        Td = T[:n].reshape(-1, D).mean(axis=1)
-        td = t[:n].reshape(-1, D).mean(axis=1)
-    else:
-        Td, td = T, t
-    Te = lag_filter(td, Td, tau) if tau else Td
-    pos = (starts + 0.5 * (L - 1) - 0.5 * (D - 1)) / D
-    return np.interp(pos, np.arange(len(Te)), Te)
+    centre = starts + 0.5 * (L - 1)
+    out = np.empty(len(starts))
+    for a, b in _pieces(t):
+        sel = (centre >= a) & (centre < b)
+        if not sel.any():
+            continue
+        n = (b - a) // D * D
+        if n < 2 * D:
+            out[sel] = np.interp(centre[sel], np.arange(a, b), T[a:b])
+            continue
+        Td = T[a:a + n].reshape(-1, D).mean(axis=1)
+        td = t[a:a + n].reshape(-1, D).mean(axis=1)
+        Te = lag_filter(td, Td, tau) if tau else Td
+        pos = (centre[sel] - a - 0.5 * (D - 1)) / D
+        out[sel] = np.interp(pos, np.arange(len(Te)), Te)
+    return out
 
 
 def _bin_means(Tc, Vc, bin_c, groups):
