@@ -232,7 +232,7 @@ def _residual(mask, prep, quiet, chunk) -> dict:
     keep = stops - starts >= 3
     c0, c1 = starts[keep], stops[keep]
     n = (c1 - c0).astype(float)[:, None]
-    for name, (xw, S1, S2, SI) in prep.items():
+    for name, (_, S1, S2, SI) in prep.items():
         sy = S1[c1] - S1[c0]
         syy = S2[c1] - S2[c0]
         ctr = (c0 + c1 - 1)[:, None] / 2.0
@@ -241,7 +241,7 @@ def _residual(mask, prep, quiet, chunk) -> dict:
         rss = syy - sy * sy / n - suy * suy / np.maximum(suu, 1e-12)
         out[f"{name}_scatter"] = float(np.sum(rss) / np.sum(n - 2) / quiet[name])
     if "accel" in prep:
-        xw, S1 = prep["accel"][0], prep["accel"][1]
+        S1 = prep["accel"][1]
         pts = (S1[st[:, 1]] - S1[st[:, 0]]) / (st[:, 1] - st[:, 0])[:, None]
         out["gravity_residual_ms2"] = _axis_ellipsoid_residual(pts)
     return out
