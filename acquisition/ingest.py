@@ -1,7 +1,7 @@
 """Recorded CAN logs -> per-unit samples tables.
 
 Reads BLF, ASC, candump ``.log`` and python-can CSV logs with python-can's
-readers (``.trc`` and ``.mf4`` work too when python-can supports them),
+readers (``.trc``, ``.mf4`` and gzip-compressed ``.asc.gz``/``.log.gz``/... too),
 decodes the frames in bulk with :meth:`acquisition.can_codec.CanCodec.decode_bulk`
 and assembles samples with the recorder's :class:`~acquisition.recorder.SampleAssembler`,
 so an ingest of a recorder's raw log gives the samples it recorded live.
@@ -118,6 +118,8 @@ def _reader(path: Path):
         return can.BLFReader(fobj), fobj
     if suffix in BINARY_FORMATS:
         return getattr(can, BINARY_FORMATS[suffix])(str(path)), None
+    if suffix == ".gz" and Path(path.stem).suffix.lower() in {**TEXT_FORMATS, **BINARY_FORMATS}:
+        return can.LogReader(str(path)), None          # python-can decompresses .asc.gz etc.
     raise IngestError(f"{path}: unknown log format '{suffix}'; use .blf, .asc, .log (candump) "
                       "or .csv (python-can)")
 

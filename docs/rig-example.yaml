@@ -21,7 +21,7 @@ units:
 
 channels: [gyro, accel, mag, temp]   # what a sample row needs (gyro is required)
 raw_log: blf             # raw frames: blf | asc | none
-flush_interval_s: 0.5    # chunk files at least this often (<= 1 s): a crash loses <= 1 s
+flush_interval_s: 0.5    # chunk files this often (<= 1 s); a crash loses <= flush_interval_s + holdback_s
 compact_every: 120       # chunks merged into one segment file every this many flushes
 silent_after_s: 1.0      # a unit quiet this long is flagged silent (within 2 s)
 min_free_mb: 100         # refuse to start below this; stop cleanly below half of it

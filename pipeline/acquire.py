@@ -37,7 +37,7 @@ def add_parser(sub) -> None:
     q = sub.add_parser("ingest", help="turn CAN logs (BLF, ASC, candump .log, CSV) into samples",
                        description="Decode recorded CAN logs into per-unit samples tables "
                                    "DIR/<log name>/<unit_id>.parquet with an ingest.json report.")
-    q.add_argument("logs", nargs="+", metavar="LOG", help=".blf, .asc, .log (candump) or .csv")
+    q.add_argument("logs", nargs="+", metavar="LOG", help=".blf, .asc, .log (candump) or .csv (python-can), optionally .gz")
     q.add_argument("-o", "--out", required=True, help="output folder")
     q.add_argument("--rig", default=None, help="rig YAML for the node id -> unit id map")
     q.add_argument("--dbc", default=None, help="DBC file (default: the packaged thermocal.dbc)")

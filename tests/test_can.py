@@ -531,6 +531,12 @@ def test_ingest_corrupt_and_truncated_logs_keep_what_is_readable(tmp_path, log_m
     empty.write_text("")
     with pytest.raises(ValueError, match="empty"):
         ingest_log(empty)
+    import gzip
+    gz = tmp_path / "run.log.gz"
+    gz.write_bytes(gzip.compress(write_log(tmp_path / "plain.log", can.CanutilsLogWriter,
+                                           msgs).read_bytes()))
+    tables, report = ingest_log(gz, rig)
+    assert report["complete"] and report["frames"] == len(msgs)
     other = tmp_path / "run.xyz"
     other.write_text("x")
     with pytest.raises(ValueError, match="unknown log format"):
