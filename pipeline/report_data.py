@@ -184,6 +184,8 @@ def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, mod
              "residual_rms": factor * stats["residual_rms"][k],
              "residual_max": factor * stats["residual_max"][k],
              "tempco": factor * stats["tempco"][k]}
+        if not hyst.get("available"):
+            d["hysteresis_note"] = hyst.get("reason") or "not available"
         if hyst.get("available"):
             hg = np.linspace(*hyst["overlap_c"], 40)
             dT = hg - hyst["t_ref_c"]
@@ -217,7 +219,12 @@ def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
     st = g.model.stats
     stats = {"residual_rms": st["residual_rms"], "residual_max": st["residual_max"],
              "tempco": g.model.derivative([cal.t_ref_c])[0].tolist()}
-    hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order))
+    hyst = dict(g.hysteresis or {})          # the fit's own (after its lag compensation)
+    if hyst.get("available"):
+        hyst["t_ref_c"] = cal.t_ref_c
+    else:
+        hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order)) \
+            if not hyst.get("reason") else hyst
     resid = gyro - g.model.evaluate(Te)
     lag = g.temperature.get("lag_tau_s") or 0.0
     note = (f"Static samples binned by {bin_c:.2g} °C (median per bin). Fits from the "

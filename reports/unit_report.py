@@ -16,6 +16,7 @@ heading per method, orientation-independence table) and acquisition quality.
 """
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -91,7 +92,8 @@ def thermal_figure(sensor: str, th: dict):
                      label="heating − cooling")
             ax2.legend(fontsize=7.5, loc="best")
         else:
-            ax2.text(.5, .5, "no overlap of heating\nand cooling branches",
+            why = d.get("hysteresis_note") or "no overlap of heating and cooling branches"
+            ax2.text(.5, .5, "hysteresis not available:\n" + "\n".join(textwrap.wrap(why, 30)),
                      ha="center", va="center", transform=ax2.transAxes, color="#777")
         ax2.axhline(0, color="k", lw=.7)
         ax2.set_title(f"{sensor} {name}: hysteresis (max {fmt(d.get('hysteresis_max'), 2)} "
@@ -160,7 +162,8 @@ def heading_figure(hd: dict):
         for k, (name, m) in enumerate(methods):
             if name == "raw" and not with_raw:
                 continue
-            color = METHOD_COLORS.get(name, CYCLE[k % len(CYCLE)])
+            color = METHOD_COLORS.get(name) or ("#000000" if name.startswith("calibration")
+                                                else CYCLE[(k + 5) % len(CYCLE)])
             ax.plot(m["heading_deg"], m["error_deg"], "o", ms=3, alpha=.55, color=color)
             if len(m.get("curve_heading_deg") or []):
                 ax.plot(m["curve_heading_deg"], m["curve_error_deg"], "-", lw=1.8, color=color)
