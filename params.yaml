@@ -37,6 +37,7 @@ acceptance:            # pass/fail limits of the validate stage (besides each mo
   require_model_qc: true
 report:
   pdf: false           # also write out/reports/<unit>.pdf
+  figures: true        # false: summary-only unit reports (from the calibration file, fast)
   fleet: true          # fleet stage renders out/fleet_report.html
 fleet:
   partition: date      # fleet store partitions: date (of the calibration) or batch

@@ -655,19 +655,18 @@ def cmd_drift(args) -> int:
         print(f"{args.store}: no unit has two or more runs yet")
     for d in docs:
         _print_drift(d)
-    if args.report and doc["format"] == DRIFT_FORMAT:
+    if args.report:
+        if doc["format"] != DRIFT_FORMAT:
+            raise ValueError("--report draws one unit: pass --unit UNIT")
         try:
             from reports.drift_report import write_drift_report
-            try:
-                from .report_data import drift_report_data
-                data = drift_report_data(doc)
-            except ImportError:
-                data = {**doc, "format": "thermocal.report.drift"}
-            write_drift_report(data, args.report)
-            print(f"{args.report}: drift report")
         except ImportError:
             print("warning: reports.drift_report not available; no HTML written",
                   file=sys.stderr)
+        else:   # the study has the report's shape (reports/drift_report.py)
+            write_drift_report({**json.loads(json.dumps(doc, default=_f)),
+                                "format": "thermocal.report.drift"}, args.report)
+            print(f"{args.report}: drift report")
     return 0
 
 

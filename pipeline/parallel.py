@@ -54,6 +54,41 @@ class _Call:
         return _guarded(self.func, item)
 
 
+def limit_blas_threads(n: int = 1) -> int:
+    """Set every loaded OpenBLAS to ``n`` threads (worker processes: one core each).
+
+    Fork-started workers inherit the parent's BLAS thread pool; with one process
+    per core, extra BLAS threads only compete.  Returns how many libraries were set.
+    """
+    import ctypes
+
+    done = 0
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {line.split()[-1] for line in fh
+                    if "openblas" in line.lower() and ".so" in line.split()[-1]}
+    except OSError:
+        return 0
+    for lib in libs:
+        try:
+            dll = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(dll, name, None)
+            if fn is not None:
+                fn(int(n))
+                done += 1
+                break
+    return done
+
+
+def _worker_init() -> None:
+    os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
+    limit_blas_threads(1)
+
+
 def default_workers() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -104,7 +139,7 @@ def run_units(func: Callable, items: Iterable, *, key: Callable = lambda x: x,
             for item in items:
                 record(item, *call(item))
         else:
-            with ProcessPoolExecutor(max_workers=n) as pool:
+            with ProcessPoolExecutor(max_workers=n, initializer=_worker_init) as pool:
                 futs = {pool.submit(call, item): item for item in items}
                 for fut in as_completed(futs):
                     item = futs[fut]

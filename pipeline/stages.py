@@ -205,10 +205,18 @@ def _ingest_job(job: dict) -> dict:
                      "dropped_frames": int(np.sum(np.round(dt / med) - 1)) if med > 0 else 0,
                      "temp_min_c": float(g["temp_c"].min()) if "temp_c" in g else None,
                      "temp_max_c": float(g["temp_c"].max()) if "temp_c" in g else None})
-    write_samples(df, job["out"])
+    single = len(job["paths"]) == 1 and Path(job["paths"][0]).suffix.lower() in (".parquet",
+                                                                                 ".pq")
+    if single:   # already a valid Parquet samples table: read it in place, no copy
+        samples = str(job["paths"][0])
+        if Path(job["out"]).exists():
+            Path(job["out"]).unlink()
+    else:        # CSV or several recordings: one combined Parquet (column 'recording')
+        write_samples(df, job["out"])
+        samples = str(job["out"])
     manifest = {"unit_id": str(ids[0]), "folder_unit": job["unit"], "key": job["key"],
-                "inputs": job["inputs"], "n_samples": int(len(df)), "recordings": recs,
-                "columns": list(df.columns)}
+                "inputs": job["inputs"], "samples": samples, "n_samples": int(len(df)),
+                "recordings": recs, "columns": list(df.columns)}
     write_json_atomic(job["manifest"], manifest)
     return manifest
 
@@ -221,7 +229,7 @@ def stage_ingest(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
         inputs = [{"path": str(p), "sha256": state.file_sha(p)} for p in paths]
         key = _hash(inputs, params["fit"].get("drop_nan"))
         out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
-        if state.fresh(unit, key, [out, man], force):
+        if state.fresh(unit, key, [man], force) and _samples_of(man).exists():
             skipped.append(unit)
             continue
         jobs.append({"unit": unit, "paths": [str(p) for p in paths], "inputs": inputs,
@@ -234,6 +242,19 @@ def stage_ingest(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
     removed = _prune(lay.samples, state, set(units), (".parquet", ".json"))
     state.save(results, skipped, failed, removed)
     return {"computed": list(results), "skipped": skipped, "failed": failed}
+
+
+def _samples_of(manifest: Path) -> Path:
+    """The samples table a unit's ingest manifest points to."""
+    try:
+        return Path(json.loads(manifest.read_text())["samples"])
+    except (OSError, KeyError, json.JSONDecodeError):
+        return manifest.with_suffix(".parquet")
+
+
+def read_unit_samples(path: str | Path) -> pd.DataFrame:
+    """One unit's samples (validated at ingest); 'recording' column when several were joined."""
+    return pd.read_parquet(path)
 
 
 def _prune(folder: Path, state: State, keep: set, suffixes) -> list[str]:
@@ -296,7 +317,7 @@ def _fit_job(job: dict) -> dict:
 
     from .config import provenance
 
-    df = pd.read_parquet(job["samples"])
+    df = read_unit_samples(job["samples"])
     try:
         cal = fit_unit(df, job["params"])
     except ValueError as exc:
@@ -319,7 +340,8 @@ def stage_fit(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
         if state.fresh(unit, key, [out], force):
             skipped.append(unit)
             continue
-        jobs.append({"unit": unit, "samples": str(lay.samples / f"{unit}.parquet"),
+        jobs.append({"unit": unit, "samples": man.get("samples") or
+                     str(lay.samples / f"{unit}.parquet"),
                      "inputs": man["inputs"], "params": params, "key": key, "out": str(out)})
     results, failed = _run(_fit_job, jobs, ex)
     _commit(state, results, failed)
@@ -356,7 +378,7 @@ def _hold_means(static: np.ndarray, arr: np.ndarray, min_len: int = 5) -> np.nda
     return np.array([(c[b] - c[a]) / (b - a) for a, b in segs])
 
 
-def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray) -> dict:
+def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray, applied=None) -> dict:
     """Self-consistency after calibration, per static hold (hold means: noise averaged out).
 
     gyro: RMS of |hold-mean rate| (true rate 0), °/s; accel: RMS of |f| − g over
@@ -365,7 +387,7 @@ def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray) -> dict:
     """
     from models.calibration import apply_calibration
 
-    out, summary = apply_calibration(cal, df)
+    out, summary = applied if applied is not None else apply_calibration(cal, df)
     st = np.asarray(static, bool)
     m: dict[str, Any] = {"n_static": int(st.sum())}
     cols = {s: [f"{s}_{a}" for a in "xyz"] for s in ("gyro", "accel", "mag")}
@@ -407,12 +429,13 @@ def _truth_for(path: Path) -> dict | None:
     return None
 
 
-def _heading_curve(cal, vdf: pd.DataFrame, truth: dict | None, static, n_max: int = 400):
+def _heading_curve(cal, vdf: pd.DataFrame, truth: dict | None, static, n_max: int = 400,
+                   applied=None):
     """Per static sample (subsampled): heading, error vs truth, dip and field error."""
     from models.calibration import apply_calibration
     from models.heading import pitch_deg, tilt_compensated_heading
 
-    out, _ = apply_calibration(cal, vdf)
+    out, _ = applied if applied is not None else apply_calibration(cal, vdf)
     A = out[["accel_x", "accel_y", "accel_z"]].to_numpy(float)
     B = out[["mag_x", "mag_y", "mag_z"]].to_numpy(float)
     st = np.asarray(static, bool) & (np.abs(pitch_deg(A)) < 60.0)
@@ -511,20 +534,24 @@ def acceptance(cal, metrics: dict, limits: dict) -> tuple[bool, list[str]]:
 def _validate_job(job: dict) -> dict:
     cal = load_calibration(job["cal"])
     params = job["params"]
-    df = pd.read_parquet(job["samples"])
+    from models.calibration import apply_calibration
+
+    df = read_unit_samples(job["samples"])
     metrics: dict[str, Any] = {"unit_id": cal.unit_id}
-    metrics["self"] = residual_metrics(cal, df, _static(df, params))
+    st, applied = _static(df, params), apply_calibration(cal, df)
+    metrics["self"] = residual_metrics(cal, df, st, applied)
     curve = None
+    compass = cal.mag is not None and cal.accel is not None
     if job["validation"]:
         vdf = read_recordings(job["validation"])
-        vst = _static(vdf, params)
-        metrics["validation"] = residual_metrics(cal, vdf, vst)
+        vst, vapplied = _static(vdf, params), apply_calibration(cal, vdf)
+        metrics["validation"] = residual_metrics(cal, vdf, vst, vapplied)
         truth = _truth_for(Path(job["validation"][0])) if len(job["validation"]) == 1 else None
-        if cal.mag is not None and cal.accel is not None:
-            curve, hm = _heading_curve(cal, vdf, truth, vst)
+        if compass:
+            curve, hm = _heading_curve(cal, vdf, truth, vst, applied=vapplied)
             metrics["validation"].update(hm)
-    elif cal.mag is not None and cal.accel is not None:
-        curve, _ = _heading_curve(cal, df, None, _static(df, params))
+    elif compass:
+        curve, _ = _heading_curve(cal, df, None, st, applied=applied)
     ok, reasons = acceptance(cal, metrics, params.get("acceptance") or {})
     metrics["pass"], metrics["reasons"] = ok, reasons
     if cal.mag is not None:
@@ -607,8 +634,8 @@ def stage_validate(lay: Layout, params: dict, ex: dict, force: bool = False) -> 
         if state.fresh(unit, key, outs, force):
             skipped.append(unit)
             continue
-        jobs.append({"unit": unit, "cal": str(cal_p), "samples": str(lay.samples /
-                                                                      f"{unit}.parquet"),
+        jobs.append({"unit": unit, "cal": str(cal_p),
+                     "samples": str(_samples_of(lay.samples / f"{unit}.json")),
                      "validation": [str(v) for v in val], "params": params, "key": key,
                      "out": str(outs[0]), "bias_plot": str(lay.plots / "bias"),
 
@@ -695,7 +722,8 @@ def _report_job(job: dict) -> dict:
         from .report_data import unit_report_data
     except ImportError:  # reports without a data builder: summary from the calibration
         unit_report_data = None
-    if unit_report_data is not None and Path(job["samples"]).exists():
+    if unit_report_data is not None and job.get("figures", True) and \
+            Path(job["samples"]).exists():
         df = pd.read_parquet(job["samples"])
         data = unit_report_data(cal, df, job["params"], None, calibration_file=job["cal"])
         if job.get("validate") and Path(job["validate"]).exists():
@@ -722,10 +750,11 @@ def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
         if state.fresh(unit, key, [out], force):
             skipped.append(unit)
             continue
-        jobs.append({"unit": unit, "cal": str(cal_p), "samples": str(lay.samples /
-                                                                      f"{unit}.parquet"),
+        jobs.append({"unit": unit, "cal": str(cal_p),
+                     "samples": str(_samples_of(lay.samples / f"{unit}.json")),
                      "validate": str(vp), "params": params, "key": key, "out": str(out),
-                     "pdf": bool(rp.get("pdf", False))})
+                     "pdf": bool(rp.get("pdf", False)),
+                     "figures": bool(rp.get("figures", True))})
     results, failed = _run(_report_job, jobs, ex)
     _commit(state, results, failed)
     keep = set(cals)

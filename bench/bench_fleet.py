@@ -1,0 +1,128 @@
+"""Fleet throughput: the pipeline stages over simulated units of 150,000 samples.
+
+Measures the per-unit pipeline work (ingest → fit → validate → export → fleet
+store; the HTML reports are rendered by the reports stage and timed
+separately) in this process's stage functions, as ``thermocal calibrate``
+runs them:
+
+1. units per minute with 1 and 2 worker processes, and the scaling ratio;
+2. wall time versus the number of units (10, 50, 200) with 2 workers.
+
+Usage:  .venv/bin/python bench/bench_fleet.py [--units 10 50 200] [--scaling-units 10]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from acquisition.samples import write_samples  # noqa: E402
+from acquisition.simulator import simulate_unit  # noqa: E402
+from pipeline.config import load_params  # noqa: E402
+from pipeline.parallel import limit_blas_threads, run_units  # noqa: E402
+from pipeline.stages import Layout, run_stage  # noqa: E402
+
+STAGES = ("ingest", "fit", "validate", "export", "fleet")
+
+
+def _simulate(job):
+    df, _ = simulate_unit({"unit_id": job["uid"]}, seed=job["seed"])
+    write_samples(df, Path(job["root"]) / job["uid"] / "sweep.parquet")
+    return len(df)
+
+
+def make_units(root: Path, n: int) -> int:
+    jobs = [{"uid": f"B{k + 1:04d}", "seed": 1000 + k, "root": str(root)} for k in range(n)]
+    res, failed = run_units(_simulate, jobs, key=lambda j: j["uid"])
+    if failed:
+        raise SystemExit(f"simulation failed: {failed}")
+    return next(iter(res.values()))
+
+
+def subset(src: Path, dst: Path, n: int) -> None:
+    for d in sorted(src.iterdir())[:n]:
+        (dst / d.name).mkdir(parents=True, exist_ok=True)
+        for f in d.iterdir():
+            os.link(f, dst / d.name / f.name)
+
+
+def run_pipeline(raw: Path, out: Path, workers: int, params: dict) -> dict:
+    lay = Layout(raw, raw.parent / "validation", out)
+    ex = {"workers": workers, "scheduler": None}
+    times = {}
+    t0 = time.perf_counter()
+    for name in STAGES:
+        t = time.perf_counter()
+        res = run_stage(name, lay, params, ex)
+        times[name] = time.perf_counter() - t
+        if res["failed"]:
+            raise SystemExit(f"{name}: units failed: {res['failed']}")
+    times["total"] = time.perf_counter() - t0
+    return times
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--units", type=int, nargs="+", default=[10, 50, 200])
+    ap.add_argument("--scaling-units", type=int, default=10)
+    ap.add_argument("--keep", help="keep the simulated units in this folder")
+    args = ap.parse_args()
+    limit_blas_threads(1)      # 1 worker = 1 core (workers get the same in their initializer)
+    params = load_params(None)
+    params["report"] = {"fleet": False}
+    work = Path(args.keep or tempfile.mkdtemp(prefix="bench_fleet_"))
+    pool = work / "pool"
+    n_max = max(args.units + [args.scaling_units])
+    have = len(list(pool.glob("*/sweep.parquet"))) if pool.exists() else 0
+    if have < n_max:
+        t = time.perf_counter()
+        n_samples = make_units(pool, n_max)
+        print(f"simulated {n_max} units of {n_samples} samples in "
+              f"{time.perf_counter() - t:.0f} s (not part of the timings)")
+    try:
+        rows = []
+        print(f"\n## Scaling: {args.scaling_units} units, 150,000 samples each")
+        print(f"{'workers':>7} {'time (s)':>9} {'units/min':>10} " +
+              " ".join(f"{s:>8}" for s in STAGES))
+        base = None
+        for w in (1, 2):
+            d = work / f"scale_w{w}"
+            shutil.rmtree(d, ignore_errors=True)
+            subset(pool, d / "raw", args.scaling_units)
+            t = run_pipeline(d / "raw", d / "out", w, params)
+            upm = args.scaling_units / t["total"] * 60
+            base = base or upm
+            rows.append((w, t, upm))
+            print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} " +
+                  " ".join(f"{t[s]:>8.1f}" for s in STAGES))
+            shutil.rmtree(d, ignore_errors=True)
+        print(f"scaling ratio (2 workers / 1 worker): {rows[1][2] / rows[0][2]:.2f}")
+        print("\n## Time versus number of units (2 workers)")
+        print(f"{'units':>6} {'time (s)':>9} {'s/unit':>7} {'units/min':>10} " +
+              " ".join(f"{s:>8}" for s in STAGES))
+        for n in args.units:
+            d = work / f"n{n}"
+            shutil.rmtree(d, ignore_errors=True)
+            subset(pool, d / "raw", n)
+            t = run_pipeline(d / "raw", d / "out", 2, params)
+            print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} {n / t['total'] * 60:>10.1f} "
+                  + " ".join(f"{t[s]:>8.1f}" for s in STAGES))
+            # re-run: nothing changed, every unit up to date
+            if n == args.units[0]:
+                t2 = run_pipeline(d / "raw", d / "out", 2, params)
+                print(f"{'':>6} re-run with nothing changed: {t2['total']:.1f} s")
+            shutil.rmtree(d, ignore_errors=True)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
