@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "pipeline.study",
     "pipeline.stages",
     "pipeline.fleet",
+    "pipeline.exports",
     "pipeline.demo",
     "pipeline.sweep_cli",
     "pipeline.acquire",

@@ -88,7 +88,9 @@ def cmd_demo(args) -> int:
     print(f"calibrations : {out / 'out' / 'cal'}")
     print(f"tables       : {out / 'out' / 'tables'}")
     print(f"reports      : {out / 'out' / 'reports'}")
-    print(f"metrics      : {out / 'out' / 'metrics.json'}")
+    print(f"metrics      : {out / 'out' / 'metrics'} (dvc metrics show; plots: dvc plots show)")
+    print(f"firmware     : {out / 'out' / 'firmware'} (C header + apply, PX4, ArduPilot)")
+    print(f"fleet store  : {out / 'out' / 'fleet'} (Parquet; CSV {out / 'out' / 'fleet.csv'})")
     print()
     print("validation run per unit (static holds, tilt ≤ 40°, -5..45 °C), scored with the truth:")
     print(f"{'unit':<10} {'QC':<5} {'heading RMS raw':>16} {'calibrated':>11} "

@@ -797,3 +797,39 @@ def export_unit(cal, out: Path, params: dict | None = None) -> dict:
     }
     write_json_atomic(fw / "export.json", summary)
     return summary
+
+
+# ============================================================================ CLI
+def cmd_export(args) -> int:
+    from .commands import load_calibration
+    from .config import load_params
+
+    params = load_params(args.params)
+    if args.grid_step is not None:
+        params["tables"]["grid_step_c"] = args.grid_step
+    out = Path(args.output)
+    for path in args.calibrations:
+        cal = load_calibration(path)
+        s = export_unit(cal, out, params)
+        errs = ", ".join(f"{k} {v['bias_max']:.2g} {v['unit']} (step {v['step_c']:.2f} °C)"
+                         for k, v in s["interp_error"].items())
+        print(f"{cal.unit_id}: tables {out / 'tables'}, firmware {out / 'firmware' / cal.unit_id}"
+              f"; interpolation error {errs}")
+    return 0
+
+
+def add_parser(sub) -> None:
+    import argparse
+
+    p = sub.add_parser("export", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       help="compensation tables and firmware exports of calibration files",
+                       description="Write OUT/tables/<unit>.csv|.json (bias and scale on a "
+                       "temperature grid fine enough for linear interpolation, with the "
+                       "polynomial coefficients) and OUT/firmware/<unit>/ (C header, PX4 "
+                       ".params, ArduPilot .parm, test vectors) plus the reference C sources.")
+    p.add_argument("calibrations", nargs="+", help="calibration files (thermocal fit)")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--params", default=None, help="params.yaml (tables section)")
+    p.add_argument("--grid-step", type=float, default=None,
+                   help="coarsest table step, °C (refined to meet tables.interp_tolerance)")
+    p.set_defaults(func=cmd_export)

@@ -142,3 +142,17 @@ def test_ardupilot_parm_reapplied_like_ardupilot(cal, exported):
                                                rel=1e-6)
     assert summary["ardupilot"]["errors"]["gyro_max_rads"] < 1e-6
     assert any("compass: no temperature model" in n for n in summary["ardupilot"]["notes"])
+
+
+def test_export_command(cal, tmp_path, capsys):
+    from pipeline.cli import main
+
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(cal.to_dict()))
+    assert main(["export", str(path), "-o", str(tmp_path / "x"), "--grid-step", "2"]) == 0
+    assert "interpolation error gyro" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "x" / "tables" / "EXP-01.json").read_text())
+    assert doc["sensors"]["gyro"]["grid"]["step_c"] <= 2.0
+    assert (tmp_path / "x" / "firmware" / "thermocal_apply.c").exists()
+    assert main(["export", str(tmp_path / "missing.json"), "-o", str(tmp_path / "y")]) == 2
+    assert "calibration file not found" in capsys.readouterr().err
