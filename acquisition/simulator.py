@@ -147,8 +147,12 @@ def _random_attitude(rng: np.random.Generator, max_tilt_deg: float) -> Rotation:
     return Rotation.from_euler("z", yaw) * tilt_rot
 
 
-def attitude_track(n: int, dt: float, motion: dict, rng: np.random.Generator):
-    """Attitudes R (body → world), body rates (rad/s) and a moving flag per sample."""
+def attitude_track(n: int, dt: float, motion: dict, rng: np.random.Generator,
+                   start: Rotation | None = None):
+    """Attitudes R (body → world), body rates (rad/s) and a moving flag per sample.
+
+    ``start``: attitude of the first hold (default random), so a track can be
+    generated in pieces that join (``acquisition.virtual_rig``)."""
     if motion["mode"] == "still":
         r, p, y = np.deg2rad(motion["still_attitude_deg"])
         rot = Rotation.from_euler("ZYX", [y, p, r])
@@ -160,7 +164,7 @@ def attitude_track(n: int, dt: float, motion: dict, rng: np.random.Generator):
     quats = np.empty((n, 4))
     omega = np.zeros((n, 3))
     moving = np.zeros(n, bool)
-    cur = _random_attitude(rng, motion["max_tilt_deg"])
+    cur = _random_attitude(rng, motion["max_tilt_deg"]) if start is None else start
     i = 0
     while i < n:
         hold = max(1, int(rng.uniform(*motion["hold_s"]) / dt))
