@@ -45,6 +45,9 @@ when both targets are met (or on Ctrl-C, keeping everything).
 :func:`run_virtual_sweep` runs a sweep on the virtual rig (simulated chamber
 server + :class:`SimulatedRecorder` units whose temperature follows the
 simulated air with a first-order lag), time-accelerated or on a virtual clock.
+The units are the simulator's (:mod:`acquisition.simulator` physics through
+:mod:`acquisition.virtual_rig`); :func:`acquisition.virtual_rig.run_virtual_chamber_sweep`
+records them over a virtual CAN bus with the real recorder instead.
 """
 from __future__ import annotations
 
@@ -947,128 +950,96 @@ class DryerFreezerSession:
 
 
 class SimulatedRecorder:
-    """Virtual units for the virtual rig: die temperature follows ``air_c()`` with a lag.
+    """Virtual units without CAN: the simulator's units written straight to samples files.
 
+    The units are :class:`acquisition.virtual_rig.LiveUnit` (the sensor model,
+    error parameters and thermal behaviour of :mod:`acquisition.simulator`:
+    unit k is the unit of ``simulate_unit(config, seed + k)``), on one fixture
+    (:class:`~acquisition.virtual_rig.LiveUnits`); the die follows ``air_c()``
+    with a lag drawn per unit from ``tau_s`` and self-heats by ``self_heat_c``.
     Passive: samples (``rate_hz`` on the run clock) are generated up to
     ``clock.now()`` whenever :meth:`status` or :meth:`stop` is called, so it
-    needs no thread and is deterministic on a :class:`VirtualClock`.  ``stop()``
-    writes one samples file per unit (``samples/<unit_id>.parquet`` as the CAN
-    recorder does, the samples
-    contract, with ``chamber_c``) and returns their paths and the units' truth
-    (bias = b0 + b1 (T - 25 °C) per axis, thermal lag).  ``motion="swing"``
-    changes each unit's attitude every few seconds (orientation coverage).
+    needs no thread and is deterministic on a :class:`VirtualClock`.
+    ``stop()`` writes one samples file per unit (``samples/<unit_id>.parquet``
+    as the CAN recorder does, the samples contract, with ``chamber_c``) and
+    returns their paths and each unit's truth (seed, thermal lag, the
+    simulator's error parameters).  ``motion="swing"``: holds of about
+    ``hold_s`` at random attitudes joined by rotations (orientation coverage);
+    ``"still"``: level.  :func:`acquisition.virtual_rig.run_virtual_chamber_sweep`
+    records the same units over CAN instead.
     """
 
     def __init__(self, unit_ids: list[str], air_c: Callable[[], float], clock, out_dir,
                  rate_hz: float = 1.0, seed: int = 0, tau_s: tuple[float, float] = (90.0, 180.0),
-                 self_heat_c: float = 1.5, motion: str = "still", hold_s: float = 5.0):
+                 self_heat_c: float = 1.5, motion: str = "still", hold_s: float = 5.0,
+                 config: dict | None = None):
+        from .virtual_rig import LiveUnit, LiveUnits
+
         self.unit_ids = list(unit_ids)
-        self.air_c = air_c
-        self.clock = clock
         self.out_dir = Path(out_dir)
-        self.dt = 1.0 / rate_hz
-        self.motion = motion
-        self.hold_s = hold_s
-        rng = np.random.default_rng(seed)
-        self.rng = rng
-        n = len(self.unit_ids)
-        self.tau = rng.uniform(*tau_s, n)
-        self.self_heat = self_heat_c
-        self.gyro_b0 = rng.uniform(-0.01, 0.01, (n, 3))
-        self.gyro_b1 = rng.uniform(-2e-4, 2e-4, (n, 3))
-        self.acc_b0 = rng.uniform(-0.2, 0.2, (n, 3))
-        self.acc_b1 = rng.uniform(-3e-3, 3e-3, (n, 3))
-        self.mag_b0 = rng.uniform(-20, 20, (n, 3))
-        self.mag_b1 = rng.uniform(-0.05, 0.05, (n, 3))
-        self.field = np.array([0.0, 25.0, -43.3])
-        self._att = [self._random_rot() for _ in range(n)]
-        self._next_move = np.full(n, self.hold_s)
-        self.die = None
-        self._t = None
-        self._air_prev = None
-        self._rows: list[list] = [[] for _ in range(n)]
+        taus = np.random.default_rng(seed).uniform(*tau_s, len(self.unit_ids))
+        units = []
+        for k, uid in enumerate(self.unit_ids):
+            cfg = copy.deepcopy(config or {})
+            cfg.setdefault("thermal", {}).update(die_tau_s=float(taus[k]),
+                                                  self_heat_c=float(self_heat_c))
+            cfg["rate_hz"] = float(rate_hz)
+            units.append(LiveUnit(uid, seed + k, cfg))
+        moves = [max(1.0, 2.0 / rate_hz), max(2.0, 4.0 / rate_hz)]
+        self.live = LiveUnits(units, air_c, clock, rate_hz=rate_hz, seed=seed,
+                              motion={"mode": motion, "hold_s": [0.5 * hold_s, 1.5 * hold_s],
+                                      "move_s": moves})
+        self._chunks: list[list[dict]] = [[] for _ in self.unit_ids]
+        self._last: list[dict | None] = [None] * len(self.unit_ids)
         self.running = False
 
-    def _random_rot(self) -> np.ndarray:
-        q = self.rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        w, x, y, z = q
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    def _take(self, chunks: dict[str, dict]) -> None:
+        for k, uid in enumerate(self.unit_ids):
+            if uid in chunks:
+                self._chunks[k].append(chunks[uid])
+                self._last[k] = chunks[uid]
 
     def start(self) -> None:
-        air = float(self.air_c())
-        self._t = self.clock.now()
-        self.t0 = self._t
-        self._air_prev = air
-        self.die = np.full(len(self.unit_ids), air + self.self_heat)
+        self._take(self.live.start())
         self.running = True
 
-    def _advance(self) -> None:
-        if not self.running:
-            return
-        now = self.clock.now()
-        air_now = float(self.air_c())
-        t_a, air_a = self._t, self._air_prev
-        span = now - t_a
-        g_world = np.array([0.0, 0.0, GRAVITY])
-        while self._t + self.dt <= now + 1e-9:
-            t = self._t + self.dt
-            frac = (t - t_a) / span if span > 0 else 1.0
-            air = air_a + (air_now - air_a) * frac
-            self.die += (air + self.self_heat - self.die) * (1 - np.exp(-self.dt / self.tau))
-            for k in range(len(self.unit_ids)):
-                if self.motion == "swing" and t - self.t0 >= self._next_move[k]:
-                    self._att[k] = self._random_rot()
-                    self._next_move[k] = t - self.t0 + self.hold_s * self.rng.uniform(0.5, 1.5)
-                R = self._att[k]                 # body -> world
-                dT = self.die[k] - 25.0
-                temp = self.die[k] + self.rng.normal(0, 0.02)
-                gyro = self.gyro_b0[k] + self.gyro_b1[k] * dT + self.rng.normal(0, 2e-3, 3)
-                acc = R.T @ g_world + self.acc_b0[k] + self.acc_b1[k] * dT \
-                    + self.rng.normal(0, 0.01, 3)
-                mag = R.T @ self.field + self.mag_b0[k] + self.mag_b1[k] * dT \
-                    + self.rng.normal(0, 0.1, 3)
-                self._rows[k].append([t - self.t0, temp, *gyro, *acc, *mag, air])
-            self._t = t
-        # air at the last generated sample, the start of the next interpolation
-        self._air_prev = air_a + (air_now - air_a) * ((self._t - t_a) / span) if span > 0 \
-            else air_now
-
     def status(self) -> dict[str, dict]:
-        self._advance()
+        if self.running:
+            self._take(self.live.advance())
         out = {}
         for k, uid in enumerate(self.unit_ids):
-            if self._rows[k]:
-                r = self._rows[k][-1]
-                out[uid] = {"temp_c": r[1], "time_s": r[0], "accel": r[5:8],
-                            "samples": len(self._rows[k])}
+            last = self._last[k]
+            if last is not None:
+                out[uid] = {"temp_c": float(last["temp_c"][-1]), "time_s": float(last["time_s"][-1]),
+                            "accel": last["accel"][-1].tolist(),
+                            "samples": sum(len(c["k"]) for c in self._chunks[k])}
         return out
 
     def stop(self) -> dict:
         import pandas as pd
-        self._advance()
+        if self.running:
+            self._take(self.live.advance())
         self.running = False
-        cols = ["time_s", "temp_c", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y",
-                "accel_z", "mag_x", "mag_y", "mag_z", "chamber_c"]
-        files = {}
+        files, counts = {}, {}
         for k, uid in enumerate(self.unit_ids):
-            if not self._rows[k]:
+            counts[uid] = sum(len(c["k"]) for c in self._chunks[k])
+            if not counts[uid]:
                 continue
-            df = pd.DataFrame(self._rows[k], columns=cols)
-            df.insert(1, "unit_id", uid)
+            cat = {key: np.concatenate([c[key] for c in self._chunks[k]])
+                   for key in ("time_s", "temp_c", "gyro", "accel", "mag", "chamber_c")}
+            df = pd.DataFrame({"time_s": cat["time_s"], "unit_id": uid, "temp_c": cat["temp_c"]})
+            for sensor in ("gyro", "accel", "mag"):
+                for j, axis in enumerate("xyz"):
+                    df[f"{sensor}_{axis}"] = cat[sensor][:, j]
+            df["chamber_c"] = cat["chamber_c"]
             files[uid] = str(write_samples(df, self.out_dir / "samples" / f"{uid}.parquet"))
-        truth = {uid: {"tau_s": float(self.tau[k]), "self_heat_c": self.self_heat, "t_ref_c": 25.0,
-                       "gyro_bias_rad_s": self.gyro_b0[k].tolist(),
-                       "gyro_slope_rad_s_per_c": self.gyro_b1[k].tolist(),
-                       "accel_bias_m_s2": self.acc_b0[k].tolist(),
-                       "accel_slope_m_s2_per_c": self.acc_b1[k].tolist(),
-                       "mag_hard_iron_ut": self.mag_b0[k].tolist(),
-                       "mag_hard_iron_slope_ut_per_c": self.mag_b1[k].tolist()}
-                 for k, uid in enumerate(self.unit_ids)}
-        return {"kind": "simulated", "files": files, "truth": truth,
-                "samples": {u: len(r) for u, r in zip(self.unit_ids, self._rows)}}
+        truth = {}
+        for u in self.live.units:
+            th = u.cfg["thermal"]
+            truth[u.unit_id] = {"seed": u.seed, "tau_s": th["die_tau_s"],
+                                "self_heat_c": th["self_heat_c"], "t_ref_c": u.cfg["t_ref_c"],
+                                "errors": u.errors}
+        return {"kind": "simulated", "files": files, "truth": truth, "samples": counts}
 
 
 DEMO_PROFILE = {

@@ -311,7 +311,10 @@ def test_virtual_sweep_demo_profile_is_deterministic(tmp_path):
     assert df["temp_c"].max() > 80 and df["temp_c"].min() < -35     # the units followed the air
     assert df["chamber_c"].max() == pytest.approx(85.0, abs=0.5)
     truth = a["recorder"]["truth"]["SIM0001"]
-    assert 90 <= truth["tau_s"] <= 180 and len(truth["gyro_slope_rad_s_per_c"]) == 3
+    assert 90 <= truth["tau_s"] <= 180
+    # the simulator's unit of seed 0 (one sensor model: acquisition.simulator)
+    from acquisition.simulator import unit_errors
+    assert truth["seed"] == 0 and truth["errors"] == unit_errors({}, 0)[1]
 
 
 def test_stability_waits_for_the_units_not_just_the_air(tmp_path):
