@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 PNG_DPI = 96
 
 # Colours used consistently across figures (colour-blind-safe Okabe–Ito set).
-COLORS = {"heating": "#D55E00", "cooling": "#0072B2", "linear": "#009E73",
+COLORS = {"heating": "#D55E00", "cooling": "#0072B2", "steady": "#888888", "linear": "#009E73",
           "parabolic": "#CC79A7", "cubic": "#000000", "model": "#000000", "chosen": "#000000",
           "raw": "#999999",
           "calibrated": "#0072B2", "fit": "#D55E00", "limit": "#D55E00",

@@ -53,7 +53,7 @@ def thermal_figure(sensor: str, th: dict):
     for row, name in zip(grid, axes_names):
         d = th["per_axis"][name]
         ax0, ax1, ax2 = row
-        for branch in ("heating", "cooling"):
+        for branch in ("heating", "cooling", "steady"):
             b = d.get(branch) or {}
             if len(b.get("temp_c") or []):
                 ax0.plot(b["temp_c"], b["value"], "o", ms=3.5, color=COLORS[branch],
@@ -73,11 +73,11 @@ def thermal_figure(sensor: str, th: dict):
         ax0.legend(fontsize=7.5, loc="best")
         ax0.grid(alpha=.3)
         res = d.get("residual") or {}
-        for branch in ("heating", "cooling"):
+        for branch in ("heating", "cooling", "steady"):
             b = res.get(branch) or {}
             if len(b.get("temp_c") or []):
-                ax1.plot(b["temp_c"], b["value"], "o-", ms=3, lw=.8, color=COLORS[branch],
-                         label=branch)
+                ax1.plot(b["temp_c"], b["value"], "o" if branch == "steady" else "o-", ms=3,
+                         lw=.8, color=COLORS[branch], label=branch)
         ax1.axhline(0, color="k", lw=.7)
         ax1.set_title(f"{sensor} {name}: residual after compensation "
                       f"(RMS {fmt(d.get('residual_rms'), 2)} {unit})")
@@ -183,6 +183,14 @@ def heading_figure(hd: dict):
 def acquisition_figure(acq: dict):
     s = acq["series"]
     t = _a(s["time_s"])
+    starts = [b for b in (s.get("recording_starts_s") or []) if b > 0]
+
+    def broken(tt, y):
+        """Lines do not join one recording's end to the next one's start."""
+        tt, y = _a(tt), _a(y)
+        cut = np.searchsorted(tt, starts)
+        return np.insert(tt, cut, np.nan), np.insert(y, cut, np.nan)
+
     scale, tunit = (60.0, "min") if t.size and t[-1] > 600 else (1.0, "s")
     rows = [k for k in ("temp_c", "temp_rate_c_per_min", "sample_rate_hz") if len(s.get(k) or [])]
     fig, axs = plt.subplots(len(rows), 1, figsize=(11, 2.5 * len(rows) + .5), sharex=True,
@@ -190,27 +198,26 @@ def acquisition_figure(acq: dict):
     fig.suptitle("Acquisition: temperature and rates versus time", fontsize=13, weight="bold")
     for ax, key in zip(axs[:, 0], rows):
         if key == "temp_c":
-            ax.plot(t / scale, s["temp_c"], color=COLORS["heating"], lw=1.2,
-                    label="unit temperature")
+            x, y = broken(t, s["temp_c"])
+            ax.plot(x / scale, y, color=COLORS["heating"], lw=1.2, label="unit temperature")
             if len(s.get("chamber_c") or []):
-                ax.plot(t / scale, s["chamber_c"], color="#777", lw=1, ls="--",
-                        label="chamber / air")
+                x, y = broken(t, s["chamber_c"])
+                ax.plot(x / scale, y, color="#777", lw=1, ls="--", label="chamber / air")
             ax.set_ylabel("temperature (°C)")
             ax.set_title("temperature")
         elif key == "temp_rate_c_per_min":
-            ax.plot(t / scale, s[key], color=COLORS["cooling"], lw=1.1,
-                    label="dT/dt (smoothed)")
+            x, y = broken(t, s[key])
+            ax.plot(x / scale, y, color=COLORS["cooling"], lw=1.1, label="dT/dt (smoothed)")
             ax.axhline(0, color="k", lw=.6)
             ax.set_ylabel("rate (°C/min)")
             ax.set_title("temperature rate of change")
         else:
-            tr = _a(s.get("sample_rate_time_s") or s["time_s"])
-            ax.plot(tr / scale, s[key], color=COLORS["linear"], lw=1.1, label="sample rate")
+            x, y = broken(s.get("sample_rate_time_s") or s["time_s"], s[key])
+            ax.plot(x / scale, y, color=COLORS["linear"], lw=1.1, label="sample rate")
             ax.set_ylabel("rate (Hz)")
             ax.set_title("sample rate (dips = dropped frames)")
-        for b in s.get("recording_starts_s") or []:
-            if b > 0:
-                ax.axvline(b / scale, color="#aaa", lw=.8, ls=":")
+        for b in starts:
+            ax.axvline(b / scale, color="#aaa", lw=.8, ls=":")
         ax.grid(alpha=.3)
         ax.legend(fontsize=8, loc="upper right")
     axs[-1, 0].set_xlabel(f"time ({tunit})")
