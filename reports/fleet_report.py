@@ -71,7 +71,7 @@ def yield_figure(data: dict):
         ax.barh(names, [reasons[k] for k in names], color=COLORS["fail"], label="failed units")
     else:
         ax.text(.5, .5, "no failures", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel("units")
+    ax.set_xlabel("number of units")
     ax.set_ylabel("failure reason")
     ax.set_title(f"Yield {fmt(100 * float(data.get('yield') or 0), 3)} % "
                  f"({data.get('n_pass')} of {data.get('n_units')} units pass): failures by reason")

@@ -146,6 +146,54 @@ def figure_titles_ok(html: str) -> None:
     assert all(re.search(r'alt="[^"]+"', tag) for tag in re.findall(r"<img[^>]*>", html))
 
 
+# Axis labels without a unit in parentheses are allowed only for these categories/counts.
+UNITLESS_LABELS = {"run", "failure reason", "number of units", "data of run",
+                   "calibration of run"}
+
+
+def _audit_figure(fig, where: str) -> list[str]:
+    """Every drawn axes: a title, axis labels with units, a legend when it shows data."""
+    problems = []
+    suptitle = fig.get_suptitle()
+    for ax in fig.axes:
+        if not ax.axison or ax.get_label() == "<colorbar>":
+            continue
+        tag = f"{where}: axes '{ax.get_title() or '?'}'"
+        if not (ax.get_title() or suptitle):
+            problems.append(f"{tag} has no title")
+        for name, label in (("x", ax.get_xlabel()), ("y", ax.get_ylabel())):
+            if not label and name == "x" and any(a is not ax and a.get_shared_x_axes().joined(a, ax)
+                                                  for a in fig.axes):
+                continue                      # shared x axis: labelled on the bottom panel
+            if not label:
+                problems.append(f"{tag} has no {name} label")
+            elif "(" not in label and label not in UNITLESS_LABELS:
+                problems.append(f"{tag}: {name} label '{label}' states no unit")
+        has_data = any(len(ln.get_xdata()) > 2 for ln in ax.lines) or ax.collections \
+            or ax.images or ax.patches
+        if has_data and ax.get_legend() is None:
+            problems.append(f"{tag} shows data without a legend")
+    return problems
+
+
+@pytest.fixture(scope="module", autouse=True)
+def figure_audit():
+    """Audit every figure the reports draw in this module (collected per report)."""
+    import reports.page as page
+
+    problems: list[str] = []
+    orig = page.FigureSink.add
+
+    def add(self, fig, alt, caption=None):
+        problems.extend(_audit_figure(fig, alt))
+        return orig(self, fig, alt, caption)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(page.FigureSink, "add", add)
+    yield problems
+    mp.undo()
+
+
 # ----------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def unit(tmp_path_factory):
@@ -227,7 +275,7 @@ def unit_cli(unit):
     return {"rec": rec, "cal": cal_path, "out": out}
 
 
-def test_unit_report_html_and_pdf_in_browser(unit_cli, tmp_path):
+def test_unit_report_html_and_pdf_in_browser(unit_cli, tmp_path, figure_audit):
     html_path, pdf_path = unit_cli["out"] / "unit.html", unit_cli["out"] / "unit.pdf"
     data = json.loads((unit_cli["out"] / "unit.json").read_text())
     # the CLI found the truth file beside the recording
@@ -244,6 +292,7 @@ def test_unit_report_html_and_pdf_in_browser(unit_cli, tmp_path):
     assert pdf.startswith(b"%PDF") and n + 1 <= pages <= n + 3     # summary page(s) + figures
     probe = open_in_browser(html_path, tmp_path)
     assert_page_ok(probe, n)
+    assert not figure_audit, figure_audit
 
 
 def test_failed_unit_lists_reasons_and_calibration_dict_still_renders(unit, tmp_path):
@@ -268,7 +317,7 @@ def test_failed_unit_lists_reasons_and_calibration_dict_still_renders(unit, tmp_
 
 
 # ----------------------------------------------------------------------------- fleet report
-def test_fleet_report_in_browser_with_sortable_failed_table(fleet, tmp_path):
+def test_fleet_report_in_browser_with_sortable_failed_table(fleet, tmp_path, figure_audit):
     cals, params = fleet
     data = fleet_report_data(cals, params, title="Test fleet")
     json.dumps(data, allow_nan=False)
@@ -299,10 +348,11 @@ def test_fleet_report_in_browser_with_sortable_failed_table(fleet, tmp_path):
     act = probe["actions"]
     ids = sorted(f["unit_id"] for f in data["failed"])
     assert act["asc"] == ids and act["desc"] == ids[::-1]
+    assert not figure_audit, figure_audit
 
 
 # ----------------------------------------------------------------------------- drift report
-def test_drift_report_two_runs_with_cross_apply(tmp_path):
+def test_drift_report_two_runs_with_cross_apply(tmp_path, figure_audit):
     params = load_params(None)
     cals, samples = [], {}
     for run in (0, 1):
@@ -328,6 +378,7 @@ def test_drift_report_two_runs_with_cross_apply(tmp_path):
     n = assert_self_contained(html)
     figure_titles_ok(html)
     assert_page_ok(open_in_browser(html_path, tmp_path), n)
+    assert not figure_audit, figure_audit
 
 
 # ----------------------------------------------------------------------------- CLI
