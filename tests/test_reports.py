@@ -441,3 +441,34 @@ def test_drift_report_from_a_fleet_store_drift_document(tmp_path):
     assert assert_self_contained(html) == 4   # gyro, mag parameters; heading, gyro-bias maps
     data = drift_report_data(doc)
     assert data["parameters"][1]["sigma"] is None
+
+
+def test_reports_from_the_fleet_store(tmp_path, capsys):
+    """`report fleet --store` and `report drift --store` render pipeline.fleet's store."""
+    from pipeline.cli import main
+
+    cals = []
+    for run in (0, 1):
+        df, _ = simulate_unit({"unit_id": "ST001", **SHORT}, seed=21, run=run)
+        rec = tmp_path / "raw" / "ST001" / f"run{run}.parquet"
+        write_samples(df, rec)
+        cal = tmp_path / "cal" / f"run{run}.json"
+        assert main(["fit", str(rec), "-o", str(cal)]) == 0
+        cals.append(str(cal))
+    store = tmp_path / "store"
+    assert main(["fleet", "add", str(store), *cals]) == 0
+    assert main(["report", "fleet", "--store", str(store), "-o", str(tmp_path / "f.html"),
+                 "--json", str(tmp_path / "f.json")]) == 0
+    assert json.loads((tmp_path / "f.json").read_text())["n_units"] == 1
+    assert main(["report", "drift", "--store", str(store), "--unit", "ST001",
+                 "--base", str(tmp_path), "-o", str(tmp_path / "d.html"),
+                 "--json", str(tmp_path / "d.json")]) == 0
+    d = json.loads((tmp_path / "d.json").read_text())
+    assert d["format"] == "thermocal.report.drift" and len(d["runs"]) == 2
+    assert len(d["cross_apply"]) == 2 and all(r["heading_rms_deg"] is not None
+                                              for r in d["cross_apply"])
+    html = (tmp_path / "d.html").read_text(encoding="utf-8")
+    assert assert_self_contained(html) >= 3
+    capsys.readouterr()
+    assert main(["report", "drift", "--store", str(store), "-o", str(tmp_path / "x.html")]) == 2
+    assert "--unit" in capsys.readouterr().err
