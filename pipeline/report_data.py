@@ -17,6 +17,7 @@ Unit report dict (``thermocal.report.unit``, version 1)::
     summary:  pass, reasons [str], t_ref_c, validity_range_c [lo, hi], sensors [str],
               recordings [str], models [{sensor, model, evidence}],
               checks [{sensor, check, value, limit, pass}]
+    thermal_notes [str]: why a sensor's temperature section is missing
     thermal:  {sensor: {unit, axes [str], note, per_axis: {axis: {
                  heating|cooling|steady: {temp_c [..], value [..]}   binned medians
                  fits: {linear|parabolic|cubic|model: {temp_c [..], value [..]}}
@@ -663,8 +664,14 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
                     "t_ref_c": cal.t_ref_c, "validity_range_c": cal.temp_range_c,
                     "sensors": cal.sensors, "recordings": recs, "models": models,
                     "checks": checks},
-        "thermal": {}}
-    if T is not None and mask is not None and mask.sum() > 50:
+        "thermal": {}, "thermal_notes": []}
+    notes = data["thermal_notes"]
+    if T is None:
+        notes.append("no temperature column: no temperature models")
+    elif mask is None or mask.sum() <= 50:
+        notes.append(f"only {0 if mask is None else int(mask.sum())} static samples: too few to "
+                     "show bias versus temperature")
+    else:
         if cal.gyro is not None and gyro is not None:
             data["thermal"]["gyro"] = gyro_section(cal, t, T, gyro, mask)
         if cal.accel is not None and accel is not None:
@@ -675,7 +682,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
                     f"bias(T) ({a.method}, fitted jointly with scale and cross-axis)",
                     f"bias(T) order {len(a.bias_coeffs[0]) - 1}, joint fit")
             except FitError as exc:
-                data["thermal"]["accel_note"] = str(exc)
+                notes.append(f"accelerometer bias versus temperature not shown: {exc}")
         if cal.mag is not None and mag is not None:
             mc = cal.mag
             try:
@@ -684,8 +691,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
                     lambda TT: mc.offsets(TT), "hard-iron offsets(T)",
                     f"offsets(T) order {len(mc.offset_poly[0]) - 1}")
             except FitError as exc:
-                data["thermal"]["mag_note"] = str(exc)
-    data["thermal"] = {k: v for k, v in data["thermal"].items() if not k.endswith("_note")}
+                notes.append(f"magnetometer offsets versus temperature not shown: {exc}")
     if cal.mag is not None and mag is not None:
         acc_body = cal.accel.correct(accel, T) if (cal.accel is not None and accel is not None) \
             else None

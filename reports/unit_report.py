@@ -402,8 +402,9 @@ def render_unit_report(data: dict, pdf=None) -> str:
     if data.get("note"):
         sections[0] = ("summary", "Summary", sections[0][2] + no_data(data["note"]))
     thermal = data.get("thermal") or {}
-    if thermal:
-        parts = []
+    tnotes = "".join(no_data(n) for n in data.get("thermal_notes") or [])
+    if thermal or tnotes:
+        parts = [tnotes] if tnotes else []
         for sensor, th in thermal.items():
             parts.append(f"<h3>{esc(SENSOR_TITLES.get(sensor, sensor))}</h3>")
             parts.append(_thermal_table(sensor, th))

@@ -472,3 +472,19 @@ def test_reports_from_the_fleet_store(tmp_path, capsys):
     capsys.readouterr()
     assert main(["report", "drift", "--store", str(store), "-o", str(tmp_path / "x.html")]) == 2
     assert "--unit" in capsys.readouterr().err
+
+
+def test_unit_without_temperature_or_gyro_says_what_is_missing(tmp_path):
+    df, _ = simulate_unit({"unit_id": "NT001", **SHORT, "thermal": {"profile": "constant"}},
+                          seed=4)
+    df = df.drop(columns=["temp_c", "chamber_c", "gyro_x", "gyro_y", "gyro_z"])
+    params = load_params(None)
+    cal = fit_unit(df, params)
+    data = unit_report_data(cal, df, params)
+    assert data["thermal"] == {} and "no temperature" in data["thermal_notes"][0]
+    assert "temp_c" not in data["acquisition"]["series"]
+    assert data["magnetic"]["heading"]["methods"]["12-parameter"]["rms_deg"] is not None
+    p = tmp_path / "nt.html"
+    write_unit_report(data, p)
+    html = p.read_text(encoding="utf-8")
+    assert "no temperature column" in html and assert_self_contained(html) >= 4
