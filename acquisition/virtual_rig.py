@@ -76,6 +76,16 @@ RIG_PROFILE = {
         {"setpoint_c": 25.0, "soak_s": 60.0},
     ],
 }
+# a short sweep for tests and `thermocal demo --quick`: die about -5..53 °C, ~1,500 s
+QUICK_PROFILE = {
+    "name": "virtual-rig-quick-50-m8",
+    "poll_s": 30.0,
+    "stability": {"pv_tolerance_c": 0.5, "unit_slope_c_per_min": 0.3, "slope_window_s": 90.0},
+    "steps": [
+        {"setpoint_c": 50.0, "soak_s": 60.0},
+        {"setpoint_c": -8.0, "soak_s": 60.0},
+    ],
+}
 RIG_PHYSICS = {"start_c": 22.0, "lag_s": 60.0, "max_rate_c_per_min": 8.0}
 
 
@@ -466,10 +476,11 @@ def run_virtual_chamber_sweep(out_dir, n_units: int = 3, seed: int = 1, profile=
     prof = Profile.load(profile if profile is not None else RIG_PROFILE)
     rig = Rig.load(virtual_rig(int(n_units)))
     clock = clock or VirtualClock()
-    rates = {**RATES, **(rates or {})}
+    rates = {**{k: min(v, float(rate_hz)) for k, v in RATES.items()}, **(rates or {})}
     units = fixture_units(int(n_units), seed, {**(config or {}), "rate_hz": float(rate_hz)})
     nodes = {k: u.unit_id for k, u in enumerate(units)}
-    channel = f"thermocal-virtual-rig-{uuid.uuid4().hex[:12]}"
+    # the trailing number is the BLF channel (python-can channel2int): keep it small
+    channel = f"thermocal-rig-{uuid.uuid4().hex[:12]}-vcan0"
     rec_rig = {"interface": "virtual", "channel": channel, "units": nodes, "raw_log": raw_log,
                "flush_interval_s": 0.05, "min_free_mb": 50,
                # wall-time silence check; simulated time runs in bursts on a virtual clock
