@@ -13,6 +13,8 @@ Usage:  .venv/bin/python bench/bench_fleet.py [--units 10 50 200] [--scaling-uni
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import shutil
 import sys
@@ -56,15 +58,24 @@ def run_pipeline(raw: Path, out: Path, workers: int, params: dict) -> dict:
     lay = Layout(raw, raw.parent / "validation", out)
     ex = {"workers": workers, "scheduler": None}
     times = {}
+    c0 = _cpu()
     t0 = time.perf_counter()
     for name in STAGES:
         t = time.perf_counter()
-        res = run_stage(name, lay, params, ex)
+        with contextlib.redirect_stdout(io.StringIO()):   # the stages' own one-line summaries
+            res = run_stage(name, lay, params, ex)
         times[name] = time.perf_counter() - t
         if res["failed"]:
             raise SystemExit(f"{name}: units failed: {res['failed']}")
     times["total"] = time.perf_counter() - t0
+    times["cpu"] = _cpu() - c0
     return times
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and its finished children (the worker processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def main() -> int:
@@ -88,7 +99,8 @@ def main() -> int:
     try:
         rows = []
         print(f"\n## Scaling: {args.scaling_units} units, 150,000 samples each")
-        print(f"{'workers':>7} {'time (s)':>9} {'units/min':>10} " +
+        print(f"load average before: {os.getloadavg()[0]:.1f} (2 cores; others share them)")
+        print(f"{'workers':>7} {'time (s)':>9} {'units/min':>10} {'CPU s/unit':>10} " +
               " ".join(f"{s:>8}" for s in STAGES))
         base = None
         for w in (1, 2):
@@ -99,19 +111,24 @@ def main() -> int:
             upm = args.scaling_units / t["total"] * 60
             base = base or upm
             rows.append((w, t, upm))
-            print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} " +
+            print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} "
+                  f"{t['cpu'] / args.scaling_units:>10.2f} " +
                   " ".join(f"{t[s]:>8.1f}" for s in STAGES))
             shutil.rmtree(d, ignore_errors=True)
-        print(f"scaling ratio (2 workers / 1 worker): {rows[1][2] / rows[0][2]:.2f}")
+        print(f"scaling ratio (2 workers / 1 worker): {rows[1][2] / rows[0][2]:.2f}; "
+              f"2 free cores at the measured CPU cost would give "
+              f"{2 * 60 / (rows[1][1]['cpu'] / args.scaling_units):.0f} units/min")
         print("\n## Time versus number of units (2 workers)")
-        print(f"{'units':>6} {'time (s)':>9} {'s/unit':>7} {'units/min':>10} " +
-              " ".join(f"{s:>8}" for s in STAGES))
+        print(f"{'units':>6} {'time (s)':>9} {'s/unit':>7} {'units/min':>10} {'CPU s/unit':>10} "
+              f"{'load':>5} " + " ".join(f"{s:>8}" for s in STAGES))
         for n in args.units:
             d = work / f"n{n}"
             shutil.rmtree(d, ignore_errors=True)
             subset(pool, d / "raw", n)
+            load = os.getloadavg()[0]
             t = run_pipeline(d / "raw", d / "out", 2, params)
             print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} {n / t['total'] * 60:>10.1f} "
+                  f"{t['cpu'] / n:>10.2f} {load:>5.1f} "
                   + " ".join(f"{t[s]:>8.1f}" for s in STAGES))
             # re-run: nothing changed, every unit up to date
             if n == args.units[0]:
