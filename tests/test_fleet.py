@@ -146,3 +146,25 @@ def test_dask_cluster_runs_the_fleet_and_skips_a_failing_unit(cluster, tmp_path,
     s = json.loads((out / "fleet_summary.json").read_text())
     assert s["n_units"] == 2 and "BAD" in s["unit_errors"]
     assert np.isfinite(pd.read_csv(out / "fleet.csv")["gyro_bias_c0_x"]).all()
+
+
+def test_fleet_cli_add_show_export(runs, tmp_path, capsys):
+    cals, _, _ = runs
+    files = []
+    for k in "AB":
+        p = tmp_path / f"{k}.json"
+        p.write_text(json.dumps(cals[k].to_dict()))
+        files.append(str(p))
+    store = str(tmp_path / "fleet")
+    assert main(["fleet", "add", store, *files, "--batch", "lot1"]) == 0
+    assert "2 new row(s)" in capsys.readouterr().out
+    assert main(["fleet", "add", store, *files, "--batch", "lot1"]) == 0
+    assert "0 new row(s), 0 updated, 2 already stored" in capsys.readouterr().out
+    assert main(["fleet", "show", store]) == 0
+    assert "D1" in capsys.readouterr().out
+    assert main(["fleet", "export", store, "-o", str(tmp_path / "f.csv")]) == 0
+    assert set(pd.read_csv(tmp_path / "f.csv")["batch"]) == {"lot1"}
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["fleet", "add", store, str(bad)]) == 2
+    assert "not a thermocal calibration" in capsys.readouterr().err
