@@ -106,6 +106,7 @@ def sensor_forms(cal, with_mounting: bool = True) -> dict[str, dict]:
             "scale_coeffs": [[1.0, s]] * 3,
             "order": int(np.asarray(g.offset_poly).shape[1] - 1),
             "field_ut": _finite(g.field_ut, float("nan")) if g.field_ut is not None else None,
+            "dip_deg": _finite(g.dip_deg, 60.0) if g.dip_deg is not None else 60.0,
             "model": f"mag {g.method}: b = A (m - h(dT)) / (1 + s dT)"}
     rot = _mounting(cal) if with_mounting else None
     prep = dict((cal.gyro.temperature or {}) if cal.gyro is not None else {})
@@ -459,10 +460,14 @@ def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _heading_error(form_mag: dict, apply_fn, T, dirs_up) -> float:
-    """Max heading error (deg) of ``apply_fn`` against the full model, level ±30° tilts."""
+    """Max heading error (deg) of ``apply_fn`` against the full model, tilts up to ±30°.
+
+    The field is the one seen during calibration (magnitude and dip)."""
     from scipy.spatial.transform import Rotation
 
-    F, dip = (form_mag.get("field_ut") or 50.0), math.radians(60.0)
+    F = form_mag.get("field_ut") or 50.0
+    F = F if math.isfinite(F) else 50.0
+    dip = math.radians(form_mag.get("dip_deg", 60.0))   # the field the unit saw
     b_world = F * np.array([0.0, math.cos(dip), -math.sin(dip)])
     rots = [Rotation.from_euler("zyx", [h, p, r], degrees=True)
             for h in range(0, 360, 15) for p in (-30, 0, 30) for r in (-30, 0, 30)]

@@ -416,13 +416,20 @@ def parameter_drift(runs: pd.DataFrame) -> list[dict]:
     return out
 
 
-def _resolve(path: str, bases: list[Path]) -> Path | None:
+def _resolve(path: str, sha: str | None, bases: list[Path]) -> Path | None:
+    """The file recorded as ``path`` with content ``sha``: as is, or under one of ``bases``.
+
+    A file at that path whose SHA-256 differs (a newer run's recording) is not used.
+    """
+    from .config import file_sha256
+
     p = Path(path)
+    cands = [p] if p.is_absolute() else [b / p for b in bases]
     if p.is_absolute():
-        return p if p.exists() else None
-    for b in bases:
-        if (b / p).exists():
-            return b / p
+        cands += [b / p.name for b in bases]
+    for c in cands:
+        if c.is_file() and (not sha or file_sha256(c) == sha):
+            return c
     return None
 
 
@@ -430,7 +437,9 @@ def _load_run_data(row, bases: list[Path]):
     from .commands import read_recordings
 
     paths = json.loads(row["inputs"]) if isinstance(row.get("inputs"), str) else []
-    found = [_resolve(p, bases) for p in paths]
+    shas = str(row.get("inputs_sha256") or "").split(",")
+    shas = shas if len(shas) == len(paths) else [None] * len(paths)
+    found = [_resolve(p, s, bases) for p, s in zip(paths, shas)]
     if not paths or any(f is None for f in found):
         return None
     return read_recordings(found)
@@ -525,8 +534,9 @@ def drift_unit(runs: pd.DataFrame, *, cross_apply: bool = True,
         for j, (_, rb) in enumerate(runs.iterrows()):
             data = _load_run_data(rb, bases)
             if data is None:
-                notes.append(f"run {rb['run_id']}: recordings not found "
-                             f"({', '.join(json.loads(rb['inputs']) or ['none stored'])})")
+                notes.append(f"run {rb['run_id']}: recordings not found with their SHA-256 "
+                             f"({', '.join(json.loads(rb['inputs']) or ['none stored'])}); "
+                             "pass --base FOLDER where they are kept")
                 continue
             static = _static_mask(data, cals[j])
             for i in range(len(runs)):

@@ -168,3 +168,25 @@ def test_fleet_cli_add_show_export(runs, tmp_path, capsys):
     bad.write_text("{}")
     assert main(["fleet", "add", store, str(bad)]) == 2
     assert "not a thermocal calibration" in capsys.readouterr().err
+
+
+def test_cross_apply_never_uses_another_runs_recording(runs, tmp_path):
+    import copy
+    import shutil
+
+    cals, paths, _ = runs
+    rows = []
+    for k in "AB":
+        d = copy.deepcopy(cals[k].to_dict())
+        dst = tmp_path / k / "sweep.parquet"
+        dst.parent.mkdir()
+        shutil.copy(paths[k], dst)
+        d["provenance"]["inputs"][0]["path"] = str(dst)
+        rows.append(flatten_calibration(d))
+    shutil.copy(paths["C"], tmp_path / "B" / "sweep.parquet")   # B's file replaced by a newer run
+    store = FleetStore(tmp_path / "fleet")
+    store.append(rows)
+    doc = drift_study(store, "D1")
+    ids = [r["run_id"] for r in doc["runs"]]
+    assert [(r["cal_run"], r["data_run"]) for r in doc["cross_apply"]] == [(ids[1], ids[0])]
+    assert ids[1] in doc["cross_apply_note"] and "SHA-256" in doc["cross_apply_note"]
