@@ -65,7 +65,7 @@ RATES = {"mag_hz": 25.0, "temp_hz": 5.0}
 _CHUNK_KEY = {GYRO: "gyro", ACCEL: "accel", MAG: "mag"}
 LIVE_STREAM = 0x11FE                   # random stream of live runs (apart from simulate_unit's)
 
-# 3 units: die -7..58 °C, ~2,700 s of simulated time, ~220 k frames per unit at 25 Hz
+# the demo: die -7..58 °C, ~2,800 s of simulated time, ~225 k frames per unit at 25 Hz
 RIG_PROFILE = {
     "name": "virtual-rig-55-m10-25",
     "poll_s": 20.0,
@@ -157,8 +157,10 @@ class LiveUnit:
                 "mounting_quat": self.mounting.as_quat().tolist()}
 
     def generate(self, t: np.ndarray, air: np.ndarray, rot_fixture: Rotation,
-                 omega_fixture: np.ndarray, moving: np.ndarray, dt: float) -> dict:
-        """Readings at times ``t`` (s since power-on) with air temperature ``air`` (°C)."""
+                 omega_fixture: np.ndarray, moving: np.ndarray, dt: float,
+                 linear_accel: float | None = None) -> dict:
+        """Readings at times ``t`` (s since power-on) with air temperature ``air`` (°C);
+        ``linear_accel``: m/s² 1-sigma while moving (default the unit config's)."""
         n = len(t)
         th = self.cfg["thermal"]
         lagged = _first_order(air, dt, th["die_tau_s"], air[0] if self._die is None else self._die)
@@ -172,7 +174,7 @@ class LiveUnit:
         rot = rot_fixture * self.mounting
         omega = self.mounting.inv().apply(omega_fixture)
         fb = rot.inv().apply(np.array([0.0, 0.0, GRAVITY]))
-        lin = self.cfg["motion"]["linear_accel"]
+        lin = self.cfg["motion"]["linear_accel"] if linear_accel is None else linear_accel
         if lin:
             fb = fb + moving[:, None] * self.rng.normal(0, lin, (n, 3))
         bb = rot.inv().apply(self.b_world)
@@ -236,7 +238,8 @@ class LiveUnits:
         rot, omega, moving = self.track.take(len(k))
         out = {}
         for u in self.units:
-            chunk = u.generate(t, air, rot, omega, moving, self.dt)
+            chunk = u.generate(t, air, rot, omega, moving, self.dt,
+                               linear_accel=self.motion["linear_accel"])
             chunk["k"] = k
             out[u.unit_id] = chunk
         self.n = n_end

@@ -190,3 +190,20 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "reused" in text and "0 lost" in text and "raw CAN log" in text
     assert any(line.startswith("SIM0001") and "pass" in line for line in text.splitlines())
+
+
+def test_virtual_chamber_sweep_is_deterministic(tmp_path):
+    prof = {**QUICK_PROFILE, "poll_s": 60.0, "steps": [{"setpoint_c": 35.0, "soak_s": 60.0}],
+            "stability": {**QUICK_PROFILE["stability"], "slope_window_s": 120.0}}
+    runs = [run_virtual_chamber_sweep(tmp_path / name, n_units=2, seed=8, profile=prof,
+                                      rate_hz=5.0) for name in ("a", "b")]
+    (ra, sa), (rb, sb) = runs
+    assert ra["status"] == rb["status"] == "completed"
+    assert [(e["t_s"], e["event"]) for e in ra["events"]] == \
+        [(e["t_s"], e["event"]) for e in rb["events"]]
+    for uid in ("SIM0001", "SIM0002"):
+        da, db = read_samples(sa[uid]), read_samples(sb[uid])
+        assert len(da) == len(db) > 1000
+        assert np.allclose(da["time_s"], db["time_s"], atol=2e-6)     # µs stamps of the log
+        cols = ["temp_c", "gyro_x", "accel_y", "mag_z"]
+        assert da[cols].equals(db[cols])
