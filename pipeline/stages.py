@@ -662,8 +662,9 @@ def stage_validate(lay: Layout, params: dict, ex: dict, force: bool = False) -> 
 
 
 def _ensure_plot_dirs(lay: Layout) -> None:
-    for sub in ("bias", "heading"):
-        (lay.plots / sub).mkdir(parents=True, exist_ok=True)
+    """Declared outputs exist even when no unit produced a file (DVC requires them)."""
+    for d in (lay.plots / "bias", lay.plots / "heading", lay.metrics):
+        d.mkdir(parents=True, exist_ok=True)
 
 
 def _prune_files(folder: Path, keep: set, suffix: str) -> None:
@@ -783,6 +784,7 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False) -> dic
                 for k, v in (metrics.get(where) or {}).items():
                     flat[f"{where}_{k}" if where == "self" else k] = v
         rows.append(flatten_calibration(cal, flat, batch=str(fp.get("batch") or "")))
+    store.root.mkdir(parents=True, exist_ok=True)
     added = store.append(rows)
     n = store.export_csv(lay.out / "fleet.csv")
     summary = fleet_summary(store)
