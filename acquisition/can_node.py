@@ -20,8 +20,8 @@ API::
     sim.wait()       # until all frames are sent; sim.stop() ends early; context manager
     sim.frames_sent
 
-:func:`synthetic_samples` makes a plausible samples table with numpy (a
-stand-in for ``acquisition.simulator.simulate_unit``).  Virtual buses only
+:func:`synthetic_samples` makes a still unit on a temperature ramp with the
+simulator's sensor model.  Virtual buses only
 connect within one process.
 """
 from __future__ import annotations
@@ -249,24 +249,22 @@ def start_virtual_units(frames, channel: str = "thermocal-sim", *, speed: float 
 def synthetic_samples(unit_id: str = "SIM01", duration_s: float = 10.0, rate_hz: float = 200.0,
                       seed: int = 0, temp_start_c: float = 20.0,
                       temp_end_c: float = 30.0) -> pd.DataFrame:
-    """A samples table of a unit at rest while its temperature ramps (numpy only)."""
-    rng = np.random.default_rng(seed)
-    n = max(int(round(duration_s * rate_hz)), 1)
-    t = np.arange(n) / rate_hz
-    temp = temp_start_c + (temp_end_c - temp_start_c) * t / max(duration_s, 1e-9)
-    dT = temp - 25.0
-    bias_g = rng.normal(0, 0.002, 3)
-    bias_a = rng.normal(0, 0.02, 3)
-    df = pd.DataFrame({"time_s": t, "unit_id": unit_id, "temp_c": temp + rng.normal(0, 0.01, n)})
-    for j, c in enumerate(SENSORS["gyro"]):
-        df[c] = bias_g[j] + 1e-4 * dT + rng.normal(0, 0.003, n)
-    g = np.array([0.0, 0.0, GRAVITY])
-    for j, c in enumerate(SENSORS["accel"]):
-        df[c] = g[j] + bias_a[j] + 5e-4 * dT + rng.normal(0, 0.02, n)
-    field_ut = np.array([20.0, 0.0, -45.0]) + rng.normal(0, 1.0, 3)
-    for j, c in enumerate(SENSORS["mag"]):
-        df[c] = field_ut[j] + 0.01 * dT + rng.normal(0, 0.1, n)
-    return df
+    """A samples table of a unit at rest while its temperature ramps.
+
+    The project's one sensor model (:func:`acquisition.simulator.simulate_unit`,
+    unit ``seed``), held still while the air ramps from ``temp_start_c`` to
+    ``temp_end_c`` over ``duration_s``.
+    """
+    from acquisition.simulator import simulate_unit
+
+    ramp = abs(temp_end_c - temp_start_c) / max(duration_s / 60.0, 1e-9)   # °C/min
+    cfg = {"unit_id": unit_id, "duration_s": float(duration_s), "rate_hz": float(rate_hz),
+           "motion": {"mode": "still"},
+           "thermal": {"profile": "chamber", "die_tau_s": 0.0, "self_heat_c": 0.0,
+                       "chamber_steps": [[temp_start_c, ramp, 0.0],
+                                         [temp_end_c, ramp, max(duration_s, 1.0)]]}}
+    df, _ = simulate_unit(cfg, seed=seed)
+    return df.drop(columns=["chamber_c"])
 
 
 def start_simulated_rig(rig) -> VirtualRig:
