@@ -57,6 +57,7 @@ flagged silent within 2 s (status and an event).
 from __future__ import annotations
 
 import contextlib
+import copy
 import difflib
 import errno
 import json
@@ -89,6 +90,18 @@ RAW_LOG_FORMATS = ("blf", "asc", "none")
 # sections of a shared rig file that belong to other tools (chamber sweep runner)
 FOREIGN_SECTIONS = {"rig", "name", "chamber", "safety", "operator", "virtual", "profile", "notes"}
 _CHUNK_RE = re.compile(r"^(?:chunk-(\d{6})|seg-(\d{6})-(\d{6}))\.parquet$")
+
+
+def _blf_safe(msg):
+    """BLF stores the channel as uint16, taken from a channel name's trailing digits:
+    a name like "sim-12345678" would overflow it, so such frames go to channel 1."""
+    from can.util import channel2int
+
+    ch = channel2int(msg.channel)
+    if ch is not None and not 0 <= ch < 0xFFFF:
+        msg = copy.copy(msg)
+        msg.channel = None
+    return msg
 
 
 class RecorderError(ValueError):
@@ -923,6 +936,8 @@ class Recorder:
         wall = time.monotonic()
         if self._raw_writer is not None and (batch or final):
             for m in batch:
+                if self.rig.raw_log == "blf":
+                    m = _blf_safe(m)
                 self._raw_writer.on_message_received(m)
             if hasattr(self._raw_writer, "_flush"):
                 self._raw_writer._flush()     # BLF: close the current container

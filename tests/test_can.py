@@ -239,6 +239,21 @@ def test_virtual_rig_16_units_recorded_and_log_ingest_matches(tmp_path):
         pd.testing.assert_frame_equal(df, tables[uid], check_dtype=False)
 
 
+def test_blf_with_channel_name_ending_in_a_large_number(tmp_path):
+    data = frames(1, 0.2)
+    ch = f"sim-{os.getpid()}{int(time.time() * 1e6)}"     # trailing digits > uint16
+    units = {0: "U000"}
+    with Recorder({"interface": "virtual", "channel": ch, "units": units}, tmp_path / "r") as rec:
+        sim = start_virtual_units(data, ch, speed=math.inf)
+        assert sim.wait(30)
+        assert wait_until(lambda: rec.summary()["frames"] >= sim.frames_sent)
+    summary = rec.stop()
+    assert summary["error"] is None
+    tables, report = ingest_log(tmp_path / "r" / "raw.blf", {"interface": "virtual",
+                                                             "units": units})
+    assert report["frames"] == sim.frames_sent and len(tables["U000"]) == 40
+
+
 def test_faster_than_real_time_keeps_simulated_timestamps(tmp_path):
     data = frames(1, 2.0)
     t = time.monotonic()
