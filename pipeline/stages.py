@@ -698,8 +698,9 @@ def stage_export(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
             continue
         jobs.append({"unit": unit, "cal": str(cal_p), "out": str(lay.out), "params": params,
                      "key": key})
-    # exports are light (tens of ms): in this process unless a cluster was asked for
-    results, failed = _run(_export_job, jobs, ex if ex["scheduler"] else {**ex, "workers": 1})
+    # exports are light (~50 ms a unit): a pool only pays off for many units
+    local = ex["scheduler"] or len(jobs) >= 16
+    results, failed = _run(_export_job, jobs, ex if local else {**ex, "workers": 1})
     _commit(state, results, failed)
     keep = set(cals) - set(failed)
     removed = _prune(lay.tables, state, keep, (".csv", ".json"))
