@@ -78,18 +78,20 @@ def _run_c(exe: Path, vectors: pd.DataFrame) -> np.ndarray:
 def test_reference_c_agrees_with_python(cal, exported, tmp_path):
     out, _ = exported
     fw = out / "firmware"
-    exe = tmp_path / "tc_vectors"
-    subprocess.run(["cc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    "-DTC_CAL_HEADER=\"EXP_01_cal.h\"", f"-I{fw}", f"-I{fw / 'EXP-01'}",
-                    str(fw / "tc_vectors.c"), str(fw / "thermocal_apply.c"), "-lm",
-                    "-o", str(exe)], check=True, capture_output=True, timeout=60)
     vec = pd.read_csv(fw / "EXP-01" / "EXP-01_vectors.csv", float_precision="round_trip")
     assert {"p", "t"} == set(vec["mode"]) and len(vec) >= 200
-    got = _run_c(exe, vec)
     exp = vec[["expected_x", "expected_y", "expected_z"]].to_numpy()
-    rel = np.abs(got[:, :3] - exp) / np.maximum(np.abs(exp), 1e-9)
-    assert rel.max() < 1e-5, rel.max()
-    assert np.array_equal(got[:, 3].astype(int), vec["clamped"].to_numpy())
+    for real, tol in (("double", 1e-12), ("float", 1e-5)):
+        exe = tmp_path / f"tc_vectors_{real}"
+        subprocess.run(["cc", "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                        f"-DTC_REAL={real}", "-DTC_CAL_HEADER=\"EXP_01_cal.h\"", f"-I{fw}",
+                        f"-I{fw / 'EXP-01'}", str(fw / "tc_vectors.c"),
+                        str(fw / "thermocal_apply.c"), "-lm", "-o", str(exe)],
+                       check=True, capture_output=True, timeout=60)
+        got = _run_c(exe, vec)
+        rel = np.abs(got[:, :3] - exp) / np.maximum(np.abs(exp), 1e-9)
+        assert rel.max() < tol, (real, rel.max())          # issue: within 1e-5 relative
+        assert np.array_equal(got[:, 3].astype(int), vec["clamped"].to_numpy())
     # the polynomial vectors are the Python apply itself (raw samples → calibrated)
     g = vec[(vec.sensor == "mag") & (vec["mode"] == "p")]
     samples = pd.DataFrame({"time_s": np.arange(len(g), dtype=float), "unit_id": "EXP-01",

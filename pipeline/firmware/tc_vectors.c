@@ -28,18 +28,22 @@ static const tc_sensor_t *pick(char c)
 int main(void)
 {
     char sensor[8], mode[8];
-    double t, x[3], y[3];
+    double t, in[3];
+    TC_REAL x[3], y[3];
     int line = 0;
-    while (scanf("%7s %7s %lf %lf %lf %lf", sensor, mode, &t, &x[0], &x[1], &x[2]) == 6) {
+    while (scanf("%7s %7s %lf %lf %lf %lf", sensor, mode, &t, &in[0], &in[1], &in[2]) == 6) {
         const tc_sensor_t *s = pick(sensor[0]);
-        int clamped;
+        int clamped, i;
         line++;
         if (!s) {
             fprintf(stderr, "line %d: sensor '%s' not in this calibration\n", line, sensor);
             return 2;
         }
-        clamped = mode[0] == 't' ? tc_apply_table(s, t, x, y) : tc_apply_poly(s, t, x, y);
-        printf("%.17g %.17g %.17g %d\n", y[0], y[1], y[2], clamped);
+        for (i = 0; i < 3; i++)
+            x[i] = (TC_REAL)in[i];
+        clamped = mode[0] == 't' ? tc_apply_table(s, (TC_REAL)t, x, y)
+                                 : tc_apply_poly(s, (TC_REAL)t, x, y);
+        printf("%.17g %.17g %.17g %d\n", (double)y[0], (double)y[1], (double)y[2], clamped);
     }
     return 0;
 }
