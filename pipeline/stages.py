@@ -727,7 +727,9 @@ def _report_job(job: dict) -> dict:
     if unit_report_data is not None and job.get("figures", True) and \
             Path(job["samples"]).exists():
         df = pd.read_parquet(job["samples"])
-        data = unit_report_data(cal, df, job["params"], None, calibration_file=job["cal"])
+        truth = {name: json.loads(Path(t).read_text()) for name, t in
+                 (job.get("truth") or {}).items()} or None
+        data = unit_report_data(cal, df, job["params"], truth, calibration_file=job["cal"])
         if job.get("validate") and Path(job["validate"]).exists():
             data["validation"] = json.loads(Path(job["validate"]).read_text())
         pdf = job["out"][:-5] + ".pdf" if job.get("pdf") else None
@@ -735,6 +737,21 @@ def _report_job(job: dict) -> dict:
     else:
         write_unit_report(cal.to_dict(), job["out"])
     return {"key": job["key"]}
+
+
+def _sweep_truth(lay: Layout, unit: str) -> dict[str, str]:
+    """{recording file name: its ``<stem>.truth.json``} for the unit's recordings."""
+    try:
+        man = json.loads((lay.samples / f"{unit}.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+    out = {}
+    for i in man.get("inputs", []):
+        p = Path(i["path"])
+        t = p.with_name(p.stem + ".truth.json")
+        if t.exists():
+            out[p.name] = str(t)
+    return out
 
 
 def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
@@ -746,8 +763,10 @@ def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
     for unit in cals:
         cal_p = lay.cal / f"{unit}.json"
         vp = lay.validate / f"{unit}.json"
+        truth = _sweep_truth(lay, unit)     # simulator truth beside the recordings, if any
         key = _hash(fstate.file_sha(cal_p), fstate.file_sha(vp) if vp.exists() else None, rp,
-                    params.get("segmentation"), software_version())
+                    params.get("segmentation"), software_version(),
+                    {k: fstate.file_sha(Path(v)) for k, v in truth.items()})
         out = lay.reports / f"{unit}.html"
         if state.fresh(unit, key, [out], force):
             skipped.append(unit)
@@ -756,7 +775,7 @@ def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False) -> di
                      "samples": str(_samples_of(lay.samples / f"{unit}.json")),
                      "validate": str(vp), "params": params, "key": key, "out": str(out),
                      "pdf": bool(rp.get("pdf", False)),
-                     "figures": bool(rp.get("figures", True))})
+                     "figures": bool(rp.get("figures", True)), "truth": truth})
     results, failed = _run(_report_job, jobs, ex)
     _commit(state, results, failed)
     keep = set(cals)
