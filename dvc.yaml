@@ -103,6 +103,7 @@ stages:
       - out/validate
     params:
       - fleet
+      - report.fleet
     outs:
       - out/fleet:
           persist: true
