@@ -168,13 +168,18 @@ def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = 
     mg = cal.get("mag")
     if mg:
         st = mg.get("stats") or {}
-        se = st.get("offset_se")
-        if se is None:  # approximate: residual / sqrt(points) per axis, constant term only
+        ps = st.get("param_std") or {}      # the magnetic fit's 1σ (JᵀJ)⁻¹σ², names h{k}_{ax}, A{ij}
+        k_off = len(mg["offset_poly"][0])
+        se = None
+        if any(f"h0_{a}" in ps for a in AXES):
+            se = [[ps.get(f"h{k}_{a}", float("nan")) for k in range(k_off)] for a in AXES]
+        else:  # approximate: residual / sqrt(points) per axis, constant term only
             n = max(int(st.get("n_points") or 0), 1)
             r = mg.get("residual_rms_ut")
             if r is not None and np.isfinite(r):
-                k = len(mg["offset_poly"][0])
-                se = [[float(r) * math.sqrt(3.0 / n)] + [float("nan")] * (k - 1)] * 3
+                se = [[float(r) * math.sqrt(3.0 / n)] + [float("nan")] * (k_off - 1)] * 3
+        # the matrix's param_std is not used: run-to-run scatter of A on simulated units
+        # is ~100x larger (it refers to the fit before the |det A| = 1 normalisation)
         row["mag_method"] = str(mg.get("method"))
         _poly_cols(row, "mag_offset", mg["offset_poly"], se)
         _mat_cols(row, "mag_m", mg["matrix"])
