@@ -30,7 +30,7 @@ from scipy.linalg import polar
 
 from . import FitError
 from .segmentation import runs
-from .thermal import _jsonable, polyval
+from . import jsonable as _jsonable, polyval
 
 GRAVITY = 9.80665
 

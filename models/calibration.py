@@ -22,7 +22,7 @@ from . import FitError
 from .accel import AccelCalibration, fit_accel
 from .magnetic import MagCalibration, fit_magnetic
 from .heading import mounting_matrix, mounting_name
-from .segmentation import detect_static
+from .segmentation import StaticSegments, detect_static, runs
 from .thermal import PolyModel, ThermalFit, fit_bias_vs_temperature
 
 FORMAT = "thermocal.calibration"
@@ -116,9 +116,7 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None) -> Calibration:
                        "a time")
     gyro, accel, mag = (_arr(samples, s) for s in ("gyro", "accel", "mag"))
     temp = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
-    time_s = samples["time_s"].to_numpy(float)
-    if "recording" in samples.columns:  # keep each recording's time axis separate
-        time_s = _stitch_time(time_s, samples["recording"].to_numpy())
+    time_s = samples_time(samples)
     if gyro is None and accel is None:
         raise FitError("samples have neither gyro nor accel columns; static detection "
                        "needs at least one of them")
@@ -164,7 +162,28 @@ def _constant_bias(gyro: np.ndarray, mask: np.ndarray, t_ref: float) -> ThermalF
                       selection={"method": "none: no temp_c column, constant bias"})
 
 
-def _stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
+def samples_time(samples: pd.DataFrame) -> np.ndarray:
+    """``time_s`` made monotonic across concatenated recordings (``recording`` column)."""
+    t = samples["time_s"].to_numpy(float)
+    if "recording" in samples.columns:
+        t = stitch_time(t, samples["recording"].to_numpy())
+    return t
+
+
+def static_samples(samples: pd.DataFrame, segmentation: dict | None = None):
+    """Static holds of a samples table, as the fit finds them (``StaticSegments``).
+
+    ``segmentation``: the ``params.yaml`` section of the same name.  Without gyro
+    and accel columns every sample counts as static.
+    """
+    gyro, accel = _arr(samples, "gyro"), _arr(samples, "accel")
+    if gyro is None and accel is None:
+        mask = np.ones(len(samples), bool)
+        return StaticSegments(mask=mask, segments=runs(mask), threshold={"method": "none"})
+    return detect_static(samples_time(samples), gyro, accel, **(segmentation or {}))
+
+
+def stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
     """Make time monotonic across concatenated recordings (gap of 1 s between)."""
     out = time_s.astype(float).copy()
     offset = 0.0

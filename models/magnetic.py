@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from . import FitError
+from . import FitError, jsonable as _jsonable, polyval as _poly_eval
 from .heading import tilt_compensated_heading, wrap180
 
 METHODS = ("hard_iron", "classic", "ellipsoid_dls", "iterative9", "iterative12",
@@ -143,23 +143,6 @@ class MagCalibration:
         return cls(**kw)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
-
-
 # ============================================================================ helpers
 def _as_n3(a, name: str) -> np.ndarray:
     a = np.asarray(a, float)
@@ -168,14 +151,6 @@ def _as_n3(a, name: str) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name}: expected an (n, 3) array, got shape {a.shape}")
     return a
-
-
-def _poly_eval(coeffs: np.ndarray, dT: np.ndarray) -> np.ndarray:
-    """coeffs (3, k) low order first, dT (n,) → (n, 3)."""
-    out = np.zeros((len(dT), 3))
-    for k in range(coeffs.shape[1] - 1, -1, -1):
-        out = out * dT[:, None] + coeffs[:, k][None, :]
-    return out
 
 
 def _sqrtm_sym(M: np.ndarray) -> np.ndarray:

@@ -31,38 +31,12 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.signal import lfilter
 
-from . import FitError
+from . import FitError, jsonable as _jsonable, polyval
 
 AXES = ["x", "y", "z"]
 # display conversion for tempco reports: unit -> (factor, label)
 DISPLAY = {"rad/s": (180.0 / np.pi, "deg/s"), "m/s^2": (1000.0 / 9.80665, "mg"),
            "m/s²": (1000.0 / 9.80665, "mg"), "uT": (1.0, "uT"), "µT": (1.0, "uT")}
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if np.isfinite(v) else None
-    return obj
-
-
-def polyval(coeffs: np.ndarray, dT: np.ndarray) -> np.ndarray:
-    """coeffs (n_axes, k) low order first, dT (n,) → (n, n_axes) by Horner."""
-    c = np.asarray(coeffs, float)
-    out = np.zeros((len(dT), c.shape[0]))
-    for k in range(c.shape[1] - 1, -1, -1):
-        out = out * dT[:, None] + c[:, k][None, :]
-    return out
 
 
 # ----------------------------------------------------------------------------- model

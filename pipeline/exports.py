@@ -50,7 +50,7 @@ from scipy.linalg import polar
 
 from acquisition.samples import atomic_output, write_json_atomic, write_text_atomic
 from models.heading import tilt_compensated_heading
-from models.thermal import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
+from models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 SENSORS = ("gyro", "accel", "mag")
 UNITS = {"gyro": "rad/s", "accel": "m/s^2", "mag": "uT"}

@@ -452,16 +452,11 @@ def _load_run_data(row, bases: list[Path]):
 
 def _static_mask(df: pd.DataFrame, cal) -> np.ndarray:
     """Static samples of a recording (the models' detector, thresholds from the data)."""
-    from models.calibration import _stitch_time
-    from models.segmentation import detect_static
+    from models.calibration import static_samples
 
-    t = df["time_s"].to_numpy(float)
-    if "recording" in df.columns:
-        t = _stitch_time(t, df["recording"].to_numpy())
-    gyro = df[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float) if "gyro_x" in df else None
-    acc = df[["accel_x", "accel_y", "accel_z"]].to_numpy(float) if "accel_x" in df else None
+    seg = ((cal.provenance or {}).get("params") or {}).get("segmentation") if cal else None
     try:
-        return detect_static(t, gyro, acc).mask
+        return static_samples(df, seg).mask
     except ValueError:
         return np.ones(len(df), bool)
 

@@ -67,9 +67,8 @@ from models import FitError
 from models import heading as mheading
 from models import magnetic as mmag
 from models import thermal as mthermal
-from models.calibration import COLS, Calibration, _stitch_time, apply_calibration
-from models.segmentation import detect_static
-from models.thermal import _jsonable as _clean  # JSON-safe: numpy → Python, NaN → None
+from models.calibration import COLS, Calibration, apply_calibration, static_samples, stitch_time
+from models import jsonable as _clean  # JSON-safe: numpy → Python, NaN → None
 
 from .config import software_version
 
@@ -109,7 +108,7 @@ def recording_labels(df: pd.DataFrame) -> np.ndarray:
 
 def stitched_time(df: pd.DataFrame) -> np.ndarray:
     """Time axis running on across concatenated recordings (as the fit sees it)."""
-    return _stitch_time(df["time_s"].to_numpy(float), recording_labels(df))
+    return stitch_time(df["time_s"].to_numpy(float), recording_labels(df))
 
 
 def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -650,7 +649,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
     T = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
     mask = None
     if gyro is not None or accel is not None:
-        mask = detect_static(t, gyro, accel, **(params.get("segmentation") or {})).mask
+        mask = static_samples(samples, params.get("segmentation")).mask
     models, checks = _models_and_checks(cal)
     prov = cal.provenance or {}
     recs = [str(r) for r in pd.unique(recording_labels(samples))]
@@ -856,38 +855,6 @@ def fleet_report_data(cals: Sequence[tuple[Calibration, str | None]], params: di
 
 
 # ----------------------------------------------------------------------------- drift
-def _static_gyro_rms(cal_a: Calibration, df: pd.DataFrame, params: dict) -> float | None:
-    g = _arr(df, "gyro")
-    if cal_a.gyro is None or g is None or "temp_c" not in df.columns:
-        return None
-    t = stitched_time(df)
-    mask = detect_static(t, g, _arr(df, "accel"), **(params.get("segmentation") or {})).mask
-    out, _ = apply_calibration(cal_a, df)
-    r = out[COLS["gyro"]].to_numpy(float)[mask]
-    return float(np.degrees(np.sqrt(np.mean(r ** 2)))) if len(r) else None
-
-
-def _heading_rms_between(cal_a: Calibration, cal_b: Calibration, df: pd.DataFrame,
-                         params: dict) -> float | None:
-    """Heading difference on run B's static holds: calibration A versus B's own."""
-    acc, mag = _arr(df, "accel"), _arr(df, "mag")
-    if acc is None or mag is None or cal_a.mag is None or cal_b.mag is None or \
-            cal_a.accel is None or cal_b.accel is None:
-        return None
-    T = df["temp_c"].to_numpy(float) if "temp_c" in df.columns else None
-    t = stitched_time(df)
-    mask = detect_static(t, _arr(df, "gyro"), acc, **(params.get("segmentation") or {})).mask
-    idx, (acc_h, mag_h, T_h) = _hold_medians(mask, acc, mag,
-                                             T if T is not None else np.zeros(len(df)))
-    if len(idx) < 2:
-        return None
-    ha = mheading.tilt_compensated_heading(cal_a.accel.correct(acc_h, T_h),
-                                           cal_a.mag.correct(mag_h, T_h))
-    hb = mheading.tilt_compensated_heading(cal_b.accel.correct(acc_h, T_h),
-                                           cal_b.mag.correct(mag_h, T_h))
-    return float(np.sqrt(np.mean(mheading.wrap180(ha - hb) ** 2)))
-
-
 def drift_from_study(doc: dict) -> dict:
     """Drift dict from a drift study of the fleet store (``pipeline.fleet.drift_unit``).
 
@@ -953,18 +920,22 @@ def drift_report_data(cals, samples: dict[str, pd.DataFrame] | None = None,
         params_out.append(p)
     ca, note = None, None
     if samples:
+        from .fleet import cross_apply_errors
+
         ca = []
-        p = params or {}
-        for (cal_a, _), ra in zip(runs, run_ids):
-            for (cal_b, _), rb in zip(runs, run_ids):
-                df = samples.get(rb)
-                if df is None:
-                    continue
+        seg = (params or {}).get("segmentation")
+        for (cal_b, _), rb in zip(runs, run_ids):
+            df = samples.get(rb)
+            if df is None:
+                continue
+            static = static_samples(df, seg).mask
+            for (cal_a, _), ra in zip(runs, run_ids):
+                err = cross_apply_errors(cal_a, cal_b, df, static)
                 ca.append({"cal_run": ra, "data_run": rb,
-                           "gyro_bias_rms_dps": _static_gyro_rms(cal_a, df, p),
-                           "heading_rms_deg": _heading_rms_between(cal_a, cal_b, df, p)})
-        note = ("heading: RMS difference on the data run's static holds between the "
-                "calibration run's calibration and the data run's own")
+                           "gyro_bias_rms_dps": err.get("gyro_bias_rms_dps"),
+                           "heading_rms_deg": err.get("heading_rms_deg")})
+        note = ("on the data run's static samples, the calibration run's calibration against "
+                "the data run's own: heading difference and gyro bias difference (RMS)")
     else:
         note = "cross-apply needs each run's recordings (--samples RUN=FILES)"
     moved = [p for p in params_out if p.get("z") is not None and abs(p["z"]) > 3]

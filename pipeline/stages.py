@@ -223,6 +223,7 @@ def _ingest_job(job: dict) -> dict:
 
 def stage_ingest(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
     units = recordings_by_unit(lay.raw)
+    lay.validation.mkdir(parents=True, exist_ok=True)   # optional, but a dvc.yaml dependency
     state = State(lay.samples, "ingest")
     jobs, skipped = [], []
     for unit, paths in units.items():
@@ -354,17 +355,9 @@ def stage_fit(lay: Layout, params: dict, ex: dict, force: bool = False) -> dict:
 
 # ============================================================================ validate
 def _static(df: pd.DataFrame, params: dict) -> np.ndarray:
-    from models.calibration import _stitch_time
-    from models.segmentation import detect_static
+    from models.calibration import static_samples
 
-    t = df["time_s"].to_numpy(float)
-    if "recording" in df.columns:
-        t = _stitch_time(t, df["recording"].to_numpy())
-    g = df[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(float) if "gyro_x" in df else None
-    a = df[["accel_x", "accel_y", "accel_z"]].to_numpy(float) if "accel_x" in df else None
-    if g is None and a is None:
-        return np.ones(len(df), bool)
-    return detect_static(t, g, a, **(params.get("segmentation") or {})).mask
+    return static_samples(df, params.get("segmentation")).mask
 
 
 def _hold_means(static: np.ndarray, arr: np.ndarray, min_len: int = 5) -> np.ndarray:

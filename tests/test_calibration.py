@@ -128,3 +128,15 @@ def test_mounting_rotates_outputs_into_device_axes(fitted, sim_unit):
     assert np.allclose(dev["accel_z"], body["accel_x"])
     assert np.allclose(dev["mag_y"], body["mag_y"])
     assert np.allclose(dev["gyro_x"], -body["gyro_z"])
+
+
+def test_sensor_qc_failure_fails_the_unit_with_reason():
+    from acquisition.simulator import simulate_unit
+
+    # a field of 400 µT is outside the accepted Earth-field range: the magnetic check fails
+    df, _ = simulate_unit({"duration_s": 900.0, "field": {"total_ut": 400.0, "dip_deg": 60.0}},
+                          seed=11)
+    cal = fit_unit(df, load_params(None))
+    assert cal.mag.qc["pass"] is False
+    assert cal.qc["pass"] is False
+    assert any(r.startswith("mag: ") for r in cal.qc["reasons"])
