@@ -569,6 +569,34 @@ def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
     return out
 
 
+REFERENCE_COLUMNS = ("chamber_c",)
+
+
+def reference_readings(folder: str | os.PathLike) -> dict[str, np.ndarray]:
+    """``reference`` events of a recording folder: column -> (k, 2) [time_s, value]."""
+    path = Path(folder) / "events.jsonl"
+    rows: dict[str, list] = {}
+    if not path.exists():
+        return {}
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            try:
+                ev = json.loads(line)
+            except json.JSONDecodeError:       # a line cut by a crash
+                continue
+            if ev.get("event") == "reference" and ev.get("column") in REFERENCE_COLUMNS:
+                rows.setdefault(ev["column"], []).append((float(ev["time_s"]),
+                                                          float(ev["value"])))
+    return {c: np.array(sorted(v)) for c, v in rows.items()}
+
+
+def _with_reference(df: pd.DataFrame, refs: dict[str, np.ndarray]) -> pd.DataFrame:
+    for col, tv in refs.items():
+        if len(tv) and "time_s" in df.columns:
+            df[col] = np.interp(df["time_s"].to_numpy(float), tv[:, 0], tv[:, 1])
+    return df
+
+
 def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
     """Merge the chunks of a folder into ``samples/<unit_id>.parquet`` (one pass,
     streaming: every chunk is read once) and remove the chunks; returns
@@ -581,6 +609,7 @@ def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
         return {}
     sdir = folder / "samples"
     sdir.mkdir(exist_ok=True)
+    refs = reference_readings(folder)
     writers: dict[str, list] = {}          # uid -> [ParquetWriter, tmp path, last time_s]
     try:
         for p in chunks:
@@ -592,6 +621,7 @@ def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
                 if not len(part):
                     continue
                 part = validate_samples(part.reset_index(drop=True), f"{p} unit {uid}")
+                part = _with_reference(part, refs)
                 table = to_arrow(part)
                 if w is None:
                     tmp = sdir / f".{_safe_name(uid)}.parquet.{os.getpid()}.tmp"
@@ -821,6 +851,19 @@ class Recorder:
                 "foreign_frames": self.assembler.foreign_frames,
                 "bus_errors": self.bus_errors, "bus_reopens": self.bus_reopens,
                 "chunks_written": self._chunk_no, "t0_epoch": self.assembler.t0, "units": units}
+
+    def reference(self, column: str, value: float) -> None:
+        """A reference reading at the current recording time (e.g. ``chamber_c``, the
+        chamber's process value).  Written to events.jsonl; on stop (and recovery)
+        each unit's samples get the column, interpolated linearly in time between
+        readings and held before the first and after the last."""
+        if column not in REFERENCE_COLUMNS:
+            raise ValueError(f"recorder reference: column '{column}' unknown; use "
+                             f"{', '.join(REFERENCE_COLUMNS)}")
+        if value is None or not math.isfinite(float(value)):
+            return
+        self._event("reference", column=column, value=float(value),
+                    time_s=self.summary()["time_s"])
 
     def mark(self, text: str, **fields) -> None:
         """Write an event (e.g. a chamber setpoint) at the current recording time."""

@@ -743,6 +743,8 @@ class SweepRunner:
                     self._resync = False
             pv = self._comm("read pv", self.chamber.read_pv)
             status = self.recorder.status() or {}
+            if pv is not None and callable(getattr(self.recorder, "reference", None)):
+                self.recorder.reference("chamber_c", pv)     # air temperature into the samples
             if getattr(self.recorder, "running", True) is False:
                 raise SweepAbort("the recorder stopped during the run: "
                                  f"{getattr(self.recorder, 'error', None) or 'no reason given'}")

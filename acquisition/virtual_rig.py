@@ -401,6 +401,9 @@ class VirtualRigRecorder:
     def mark(self, text: str, **fields) -> None:
         self.recorder.mark(text, **fields)
 
+    def reference(self, column: str, value: float) -> None:
+        self.recorder.reference(column, value)
+
     def _sync(self) -> None:
         t0 = time.monotonic()
         target = self.can.frames_sent

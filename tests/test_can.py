@@ -602,3 +602,22 @@ def test_cli_acquire_simulated_then_ingest(tmp_path, capsys, monkeypatch):
     pd.testing.assert_frame_equal(a, b)
     assert main(["ingest", str(tmp_path / "nope.blf"), "-o", str(tmp_path / "x")]) == 2
     assert "error: " in capsys.readouterr().err
+
+
+def test_reference_readings_become_a_samples_column(tmp_path):
+    data = frames(1, 1.0)
+    ch = channel()
+    with Recorder({"interface": "virtual", "channel": ch, "units": {0: "U000"}},
+                  tmp_path / "r") as rec:
+        with pytest.raises(ValueError, match="column 'air' unknown"):
+            rec.reference("air", 1.0)
+        sim = start_virtual_units(data, ch, speed=math.inf)
+        assert sim.wait(30)
+        assert wait_until(lambda: rec.summary()["frames"] >= sim.frames_sent)
+        rec.reference("chamber_c", 20.0)      # at the last sample time (~1 s)
+    rec.stop()
+    events = [json.loads(x) for x in (tmp_path / "r" / "events.jsonl").read_text().splitlines()]
+    assert [e["value"] for e in events if e["event"] == "reference"] == [20.0]
+    df = read_recording(tmp_path / "r")["U000"]
+    assert np.allclose(df["chamber_c"], 20.0)
+    read_samples(tmp_path / "r" / "samples" / "U000.parquet")

@@ -152,6 +152,13 @@ def test_chamber_sweep_on_the_virtual_rig_calibrates_10x(tmp_path):
     assert sum(m.get("text") == "step_done" for m in marks) == 2     # runner events in the CAN log
     df = read_samples(samples["SIM0001"])
     assert df["temp_c"].min() < -3 and df["temp_c"].max() > 50
+    # the chamber's process value, polled by the runner, is in the samples as chamber_c
+    refs = [m for m in marks if m["event"] == "reference"]
+    assert len(refs) > 10 and "chamber_c" in df.columns
+    assert np.isfinite(df["chamber_c"]).all()
+    assert df["chamber_c"].max() > 45 and df["chamber_c"].min() < 0
+    # the die follows the air with a lag: at the hot end the air leads the unit
+    assert df["chamber_c"].max() > df["temp_c"].max() - 3
     cal = fit_unit(df, load_params(Path(__file__).resolve().parents[1] / "params.yaml"))
     # a validation run of the same unit (seed 5), inside the swept range
     vdf, vtruth = simulate_unit({"unit_id": "SIM0001", "duration_s": 600.0,
