@@ -865,6 +865,9 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
     scale = abs(detA) ** (1.0 / 3.0)
     A_phys = A / scale
     field_ut = 1.0 / scale
+    if pstd:   # matrix entries were estimated at the fit's scale (|B| = 1): to |det A| = 1
+        pstd = {k: (v / scale if k[:1] == "A" and k[1:].isdigit() and v is not None else v)
+                for k, v in pstd.items()}
 
     cal = MagCalibration(method=method, matrix=A_phys.tolist(), offset_poly=H.tolist(),
                          sens_tc_per_c=float(s), t_ref_c=float(t_ref_c),

@@ -178,11 +178,12 @@ def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = 
             r = mg.get("residual_rms_ut")
             if r is not None and np.isfinite(r):
                 se = [[float(r) * math.sqrt(3.0 / n)] + [float("nan")] * (k_off - 1)] * 3
-        # the matrix's param_std is not used: run-to-run scatter of A on simulated units
-        # is ~100x larger (it refers to the fit before the |det A| = 1 normalisation)
+        mse = None
+        if all(f"A{i}{j}" in ps for i in range(3) for j in range(3)):
+            mse = [[ps[f"A{i}{j}"] for j in range(3)] for i in range(3)]
         row["mag_method"] = str(mg.get("method"))
         _poly_cols(row, "mag_offset", mg["offset_poly"], se)
-        _mat_cols(row, "mag_m", mg["matrix"])
+        _mat_cols(row, "mag_m", mg["matrix"], mse)
         row["mag_sens_tc_per_c"] = float(mg.get("sens_tc_per_c") or 0.0)
         for k in ("field_ut", "dip_deg", "residual_rms_ut"):
             v = mg.get(k)

@@ -140,3 +140,18 @@ def test_sensor_qc_failure_fails_the_unit_with_reason():
     assert cal.mag.qc["pass"] is False
     assert cal.qc["pass"] is False
     assert any(r.startswith("mag: ") for r in cal.qc["reasons"])
+
+
+def test_mag_matrix_standard_errors_match_run_to_run_scatter():
+    """The stated σ of the (|det A| = 1) matrix entries agrees with repeat runs of one unit."""
+    from acquisition.simulator import simulate_unit
+
+    params = load_params(None)
+    mats, sig = [], []
+    for run in range(6):
+        df, _ = simulate_unit({"duration_s": 900.0}, seed=9, run=run)
+        d = fit_unit(df, params).mag.to_dict()
+        mats.append(np.ravel(d["matrix"]))
+        sig.append([d["stats"]["param_std"][f"A{i}{j}"] for i in range(3) for j in range(3)])
+    ratio = np.median(np.std(mats, axis=0, ddof=1)) / np.median(sig)
+    assert 0.4 < ratio < 2.5, ratio
