@@ -818,6 +818,18 @@ class SweepRunner:
 # --------------------------------------------------------------------------- dryer/freezer mode
 
 
+def _operator_prompt(text: str) -> None:
+    """Ask the operator to press Enter; a clear error when there is no terminal."""
+    if not sys.stdin or not sys.stdin.isatty():
+        raise ValueError("dryer/freezer mode prompts the operator: run it from a terminal "
+                         "(standard input is not one)")
+    try:
+        input(text + " [Enter] ")
+    except EOFError:
+        raise ValueError("dryer/freezer mode: standard input closed while waiting for the "
+                         "operator") from None
+
+
 class DryerFreezerSession:
     """Operator mode without a chamber: hair dryer, then freezer, while swinging the units.
 
@@ -837,7 +849,7 @@ class DryerFreezerSession:
         self.out_dir = Path(out_dir)
         self.operator = operator or self.rig.operator or os.environ.get("USER", "")
         self.clock = clock or RealClock()
-        self.prompt = prompt or (lambda text: input(text + " [Enter] "))
+        self.prompt = prompt or _operator_prompt
         self.on_phase = on_phase or (lambda name: None)
         self.progress_mode = progress
         self.progress_stream = progress_stream
