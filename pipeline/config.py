@@ -55,7 +55,161 @@ def load_params(path: str | Path | None) -> dict:
         raise ValueError(f"{path}: not valid YAML{where}; fix the syntax") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of sections at the top level")
-    return _merge(DEFAULT_PARAMS, data, path.name)
+    params = _merge(DEFAULT_PARAMS, data, path.name)
+    check_params(params, path.name)
+    return params
+
+
+# ----------------------------------------------------------------------------- checking
+# Sections whose settings are passed as keywords to a model function, and the
+# keywords ``models.calibration.fit_unit`` sets itself (not settable there).
+_MODEL_SECTIONS = {
+    "segmentation": ("models.segmentation", "detect_static", ()),
+    "thermal": ("models.thermal", "fit_bias_vs_temperature", ("t_ref_c", "unit", "time_s", "mask")),
+    "accel": ("models.accel", "fit_accel", ("t_ref_c",)),
+    "mag": ("models.magnetic", "fit_magnetic", ("t_ref_c",)),
+}
+# Keys of the ``limits`` mapping each model checks (see its check_*limits).
+_LIMIT_KEYS = {
+    "thermal": ("residual_rms", "residual_max", "tempco", "hysteresis", "min_span_c"),
+    "accel": ("gravity_residual_rms", "gravity_residual_max", "bias_tempco_mg_per_c",
+              "scale_tempco_ppm_per_c"),
+}
+_NUM, _BOOL, _STR, _ANY = "number", "true/false", "text", "any"
+# Sections read by the pipeline itself: key -> expected type.
+_PIPELINE_SECTIONS: dict[str, dict[str, str]] = {
+    "fit": {"t_ref_c": _NUM, "drop_nan": _BOOL, "mounting": _STR},
+    "tables": {"grid_step_c": _NUM, "interp_tolerance": "mapping"},
+    "acceptance": {"min_temp_span_c": _NUM, "gyro_resid_max_dps": _NUM,
+                   "accel_gravity_err_max_mg": _NUM, "mag_field_spread_max_pct": _NUM,
+                   "dip_std_max_deg": _NUM, "heading_rms_max_deg": _NUM,
+                   "require_model_qc": _BOOL},
+    "report": {"pdf": _BOOL, "figures": _BOOL, "fleet": _BOOL},
+    "fleet": {"partition": _STR, "batch": _ANY, "fail_on_unit_errors": _BOOL, "store": _STR},
+    "parallel": {"workers": _ANY, "scheduler": _STR},
+}
+_TOLERANCE_KEYS = ("gyro", "accel", "mag", "scale")
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_type(v, kind: str, where: str, source: str) -> None:
+    ok = {_NUM: lambda: _is_num(v), _BOOL: lambda: isinstance(v, bool),
+          _STR: lambda: isinstance(v, str), "mapping": lambda: isinstance(v, dict),
+          _ANY: lambda: True}[kind]()
+    if v is not None and not ok:
+        raise ValueError(f"{source}: setting '{where}' must be a {kind}, got {v!r}; fix it "
+                         "in the params file")
+
+
+def _annotation_kind(annotation, default) -> str | None:
+    """Expected kind of a model keyword from its annotation (None: not checked)."""
+    tokens = {t.strip() for t in annotation.split("|")} if isinstance(annotation, str) \
+        and annotation else set()
+    if not tokens:
+        if isinstance(default, bool):
+            return _BOOL
+        if _is_num(default):
+            return _NUM
+        if isinstance(default, (tuple, list)):
+            return "list"
+        return None
+    tokens.discard("None")
+    if tokens <= {"float", "int"}:
+        return _NUM
+    if tokens == {"bool"}:
+        return _BOOL
+    if tokens == {"dict"}:
+        return "mapping"
+    if len(tokens) == 1 and next(iter(tokens)).startswith("Sequence[") and \
+            next(iter(tokens))[9:-1] in ("int", "float"):
+        return "list"
+    return None
+
+
+def _model_keywords(section: str) -> tuple[dict, tuple]:
+    import importlib
+    import inspect
+
+    module, func, fixed = _MODEL_SECTIONS[section]
+    sig = inspect.signature(getattr(importlib.import_module(module), func))
+    if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        return {}, fixed
+    kw = {n: p for n, p in sig.parameters.items()
+          if p.kind is p.KEYWORD_ONLY and n not in fixed}
+    return kw, fixed
+
+
+def check_params(params: dict, source: str = "params.yaml") -> None:
+    """Unknown or wrong-typed settings raise ``ValueError`` naming the setting.
+
+    Unknown keys in a known section would otherwise reach the models as
+    unexpected keywords (or be silently ignored by the pipeline).
+    """
+    known = list(DEFAULT_PARAMS) + [s for s in _PIPELINE_SECTIONS if s not in DEFAULT_PARAMS]
+    for section in params:
+        if section not in known:
+            raise ValueError(f"{source}: unknown section '{section}'; known sections: "
+                             f"{', '.join(known)}")
+    for section, keys in _PIPELINE_SECTIONS.items():
+        sec = params.get(section)
+        if sec is None:
+            continue
+        if not isinstance(sec, dict):
+            raise ValueError(f"{source}: section '{section}' must be a mapping, got {sec!r}")
+        for k, v in sec.items():
+            if k not in keys:
+                raise ValueError(f"{source}: unknown setting '{section}.{k}'; known settings "
+                                 f"of '{section}': {', '.join(keys)}")
+            _check_type(v, keys[k], f"{section}.{k}", source)
+    tol = (params.get("tables") or {}).get("interp_tolerance") or {}
+    for k, v in tol.items():
+        if k not in _TOLERANCE_KEYS:
+            raise ValueError(f"{source}: unknown setting 'tables.interp_tolerance.{k}'; known: "
+                             f"{', '.join(_TOLERANCE_KEYS)}")
+        _check_type(v, _NUM, f"tables.interp_tolerance.{k}", source)
+    for section in _MODEL_SECTIONS:
+        sec = params.get(section)
+        if sec is None:
+            continue
+        if not isinstance(sec, dict):
+            raise ValueError(f"{source}: section '{section}' must be a mapping, got {sec!r}")
+        kw, fixed = _model_keywords(section)
+        if not kw:
+            continue
+        for k, v in sec.items():
+            where = f"{section}.{k}"
+            if k in fixed:
+                hint = "set fit.t_ref_c instead" if k == "t_ref_c" else "it is set by the fit"
+                raise ValueError(f"{source}: setting '{where}' cannot be set here; {hint}")
+            if k not in kw:
+                raise ValueError(f"{source}: unknown setting '{where}'; known settings of "
+                                 f"'{section}': {', '.join(kw)}")
+            kind = _annotation_kind(kw[k].annotation, kw[k].default)
+            if kind == "list":
+                if v is not None and not (isinstance(v, (list, tuple)) and v
+                                          and all(_is_num(x) for x in v)):
+                    raise ValueError(f"{source}: setting '{where}' must be a list of numbers, "
+                                     f"got {v!r}; fix it in the params file")
+            elif kind is not None:
+                _check_type(v, kind, where, source)
+            if k == "limits" and isinstance(v, dict):
+                _check_limits(section, v, source)
+
+
+def _check_limits(section: str, limits: dict, source: str) -> None:
+    known = _LIMIT_KEYS.get(section)
+    if known is None and section == "mag":
+        from models.magnetic import DEFAULT_LIMITS
+        known = tuple(DEFAULT_LIMITS)
+    for k, v in limits.items():
+        where = f"{section}.limits.{k}"
+        if known is not None and k not in known:
+            raise ValueError(f"{source}: unknown setting '{where}'; known limits of "
+                             f"'{section}': {', '.join(known)}")
+        _check_type(v, _NUM, where, source)
 
 
 def file_sha256(path: str | Path) -> str:

@@ -1,0 +1,58 @@
+"""User-level acceptance checks: CLI error messages and output files (fast)."""
+from __future__ import annotations
+
+import os
+import stat
+
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import load_params
+
+GOOD = (
+    "fit: {t_ref_c: 25.0, drop_nan: false}\n"
+    "thermal: {orders: [1, 2, 3], limits: {residual_rms: 5.0e-4}}\n"
+    "mag: {method: auto, outlier_sigma: 4.0, limits: {field_min_ut: 15}}\n"
+    "tables: {grid_step_c: 1.0, interp_tolerance: {gyro: 1.0e-5}}\n"
+    "acceptance: {min_temp_span_c: 20.0, require_model_qc: true}\n"
+    "report: {pdf: false}\nfleet: {partition: date, batch: ''}\n"
+    "parallel: {workers: auto, scheduler: null}\n"
+)
+
+
+def test_repo_params_and_good_settings_load(tmp_path):
+    from pathlib import Path
+    load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    p = tmp_path / "params.yaml"
+    p.write_text(GOOD)
+    assert load_params(p)["mag"]["outlier_sigma"] == 4.0
+
+
+@pytest.mark.parametrize("text, named", [
+    ("mag: {outlier_sigm: 4.0}\n", "'mag.outlier_sigm'"),
+    ("thermal: {selecton: cv}\n", "'thermal.selecton'"),
+    ("segmentation: {window: 0.5}\n", "'segmentation.window'"),
+    ("accel: {prior_sigma: 1}\n", "'accel.prior_sigma'"),
+    ("fit: {drop_nans: true}\n", "'fit.drop_nans'"),
+    ("tables: {grid_step: 1}\n", "'tables.grid_step'"),
+    ("acceptance: {heading_rms_max: 1}\n", "'acceptance.heading_rms_max'"),
+    ("magg: {method: auto}\n", "'magg'"),
+    ("thermal: {limits: {residual_rmss: 1.0}}\n", "'thermal.limits.residual_rmss'"),
+    ("thermal: {t_ref_c: 20}\n", "'thermal.t_ref_c'"),
+    ("fit: {t_ref_c: abc}\n", "'fit.t_ref_c'"),
+    ("thermal: {orders: three}\n", "'thermal.orders'"),
+    ("thermal: {limits: {residual_rms: big}}\n", "'thermal.limits.residual_rms'"),
+    ("mag: {max_points: lots}\n", "'mag.max_points'"),
+    ("tables: {grid_step_c: fine}\n", "'tables.grid_step_c'"),
+])
+def test_params_typo_or_wrong_type_names_the_setting(tmp_path, capsys, text, named):
+    p = tmp_path / "params.yaml"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=named.replace(".", r"\.")):
+        load_params(p)
+    # through the CLI: one 'error:' line, exit 2, no traceback/internal error
+    assert main(["fit", str(tmp_path / "none.parquet"), "-o", str(tmp_path / "c.json"),
+                 "--params", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and named in err and "internal error" not in err
+    assert len(err.strip().splitlines()) == 1
