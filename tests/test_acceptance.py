@@ -56,3 +56,12 @@ def test_params_typo_or_wrong_type_names_the_setting(tmp_path, capsys, text, nam
     err = capsys.readouterr().err
     assert err.startswith("error: ") and named in err and "internal error" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_outputs_get_the_usual_file_mode_not_0600(tmp_path):
+    from acquisition.samples import write_json_atomic
+    mask = os.umask(0o022)
+    os.umask(mask)
+    out = tmp_path / "x.json"
+    write_json_atomic(out, {"a": 1})
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
