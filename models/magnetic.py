@@ -507,23 +507,28 @@ def _unpack(spec: _Spec, p):
 def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
     A, H, s, cst = _unpack(spec, p)
     dT = d.dT
-    powers = np.stack([dT ** k for k in range(spec.offset_order + 1)], axis=1)   # (n, o+1)
+    no = spec.offset_order + 1
+    powers = np.empty((len(dT), no))                                      # (n, o+1)
+    powers[:, 0] = 1.0
+    for k in range(1, no):
+        powers[:, k] = powers[:, k - 1] * dT
     v = d.m - powers @ H.T
     q = 1.0 / (1.0 + s * dT)
     u = q[:, None] * (v @ A.T)
-    nu = np.linalg.norm(u, axis=1)
+    nu = np.sqrt(np.einsum("ij,ij->i", u, u))
     sw = np.sqrt(d.w)
+    uh = u / nu[:, None]
     r_list = [(nu - 1.0) * sw]
-    g_list = [u / nu[:, None]]
+    g_list = [uh]
     if spec.constraint:
         a = d.a
-        uu = u / nu[:, None] if spec.unit_constraint else u
+        uu = uh if spec.unit_constraint else u
         if spec.constraint == "dot":
-            rc = np.sum(uu * a, axis=1) - cst
+            rc = np.einsum("ij,ij->i", uu, a) - cst
             gc = a
         else:
             wv = np.cross(uu, a)
-            nw = np.linalg.norm(wv, axis=1)
+            nw = np.sqrt(np.einsum("ij,ij->i", wv, wv))
             if spec.constraint == "cross":
                 rc = nw - cst
                 gc = np.cross(a, wv / np.maximum(nw, 1e-12)[:, None])
@@ -531,39 +536,39 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
                 rc = nw ** 2 - cst
                 gc = 2 * np.cross(a, wv)
         if spec.unit_constraint:      # chain rule through û = u/|u|
-            uh = g_list[0]
-            gc = (gc - uh * np.sum(uh * gc, axis=1)[:, None]) / nu[:, None]
+            gc = (gc - uh * np.einsum("ij,ij->i", uh, gc)[:, None]) / nu[:, None]
         r_list.append(rc * sw * spec.weight_c)
         g_list.append(gc)
-    r = np.concatenate(r_list)
+    r = np.concatenate(r_list) if len(r_list) > 1 else r_list[0]
     if not want_jac:
         return r, None
-    blocks = []
+    n = len(q)
+    km = _n_matrix(spec.matrix)
+    npar = km + 3 * no + int(spec.sens) + int(bool(spec.constraint))
+    J = np.empty((n * len(g_list), npar))
     for bi, g in enumerate(g_list):
-        wt = sw * (spec.weight_c if bi == 1 else 1.0)
-        cols = []
+        Jb = J[bi * n:(bi + 1) * n]
+        wq = q * sw * (spec.weight_c if bi == 1 else 1.0)             # (n,)
+        G = g * wq[:, None]
         if spec.matrix == "scalar":
-            cols.append(q * np.sum(g * v, axis=1))
+            Jb[:, 0] = np.einsum("ij,ij->i", G, v)
         elif spec.matrix == "sym":
-            for i, j in _SYM_IDX:
-                if i == j:
-                    cols.append(q * g[:, i] * v[:, j])
-                else:
-                    cols.append(q * (g[:, i] * v[:, j] + g[:, j] * v[:, i]))
+            Jb[:, 0:3] = G * v
+            Jb[:, 3] = G[:, 0] * v[:, 1] + G[:, 1] * v[:, 0]
+            Jb[:, 4] = G[:, 0] * v[:, 2] + G[:, 2] * v[:, 0]
+            Jb[:, 5] = G[:, 1] * v[:, 2] + G[:, 2] * v[:, 1]
         else:
-            for i in range(3):
-                for j in range(3):
-                    cols.append(q * g[:, i] * v[:, j])
-        Atg = g @ A                                   # (Aᵀ g) per row
-        for k in range(spec.offset_order + 1):
-            for l in range(3):
-                cols.append(-q * Atg[:, l] * powers[:, k])
+            Jb[:, 0:9] = (G[:, :, None] * v[:, None, :]).reshape(n, 9)
+        Atg = -(G @ A)                                  # −q w (Aᵀ g) per row
+        for k in range(no):
+            Jb[:, km + 3 * k:km + 3 * k + 3] = Atg * powers[:, k:k + 1]
+        i = km + 3 * no
         if spec.sens:
-            cols.append(-dT * q * np.sum(g * u, axis=1))
+            Jb[:, i] = -dT * np.einsum("ij,ij->i", G, u)
+            i += 1
         if spec.constraint:
-            cols.append(np.zeros(len(q)) if bi == 0 else -np.ones(len(q)))
-        blocks.append(np.column_stack(cols) * wt[:, None])
-    return r, np.vstack(blocks)
+            Jb[:, i] = 0.0 if bi == 0 else -sw * spec.weight_c
+    return r, J
 
 
 def _lm(spec: _Spec, p0, d: _Data, *, max_iter=100, ftol=1e-12, xtol=1e-10, gtol=1e-12):
