@@ -299,8 +299,42 @@ def _design(dT: np.ndarray, order: int) -> np.ndarray:
 
 
 def _wls(dT, y, w, order, huber: float = 2.5, iters: int = 3):
-    """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov."""
+    """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov.
+
+    All axes are solved together (batched QR); a rank-deficient design falls back to
+    per-axis least squares (minimum-norm solution).
+    """
     X = _design(dT, order)
+    try:
+        return _wls_batched(X, y, w, order, huber, iters)
+    except np.linalg.LinAlgError:
+        return _wls_loop(X, y, w, order, huber, iters)
+
+
+def _wls_batched(X, y, w, order, huber, iters):
+    y = np.asarray(y, float)
+    wT = np.asarray(w, float).T                          # (k, nb)
+    yT = y.T
+    rw = np.ones_like(wT)
+    for _ in range(iters):
+        sw = np.sqrt(wT * rw)
+        Q, R = np.linalg.qr(X[None, :, :] * sw[:, :, None])       # (k, nb, p), (k, p, p)
+        if np.any(np.abs(np.diagonal(R, axis1=1, axis2=2)) <=
+                  1e-12 * np.abs(R).max(axis=(1, 2))[:, None]):
+            raise np.linalg.LinAlgError("rank-deficient design")
+        c = np.linalg.solve(R, np.einsum("knp,kn->kp", Q, yT * sw)[:, :, None])[:, :, 0]
+        r = yT - c @ X.T                                  # (k, nb)
+        s = 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-300
+        u = np.abs(r) / (huber * s)
+        rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+    ww = wT * rw
+    dof = max(1, len(y) - (order + 1))
+    s2s = np.sum(ww * r ** 2, axis=1) / dof
+    covs = s2s[:, None, None] * np.linalg.inv(np.einsum("np,kn,nq->kpq", X, ww, X))
+    return c, covs, s2s
+
+
+def _wls_loop(X, y, w, order, huber, iters):
     k = y.shape[1]
     coeffs = np.zeros((k, order + 1))
     covs = np.zeros((k, order + 1, order + 1))
@@ -444,10 +478,11 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
 
     # lag: the time constant that makes heating and cooling coincide
     lag_info: dict[str, Any] = {"method": "off"}
+    chunks = _static_chunks(t, m, V) if t is not None else None     # shared by lag and hysteresis
     if t is not None and lag not in (None, 0, 0.0, "off"):
         if isinstance(lag, str):
             tau, lag_info = estimate_lag(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c,
-                                         order=max(orders), grid_s=lag_grid_s)
+                                         order=max(orders), grid_s=lag_grid_s, chunks=chunks)
         else:
             tau = float(lag)
             lag_info = {"method": "fixed", "tau_s": tau}
@@ -505,8 +540,8 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
            "rule": "lowest order whose blocked-CV error is within 2 % of the least, or whose "
                    "paired per-block excess is within one standard error" if selection == "cv"
            else "least BIC over bins"}
-    hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen)) \
-        if t is not None else {}
+    hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen),
+                             chunks=chunks) if t is not None else {}
     hyst["lag"] = lag_info
     bins = {"bin_c": bin_c, "t": b["t"].tolist(), "v": b["v"].tolist(),
             "count": b["count"].astype(int).tolist(), "weight": w.tolist()}
@@ -579,24 +614,41 @@ def _static_chunks(t, m, V, chunk_s: float = 2.0):
 def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):
     """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series,
     each contiguous recording separately."""
-    dt = float(np.median(np.diff(t)))
-    D = max(1, int(round(decimate_s / dt)))
-    centre = starts + 0.5 * (L - 1)
-    out = np.empty(len(starts))
-    for a, b in _pieces(t):
-        sel = (centre >= a) & (centre < b)
-        if not sel.any():
-            continue
-        n = (b - a) // D * D
-        if n < 2 * D:
-            out[sel] = np.interp(centre[sel], np.arange(a, b), T[a:b])
-            continue
-        Td = T[a:a + n].reshape(-1, D).mean(axis=1)
-        td = t[a:a + n].reshape(-1, D).mean(axis=1)
-        Te = lag_filter(td, Td, tau) if tau else Td
-        pos = (centre[sel] - a - 0.5 * (D - 1)) / D
-        out[sel] = np.interp(pos, np.arange(len(Te)), Te)
-    return out
+    return _ChunkTemperature(t, T, starts, L, decimate_s)(tau)
+
+
+class _ChunkTemperature:
+    """:func:`_chunk_temperature` for many tau: the ~1 Hz series is made once."""
+
+    def __init__(self, t, T, starts, L, decimate_s: float = 1.0):
+        dt = float(np.median(np.diff(t)))
+        D = max(1, int(round(decimate_s / dt)))
+        centre = starts + 0.5 * (L - 1)
+        self.n = len(starts)
+        self.parts = []          # (sel, fixed values) or (sel, td, Td, pos)
+        for a, b in _pieces(t):
+            sel = (centre >= a) & (centre < b)
+            if not sel.any():
+                continue
+            n = (b - a) // D * D
+            if n < 2 * D:
+                self.parts.append((sel, np.interp(centre[sel], np.arange(a, b), T[a:b])))
+                continue
+            Td = T[a:a + n].reshape(-1, D).mean(axis=1)
+            td = t[a:a + n].reshape(-1, D).mean(axis=1)
+            pos = (centre[sel] - a - 0.5 * (D - 1)) / D
+            self.parts.append((sel, td, Td, pos))
+
+    def __call__(self, tau: float = 0.0) -> np.ndarray:
+        out = np.empty(self.n)
+        for part in self.parts:
+            if len(part) == 2:
+                out[part[0]] = part[1]
+                continue
+            sel, td, Td, pos = part
+            Te = lag_filter(td, Td, tau) if tau else Td
+            out[sel] = np.interp(pos, np.arange(len(Te)), Te)
+        return out
 
 
 def _bin_means(Tc, Vc, bin_c, groups):
@@ -607,7 +659,8 @@ def _bin_means(Tc, Vc, bin_c, groups):
     return tb, vb, cnt, (uk % 4).astype(int)
 
 
-def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0) -> dict:
+def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0,
+                      chunks=None) -> dict:
     """Heating and cooling branches fitted separately; their difference over the overlap.
 
     Uses chunk medians of the static samples (spike-robust) averaged per
@@ -616,7 +669,7 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     if t is None:
         return {}
     t = np.asarray(t, float)
-    starts, L, Vc = _static_chunks(t, m, V, chunk_s)
+    starts, L, Vc = _static_chunks(t, m, V, chunk_s) if chunks is None else chunks
     if len(starts) < 2 * (order + 3):
         return {"available": False, "reason": "too few static chunks"}
     br = _branches(t, T)[starts + L // 2]
@@ -647,7 +700,8 @@ DEFAULT_LAG_GRID = (-240, -180, -120, -90, -60, -45, -30, -20, -10, -5, 0,
 
 
 def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
-                 min_gain: float = 0.1, chunk_s: float = 2.0) -> tuple[float, dict]:
+                 min_gain: float = 0.1, chunk_s: float = 2.0,
+                 chunks=None) -> tuple[float, dict]:
     """Lag time constant (s) that makes heating and cooling branches coincide.
 
     For each candidate tau the temperature is lag-filtered and the samples are
@@ -663,13 +717,14 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
     # equal-length chunks of static runs: median value per chunk (spike-robust), once
-    starts, L, Vc = _static_chunks(t, m, V, chunk_s)
+    starts, L, Vc = _static_chunks(t, m, V, chunk_s) if chunks is None else chunks
     if len(starts) < 4 * (order + 3):
         return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
     bc = br[starts + L // 2]
+    chunk_temp = _ChunkTemperature(t, T, starts, L)
 
     def score(tau):
-        Te = _chunk_temperature(t, T, starts, L, tau)
+        Te = chunk_temp(tau)
         tb, vb, cnt, _ = _bin_means(Te, Vc, bin_c, bc)
         ok = cnt >= 2
         if ok.sum() < order + 3:
