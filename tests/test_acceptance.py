@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 
 import pytest
@@ -65,3 +66,20 @@ def test_outputs_get_the_usual_file_mode_not_0600(tmp_path):
     out = tmp_path / "x.json"
     write_json_atomic(out, {"a": 1})
     assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
+
+
+def _all_parsers(parser):
+    import argparse
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                yield from _all_parsers(sp)
+
+
+def test_help_never_contradicts_its_own_default_text():
+    from pipeline.cli import build_parser
+    for p in _all_parsers(build_parser()):
+        text = " ".join(p.format_help().split())
+        assert "(default: None)" not in text, p.prog
+        assert not re.search(r"\([^()]*default[^()]*\) \(default:", text), p.prog
