@@ -29,7 +29,7 @@ import numpy as np
 from scipy.linalg import polar
 
 from . import FitError
-from .segmentation import runs
+from .segmentation import runs, segment_medians
 from . import jsonable as _jsonable, polyval
 
 GRAVITY = 9.80665
@@ -103,33 +103,39 @@ def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 5
     """
     a = np.asarray(accel, float)
     T = None if temp_c is None else np.asarray(temp_c, float)
-    pts, tp, cnt = [], [], []
+    c0s, c1s = [], []
     for s, e in runs(mask):
         nch = max(1, int(np.ceil((e - s) / max_chunk)))
         cuts = np.linspace(s, e, nch + 1).astype(int)
-        for c0, c1 in zip(cuts[:-1], cuts[1:]):
-            if c1 - c0 < min_count:
-                continue
-            pts.append(np.median(a[c0:c1], axis=0))
-            tp.append(np.nan if T is None else float(np.median(T[c0:c1])))
-            cnt.append(c1 - c0)
-    return np.array(pts).reshape(-1, 3), np.array(tp), np.array(cnt)
+        c0s.append(cuts[:-1])
+        c1s.append(cuts[1:])
+    c0 = np.concatenate(c0s) if c0s else np.zeros(0, int)
+    c1 = np.concatenate(c1s) if c1s else np.zeros(0, int)
+    keep = c1 - c0 >= min_count
+    c0, c1 = c0[keep], c1[keep]
+    pts = segment_medians(a, c0, c1)
+    tp = np.full(len(c0), np.nan) if T is None else segment_medians(T, c0, c1)
+    return pts.reshape(-1, 3), tp, c1 - c0
 
 
 def _orientations(points: np.ndarray, tol_deg: float = 10.0):
     """Greedy clustering of point directions; returns cluster centres (unit vectors), labels."""
     u = points / np.linalg.norm(points, axis=1, keepdims=True)
-    centres: list[np.ndarray] = []
-    lab = np.empty(len(u), int)
     ct = np.cos(np.deg2rad(tol_deg))
-    for i, v in enumerate(u):
-        for j, c in enumerate(centres):
-            if v @ c > ct:
-                lab[i] = j
-                break
-        else:
-            centres.append(v)
-            lab[i] = len(centres) - 1
+    # same as a greedy pass in order (each point joins the first earlier centre within
+    # tol, else starts a new one), one centre at a time over the remaining points
+    lab = np.full(len(u), -1)
+    centres = []
+    free = np.arange(len(u))
+    while free.size:
+        k = free[0]
+        j = len(centres)
+        centres.append(u[k])
+        lab[k] = j
+        rest = free[1:]
+        hit = (u[rest] @ u[k]) > ct
+        lab[rest[hit]] = j
+        free = rest[~hit]
     return np.array(centres).reshape(-1, 3), lab
 
 

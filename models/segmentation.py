@@ -71,6 +71,23 @@ def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), stops.tolist()))
 
 
+def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
+    """Median of ``x[a:b]`` along axis 0 for each (a, b) in zip(starts, stops).
+
+    x (n,) or (n, k); returns (m,) or (m, k), the same values as one np.median per
+    segment, computed for all segments of one length at once.
+    """
+    x = np.asarray(x)
+    starts = np.asarray(starts, np.int64)
+    stops = np.asarray(stops, np.int64)
+    lengths = stops - starts
+    out = np.empty((len(starts),) + x.shape[1:], float)
+    for L in np.unique(lengths):
+        sel = np.flatnonzero(lengths == L)
+        out[sel] = np.median(x[starts[sel, None] + np.arange(L)[None, :]], axis=1)
+    return out
+
+
 def _block_running_median(x: np.ndarray, block: int, n_blocks_window: int) -> np.ndarray:
     """Fast long running median: medians of blocks, running median of those, interpolated."""
     n = len(x)
