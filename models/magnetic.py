@@ -821,6 +821,8 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
                     H0[:, 0] = c0
                     p = _pack(spec, T0, H0, 0.0, 0.0)
                 info = {"converged": True, "reason": "closed form", "iterations": 0}
+            if not info.get("converged", False):
+                break             # residuals of an unconverged fit do not identify outliers
             # outliers on full set
             r_all = _residuals(spec, p, _Data(m=d.m, dT=d.dT, a=d.a, w=np.ones(len(d.m)),
                                               n_in=d.n_in, kind=d.kind, noise_ut=None), False)[0]
@@ -838,7 +840,9 @@ def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
     c0_start, T0_start = c0, T0
     spec, p, info, keep, angle_w = solve(n_o)
     order_sel = None
-    if auto_order and n_o >= 1 and iterative:
+    if auto_order and n_o >= 1 and iterative and not info.get("converged", False):
+        reasons_w.append("offset order not chosen by BIC: the order-1 fit did not converge")
+    elif auto_order and n_o >= 1 and iterative:
         # offsets(T) order on evidence: BIC over the common kept points, orders 1..max
         fits = {n_o: (spec, p, info, keep, angle_w)}
         for k in range(n_o + 1, max_offset_order + 1):
