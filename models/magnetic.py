@@ -220,14 +220,18 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
         return None
     starts = np.array([r[0] for r in runs])
     stops = np.array([r[1] for r in runs])
-    good = np.asarray(mask, bool).copy()
-    m = np.where(good[:, None], m, 0.0)                 # keep NaN out of the running sums
-    T = None if T is None else np.where(good, T, 0.0)
-    acc = None if acc is None else np.where(good[:, None], acc, 0.0)
+    # the samples inside the runs, packed run after run (runs are sorted and disjoint)
+    lens = stops - starts
+    offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    sel = np.repeat(starts - offs, lens) + np.arange(int(lens.sum()))
+    seg_id = np.repeat(np.arange(len(runs)), lens)
+    good = np.asarray(mask, bool)[sel]
+    m = np.where(good[:, None], m[sel], 0.0)            # keep NaN out of the sums
+    T = None if T is None else np.where(good, T[sel], 0.0)
+    acc = None if acc is None else np.where(good[:, None], acc[sel], 0.0)
 
     def seg_sum(x):
-        c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-        return c[stops] - c[starts]
+        return np.add.reduceat(x, offs, axis=0)
 
     def seg_mean(x, wt):
         cnt = np.maximum(seg_sum(wt), 1e-300)
@@ -237,14 +241,10 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     wt = good.astype(float)
     mm = seg_mean(m, wt)
     # spikes: drop samples far from their run mean (robust scale over all runs), re-average
-    seg_id = np.full(len(m), -1)
-    for k, (a, b) in enumerate(runs):
-        seg_id[a:b] = k
-    inrun = seg_id >= 0
-    dev = np.zeros(len(m))
-    dev[inrun] = np.linalg.norm(m[inrun] - mm[seg_id[inrun]], axis=1)
-    scale = 1.4826 * np.median(dev[inrun]) + 1e-12
-    spikes = inrun & (dev > 6.0 * scale)
+    d = m - mm[seg_id]
+    dev = np.sqrt(np.einsum("ij,ij->i", d, d))
+    scale = 1.4826 * np.median(dev) + 1e-12
+    spikes = dev > 6.0 * scale
     n_spikes = int(spikes.sum())
     if n_spikes:
         wt = wt * ~spikes

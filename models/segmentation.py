@@ -151,16 +151,20 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     stats: dict[str, np.ndarray] = {}
     quiet: dict[str, float] = {}
     arrays: dict[str, np.ndarray] = {}
+    means: dict[str, np.ndarray] = {}        # window means of arrays (reused by the scoring)
     if accel is not None:
         a = np.asarray(accel, float)
-        a = np.where(np.isfinite(a), a, np.nanmedian(a, axis=0))
+        if not np.isfinite(a).all():
+            a = np.where(np.isfinite(a), a, np.nanmedian(a, axis=0))
         m1 = uniform_filter1d(a, w, axis=0, mode="nearest")
         m2 = uniform_filter1d(a * a, w, axis=0, mode="nearest")
         stats["accel"] = np.clip(m2 - m1 * m1, 0, None).sum(axis=1)
         arrays["accel"] = a
+        means["accel"] = m1
     if gyro is not None:
         g = np.asarray(gyro, float)
-        g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
+        if not np.isfinite(g).all():
+            g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
         blk = max(w, int(round(1.0 / dt)))
         base = _block_running_median(g, blk, max(3, int(baseline_s / (blk * dt))))
         stats["gyro"] = uniform_filter1d((g - base) ** 2, w, axis=0, mode="nearest").sum(axis=1)
@@ -175,7 +179,7 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     cands = [float(threshold)] if threshold is not None else sorted(float(m) for m in multiples)
     scores = []
     masks = []
-    prep = _prepare_residual(arrays, stats, quiet, w)
+    prep = _prepare_residual(arrays, stats, quiet, w, means)
     chunk = max(4 * w, int(round(10.0 / dt)))
     for k in cands:
         mask = _clean(ratio < k, min_hold)
@@ -216,11 +220,13 @@ def _clean(mask: np.ndarray, min_hold: int) -> np.ndarray:
     return out
 
 
-def _prepare_residual(arrays, stats, quiet, w):
+def _prepare_residual(arrays, stats, quiet, w, means=None):
     """Winsorised copies (about the window mean, ±5 σ) and their cumulative sums."""
     prep = {}
     for name, x in arrays.items():
-        m = uniform_filter1d(x, w, axis=0, mode="nearest")
+        m = (means or {}).get(name)
+        if m is None:
+            m = uniform_filter1d(x, w, axis=0, mode="nearest")
         lim = 5.0 * np.sqrt(quiet[name] / x.shape[1])
         xw = m + np.clip(x - m, -lim, lim)
         i = np.arange(len(x), dtype=float)[:, None]
