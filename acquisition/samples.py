@@ -23,6 +23,7 @@ A sensor group may be absent; extra columns are carried through.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -80,8 +81,13 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     A failed write never leaves a file under the final name.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:      # name the file asked for, not the temporary one
+        raise type(exc)(exc.errno, exc.strerror, str(path)) from None
     os.close(fd)
     os.chmod(tmp, 0o666 & ~_UMASK)   # mkstemp makes 0600; outputs get the usual mode
     tmp_path = Path(tmp)
@@ -149,6 +155,12 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
     path = Path(path)
     if not path.exists():
         raise SampleError(f"{path}: file not found")
+    if path.is_dir():
+        raise SampleError(f"{path}: is a folder; pass the samples files in it "
+                          f"(e.g. {path}/*.parquet)")
+    if not os.access(path, os.R_OK):
+        raise SampleError(f"{path}: cannot read the file (permission denied); check its "
+                          "permissions")
     if path.stat().st_size == 0:
         raise SampleError(f"{path}: file is empty; record or simulate data first")
     suffix = path.suffix.lower()

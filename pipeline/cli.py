@@ -10,6 +10,7 @@ unless ``--debug`` is given.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import sys
@@ -26,6 +27,15 @@ COMMAND_MODULES = [
     "pipeline.acquire",
     "pipeline.report_cli",
 ]
+
+
+_OS_HINTS = {errno.EACCES: "; check its permissions or choose a writable folder",
+             errno.EROFS: "; choose a writable folder",
+             errno.ENOSPC: "; free some disk space",
+             errno.ENOENT: "; check the path",
+             errno.ENOTDIR: "; a part of the path is a file, not a folder",
+             errno.EISDIR: "; give a file, not a folder",
+             errno.EEXIST: "; a file is in the way of that folder"}
 
 
 class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -77,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if isinstance(exc, OSError) and exc.filename and exc.strerror:
+            msg = f"{exc.filename}: {exc.strerror}" + _OS_HINTS.get(exc.errno, "")
         print(f"error: {msg}", file=sys.stderr)
         return 2
     except Exception as exc:  # last resort: still one line

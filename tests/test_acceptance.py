@@ -83,3 +83,48 @@ def test_help_never_contradicts_its_own_default_text():
         text = " ".join(p.format_help().split())
         assert "(default: None)" not in text, p.prog
         assert not re.search(r"\([^()]*default[^()]*\) \(default:", text), p.prog
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "internal error" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    return err
+
+
+def test_output_errors_name_the_file_asked_for_not_a_temp_name(tmp_path, capsys):
+    from acquisition.samples import write_json_atomic
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OSError) as exc:
+        write_json_atomic(tmp_path / "afile" / "c.json", {})
+    assert exc.value.filename == str(tmp_path / "afile" / "c.json")
+    with pytest.raises(IsADirectoryError) as exc:
+        write_json_atomic(tmp_path, {})
+    assert exc.value.filename == str(tmp_path)
+    assert list(tmp_path.glob(".*.tmp")) == []
+    assert main(["simulate", "-o", str(tmp_path / "afile"), "--units", "1",
+                 "--duration", "5"]) == 2
+    err = _one_error_line(capsys)
+    assert f"error: {tmp_path / 'afile'}" in err and "is a file, not a folder" in err
+    assert "[Errno" not in err and ".tmp" not in err
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write read-only folders")
+def test_unwritable_output_folder(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    rec = tmp_path / "r.csv"
+    rec.write_text("time_s,unit_id,gyro_x,gyro_y,gyro_z\n0,U,0,0,0\n")
+    try:
+        from acquisition.samples import write_json_atomic
+        with pytest.raises(PermissionError) as exc:
+            write_json_atomic(ro / "c.json", {})
+        assert exc.value.filename == str(ro / "c.json")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_samples_path_is_a_folder(tmp_path, capsys):
+    assert main(["fit", str(tmp_path), "-o", str(tmp_path / "c.json")]) == 2
+    assert "is a folder; pass the samples files" in _one_error_line(capsys)
