@@ -1,0 +1,83 @@
+"""Fit time per unit: ``models.calibration.fit_unit`` on one core, CPU time.
+
+Per simulator seed, the default recording (3000 s at 50 Hz = 150,000 samples,
+dryer → freezer) swinging, and the same unit still (``{"motion": {"mode":
+"still"}}``); every sensor the samples carry is fitted with the project's
+``params.yaml``.  The time is CPU time of this process (``time.process_time``,
+BLAS/OpenMP pinned to one thread): the machine is shared, so wall time is
+printed beside it only for reference.  A still unit's magnetometer cannot be
+calibrated (no rotation): its fit either fails QC or is refused (``FitError``,
+the time up to the refusal is counted and the unit marked).
+
+    .venv/bin/python bench/bench_fit.py [--units 10] [--seed 0] [--params params.yaml]
+"""
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from acquisition.simulator import simulate_unit  # noqa: E402
+from models import FitError  # noqa: E402
+from models.calibration import fit_unit  # noqa: E402
+from pipeline.config import load_params  # noqa: E402
+
+MOTIONS = {"swing": None, "still": {"motion": {"mode": "still"}}}
+
+
+def time_unit(df, params) -> tuple[float, float, str]:
+    """(CPU s, wall s, outcome) of one fit_unit call."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    try:
+        cal = fit_unit(df, params)
+        outcome = "pass" if cal.qc.get("pass") else "qc-fail"
+    except FitError:
+        outcome = "refused"
+    return time.process_time() - c0, time.perf_counter() - w0, outcome
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--units", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--params", default=str(ROOT / "params.yaml"))
+    ap.add_argument("--motion", nargs="+", default=list(MOTIONS), choices=list(MOTIONS))
+    args = ap.parse_args(argv)
+    params = load_params(args.params)
+    rows = []
+    for motion in args.motion:
+        cpu, wall, outcomes, n = [], [], [], 0
+        for s in range(args.seed, args.seed + args.units):
+            df, _ = simulate_unit(MOTIONS[motion], seed=s)
+            n = len(df)
+            c, w, o = time_unit(df, params)
+            cpu.append(c)
+            wall.append(w)
+            outcomes.append(o)
+        rows.append((motion, n, np.array(cpu), np.array(wall), outcomes))
+    print(f"fit_unit CPU time per unit (time.process_time, one thread; {args.units} seeds "
+          f"from {args.seed}; wall time for reference only, the machine is shared)")
+    print(f"| sweep | samples | CPU median [s] | CPU worst [s] | wall median [s] | "
+          f"outcomes |")
+    print("|---|---|---|---|---|---|")
+    for motion, n, cpu, wall, outcomes in rows:
+        counts = ", ".join(f"{k} {outcomes.count(k)}" for k in ("pass", "qc-fail", "refused")
+                           if outcomes.count(k))
+        print(f"| {motion} | {n} | {np.median(cpu):.3f} | {cpu.max():.3f} | "
+              f"{np.median(wall):.3f} | {counts} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
