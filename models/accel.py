@@ -106,7 +106,7 @@ def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 5
     c0s, c1s = [], []
     for s, e in runs(mask):
         nch = max(1, int(np.ceil((e - s) / max_chunk)))
-        cuts = np.linspace(s, e, nch + 1).astype(int)
+        cuts = np.linspace(s, e, nch + 1).astype(int) if nch > 1 else np.array([s, e])
         c0s.append(cuts[:-1])
         c1s.append(cuts[1:])
     c0 = np.concatenate(c0s) if c0s else np.zeros(0, int)

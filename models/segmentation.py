@@ -72,19 +72,33 @@ def runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
-    """Median of ``x[a:b]`` along axis 0 for each (a, b) in zip(starts, stops).
+    """Median of ``x[a:b]`` along axis 0 for each (a, b) in zip(starts, stops) (b > a).
 
     x (n,) or (n, k); returns (m,) or (m, k), the same values as one np.median per
-    segment, computed for all segments of one length at once.
+    segment.  Segments are grouped by length (within a factor 2, same parity) and
+    each group padded to its longest with equal numbers of −inf and +inf, which
+    leaves the middle order statistics, so one np.median covers the group.
     """
-    x = np.asarray(x)
+    x = np.asarray(x, float)
     starts = np.asarray(starts, np.int64)
-    stops = np.asarray(stops, np.int64)
-    lengths = stops - starts
+    lengths = np.asarray(stops, np.int64) - starts
     out = np.empty((len(starts),) + x.shape[1:], float)
-    for L in np.unique(lengths):
-        sel = np.flatnonzero(lengths == L)
-        out[sel] = np.median(x[starts[sel, None] + np.arange(L)[None, :]], axis=1)
+    if len(starts) == 0:
+        return out
+    group = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64) * 2 + lengths % 2
+    for gval in np.unique(group):
+        sel = np.flatnonzero(group == gval)
+        L = lengths[sel]
+        Lmax = int(L.max())
+        j = np.arange(Lmax)[None, :]
+        v = x[starts[sel, None] + np.minimum(j, L[:, None] - 1)]
+        half = (Lmax - L)[:, None] // 2
+        lo = (j >= L[:, None]) & (j < L[:, None] + half)
+        hi = j >= L[:, None] + half
+        if x.ndim > 1:
+            lo, hi = lo[..., None], hi[..., None]
+        v = np.where(lo, -np.inf, np.where(hi, np.inf, v))
+        out[sel] = np.median(v, axis=1)
     return out
 
 

@@ -32,6 +32,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.signal import lfilter
 
 from . import FitError, jsonable as _jsonable, polyval
+from .segmentation import segment_medians
 
 AXES = ["x", "y", "z"]
 # display conversion for tempco reports: unit -> (factor, label)
@@ -269,21 +270,18 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     starts = np.concatenate([[0], cut])
     stops = np.concatenate([cut, [len(ks)]])
     Ts, Vs = T[order], V[order]
-    t_out, v_out, n_out, mad_out, g_out = [], [], [], [], []
-    for a, b in zip(starts, stops):
-        if b - a < min_count:
-            continue
-        vv = Vs[a:b]
-        med = np.median(vv, axis=0)
-        t_out.append(np.median(Ts[a:b]))
-        v_out.append(med)
-        mad_out.append(1.4826 * np.median(np.abs(vv - med), axis=0))
-        n_out.append(b - a)
-        g_out.append(ks[a] % 4)
     k = V.shape[1]
-    return {"t": np.array(t_out), "v": np.array(v_out).reshape(-1, k),
-            "count": np.array(n_out, float), "mad": np.array(mad_out).reshape(-1, k),
-            "group": np.array(g_out, int)}
+    if len(ks) == 0:
+        return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
+                "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
+    med = segment_medians(Vs, starts, stops)
+    dev = np.abs(Vs - np.repeat(med, stops - starts, axis=0))
+    keep = (stops - starts) >= min_count
+    a, b = starts[keep], stops[keep]
+    return {"t": segment_medians(Ts, a, b), "v": med[keep].reshape(-1, k),
+            "count": (b - a).astype(float),
+            "mad": (1.4826 * segment_medians(dev, a, b)).reshape(-1, k),
+            "group": (ks[a] % 4).astype(int)}
 
 
 def _bin_weights(count: np.ndarray, mad: np.ndarray) -> np.ndarray:
