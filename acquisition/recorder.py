@@ -1012,6 +1012,8 @@ class Recorder:
             self._uncompacted = []
 
     def _check_silent(self, now: float) -> None:
+        if self.sim is not None and self.sim.done:
+            return      # the simulated units have sent everything: quiet by design, not silent
         limit = self.rig.silent_after_s
         with self._lock:
             units = list(self.assembler.units.values())

@@ -128,3 +128,15 @@ def test_unwritable_output_folder(tmp_path, capsys):
 def test_samples_path_is_a_folder(tmp_path, capsys):
     assert main(["fit", str(tmp_path), "-o", str(tmp_path / "c.json")]) == 2
     assert "is a folder; pass the samples files" in _one_error_line(capsys)
+
+
+def test_simulated_units_that_finished_are_not_flagged_silent(tmp_path, capsys):
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(f"interface: virtual\nchannel: qa-{os.getpid()}\nunits: {{0: Q1}}\n"
+                   "simulate: {units: 1, duration_s: 2, speed: 20}\n")
+    out = tmp_path / "acq"
+    assert main(["acquire", "--rig", str(rig), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Q1" in text and "SILENT" not in text
+    events = (out / "events.jsonl").read_text()
+    assert '"silent"' not in events
