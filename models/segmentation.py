@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import median_filter, uniform_filter1d
 
 from . import FitError
 from . import jsonable as _jsonable
@@ -110,10 +110,8 @@ def _block_running_median(x: np.ndarray, block: int, n_blocks_window: int) -> np
         return np.broadcast_to(np.median(x, axis=0), x.shape).copy()
     xb = np.median(x[: nb * block].reshape(nb, block, -1), axis=1)
     half = max(1, n_blocks_window // 2)
-    from numpy.lib.stride_tricks import sliding_window_view
-    pad = np.concatenate([np.repeat(xb[:1], half, 0), xb, np.repeat(xb[-1:], half, 0)])
-    win = sliding_window_view(pad, 2 * half + 1, axis=0)     # (nb, k, 2h+1)
-    med = np.median(win, axis=-1)
+    # running median over 2h+1 blocks, edges held (odd window: an order statistic)
+    med = median_filter(xb, size=(2 * half + 1, 1), mode="nearest")
     centres = (np.arange(nb) + 0.5) * block
     out = np.empty_like(x, dtype=float)
     for k in range(x.shape[1]):
