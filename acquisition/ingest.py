@@ -110,6 +110,8 @@ def _reader(path: Path):
     import can
 
     suffix = path.suffix.lower()
+    if suffix == ".csv":
+        _check_can_csv_header(path)
     if suffix in TEXT_FORMATS:
         fobj = _CountingLines(path)
         return getattr(can, TEXT_FORMATS[suffix])(fobj), fobj
@@ -122,6 +124,20 @@ def _reader(path: Path):
         return can.LogReader(str(path)), None          # python-can decompresses .asc.gz etc.
     raise IngestError(f"{path}: unknown log format '{suffix}'; use .blf, .asc, .log (candump) "
                       "or .csv (python-can)")
+
+
+def _check_can_csv_header(path: Path) -> None:
+    """A .csv must be python-can's CSV log (header ``timestamp,arbitration_id,…``)."""
+    with open(path, "rb") as f:
+        head = f.readline(4096).decode("utf-8", "replace").strip().lower()
+    cols = [c.strip() for c in head.split(",")]
+    if cols[:2] == ["timestamp", "arbitration_id"]:
+        return
+    if "time_s" in cols and "unit_id" in cols:
+        raise IngestError(f"{path}: this is a samples table (columns time_s, unit_id, …), not a "
+                          "CAN log; use it directly (thermocal fit, or put it under data/raw/)")
+    raise IngestError(f"{path}: not a python-can CSV log (header {head[:60]!r}, expected "
+                      "'timestamp,arbitration_id,extended,remote,error,dlc,data')")
 
 
 def iter_log_frames(path: str | os.PathLike, report: dict, batch: int = 100_000

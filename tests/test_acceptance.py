@@ -140,3 +140,14 @@ def test_simulated_units_that_finished_are_not_flagged_silent(tmp_path, capsys):
     assert "Q1" in text and "SILENT" not in text
     events = (out / "events.jsonl").read_text()
     assert '"silent"' not in events
+
+
+def test_ingest_refuses_a_samples_csv_as_a_can_log(tmp_path, capsys):
+    rec = tmp_path / "samples.csv"
+    rec.write_text("time_s,unit_id,gyro_x,gyro_y,gyro_z\n0,U,0,0,0\n")
+    assert main(["ingest", str(rec), "-o", str(tmp_path / "ing")]) == 2
+    assert "is a samples table" in _one_error_line(capsys)
+    other = tmp_path / "other.csv"
+    other.write_text("a,b\n1,2\n")
+    assert main(["ingest", str(other), "-o", str(tmp_path / "ing")]) == 2
+    assert "not a python-can CSV log" in _one_error_line(capsys)
