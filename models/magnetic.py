@@ -545,7 +545,7 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
     n = len(q)
     km = _n_matrix(spec.matrix)
     npar = km + 3 * no + int(spec.sens) + int(bool(spec.constraint))
-    J = np.empty((n * len(g_list), npar))
+    J = np.empty((npar, n * len(g_list))).T                 # column-major: columns contiguous
     for bi, g in enumerate(g_list):
         Jb = J[bi * n:(bi + 1) * n]
         wq = q * sw * (spec.weight_c if bi == 1 else 1.0)             # (n,)
