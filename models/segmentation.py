@@ -85,8 +85,12 @@ def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
     out = np.empty((len(starts),) + x.shape[1:], float)
     if len(starts) == 0:
         return out
+    long = np.flatnonzero(lengths > 256)        # long segments: one median each is as fast
+    for i in long:
+        out[i] = np.median(x[starts[i]:starts[i] + lengths[i]], axis=0)
     group = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64) * 2 + lengths % 2
-    for gval in np.unique(group):
+    group[long] = -1
+    for gval in np.unique(group[group >= 0]):
         sel = np.flatnonzero(group == gval)
         L = lengths[sel]
         Lmax = int(L.max())
