@@ -199,6 +199,10 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     chunk = max(4 * w, int(round(10.0 / dt)))
     for k in cands:
         mask = _clean(ratio < k, min_hold)
+        if masks and np.array_equal(mask, masks[-1]):
+            masks.append(masks[-1])             # same holds as the previous multiple
+            scores.append(dict(scores[-1]))
+            continue
         masks.append(mask)
         scores.append(_residual(mask, prep, quiet, chunk))
     finite = [i for i, s in enumerate(scores) if s["n_holds"] > 0]
