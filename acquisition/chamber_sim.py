@@ -249,7 +249,11 @@ class ChamberSimServer:
         if self._server is not None:
             return self
         self._ensure_loop()
-        self._server, self.port = self._run(self._start())
+        try:
+            self._server, self.port = self._run(self._start())
+        except RuntimeError as exc:     # pymodbus: "Could not start listen, …"
+            raise OSError(f"{self.host}:{self.port}: cannot listen ({exc}); the port is in use "
+                          "or not allowed, choose another one (--port)") from None
         log.info("chamber simulator listening on %s:%d (map %s)", self.host, self.port,
                  self.map.name)
         return self

@@ -151,3 +151,18 @@ def test_ingest_refuses_a_samples_csv_as_a_can_log(tmp_path, capsys):
     other.write_text("a,b\n1,2\n")
     assert main(["ingest", str(other), "-o", str(tmp_path / "ing")]) == 2
     assert "not a python-can CSV log" in _one_error_line(capsys)
+
+
+def test_chamber_sim_on_a_busy_port_is_a_clean_error():
+    import socket
+    from acquisition.chamber_sim import ChamberSimServer
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        sim = ChamberSimServer("generic", host="127.0.0.1", port=port)
+        try:
+            with pytest.raises(OSError, match=f"127.0.0.1:{port}: cannot listen.*--port"):
+                sim.start()
+        finally:
+            sim.close()
