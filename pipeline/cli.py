@@ -49,11 +49,17 @@ class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def _fix_formatters(parser: argparse.ArgumentParser) -> None:
+    """Help formatting of every subcommand; ``--debug``/``-v`` accepted after it too."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for sp in action.choices.values():
                 if sp.formatter_class is argparse.ArgumentDefaultsHelpFormatter:
                     sp.formatter_class = _DefaultsFormatter
+                for flags, help_ in ((("--debug",), "show tracebacks on errors"),
+                                     (("-v", "--verbose"), "log progress to stderr")):
+                    if not any(f in sp._option_string_actions for f in flags):
+                        sp.add_argument(*flags, action="store_true", default=argparse.SUPPRESS,
+                                        help=help_)
                 _fix_formatters(sp)
 
 

@@ -41,6 +41,9 @@ def load_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     if not path.exists():
         raise ValueError(f"{path}: calibration file not found; run 'thermocal fit' first")
+    if path.suffix.lower() in RECORDING_SUFFIXES:
+        raise ValueError(f"{path}: a samples file where a calibration file (.json from "
+                         "'thermocal fit') is expected; check the order of the arguments")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -166,3 +166,19 @@ def test_chamber_sim_on_a_busy_port_is_a_clean_error():
                 sim.start()
         finally:
             sim.close()
+
+
+def test_debug_and_verbose_accepted_after_the_command(tmp_path, capsys):
+    from acquisition.samples import SampleError
+    missing = str(tmp_path / "none.parquet")
+    assert main(["fit", missing, "-o", str(tmp_path / "c.json"), "-v"]) == 2
+    assert "file not found" in _one_error_line(capsys)
+    with pytest.raises(SampleError):        # --debug re-raises, wherever it is given
+        main(["fit", missing, "-o", str(tmp_path / "c.json"), "--debug"])
+
+
+def test_apply_with_arguments_swapped_says_so(tmp_path, capsys):
+    rec = tmp_path / "r.parquet"
+    rec.write_bytes(b"PAR1")
+    assert main(["apply", str(rec), str(tmp_path / "cal.json"), "-o", str(tmp_path / "o.parquet")]) == 2
+    assert "check the order of the arguments" in _one_error_line(capsys)
