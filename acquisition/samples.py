@@ -225,7 +225,8 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
         if not drop_nan:
             i = int(np.argmax(mask))
             raise SampleError(f"{source}: {int(mask.sum())} rows have NaN (first at row {i}, "
-                              f"column '{nan_cols[0]}'); remove them or pass --drop-nan")
+                              f"column '{nan_cols[0]}'); remove them, or pass --drop-nan "
+                              "(fit.drop_nan: true in params.yaml for the pipeline)")
         df = df.loc[~mask].reset_index(drop=True)
         if len(df) == 0:
             raise SampleError(f"{source}: every row has NaN in '{nan_cols[0]}'")

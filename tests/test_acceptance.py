@@ -182,3 +182,15 @@ def test_apply_with_arguments_swapped_says_so(tmp_path, capsys):
     rec.write_bytes(b"PAR1")
     assert main(["apply", str(rec), str(tmp_path / "cal.json"), "-o", str(tmp_path / "o.parquet")]) == 2
     assert "check the order of the arguments" in _one_error_line(capsys)
+
+
+def test_nan_hint_names_the_pipeline_setting_too(tmp_path, capsys):
+    raw = tmp_path / "raw" / "U1"
+    raw.mkdir(parents=True)
+    (raw / "r.csv").write_text("time_s,unit_id,gyro_x,gyro_y,gyro_z\n0,U1,0,,0\n1,U1,0,0,0\n")
+    p = tmp_path / "params.yaml"
+    p.write_text("fit: {drop_nan: true}\n")
+    from acquisition.samples import SampleError, read_samples
+    with pytest.raises(SampleError, match=r"--drop-nan \(fit\.drop_nan: true in params\.yaml"):
+        read_samples(raw / "r.csv")
+    assert len(read_samples(raw / "r.csv", drop_nan=True)) == 1
