@@ -126,6 +126,9 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike) -> Path:
     import pyarrow.parquet as pq
 
     path = Path(path)
+    if path.suffix.lower() not in (".parquet", ".pq"):
+        raise SampleError(f"{path}: samples are written as Parquet; name the output "
+                          f"{path.with_suffix('.parquet').name}")
     df = df.copy()
     if "unit_id" in df.columns:
         df["unit_id"] = df["unit_id"].astype(str)

@@ -194,3 +194,13 @@ def test_nan_hint_names_the_pipeline_setting_too(tmp_path, capsys):
     with pytest.raises(SampleError, match=r"--drop-nan \(fit\.drop_nan: true in params\.yaml"):
         read_samples(raw / "r.csv")
     assert len(read_samples(raw / "r.csv", drop_nan=True)) == 1
+
+
+def test_samples_output_named_csv_is_refused_not_parquet_in_disguise(tmp_path):
+    import pandas as pd
+    from acquisition.samples import SampleError, write_samples
+    df = pd.DataFrame({"time_s": [0.0, 1.0], "unit_id": ["U", "U"]})
+    with pytest.raises(SampleError, match=r"written as Parquet; name the output o\.parquet"):
+        write_samples(df, tmp_path / "o.csv")
+    assert not (tmp_path / "o.csv").exists()
+    write_samples(df, tmp_path / "o.parquet")
