@@ -51,7 +51,7 @@ def load_calibration(path: str | Path) -> Calibration:
     try:
         return Calibration.from_dict(data)
     except (KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: calibration file is missing '{exc}'; re-run 'thermocal fit'") \
+        raise ValueError(f"{path}: calibration file is missing {exc}; re-run 'thermocal fit'") \
             from None
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None

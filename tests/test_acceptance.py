@@ -204,3 +204,11 @@ def test_samples_output_named_csv_is_refused_not_parquet_in_disguise(tmp_path):
         write_samples(df, tmp_path / "o.csv")
     assert not (tmp_path / "o.csv").exists()
     write_samples(df, tmp_path / "o.parquet")
+
+
+def test_incomplete_calibration_names_the_missing_key_once_quoted(tmp_path, capsys):
+    cal = tmp_path / "c.json"
+    cal.write_text('{"format": "thermocal.calibration", "version": 1}')
+    assert main(["export", str(cal), "-o", str(tmp_path / "e")]) == 2
+    err = _one_error_line(capsys)
+    assert "is missing 'unit_id';" in err and "''" not in err
