@@ -106,6 +106,16 @@ def _check_keys(d: dict, known, source: str) -> None:
                          + ", ".join(sorted(known)))
 
 
+def _num(value, where: str) -> float:
+    """A profile number, or a one-line error naming the setting."""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a number, got {value!r}") from None
+
+
 @dataclass
 class Step:
     kind: str                       # "hold" (setpoint_c) or "ramp" (ramp_to_c at rate)
@@ -159,8 +169,10 @@ class Profile:
             raise ValueError(f"{src}: mode '{mode}' must be 'chamber' or 'dryer-freezer'")
         st = d.get("stability") or {}
         _check_keys(st, Stability.__dataclass_fields__, f"{src} stability")
+        st = {k: _num(v, f"{src}: stability.{k}") for k, v in st.items()}
         df = d.get("dryer_freezer") or {}
         _check_keys(df, DryerFreezer.__dataclass_fields__, f"{src} dryer_freezer")
+        df = {k: _num(v, f"{src}: dryer_freezer.{k}") for k, v in df.items()}
         steps = []
         raw_steps = d.get("steps") or []
         if mode == "chamber" and not raw_steps:
@@ -171,26 +183,28 @@ class Profile:
             if not isinstance(s, dict):
                 raise ValueError(f"{where}: must be a mapping like {{setpoint_c: 25, soak_s: 600}}")
             _check_keys(s, {"setpoint_c", "ramp_to_c", "rate_c_per_min", "soak_s"}, where)
-            soak = float(s.get("soak_s", 0.0))
+            soak = _num(s.get("soak_s", 0.0), f"{where}: soak_s")
             if soak < 0:
                 raise ValueError(f"{where}: soak_s must be >= 0")
             if ("setpoint_c" in s) == ("ramp_to_c" in s):
                 raise ValueError(f"{where}: give exactly one of setpoint_c or ramp_to_c")
             if "ramp_to_c" in s:
                 rate = s.get("rate_c_per_min")
-                if rate is None or not float(rate) > 0:
+                if rate is None or not _num(rate, f"{where}: rate_c_per_min") > 0:
                     raise ValueError(f"{where}: a ramp needs rate_c_per_min > 0")
-                steps.append(Step("ramp", float(s["ramp_to_c"]), soak, float(rate)))
+                steps.append(Step("ramp", _num(s["ramp_to_c"], f"{where}: ramp_to_c"), soak,
+                                  float(rate)))
             else:
                 if "rate_c_per_min" in s:
                     raise ValueError(f"{where}: rate_c_per_min only goes with ramp_to_c")
-                steps.append(Step("hold", float(s["setpoint_c"]), soak))
+                steps.append(Step("hold", _num(s["setpoint_c"], f"{where}: setpoint_c"), soak))
         for i, s in enumerate(steps, 1):
             if not math.isfinite(s.target_c):
                 raise ValueError(f"{src} step {i}: setpoint is not a number")
         prof = cls(name=str(d.get("name", Path(src).stem)), steps=steps,
-                   poll_s=float(d.get("poll_s", 5.0)), stability=Stability(**st),
-                   expected_rate_c_per_min=float(d.get("expected_rate_c_per_min", 3.0)),
+                   poll_s=_num(d.get("poll_s", 5.0), f"{src}: poll_s"), stability=Stability(**st),
+                   expected_rate_c_per_min=_num(d.get("expected_rate_c_per_min", 3.0),
+                                                f"{src}: expected_rate_c_per_min"),
                    mode=mode, dryer_freezer=DryerFreezer(**df), source=src)
         if not prof.poll_s > 0:
             raise ValueError(f"{src}: poll_s must be > 0")

@@ -212,3 +212,18 @@ def test_incomplete_calibration_names_the_missing_key_once_quoted(tmp_path, caps
     assert main(["export", str(cal), "-o", str(tmp_path / "e")]) == 2
     err = _one_error_line(capsys)
     assert "is missing 'unit_id';" in err and "''" not in err
+
+
+@pytest.mark.parametrize("text, named", [
+    ("steps:\n  - {setpoint_c: abc, soak_s: 10}\n", "step 1: setpoint_c must be a number"),
+    ("steps:\n  - {setpoint_c: 30, soak_s: long}\n", "step 1: soak_s must be a number"),
+    ("stability: {pv_tolerance_c: tight}\nsteps:\n  - {setpoint_c: 30}\n",
+     "stability.pv_tolerance_c must be a number"),
+    ("poll_s: often\nsteps:\n  - {setpoint_c: 30}\n", "poll_s must be a number"),
+])
+def test_sweep_profile_wrong_type_names_the_setting(tmp_path, text, named):
+    from acquisition.sweep import Profile
+    p = tmp_path / "p.yaml"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=named):
+        Profile.load(p)
