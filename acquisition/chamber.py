@@ -27,7 +27,7 @@ import math
 import struct
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -269,6 +269,25 @@ class SetpointRefused(ValueError):
     """A setpoint outside the configured limits was asked for; nothing was written."""
 
 
+def check_setting_types(cls, d: dict, source: str) -> None:
+    """Settings whose dataclass default is a number / true-false / pair must be one."""
+    for f in fields(cls):
+        if f.name not in d or d[f.name] is None:
+            continue
+        v, default = d[f.name], f.default
+        num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)  # noqa: E731
+        if isinstance(default, bool):
+            ok, kind = isinstance(v, bool), "true or false"
+        elif num(default):
+            ok, kind = num(v), "a number"
+        elif isinstance(default, tuple):
+            ok, kind = isinstance(v, (list, tuple)) and all(num(x) for x in v), "[low, high]"
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{source}: setting '{f.name}' must be {kind}, got {v!r}")
+
+
 @dataclass
 class ChamberConfig:
     """How to reach the chamber controller (the ``chamber:`` section of a rig file)."""
@@ -297,6 +316,7 @@ class ChamberConfig:
         if unknown:
             raise ValueError(f"{source}: unknown setting '{sorted(unknown)[0]}'; known: "
                              + ", ".join(cls.__dataclass_fields__))
+        check_setting_types(cls, d, source)
         cfg = cls(**d)
         if cfg.transport not in ("tcp", "rtu", "rtu-over-tcp"):
             raise ValueError(f"{source}: transport '{cfg.transport}' must be tcp, rtu or "

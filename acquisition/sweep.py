@@ -68,7 +68,7 @@ import numpy as np
 import yaml
 
 from .chamber import (ChamberClient, ChamberCommError, ChamberConfig, RealClock,
-                      SetpointRefused, VirtualClock, load_yaml)
+                      SetpointRefused, VirtualClock, check_setting_types, load_yaml)
 from .samples import GRAVITY, write_json_atomic, write_samples
 
 log = logging.getLogger(__name__)
@@ -252,6 +252,7 @@ class Safety:
     def from_dict(cls, d: dict | None, source: str = "rig safety") -> "Safety":
         d = dict(d or {})
         _check_keys(d, cls.__dataclass_fields__, source)
+        check_setting_types(cls, d, source)
         return cls(**d)
 
 
@@ -293,7 +294,9 @@ class Rig:
             if uid is None:
                 raise ValueError(f"{src} units[{i}]: missing 'id:'")
             rated = u.get("rated_temp_c", (-40.0, 85.0))
-            if not (isinstance(rated, (list, tuple)) and len(rated) == 2 and rated[0] < rated[1]):
+            if not (isinstance(rated, (list, tuple)) and len(rated) == 2
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in rated)
+                    and rated[0] < rated[1]):
                 raise ValueError(f"{src} units[{i}] ({uid}): rated_temp_c must be [low, high]")
             units.append(UnitSpec(str(uid), (float(rated[0]), float(rated[1]))))
         ids = [u.id for u in units]

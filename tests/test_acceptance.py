@@ -227,3 +227,18 @@ def test_sweep_profile_wrong_type_names_the_setting(tmp_path, text, named):
     p.write_text(text)
     with pytest.raises(ValueError, match=named):
         Profile.load(p)
+
+
+@pytest.mark.parametrize("text, named", [
+    ("units: [U1]\nchamber: {port: abc}\n", "chamber: setting 'port' must be a number"),
+    ("units: [U1]\nsafety: {safe_setpoint_c: warm}\n",
+     "safety: setting 'safe_setpoint_c' must be a number"),
+    ("units: [U1]\nsafety: {safe_stop: 3}\n", "setting 'safe_stop' must be true or false"),
+    ("units:\n  - {id: U1, rated_temp_c: [-40, hot]}\n", r"rated_temp_c must be \[low, high\]"),
+])
+def test_sweep_rig_wrong_type_names_the_setting(tmp_path, text, named):
+    from acquisition.sweep import Rig
+    p = tmp_path / "rig.yaml"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=named):
+        Rig.load(p)
