@@ -85,6 +85,8 @@ def limit_blas_threads(n: int = 1) -> int:
 
 
 def _worker_init() -> None:
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is handled by the parent
     os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = "1"
     limit_blas_threads(1)
 
@@ -139,7 +141,8 @@ def run_units(func: Callable, items: Iterable, *, key: Callable = lambda x: x,
             for item in items:
                 record(item, *call(item))
         else:
-            with ProcessPoolExecutor(max_workers=n, initializer=_worker_init) as pool:
+            pool = ProcessPoolExecutor(max_workers=n, initializer=_worker_init)
+            try:
                 futs = {pool.submit(call, item): item for item in items}
                 for fut in as_completed(futs):
                     item = futs[fut]
@@ -148,6 +151,12 @@ def run_units(func: Callable, items: Iterable, *, key: Callable = lambda x: x,
                     except Exception as exc:  # worker died (e.g. killed, out of memory)
                         ok, value = False, f"worker process failed: {_reason(exc)}"
                     record(item, ok, value)
+            except BaseException:     # Ctrl-C: stop the workers, do not wait for them
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown(wait=True)
     # keep the input order in the returned dicts
     order = {key(i): n for n, i in enumerate(items)}
     return (dict(sorted(results.items(), key=lambda kv: order[kv[0]])),

@@ -242,3 +242,25 @@ def test_sweep_rig_wrong_type_names_the_setting(tmp_path, text, named):
     p.write_text(text)
     with pytest.raises(ValueError, match=named):
         Rig.load(p)
+
+
+def test_ctrl_c_during_parallel_units_stops_promptly(tmp_path):
+    """SIGINT reaches the parent and its worker processes; the pool must not hang."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    code = (
+        "import os, signal, threading, time\n"
+        "from pipeline.parallel import run_units\n"
+        "threading.Timer(1.0, lambda: os.killpg(0, signal.SIGINT)).start()\n"
+        "try:\n"
+        "    run_units(time.sleep, [3, 3, 3, 3, 3, 3], workers=2)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted')\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, cwd=Path(__file__).resolve().parents[1],
+                          start_new_session=True)
+    assert "interrupted" in proc.stdout, proc.stderr
+    assert time.monotonic() - t0 < 20
