@@ -617,8 +617,15 @@ def cmd_fleet_add(args) -> int:
     return 0
 
 
+def _existing_store(args) -> FleetStore:
+    if not Path(args.store).is_dir():
+        raise ValueError(f"{args.store}: fleet store not found (a folder made by 'thermocal "
+                         "fleet add' or the DVC fleet stage); check the path")
+    return _store_from(args)
+
+
 def cmd_fleet_show(args) -> int:
-    df = _store_from(args).read()
+    df = _existing_store(args).read()
     if df.empty:
         print(f"{args.store}: empty")
         return 0
@@ -630,7 +637,7 @@ def cmd_fleet_show(args) -> int:
 
 
 def cmd_fleet_export(args) -> int:
-    n = _store_from(args).export_csv(args.output, with_calibration=args.with_calibration)
+    n = _existing_store(args).export_csv(args.output, with_calibration=args.with_calibration)
     print(f"{args.output}: {n} rows")
     return 0
 

@@ -264,3 +264,12 @@ def test_ctrl_c_during_parallel_units_stops_promptly(tmp_path):
                           start_new_session=True)
     assert "interrupted" in proc.stdout, proc.stderr
     assert time.monotonic() - t0 < 20
+
+
+def test_fleet_show_and_export_of_a_missing_store_are_errors(tmp_path, capsys):
+    missing = str(tmp_path / "nostore")
+    assert main(["fleet", "show", missing]) == 2
+    assert "fleet store not found" in _one_error_line(capsys)
+    assert main(["fleet", "export", missing, "-o", str(tmp_path / "f.csv")]) == 2
+    assert "fleet store not found" in _one_error_line(capsys)
+    assert not (tmp_path / "f.csv").exists()
