@@ -85,6 +85,11 @@ def cmd_simulate(args) -> int:
         cfg = yaml.safe_load(p.read_text()) or {}
     cfg.setdefault("thermal", {})
     cfg.setdefault("motion", {})
+    if args.units < 1:
+        raise ValueError(f"--units {args.units}: simulate at least 1 unit")
+    for opt, v in (("--rate", args.rate), ("--duration", args.duration)):
+        if v is not None and not v > 0:
+            raise ValueError(f"{opt} {v:g}: must be > 0")
     if args.duration is not None:
         cfg["duration_s"] = args.duration
     if args.rate is not None:

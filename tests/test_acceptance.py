@@ -273,3 +273,12 @@ def test_fleet_show_and_export_of_a_missing_store_are_errors(tmp_path, capsys):
     assert main(["fleet", "export", missing, "-o", str(tmp_path / "f.csv")]) == 2
     assert "fleet store not found" in _one_error_line(capsys)
     assert not (tmp_path / "f.csv").exists()
+
+
+@pytest.mark.parametrize("opts, named", [(["--units", "0"], "--units 0"),
+                                         (["--rate", "0"], "--rate 0: must be > 0"),
+                                         (["--duration", "-5"], "--duration -5: must be > 0")])
+def test_simulate_rejects_nonsense_counts_and_rates(tmp_path, capsys, opts, named):
+    assert main(["simulate", "-o", str(tmp_path / "s"), *opts]) == 2
+    assert named in _one_error_line(capsys)
+    assert not (tmp_path / "s").exists()
