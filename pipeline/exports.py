@@ -774,7 +774,13 @@ def export_unit(cal, out: Path, params: dict | None = None) -> dict:
     """
     p = (params or {}).get("tables", {})
     tol = {**DEFAULT_TOLERANCE, **(p.get("interp_tolerance") or {})}
-    doc = compensation_tables(cal, tol, float(p.get("grid_step_c", 1.0)))
+    step = float(p.get("grid_step_c", 1.0))
+    if not step > 0:
+        raise ValueError(f"tables.grid_step_c (--grid-step) = {step:g}: must be > 0 °C")
+    for k, v in tol.items():
+        if not float(v) > 0:
+            raise ValueError(f"tables.interp_tolerance.{k} = {v}: must be > 0")
+    doc = compensation_tables(cal, tol, step)
     uid = cal.unit_id
     out = Path(out)
     write_tables(doc, out / "tables" / f"{uid}.csv", out / "tables" / f"{uid}.json")

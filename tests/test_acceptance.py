@@ -282,3 +282,11 @@ def test_simulate_rejects_nonsense_counts_and_rates(tmp_path, capsys, opts, name
     assert main(["simulate", "-o", str(tmp_path / "s"), *opts]) == 2
     assert named in _one_error_line(capsys)
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("step", [0.0, -1.0])
+def test_table_grid_step_must_be_positive(tmp_path, step):
+    from pipeline.exports import export_unit
+    with pytest.raises(ValueError, match="grid_step_c .* must be > 0"):
+        export_unit(object(), tmp_path / "e", {"tables": {"grid_step_c": step}})
+    assert not (tmp_path / "e").exists()
