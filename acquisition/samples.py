@@ -100,6 +100,20 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+class _Probe(Exception):
+    pass
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Fail now, with the errors :func:`atomic_output` would give, if ``path`` cannot be
+    written (call before long work); leaves nothing behind."""
+    try:
+        with atomic_output(path):
+            raise _Probe
+    except _Probe:
+        pass
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     with atomic_output(path) as tmp:
         tmp.write_text(text, encoding="utf-8")

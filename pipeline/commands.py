@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from acquisition.samples import read_samples, write_json_atomic, write_samples
+from acquisition.samples import check_writable, read_samples, write_json_atomic, write_samples
 from models.calibration import Calibration, apply_calibration, fit_unit
 
 from .config import load_params, provenance
@@ -116,6 +116,7 @@ def cmd_fit(args) -> int:
         params["fit"]["drop_nan"] = True
     if args.mag_method:
         params["mag"]["method"] = args.mag_method
+    check_writable(args.output)          # before the fit, not after it
     cal = fit_files(args.samples, params)
     write_calibration(cal, args.output)
     status = "PASS" if cal.qc.get("pass", True) else "FAIL: " + "; ".join(cal.qc["reasons"])

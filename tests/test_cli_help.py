@@ -37,3 +37,18 @@ def test_console_script_runs_without_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("error: ") and "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1
+
+
+def test_fit_checks_the_output_before_fitting(tmp_path, monkeypatch, capsys):
+    import pipeline.commands as commands
+
+    def no_fit(*a, **k):
+        raise AssertionError("the fit ran although the output cannot be written")
+
+    monkeypatch.setattr(commands, "fit_files", no_fit)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code = main(["fit", str(tmp_path / "s.parquet"), "-o", str(blocker / "cal.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: ") and "cal.json" in err
+    assert list(tmp_path.iterdir()) == [blocker]
