@@ -3,6 +3,7 @@ fit:
   t_ref_c: 25.0        # reference temperature of every polynomial, °C
   drop_nan: false      # true: drop rows with NaN instead of failing
   mounting: null       # e.g. "down=-z,forward=+y": outputs in device axes (right, forward, up)
+  min_orientation_deg: 30.0   # mag not calibrated when gravity never leaves this cone (still unit)
 segmentation: {}       # static detection (see README "Temperature models")
 thermal:               # bias-vs-temperature model choices and limits (README "Temperature models")
   orders: [1, 2, 3]    # 1 and 2 always fitted; order chosen by blocked CV over temperature
@@ -15,7 +16,7 @@ thermal:               # bias-vs-temperature model choices and limits (README "T
     hysteresis: 2.0e-3       # heating vs cooling branch difference (after lag compensation)
 accel: {}              # accelerometer calibration
 mag:
-  method: auto         # magnetic method (see README "Magnetic calibration")
+  method: auto         # magnetic method (README "Magnetic calibration"); none: skip the magnetometer
   temp_model: auto     # offsets(T) + sensitivity when temp spans >= min_temp_span_c
   offset_order: auto   # hard-iron offset order in dT: auto (BIC, 1..2) or 1, 2, ...
   outlier_sigma: 4.0   # reject points beyond this many robust sigma (0: off)

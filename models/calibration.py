@@ -141,12 +141,21 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None) -> Calibration:
     if accel is not None:
         cal.accel = fit_accel(accel, t_eff, static.mask, t_ref_c=t_ref, **p.get("accel", {}))
         accel_body = cal.accel.correct(accel, t_eff)
+    not_calibrated: dict[str, str] = {}
     if mag is not None:
         mp = dict(p.get("mag", {}))
         method = mp.pop("method", "auto")
-        cal.mag = fit_magnetic(mag, t_eff, accel_body, static.mask, method=method,
-                               t_ref_c=t_ref, **mp)
-    cal.qc = _combine_qc(cal)
+        why = None if method == "none" else orientation_problem(
+            accel_body, static.mask, float(pf.get("min_orientation_deg", 30.0)))
+        if why:
+            not_calibrated["mag"] = why
+        elif method != "none":
+            try:
+                cal.mag = fit_magnetic(mag, t_eff, accel_body, static.mask, method=method,
+                                       t_ref_c=t_ref, **mp)
+            except FitError as exc:
+                not_calibrated["mag"] = str(exc)
+    cal.qc = _combine_qc(cal, not_calibrated)
     return cal
 
 
@@ -195,13 +204,41 @@ def stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
     return out
 
 
-def _combine_qc(cal: Calibration) -> dict:
+def orientation_problem(accel_body: np.ndarray | None, mask: np.ndarray,
+                        min_deg: float) -> str | None:
+    """Why a magnetic fit cannot be determined from the attitudes seen, or None.
+
+    The gravity direction over static samples (body frame) must spread at least
+    ``min_deg`` from its mean: a unit held in one orientation (a still chamber
+    sweep) shows the magnetometer one field direction only.
+    """
+    if accel_body is None or min_deg <= 0:
+        return None
+    g = accel_body[mask] if np.count_nonzero(mask) >= 10 else accel_body
+    u = g / np.linalg.norm(g, axis=1, keepdims=True)
+    mean = u.mean(axis=0)
+    mean /= np.linalg.norm(mean)
+    spread = float(np.degrees(np.arccos(np.clip(u @ mean, -1, 1))).max())
+    if spread < min_deg:
+        return (f"not calibrated: the unit held one orientation (gravity direction within "
+                f"{spread:.1f}° of its mean, fit.min_orientation_deg = {min_deg:g}); rotate it "
+                "through many orientations, or set mag.method: none to skip the magnetometer")
+    return None
+
+
+def _combine_qc(cal: Calibration, not_calibrated: dict[str, str] | None = None) -> dict:
+    """Every sensor's failed checks, plus sensors whose data could not be calibrated."""
     reasons: list[str] = []
+    for name, why in (not_calibrated or {}).items():
+        reasons.append(f"{name}: {why if why.startswith('not calibrated') else 'not calibrated: ' + why}")
     for name in cal.sensors:
         q = getattr(getattr(cal, name), "qc", None) or {}
         if q and not q.get("pass", True):
             reasons += [f"{name}: {r}" for r in q.get("reasons", [])] or [f"{name}: failed"]
-    return {"pass": not reasons, "reasons": reasons}
+    out = {"pass": not reasons, "reasons": reasons}
+    if not_calibrated:
+        out["not_calibrated"] = dict(not_calibrated)
+    return out
 
 
 def apply_calibration(cal: Calibration, samples: pd.DataFrame) -> tuple[pd.DataFrame, dict]:

@@ -12,7 +12,7 @@ from typing import Any
 import yaml
 
 DEFAULT_PARAMS: dict[str, Any] = {
-    "fit": {"t_ref_c": 25.0, "drop_nan": False, "mounting": None},
+    "fit": {"t_ref_c": 25.0, "drop_nan": False, "mounting": None, "min_orientation_deg": 30.0},
     "segmentation": {},
     "thermal": {},
     "accel": {},
@@ -78,7 +78,7 @@ _LIMIT_KEYS = {
 _NUM, _BOOL, _STR, _ANY = "number", "true/false", "text", "any"
 # Sections read by the pipeline itself: key -> expected type.
 _PIPELINE_SECTIONS: dict[str, dict[str, str]] = {
-    "fit": {"t_ref_c": _NUM, "drop_nan": _BOOL, "mounting": _STR},
+    "fit": {"t_ref_c": _NUM, "drop_nan": _BOOL, "mounting": _STR, "min_orientation_deg": _NUM},
     "tables": {"grid_step_c": _NUM, "interp_tolerance": "mapping"},
     "acceptance": {"min_temp_span_c": _NUM, "gyro_resid_max_dps": _NUM,
                    "accel_gravity_err_max_mg": _NUM, "mag_field_spread_max_pct": _NUM,

@@ -155,3 +155,21 @@ def test_mag_matrix_standard_errors_match_run_to_run_scatter():
         sig.append([d["stats"]["param_std"][f"A{i}{j}"] for i in range(3) for j in range(3)])
     ratio = np.median(np.std(mats, axis=0, ddof=1)) / np.median(sig)
     assert 0.4 < ratio < 2.5, ratio
+
+
+def test_still_unit_gets_thermal_models_and_a_clear_mag_reason():
+    from acquisition.simulator import simulate_unit
+
+    df, _ = simulate_unit({"duration_s": 1200.0, "motion": {"mode": "still"}}, seed=10)
+    cal = fit_unit(df, load_params(None))
+    assert cal.gyro is not None and cal.accel is not None and cal.mag is None
+    assert cal.qc["pass"] is False
+    assert "held one orientation" in cal.qc["not_calibrated"]["mag"]
+    assert any(r.startswith("mag: not calibrated") for r in cal.qc["reasons"])
+    out, summary = apply_calibration(cal, df)
+    assert summary["passed_through"] == ["mag"]
+    # a thermal-only characterisation asks for no magnetometer: the unit passes
+    params = load_params(None)
+    params["mag"]["method"] = "none"
+    cal = fit_unit(df, params)
+    assert cal.mag is None and cal.qc["pass"] and "not_calibrated" not in cal.qc
