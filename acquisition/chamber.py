@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
-import yaml
+from .samples import read_yaml_file
 
 log = logging.getLogger(__name__)
 
@@ -243,12 +243,7 @@ def load_yaml(path_or_dict, what: str) -> tuple[dict, str]:
     if isinstance(path_or_dict, dict):
         return copy.deepcopy(path_or_dict), what
     p = Path(path_or_dict)
-    if not p.exists():
-        raise ValueError(f"{p}: {what} file not found")
-    try:
-        d = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    d = read_yaml_file(p, f"{what} file")
     if not isinstance(d, dict):
         raise ValueError(f"{p}: a {what} must be a YAML mapping")
     return d, str(p)

@@ -77,7 +77,8 @@ import pandas as pd
 
 from acquisition.can_codec import (ACCEL, GYRO, MAG, MAX_NODES, NODE_MASK, TEMP, CanCodec,
                                    CodecError, messages_to_arrays)
-from acquisition.samples import SENSORS, atomic_output, to_arrow, validate_samples, write_json_atomic
+from acquisition.samples import (SENSORS, atomic_output, read_yaml_file, to_arrow, validate_samples,
+                                 write_json_atomic)
 
 LOG = logging.getLogger(__name__)
 
@@ -138,17 +139,11 @@ def load_rig(rig: str | os.PathLike | dict | RigConfig) -> RigConfig:
         return rig
     base = None
     if isinstance(rig, (str, os.PathLike)):
-        import yaml
-
         path = Path(rig)
-        if not path.exists():
-            raise RecorderError(f"{path}: rig file not found; see docs/rig-example.yaml")
         try:
-            raw = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except yaml.YAMLError as exc:
-            line = getattr(getattr(exc, "problem_mark", None), "line", None)
-            where = f" at line {line + 1}" if line is not None else ""
-            raise RecorderError(f"{path}: not valid YAML{where}; fix the rig file") from None
+            raw = read_yaml_file(path, "rig file", "see docs/rig-example.yaml")
+        except ValueError as exc:
+            raise RecorderError(str(exc)) from None
         source, base = str(path), path.parent
     else:
         raw, source = dict(rig), "rig config"

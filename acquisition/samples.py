@@ -100,6 +100,26 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def read_yaml_file(path: str | os.PathLike, what: str, hint: str = ""):
+    """Parsed content of a YAML settings file (rig, profile, params).
+
+    A missing file or a YAML syntax error raises ``ValueError`` naming the file
+    (and the line): ``what`` names the kind of file, ``hint`` what to do when it
+    is missing.
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: {what} not found" + (f"; {hint}" if hint else ""))
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        where = f" at line {line + 1}" if line is not None else ""
+        raise ValueError(f"{path}: not valid YAML{where}; fix the {what}") from None
+
+
 class _Probe(Exception):
     pass
 

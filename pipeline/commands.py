@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from acquisition.samples import check_writable, read_samples, write_json_atomic, write_samples
+from acquisition.samples import (check_writable, read_samples, read_yaml_file, write_json_atomic,
+                                 write_samples)
 from models.calibration import Calibration, apply_calibration, fit_unit
 
 from .config import load_params, provenance
@@ -75,14 +76,12 @@ def write_calibration(cal: Calibration, path: str | Path) -> None:
 # ----------------------------------------------------------------------------- commands
 def cmd_simulate(args) -> int:
     from acquisition.simulator import simulate_fleet
-    import yaml
 
     cfg = {}
     if args.config:
-        p = Path(args.config)
-        if not p.exists():
-            raise ValueError(f"{p}: simulator config not found")
-        cfg = yaml.safe_load(p.read_text()) or {}
+        cfg = read_yaml_file(args.config, "simulator config") or {}
+        if not isinstance(cfg, dict):
+            raise ValueError(f"{args.config}: a simulator config must be a YAML mapping")
     cfg.setdefault("thermal", {})
     cfg.setdefault("motion", {})
     if args.units < 1:

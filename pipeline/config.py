@@ -9,7 +9,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import yaml
+from acquisition.samples import read_yaml_file
 
 DEFAULT_PARAMS: dict[str, Any] = {
     "fit": {"t_ref_c": 25.0, "drop_nan": False, "mounting": None, "min_orientation_deg": 30.0},
@@ -45,14 +45,7 @@ def load_params(path: str | Path | None) -> dict:
     if path is None:
         return copy.deepcopy(DEFAULT_PARAMS)
     path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: params file not found; pass --params PATH or create it")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        where = f" at line {line + 1}" if line is not None else ""
-        raise ValueError(f"{path}: not valid YAML{where}; fix the syntax") from None
+    data = read_yaml_file(path, "params file", "pass --params PATH or create it") or {}
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of sections at the top level")
     params = _merge(DEFAULT_PARAMS, data, path.name)
