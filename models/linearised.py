@@ -151,14 +151,21 @@ class Moments:
 
 
 def direction_cell(u: np.ndarray) -> np.ndarray:
-    """Cell 0…31 of (n,3) vectors: 4 equal-z bands × 8 azimuth sectors (C: tc_cell)."""
+    """Cell 0…31 of (n,3) vectors: 4 equal-z bands × 8 azimuth sectors of 45° (sector k:
+    atan2(y, x) + π in [kπ/4, (k+1)π/4)), found by comparisons as the C tc_cell does."""
     nrm = np.sqrt(np.sum(u * u, axis=1))
     nrm = np.where(nrm > 0, nrm, 1.0)
     uz = u[:, 2] / nrm
     zi = np.clip(((uz + 1.0) * 0.5 * N_BANDS).astype(int), 0, N_BANDS - 1)
-    ai = np.clip(((np.arctan2(u[:, 1], u[:, 0]) + math.pi) / (2 * math.pi) * N_SECTORS).astype(int),
-                 0, N_SECTORS - 1)
-    return zi * N_SECTORS + ai
+    X, Y = -u[:, 0], -u[:, 1]
+    half = (Y < 0) | ((Y == 0) & (X < 0))              # angle of (X, Y) in [pi, 2 pi)
+    k = np.where(half, 4, 0)
+    X, Y = np.where(half, -X, X), np.where(half, -Y, Y)
+    quarter = (X <= 0) & (Y > 0)                        # in [pi/2, pi): rotate by -pi/2
+    k = k + np.where(quarter, 2, 0)
+    X, Y = np.where(quarter, Y, X), np.where(quarter, -X, Y)
+    k = k + ((Y >= X) & (Y > 0))
+    return zi * N_SECTORS + k
 
 
 def _mask(cells: np.ndarray) -> int:
@@ -359,57 +366,38 @@ def _dir_coeffs(A, h, c):
     return np.concatenate([_dot_coeffs(A, h, c), -0.5 * c * rq])
 
 
-def _unit_mats(kind: str) -> list[np.ndarray]:
-    if kind == "3":
-        return [np.eye(3)]
-    mats = []
-    if kind == "9":
-        for i, j in _SYM_E:
-            E = np.zeros((3, 3))
-            E[i, j] = E[j, i] = 1.0
-            mats.append(E)
-    else:
-        for i in range(3):
-            for j in range(3):
-                E = np.zeros((3, 3))
-                E[i, j] = 1.0
-                mats.append(E)
-    return mats
+def _resid(kind, A, h, c, W):
+    """Residual coefficients over χ (23) at (A, h, c): rm (magnitude; ψ part zero) and, for
+    model 12, rc = W × the direction's dot residual (else None)."""
+    rm = np.zeros(23)
+    rm[13:] = _quad_coeffs(A.T @ A, h)
+    rm[13] -= 1.0
+    return rm, (W * _dir_coeffs(A, h, c) if kind == "12" else None)
 
 
-def _system(kind, A, h, c, W, G, H, Es):
-    """(JᵀJ, Jᵀr, cost) of the stage at (A, h, c)."""
-    Q = A.T @ A
-    rm = _quad_coeffs(Q, h)
-    rm[0] -= 1.0
-    cols = [_quad_coeffs(E.T @ A + A.T @ E, h) for E in Es]
-    Qh = Q @ h
-    for j in range(3):
-        col = np.zeros(10)
-        col[0] = 2 * Qh[j]
-        col[1:4] = -2 * Q[j]
-        cols.append(col)
-    Cm = np.column_stack(cols)
+def _system(kind, A, h, c, W, G, H):
+    """(JᵀJ, Jᵀr, cost) of the stage at (A, h, c).  The Jacobian columns are central
+    differences with step 1: the residual coefficients are quadratic along every single
+    parameter, so the difference is the exact derivative (C: build_system)."""
+    P = {"3": 4, "9": 9, "12": 13}[kind]
+    Cm, Cc = np.zeros((23, P)), np.zeros((23, P))
+    x = np.zeros(P)
+    for k in range(P):
+        for sg in (1.0, -1.0):
+            x[k] = sg
+            pm, pc = _resid(kind, *_unpack(kind, A, h, c, x), W)
+            Cm[:, k] += 0.5 * sg * pm
+            if pc is not None:
+                Cc[:, k] += 0.5 * sg * pc
+        x[k] = 0.0
+    rm, rc = _resid(kind, A, h, c, W)
+    Cm, rm = Cm[13:], rm[13:]
     cost = float(rm @ G @ rm)
     JTJ = Cm.T @ G @ Cm
     JTr = Cm.T @ (G @ rm)
     if kind == "12":
-        rc = W * _dir_coeffs(A, h, c)
-        cc = [W * np.concatenate([_dot_coeffs(E, h, 0.0), -0.5 * c * col])
-              for E, col in zip(Es, cols)]
-        for j in range(3):
-            col = np.zeros(23)
-            col[1:4] = -W * A[:, j]
-            col[13:] = -0.5 * c * W * cols[len(Es) + j]
-            cc.append(col)
-        col = np.zeros(23)
-        col[0] = -W
-        col[13:] = -0.5 * W * rm
-        cc.append(col)
-        Cc = np.column_stack(cc)
-        Cm = np.column_stack([Cm, np.zeros(10)])
-        JTJ = Cm.T @ G @ Cm + Cc.T @ H @ Cc
-        JTr = Cm.T @ (G @ rm) + Cc.T @ (H @ rc)
+        JTJ = JTJ + Cc.T @ H @ Cc
+        JTr = JTr + Cc.T @ (H @ rc)
         cost += float(rc @ H @ rc)
     return JTJ, JTr, cost
 
@@ -448,9 +436,8 @@ def _unpack(kind, A, h, c, x):
 
 def _gauss_newton(kind, A, h, c, W, G, H, n_res):
     """One stage; returns (A, h, c, iterations, status) with status ok/not_converged/degenerate."""
-    Es = _unit_mats(kind)
     for it in range(1, MAX_ITER + 1):
-        JTJ, JTr, cost = _system(kind, A, h, c, W, G, H, Es)
+        JTJ, JTr, cost = _system(kind, A, h, c, W, G, H)
         x = _chol_solve(JTJ, -JTr)
         if x is None:
             return A, h, c, it, "degenerate"
@@ -496,16 +483,8 @@ def _sphere(G):
 
 def _classic(G):
     """Marchent & Foster from G: (centre, T, sweeps) or (None, reason, sweeps)."""
-    n = G[0, 0]
-    s2 = (G[0, 4] + G[0, 5] + G[0, 6]) / n
-    if not s2 > 0:
-        return None, "no spread", 0
-    s = math.sqrt(s2)
-    deg = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2, 2])
-    sc = s ** (-deg.astype(float))
-    Gs = G * np.outer(sc, sc)
     idx = [4, 5, 6, 7, 8, 9, 1, 2, 3]
-    p = _chol_solve(Gs[np.ix_(idx, idx)], Gs[0, idx].copy())
+    p = _chol_solve(G[np.ix_(idx, idx)], G[0, idx].copy())
     if p is None:
         return None, "quadric terms undetermined", 0
     A_, B_, C_, D_, E_, F_, Gx, Hy, Iz = p
@@ -514,14 +493,14 @@ def _classic(G):
     ev, V, sweeps = jacobi_eigen(M)
     if not (np.all(ev > 0) or np.all(ev < 0)):
         return None, "hyperboloid", sweeps
-    Minv = (V / ev) @ V.T
-    c = -0.5 * Minv @ g
+    Minv = (V * (1.0 / ev)) @ V.T
+    c = -0.5 * (Minv @ g)
     k = 1.0 + c @ M @ c
     gains = ev / k
     if not np.all(gains > 0):
         return None, "imaginary ellipsoid", sweeps
     Tm = (V * np.sqrt(gains)) @ V.T
-    return c * s, Tm / s, sweeps
+    return c, Tm, sweeps
 
 
 # ---------------------------------------------------------------- solve

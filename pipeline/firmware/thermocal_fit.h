@@ -75,16 +75,15 @@ typedef struct {
     tc_fit_limits_t limits;
 } tc_fit_start_t;
 
-/* The accumulator state: sums of the normalised reading m' = (m - ref)/scale:
- * S[35] monomials of degree <= 4, T[6][10] g_i g_k phi(m'), V[3][20] g_i x monomials
- * of degree <= 3 (g the unit accelerometer vector), plus two direction-cell masks.
- * S is summed with Kahan compensation (cS): the magnetic sums then carry the rounding
- * of one addition instead of n. */
+/* The accumulator state: sums of the normalised reading m' = (m - ref)/scale, in sum[]:
+ * [0, 35) S: monomials of degree <= 4, [35, 95) T: g_i g_k phi(m') for the 6 pairs (i, k),
+ * [95, 155) V: g_i x monomials of degree <= 3 (g the unit accelerometer vector), plus two
+ * direction-cell masks.  S is summed with Kahan compensation (comp): the magnetic sums
+ * then carry the rounding of one addition instead of n. */
+#define TC_FIT_NSUMS 155
 typedef struct {
-    TC_ACC S[35];
-    TC_ACC T[60];
-    TC_ACC V[60];
-    TC_ACC cS[35];              /* Kahan compensation of S (do not build with -ffast-math) */
+    TC_ACC sum[TC_FIT_NSUMS];
+    TC_ACC comp[35];            /* Kahan compensation of S (do not build with -ffast-math) */
     TC_REAL ref[3], centre[3];
     TC_REAL scale, inv_scale;
     uint32_t n, n_acc;
