@@ -33,6 +33,7 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
+from thermocal.models import unique_labels
 from thermocal.models.constants import GRAVITY, SENSOR_UNITS, SENSORS  # noqa: F401 (re-exported)
 
 SCHEMA_VERSION = 1
@@ -190,8 +191,16 @@ def read_units(path: str | os.PathLike) -> dict[str, str]:
     """Units stored in a Parquet file's schema metadata ({} when absent)."""
     import pyarrow.parquet as pq
 
-    meta = pq.read_schema(path).metadata or {}
-    raw = meta.get(UNITS_METADATA_KEY)
+    return _units_of(pq.read_schema(path).metadata)
+
+
+def _units_of(meta: dict | None) -> dict[str, str]:
+    raw = (meta or {}).get(UNITS_METADATA_KEY)
+    return json.loads(raw) if raw else {}
+
+
+def _source_of(meta: dict | None) -> dict:
+    raw = (meta or {}).get(SOURCE_METADATA_KEY)
     return json.loads(raw) if raw else {}
 
 
@@ -202,9 +211,7 @@ def read_source(path: str | os.PathLike) -> dict:
 
     if Path(path).suffix.lower() not in (".parquet", ".pq"):
         return {}
-    meta = pq.read_schema(path).metadata or {}
-    raw = meta.get(SOURCE_METADATA_KEY)
-    return json.loads(raw) if raw else {}
+    return _source_of(pq.read_schema(path).metadata)
 
 
 def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
@@ -237,10 +244,10 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
     suffix = path.suffix.lower()
     try:
         if suffix in (".parquet", ".pq"):
-            df = _read_parquet_frame(path)
-            units = read_units(path)
+            df, meta = _read_parquet_frame(path)
+            units = _units_of(meta)
             df.attrs = {}
-            stored = read_source(path).get(SENSOR_ATTR)
+            stored = _source_of(meta).get(SENSOR_ATTR)
             if stored:                    # ingested from an outside format: keep its story
                 df.attrs[SENSOR_ATTR] = stored
             if sensor is not None:
@@ -262,44 +269,63 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
     return df
 
 
-def _read_parquet_frame(path: Path) -> pd.DataFrame:
-    """The Parquet file as a frame, read column by column into one block each (the x, y, z
-    columns of a sensor are strided views of one (n, 3) array, which the fit then uses
-    without a copy: ``thermocal.models.calibration.sensor_array``), so the peak is the
-    frame plus one column (``pd.read_parquet`` holds the whole Arrow table, its decode
-    buffers and a consolidated copy at once).  Files with a stored pandas
-    index are read whole (the index restored as ``pd.read_parquet`` does)."""
+def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
+    """The Parquet file as a frame (and its schema metadata), read column by column into
+    one block each (the x, y, z columns of a sensor are strided views of one (n, 3) array,
+    which the fit then uses without a copy: ``thermocal.models.calibration.sensor_array``),
+    so the peak is the frame plus one column (``pd.read_parquet`` holds the whole Arrow
+    table, its decode buffers and a consolidated copy at once).  Other float columns
+    without nulls are the decoded Arrow buffers themselves (read-only, as ``to_pandas``
+    gives them); a dictionary-encoded text column (``unit_id``) is built from its
+    dictionary, one Python string per distinct value.  Files with a stored pandas index
+    are read whole (the index restored as ``pd.read_parquet`` does)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    pf = pq.ParquetFile(path)
-    pandas_meta = json.loads((pf.schema_arrow.metadata or {}).get(b"pandas", b"{}") or b"{}")
+    schema = pq.read_schema(path)
+    meta = dict(schema.metadata or {})
+    pandas_meta = json.loads(meta.get(b"pandas", b"{}") or b"{}")
     if any(isinstance(c, str) for c in pandas_meta.get("index_columns", [])):
-        table = pf.read()
-        return table.to_pandas(split_blocks=True, self_destruct=True)
-    import pyarrow as pa
-
-    names = pf.schema_arrow.names
+        table = pq.ParquetFile(path).read()
+        return table.to_pandas(split_blocks=True, self_destruct=True), meta
+    names = schema.names
+    text = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+    pf = pq.ParquetFile(path, read_dictionary=text)
     n = pf.metadata.num_rows
     groups = {}                   # sensor columns x, y, z land in one (n, 3) array each
     for cols in SENSORS.values():
         if all(c in names for c in cols) and all(
-                pa.types.is_float64(pf.schema_arrow.field(c).type) for c in cols):
+                pa.types.is_float64(schema.field(c).type) for c in cols):
             arr = np.empty((n, 3))
             groups.update({c: (arr, i) for i, c in enumerate(cols)})
     frame = {}
     for name in names:
-        table = pf.read(columns=[name])
-        if name in groups and table.column(0).null_count == 0:
+        table = pf.read(columns=[name], use_threads=False)
+        col = table.column(0)
+        values = None
+        if name in groups and col.null_count == 0:
             arr, i = groups[name]
             pos = 0
-            for chunk in table.column(0).chunks:
+            for chunk in col.chunks:
                 arr[pos:pos + len(chunk), i] = chunk.to_numpy(zero_copy_only=False)
                 pos += len(chunk)
-            frame[name] = pd.Series(arr[:, i], name=name, copy=False)
+            values = arr[:, i]
+        elif col.num_chunks == 1 and col.null_count == 0:
+            chunk = col.chunk(0)
+            if pa.types.is_float64(chunk.type):
+                values = chunk.to_numpy()            # the Arrow buffer, read-only
+            elif pa.types.is_dictionary(chunk.type) and name in text:
+                words = np.empty(len(chunk.dictionary), dtype=object)
+                words[:] = chunk.dictionary.to_pylist()
+                values = words[chunk.indices.to_numpy(zero_copy_only=False)]
+        if values is not None:
+            frame[name] = pd.Series(values, name=name, copy=False)
         else:
+            if pa.types.is_dictionary(col.type):
+                table = table.cast(pa.schema([schema.field(name)]))   # back to plain text
             frame[name] = table.to_pandas(split_blocks=True, self_destruct=True)[name]
-        del table
-    return pd.DataFrame(frame, copy=False)
+        del table, col
+    return pd.DataFrame(frame, copy=False), meta
 
 
 def _apply_sensor(df: pd.DataFrame, sensor, path: Path, **kw) -> pd.DataFrame:
@@ -334,6 +360,13 @@ def _checked_unit_ids(ids: pd.Series, source: str) -> pd.Series:
     """The ``unit_id`` column as text; empty ids and control characters refused."""
     from .unit_ids import unit_id_problem
 
+    one = unique_labels(ids.to_numpy())
+    if len(one) == 1 and isinstance(one[0], str):     # one unit, every row text: one pass
+        why = unit_id_problem(one[0])
+        if why:
+            raise SampleError(f"{source}: column 'unit_id' value {one[0]!r} at row 0 {why}; "
+                              "every row needs the unit's serial")
+        return ids
     na = ids.isna().to_numpy()
     if na.any():
         i = int(np.argmax(na))
@@ -377,8 +410,9 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
     df["unit_id"] = _checked_unit_ids(df["unit_id"], source)
     numeric = ["time_s"] + [c for g in present for c in SENSORS[g]]
     numeric += [c for c in ("temp_c", "chamber_c") if c in df.columns]
+    dtypes = df.dtypes
     for col in numeric:
-        if not pd.api.types.is_numeric_dtype(df[col]):
+        if not pd.api.types.is_numeric_dtype(dtypes[col]):
             conv = pd.to_numeric(df[col], errors="coerce")
             bad = conv.isna() & df[col].notna()
             if bad.any():
@@ -388,13 +422,15 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             df[col] = conv
         if df[col].dtype != np.float64:
             df[col] = df[col].astype("float64")
+    # one finiteness pass per column; only columns with NaN or inf are looked at again
+    unfinite = [c for c in numeric if not np.isfinite(df[c].to_numpy()).all()]
     n_inf = {}                             # inf is treated like NaN (a missing reading)
-    for col in numeric:                    # column by column: no 2-D copy of the table
+    for col in unfinite:                   # column by column: no 2-D copy of the table
         inf = np.isinf(df[col].to_numpy())
         if inf.any():
             n_inf[col] = int(np.count_nonzero(inf))
             df[col] = df[col].mask(inf)
-    nan_cols = [c for c in numeric if df[c].isna().any()]
+    nan_cols = [c for c in unfinite if df[c].isna().any()]
     if nan_cols:
         mask = df[nan_cols].isna().any(axis=1).to_numpy()
         if not drop_nan:
@@ -429,25 +465,37 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             x = df[c].to_numpy()
             norm += x * x
         np.sqrt(norm, out=norm)
-        med = float(np.median(norm, overwrite_input=True))
+        n = len(norm)
+        # fewer than half the rows at or below 5 and at or above 20 m/s²: the median is
+        # inside (5, 20) and both checks pass without sorting; otherwise it is computed
+        if 2 * max(np.count_nonzero(norm <= 5.0), np.count_nonzero(norm >= 20.0)) >= n - 2:
+            _check_accel_median(float(np.median(norm, overwrite_input=True)), n, source)
         del norm
-        if 0.5 < med < 2.0:
-            raise SampleError(f"{source}: columns accel_x/y/z look like g (median |a| = {med:.3f});"
-                              f" the contract needs m/s², multiply by {GRAVITY}")
-        if not 5.0 < med < 20.0 and len(df) > 100:
-            raise SampleError(f"{source}: columns accel_x/y/z have median |a| = {med:.3g}, not "
-                              "about 9.81 m/s²; check their unit (the contract needs m/s²)")
     if "gyro" in present:
-        # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s
-        rates = np.empty((len(df), 3))
-        for i, c in enumerate(SENSORS["gyro"]):
-            np.abs(df[c].to_numpy(), out=rates[:, i])
-        peak = float(np.percentile(rates, 99.9, overwrite_input=True))
-        del rates
-        if peak > 35.0:
-            raise SampleError(f"{source}: columns gyro_x/y/z reach {peak:.3g} (99.9th percentile);"
-                              " they look like deg/s, the contract needs rad/s (multiply by pi/180)")
+        # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s.  The 99.9th
+        # percentile of |rate| is computed only when the largest |rate| exceeds the limit.
+        if max(max(float(x.max()), -float(x.min()))
+               for x in (df[c].to_numpy() for c in SENSORS["gyro"])) > 35.0:
+            rates = np.empty((len(df), 3))
+            for i, c in enumerate(SENSORS["gyro"]):
+                np.abs(df[c].to_numpy(), out=rates[:, i])
+            peak = float(np.percentile(rates, 99.9, overwrite_input=True))
+            del rates
+            if peak > 35.0:
+                raise SampleError(f"{source}: columns gyro_x/y/z reach {peak:.3g} (99.9th "
+                                  "percentile); they look like deg/s, the contract needs rad/s "
+                                  "(multiply by pi/180)")
     return df
+
+
+def _check_accel_median(med: float, n: int, source: str) -> None:
+    """The median |a| of the rows must be about 9.81 m/s², not 1 (g) or anything else."""
+    if 0.5 < med < 2.0:
+        raise SampleError(f"{source}: columns accel_x/y/z look like g (median |a| = {med:.3f});"
+                          f" the contract needs m/s², multiply by {GRAVITY}")
+    if not 5.0 < med < 20.0 and n > 100:
+        raise SampleError(f"{source}: columns accel_x/y/z have median |a| = {med:.3g}, not "
+                          "about 9.81 m/s²; check their unit (the contract needs m/s²)")
 
 
 # ----------------------------------------------------------------------------- plausibility

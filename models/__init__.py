@@ -4,7 +4,8 @@ Shared helpers: :class:`FitError`, :func:`polyval` (per-axis polynomials in
 ΔT, low order first), :func:`jsonable` (results → JSON-safe values: the one
 converter), the QC result (:func:`qc_result`, :func:`qc_passed`) and the
 fast exact 1-D :func:`median` / :func:`quantile` / :func:`median_dt` (the same
-values as numpy's, without its general-axis overhead on long arrays).
+values as numpy's, without its general-axis overhead on long arrays) and
+:func:`unique_labels` (``pd.unique`` of a one-unit label column in one pass).
 """
 from __future__ import annotations
 
@@ -37,6 +38,16 @@ def row_norm(x) -> np.ndarray:
     if x.ndim != 2 or x.shape[1] != 3:
         return np.linalg.norm(x, axis=1)
     return np.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1] + x[:, 2] * x[:, 2])
+
+
+def unique_labels(values) -> np.ndarray:
+    """``pd.unique`` of a label column (the same values, in order of appearance), in one
+    comparison pass when every row holds the same text (one unit's recording)."""
+    a = np.asarray(values)
+    if len(a) and a.dtype == object and isinstance(a[0], str) and bool((a == a[0]).all()):
+        return a[:1].copy()
+    import pandas as pd
+    return pd.unique(a)
 
 
 def median(x) -> float:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import FitError, qc_passed, qc_result, row_norm
+from . import FitError, qc_passed, qc_result, row_norm, unique_labels
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
                     quasi_static_mask)
@@ -145,7 +145,9 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None, *,
     p = params or {}
     pf = {**FIT_DEFAULTS, **(p.get("fit") or {})}
     t_ref = float(pf["t_ref_c"])
-    ids = samples["unit_id"].astype(str).unique()
+    ids = unique_labels(samples["unit_id"].to_numpy())
+    if len(ids) != 1 or not isinstance(ids[0], str):
+        ids = samples["unit_id"].astype(str).unique()
     if len(ids) != 1:
         raise FitError(f"samples hold {len(ids)} units ({', '.join(ids[:4])}); fit one unit at "
                        "a time")

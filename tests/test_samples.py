@@ -57,6 +57,11 @@ BAD = {
         df.index != 10, 0.0)), "not strictly increasing at row 10"),
     "gyro in deg/s": (lambda df: df.assign(**{c: np.degrees(df[c]) for c in
                                               ["gyro_x", "gyro_y", "gyro_z"]}), "rad/s"),
+    "accel not m/s²": (lambda df: df.assign(**{c: df[c] * 0.45 for c in
+                                               ["accel_x", "accel_y", "accel_z"]}),
+                       "not about 9.81"),
+    "empty unit_id": (lambda df: df.assign(unit_id=df["unit_id"].where(df.index != 4, None)),
+                      "'unit_id' is empty in 1 rows \\(first at row 4\\)"),
 }
 
 
@@ -73,6 +78,30 @@ def test_bad_input_one_line_error(case, small, tmp_path, capsys):
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(path) in lines[0]
     assert "Traceback" not in err
     assert not (tmp_path / "cal.json").exists()
+
+
+@pytest.mark.parametrize("layout", ["pandas", "row groups", "numeric unit id", "nulls"])
+def test_parquet_reader_gives_what_pandas_gives(layout, small, tmp_path):
+    """The column-by-column reader (dictionary text, Arrow buffers) returns the frame that
+    pd.read_parquet + validation returns, whatever the file's layout."""
+    import pyarrow as pa
+
+    from thermocal.acquisition.samples import validate_samples
+
+    df = small.assign(chamber_c=20.0)
+    if layout == "numeric unit id":
+        df = df.assign(unit_id=7)
+    if layout == "nulls":
+        df.loc[[5, 9], "chamber_c"] = np.nan
+    path = tmp_path / "a.parquet"
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    pq.write_table(table, path, row_group_size=700 if layout != "pandas" else None)
+    drop = layout == "nulls"
+    got = read_samples(path, drop_nan=drop)
+    want = validate_samples(pd.read_parquet(path), drop_nan=drop)
+    pd.testing.assert_frame_equal(got, want, check_exact=True)
+    assert got["unit_id"].map(type).eq(str).all()
+    assert len(got) == len(df) - (2 if drop else 0)
 
 
 def test_empty_and_corrupt_files(tmp_path, small, capsys):
