@@ -133,6 +133,9 @@ def mcu_table(out=print):
         lean = onboard.arm_sizes(onboard.build_arm_object("thermocal_fit", Path(tmp),
                                                           ("-DTC_FIT_NO_CLASSIC",)))
         rec = onboard.arm_sizes(Path(tmp) / "thermocal_fit_record_m4f.o")
+        syms = onboard.arm_symbol_sizes(Path(tmp) / "thermocal_fit_m4f.o")
+        libm = {k: v for k, v in onboard.arm_symbol_sizes(elf).items()
+                if k in ("atan2f", "atanf", "sqrtf", "fabsf", "__ieee754_atan2f", "memset")}
         res = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=900))
     insns, ticks = res["calib"]
     per_tick = insns / ticks
@@ -142,6 +145,11 @@ def mcu_table(out=print):
         f"thermocal_fit_record.o text {rec['text']} B; "
         f"accumulator state sizeof(tc_fit_t) = {res['sizeof_state']} B; "
         f"clock check: {insns} instructions = {ticks} ticks ({per_tick:.2f} per tick)\n")
+    out("code by function (arm-none-eabi-nm --size-sort -S thermocal_fit.o; static helpers "
+        "inlined by -Os count in their caller): " +
+        ", ".join(f"{k} {v}" for k, v in syms.items()))
+    out("pulled from newlib by the link (not in the text above): " +
+        (", ".join(f"{k} {v} B" for k, v in libm.items()) or "none") + "\n")
     out("| vector | model | samples | status | iterations | add [instr] | solve [instr] | "
         "total [instr] | at 168 MHz [ms] |")
     out("|---|---|---|---|---|---|---|---|---|")
@@ -154,13 +162,82 @@ def mcu_table(out=print):
             f"{(a + s) / MCU_HZ * 1e3:.1f} |")
 
 
+def float_floor_table(out=print, trials: int = 20):
+    """What single precision can give for model 12 without a start: the Python twin (exact
+    double arithmetic) on the vector's sums taken about the solution's centre and rounded
+    once to float (every sum × (1 + u), u uniform in ±2⁻²⁴), with and without the
+    variance-component rounds (VC_ROUNDS = 1: W fixed at W0), and the relative error that
+    the rounding puts into the two costs and the balance λ that sets W."""
+    import copy
+    from thermocal.models import linearised as L
+    from thermocal.pipeline import onboard
+    out("\nFloat floor of model 12 without a start: sums rounded once to float, solved "
+        f"exactly ({trials} draws; max |Δ matrix| median / max)\n")
+    out("| vector | samples | rms \\|u\\|−1 | Δ matrix, VC rounds | Δ matrix, W fixed | "
+        "cost_m error | cost_d error | λ error |")
+    out("|---|---|---|---|---|---|---|---|")
+    rounds = L.VC_ROUNDS
+    for v in onboard.load_vectors():
+        if v["model"] != "12" or v["input"]["start"] or v["expected"]["matrix"] is None:
+            continue
+        mag, acc = np.asarray(v["input"]["mag_ut"]), np.asarray(v["input"]["accel"])
+        base = L.solve(L.accumulate(mag, acc), "12")
+        st = L.FitStart(offset_ut=base["offset_ut"], matrix=base["matrix"],
+                        field_ut=base["field_ut"])
+        mo = L.accumulate(mag, acc, st)             # the sums about the centre, as the C keeps them
+        G, H, cen = L.gram(mo)
+        A = np.asarray(base["matrix"]) * mo.scale / base["field_ut"]
+        h = (np.asarray(base["offset_ut"]) - mo.ref) / mo.scale - cen
+        c = float(H[0, :13] @ L._dot_coeffs(A, h, 0.0)) / mo.n_acc
+
+        def costs(G, H):
+            rm = L._quad_coeffs(A.T @ A, h)
+            rm[0] -= 1.0
+            rc = L._dir_coeffs(A, h, c)
+            return float(rm @ G @ rm), float(rc @ H @ rc)
+
+        cm0, cd0 = costs(G, H)
+        rng = np.random.default_rng(1)
+        dm = {rounds: [], 1: []}
+        err = []
+        for _ in range(trials):
+            m2 = copy.deepcopy(mo)
+            for k in "STV":
+                a = getattr(m2, k)
+                setattr(m2, k, a * (1 + 2.0 ** -24 * rng.uniform(-1, 1, a.shape)))
+            for r in dm:
+                L.VC_ROUNDS = r
+                try:
+                    ref = L.solve(mo, "12")["matrix"]
+                    dm[r].append(float(np.max(np.abs(np.subtract(L.solve(m2, "12")["matrix"],
+                                                                 ref)))))
+                finally:
+                    L.VC_ROUNDS = rounds
+            cm, cd = costs(*L.gram(m2)[:2])
+            err.append((abs(cm / cm0 - 1), abs(cd / cd0 - 1),
+                        abs(0.5 * ((cm / cm0 - 1) - (cd / cd0 - 1)))))
+        e = np.asarray(err)
+
+        def mm(x):
+            return f"{np.median(x):.1e} / {np.max(x):.1e}"
+        out(f"| {v['name']} | {mo.n} | {np.sqrt(cm0 / mo.n) / 2:.1e} | {mm(dm[rounds])} | "
+            f"{mm(dm[1])} | {mm(e[:, 0])} | {mm(e[:, 1])} | {mm(e[:, 2])} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--units", type=int, default=4)
     ap.add_argument("--no-mcu", action="store_true", help="skip the Cortex-M4F table")
+    ap.add_argument("--only", choices=("heading", "sap6", "floor", "mcu"),
+                    help="print only this table")
     a = ap.parse_args(argv)
+    if a.only:
+        {"heading": lambda: heading_table(a.units), "sap6": sap6_table,
+         "floor": float_floor_table, "mcu": mcu_table}[a.only]()
+        return
     heading_table(a.units)
     sap6_table()
+    float_floor_table()
     if not a.no_mcu:
         mcu_table()
 

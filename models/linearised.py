@@ -100,13 +100,10 @@ def pow2_near(x: float) -> float:
     if not (x > 0 and math.isfinite(x)):
         return s
     r2 = math.sqrt(2.0)
-    k = 0
-    while s < x / r2 and k < 60:
+    while s < x / r2:
         s *= 2.0
-        k += 1
-    while s > x * r2 and k > -60:
+    while s > x * r2:
         s *= 0.5
-        k -= 1
     return s
 
 
@@ -151,12 +148,12 @@ class Moments:
 
 
 def direction_cell(u: np.ndarray) -> np.ndarray:
-    """Cell 0…31 of (n,3) vectors: 4 equal-z bands × 8 azimuth sectors of 45° (sector k:
-    atan2(y, x) + π in [kπ/4, (k+1)π/4)), found by comparisons as the C tc_cell does."""
+    """Cell 0…31 of (n,3) vectors: 4 equal-z bands (z/|u| cut at −½, 0, ½) × 8 azimuth
+    sectors of 45° (sector k: atan2(y, x) + π in [kπ/4, (k+1)π/4)), found by comparisons
+    as the C cell_of does."""
     nrm = np.sqrt(np.sum(u * u, axis=1))
-    nrm = np.where(nrm > 0, nrm, 1.0)
-    uz = u[:, 2] / nrm
-    zi = np.clip(((uz + 1.0) * 0.5 * N_BANDS).astype(int), 0, N_BANDS - 1)
+    uz = u[:, 2]
+    zi = (2 * uz >= -nrm).astype(int) + (uz >= 0) + (2 * uz >= nrm)
     X, Y = -u[:, 0], -u[:, 1]
     half = (Y < 0) | ((Y == 0) & (X < 0))              # angle of (X, Y) in [pi, 2 pi)
     k = np.where(half, 4, 0)

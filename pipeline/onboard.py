@@ -177,6 +177,18 @@ def arm_sizes(obj: Path) -> dict:
     return {"text": text, "data": data, "bss": bss}
 
 
+def arm_symbol_sizes(path: Path) -> dict[str, int]:
+    """Code symbols (functions) of an object or ELF and their sizes [bytes], largest first
+    (``arm-none-eabi-nm --size-sort -S``)."""
+    p = _run(["arm-none-eabi-nm", "--size-sort", "-S", str(path)], 30, "arm-none-eabi-nm")
+    out = {}
+    for line in p.stdout.splitlines():
+        f = line.split()
+        if len(f) == 4 and f[2] in "tTrR":
+            out[f[3]] = int(f[1], 16)
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
 def run_selftest(exe: Path, qemu: bool = False, timeout: float = 300) -> str:
     if not qemu:
         return _run([str(exe)], timeout, "C self-test").stdout

@@ -1,6 +1,6 @@
 /* thermocal on-board magnetometer fit; see thermocal_fit.h and thermocal.models.linearised
  * (every step here has its twin there, in the same order). */
-#include <tgmath.h>      /* sqrt, fabs in the precision of TC_REAL (atan2 for the dip) */
+#include <tgmath.h>      /* sqrt, fabs in the precision of TC_REAL (single instructions on an M4F) */
 #include "thermocal_fit.h"
 
 typedef TC_REAL real;
@@ -22,7 +22,9 @@ typedef TC_REAL real;
 #define TC_FIT_CHOL_EPS (IS_FLOAT ? (real)1e-6 : (real)1e-12)
 #endif
 #define TC_JACOBI_TOL (IS_FLOAT ? (real)1e-13 : (real)1e-30)
+#ifndef TC_VC_TOL
 #define TC_VC_TOL (IS_FLOAT ? (real)1e-2 : (real)1e-3)
+#endif
 /* without a start the sums are first taken about the first sample; at these counts they
  * are moved (exactly, by the binomial shift) to the centre of the sphere fit so far,
  * which keeps single-precision sums about the centre (0: never) */
@@ -56,7 +58,9 @@ static const unsigned char phi_exp[NPHI][3] = {{0, 0, 0}, {1, 0, 0}, {0, 1, 0}, 
                                                {1, 0, 1}, {0, 1, 1}};
 /* quadratic phi 4..9, the g pairs and the symmetric-matrix parameters: (0,0) (1,1) (2,2) (0,1) (0,2) (1,2) */
 static const unsigned char qi[6] = {0, 1, 2, 0, 0, 1}, qj[6] = {0, 1, 2, 1, 2, 2};
-static const unsigned char pair3[3][3] = {{0, 3, 4}, {3, 1, 5}, {4, 5, 2}};
+#ifndef TC_FIT_NO_CLASSIC
+static const unsigned char pair3[3][3] = {{0, 3, 4}, {3, 1, 5}, {4, 5, 2}};   /* pair of (i, k) */
+#endif
 /* chi = [psi (13): 1, g_i, g_i w_j ; phi (10)]: element = (group, phi index); group 3 = the
  * samples with accel (constant), 0..2 = g_i, 4 = all samples (phi) */
 static const unsigned char chi_g[NCHI] = {3, 0, 1, 2, 0, 0, 0, 1, 1, 1, 2, 2, 2,
@@ -70,13 +74,13 @@ static int eidx(int a, int b, int c)
     return d * (d + 1) * (d + 2) / 6 + (d - a) * (d - a + 1) / 2 + (d - a - b);
 }
 
+/* the power of two within sqrt(2) of x (1 for x <= 0 or not finite) */
 static real pow2_near(real x)
 {
     real s = 1, r2 = (real)1.4142135623730951;
-    int k = 0;
     if (!(x > 0) || x - x != 0) return s;
-    while (s < x / r2 && k < 60) { s *= 2; k++; }
-    while (s > x * r2 && k > -60) { s *= (real)0.5; k--; }
+    while (s < x / r2) s *= 2;
+    while (s > x * r2) s *= (real)0.5;
     return s;
 }
 
@@ -84,14 +88,24 @@ static real dot3(const real *a, const real *b) { return a[0] * b[0] + a[1] * b[1
 
 NOINLINE static real clamp(real x, real lo, real hi) { return x < lo ? lo : x > hi ? hi : x; }
 
-/* direction cell 0..31: 4 equal-z bands x 8 azimuth sectors of 45 degrees, sector k holding
- * atan2(y, x) + pi in [k pi/4, (k+1) pi/4); by comparisons (no atan2) */
+static const real zero3[3];
+
+/* out = (a - b) s */
+NOINLINE static void diff3(const real *a, const real *b, real s, real *out)
+{
+    int i;
+    for (i = 0; i < 3; i++) out[i] = (a[i] - b[i]) * s;
+}
+
+/* sqrt(max(x, 0) / d) */
+NOINLINE static real sqrt_pos(real x, real d) { return sqrt(x > 0 ? x / d : 0); }
+
+/* direction cell 0..31: 4 equal-z bands (z/|v| from -1 at -1/2, 0, 1/2) x 8 azimuth sectors
+ * of 45 degrees, sector k holding atan2(y, x) + pi in [k pi/4, (k+1) pi/4); by comparisons */
 NOINLINE static unsigned cell_of(const real *v)
 {
     real nrm = sqrt(dot3(v, v)), X = -v[0], Y = -v[1], t;
-    int zi, k = 0;
-    if (!(nrm > 0)) nrm = 1;
-    zi = (int)clamp((v[2] / nrm + 1) * (real)0.5 * 4, 0, 3);
+    int zi = (2 * v[2] >= -nrm) + (v[2] >= 0) + (2 * v[2] >= nrm), k = 0;
     if (Y < 0 || (Y == 0 && X < 0)) { X = -X; Y = -Y; k = 4; }   /* now in [0, pi) */
     if (X <= 0 && Y > 0) { t = X; X = Y; Y = -t; k += 2; }       /* now in [0, pi/2) */
     if (Y >= X && Y > 0) k++;
@@ -130,21 +144,22 @@ static TC_ACC g_sums[TC_FIT_NSUMS]; /* the sums moved to the centroid */
 static work_t g_work;
 #define GG(k, l) (g_H[(13 + (k)) * NCHI + 13 + (l)])
 
+/* where H's entry for chi groups (ga, gb) starts in the sums: T (g_i g_k), V (g_i), S;
+ * 255: the number of samples with accel (model 12 has the accelerometer on every sample,
+ * so the constant x phi entries are S) */
+static const unsigned char gram_base[5][5] = {{35, 65, 75, 95, 95}, {65, 45, 85, 115, 115},
+                                              {75, 85, 55, 135, 135}, {95, 115, 135, 255, 0},
+                                              {95, 115, 135, 0, 0}};
+
 /* H from the sums (about whatever point they were taken) */
 static void fill_gram(const TC_ACC *S, real n_acc)
 {
     int a, b, e[3], i;
     for (a = 0; a < NCHI; a++)
         for (b = 0; b < NCHI; b++) {
-            int ga = chi_g[a], gb = chi_g[b], k;
-            real s;
+            int base = gram_base[chi_g[a]][chi_g[b]];
             for (i = 0; i < 3; i++) e[i] = phi_exp[chi_k[a]][i] + phi_exp[chi_k[b]][i];
-            k = eidx(e[0], e[1], e[2]);
-            if (ga < 3 && gb < 3) s = (real)S[35 + pair3[ga][gb] * 10 + k];
-            else if (ga < 3 || gb < 3) s = (real)S[95 + (ga < 3 ? ga : gb) * 20 + k];
-            else if (ga == 3 && gb == 3) s = n_acc;
-            else s = (real)S[k];        /* model 12 has the accelerometer on every sample */
-            g_H[a * NCHI + b] = s;
+            g_H[a * NCHI + b] = base == 255 ? n_acc : (real)S[base + eidx(e[0], e[1], e[2])];
         }
 }
 
@@ -280,6 +295,17 @@ static real eig_ratio(const real *M)
     return (mx > 0 && mn > 0) ? sqrt(mn / mx) : 0;
 }
 
+/* atan2(y, x) for x >= 0, (x, y) != 0: three half-angle steps (|t| <= tan(pi/16)), then 20
+ * terms of the series; to rounding in float and double, without libm's atan2 (760 B) */
+static real atan2_pos(real y, real x)
+{
+    real t = y / (x + sqrt(x * x + y * y)), s = 0, p;
+    int k;
+    for (k = 0; k < 2; k++) t /= 1 + sqrt(1 + t * t);
+    for (p = t, k = 1; k < 40; k += 2, p *= -t * t) s += p / (real)k;
+    return 8 * s;
+}
+
 static real cbrt_pos(real d)
 {
     real x = 1;
@@ -358,17 +384,15 @@ static real moments(const real *x, int hi, real *mean)
     return q > 0 ? q : 0;
 }
 
-/* the residual coefficients at (A, h, c): rm, and for kind 12 rc (weighted W); returns the
- * magnitude cost, *cd the weighted dot cost (0 unless kind 12) */
+/* the residual coefficients at (A, h, c): rm, and for kind 12 rc (weighted W); with cd,
+ * returns the magnitude cost and *cd the weighted dot cost (0 unless kind 12) */
 static real resid(int kind, const real *A, const real *h, real c, real W, real *rm, real *rc,
                   real *cd)
 {
     mag_coeffs(A, h, rm);
-    *cd = 0;
-    if (kind == 12) {
-        dir_coeffs(A, h, c, W, rc);
-        *cd = quad(rc, 0, NCHI);
-    }
+    if (kind == 12) dir_coeffs(A, h, c, W, rc);
+    if (!cd) return 0;
+    *cd = kind == 12 ? quad(rc, 0, NCHI) : 0;
     return quad(rm, NPSI, NCHI);
 }
 
@@ -394,12 +418,13 @@ static void accum_normal(const real *C, int P, const real *r, int lo, work_t *w)
     int i, j, k;
     for (j = 0; j <= P; j++) {          /* j = P: the residual */
         real *v = w->v;
-        for (i = lo; i < NCHI; i++) {
-            real s = 0;
-            for (k = lo; k < NCHI; k++) s += g_H[i * NCHI + k] * (j < P ? C[k * P + j] : r[k]);
-            v[i] = s;
+        for (i = lo; i < NCHI; i++) v[i] = 0;
+        for (k = lo; k < NCHI; k++) {   /* v = H column j of C; skips the columns' zeros */
+            real ck = j < P ? C[k * P + j] : r[k];
+            if (ck != 0)
+                for (i = lo; i < NCHI; i++) v[i] += g_H[i * NCHI + k] * ck;
         }
-        for (k = 0; k < P; k++) {
+        for (k = j < P ? j : 0; k < P; k++) {   /* JTJ: the lower triangle (chol_solve's) */
             real s = 0;
             for (i = lo; i < NCHI; i++) s += C[i * P + k] * v[i];
             if (j < P) w->JTJ[k * P + j] += s;
@@ -422,7 +447,7 @@ static real build_system(int kind, const real *A, const real *h, real c, real W,
         for (sg = 1; sg >= -1; sg -= 2) {
             x[k] = (real)sg;
             apply_step(kind, A, h, c, x, An, hn, &cn);
-            resid(kind, An, hn, cn, W, w->v, w->v2, &cd);
+            resid(kind, An, hn, cn, W, w->v, w->v2, 0);
             for (i = 0; i < NCHI; i++) {
                 w->Cm[i * P + k] += (real)0.5 * sg * w->v[i];
                 w->Cc[i * P + k] += (real)0.5 * sg * w->v2[i];
@@ -474,8 +499,8 @@ static int gauss_newton(int kind, real *A, real *h, real *c, real W, real n_res,
 static real balance(const real *A, const real *h, real c, real W0)
 {
     real sc, sm = resid(12, A, h, c, 1, g_work.v, g_work.v2, &sc), lam;
-    sm = sqrt(sm > 0 ? sm / g_n : 0);
-    sc = W0 * sqrt(sc > 0 ? sc / g_nacc : 0);
+    sm = sqrt_pos(sm, g_n);
+    sc = W0 * sqrt_pos(sc, g_nacc);
     lam = sm / (sc > (real)1e-30 ? sc : (real)1e-30);
     return clamp(lam, (real)0.1, 10);
 }
@@ -499,9 +524,8 @@ static int sphere_start(real *h, real *R)
     static const unsigned char idx[4] = {1, 2, 3, 0};
     static const real r[NPHI] = {0, 0, 0, 0, 1, 1, 1, 0, 0, 0};
     real x[4], r2;
-    int i;
     if (!g_lsq(idx, 4, r, x)) return 0;
-    for (i = 0; i < 3; i++) h[i] = (real)0.5 * x[i];
+    diff3(x, zero3, (real)0.5, h);
     r2 = x[3] + dot3(h, h);
     if (!(r2 > 0)) return 0;
     *R = sqrt(r2);
@@ -524,7 +548,7 @@ static int classic(real *h, real *A, int *sweeps)
     for (i = 0; i < 3; i++) d[i] = 1 / ev[i];
     vdv(V, d, Mi);                      /* centre h = -1/2 M^-1 g */
     mat3_vec(Mi, p + 6, h);
-    for (i = 0; i < 3; i++) h[i] *= -(real)0.5;
+    diff3(h, zero3, -(real)0.5, h);
     mat3_vec(M, h, b);
     k += dot3(h, b);
     for (i = 0; i < 3; i++) {
@@ -628,7 +652,7 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
         f->inv_scale = 1 / f->scale;
     }
     mono[0] = 1;
-    for (i = 0; i < 3; i++) g[i] = (mag[i] - f->ref[i]) * f->inv_scale;
+    diff3(mag, f->ref, f->inv_scale, g);
     for (k = 1; k < 35; k++) mono[k] = mono[mono_parent[k]] * g[mono_axis[k]];
     for (k = 0; k < 35; k++) {          /* Kahan summation */
         real y = mono[k] - (real)f->comp[k], t = (real)S[k] + y;
@@ -636,7 +660,7 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
         S[k] = (TC_ACC)t;
     }
     f->n++;
-    for (i = 0; i < 3; i++) g[i] = mag[i] - f->centre[i];
+    diff3(mag, f->centre, 1, g);
     f->cells_m |= 1u << cell_of(g);
     gn = accel ? sqrt(dot3(accel, accel)) : 0;
     if (gn > 0 && gn - gn == 0) {
@@ -681,6 +705,7 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
     g_n = (real)f->n;
     g_nacc = (real)f->n_acc;
     for (i = 0; i < TC_FIT_NSUMS; i++) g_sums[i] = f->sum[i];
+    for (i = 0; i < 35; i++) g_sums[i] -= f->comp[i];     /* Kahan: the sum is S - comp */
     for (i = 0; i < 3; i++) cen[i] = (real)g_sums[1 + i] / g_n;
     shift_all(g_sums, cen);
     fill_gram(g_sums, g_nacc);
@@ -710,13 +735,13 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
             int r;
             if (f->start) {
                 for (i = 0; i < 9; i++) A[i] = f->start->matrix[i] * (f->scale / f->start->field_ut);
-                for (i = 0; i < 3; i++) h[i] = -cen[i];
+                diff3(zero3, cen, 1, h);
             } else {
                 scan_axes(A, h);
             }
             dot_coeffs(A, h, 0, v);
             moments(v, NPSI, &c);
-            W = sqrt(1 - c * c > 0 ? 1 - c * c : 0);
+            W = sqrt_pos(1 - c * c, 1);
             W0 = W = 2 / (W > (real)0.2 ? W : (real)0.2);
             /* variance components: the weight making the weighted dot residuals as large as
                the magnitude residuals; fixed point W = W0 lambda(W) by secant steps */
@@ -743,7 +768,7 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
     for (i = 0; i < 3; i++) out->offset_ut[i] = f->ref[i] + f->scale * (cen[i] + h[i]);
     mag_coeffs(A, h, v);
     rms_rel = quad(v, NPSI, NCHI);
-    rms_rel = sqrt((rms_rel > 0 ? rms_rel : 0) / g_n) / 2;
+    rms_rel = sqrt_pos(rms_rel, g_n) / 2;
     mat3_mul(out->matrix, 1, out->matrix, M3);
     cond = eig_ratio(M3);
     cond = cond > 0 ? 1 / cond : (real)1e30;
@@ -759,9 +784,9 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
             var = moments(v, NCHI, &cosI);
         }
         md = clamp(md, -1, 1);
-        cosI = sqrt(1 - md * md > 0 ? 1 - md * md : 0);
+        cosI = sqrt_pos(1 - md * md, 1);
         out->has_dip = 1;
-        out->dip_deg = atan2(-md, cosI) * (real)(180.0 / TC_PI);
+        out->dip_deg = atan2_pos(-md, cosI) * (real)(180.0 / TC_PI);
         out->dip_std_deg = sqrt(var) / (cosI > (real)0.05 ? cosI : (real)0.05) * (real)(180.0 / TC_PI);
     }
     if (!(F >= lim->field_min_ut && F <= lim->field_max_ut)) failed |= TC_CHECK_FIELD;
