@@ -54,6 +54,7 @@ from typing import Iterator
 import pandas as pd
 
 from thermocal.acquisition.can_codec import CanCodec, messages_to_arrays
+from thermocal.acquisition.dronecan_rx import dronecan_decoder
 from thermocal.acquisition.recorder import SampleAssembler, _safe_name, load_rig
 from thermocal.acquisition.samples import validate_samples, write_json_atomic, write_samples
 
@@ -597,10 +598,14 @@ def read_log(path: str | os.PathLike, rig=None, dbc=None, codec: CanCodec | None
                                cfg.channels if cfg else ("gyro", "accel", "mag", "temp"),
                                holdback_s=cfg.holdback_s if cfg else 0.1)
 
+    def rows(i: int, final: bool = False):      # DBC rows and DroneCAN rows, one time base
+        return dcs[i].rows_beside(msgs, asms[i].emit(final=final), asms[i].t0, final)
+
     report: dict = {"log": str(path), "format": log.name, "bytes": path.stat().st_size,
                     "frames": 0, "error_frames": 0, "foreign_frames": 0}
     recs: list[dict] = []
     asms: list[SampleAssembler] = []
+    dcs: list = []                              # DroneCAN nodes in the log (passive decoder)
     parts: list[dict[str, list[pd.DataFrame]]] = []
     msgs: list = []
     cur = -1
@@ -608,7 +613,7 @@ def read_log(path: str | os.PathLike, rig=None, dbc=None, codec: CanCodec | None
     def flush():
         if msgs:
             asms[cur].feed(messages_to_arrays(msgs))
-            _collect(parts[cur], asms[cur].emit())
+            _collect(parts[cur], rows(cur))
             recs[cur]["frames"] += len(msgs)
             msgs.clear()
 
@@ -617,9 +622,10 @@ def read_log(path: str | os.PathLike, rig=None, dbc=None, codec: CanCodec | None
             if rec != cur:
                 flush()
                 if cur >= 0:
-                    _collect(parts[cur], asms[cur].emit(final=True))
+                    _collect(parts[cur], rows(cur, final=True))
                 cur = rec
                 asms.append(assembler())
+                dcs.append(dronecan_decoder(cfg))
                 parts.append({})
                 recs.append({"first": f"{log.unit} {where}", "frames": 0,
                              "start_time": msg.timestamp})
@@ -634,7 +640,7 @@ def read_log(path: str | os.PathLike, rig=None, dbc=None, codec: CanCodec | None
         log.truncated = f"reading stopped: {_first_line(exc)}"
     flush()
     if cur >= 0:
-        _collect(parts[cur], asms[cur].emit(final=True))
+        _collect(parts[cur], rows(cur, final=True))
     report["frames"] = sum(r["frames"] for r in recs)
     if report["frames"] == 0:
         why = (f"; {len(log.damaged)} damaged range(s), the first: {log.damaged[0]['why']}"
@@ -653,11 +659,16 @@ def read_log(path: str | os.PathLike, rig=None, dbc=None, codec: CanCodec | None
         report["error_frames"] += asm.error_frames
         report["foreign_frames"] += asm.foreign_frames
         recs[i]["units"] = {u.unit_id: u.summary() for u in asm.units.values()}
+        if dcs[i].nodes:
+            recs[i]["units"].update(dcs[i].unit_summaries())
+            recs[i]["dronecan"] = dcs[i].summary()
         tables = {uid: validate_samples(pd.concat(chunks, ignore_index=True),
                                         f"{path} unit {uid}") for uid, chunks in p.items()}
         tables_per_rec.append(tables)
     report["recordings"] = recs
     report["units"] = recs[0]["units"] if len(recs) == 1 else {}
+    if len(recs) == 1 and "dronecan" in recs[0]:
+        report["dronecan"] = recs[0]["dronecan"]
     if not any(tables_per_rec):
         report["note"] = "no thermocal unit telemetry in this log (check the DBC / node ids)"
     return tables_per_rec, report
@@ -789,6 +800,7 @@ def ingest(paths, out_dir: str | os.PathLike, rig=None, dbc=None) -> list[dict]:
     paths = resolve_inputs(paths)
     cfg = load_rig(rig) if rig is not None else None
     codec = CanCodec(dbc or (cfg.dbc if cfg else None))
+    dronecan_decoder(cfg)                   # the rig's dronecan section, checked up front
     for p in paths:
         _first_frame(p)
     reports = []
@@ -798,6 +810,8 @@ def ingest(paths, out_dir: str | os.PathLike, rig=None, dbc=None) -> list[dict]:
             name = _stem(p) if i == 0 else f"{_stem(p)}-{i + 1}"
             rep = dict(report, recording=i + 1, of=len(parts), folder=str(out_dir / name),
                        units=report["recordings"][i]["units"])
+            if "dronecan" in report["recordings"][i]:        # DroneCAN nodes of this recording
+                rep["dronecan"] = report["recordings"][i]["dronecan"]
             if len(parts) > 1:
                 rep["note_recordings"] = (f"{p.name} holds {len(parts)} recordings (the time "
                                           "jumps back); each has its own folder")
@@ -814,9 +828,9 @@ def _write_recording(dest: Path, tables: dict, report: dict) -> None:
     try:
         report["samples"] = {}
         for uid, df in tables.items():
-            timing = (report.get("units") or {}).get(uid, {}).get("slow_channel_timing")
-            write_samples(df, work / f"{_safe_name(uid)}.parquet",   # residual timing error
-                          metadata={"slow_channel_timing": timing} if timing else None)
+            u = (report.get("units") or {}).get(uid, {})   # residual timing error, DroneCAN id
+            meta = {k: u[k] for k in ("slow_channel_timing", "dronecan") if u.get(k)}
+            write_samples(df, work / f"{_safe_name(uid)}.parquet", metadata=meta or None)
             report["samples"][uid] = str(dest / f"{_safe_name(uid)}.parquet")
         write_json_atomic(work / "ingest.json", report)
         if fresh:

@@ -215,6 +215,7 @@ def load_rig(rig: str | os.PathLike | dict | RigConfig) -> RigConfig:
         if cfg.interface != "virtual":
             raise RecorderError(f"{source}: setting 'simulate' needs interface: virtual (simulated "
                                 f"units only exist on a virtual bus), not {cfg.interface!r}")
+    _dronecan_decoder(cfg)                   # the dronecan section's settings, checked here
     return cfg
 
 
@@ -633,22 +634,40 @@ def read_recording(folder: str | os.PathLike) -> dict[str, pd.DataFrame]:
 REFERENCE_COLUMNS = ("chamber_c",)
 
 
-def reference_readings(folder: str | os.PathLike) -> dict[str, np.ndarray]:
-    """``reference`` events of a recording folder: column -> (k, 2) [time_s, value]."""
+def _events(folder: str | os.PathLike, kind: str):
+    """The ``kind`` events of a recording folder's events.jsonl (a line cut by a crash
+    is skipped)."""
     path = Path(folder) / "events.jsonl"
-    rows: dict[str, list] = {}
     if not path.exists():
-        return {}
+        return
     with open(path, encoding="utf-8") as f:
         for line in f:
             try:
                 ev = json.loads(line)
-            except json.JSONDecodeError:       # a line cut by a crash
+            except json.JSONDecodeError:
                 continue
-            if ev.get("event") == "reference" and ev.get("column") in REFERENCE_COLUMNS:
-                rows.setdefault(ev["column"], []).append((float(ev["time_s"]),
-                                                          float(ev["value"])))
+            if isinstance(ev, dict) and ev.get("event") == kind:
+                yield ev
+
+
+def reference_readings(folder: str | os.PathLike) -> dict[str, np.ndarray]:
+    """``reference`` events of a recording folder: column -> (k, 2) [time_s, value]."""
+    rows: dict[str, list] = {}
+    for ev in _events(folder, "reference"):
+        if ev.get("column") in REFERENCE_COLUMNS:
+            rows.setdefault(ev["column"], []).append((float(ev["time_s"]), float(ev["value"])))
     return {c: np.array(sorted(v)) for c, v in rows.items()}
+
+
+def dronecan_identities(folder: str | os.PathLike) -> dict[str, dict]:
+    """unit id -> source metadata ``{"dronecan": {node, id_source, node_info}}`` of the
+    DroneCAN nodes of a recording folder (its ``dronecan_node`` events)."""
+    out: dict[str, dict] = {}
+    for ev in _events(folder, "dronecan_node"):
+        if ev.get("unit_id") is not None:
+            out.setdefault(str(ev["unit_id"]), {"dronecan": {
+                k: ev.get(k) for k in ("node", "id_source", "node_info")}})
+    return out
 
 
 def _with_reference(df: pd.DataFrame, refs: dict[str, np.ndarray]) -> pd.DataFrame:
@@ -671,6 +690,7 @@ def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
     sdir = folder / "samples"
     sdir.mkdir(exist_ok=True)
     refs = reference_readings(folder)
+    ids = dronecan_identities(folder)
     writers: dict[str, list] = {}          # uid -> [ParquetWriter, tmp path, last time_s]
     try:
         for p in chunks:
@@ -683,7 +703,7 @@ def finalize_recording(folder: str | os.PathLike) -> dict[str, Path]:
                     continue
                 part = validate_samples(part.reset_index(drop=True), f"{p} unit {uid}")
                 part = _with_reference(part, refs)
-                table = to_arrow(part)
+                table = to_arrow(part, ids.get(uid))
                 if w is None:
                     tmp = sdir / f".{_safe_name(uid)}.parquet.{os.getpid()}.tmp"
                     w = writers[uid] = [pq.ParquetWriter(tmp, table.schema), tmp, -math.inf]
@@ -797,6 +817,7 @@ class Recorder:
         self._bus_factory = bus_factory or open_bus
         self._on_event = on_event
         self.dronecan = _dronecan_decoder(self.rig)
+        self._dronecan_known: set[int] = set()
         self.assembler = SampleAssembler(self.codec, self.rig.units, self.rig.channels,
                                          holdback_s=self.rig.holdback_s)
         for node in self.rig.units:
@@ -887,11 +908,22 @@ class Recorder:
         while not self._stop_evt.is_set():
             if self.source_done:
                 time.sleep(max(2 * self.rig.flush_interval_s, 0.2))   # let the last frames land
+                self._wait_dronecan_ids()
                 return True
             if end is not None and time.monotonic() >= end:
                 return False
             time.sleep(0.05)
         return False
+
+    def _wait_dronecan_ids(self) -> None:
+        """Give DroneCAN nodes still asked for GetNodeInfo the time to answer (or to run out
+        of tries) before a finite source's recording stops."""
+        dc = self.dronecan
+        if dc is None or dc.local_node_id is None:
+            return
+        end = time.monotonic() + dc.info_tries * dc.info_timeout_s + 4 * self.rig.flush_interval_s
+        while dc.pending_ids and time.monotonic() < end and not self._stop_evt.is_set():
+            time.sleep(0.05)
 
     def stop(self) -> dict:
         """Stop recording, flush everything, merge chunks into samples/; idempotent."""
@@ -1105,18 +1137,25 @@ class Recorder:
             self._write_chunk(rows)
 
     def _dronecan_rows(self, batch, rows, final: bool):
+        """DroneCAN rows beside the DBC rows; GetNodeInfo requests to unmapped nodes sent,
+        warnings and each node's identity written as events."""
         dc = self.dronecan
-        if dc.t0 is None:
-            dc.t0 = self.assembler.t0                 # one time base for all units
         n_warn = len(dc.warnings)
-        dc.feed(batch)
+        rows = dc.rows_beside(batch, rows, self.assembler.t0, final)
+        for msg in ([] if final else dc.requests()):
+            try:
+                self._bus.send(msg)
+            except Exception as exc:              # a bus that cannot send: the node falls back
+                self._event("dronecan", message=f"sending GetNodeInfo failed: {exc}")
+                break
         for w in dc.warnings[n_warn:]:
             self._event("dronecan", message=w)
-        more = dc.emit(final=final)
-        if more is None:
-            return rows
-        return more if rows is None or not len(rows) else pd.concat([rows, more],
-                                                                    ignore_index=True)
+        for st in dc.nodes.values():
+            if st.unit_id is not None and st.node not in self._dronecan_known:
+                self._dronecan_known.add(st.node)
+                self._event("dronecan_node", node=st.node, unit_id=st.unit_id,
+                            id_source=st.id_source, node_info=st.info)
+        return rows
 
     def _write_chunk(self, rows: pd.DataFrame) -> None:
         self._chunk_no += 1
@@ -1149,15 +1188,12 @@ def _dronecan_decoder(rig: RigConfig):
     """The DroneCAN receiver of a rig with a ``dronecan`` section (else None)."""
     if rig.dronecan is None:
         return None
-    spec = rig.dronecan if isinstance(rig.dronecan, dict) else {}
-    nodes = spec.get("nodes") or {}
-    if not isinstance(nodes, dict) or not all(str(k).isdigit() and 1 <= int(k) <= 127
-                                              for k in nodes):
-        raise RecorderError(f"{rig.source}: setting 'dronecan.nodes' must map node ids 1..127 "
-                            "to unit serials, e.g. {12: GPS-0001}")
-    from thermocal.acquisition.dronecan_rx import DroneCANDecoder
+    from thermocal.acquisition.dronecan_rx import dronecan_decoder
 
-    return DroneCANDecoder(nodes, holdback_s=rig.holdback_s)
+    try:
+        return dronecan_decoder(rig, live=True)
+    except ValueError as exc:
+        raise RecorderError(str(exc)) from None
 
 
 def _bus_off(bus) -> bool:

@@ -21,10 +21,12 @@ units:
 
 # Optional: DroneCAN nodes on the same bus (GPS/compass modules, IMU nodes), recorded
 # beside the DBC units from RawIMU, MagneticFieldStrength2 and device.Temperature;
-# node id -> unit serial (unlisted nodes become dronecan-node<id>).
+# node id -> unit serial; unlisted nodes are asked uavcan.protocol.GetNodeInfo and named
+# from their name + unique id (no answer: dronecan-node<id>).
 # See docs/flight-controller-logs.md.
 # dronecan:
 #   nodes: {12: GPS-0012, 13: IMU-0013}
+#   ask_node_info: true    # local_node_id: 127, info_timeout_s: 0.5, info_tries: 3
 
 channels: [gyro, accel, mag, temp]   # what a sample row needs (gyro is required)
 raw_log: blf             # raw frames: blf | asc | none

@@ -212,6 +212,8 @@ def run_ingest(args) -> int:
         print(f"{r['log']}{part}: {frames} frames, {len(r['samples'])} units, {state} "
               f"-> {r['folder']}")
         print("\n".join(_unit_lines(r["units"])))
+        for w in (r.get("dronecan") or {}).get("warnings", []):
+            print(f"  warning: {w}", file=sys.stderr)
         if not r["samples"]:
             print(f"  note: {r.get('note') or 'no unit telemetry'}")
             bad += 1

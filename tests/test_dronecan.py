@@ -97,32 +97,234 @@ def _channel():
     return f"dc-{os.getpid()}-{time.monotonic_ns()}"
 
 
-def test_recorder_records_dronecan_nodes_beside_dbc_units(tmp_path):
+def _record(tmp_path, frames, rig_extra=None, nodes_kw=None, dbc_units=True):
+    """Record DroneCAN node frames (and a DBC unit) with a real Recorder on a virtual
+    bus; the simulated nodes answer GetNodeInfo.  Returns (summary, nodes, folder)."""
     ch = _channel()
     data = {"U000": synthetic_samples("U000", 3.0, 200.0, seed=3)}
+    rig = {"interface": "virtual", "channel": ch, "units": {0: "U000"} if dbc_units else {},
+           "dronecan": {"info_timeout_s": 0.3, **(rig_extra or {})}}
+    out = tmp_path / "rec"
+    with Recorder(rig, out) as rec:
+        nodes = DroneCANNodes(frames, ch, **(nodes_kw or {})).start()
+        sim = start_virtual_units(data, ch, speed=math.inf) if dbc_units else None
+        assert nodes.wait(30) and (sim is None or sim.wait(30))
+        end = time.monotonic() + 15
+        want = nodes.sent + (sim.frames_sent if sim else 0)
+        while time.monotonic() < end and (rec.assembler.frames < want  # every frame fed
+                                          or rec.dronecan.pending_ids):
+            time.sleep(0.05)
+        summary = rec.stop()
+        nodes.stop()
+    assert summary["error"] is None
+    return summary, nodes, out
+
+
+def test_recorder_records_dronecan_nodes_beside_dbc_units(tmp_path):
+    """Node 12 is mapped by the rig file; node 13 is asked GetNodeInfo and recorded under a
+    serial made of its name and unique id; the raw values are kept."""
+    from thermocal.acquisition.dronecan_rx import node_serial
+    from thermocal.acquisition.samples import read_source
+    from thermocal.acquisition.sim.dronecan_nodes import node_info
+
     frames = merge_frames(node_frames(_unit(seed=5, duration=3.0), 12),
                           node_frames(_unit(seed=6, duration=3.0), 13))
-    rig = {"interface": "virtual", "channel": ch, "units": {0: "U000"},
-           "dronecan": {"nodes": {12: "GPS-0012"}}}
-    with Recorder(rig, tmp_path / "rec") as rec:
-        nodes = DroneCANNodes(frames, ch).start()
-        sim = start_virtual_units(data, ch, speed=math.inf)
-        assert sim.wait(30) and nodes.wait(30)
-        end = time.monotonic() + 15
-        while rec.summary()["frames"] < sim.frames_sent + nodes.sent and time.monotonic() < end:
-            time.sleep(0.05)
-        nodes.stop()
-    summary = rec.stop()
-    assert summary["error"] is None
+    summary, nodes, out = _record(tmp_path, frames, {"nodes": {12: "GPS-0012"}})
     dc = summary["dronecan"]
-    assert dc["frames"] == nodes.sent and not dc["warnings"]
-    assert set(dc["nodes"]) == {"GPS-0012", "dronecan-node13"}
-    got = read_recording(tmp_path / "rec")
-    assert {"U000", "GPS-0012", "dronecan-node13"} <= set(got)
+    info = node_info(13)
+    serial = node_serial(info["name"], info["unique_id"])
+    assert serial.startswith(info["name"].rsplit(".", 1)[-1] + "-") and len(serial) > 20
+    assert dc["frames"] == nodes.sent and not dc["warnings"], dc["warnings"]
+    assert nodes.answered >= 1 and dc["info_requests"] >= 1
+    assert set(dc["nodes"]) == {"GPS-0012", serial}
+    n13 = dc["nodes"][serial]
+    assert n13["id_source"] == "GetNodeInfo"
+    assert n13["node_info"]["unique_id"] == info["unique_id"].hex()
+    assert n13["node_info"]["name"] == info["name"]
+    got = read_recording(out)
+    assert {"U000", "GPS-0012", serial} <= set(got)
     assert len(got["GPS-0012"]) == 300 and got["GPS-0012"]["temp_c"].notna().all()
+    assert len(got[serial]) == 300                 # rows held until the answer, none lost
+    src = read_source(out / "samples" / f"{serial}.parquet")
+    assert src["dronecan"]["node_info"]["unique_id"] == info["unique_id"].hex()
+    assert src["dronecan"]["node"] == 13
+
+
+def test_node_that_does_not_answer_getnodeinfo_falls_back_with_a_warning(tmp_path):
+    frames = node_frames(_unit(seed=5, duration=3.0), 13)
+    summary, nodes, out = _record(tmp_path, frames, {"info_tries": 2},
+                                  {"silent_info": [13]}, dbc_units=False)
+    dc = summary["dronecan"]
+    assert nodes.answered == 0 and dc["info_requests"] == 2
+    w = [x for x in dc["warnings"] if "node 13" in x]
+    assert len(w) == 1 and "did not answer uavcan.protocol.GetNodeInfo (2 requests" in w[0]
+    assert "dronecan-node13" in w[0] and "dronecan.nodes" in w[0]
+    assert set(read_recording(out)) == {"dronecan-node13"}
+    ev = (out / "events.jsonl").read_text()
+    assert "did not answer" in ev and '"id_source": "node id"' in ev
+
+
+def test_node_id_change_with_the_same_unique_id_keeps_one_unit_and_says_so(tmp_path):
+    """Node 21 falls silent at 6 s and reappears as node 22 (same unique id): one unit,
+    a one-line warning; a second node with the same unique id sending at the same time
+    is kept apart."""
+    from thermocal.acquisition.sim.dronecan_nodes import node_info
+
+    df = _unit(duration=12.0)
+    me, clone = node_info(21), node_info(30)
+    frames = merge_frames(node_frames(df.iloc[:600], 21, uptime0=100),
+                          node_frames(df.iloc[700:], 22, uptime0=107),
+                          node_frames(_unit(seed=4, duration=12.0), 30),
+                          node_frames(_unit(seed=5, duration=12.0), 31))
+    summary, nodes, out = _record(tmp_path, frames, None,
+                                  {"info": {21: me, 22: me, 30: clone, 31: clone}},
+                                  dbc_units=False)
+    w = summary["dronecan"]["warnings"]
+    change = [x for x in w if "changed its node id" in x]
+    assert len(change) == 1 and "node 21" in change[0] and "to 22" in change[0]
+    assert "same unique id" in change[0] and "continue as unit" in change[0]
+    twin = [x for x in w if "both send with the unique id" in x]
+    assert len(twin) == 1 and "nodes 30 and 31" in twin[0]
+    got = read_recording(out)
+    assert len(got) == 3                            # 21+22 one unit; 30 and 31 kept apart
+    uid = next(u for u in got if len(got[u]) > 1000 and u.endswith(me["unique_id"].rstrip(
+        b"\0").hex().upper()))
+    t = got[uid]["time_s"].to_numpy()
+    assert t.min() < 1.0 and t.max() > 11.0 and np.all(np.diff(t) > 0)
+    assert any(u.endswith("-node31") for u in got)
+
+
+def test_getnodeinfo_bad_cases_in_the_decoder():
+    """A response with a wrong data type signature, an all-zero unique id, a
+    Temperature of the wrong size: each one recorded warning, no unit mixed."""
+    import can
+    import dronecan
+
+    from thermocal.acquisition.sim.dronecan_nodes import info_response, node_info
+
+    df = _unit(duration=3.0)
+    zero = dict(node_info(41), unique_id=bytes(16))
+    msgs = to_messages(merge_frames(node_frames(df, 40), node_frames(df, 41)))
+    bad = info_response(node_info(40), 40, 127, 0, 1, msgs[50].timestamp)
+    for m in bad:                                     # another DSDL version: CRC seed differs
+        if m is bad[0]:
+            m.data = bytearray([m.data[0] ^ 0x5A]) + m.data[1:]
+    msgs[100:100] = bad + info_response(zero, 41, 127, 0, 1, msgs[50].timestamp)
+    t = dronecan.uavcan.equipment.device.Temperature()
+    x = dronecan.transport.Transfer(source_node_id=42, payload=t, transfer_priority=20)
+    f = x.to_frames()[0]
+    msgs.append(can.Message(timestamp=msgs[-1].timestamp, arbitration_id=f.message_id,
+                            data=bytes(f.bytes[:3]) + bytes(f.bytes[-1:]), is_extended_id=True))
+    d = DroneCANDecoder()
+    d.feed(msgs)
+    rows = d.emit(final=True)
+    w = "\n".join(d.warnings)
+    assert "node 40: its uavcan.protocol.GetNodeInfo response is unreadable" in w
+    assert "data type signature" in w
+    assert "node 41 reports an all-zero unique id" in w and "dronecan-node41" in w
+    assert "node 42" in w and "Temperature payload of 3 bytes, the type has 5" in w
+    assert set(rows["unit_id"]) == {"dronecan-node40", "dronecan-node41"}
+    assert all(w.count(f"node {n} ") + w.count(f"node {n}:") >= 1 for n in (40, 41, 42))
+
+
+def test_serial_from_name_and_unique_id():
+    from thermocal.acquisition.dronecan_rx import node_serial
+
+    uid = bytes.fromhex("3a0021000b51333136383831") + bytes(4)
+    assert node_serial("org.ardupilot.f405_MatekGPS", uid) == \
+        "f405_MatekGPS-3A0021000B51333136383831"
+    assert node_serial("", uid).startswith("dronecan-")
+    assert node_serial("org.x.a b/c", uid).startswith("a-b-c-")
+    assert node_serial("org.cuav.gps", bytes(16)) is None
 
 
 def test_rig_dronecan_section_checked(tmp_path):
-    with pytest.raises(RecorderError, match="dronecan.nodes"):
-        Recorder({"interface": "virtual", "channel": _channel(),
-                  "dronecan": {"nodes": {"x": "A"}}}, tmp_path / "r")
+    for bad, match in (({"nodes": {"x": "A"}}, "dronecan.nodes"),
+                       ({"local_node_id": 200}, "dronecan.local_node_id"),
+                       ({"info_tries": "many"}, "dronecan.info_tries"),
+                       ({"ask_node_info": "yes"}, "dronecan.ask_node_info"),
+                       ({"nodes": {12: "A"}, "local_node_id": 12}, "free node id"),
+                       ({"nodez": {}}, "dronecan.nodez' unknown")):
+        with pytest.raises(RecorderError, match=match):
+            Recorder({"interface": "virtual", "channel": _channel(), "dronecan": bad},
+                     tmp_path / "r")
+
+
+# ----------------------------------------------------------------------------- ingest
+def _write(path, msgs):
+    import can
+
+    w = can.BLFWriter(path) if path.suffix == ".blf" else can.ASCWriter(path)
+    for m in msgs:
+        w.on_message_received(m)
+    w.stop()
+    return path
+
+
+@pytest.mark.parametrize("ext", ["blf", "asc"])
+def test_ingest_decodes_dronecan_nodes_beside_dbc_units(tmp_path, capsys, monkeypatch, ext):
+    """A python-can BLF / ASC log with DBC units and DroneCAN nodes: one samples table per
+    node; node 12's unique id comes from a GetNodeInfo response a flight controller (node 1)
+    got in the log, node 13 has none and falls back to its node id with a warning."""
+    import json
+
+    from thermocal.acquisition.dronecan_rx import node_serial
+    from thermocal.acquisition.samples import read_samples, read_source
+    from thermocal.acquisition.sim.can_node import encode_frames
+    from thermocal.acquisition.sim.dronecan_nodes import info_response, node_info
+    from thermocal.pipeline import cli
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["thermocal.pipeline.acquire"])
+    t0 = 1.7e9
+    dbc, units = encode_frames({"U000": synthetic_samples("U000", 4.0, 200.0, seed=3)},
+                               start_time=t0)
+    a, b = _unit(seed=5, duration=4.0), _unit(seed=6, duration=4.0)
+    dc = to_messages(merge_frames(node_frames(a, 12, t0=t0), node_frames(b, 13, t0=t0)))
+    dc[30:30] = info_response(node_info(12), 12, 1, 7, 1, dc[30].timestamp)
+    msgs = sorted(dbc + dc, key=lambda m: m.timestamp)
+    log = _write(tmp_path / f"bench.{ext}", msgs)
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("interface: virtual\nunits: {0: U000}\n")
+    assert cli.main(["ingest", str(log), "-o", str(tmp_path / "ing"), "--rig", str(rig)]) == 0
+    out = capsys.readouterr()
+    serial = node_serial(node_info(12)["name"], node_info(12)["unique_id"])
+    folder = tmp_path / "ing" / "bench"
+    assert sorted(p.stem for p in folder.glob("*.parquet")) == sorted(
+        ["U000", serial, "dronecan-node13"])
+    assert "3 units" in out.out and serial in out.out and "dronecan-node13" in out.out
+    assert "node 13 sent no uavcan.protocol.GetNodeInfo response" in out.err
+    rep = json.loads((folder / "ingest.json").read_text())
+    assert rep["dronecan"]["nodes"][serial]["id_source"] == "GetNodeInfo"
+    assert rep["units"][serial]["rows"] == len(a) and rep["units"][serial]["lost_frames"] == 0
+    got = read_samples(folder / f"{serial}.parquet")
+    ref = a.assign(time_s=(a.time_s + t0 - msgs[0].timestamp).round(6))
+    m = got.merge(ref, on="time_s", suffixes=("", "_ref"))
+    assert len(m) == len(got) == len(a)
+    assert np.max(np.abs(m.gyro_x - m.gyro_x_ref)) < 1e-6
+    assert np.max(np.abs(m.accel_z - m.accel_z_ref)) < 1e-5
+    assert read_source(folder / f"{serial}.parquet")["dronecan"]["node_info"]["name"] == \
+        node_info(12)["name"]
+    u = read_samples(folder / "U000.parquet")
+    assert abs(u.time_s.iloc[0] - got.time_s.iloc[0]) < 0.05          # one time base
+
+
+def test_ingest_of_a_recorder_raw_log_gives_its_dronecan_samples(tmp_path):
+    """The recorder's raw.blf holds the nodes' GetNodeInfo responses: ingest finds the
+    same unit ids and the same rows as the live recording."""
+    from thermocal.acquisition.ingest import ingest_log
+
+    frames = merge_frames(node_frames(_unit(seed=5, duration=3.0), 12),
+                          node_frames(_unit(seed=6, duration=3.0), 13))
+    # one sender (at infinite speed two senders' clocks would interleave in the raw log)
+    summary, nodes, out = _record(tmp_path, frames, {"nodes": {12: "GPS-0012"}},
+                                  dbc_units=False)
+    live = read_recording(out)
+    assert len(live) == 2 and nodes.answered >= 1
+    tables, report = ingest_log(out / "raw.blf", {"interface": "virtual",
+                                                  "dronecan": {"nodes": {12: "GPS-0012"}}})
+    assert set(tables) == set(live)
+    for uid in live:
+        cols = ["time_s", "gyro_x", "accel_z", "mag_x", "temp_c"]
+        np.testing.assert_allclose(tables[uid][cols].to_numpy(), live[uid][cols].to_numpy(),
+                                   atol=1e-9, err_msg=uid)
+    assert not report["dronecan"]["warnings"]

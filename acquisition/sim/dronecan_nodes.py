@@ -11,7 +11,14 @@ the multi-frame CRC seeded by the type's signature, as DroneCAN does.
 another DSDL version (a wrong data type signature).
 
 :class:`DroneCANNodes` sends several nodes' frames on a python-can bus
-(``virtual`` channel) at ``speed`` × real time from a thread.
+(``virtual`` channel) at ``speed`` × real time from a thread, and answers
+``uavcan.protocol.GetNodeInfo`` requests addressed to its nodes (until stopped,
+also after the last frame) with each node's :func:`node_info`: a name in the
+style of real ArduPilot periph firmware (``org.ardupilot.f405_MatekGPS``,
+``org.cuav.gps``) and an STM32-style unique id (96-bit chip id: wafer x/y,
+wafer number, 7-character lot, then four zero bytes), serialised with the
+dronecan package (a multi-frame response).  Nodes in ``silent_info`` do not
+answer.
 """
 from __future__ import annotations
 
@@ -27,6 +34,37 @@ from thermocal.acquisition.dronecan_rx import (GAUSS_TO_UT, KELVIN, MAG2, NODE_S
                                                TEMPERATURE, struct_layout)
 
 PRIORITY = 20
+NODE_NAMES = ("org.ardupilot.f405_MatekGPS", "org.cuav.gps", "org.ardupilot.ap_periph")
+
+
+def node_info(node: int, seed: int = 0) -> dict:
+    """A simulated node's GetNodeInfo identity: {"name", "unique_id" (16 bytes),
+    "software_version", "hardware_version"}; deterministic in (node, seed)."""
+    rng = np.random.default_rng([int(node), int(seed), 0xDC])
+    x, y = (int(v) for v in rng.integers(1, 400, 2))
+    lot = "".join(chr(int(c)) for c in rng.integers(65, 91, 3)) + f"{int(rng.integers(0, 9999)):04d}"
+    uid = struct.pack("<HHB", x, y, int(rng.integers(1, 26))) + lot.encode() + bytes(4)
+    return {"name": NODE_NAMES[(node + seed) % len(NODE_NAMES)], "unique_id": uid,
+            "software_version": (1, 6), "hardware_version": (1, 0)}
+
+
+def info_response(info: dict, node: int, to_node: int, transfer_id: int, uptime_s: int,
+                  timestamp: float):
+    """The frames (python-can Messages) of a GetNodeInfo response from ``node``."""
+    import can
+    import dronecan
+
+    r = dronecan.uavcan.protocol.GetNodeInfo.Response()
+    r.status.uptime_sec = max(int(uptime_s), 0)
+    r.software_version.major, r.software_version.minor = info["software_version"]
+    r.hardware_version.major, r.hardware_version.minor = info["hardware_version"]
+    r.hardware_version.unique_id = list(info["unique_id"])
+    r.name = info["name"]
+    x = dronecan.transport.Transfer(transfer_id=transfer_id, source_node_id=node,
+                                    dest_node_id=to_node, payload=r, transfer_priority=30,
+                                    service_not_message=True, request_not_response=False)
+    return [can.Message(timestamp=timestamp, arbitration_id=f.message_id, data=bytes(f.bytes),
+                        is_extended_id=True) for f in x.to_frames()]
 
 
 def _crc_table() -> np.ndarray:
@@ -143,17 +181,28 @@ def to_messages(frames: dict):
 
 
 class DroneCANNodes:
-    """Send pre-built node frames on a python-can ``virtual`` channel from a thread."""
+    """Send pre-built node frames on a python-can ``virtual`` channel from a thread and
+    answer GetNodeInfo requests to the nodes in ``info`` ({node: :func:`node_info`},
+    default: every node in the frames, except ``silent_info``)."""
 
-    def __init__(self, frames: dict, channel: str, speed: float = math.inf):
+    def __init__(self, frames: dict, channel: str, speed: float = math.inf,
+                 info: dict | None = None, silent_info=(), seed: int = 0):
         import can
 
         self.frames = to_messages(frames)
         self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True,
                            preserve_timestamps=True)
         self.speed = speed
+        nodes = sorted({int(i) & 0x7F for i in np.unique(frames["id"])}) if len(frames["id"]) else []
+        self.info = ({n: node_info(n, seed) for n in nodes} if info is None
+                     else {int(k): v for k, v in info.items()})
+        for n in silent_info:
+            self.info.pop(int(n), None)
         self.sent = 0
+        self.answered = 0
+        self._now = 0.0                     # time stamp of the last frame sent
         self._stop = threading.Event()
+        self._all_sent = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dronecan-sim", daemon=True)
 
     def start(self) -> "DroneCANNodes":
@@ -161,25 +210,51 @@ class DroneCANNodes:
         self._thread.start()
         return self
 
-    def _run(self) -> None:
-        import can
+    @property
+    def done(self) -> bool:
+        return self._all_sent.is_set()
 
+    def _run(self) -> None:
         t_first = self.frames[0].timestamp if self.frames else 0.0
-        for msg in self.frames:
-            if self._stop.is_set():
-                break
-            ts = msg.timestamp
-            if math.isfinite(self.speed):
-                lag = (ts - t_first) / self.speed - (time.time() - self._start_wall)
-                if lag > 0:
-                    time.sleep(lag)
-            msg.timestamp = self._start_wall + ts - t_first
-            self.bus.send(msg)
-            self.sent += 1
+        self._now = self._start_wall
+        try:
+            for i, msg in enumerate(self.frames):
+                if self._stop.is_set():
+                    break
+                ts = msg.timestamp
+                if math.isfinite(self.speed):
+                    lag = (ts - t_first) / self.speed - (time.time() - self._start_wall)
+                    if lag > 0:
+                        self._answer(lag)
+                msg.timestamp = self._now = self._start_wall + ts - t_first
+                self.bus.send(msg)
+                self.sent += 1
+                if not i % 64:
+                    self._answer(0.0)
+        finally:
+            self._all_sent.set()
+        while not self._stop.is_set():          # still on the bus: keep answering
+            self._answer(0.05)
+
+    def _answer(self, wait_s: float) -> None:
+        """Answer the GetNodeInfo requests that arrive within ``wait_s``."""
+        end = time.monotonic() + wait_s
+        while True:
+            m = self.bus.recv(timeout=max(end - time.monotonic(), 0.0))
+            if m is None:
+                return
+            mid = m.arbitration_id
+            dest = (mid >> 8) & 0x7F
+            if (m.is_extended_id and mid & 0x80 and mid & 0x8000 and (mid >> 16) & 0xFF == 1
+                    and dest in self.info and m.data):
+                for r in info_response(self.info[dest], dest, mid & 0x7F, m.data[-1] & 0x1F,
+                                       int(self._now - self._start_wall), self._now):
+                    self.bus.send(r)
+                self.answered += 1
 
     def wait(self, timeout: float | None = None) -> bool:
-        self._thread.join(timeout)
-        return not self._thread.is_alive()
+        """True once every frame was sent (the nodes still answer requests until stop)."""
+        return self._all_sent.wait(timeout)
 
     def stop(self) -> None:
         self._stop.set()
