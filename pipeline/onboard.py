@@ -107,17 +107,27 @@ def host_compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc")
 
 
-def build_host(vectors: list[dict], out: Path, real: str = "double") -> Path:
-    """Host build of the self-test with the vectors; ``real`` "double" or "float"."""
+COMPENSATE_ALL = "-DTC_FIT_COMPENSATE_ALL"     # every sum Kahan-compensated (1,292 B state)
+
+
+def _tag(extra) -> str:
+    return "".join(e.replace("-D", "_").lower() for e in extra)
+
+
+def build_host(vectors: list[dict], out: Path, real: str = "double",
+               extra: tuple[str, ...] = ()) -> Path:
+    """Host build of the self-test with the vectors; ``real`` "double" or "float"; ``extra``
+    preprocessor flags (e.g. :data:`COMPENSATE_ALL`)."""
     cc = host_compiler()
     if cc is None:
         raise ToolchainMissing("no host C compiler (cc/gcc); install gcc")
     out.mkdir(parents=True, exist_ok=True)
     write_c_vectors(vectors, out / "tc_fit_vectors.h")
-    exe = out / f"tc_fit_selftest_{real}"
+    exe = out / f"tc_fit_selftest_{real}{_tag(extra)}"
     flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off"]
     if real == "float":
         flags += ["-DTC_REAL=float"]
+    flags += list(extra)
     _run([cc, *flags, f"-I{FIRMWARE}", f"-I{out}", str(FIRMWARE / "tc_fit_selftest.c"),
           str(FIRMWARE / "thermocal_fit.c"), str(FIRMWARE / "thermocal_fit_record.c"), "-lm",
           "-o", str(exe)], 120, "host C build")
@@ -138,20 +148,20 @@ def arm_toolchain_missing() -> str | None:
     return None
 
 
-def build_arm(vectors: list[dict], out: Path) -> Path:
+def build_arm(vectors: list[dict], out: Path, extra: tuple[str, ...] = ()) -> Path:
     """Cortex-M4F (single precision, hard float) ELF of the self-test for qemu mps2-an386."""
     why = arm_toolchain_missing()
     if why:
         raise ToolchainMissing(why)
     out.mkdir(parents=True, exist_ok=True)
     write_c_vectors(vectors, out / "tc_fit_vectors.h")
-    elf = out / "tc_fit_selftest_m4f.elf"
+    elf = out / f"tc_fit_selftest{_tag(extra)}_m4f.elf"
     objs = []
     for name in ("thermocal_fit", "thermocal_fit_record"):
-        objs.append(out / f"{name}_m4f.o")
-        _run(["arm-none-eabi-gcc", *ARM_CFLAGS, "-c", f"-I{FIRMWARE}",
+        objs.append(out / f"{name}{_tag(extra)}_m4f.o")
+        _run(["arm-none-eabi-gcc", *ARM_CFLAGS, *extra, "-c", f"-I{FIRMWARE}",
               str(FIRMWARE / f"{name}.c"), "-o", str(objs[-1])], 120, "Cortex-M4F build")
-    _run(["arm-none-eabi-gcc", *ARM_CFLAGS, "-DTC_HAVE_CLOCK", "--specs=rdimon.specs",
+    _run(["arm-none-eabi-gcc", *ARM_CFLAGS, *extra, "-DTC_HAVE_CLOCK", "--specs=rdimon.specs",
           "-Wl,--gc-sections", "-T", str(MCU / "mps2_an386.ld"), f"-I{FIRMWARE}", f"-I{out}",
           str(MCU / "startup_mps2.c"), str(FIRMWARE / "tc_fit_selftest.c"), *map(str, objs),
           "-lm", "-o", str(elf)], 180, "Cortex-M4F link")
@@ -164,7 +174,7 @@ def build_arm_object(name: str, out: Path, extra: tuple[str, ...] = ()) -> Path:
     if why:
         raise ToolchainMissing(why)
     out.mkdir(parents=True, exist_ok=True)
-    obj = out / f"{name}{''.join(e.replace('-D', '_').lower() for e in extra)}_m4f.o"
+    obj = out / f"{name}{_tag(extra)}_m4f.o"
     _run(["arm-none-eabi-gcc", *ARM_CFLAGS, *extra, "-c", f"-I{FIRMWARE}",
           str(FIRMWARE / f"{name}.c"), "-o", str(obj)], 120, "Cortex-M4F build")
     return obj

@@ -21,15 +21,19 @@ VECS = onboard.load_vectors()
 NAMES = [v["name"] for v in VECS]
 
 # C single precision vs Python (double): the targets are 1e-3 µT and 1e-5.  Models
-# 3, 9, classic and model 12 from a factory start meet them (measured ≤ 3e-5 µT, ≤ 1.3e-6);
-# model 12 without a start reaches 1.2–3e-4 µT but 0.5–1.5e-5 on the matrix, and the
-# 24-shot SAP6 vector 4–8e-3 µT / 1–2e-4 (the float rounding of the sums moves the
-# solution along the weakly determined directions of that small set): their own bounds.
+# 3, 9 and classic meet them in the default build (S compensated, 812 B of state; measured
+# ≤ 8e-6 µT, ≤ 3e-7).  Model 12 moves with the variance-component weight W, a ratio of two
+# residual costs that float sums fix only to ~0.3 % (bench_embedded.py --only floor):
+# default build 1.3–4.5e-4 µT and 0.5–1.4e-5 on the matrix, the 24-shot SAP6 vector
+# 5e-3 µT / 1.2e-4.  With every sum compensated (TC_FIT_COMPENSATE_ALL, 1,292 B) the
+# simulated vectors meet 1e-5 (≤ 8.4e-5 µT, ≤ 4.9e-6); SAP6 2.7e-3 µT / 6.2e-5 (its floor
+# with float sums is 1.5e-5 median, 4.8e-5 max).
 FLOAT_TOL = {"default": (1e-3, 1e-5), "12": (1e-3, 2.5e-5), "sap6_BB_12": (1e-2, 3e-4)}
+FLOAT_COMP_TOL = {"default": (1e-3, 1e-5), "sap6_BB_12": (1e-2, 1e-4)}
 
 
-def _float_tol(v):
-    return FLOAT_TOL.get(v["name"]) or FLOAT_TOL.get(v["model"]) or FLOAT_TOL["default"]
+def _float_tol(v, table=FLOAT_TOL):
+    return table.get(v["name"]) or table.get(v["model"]) or table["default"]
 
 
 def _inputs(v):
@@ -86,8 +90,11 @@ def host_runs(tmp_path_factory):
     if onboard.host_compiler() is None:
         pytest.skip("no host C compiler (cc/gcc)")
     out = tmp_path_factory.mktemp("onboard_host")
-    return {real: onboard.parse_selftest(onboard.run_selftest(onboard.build_host(VECS, out, real)))
+    runs = {real: onboard.parse_selftest(onboard.run_selftest(onboard.build_host(VECS, out, real)))
             for real in ("double", "float")}
+    runs["float_comp"] = onboard.parse_selftest(onboard.run_selftest(
+        onboard.build_host(VECS, out, "float", (onboard.COMPENSATE_ALL,))))
+    return runs
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -103,10 +110,18 @@ def test_c_float_matches_python(host_runs, name):
     _check_c(host_runs["float"]["vectors"][name], v, off, mat, same_iterations=False)
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_c_float_all_sums_compensated_meets_1e5(host_runs, name):
+    v = VECS[NAMES.index(name)]
+    off, mat = _float_tol(v, FLOAT_COMP_TOL)
+    _check_c(host_runs["float_comp"]["vectors"][name], v, off, mat, same_iterations=False)
+
+
 def test_state_sizes(host_runs):
     # 155 sums + 35 compensations + reference, scale, counts, cell masks, start pointer
     assert host_runs["float"]["sizeof_state"] <= 1024
     assert host_runs["double"]["sizeof_state"] <= 1700
+    assert host_runs["float_comp"]["sizeof_state"] <= 1300      # 155 compensations
 
 
 _ARM_WHY = onboard.arm_toolchain_missing()
@@ -120,6 +135,8 @@ def arm_run(tmp_path_factory):
     elf = onboard.build_arm(VECS, out)
     res = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=600))
     res["sizes"] = onboard.arm_sizes(out / "thermocal_fit_m4f.o")
+    elf = onboard.build_arm(VECS, out, (onboard.COMPENSATE_ALL,))
+    res["comp"] = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=600))
     return res
 
 
@@ -130,6 +147,10 @@ def test_cortex_m4f_under_qemu(arm_run):
         off, mat = _float_tol(v)
         _check_c(arm_run["vectors"][v["name"]], v, off, mat, same_iterations=False)
     assert arm_run["sizeof_state"] <= 1024
+    assert arm_run["sizes"]["text"] <= 8192 and arm_run["sizes"]["data"] == 0
+    for v in VECS:
+        off, mat = _float_tol(v, FLOAT_COMP_TOL)
+        _check_c(arm_run["comp"]["vectors"][v["name"]], v, off, mat, same_iterations=False)
     insns, ticks = arm_run["calib"]
     assert 35 <= insns / ticks <= 45           # qemu -icount shift=0: 1 ns each, 25 MHz timer
 

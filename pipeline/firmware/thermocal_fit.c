@@ -632,7 +632,7 @@ static void rereference(tc_fit_t *f)
     int i;
     fill_gram(f->sum, 0);               /* the sphere fit needs only the phi block */
     if (!sphere_start(h, &R) || !(dot3(h, h) < 16)) return;
-    for (i = 0; i < 35; i++) {          /* the compensation goes into the shifted sums */
+    for (i = 0; i < TC_FIT_NCOMP; i++) {    /* the compensation goes into the shifted sums */
         f->sum[i] -= f->comp[i];
         f->comp[i] = 0;
     }
@@ -640,10 +640,22 @@ static void rereference(tc_fit_t *f)
     for (i = 0; i < 3; i++) f->ref[i] += f->scale * h[i];
 }
 
+/* sum k += x; Kahan-compensated for the first TC_FIT_NCOMP sums */
+static void add_sum(tc_fit_t *f, int k, real x)
+{
+    TC_ACC *S = f->sum + k;
+    if (k < TC_FIT_NCOMP) {
+        real y = x - (real)f->comp[k], t = (real)*S + y;
+        f->comp[k] = (TC_ACC)((t - (real)*S) - y);
+        *S = (TC_ACC)t;
+    } else {
+        *S += x;
+    }
+}
+
 int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
 {
     real mono[35], g[3], gn = dot3(mag, mag);
-    TC_ACC *S = f->sum;
     int i, k;
     if (gn - gn != 0) return 0;         /* NaN or infinite */
     if (f->n == 0 && !f->start) {
@@ -654,11 +666,7 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
     mono[0] = 1;
     diff3(mag, f->ref, f->inv_scale, g);
     for (k = 1; k < 35; k++) mono[k] = mono[mono_parent[k]] * g[mono_axis[k]];
-    for (k = 0; k < 35; k++) {          /* Kahan summation */
-        real y = mono[k] - (real)f->comp[k], t = (real)S[k] + y;
-        f->comp[k] = (TC_ACC)((t - (real)S[k]) - y);
-        S[k] = (TC_ACC)t;
-    }
+    for (k = 0; k < 35; k++) add_sum(f, k, mono[k]);
     f->n++;
     diff3(mag, f->centre, 1, g);
     f->cells_m |= 1u << cell_of(g);
@@ -666,9 +674,9 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
     if (gn > 0 && gn - gn == 0) {
         for (i = 0; i < 3; i++) g[i] = accel[i] / gn;
         for (i = 0; i < 6; i++)
-            for (k = 0; k < 10; k++) S[35 + i * 10 + k] += g[qi[i]] * g[qj[i]] * mono[k];
+            for (k = 0; k < 10; k++) add_sum(f, 35 + i * 10 + k, g[qi[i]] * g[qj[i]] * mono[k]);
         for (i = 0; i < 3; i++)
-            for (k = 0; k < 20; k++) S[95 + i * 20 + k] += g[i] * mono[k];
+            for (k = 0; k < 20; k++) add_sum(f, 95 + i * 20 + k, g[i] * mono[k]);
         f->n_acc++;
         f->cells_g |= 1u << cell_of(g);
     }
@@ -705,7 +713,7 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
     g_n = (real)f->n;
     g_nacc = (real)f->n_acc;
     for (i = 0; i < TC_FIT_NSUMS; i++) g_sums[i] = f->sum[i];
-    for (i = 0; i < 35; i++) g_sums[i] -= f->comp[i];     /* Kahan: the sum is S - comp */
+    for (i = 0; i < TC_FIT_NCOMP; i++) g_sums[i] -= f->comp[i];   /* Kahan: sum - comp */
     for (i = 0; i < 3; i++) cen[i] = (real)g_sums[1 + i] / g_n;
     shift_all(g_sums, cen);
     fill_gram(g_sums, g_nacc);

@@ -78,12 +78,20 @@ typedef struct {
 /* The accumulator state: sums of the normalised reading m' = (m - ref)/scale, in sum[]:
  * [0, 35) S: monomials of degree <= 4, [35, 95) T: g_i g_k phi(m') for the 6 pairs (i, k),
  * [95, 155) V: g_i x monomials of degree <= 3 (g the unit accelerometer vector), plus two
- * direction-cell masks.  S is summed with Kahan compensation (comp): the magnetic sums
- * then carry the rounding of one addition instead of n. */
+ * direction-cell masks.  The first TC_FIT_NCOMP sums are summed with Kahan compensation
+ * (comp): they carry the rounding of one addition instead of n.  Default: S only (812 B in
+ * float); -DTC_FIT_COMPENSATE_ALL (for the library and its users alike): all 155 sums
+ * (1,292 B), which brings single-precision model 12 without a start within 1e-5 of the
+ * double-precision fit on the simulated vectors (docs/embedded-fit.md). */
 #define TC_FIT_NSUMS 155
+#ifdef TC_FIT_COMPENSATE_ALL
+#define TC_FIT_NCOMP TC_FIT_NSUMS
+#else
+#define TC_FIT_NCOMP 35
+#endif
 typedef struct {
     TC_ACC sum[TC_FIT_NSUMS];
-    TC_ACC comp[35];            /* Kahan compensation of S (do not build with -ffast-math) */
+    TC_ACC comp[TC_FIT_NCOMP];  /* Kahan compensation (do not build with -ffast-math) */
     TC_REAL ref[3], centre[3];
     TC_REAL scale, inv_scale;
     uint32_t n, n_acc;
