@@ -26,6 +26,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -339,21 +340,59 @@ def _read_text_samples(path: Path, sensor, fmt: str | None) -> pd.DataFrame:
 
     if fmt:
         return formats.read_foreign(path, sensor, formats.by_name(fmt))
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        header = fh.readline()
-    names = {c.strip() for c in header.split(",")}
+    sep, decimal, names = _csv_dialect(path)
     mapped = set(getattr(sensor, "columns", {}) or {})
-    if not (names & (set(COLUMNS) | mapped)):
+    if not (set(names) & (set(COLUMNS) | mapped)):
         reader = formats.detect(path)
         if reader is not None:
             return formats.read_foreign(path, sensor, reader)
     if path.suffix.lower() not in (".csv", ".txt"):
         raise SampleError(f"{path}: unknown samples format '{path.suffix}'; use .parquet or "
                           ".csv, or one of the outside formats (docs/field-calibration.md)")
-    df = pd.read_csv(path, low_memory=False, dtype={"unit_id": str})   # serials stay text: '007'
+    df = pd.read_csv(path, sep=sep, decimal=decimal, header=0, names=list(names),
+                     skipinitialspace=True, low_memory=False,
+                     dtype={"unit_id": str})   # serials stay text: '007'
     if sensor is not None:
         df = _apply_sensor(df, sensor, path)
     return df
+
+
+# A unit written after a contract column's name ('gyro_x [rad/s]', 'temp_c (°C)') and the
+# spellings of each contract unit it may have.
+_HEADER_UNIT = re.compile(r"^(.*?)\s*[\[(]\s*([^\[\]()]*?)\s*[\])]$")
+_UNIT_SPELLINGS = {"s": {"s", "sec"}, "degC": {"degc", "°c", "c", "deg c", "celsius", "℃"},
+                   "rad/s": {"rad/s", "rad/sec", "rad s-1"},
+                   "m/s^2": {"m/s^2", "m/s²", "m/s2", "m s-2", "m/s/s"},
+                   "uT": {"ut", "µt", "μt", "microtesla"}}
+
+
+def _csv_dialect(path: Path) -> tuple[str, str, list[str]]:
+    """A text table's separator (``,``, ``;`` or tab: the most frequent in the header),
+    decimal mark (``,`` when the separator is not a comma and the first data line has
+    ``1,5``) and column names: stripped of spaces, a UTF-8 BOM and quotes, and of a
+    bracketed unit after a contract column's name (refused when it is not the contract's
+    unit: the values would be read as if they were)."""
+    import csv
+
+    with open(path, encoding="utf-8-sig", errors="replace", newline="") as fh:
+        header, first = fh.readline(), fh.readline()
+    sep = max((",", ";", "\t"), key=header.count) if any(
+        c in header for c in ",;\t") else ","
+    decimal = "," if sep != "," and re.search(r"\d,\d", first) else "."
+    names = []
+    for raw in next(csv.reader([header.strip("\r\n")], delimiter=sep), []):
+        name = raw.strip()
+        m = _HEADER_UNIT.match(name)
+        if m and m.group(1) in COLUMNS:
+            col, unit = m.group(1), m.group(2)
+            need = COLUMNS[col][1]
+            if need and unit.lower() not in _UNIT_SPELLINGS[need]:
+                raise SampleError(f"{path}: column '{name}' is in {unit}, the contract needs "
+                                  f"{need} for '{col}'; convert it, or read the file with "
+                                  "--sensor FILE giving its scale (docs/field-calibration.md)")
+            name = col
+        names.append(name)
+    return sep, decimal, names
 
 
 def _checked_unit_ids(ids: pd.Series, source: str) -> pd.Series:
@@ -585,8 +624,10 @@ def check_plausible_temperature(temp: np.ndarray, source: str, col: str = "temp_
     if lo >= TEMP_RANGE_C[0] and hi <= TEMP_RANGE_C[1]:
         return
     med = float(np.median(v))
-    guess = ("kelvin: subtract 273.15" if 150.0 <= med <= 500.0 else
-             "°F: subtract 32 and multiply by 5/9" if med > 0 else "not °C")
+    guess = ("it looks like kelvin: subtract 273.15" if 150.0 <= med <= 500.0 else
+             "it looks like °F: subtract 32 and multiply by 5/9" if 0 < med <= 600.0 else
+             "it looks like raw sensor counts: give 'scale.temp: {scale: …, offset_c: …}' "
+             "(°C per count, °C at 0) in --sensor FILE")
     raise SampleError(f"{source}: column '{col}' ranges {lo:.4g}..{hi:.4g}, outside "
-                      f"{TEMP_RANGE_C[0]:g}..{TEMP_RANGE_C[1]:g} °C; it looks like {guess} "
+                      f"{TEMP_RANGE_C[0]:g}..{TEMP_RANGE_C[1]:g} °C; {guess} "
                       "(the contract needs °C)")

@@ -209,15 +209,15 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None, *,
             accel_body = cal.accel.correct(accel, t_eff)
     not_calibrated: dict[str, str] = {}
     if mag is not None:
-        mp = dict(p.get("mag", {}))
-        method = mp.pop("method", "auto")
-        why = None if method == "none" else orientation_problem(
+        mp = dict(p.get("mag", {}))          # no method: fit_magnetic's default
+        skip = str(mp.get("method", "")).lower() == "none"
+        why = None if skip else orientation_problem(
             accel_body, static.mask, float(pf["min_orientation_deg"]))
         if why:
             not_calibrated["mag"] = why
-        elif method != "none":
+        elif not skip:
             try:
-                cal.mag = _fit_mag(mag, t_eff, accel_body, static, qs, method, t_ref, mp,
+                cal.mag = _fit_mag(mag, t_eff, accel_body, static, qs, t_ref, mp,
                                    sensor, expected_field)
             except FitError as exc:
                 not_calibrated["mag"] = str(exc)
@@ -241,10 +241,10 @@ def _static_samples(time_s, gyro, accel, sensor: dict, p: dict) -> StaticSegment
     return detect_static(time_s, gyro, accel, **p.get("segmentation", {}))
 
 
-def _fit_mag(mag, t_eff, accel_body, static, qs, method, t_ref, mp, sensor, expected_field):
+def _fit_mag(mag, t_eff, accel_body, static, qs, t_ref, mp, sensor, expected_field):
     """The magnetometer fit with the points the recording supports: static-hold means,
     static shots, quasi-static samples (hand-turned, few holds) or every sample."""
-    kw = dict(method=method, t_ref_c=t_ref, **mp)
+    kw = dict(t_ref_c=t_ref, **mp)
     if expected_field:
         kw["expected_field"] = expected_field
     if (sensor.get("scale") or {}).get("mag") == "unknown":

@@ -706,7 +706,8 @@ def fit_linearised(mag, accel=None, static_mask=None, *, model="auto",
     reasons = [_REASONS[k].format(**fmt) for k in res["failed_checks"] if k in _REASONS]
     if st == "not_converged":
         reasons.append(f"fit did not converge in {res['iterations']} iterations")
-    checks = {k: {"ok": k not in res["failed_checks"]} for k in CHECKS}
+    checks = {k: qc_result([_REASONS[k].format(**fmt) if k in _REASONS else f"{k} failed"]
+                           if k in res["failed_checks"] else []) for k in CHECKS}
     qc = qc_result(reasons, warnings=[], checks=checks)
     cal = MagCalibration(method="linearised", matrix=res["matrix"],
                          offset_poly=[[v] for v in res["offset_ut"]], field_ut=F,

@@ -57,6 +57,7 @@ from .heading import tilt_compensated_heading, wrap180
 METHODS = ("hard_iron", "classic", "ellipsoid_dls", "iterative9", "iterative12",
            "accel_dot", "accel_cross", "accel_det", "planar2d", "linearised")
 ACCEL_METHODS = ("accel_dot", "accel_cross", "accel_det")
+TEMP_MODELS = ("auto", "none", "offset", "offset+sens")   # the temp_model choices
 FORMAT = "thermocal.mag-calibration"
 VERSION = 1
 
@@ -709,8 +710,8 @@ def _temp_terms(temp_model: str, d: _Data, temp_given: bool, min_span: float, of
         return offset_order, False, span, None
     if temp_model == "offset+sens":
         return offset_order, True, span, None
-    raise ValueError(f"mag fit: temp_model '{temp_model}' unknown; use auto, none, offset "
-                     "or offset+sens")
+    raise ValueError(f"mag fit: temp_model '{temp_model}' unknown; use one of "
+                     f"{', '.join(TEMP_MODELS)}")
 
 
 def fit_magnetic(mag, temp_c=None, accel_body=None, static_mask=None, *,
@@ -1323,7 +1324,8 @@ def _acceptance(cal: MagCalibration, lim: dict, warnings: list[str], info: dict,
     warnings = list(warnings)
 
     def chk(name, value, ok, limit, why):
-        checks[name] = {"value": _jsonable(value), "limit": _jsonable(limit), "ok": bool(ok)}
+        checks[name] = qc_result([] if ok else [why], value=_jsonable(value),
+                                 limit=_jsonable(limit))
         if not ok:
             reasons.append(why)
 

@@ -14,7 +14,7 @@ from thermocal.models import qc_passed
 from thermocal.acquisition.unit_ids import unit_filename
 from thermocal.models.calibration import Calibration, apply_calibration, fit_unit
 
-from .config import load_params, provenance
+from .config import load_params, merge_params, provenance
 from .safety import EXIT_ACCEPTANCE_FAILED, refuse_output_over_input
 
 from .progress import step
@@ -209,7 +209,7 @@ def cmd_fit(args) -> int:
     if args.allow_corrected:
         params["fit"]["allow_corrected"] = True
     if args.mag_method:
-        params["mag"]["method"] = args.mag_method
+        params = merge_params({"mag": {"method": args.mag_method}}, "--mag-method", base=params)
     refuse_output_over_input([args.output], args.samples)
     sensor = _sensor_arg(args)
     expected = expected_field_from_args(args, args.samples)

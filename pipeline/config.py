@@ -88,8 +88,7 @@ def _defaults(section: str) -> dict:
 
 # The settings mapping with every pipeline default filled in (``load_params(None)``).
 DEFAULT_PARAMS: dict[str, Any] = {
-    "fit": _defaults("fit"), "segmentation": {}, "thermal": {}, "accel": {},
-    "mag": {"method": "auto"},
+    "fit": _defaults("fit"), "segmentation": {}, "thermal": {}, "accel": {}, "mag": {},
     **{s: _defaults(s) for s in SETTINGS if s != "fit"},
 }
 
@@ -101,13 +100,16 @@ def software_version() -> str:
         return "0+unknown"
 
 
-def _merge(base: dict, over: dict, where: str) -> dict:
+def _merge(base: dict, over: dict, source: str, where: str = "") -> dict:
     out = copy.deepcopy(base)
     for k, v in (over or {}).items():
+        key = f"{where}.{k}" if where else str(k)
         if isinstance(out.get(k), dict) and isinstance(v, dict):
-            out[k] = _merge(out[k], v, f"{where}.{k}")
+            out[k] = _merge(out[k], v, source, key)
         elif isinstance(out.get(k), dict) and v is not None:
-            raise ValueError(f"{where}.{k}: expected a mapping, got {type(v).__name__}")
+            what = f"setting '{key}'" if where else f"section '{key}'"
+            raise ValueError(f"{source}: {what} must be a mapping (indented 'name: value' "
+                             f"lines), got {v!r}; fix it in the params file")
         else:
             out[k] = v
     return out
@@ -264,6 +266,21 @@ def check_params(params: dict, source: str = "params.yaml") -> None:
                 _check_type(v, kind, where, source)
             if k == "limits" and isinstance(v, dict):
                 _check_limits(section, v, source)
+    _check_choices(params, source)
+
+
+def _check_choices(params: dict, source: str) -> None:
+    """Settings naming one of a fixed set of choices (else the fit fails later with a
+    message naming the samples, not the setting)."""
+    from thermocal.models.magnetic import METHODS, TEMP_MODELS
+
+    choices = {("mag", "method"): ("auto", "none", *METHODS),
+               ("mag", "temp_model"): TEMP_MODELS}
+    for (section, key), allowed in choices.items():
+        v = (params.get(section) or {}).get(key)
+        if v is not None and str(v).lower() not in allowed:
+            raise ValueError(f"{source}: setting '{section}.{key}' is {v!r}; use one of "
+                             f"{', '.join(allowed)}")
 
 
 def _check_limits(section: str, limits: dict, source: str) -> None:

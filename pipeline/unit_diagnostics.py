@@ -628,7 +628,7 @@ def _models_and_checks(cal: Calibration) -> tuple[list, list]:
                            "limit": (" … ".join(f"{v:g}" for v in lim) if isinstance(lim, list)
                                      else (f"{lim:g}" if isinstance(lim, (int, float))
                                            and not isinstance(lim, bool) else str(lim))),
-                           "pass": bool(c.get("ok"))})
+                           "pass": qc_passed(c)})
     return models, checks
 
 

@@ -100,7 +100,7 @@ def _contract(n=200, **over):
 
 
 @pytest.mark.parametrize("temp,match", [(298.15, "kelvin: subtract 273.15"),
-                                        (-150.0, "not °C"), (390.0, "kelvin")])
+                                        (-150.0, "raw sensor counts.*scale.temp"), (390.0, "kelvin")])
 def test_temperature_in_kelvin_is_refused(tmp_path, temp, match):
     f = tmp_path / "k.csv"
     _contract(temp_c=np.full(200, temp)).to_csv(f, index=False)
@@ -279,7 +279,7 @@ def test_field_far_from_expected_fails_qc_naming_both():
     assert "field found 48" in r and "expected 30 µT" in r and "move away from iron" in r
     assert cal.field_ut == 30.0
     ok = fit_magnetic(m, expected_field={"field_ut": 48.5, "source": "WMM"})
-    assert ok.qc["pass"] and ok.qc["checks"]["field_vs_expected"]["ok"]
+    assert ok.qc["pass"] and ok.qc["checks"]["field_vs_expected"]["pass"]
 
 
 def test_cli_site_records_model_in_calibration(tmp_path, capsys):
@@ -394,7 +394,7 @@ def test_hand_counts_through_the_cli_with_the_written_sensor_file(tmp_path, caps
     assert rc == 0, err
     cal = json.loads((tmp_path / "c.json").read_text())
     assert cal["mag"]["axis_map"] == "+X-Y-Z"
-    assert cal["mag"]["qc"]["checks"]["dip_vs_expected"]["ok"]
+    assert cal["mag"]["qc"]["checks"]["dip_vs_expected"]["pass"]
     assert any("gyro: not calibrated" in w for w in cal["qc"]["warnings"])
 
 

@@ -196,7 +196,25 @@ def test_qc_reasons_for_bad_units():
     cal = fit_magnetic(u * 400.0 + 5.0, method="iterative9")    # 400 "µT": counts, not µT
     assert not cal.qc["pass"]
     assert any("field" in r for r in cal.qc["reasons"])
-    assert cal.qc["checks"]["coverage"]["ok"]
+    assert cal.qc["checks"]["coverage"]["pass"]
+
+
+def test_every_mag_check_is_one_qc_result():
+    """Check entries had their own shape ({"ok": …}); now each is a models.qc_result with
+    the reason it failed, for the full fit and the linearised (on-board) one."""
+    from thermocal.models.linearised import fit_linearised
+
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(2000, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    for cal in (fit_magnetic(u * 400.0 + 5.0, method="iterative9"),
+                fit_linearised(u * 400.0 + 5.0, model="classic")):
+        checks = cal.qc["checks"]
+        assert checks and all(set(c) >= {"pass", "reasons"} and "ok" not in c
+                              for c in checks.values()), checks
+        failed = [r for c in checks.values() if not c["pass"] for r in c["reasons"]]
+        assert failed and set(failed) <= set(cal.qc["reasons"])
+        assert all(c["pass"] == (not c["reasons"]) for c in checks.values())
 
 
 # ----------------------------------------------------------------------------- heading

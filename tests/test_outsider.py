@@ -1,0 +1,132 @@
+"""An outsider's files and mistakes, end to end through the CLI: contract CSVs written by
+other tools (semicolons and decimal commas, padded headers, units in brackets), raw
+temperature counts, and wrong settings in params.yaml.  Each case failed (a misleading
+message or a message blaming the wrong file) before its fix."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from thermocal.pipeline.cli import main
+
+
+def _cli(argv, capsys):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def sweep(sim_unit):
+    """A simulated sweep thinned to 5 Hz (the contract's columns, SI units)."""
+    df = sim_unit[0]
+    return df.iloc[::10].drop(columns=[c for c in ("chamber_c",) if c in df]).reset_index(
+        drop=True)
+
+
+def _fit_coeffs(path):
+    import json
+
+    d = json.loads(Path(path).read_text())
+    return np.array(d["gyro"]["model"]["coeffs"][0]), np.array(d["mag"]["matrix"])
+
+
+def test_semicolon_decimal_comma_csv_fits_like_the_plain_csv(sweep, tmp_path, capsys):
+    """A spreadsheet export (';' separator, ',' decimal mark) was 'missing column time_s'."""
+    plain, semi = tmp_path / "plain.csv", tmp_path / "semi.csv"
+    sweep.to_csv(plain, index=False)
+    sweep.to_csv(semi, index=False, sep=";", decimal=",")
+    assert _cli(["fit", plain, "-o", tmp_path / "a.json"], capsys)[0] == 0
+    rc, out, err = _cli(["fit", semi, "-o", tmp_path / "b.json"], capsys)
+    assert rc == 0, err
+    for x, y in zip(_fit_coeffs(tmp_path / "a.json"), _fit_coeffs(tmp_path / "b.json")):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
+
+
+def test_padded_header_and_units_in_brackets_are_read(sweep, tmp_path, capsys):
+    """'time_s [s], temp_c [°C], gyro_x [rad/s], …' with spaces after the commas (Arduino
+    sketches, lab loggers) was 'missing column time_s'."""
+    units = {"time_s": "s", "temp_c": "°C", "unit_id": None, **{
+        f"{g}_{a}": u for g, u in (("gyro", "rad/s"), ("accel", "m/s²"), ("mag", "µT"))
+        for a in "xyz"}}
+    f = tmp_path / "units.csv"
+    named = sweep.rename(columns={c: (f"{c} [{u}]" if u else c) for c, u in units.items()})
+    with open(f, "w", encoding="utf-8-sig", newline="") as fh:     # BOM + CRLF too
+        fh.write(", ".join(named.columns) + "\r\n")
+        for row in named.itertuples(index=False):
+            fh.write(", ".join(str(v) for v in row) + "\r\n")
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "u.json"], capsys)
+    assert rc == 0, err
+    assert "PASS" in out
+
+
+def test_a_bracketed_unit_that_is_not_the_contracts_is_one_line(sweep, tmp_path, capsys):
+    f = tmp_path / "deg.csv"
+    sweep.rename(columns={"gyro_x": "gyro_x [deg/s]", "gyro_y": "gyro_y [deg/s]",
+                          "gyro_z": "gyro_z [deg/s]"}).to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "d.json"], capsys)
+    assert rc == 2 and not (tmp_path / "d.json").exists()
+    line, = err.strip().splitlines()
+    assert "gyro_x [deg/s]" in line and "rad/s" in line and "--sensor" in line
+
+
+def test_padded_maker_header_suggests_a_mapping_that_works(sweep, tmp_path, capsys):
+    """'time_ms, ax, ay, …' suggested 'columns: { ax: accel_x, …}' (the names with their
+    leading space), a mapping that then matched no column."""
+    f = tmp_path / "maker.csv"
+    cols = {"accel_x": "ax", "accel_y": "ay", "accel_z": "az", "gyro_x": "gx",
+            "gyro_y": "gy", "gyro_z": "gz"}
+    d = sweep[["time_s", *cols]].rename(columns=cols)
+    with open(f, "w") as fh:
+        fh.write(", ".join(d.columns) + "\n")
+        for row in d.itertuples(index=False):
+            fh.write(", ".join(str(v) for v in row) + "\n")
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "m.json"], capsys)
+    assert rc == 2
+    assert "{ax: accel_x, ay: accel_y" in err and "' ax" not in err
+    (tmp_path / "s.yaml").write_text("unit_id: M1\ncolumns: {" + ", ".join(
+        f"{v}: {k}" for k, v in cols.items()) + "}\n")
+    rc, out, err = _cli(["fit", f, "--sensor", tmp_path / "s.yaml", "-o", tmp_path / "m.json"],
+                        capsys)
+    assert rc == 0, err
+
+
+def test_raw_temperature_counts_say_how_to_scale_them(sweep, tmp_path, capsys):
+    """A temp column in raw counts said 'it looks like not °C'."""
+    d = sweep.copy()
+    d["temp_c"] = np.round((d["temp_c"] - 21.0) * 333.87)
+    f = tmp_path / "counts_t.csv"
+    d.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "t.json"], capsys)
+    assert rc == 2
+    line, = err.strip().splitlines()
+    assert "temp_c" in line and "not °C" not in line and "scale.temp" in line
+
+
+@pytest.mark.parametrize("yaml_text, where", [
+    ("mag:\n  method: magneto\n", "'mag.method'"),
+    ("mag:\n  temp_model: linear\n", "'mag.temp_model'"),
+    ("mag: auto\n", "section 'mag'"),
+])
+def test_a_wrong_setting_value_names_the_params_file_and_setting(sweep, tmp_path, capsys,
+                                                                 yaml_text, where):
+    """'mag.method: magneto' blamed the samples file ('rec.csv: mag fit: method …')."""
+    f = tmp_path / "rec.csv"
+    sweep.to_csv(f, index=False)
+    (tmp_path / "p.yaml").write_text(yaml_text)
+    rc, out, err = _cli(["fit", f, "--params", tmp_path / "p.yaml", "-o", tmp_path / "x.json"],
+                        capsys)
+    assert rc == 2 and not (tmp_path / "x.json").exists()
+    line, = err.strip().splitlines()
+    assert line.startswith("error: p.yaml: ") and where in line, line
+
+
+def test_a_wrong_mag_method_option_names_the_option(sweep, tmp_path, capsys):
+    f = tmp_path / "rec.csv"
+    sweep.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "--mag-method", "magneto", "-o", tmp_path / "x.json"], capsys)
+    assert rc == 2
+    assert err.startswith("error: --mag-method") and "iterative9" in err
