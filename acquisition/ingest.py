@@ -746,6 +746,16 @@ def resolve_inputs(paths) -> list[Path]:
     """Log paths with unexpanded wildcards expanded; every one must exist and
     have a known format, and no two may share a name — checked before anything
     is written."""
+    out = expand_inputs(paths)
+    for p in out:
+        open_log(p)
+    return out
+
+
+def expand_inputs(paths) -> list[Path]:
+    """Input paths of any kind (CAN, flight log, outside format) with unexpanded
+    wildcards expanded; every one must exist, and no two may be written to the same
+    ``-o/<name>`` folder."""
     out: list[Path] = []
     for p in paths:
         s = str(p)
@@ -759,7 +769,8 @@ def resolve_inputs(paths) -> list[Path]:
     if not out:
         raise IngestError("ingest: no log files given")
     for p in out:
-        open_log(p)
+        if not p.exists():
+            raise IngestError(f"{p}: log file not found")
     stems = [_stem(p) for p in out]
     dup = next((s for s in stems if stems.count(s) > 1), None)
     if dup:

@@ -27,6 +27,7 @@ import errno
 import json
 import os
 import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -96,6 +97,26 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def new_folder(dest: str | os.PathLike) -> Iterator[Path]:
+    """Yield where to write the files of folder ``dest``: a temporary folder beside it,
+    renamed to ``dest`` on success (a new folder appears only when complete, and is
+    removed when the run fails or is interrupted), or ``dest`` itself when it exists."""
+    dest = Path(dest)
+    if dest.exists():
+        yield dest
+        return
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    try:
+        yield work
+        os.chmod(work, 0o777 & ~_UMASK)
+        os.rename(work, dest)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
         raise
 
 

@@ -189,8 +189,10 @@ def run_ingest(args) -> int:
     """Exit 0: every log complete; 1: written, but a log was damaged or held no unit
     telemetry (see ingest.json); 2: bad input, nothing written."""
     from thermocal.acquisition.formats import is_field_recording
+    from thermocal.acquisition.ingest import expand_inputs
     from thermocal.acquisition.logs import is_flight_log
 
+    args.logs = [str(p) for p in expand_inputs(args.logs)]   # all found before any is read
     _refuse_ingest_over_input(args)
     field = [p for p in args.logs if is_field_recording(p)]
     if field:

@@ -43,3 +43,36 @@ def long_virtual_sweep(tmp_path):
                                         "steps": [{"setpoint_c": 60.0, "soak_s": 6000}]}))
         return rig, prof
     return write
+
+
+def _run_until_killed(cmd, ready, timeout=60):
+    """Run ``thermocal CMD…`` in a subprocess, wait until ``ready()`` (the run got going;
+    fails with its stderr if it ended first), ``kill -9`` it; returns the kill's epoch time."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "thermocal.pipeline.cli", *cmd],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        end = time.monotonic() + timeout
+        while not ready():
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < end, "the run never got going"
+            time.sleep(0.05)
+        killed_at = time.time()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    return killed_at
+
+
+@pytest.fixture
+def run_until_killed():
+    """``run_until_killed(cmd, ready, timeout=60)``: a CLI run killed with -9 once ready."""
+    return _run_until_killed

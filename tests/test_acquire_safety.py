@@ -3,10 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -88,26 +84,6 @@ def test_chamber_sim_port_out_of_range_is_one_line(main, capsys, port):
 
 
 # ----------------------------------------------------------------------------- kill -9 (item 10)
-def _run_until_killed(cmd, ready, timeout=60):
-    proc = subprocess.Popen([sys.executable, "-m", "thermocal.pipeline.cli", *cmd],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        end = time.monotonic() + timeout
-        while not ready():
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < end, "the run never got going"
-            time.sleep(0.05)
-        killed_at = time.time()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-    assert proc.returncode == -signal.SIGKILL
-    return killed_at
-
-
 def _json(path):
     try:
         return json.loads(path.read_text())
@@ -115,7 +91,8 @@ def _json(path):
         return None
 
 
-def test_recover_after_kill_9_of_a_can_sweep_marks_the_run_interrupted(main, tmp_path, capsys):
+def test_recover_after_kill_9_of_a_can_sweep_marks_the_run_interrupted(main, tmp_path, capsys,
+                                                                         run_until_killed):
     from thermocal.acquisition.chamber import RealClock
     from thermocal.acquisition.sim.chamber_sim import ChamberSimServer
 
@@ -135,7 +112,7 @@ def test_recover_after_kill_9_of_a_can_sweep_marks_the_run_interrupted(main, tmp
         def ready():
             st = _json(out / "status.json")
             return bool(st) and st["time_s"] > 2.0 and st["chunks_written"] >= 3
-        _run_until_killed(["sweep", "--rig", str(rig), "--profile", str(prof), "-o", str(out),
+        run_until_killed(["sweep", "--rig", str(rig), "--profile", str(prof), "-o", str(out),
                            "--progress", "off"], ready)
     assert _json(out / "run.json")["status"] == "running"      # what kill -9 leaves
     assert main(["acquire", "--recover", "-o", str(out)]) == 0
@@ -151,14 +128,15 @@ def test_recover_after_kill_9_of_a_can_sweep_marks_the_run_interrupted(main, tmp
 
 
 def test_virtual_sweep_killed_with_9_keeps_all_but_the_last_second(main, tmp_path, capsys,
-                                                                    long_virtual_sweep):
+                                                                    long_virtual_sweep,
+                                                                    run_until_killed):
     rig, prof = long_virtual_sweep(2)
     out = tmp_path / "v"
 
     def ready():
         return len(list((out / "chunks").glob("chunk-*.parquet"))) >= 4 if \
             (out / "chunks").is_dir() else False
-    killed_at = _run_until_killed(["sweep", "--virtual", "--speed", "20", "--rig", str(rig),
+    killed_at = run_until_killed(["sweep", "--virtual", "--speed", "20", "--rig", str(rig),
                                    "--profile", str(prof), "-o", str(out), "--progress", "off"],
                                   ready)
     chunks = sorted((out / "chunks").glob("chunk-*.parquet"))

@@ -5,9 +5,6 @@ import errno
 import json
 import math
 import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -421,30 +418,21 @@ def test_chunks_compacted_during_run_and_crash_leftovers_not_doubled(tmp_path):
     assert not (out / "chunks").exists()
 
 
-def test_kill_9_loses_at_most_the_last_second(tmp_path):
+def test_kill_9_loses_at_most_the_last_second(tmp_path, run_until_killed):
     rig = tmp_path / "rig.yaml"
     rig.write_text(f"interface: virtual\nchannel: kill-{os.getpid()}\nraw_log: blf\n"
                    "units: [K01, K02]\nsimulate: {units: 2, speed: 1.0, duration_s: 60}\n")
     out = tmp_path / "rec"
-    proc = subprocess.Popen([sys.executable, "-m", "thermocal.pipeline.cli", "acquire", "--rig", str(rig),
-                             "-o", str(out)], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    try:
-        def recorded():
-            try:
-                st = json.loads((out / "status.json").read_text())
-            except (OSError, ValueError):
-                return False
-            return st["time_s"] > 3.0 and st["chunks_written"] >= 4
-        assert wait_until(recorded, timeout=40), proc.stderr.read1().decode() if proc.poll() else ""
-        t0 = json.loads((out / "status.json").read_text())["t0_epoch"]
-        killed_at = time.time()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+
+    def recorded():
+        try:
+            st = json.loads((out / "status.json").read_text())
+        except (OSError, ValueError):
+            return False
+        return st["time_s"] > 3.0 and st["chunks_written"] >= 4
+    killed_at = run_until_killed(["acquire", "--rig", str(rig), "-o", str(out)], recorded,
+                                 timeout=40)
+    t0 = json.loads((out / "status.json").read_text())["t0_epoch"]
     assert not (out / "recording.json").exists()
     data = read_recording(out)                       # every flushed chunk is readable
     assert sorted(data) == ["K01", "K02"]

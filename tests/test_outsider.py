@@ -130,3 +130,66 @@ def test_a_wrong_mag_method_option_names_the_option(sweep, tmp_path, capsys):
     rc, out, err = _cli(["fit", f, "--mag-method", "magneto", "-o", tmp_path / "x.json"], capsys)
     assert rc == 2
     assert err.startswith("error: --mag-method") and "iterative9" in err
+
+
+# ----------------------------------------------------------------------------- ingest mixes
+def test_ingest_finds_every_input_before_writing_any(real_data, tmp_path, capsys):
+    """A missing log after an outside-format recording (or after a flight log) was found
+    only after the first had been written (exit 2 with X/mag_out/ left behind)."""
+    mag = real_data / "mag_counts" / "mag_out.txt"
+    ulg = real_data / "px4_ulog" / "sample_log_small.ulg"
+    (tmp_path / "s.yaml").write_text("scale: {mag: unknown}\n")
+    for good, missing in ((mag, tmp_path / "missing.ulg"), (ulg, tmp_path / "missing.bin"),
+                          (mag, tmp_path / "nothing*.txt")):
+        out = tmp_path / "X"
+        rc, o, err = _cli(["ingest", good, missing, "--sensor", tmp_path / "s.yaml", "-o", out],
+                          capsys)
+        assert rc == 2 and not out.exists(), (good, missing, err)
+        line, = err.strip().splitlines()
+        assert line.startswith(f"error: {missing}") and "not found" in line
+
+
+def test_ingest_refuses_two_logs_for_one_folder(tmp_path, sim_unit, capsys):
+    """flight.ulg and flight.bin were both written into -o/flight/ (two boards' tables in
+    one run folder, the second's ingest.json replacing the first's)."""
+    from thermocal.acquisition.sim.fc_logs import write_dataflash, write_ulog
+
+    df = sim_unit[0].iloc[:3000]
+    write_ulog(tmp_path / "flight.ulg", df)
+    write_dataflash(tmp_path / "flight.bin", df)
+    out = tmp_path / "in"
+    rc, o, err = _cli(["ingest", tmp_path / "flight.ulg", tmp_path / "flight.bin", "-o", out],
+                      capsys)
+    assert rc == 2 and not out.exists()
+    assert "two logs are named 'flight'" in err.strip().splitlines()[-1]
+
+
+def test_flight_log_unit_files_use_the_one_reversible_id_mapping(tmp_path, sim_unit, capsys):
+    """'--unit-id "Cube Orange/7"' was written as Cube_Orange_7.parquet (not reversible:
+    'Cube Orange_7' would be the same file)."""
+    from thermocal.acquisition.samples import read_samples
+    from thermocal.acquisition.sim.fc_logs import write_ulog
+
+    write_ulog(tmp_path / "f.ulg", sim_unit[0].iloc[:3000])
+    rc, o, err = _cli(["ingest", tmp_path / "f.ulg", "--unit-id", "Cube Orange/7",
+                       "-o", tmp_path / "in"], capsys)
+    assert rc == 0, err
+    f, = (tmp_path / "in" / "f").glob("*.parquet")
+    assert f.name == "Cube%20Orange%2F7.parquet"
+    assert read_samples(f)["unit_id"].iloc[0] == "Cube Orange/7"
+
+
+def test_an_interrupted_flight_log_ingest_leaves_no_folder(tmp_path, sim_unit, monkeypatch):
+    """Ctrl-C while a flight log's tables were written left -o/<log>/ with some tables and
+    no ingest.json: a folder that looks like a recording."""
+    from thermocal.acquisition import logs
+    from thermocal.acquisition.sim.fc_logs import write_ulog
+
+    write_ulog(tmp_path / "f.ulg", sim_unit[0].iloc[:3000])
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(logs, "write_json_atomic", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        logs.ingest_flight_log(tmp_path / "f.ulg", tmp_path / "in")
+    assert list((tmp_path / "in").iterdir()) == []

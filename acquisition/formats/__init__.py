@@ -96,11 +96,8 @@ def ingest_field_recording(path: str | Path, out_dir: str | Path, sensor=None) -
     The folder appears only when complete; an existing folder is refused (nothing is
     replaced)."""
     import json
-    import os
-    import shutil
-    import tempfile
 
-    from ..samples import SENSOR_ATTR, validate_samples, write_samples
+    from ..samples import SENSOR_ATTR, new_folder, validate_samples, write_samples
 
     path, out_dir = Path(path), Path(out_dir)
     dest = out_dir / path.stem
@@ -110,21 +107,12 @@ def ingest_field_recording(path: str | Path, out_dir: str | Path, sensor=None) -
     info = dict(df.attrs[SENSOR_ATTR])
     df = validate_samples(df, str(path))
     uid = str(df["unit_id"].iloc[0])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=out_dir))
     from ..recorder import _safe_name
-    try:
+    with new_folder(dest) as work:       # the folder appears only when complete
         target = work / f"{_safe_name(uid)}.parquet"
         write_samples(df, target, metadata={SENSOR_ATTR: info, "log": str(path)})
         report = {"log": str(path), "format": info["format"], "rows": int(len(df)),
                   "unit_id": uid, "reader": info, "complete": True,
                   "samples": {uid: str(dest / target.name)}}
         (work / "ingest.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(work, 0o777 & ~mask)
-        os.rename(work, dest)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
     return report

@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
-from ..samples import SENSORS, validate_samples, write_json_atomic, write_samples
+from ..samples import SENSORS, new_folder, validate_samples, write_json_atomic, write_samples
 
 SENSOR_NAMES = ("gyro", "accel", "mag")
 TEMP_COLUMNS = {s: f"temp_{s}_c" for s in SENSOR_NAMES}   # each sensor's own reading
@@ -396,14 +396,22 @@ def ingest_flight_log(path: str | os.PathLike, out_dir: str | os.PathLike,
     ids = [u for u, _, _ in tables]
     if len(set(ids)) < len(ids):
         raise LogError(f"{path}: two --instance sets give the same sensors; give distinct sets")
+    with new_folder(dest) as work:       # a new folder appears only when complete
+        _write_tables(work, dest, tables, report)
+    return report
+
+
+def _write_tables(work: Path, dest: Path, tables: list, report: dict) -> None:
+    """Each unit's samples (named by the one reversible unit-id mapping) + ingest.json."""
+    from ..unit_ids import unit_filename
+
     for uid, df, meta in tables:
-        f = write_samples(df, dest / f"{re.sub(r'[^0-9A-Za-z_.-]', '_', uid)}.parquet",
-                          metadata=meta)
-        report["samples"][uid] = str(f)
+        name = f"{unit_filename(uid)}.parquet"
+        write_samples(df, work / name, metadata=meta)
+        report["samples"][uid] = str(dest / name)
         report["units"][uid] = {"rows": int(len(df)), "instances": meta["instances"],
                                 "device_ids": meta["device_ids"],
                                 "temperature": meta["temperature"],
                                 "time_alignment": meta["time_alignment"],
                                 "corrected": meta["corrected"], "warnings": meta["warnings"]}
-    write_json_atomic(dest / "ingest.json", report)
-    return report
+    write_json_atomic(work / "ingest.json", report)
