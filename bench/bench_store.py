@@ -16,6 +16,8 @@ Then, on the full store:
 * drift of one unit (``thermocal drift STORE --unit U --no-cross-apply``), median of 5;
 * ``thermocal fleet export STORE -o fleet.csv``;
 * the fleet report from the store (``thermocal report fleet --store STORE``);
+* ``thermocal fleet compact STORE`` (every partition's part files merged into one),
+  then the export again;
 * two writers adding 25 units each at once (two processes, one unit at a
   time): nothing lost, no duplicate key;
 * the store's size on disk.
@@ -189,6 +191,12 @@ def main(argv=None) -> int:
         results.append(("report fleet --store STORE",
                         *timed(lambda: cli(["report", "fleet", "--store", str(root), "-o",
                                             str(html)])), "≤ 60 s"))
+        n_files = len(store.files())
+        results.append(("fleet compact STORE", *timed(lambda: cli(["fleet", "compact",
+                                                                   str(root)])), ""))
+        results.append((f"fleet export after compact ({n_files} → {len(store.files())} files)",
+                        *timed(lambda: cli(["fleet", "export", str(root), "-o", str(csv)])),
+                        "≤ 10 s"))
         # two writers at once
         before = len(store.read(columns=[]))
         ctx = mp.get_context("spawn")
@@ -205,7 +213,7 @@ def main(argv=None) -> int:
         dup = int(df.duplicated(["unit_id", "run_id"]).sum())
         load = os.getloadavg()
         print(f"\nFleet store: {args.units} units × {args.runs} runs = {n_rows} rows, "
-              f"{len(store.files())} part files, {size / 1e6:.0f} MB on disk "
+              f"{n_files} part files, {size / 1e6:.0f} MB on disk "
               f"({size / max(n_rows, 1) / 1e3:.1f} kB per row, calibration_json included); "
               f"built in {build_s:.0f} s; load average {load[0]:.1f} / {load[1]:.1f} "
               f"(2 cores, shared)")

@@ -2,10 +2,16 @@
 
 Store
 -----
-A Parquet dataset, hive-partitioned by calibration date (``date=YYYY-MM-DD``)
-or by batch (``batch=<name>``), one row per unit and calibration run::
+A Parquet dataset, hive-partitioned by calibration month (``month=YYYY-MM``, the
+``date`` column kept in the rows) or by batch (``batch=<name>``), one row per unit
+and calibration run::
 
-    <root>/date=2026-12-12/part-<hash>.parquet
+    <root>/month=2026-12/part-<hash>.parquet
+
+Stores written before the month folders (``date=YYYY-MM-DD/`` day folders, the
+``date`` column in the folder name only) are read and added to as they are;
+``thermocal fleet compact STORE`` moves their rows into month folders in one step
+(:meth:`FleetStore.compact`).
 
 Row key: ``(unit_id, run_id)``.  ``run_id`` is a hash of the unit id, the
 SHA-256 of every input recording, the fit parameters and the software
@@ -24,7 +30,7 @@ step; and the cross-apply test — run A's calibration applied to run B's
 recordings against B's own calibration — giving the heading and bias errors
 the drift would have caused in service.
 
-Commands: ``thermocal fleet add|show|export`` and ``thermocal drift``.
+Commands: ``thermocal fleet add|show|export|compact`` and ``thermocal drift``.
 """
 from __future__ import annotations
 
@@ -237,16 +243,21 @@ def _exclusive(fh):
 
 
 N_BUCKETS = 256          # key index shards: one is read and rewritten per unit added
-COMPACT_FILES = 8        # a partition with more part files than this is compacted
-COMPACT_BYTES = 8 << 20  # ... merging its part files smaller than this (bytes)
+COMPACT_FILES = 8        # a partition with more part files than this is compacted ...
+TIER_BYTES = 1 << 20     # ... merging its smallest size tier (files < 1 MB, < 4 MB, < 16 MB, ...)
+TIER_FACTOR = 4
+MERGE_MAX_BYTES = 512 << 20   # part files this large are never merged again
 INDEX_COLS = ("unit_id", "run_id", "content_sha256", "part")
+LAYOUT_KEYS = ("month",)      # folder keys that are not a column of their own (date is stored)
 
 
 def _bucket(unit_id: str) -> int:
     return int(hashlib.sha1(str(unit_id).encode()).hexdigest()[:8], 16) % N_BUCKETS
 
 
-ROW_GROUP = 1024         # rows per Parquet row group (sorted by unit: one unit reads one)
+ROW_GROUP = 2048         # rows per Parquet row group (sorted by unit: one unit reads one);
+# larger groups scan faster (export: 8 ms CPU per 1,000 rows at 1,024, 6 at 2,048, 4.6 at
+# 4,096) but make reading one unit's calibration_json slower (65, 110, 235 ms)
 
 
 def _read_table(f: Path, columns: list[str] | None = None, unit: str | None = None,
@@ -275,10 +286,23 @@ def _read_table(f: Path, columns: list[str] | None = None, unit: str | None = No
                                else [*cols, "unit_id"])
         t = t.filter(pc.equal(t["unit_id"], unit))
         return t if cols is None or "unit_id" in cols else t.drop(["unit_id"])
+    except FileNotFoundError:
+        raise                  # merged away by a writer while being read: the caller re-lists
     except Exception as exc:  # noqa: BLE001 - pyarrow raises several types; name the file
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise ValueError(f"{f}: fleet store file unreadable ({first}); move it out of the "
                          "store (its rows are lost from the store only) and re-run") from None
+
+
+def _with_partition_column(t, f: Path, columns: list[str] | None = None):
+    """``t`` (read from part file ``f``) with its folder's partition column restored
+    (``batch=lot7`` → a ``batch`` column; old stores' ``date=2026-12-12`` → ``date``)."""
+    import pyarrow as pa
+
+    key, _, val = f.parent.name.partition("=")
+    if key in LAYOUT_KEYS or key in t.column_names or (columns is not None and key not in columns):
+        return t
+    return t.append_column(key, pa.array([val] * t.num_rows, pa.string()))
 
 
 def _read_part(f: Path, columns: list[str] | None = None) -> pd.DataFrame:
@@ -286,15 +310,56 @@ def _read_part(f: Path, columns: list[str] | None = None) -> pd.DataFrame:
     return _read_table(f, columns).to_pandas()
 
 
-def _write_part(df: pd.DataFrame, path: Path) -> None:
-    """A part file, rows sorted by unit (row groups of ROW_GROUP rows, zstd), atomically."""
+def _write_part(df, path: Path) -> None:
+    """A part file (frame or Arrow table), rows sorted by unit (row groups of ROW_GROUP
+    rows, zstd), atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    df = df.sort_values(["unit_id", "run_id"], kind="stable") if "unit_id" in df else df
-    table = pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False)
+    table = (df if isinstance(df, pa.Table) else
+             pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False))
+    if "unit_id" in table.column_names:
+        table = table.sort_by([("unit_id", "ascending"), ("run_id", "ascending")])
     with atomic_output(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP)
+
+
+def _part_files(pdir: Path) -> list[Path]:
+    return sorted(f for f in pdir.glob("*.parquet") if not f.name.startswith("."))
+
+
+def _unique_keys(t):
+    """``t`` without repeated (unit_id, run_id) rows (the first kept)."""
+    import pyarrow as pa
+
+    keys = pd.DataFrame({k: t[k].to_numpy(zero_copy_only=False) for k in KEY})
+    first = np.flatnonzero(~keys.duplicated(keep="first").to_numpy())
+    return t.take(pa.array(first)) if len(first) < t.num_rows else t
+
+
+def _part_name(t) -> str:
+    """part-<hash of the rows' content hashes>.parquet (same rows, same name)."""
+    col = t["content_sha256"]
+    h = hashlib.sha256("".join(sorted(map(str, col if isinstance(col, pd.Series)
+                                          else col.to_pylist()))).encode())
+    return f"part-{h.hexdigest()[:16]}.parquet"
+
+
+def _size_tier(n_bytes: int) -> int:
+    tier, limit = 0, TIER_BYTES
+    while n_bytes >= limit:
+        tier, limit = tier + 1, limit * TIER_FACTOR
+    return tier
+
+
+def _retrying(read):
+    """``read()``, again (up to 3 times) if a writer's compaction removed a file it listed."""
+    for attempt in range(3):
+        try:
+            return read()
+        except FileNotFoundError:
+            if attempt == 2:
+                raise
 
 
 class FleetStore:
@@ -328,13 +393,8 @@ class FleetStore:
                 exclude: tuple[str, ...] = ()) -> pd.DataFrame:
         import pyarrow as pa
 
-        tables = []
-        for f in files:
-            t = _read_table(f, columns, unit, exclude)
-            key, _, val = f.parent.name.partition("=")
-            if key not in t.column_names and (columns is None or key in columns):
-                t = t.append_column(key, pa.array([val] * t.num_rows, pa.string()))
-            tables.append(t)
+        tables = [_with_partition_column(_read_table(f, columns, unit, exclude), f, columns)
+                  for f in files]
         if not tables:
             return pd.DataFrame(columns=list(KEY))
         df = pa.concat_tables(tables, promote_options="default").to_pandas()
@@ -354,21 +414,23 @@ class FleetStore:
         (e.g. ``calibration_json``, the bulk of the store).
         """
         if exclude and columns is None:
-            return self._frames(self.files(), exclude=tuple(exclude))
+            return _retrying(lambda: self._frames(self.files(), exclude=tuple(exclude)))
         if columns is not None:
             columns = list(dict.fromkeys([*KEY, "time_utc", *columns]))
-        return self._frames(self.files(), columns)
+        return _retrying(lambda: self._frames(self.files(), columns))
 
-    def unit_runs(self, unit_id: str, columns: list[str] | None = None) -> pd.DataFrame:
-        """Every stored run of one unit (all columns), found through the key index."""
+    def unit_runs(self, unit_id: str, columns: list[str] | None = None, *,
+                  exclude: tuple[str, ...] = ()) -> pd.DataFrame:
+        """Every stored run of one unit (all columns, or ``columns``, or all but
+        ``exclude``), found through the key index."""
         if not self._index_current():
             with self._lock():
                 self._ensure_index()
         idx = self._index_bucket(_bucket(unit_id))
         parts = sorted(set(idx.loc[idx["unit_id"] == str(unit_id), "part"]))
-        files = [f for part in parts for f in sorted((self.root / part).glob("*.parquet"))
-                 if not f.name.startswith(".")]
-        return self._frames(files, columns, unit=str(unit_id))
+        return _retrying(lambda: self._frames(
+            [f for part in parts for f in _part_files(self.root / part)], columns,
+            unit=str(unit_id), exclude=tuple(exclude)))
 
     def n_units(self) -> int:
         """Distinct unit ids stored (from the key index)."""
@@ -496,24 +558,22 @@ class FleetStore:
             if not new:
                 return 0
             for part, ks in replace.items():   # drop the outdated versions of replaced runs
-                for f in sorted((self.root / part).glob("*.parquet")):
-                    old = _read_part(f)
-                    keep = [(str(u), str(r)) not in ks
-                            for u, r in zip(old["unit_id"], old["run_id"])]
+                for f in _part_files(self.root / part):
+                    k = _read_part(f, columns=list(KEY))
+                    keep = [(str(u), str(r)) not in ks for u, r in zip(k["unit_id"], k["run_id"])]
                     if all(keep):
                         continue
                     if any(keep):
-                        _write_part(old[keep], f)
+                        _write_part(_read_part(f)[keep], f)
                     else:
                         f.unlink()
             df = pd.DataFrame(new)
-            part = self.partition
             written = set()
-            df["_part"] = [f"{part}={_safe(str(v) or 'none')}" for v in df[part]]
+            df["_part"] = [self._folder(v) for v in df[self.partition]]
+            drop = ["_part", *(["batch"] if self.partition == "batch" else [])]
             for pdir, grp in df.groupby("_part", sort=True):
-                h = hashlib.sha256("".join(sorted(grp["content_sha256"])).encode())
-                path = self.root / pdir / f"part-{h.hexdigest()[:16]}.parquet"
-                _write_part(grp.drop(columns=[part, "_part"]), path)
+                path = self.root / pdir / _part_name(grp)
+                _write_part(grp.drop(columns=drop), path)
                 written.add(pdir)
             # key index: the new keys (a replaced key keeps its row, with the new hash)
             df["_b"] = [_bucket(str(u)) for u in df["unit_id"]]
@@ -531,22 +591,70 @@ class FleetStore:
             self._write_meta(self._file_list() if (replace or written) else files)
             return len(new) - sum(len(k) for k in replace.values())
 
+    def _folder(self, value) -> str:
+        """The partition folder of a row: ``month=YYYY-MM`` of its date, or ``batch=NAME``."""
+        v = str(value or "")
+        if self.partition == "date":
+            return f"month={_safe(v[:7] or 'none')}"
+        return f"batch={_safe(v or 'none')}"
+
     def _compact(self, pdir: Path) -> None:
-        """Merge a partition's small part files when it has more than COMPACT_FILES."""
-        files = sorted(f for f in pdir.glob("*.parquet") if not f.name.startswith("."))
+        """Keep a partition's file count bounded (size-tiered, as a log-structured store):
+        with more than COMPACT_FILES part files, merge the lowest size tier that holds two
+        or more (tiers: < 1 MB, < 4 MB, < 16 MB, ...) with the files below it.  Each row is
+        rewritten about log4(partition / 1 MB) times over the partition's life."""
+        files = _part_files(pdir)
         if len(files) <= COMPACT_FILES:
             return
-        small = [f for f in files if f.stat().st_size < COMPACT_BYTES]
-        if len(small) < 2:
-            return
-        df = pd.concat([_read_part(f) for f in small], ignore_index=True, sort=False)
-        df = df.drop_duplicates(subset=list(KEY), keep="first")
-        h = hashlib.sha256("".join(sorted(df["content_sha256"].astype(str))).encode())
-        path = pdir / f"part-{h.hexdigest()[:16]}.parquet"
-        _write_part(df, path)
-        for f in small:                # merged into ``path`` (written first): safe to drop
+        tiers: dict[int, list[Path]] = {}
+        for f in files:
+            n = f.stat().st_size
+            if n < MERGE_MAX_BYTES:
+                tiers.setdefault(_size_tier(n), []).append(f)
+        for t in sorted(tiers):
+            if len(tiers[t]) >= 2:
+                self._merge(pdir, [f for k in sorted(tiers) if k <= t for f in tiers[k]])
+                return
+
+    def _merge(self, pdir: Path, files: list[Path]) -> Path:
+        """Rows of ``files`` (each key once) as one part file in ``pdir``: written first,
+        then the merged files removed (the store's own files only)."""
+        import pyarrow as pa
+
+        t = _unique_keys(pa.concat_tables([_with_partition_column(_read_table(f), f)
+                                           for f in files], promote_options="default"))
+        if pdir.name.startswith("batch=") and "batch" in t.column_names:
+            t = t.drop(["batch"])        # kept in the folder name, as append writes it
+        path = pdir / _part_name(t)
+        _write_part(t, path)
+        for f in files:
             if f != path:
                 f.unlink()
+        return path
+
+    def compact(self) -> dict:
+        """One step for old stores and for fast scans, under the store's lock: the rows of
+        old day folders (``date=YYYY-MM-DD/``) move into their month folders, then every
+        partition's part files are merged into one (row groups of ROW_GROUP, sorted by
+        unit).  Safe to interrupt: merged files are written before their sources are
+        removed, readers skip repeated keys, and running it again finishes the job."""
+        with self._lock():
+            before = len(self.files())
+            moved = 0
+            for day in sorted(d for d in self.root.glob("date=*") if d.is_dir()):
+                files = _part_files(day)
+                if files:
+                    month = self.root / f"month={_safe(day.name.partition('=')[2][:7])}"
+                    moved += _read_table(self._merge(month, files), columns=["unit_id"]).num_rows
+                with contextlib.suppress(OSError):
+                    day.rmdir()                     # empty now (made by the store)
+            for pdir in sorted(d for d in self.root.glob("*=*") if d.is_dir()):
+                files = [f for f in _part_files(pdir) if f.stat().st_size < MERGE_MAX_BYTES]
+                if len(files) >= 2:
+                    self._merge(pdir, files)
+            self._ensure_index()                    # rows moved folders: rebuilt
+            return {"files_before": before, "files_after": len(self.files()),
+                    "rows_moved": moved}
 
     def export_csv(self, path: str | Path, *, with_calibration: bool = False) -> int:
         """Write every row to CSV (for a factory database); returns the row count.
@@ -558,22 +666,13 @@ class FleetStore:
         import pyarrow.csv as pacsv
 
         exclude = () if with_calibration else ("calibration_json",)
-        tables = []
-        for f in self.files():
-            t = _read_table(f, exclude=exclude)
-            key, _, val = f.parent.name.partition("=")
-            if key not in t.column_names:
-                t = t.append_column(key, pa.array([val] * t.num_rows, pa.string()))
-            tables.append(t)
+        tables = _retrying(lambda: [_with_partition_column(_read_table(f, exclude=exclude), f)
+                                    for f in self.files()])
         if not tables:
             with atomic_output(path) as tmp:
                 Path(tmp).write_text(",".join(KEY) + "\n")
             return 0
-        t = pa.concat_tables(tables, promote_options="default")
-        keys = pd.DataFrame({k: t[k].to_numpy(zero_copy_only=False) for k in KEY})
-        first = np.flatnonzero(~keys.duplicated(keep="first").to_numpy())
-        if len(first) < t.num_rows:
-            t = t.take(pa.array(first))
+        t = _unique_keys(pa.concat_tables(tables, promote_options="default"))
         t = t.sort_by([(c, "ascending") for c in ("time_utc", "unit_id") if c in t.column_names])
         front = [c for c in ("unit_id", "run_id", "time_utc", "date", "batch",
                              "software_version", "pass", "reasons") if c in t.column_names]
@@ -846,7 +945,7 @@ def drift_study(store: FleetStore, unit: str | None = None, *, cross_apply: bool
                 bases: list[Path] | None = None) -> dict:
     """Drift of one unit (its drift doc) or of every unit with ≥ 2 runs (fleet doc)."""
     if unit is not None:
-        runs = store.unit_runs(str(unit))
+        runs = store.unit_runs(str(unit), exclude=() if cross_apply else ("calibration_json",))
         if runs.empty:
             if not store.files():
                 raise ValueError(f"{store.root}: fleet store is empty; run 'thermocal fleet "
@@ -934,6 +1033,14 @@ def cmd_fleet_export(args) -> int:
     refuse_output_over_input([args.output], store.files())
     n = store.export_csv(args.output, with_calibration=args.with_calibration)
     print(f"{args.output}: {n} rows")
+    return 0
+
+
+def cmd_fleet_compact(args) -> int:
+    r = _existing_store(args).compact()
+    moved = (f"; {r['rows_moved']} rows moved from day folders into month folders"
+             if r["rows_moved"] else "")
+    print(f"{args.store}: {r['files_before']} part files → {r['files_after']}{moved}")
     return 0
 
 

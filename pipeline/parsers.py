@@ -180,6 +180,15 @@ def fleet_parsers(sub) -> None:
     e.add_argument("--with-calibration", action="store_true",
                    help="include the calibration_json column")
     e.set_defaults(func=lazy("thermocal.pipeline.fleet:cmd_fleet_export"))
+    c = fs.add_parser("compact", help="merge the store's part files (and move an old store's "
+                      "day folders into month folders)",
+                      description="Under the store's lock: rows of day folders "
+                      "(date=YYYY-MM-DD, stores written before month folders) move into "
+                      "month=YYYY-MM folders, then each partition's part files are merged "
+                      "into one, so that export and the fleet report read few large files. "
+                      "Nothing is lost if it is interrupted; run it again to finish.")
+    c.add_argument("store")
+    c.set_defaults(func=lazy("thermocal.pipeline.fleet:cmd_fleet_compact"))
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
     d = sub.add_parser("drift", formatter_class=f,

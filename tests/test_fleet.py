@@ -41,9 +41,10 @@ def test_store_rows_are_idempotent_flat_and_exportable(runs, tmp_path):
     assert store.append(rows[:1] + rows[:1]) == 0
     df = store.read()
     assert len(df) == 3 and df["run_id"].is_unique
-    # partitioned by calibration date, hive style
+    # partitioned by calibration month, hive style (the date stays a column)
     assert sorted(p.parent.name for p in store.files()) == \
-        ["date=2026-01-15", "date=2026-02-15", "date=2026-03-15"]
+        ["month=2026-01", "month=2026-02", "month=2026-03"]
+    assert sorted(df["date"]) == ["2026-01-15", "2026-02-15", "2026-03-15"]
     # stable column names whatever polynomial order was chosen (padded to cubic)
     for col in ("gyro_bias_c0_x", "gyro_bias_c3_z", "gyro_bias_se_c1_y", "accel_bias_c2_y",
                 "accel_m_xy", "mag_offset_c0_x", "mag_offset_c3_z", "mag_m_zx",
@@ -253,3 +254,60 @@ def test_unit_runs_index_rebuilds_and_show_one_unit(runs, tmp_path, capsys):
     csv = pd.read_csv(tmp_path / "f.csv")
     assert n == 53 == len(csv) and "calibration_json" not in csv.columns
     assert csv["pass"].dtype == bool
+
+
+def _old_layout_store(root, rows):
+    """A store as written before month folders: one date=YYYY-MM-DD folder per day, the
+    date in the folder name only (what that code wrote, row groups of 1,024)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    df = pd.DataFrame(rows)
+    for day, grp in df.groupby("date"):
+        t = pa.Table.from_pandas(grp.drop(columns="date").sort_values("unit_id")
+                                 .reset_index(drop=True), preserve_index=False)
+        (root / f"date={day}").mkdir(parents=True)
+        pq.write_table(t, root / f"date={day}" / "part-0123456789abcdef.parquet",
+                       compression="zstd", row_group_size=1024)
+
+
+def test_old_day_folder_store_is_read_added_to_and_migrated(runs, tmp_path, capsys):
+    cals, _, _ = runs
+    root = tmp_path / "fleet"
+    old = [r for d in ("2026-04-01", "2026-04-02", "2026-05-07")
+           for r in _rows(30, prefix=f"O{d[-2:]}", date=d)]
+    _old_layout_store(root, old)
+    store = FleetStore(root)
+    before = store.read()
+    assert len(before) == 90 and sorted(set(before["date"])) == ["2026-04-01", "2026-04-02",
+                                                                  "2026-05-07"]
+    assert len(store.unit_runs("O0200003")) == 1
+    # adding to an old store: the new rows go to month folders, the old rows stay readable
+    assert store.append([flatten_calibration(cals["A"].to_dict())]) == 1
+    assert store.append(old[:5]) == 0                          # already stored in a day folder
+    store.export_csv(tmp_path / "before.csv")
+    assert main(["fleet", "compact", str(root)]) == 0
+    assert "rows moved from day folders into month folders" in capsys.readouterr().out
+    assert sorted(p.parent.name for p in store.files()) == \
+        ["month=2026-01", "month=2026-04", "month=2026-05"]
+    assert not list(root.glob("date=*"))
+    store.export_csv(tmp_path / "after.csv")
+    a, b = pd.read_csv(tmp_path / "before.csv"), pd.read_csv(tmp_path / "after.csv")
+    pd.testing.assert_frame_equal(a, b[a.columns])             # every row, every value
+    assert FleetStore(root).unit_runs("O0700029")["date"].tolist() == ["2026-05-07"]
+    assert FleetStore(root).n_units() == 91
+    assert main(["fleet", "compact", str(root)]) == 0          # again: nothing to do
+    assert "3 part files → 3" in capsys.readouterr().out
+
+
+def test_single_adds_keep_each_partition_to_a_few_files(tmp_path):
+    """Size-tiered compaction: 300 one-unit adds into one month leave few files, each row
+    once, and one unit is still found through the index."""
+    store = FleetStore(tmp_path / "fleet")
+    for i in range(300):
+        store.append(_rows(1, start=i))
+    files = store.files()
+    assert len(files) <= 9 and {f.parent.name for f in files} == {"month=2026-05"}
+    df = store.read(columns=["pass"])
+    assert len(df) == 300 and not df.duplicated(["unit_id", "run_id"]).any()
+    assert store.unit_runs("U00123")["gyro_bias_c0_x"].tolist() == [0.123]
