@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "thermocal.pipeline.sweep_cli",
     "thermocal.pipeline.acquire",
     "thermocal.pipeline.report_cli",
+    "thermocal.pipeline.fetch",
 ]
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 
 from .cli import lazy
+from .fetch import local_folder
 
 STAGES = ("ingest", "fit", "validate", "export", "report", "fleet")   # dvc.yaml's order
 
@@ -118,7 +119,7 @@ def study_parser(sub) -> None:
 
 def _common(p) -> None:
     p.add_argument("--params", default=None, help="params.yaml (default: built-in settings)")
-    p.add_argument("--validation", default="data/validation",
+    p.add_argument("--validation", default="data/validation", type=local_folder,
                    help="validation recordings folder (<unit>/*.parquet, optional)")
     p.add_argument("--workers", type=int, default=None,
                    help="parallel worker processes (default: all cores; 1 = in this process)")
@@ -136,8 +137,9 @@ def stage_parsers(sub) -> None:
                        description="Run one stage of the pipeline over every unit; only units "
                        "whose inputs changed are recomputed (docs/pipeline.md).")
     p.add_argument("stage", choices=STAGES)
-    p.add_argument("--raw", default="data/raw", help="recordings folder (<unit>/*.parquet)")
-    p.add_argument("--out", default="out", help="output folder")
+    p.add_argument("--raw", default="data/raw", type=local_folder,
+                   help="recordings folder (<unit>/*.parquet)")
+    p.add_argument("--out", default="out", type=local_folder, help="output folder")
     p.add_argument("--keep-going", action="store_true",
                    help="exit 0 even if some units failed (they are reported and skipped)")
     _common(p)
@@ -149,8 +151,8 @@ def stage_parsers(sub) -> None:
                        "RAW (RAW/<unit>/*.parquet or RAW/<unit>.parquet) into OUT, without DVC. "
                        "Units already up to date are skipped; a unit that fails is reported "
                        "and skipped, and the exit status is 1.")
-    p.add_argument("raw", help="recordings folder")
-    p.add_argument("-o", "--out", required=True, help="output folder")
+    p.add_argument("raw", type=local_folder, help="recordings folder")
+    p.add_argument("-o", "--out", required=True, type=local_folder, help="output folder")
     _common(p)
     p.set_defaults(func=lazy("thermocal.pipeline.stages:cmd_calibrate"))
 

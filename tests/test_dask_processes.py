@@ -3,7 +3,6 @@
 fleet store without duplicate rows."""
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -18,37 +17,14 @@ from thermocal.acquisition.sim.simulator import simulate_unit
 from thermocal.pipeline.fleet import FleetStore
 
 pytest.importorskip("distributed")
-DASK = Path(sys.executable).with_name("dask")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from dask_cluster import DASK, local_cluster  # noqa: E402
+
 UNITS = [f"K{i}" for i in range(4)]
-
-
-def _start(args, log):
-    return subprocess.Popen([str(DASK), *args], stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-
-
-def _wait_for(pattern, path, timeout=120):
-    end = time.time() + timeout
-    while time.time() < end:
-        m = re.search(pattern, path.read_text(errors="replace")) if path.exists() else None
-        if m:
-            return m
-        time.sleep(0.2)
-    raise AssertionError(f"{pattern!r} not in {path}:\n{path.read_text(errors='replace')}")
 
 
 def _cals(out):
     return [p for p in (out / "cal").glob("*.json") if not p.name.startswith(".")]
-
-
-def _stop(p):
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
 
 
 @pytest.mark.skipif(not DASK.exists(), reason="dask command-line tools not installed")
@@ -60,18 +36,7 @@ def test_calibrate_on_dask_processes_survives_a_killed_worker(tmp_path):
         write_samples(df, raw / uid / "sweep.parquet")
     params = tmp_path / "params.yaml"
     params.write_text("report: {fleet: false, units: none}\n")
-    logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("scheduler", "w1", "w2")}
-    procs = []
-    try:
-        procs.append(_start(["scheduler", "--host", "127.0.0.1", "--port", "0",
-                             "--no-dashboard"], logs["scheduler"]))
-        addr = _wait_for(r"Scheduler at:\s+(tcp://127\.0\.0\.1:\d+)",
-                         tmp_path / "scheduler.log").group(1)
-        for n in ("w1", "w2"):
-            procs.append(_start(["worker", addr, "--nthreads", "1", "--nworkers", "1",
-                                 "--no-dashboard", "--host", "127.0.0.1"], logs[n]))
-        for n in ("w1", "w2"):
-            _wait_for(r"Registered to", tmp_path / f"{n}.log")
+    with local_cluster(2, tmp_path / "logs") as (addr, procs):
         out = tmp_path / "out"
         cal = subprocess.Popen([sys.executable, "-m", "thermocal.pipeline.cli", "calibrate",
                                 str(raw), "-o", str(out), "--params", str(params),
@@ -95,9 +60,4 @@ def test_calibrate_on_dask_processes_survives_a_killed_worker(tmp_path):
         assert sorted(df["unit_id"]) == UNITS          # each unit once, no duplicate row
         assert not df.duplicated(["unit_id", "run_id"]).any()
         assert f"{out}: {len(UNITS)} units" in text
-    finally:
-        for p in reversed(procs):
-            _stop(p)
-        for f in logs.values():
-            f.close()
-        shutil.rmtree(tmp_path / "out", ignore_errors=True)
+    shutil.rmtree(tmp_path / "out", ignore_errors=True)
