@@ -21,11 +21,10 @@ import sys
 # heavy (no numpy/pandas/scipy, no command implementation): a command's func imports
 # its implementation when it runs (see ``lazy``).  tests/test_cli_help.py checks it.
 COMMAND_MODULES = [
-    "thermocal.pipeline.parsers",   # simulate fit apply study stage calibrate fleet drift export demo
+    "thermocal.pipeline.parsers",   # simulate fit apply study stage calibrate fleet drift fetch export demo
     "thermocal.pipeline.sweep_cli",
     "thermocal.pipeline.acquire",
     "thermocal.pipeline.report_cli",
-    "thermocal.pipeline.fetch",
 ]
 
 

@@ -15,27 +15,16 @@ replaced — the fetch refuses before it writes anything, naming the file.  Each
 file is written under a temporary name and renamed when complete.  The source
 URL and every file's SHA-256 are recorded in ``FOLDER/.thermocal-fetch.json``.
 
-This module is imported by the CLI at start-up: fsspec is imported when it runs.
+The command's parser is in ``parsers.py`` (with the stages' refusal of URLs).
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
-import re
 from datetime import datetime, timezone
 from pathlib import Path, PurePosixPath
 
-from .cli import lazy
-
-URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+://")
 CHUNK = 8 << 20
 MANIFEST = ".thermocal-fetch.json"
-
-
-def is_url(value: str) -> bool:
-    """``scheme://…`` (a Windows drive letter ``C:\\`` is a path, not a URL)."""
-    return bool(URL.match(str(value)))
 
 
 def _filesystem(url: str):
@@ -135,34 +124,7 @@ def fetch(url: str, folder: str | Path) -> dict:
 
 
 def cmd_fetch(args) -> int:
-    if not is_url(args.url) and not Path(args.url).exists():
-        raise ValueError(f"{args.url}: not a URL (scheme://…) and no such folder")
     r = fetch(args.url, args.output)
     print(f"{args.output}: {r['fetched']} file(s) fetched from {args.url} "
           f"({r['bytes'] / 1e6:.1f} MB), {r['already']} already there")
     return 0
-
-
-def local_folder(value: str) -> str:
-    """argparse type of the stages' folders: a URL gets one line saying what to do."""
-    if is_url(value):
-        raise argparse.ArgumentTypeError(
-            f"{value}: a URL; the stages read and write a local or shared file system "
-            f"(docs/distributed.md). Copy the recordings first: thermocal fetch {value} "
-            "-o FOLDER")
-    return value
-
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("fetch", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                       help="copy recordings from an fsspec URL (s3://, gs://, https://, "
-                       "file://, memory://) into a local folder",
-                       description="Copy every file under URL into FOLDER with the same "
-                       "relative paths (URL/<unit>/<recording> → FOLDER/<unit>/<recording>), "
-                       "for 'thermocal calibrate FOLDER'. Files already there with the same "
-                       "SHA-256 are skipped; a file with other content is never replaced "
-                       "(the fetch refuses before writing anything). s3:// needs s3fs, "
-                       "gs:// gcsfs, az:// adlfs installed.")
-    p.add_argument("url", help="fsspec URL of the recordings folder")
-    p.add_argument("-o", "--output", required=True, help="local folder")
-    p.set_defaults(func=lazy("thermocal.pipeline.fetch:cmd_fetch"))

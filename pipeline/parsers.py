@@ -1,6 +1,6 @@
 """Argument parsers of the commands whose implementations are heavy.
 
-``simulate``/``fit``/``apply``, ``study``, ``stage``/``calibrate``, ``fleet``/``drift``, ``export`` and ``demo`` are
+``simulate``/``fit``/``apply``, ``study``, ``stage``/``calibrate``, ``fleet``/``drift``, ``fetch``, ``export`` and ``demo`` are
 implemented in modules that load numpy, pandas and scipy; their parsers live
 here, and each command's ``func`` imports its implementation only when it runs
 (:func:`thermocal.pipeline.cli.lazy`), so ``thermocal --help`` and ``thermocal
@@ -9,11 +9,22 @@ CMD --help`` stay fast.  This module imports nothing heavy.
 from __future__ import annotations
 
 import argparse
+import re
 
 from .cli import lazy
-from .fetch import local_folder
 
 STAGES = ("ingest", "fit", "validate", "export", "report", "fleet")   # dvc.yaml's order
+URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+://")    # scheme:// (C:\\ is a path)
+
+
+def local_folder(value: str) -> str:
+    """argparse type of the stages' folders: a URL gets one line saying what to do."""
+    if URL.match(value):
+        raise argparse.ArgumentTypeError(
+            f"{value}: a URL; the stages read and write a local or shared file system "
+            f"(docs/distributed.md). Copy the recordings first: thermocal fetch {value} "
+            "-o FOLDER")
+    return value
 
 
 def _input_args(p) -> None:
@@ -234,6 +245,21 @@ def export_parser(sub) -> None:
     p.set_defaults(func=lazy("thermocal.pipeline.exports:cmd_export"))
 
 
+def fetch_parser(sub) -> None:
+    p = sub.add_parser("fetch", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       help="copy recordings from an fsspec URL (s3://, gs://, https://, "
+                       "file://, memory://) into a local folder",
+                       description="Copy every file under URL into FOLDER with the same "
+                       "relative paths (URL/<unit>/<recording> → FOLDER/<unit>/<recording>), "
+                       "for 'thermocal calibrate FOLDER'. Files already there with the same "
+                       "SHA-256 are skipped; a file with other content is never replaced "
+                       "(the fetch refuses before writing anything). s3:// needs s3fs, "
+                       "gs:// gcsfs, az:// adlfs installed (docs/distributed.md).")
+    p.add_argument("url", help="fsspec URL of the recordings folder")
+    p.add_argument("-o", "--output", required=True, help="local folder")
+    p.set_defaults(func=lazy("thermocal.pipeline.fetch:cmd_fetch"))
+
+
 def demo_parser(sub) -> None:
     p = sub.add_parser("demo", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
                        help="run the main job end to end on the virtual rig",
@@ -251,5 +277,6 @@ def demo_parser(sub) -> None:
 
 def add_parser(sub) -> None:
     """The commands, in the order ``thermocal --help`` lists them."""
-    for add in (core_parsers, study_parser, stage_parsers, fleet_parsers, export_parser, demo_parser):
+    for add in (core_parsers, study_parser, stage_parsers, fleet_parsers, fetch_parser,
+                export_parser, demo_parser):
         add(sub)
