@@ -4,13 +4,19 @@
 
 One default simulated unit (3000 s at 50 Hz, 150,000 samples: hair dryer then
 freezer, swung), a fleet of N short units, and two runs of one unit for drift.
-Prints a table of CPU seconds and output sizes.
+Prints a table of CPU seconds and output sizes.  "report stage, per unit" is
+what the pipeline's report stage does for each unit: read the saved report
+data (``out/report-data/<unit>.json``) and render the HTML, averaged over
+``--repeat`` units; the import of the report modules in a fresh process is
+timed on its own row (once per worker process, not per unit).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,7 +24,8 @@ from pathlib import Path
 from thermocal.acquisition.sim.simulator import simulate_unit
 from thermocal.models.calibration import fit_unit
 from thermocal.pipeline.config import load_params
-from thermocal.pipeline.report_data import drift_report_data, fleet_report_data
+from thermocal.pipeline.report_data import (drift_report_data, fleet_report_data,
+                                            read_unit_report_data)
 from thermocal.pipeline.unit_diagnostics import unit_report_data
 from thermocal.reports.drift_report import write_drift_report
 from thermocal.reports.fleet_report import write_fleet_report
@@ -51,6 +58,8 @@ def browser_load_s(path: Path) -> float | None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--units", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=5, help="units rendered by the report-stage "
+                    "row (the same saved data, one HTML each)")
     args = ap.parse_args()
     out = Path(tempfile.mkdtemp(prefix="bench_reports_"))
     params = load_params(None)
@@ -62,6 +71,19 @@ def main() -> None:
     rows.append(("unit: gather data (150k samples)", w, c, None))
     _, w, c = timed(lambda: write_unit_report(data, out / "unit.html"))
     rows.append(("unit: render HTML", w, c, out / "unit.html"))
+    saved = out / "report-data.json"
+    saved.write_text(json.dumps(data))
+
+    def stage_units():
+        for k in range(args.repeat):
+            write_unit_report(read_unit_report_data(saved), out / f"stage{k}.html")
+
+    _, w, c = timed(stage_units)
+    rows.append(("unit: report stage, per unit (read+HTML)", w / args.repeat,
+                 c / args.repeat, out / "stage0.html"))
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import thermocal.reports.unit_report"], check=True)
+    rows.append(("import report modules (fresh process)", time.perf_counter() - t0, None, None))
     _, w, c = timed(lambda: write_unit_report(data, out / "unit2.html", out / "unit.pdf"))
     rows.append(("unit: render HTML + PDF", w, c, out / "unit.pdf"))
     cals = []
@@ -86,7 +108,8 @@ def main() -> None:
     print(f"{'step':<40} {'wall s':>7} {'CPU s':>7} {'output':>10}")
     for name, w, c, path in rows:
         size = f"{path.stat().st_size / 1e6:.2f} MB" if path else ""
-        print(f"{name:<40} {w:7.2f} {c:7.2f} {size:>10}")
+        cpu = f"{c:7.2f}" if c is not None else f"{'':7}"
+        print(f"{name:<40} {w:7.2f} {cpu} {size:>10}")
     t = browser_load_s(out / "unit.html")
     if t is not None:
         print(f"{'chromium: load unit report (headless)':<40} {t:7.2f}")

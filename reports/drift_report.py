@@ -8,72 +8,56 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from thermocal.acquisition.samples import write_text_atomic
 
-from thermocal.acquisition.samples import write_text_atomic  # noqa: E402
-
-from .page import (COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page,  # noqa: E402
-                   small_multiples, table, tidy_axis)
+from .chart import Band, Chart, Heat, Panel, Series
+from .page import COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page, table
 
 FORMAT = "thermocal.report.drift"
 PER_FIGURE = 9
 
 
-def parameters_figure(params: list[dict], run_labels: list[str], title: str):
-    fig, axes = small_multiples(len(params), title, extra=.8)
-    x = np.arange(len(run_labels))
-    for ax, p in zip(axes, params):
-        v = np.asarray([np.nan if a is None else a for a in p["values"]], float)
-        sig = p.get("sigma")
-        err = (np.asarray([np.nan if a is None else a for a in sig], float)
-               if sig is not None else None)
-        ax.errorbar(x, v, yerr=err, fmt="o-", color=COLORS["ok"], ms=4, capsize=3,
-                    label="value ± 1σ" if err is not None else "value")
-        lim = p.get("limit_change")
-        if lim is not None and np.isfinite(v).any():
-            ref = v[np.isfinite(v)][0]
-            ax.axhspan(ref - lim, ref + lim, color=COLORS["limit"], alpha=.08,
-                       label=f"first run ± {fmt(lim)}")
-        ax.set_xticks(x)
-        ax.set_xticklabels(run_labels, rotation=30, ha="right", fontsize=7)
-        ax.set_title(p.get("label") or p["name"], fontsize=9.5)
-        ax.set_xlabel("run")
-        ax.set_ylabel(f"{p['name']} ({p.get('unit') or '–'})", fontsize=8)
-        tidy_axis(ax.yaxis)
-        ax.tick_params(axis="y", labelsize=8)
-        ax.grid(alpha=.3)
-        ax.legend(fontsize=7, loc="best")
-    return fig
+def parameter_panel(p: dict, run_labels: list[str]) -> Panel:
+    """One parameter per run with its 1σ, and the allowed change around the first run."""
+    x = list(range(len(run_labels)))
+    v = np.asarray([np.nan if a is None else a for a in p["values"]], float)
+    sig = p.get("sigma")
+    err = ([0.0 if a is None else a for a in sig] if sig is not None else None)
+    bands = []
+    lim = p.get("limit_change")
+    if lim is not None and np.isfinite(v).any():
+        ref = float(v[np.isfinite(v)][0])
+        bands.append(Band(ref - lim, ref + lim, COLORS["limit"], .08,
+                          f"first run ± {fmt(lim)}"))
+    return Panel(p.get("label") or p["name"], "run", f"{p['name']} ({p.get('unit') or '–'})",
+                 [Series(x, v, "errorbar", COLORS["ok"], "value ± 1σ" if err is not None
+                         else "value", size=6, yerr=err)], bands=bands,
+                 xticks=x, xticklabels=run_labels,
+                 xlim=(-0.5, len(run_labels) - 0.5))
 
 
-def cross_apply_figure(rows: list[dict], run_labels: list[str], key: str, label: str):
+def parameters_figure(params: list[dict], run_labels: list[str], title: str) -> Chart:
+    return Chart(title, [parameter_panel(p, run_labels) for p in params], plot_height=170)
+
+
+def cross_apply_figure(rows: list[dict], run_labels: list[str], key: str, label: str) -> Chart:
+    """Heat map: calibration of run (rows) applied to data of run (columns)."""
     idx = {r: i for i, r in enumerate(run_labels)}
-    m = np.full((len(run_labels), len(run_labels)), np.nan)
+    n = len(run_labels)
+    m = np.full((n, n), np.nan)            # [data run (x), cal run (y)]
     for r in rows:
         if r.get(key) is not None and r["cal_run"] in idx and r["data_run"] in idx:
-            m[idx[r["cal_run"]], idx[r["data_run"]]] = r[key]
-    fig, ax = plt.subplots(figsize=(1.1 * len(run_labels) + 4, 0.8 * len(run_labels) + 2.2),
-                           constrained_layout=True)
-    im = ax.imshow(m, cmap="magma_r", origin="upper")
-    cb = fig.colorbar(im, ax=ax)
-    cb.set_label(label)
-    for i in range(m.shape[0]):
-        for j in range(m.shape[1]):
-            if np.isfinite(m[i, j]):
-                ax.text(j, i, fmt(float(m[i, j]), 2), ha="center", va="center", fontsize=8,
-                        color="white" if m[i, j] > np.nanmean(m) else "black")
-    ax.set_xticks(range(len(run_labels)), run_labels, rotation=30, ha="right", fontsize=8)
-    ax.set_yticks(range(len(run_labels)), run_labels, fontsize=8)
-    ax.set_xlabel("data of run")
-    ax.set_ylabel("calibration of run")
-    ax.set_title(f"Cross-apply: {label}")
-    ax.plot([], [], "s", color="#888", label="cell = cal run applied to data run")
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(.5, -.28))
-    return fig
+            m[idx[r["data_run"]], n - 1 - idx[r["cal_run"]]] = r[key]
+    heat = Heat(np.arange(n + 1) - 0.5, np.arange(n + 1) - 0.5,
+                [[None if not np.isfinite(c) else float(c) for c in col] for col in m],
+                "magma_r", label, annotate=2, label="cell = cal run applied to data run")
+    panel = Panel("each run's calibration applied to each run's data", "data of run", "calibration of run", heat=heat,
+                  xticks=list(range(n)), xticklabels=run_labels, yticks=list(range(n)),
+                  yticklabels=run_labels[::-1])
+    return Chart(f"Cross-apply: {label}", [panel], cols=1, width=int(min(1110, 90 * n + 420)),
+                 plot_height=int(min(520, 46 * n + 60)))
 
 
 def render_drift_report(data: dict) -> str:

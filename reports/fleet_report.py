@@ -10,16 +10,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from thermocal.acquisition.samples import write_text_atomic
 
-from thermocal.acquisition.samples import write_text_atomic  # noqa: E402
-
-from .page import (COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page,  # noqa: E402
-                   small_multiples, table, tidy_axis)
+from .chart import Chart, Panel, Rule, Series
+from .page import COLORS, FigureSink, badge, esc, fmt, kv_table, no_data, page, table
 
 FORMAT = "thermocal.report.fleet"
 PER_FIGURE = 9          # coefficient histograms per figure (the figures page the set)
@@ -28,62 +24,63 @@ FAILED_PAGE = 500       # failed-units table: rows per page
 OUTLIERS_LISTED = 20    # outlier ids listed per coefficient in the summary table
 
 
-def coefficient_figure(coeffs: list[dict], title: str):
-    """Small multiples: histogram + strip of each coefficient, limits and outliers marked."""
-    fig, axes = small_multiples(len(coeffs), title, extra=.6)
-    for ax, c in zip(axes, coeffs):
-        v = np.asarray(c.get("values") or [], float)
-        ids = list(c.get("unit_ids") or [])
-        out = set(c.get("outliers") or [])
-        is_out = np.array([u in out for u in ids], bool) if ids else np.zeros(len(v), bool)
-        ok = np.isfinite(v)
-        if ok.any():
-            bins = min(30 if ok.sum() <= STRIP_MAX else 60, max(5, int(np.sqrt(ok.sum())) * 2))
-            ax.hist(v[ok & ~is_out], bins=bins, color=COLORS["ok"], alpha=.75, label="units")
-            y0 = -0.06 * max(1.0, ax.get_ylim()[1])
-            if (ok & ~is_out).sum() <= STRIP_MAX:      # one tick per unit while countable
-                ax.plot(v[ok & ~is_out], np.full((ok & ~is_out).sum(), y0), "|",
-                        color=COLORS["ok"], ms=8)
-            if (ok & is_out).any():
-                ax.plot(v[ok & is_out], np.full((ok & is_out).sum(), y0), "X", ms=7,
-                        color=COLORS["outlier"], label=f"outlier ({int((ok & is_out).sum())})")
-        lim = c.get("limits") or [None, None]
-        first = True
-        for x in lim:
-            if x is not None:
-                ax.axvline(x, color=COLORS["limit"], ls="--", lw=1.4,
-                           label="limit" if first else None)
-                first = False
-        if c.get("median") is not None:
-            ax.axvline(c["median"], color="k", lw=.8, ls=":", label="median")
-        ax.set_title(c.get("label") or c["name"], fontsize=9.5)
-        ax.set_xlabel(f"{c['name']} ({c.get('unit') or '–'})", fontsize=8.5)
-        ax.set_ylabel("number of units")
-        tidy_axis(ax.xaxis)
-        ax.tick_params(labelsize=8)
-        ax.grid(alpha=.3)
-        ax.legend(fontsize=7, loc="upper right")
-    return fig
+def coefficient_panel(c: dict) -> Panel:
+    """Histogram + strip of one coefficient over the fleet, limits and outliers marked."""
+    v = np.asarray([np.nan if x is None else x for x in c.get("values") or []], float)
+    ids = list(c.get("unit_ids") or [])
+    out = set(c.get("outliers") or [])
+    is_out = np.array([u in out for u in ids], bool) if ids else np.zeros(len(v), bool)
+    ok = np.isfinite(v)
+    series = []
+    if ok.any():
+        inliers, outl = v[ok & ~is_out], v[ok & is_out]
+        bins = min(30 if ok.sum() <= STRIP_MAX else 60, max(5, int(np.sqrt(ok.sum())) * 2))
+        if inliers.size:
+            counts, edges = np.histogram(inliers, bins=bins)
+            series.append(Series(edges, counts, "bars", COLORS["ok"], "units", alpha=.75))
+            top = float(counts.max())
+        else:
+            top = 1.0
+        y0 = -0.06 * max(1.0, top * 1.05)
+        if inliers.size and inliers.size <= STRIP_MAX:     # one tick per unit while countable
+            series.append(Series(inliers, np.full(inliers.size, y0), "points", COLORS["ok"],
+                                 marker="|", size=8))
+        if outl.size:
+            series.append(Series(outl, np.full(outl.size, y0), "points", COLORS["outlier"],
+                                 f"outlier ({outl.size})", marker="x", size=7))
+    lim = [x for x in (c.get("limits") or []) if x is not None]
+    rules = [Rule(x, COLORS["limit"], 1.4, "--", "limit" if k == 0 else None)
+             for k, x in enumerate(lim)]
+    if c.get("median") is not None:
+        rules.append(Rule(c["median"], "#000000", .9, ":", "median"))
+    return Panel(c.get("label") or c["name"], f"{c['name']} ({c.get('unit') or '–'})",
+                 "number of units", series, vlines=rules,
+                 note=None if ok.any() else "no values")
 
 
-def yield_figure(data: dict):
+def coefficient_figure(coeffs: list[dict], title: str) -> Chart:
+    """Small multiples, three per row: one :func:`coefficient_panel` per coefficient."""
+    return Chart(title, [coefficient_panel(c) for c in coeffs], plot_height=170)
+
+
+def yield_figure(data: dict) -> Chart:
     reasons = data.get("reason_counts") or {}
-    fig, ax = plt.subplots(figsize=(10, 0.45 * max(3, len(reasons)) + 1.4),
-                           constrained_layout=True)
-    if reasons:
-        names = list(reasons)[::-1]
-        ax.barh(names, [reasons[k] for k in names], color=COLORS["fail"], label="failed units")
-    else:
-        ax.text(.5, .5, "no failures", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel("number of units")
-    ax.set_ylabel("failure reason")
-    ax.set_title(f"Yield {fmt(100 * float(data.get('yield') or 0), 3)} % "
-                 f"({data.get('n_pass')} of {data.get('n_units')} units pass): failures by reason")
-    ax.tick_params(axis="y", labelsize=8)
-    if reasons:
-        ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=.3, axis="x")
-    return fig
+    names = list(reasons)[::-1]
+    series = ([Series([reasons[k] for k in names], list(range(len(names))), "hbars",
+                      COLORS["fail"], "failed units")] if reasons else [])
+    panel = Panel(f"Yield {fmt(100 * float(data.get('yield') or 0), 3)} % "
+                  f"({data.get('n_pass')} of {data.get('n_units')} units pass): failures by "
+                  "reason", "number of units", "failure reason", series,
+                  yticks=list(range(len(names))) if reasons else [],
+                  yticklabels=[_short(k) for k in names] if reasons else [],
+                  note=None if reasons else "no failures",
+                  ylim=(-0.6, len(names) - 0.4) if reasons else None)
+    return Chart("Failures by reason", [panel], cols=1,
+                 plot_height=int(22 * max(3, len(reasons)) + 20))
+
+
+def _short(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[:n - 1] + "…"
 
 
 def _listed(ids: list) -> str:

@@ -1,27 +1,23 @@
 """Shared HTML machinery for the reports: one self-contained page, no network.
 
 Everything a page needs is inline: the CSS, the small script that makes
-tables sortable, and every figure as a base64 PNG (``data:`` URI).  A page
+tables sortable, and every figure as a base64 SVG image (``data:`` URI, drawn
+by :mod:`thermocal.reports.chart` without a plotting library).  A page
 therefore opens offline, from a mail attachment or a USB stick, and looks the
 same everywhere.  Nothing here computes results: callers hand over plain
-values (strings, numbers, lists) and matplotlib figures built from them.
+values (strings, numbers, lists) and :class:`~thermocal.reports.chart.Chart`
+figures built from them.  matplotlib is imported only to write a PDF.
 """
 from __future__ import annotations
 
 import base64
 import html
-import io
 import math
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-PNG_DPI = 96
+from . import chart as _chart
 
 # Colours used consistently across figures (colour-blind-safe Okabe–Ito set).
 COLORS = {"heating": "#D55E00", "cooling": "#0072B2", "steady": "#888888", "linear": "#009E73",
@@ -155,65 +151,40 @@ def table(headers: Sequence[str], rows: Iterable[Sequence[object]], *, sortable:
     return f"<table{attrs}><thead><tr>{head}</tr></thead><tbody>{''.join(out)}</tbody></table>"
 
 
-def fig_png(fig, dpi: int = PNG_DPI) -> str:
-    """Base64 PNG of a matplotlib figure (the figure stays open)."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    return base64.b64encode(buf.getvalue()).decode("ascii")
+def img_tag(svg_text: str, alt: str) -> str:
+    """An ``<img>`` holding an SVG document inline (base64 ``data:`` URI)."""
+    b64 = base64.b64encode(svg_text.encode("utf-8")).decode("ascii")
+    return f'<img alt="{esc(alt)}" src="data:image/svg+xml;base64,{b64}">'
 
 
-def small_multiples(n: int, title: str, *, height: float = 3.0, extra: float = .6):
-    """A figure of ``n`` small axes, three per row (unused ones hidden): (fig, axes list)."""
-    cols = max(1, min(3, n))
-    rows = max(1, math.ceil(n / cols))
-    fig, axs = plt.subplots(rows, cols, figsize=(4.2 * cols, height * rows + extra),
-                            squeeze=False, constrained_layout=True)
-    fig.suptitle(title, fontsize=13, weight="bold")
-    for ax in list(axs.flat)[n:]:
-        ax.axis("off")
-    return fig, list(axs.flat)[:n]
-
-
-def tidy_axis(axis, nbins: int = 5) -> None:
-    """Few ticks, no offset text, scientific notation only for very small/large values."""
-    from matplotlib.ticker import MaxNLocator, ScalarFormatter
-
-    axis.set_major_locator(MaxNLocator(nbins))
-    f = ScalarFormatter(useOffset=False)
-    f.set_powerlimits((-5, 5))
-    axis.set_major_formatter(f)
-
-
-def img_tag(png_b64: str, alt: str) -> str:
-    return f'<img alt="{esc(alt)}" src="data:image/png;base64,{png_b64}">'
-
-
-def figure_html(png_b64: str, alt: str, caption: str | None = None) -> str:
+def figure_html(svg_text: str, alt: str, caption: str | None = None) -> str:
     cap = f"<figcaption>{esc(caption)}</figcaption>" if caption else ""
-    return f"<figure>{img_tag(png_b64, alt)}{cap}</figure>"
+    return f"<figure>{img_tag(svg_text, alt)}{cap}</figure>"
 
 
 class FigureSink:
-    """Collects figures for one report: PNG for the HTML page, and the PDF when asked.
+    """Collects figures for one report: SVG for the HTML page, and the PDF when asked.
 
-    ``add(fig, alt, caption)`` returns the ``<figure>`` HTML and closes the
-    figure after writing it to the PDF (if one is open).
+    ``add(chart, alt, caption)`` returns the ``<figure>`` HTML of a
+    :class:`~thermocal.reports.chart.Chart`; with a PDF open, the same chart is
+    drawn by matplotlib onto a PDF page.
     """
 
     def __init__(self, pdf=None):
         self.pdf = pdf
         self.count = 0
 
-    def add(self, fig, alt: str, caption: str | None = None) -> str:
-        try:
-            png = fig_png(fig)
-            if self.pdf is not None:
-                fig.set_layout_engine("none")     # keep the layout computed for the PNG
+    def add(self, chart: _chart.Chart, alt: str, caption: str | None = None) -> str:
+        if self.pdf is not None:
+            import matplotlib.pyplot as plt
+
+            fig = _chart.to_matplotlib(chart)
+            try:
                 self.pdf.savefig(fig)
-        finally:
-            plt.close(fig)
+            finally:
+                plt.close(fig)
         self.count += 1
-        return figure_html(png, alt, caption)
+        return figure_html(_chart.svg(chart), alt, caption)
 
 
 @contextmanager
@@ -222,6 +193,9 @@ def pdf_pages(path: str | Path | None, title: str) -> Iterator[object]:
     if path is None:
         yield None
         return
+    import matplotlib
+
+    matplotlib.use("Agg")
     from matplotlib.backends.backend_pdf import PdfPages
 
     from thermocal.acquisition.samples import atomic_output
@@ -236,6 +210,8 @@ def text_page(pdf, title: str, lines: Sequence[str]) -> None:
     if pdf is None:
         return
     import textwrap
+
+    import matplotlib.pyplot as plt
 
     wrapped: list[str] = []
     for line in lines:

@@ -16,19 +16,15 @@ heading per method, orientation-independence table) and acquisition quality.
 """
 from __future__ import annotations
 
-import textwrap
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from thermocal.acquisition.samples import write_text_atomic
 
-from thermocal.acquisition.samples import write_text_atomic  # noqa: E402
-
-from .page import (COLORS, CYCLE, FigureSink, badge, esc, fmt, kv_table, no_data,  # noqa: E402
-                   page, pdf_pages, table, text_page)
+from .chart import Chart, Heat, Panel, Rule, Series
+from .page import (COLORS, CYCLE, FigureSink, badge, esc, fmt, kv_table, no_data, page,
+                   pdf_pages, table, text_page)
 
 FORMAT = "thermocal.report.unit"
 SENSOR_TITLES = {"gyro": "Gyroscope", "accel": "Accelerometer", "mag": "Magnetometer"}
@@ -42,145 +38,124 @@ def _a(x) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- figures
-def thermal_figure(sensor: str, th: dict):
+BRANCHES = ("heating", "cooling", "steady")
+FIT_STYLES = (("linear", "--"), ("parabolic", "-"), ("cubic", ":"), ("model", "-"))
+
+
+def _branch_series(d: dict, *, joined: bool, size: float) -> list[Series]:
+    out = []
+    for branch in BRANCHES:
+        b = d.get(branch) or {}
+        if len(b.get("temp_c") or []):
+            kind = "linepoints" if joined and branch != "steady" else "points"
+            out.append(Series(b["temp_c"], b["value"], kind, COLORS[branch], width=.8,
+                              size=size, label=branch if joined else
+                              f"{branch} (binned median)"))
+    return out
+
+
+def thermal_figure(sensor: str, th: dict) -> Chart:
     """Rows = axes; columns: bias vs T (branches + fits), residual, hysteresis."""
     axes_names = list(th.get("axes") or th["per_axis"].keys())
     unit = th.get("unit", "")
-    fig, grid = plt.subplots(len(axes_names), 3, figsize=(12.5, 2.9 * len(axes_names) + 0.6),
-                             squeeze=False, constrained_layout=True)
-    fig.suptitle(f"{SENSOR_TITLES.get(sensor, sensor)}: bias versus unit temperature",
-                 fontsize=13, weight="bold")
-    for row, name in zip(grid, axes_names):
+    panels = []
+    for name in axes_names:
         d = th["per_axis"][name]
-        ax0, ax1, ax2 = row
-        for branch in ("heating", "cooling", "steady"):
-            b = d.get(branch) or {}
-            if len(b.get("temp_c") or []):
-                ax0.plot(b["temp_c"], b["value"], "o", ms=3.5, color=COLORS[branch],
-                         label=f"{branch} (binned median)", alpha=.85)
         chosen = d.get("chosen")
-        for fit_name, style in (("linear", "--"), ("parabolic", "-"), ("cubic", ":"),
-                                ("model", "-")):
+        fits = []
+        for fit_name, dash in FIT_STYLES:
             f = (d.get("fits") or {}).get(fit_name)
             if f and len(f.get("temp_c") or []):
                 label = ("calibration model" if fit_name == "model" else
                          fit_name + (" (chosen)" if fit_name == chosen else ""))
-                ax0.plot(f["temp_c"], f["value"], style, lw=2 if fit_name == chosen else 1.4,
-                         color=COLORS.get(fit_name, "k"), label=label)
-        ax0.set_title(f"{sensor} {name}: bias vs temperature")
-        ax0.set_xlabel("unit temperature (°C)")
-        ax0.set_ylabel(f"bias ({unit})")
-        ax0.legend(fontsize=7.5, loc="best")
-        ax0.grid(alpha=.3)
+                fits.append(Series(f["temp_c"], f["value"], "line",
+                                   COLORS.get(fit_name, "#000000"), label,
+                                   width=2.2 if fit_name == chosen else 1.4, dash=dash))
+        panels.append(Panel(f"{sensor} {name}: bias vs temperature", "unit temperature (°C)",
+                            f"bias ({unit})", _branch_series(d, joined=False, size=5) + fits))
         res = d.get("residual") or {}
-        for branch in ("heating", "cooling", "steady"):
-            b = res.get(branch) or {}
-            if len(b.get("temp_c") or []):
-                ax1.plot(b["temp_c"], b["value"], "o" if branch == "steady" else "o-", ms=3,
-                         lw=.8, color=COLORS[branch], label=branch)
-        ax1.axhline(0, color="k", lw=.7)
-        ax1.set_title(f"{sensor} {name}: residual after compensation "
-                      f"(RMS {fmt(d.get('residual_rms'), 2)} {unit})")
-        ax1.set_xlabel("unit temperature (°C)")
-        ax1.set_ylabel(f"residual ({unit})")
-        ax1.grid(alpha=.3)
-        if ax1.lines[1:]:
-            ax1.legend(fontsize=7.5, loc="best")
+        panels.append(Panel(f"{sensor} {name}: residual after compensation "
+                            f"(RMS {fmt(d.get('residual_rms'), 2)} {unit})",
+                            "unit temperature (°C)", f"residual ({unit})",
+                            _branch_series(res, joined=True, size=4.5), hlines=[Rule(0.0)]))
         hy = d.get("hysteresis") or {}
+        note = None
+        series = []
         if len(hy.get("temp_c") or []):
-            ax2.plot(hy["temp_c"], hy["value"], "s-", ms=3, color=COLORS["parabolic"],
-                     label="heating − cooling")
-            ax2.legend(fontsize=7.5, loc="best")
+            series.append(Series(hy["temp_c"], hy["value"], "linepoints", COLORS["parabolic"],
+                                 "heating − cooling", marker="s", size=4.5))
         else:
-            why = d.get("hysteresis_note") or "no overlap of heating and cooling branches"
-            ax2.text(.5, .5, "hysteresis not available:\n" + "\n".join(textwrap.wrap(why, 30)),
-                     ha="center", va="center", transform=ax2.transAxes, color="#777")
-        ax2.axhline(0, color="k", lw=.7)
-        ax2.set_title(f"{sensor} {name}: hysteresis (max {fmt(d.get('hysteresis_max'), 2)} "
-                      f"{unit})")
-        ax2.set_xlabel("unit temperature (°C)")
-        ax2.set_ylabel(f"heating − cooling ({unit})")
-        ax2.grid(alpha=.3)
-    return fig
+            note = "hysteresis not available: " + (d.get("hysteresis_note") or
+                                                   "no overlap of heating and cooling branches")
+        panels.append(Panel(f"{sensor} {name}: hysteresis (max "
+                            f"{fmt(d.get('hysteresis_max'), 2)} {unit})",
+                            "unit temperature (°C)", f"heating − cooling ({unit})", series,
+                            hlines=[Rule(0.0)], note=note))
+    return Chart(f"{SENSOR_TITLES.get(sensor, sensor)}: bias versus unit temperature", panels)
 
 
-def projections_figure(mag: dict):
+def projections_figure(mag: dict) -> Chart:
     unit = mag.get("unit", "µT")
     samples, ell = mag.get("samples") or {}, mag.get("ellipse") or {}
-    kinds = [k for k in ("raw", "calibrated") if len(samples.get(k) or [])]
-    fig, grid = plt.subplots(len(kinds), 3, figsize=(12.5, 4.1 * len(kinds) + .5),
-                             squeeze=False, constrained_layout=True)
-    fig.suptitle("Magnetometer samples projected on the coordinate planes",
-                 fontsize=13, weight="bold")
-    for row, kind in zip(grid, kinds):
+    panels = []
+    for kind in (k for k in ("raw", "calibrated") if len(samples.get(k) or [])):
         pts = _a(samples[kind])
-        for ax, (plane, i, j) in zip(row, PLANES):
-            ax.plot(pts[:, i], pts[:, j], ".", ms=2, alpha=.45,
-                    color=COLORS["raw" if kind == "raw" else "calibrated"],
-                    label=f"{kind} samples")
+        frame = "mag" if kind == "raw" else "body"
+        for plane, i, j in PLANES:
+            series = [Series(pts[:, i], pts[:, j], "points", COLORS[kind], f"{kind} samples",
+                             size=2.6, alpha=.45)]
             e = (ell.get(kind) or {}).get(plane)
             if e:
-                ax.plot(e[0], e[1], "-", lw=1.8, color=COLORS["fit"],
-                        label="fitted ellipse" if kind == "raw" else "sphere |B| = field")
-            ax.set_aspect("equal", adjustable="datalim")
-            ax.set_title(f"{kind}: {plane} plane")
-            ax.set_xlabel(f"{'mag' if kind == 'raw' else 'body'} {plane[0]} ({unit})")
-            ax.set_ylabel(f"{'mag' if kind == 'raw' else 'body'} {plane[1]} ({unit})")
-            ax.grid(alpha=.3)
-            ax.legend(fontsize=7.5, loc="upper right")
-    return fig
+                series.append(Series(e[0], e[1], "line", COLORS["fit"], "fitted ellipse"
+                                     if kind == "raw" else "sphere |B| = field", width=1.8))
+            panels.append(Panel(f"{kind}: {plane} plane", f"{frame} {plane[0]} ({unit})",
+                                f"{frame} {plane[1]} ({unit})", series, equal=True))
+    return Chart("Magnetometer samples projected on the coordinate planes", panels,
+                 plot_height=300)
 
 
-def coverage_figure(cov: dict):
+def coverage_figure(cov: dict) -> Chart:
     counts = _a(cov["counts"])
-    az, sel = _a(cov["az_edges_deg"]), _a(cov["sin_el_edges"])
-    fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
     shown = np.where(counts > 0, counts, np.nan)
-    mesh = ax.pcolormesh(az, sel, shown.T, cmap="viridis", shading="flat")
-    cb = fig.colorbar(mesh, ax=ax)
-    cb.set_label(f"samples per cell ({cov.get('what', 'samples')})")
-    ax.set_xlabel("azimuth of the field in the body frame (°)")
-    ax.set_ylabel("sin(elevation)  (equal-area)")
-    ax.set_title(f"Direction coverage: {fmt(100 * float(cov.get('fraction', 0)), 3)} % of the "
-                 f"sphere seen (empty cells white)")
-    ax.set_xlim(az[0], az[-1])
-    ax.set_ylim(sel[0], sel[-1])
-    ax.plot([], [], "s", color=plt.get_cmap("viridis")(0.7), label="direction seen")
-    ax.legend(fontsize=8, loc="lower right")
-    return fig
+    az, sel = _a(cov["az_edges_deg"]), _a(cov["sin_el_edges"])
+    heat = Heat(az, sel, shown.tolist(), "viridis",
+                f"samples per cell ({cov.get('what', 'samples')})", label="direction seen")
+    panel = Panel(f"Direction coverage: {fmt(100 * float(cov.get('fraction', 0)), 3)} % of the "
+                  "sphere seen (empty cells white)",
+                  "azimuth of the field in the body frame (°)", "sin(elevation)  (equal-area)",
+                  heat=heat, xticks=list(range(-180, 181, 45)))
+    return Chart("Direction coverage of the field in the body frame", [panel], cols=1,
+                 width=820, plot_height=300)
 
 
-def heading_figure(hd: dict):
+def heading_figure(hd: dict) -> Chart:
     """All methods on top; below, the same without 'raw' (zoomed on the calibrated ones)."""
     methods = [(k, m) for k, m in (hd.get("methods") or {}).items()
                if len(m.get("heading_deg") or [])]
-    fig, axs = plt.subplots(2, 1, figsize=(11, 7.2), sharex=True, constrained_layout=True,
-                            gridspec_kw={"height_ratios": [1, 1]})
-    fig.suptitle(f"Heading error versus heading per calibration method "
-                 f"(reference: {hd.get('reference', '?')})", fontsize=12, weight="bold")
-    for ax, with_raw in zip(axs, (True, False)):
+    panels = []
+    for with_raw in (True, False):
+        series = []
         for k, (name, m) in enumerate(methods):
             if name == "raw" and not with_raw:
                 continue
             color = METHOD_COLORS.get(name) or ("#000000" if name.startswith("calibration")
                                                 else CYCLE[(k + 5) % len(CYCLE)])
-            ax.plot(m["heading_deg"], m["error_deg"], "o", ms=3, alpha=.55, color=color)
+            series.append(Series(m["heading_deg"], m["error_deg"], "points", color,
+                                 f"{name} (RMS {fmt(m.get('rms_deg'), 2)}°)", size=4,
+                                 alpha=.55))
             if len(m.get("curve_heading_deg") or []):
-                ax.plot(m["curve_heading_deg"], m["curve_error_deg"], "-", lw=1.8, color=color)
-            ax.plot([], [], "o-", color=color, label=f"{name} (RMS {fmt(m.get('rms_deg'), 2)}°)")
-        ax.axhline(0, color="k", lw=.7)
-        ax.set_xlim(0, 360)
-        ax.set_xticks(range(0, 361, 45))
-        ax.set_ylabel("heading error (°)")
-        ax.set_title("all methods" if with_raw else "calibrated methods only (zoom)",
-                     fontsize=10)
-        ax.grid(alpha=.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axs[-1].set_xlabel("heading (° clockwise from magnetic north)")
-    return fig
+                series.append(Series(m["curve_heading_deg"], m["curve_error_deg"], "line",
+                                     color, width=1.8))
+        panels.append(Panel("all methods" if with_raw else "calibrated methods only (zoom)",
+                            "heading (° clockwise from magnetic north)", "heading error (°)",
+                            series, hlines=[Rule(0.0)], xlim=(0.0, 360.0),
+                            xticks=list(range(0, 361, 45))))
+    return Chart(f"Heading error versus heading per calibration method "
+                 f"(reference: {hd.get('reference', '?')})", panels, cols=1, sharex=True,
+                 plot_height=230)
 
 
-def acquisition_figure(acq: dict):
+def acquisition_figure(acq: dict) -> Chart:
     s = acq["series"]
     t = _a(s["time_s"])
     starts = [b for b in (s.get("recording_starts_s") or []) if b > 0]
@@ -189,39 +164,33 @@ def acquisition_figure(acq: dict):
         """Lines do not join one recording's end to the next one's start."""
         tt, y = _a(tt), _a(y)
         cut = np.searchsorted(tt, starts)
-        return np.insert(tt, cut, np.nan), np.insert(y, cut, np.nan)
+        return np.insert(tt, cut, np.nan) / scale, np.insert(y, cut, np.nan)
 
     scale, tunit = (60.0, "min") if t.size and t[-1] > 600 else (1.0, "s")
-    rows = [k for k in ("temp_c", "temp_rate_c_per_min", "sample_rate_hz") if len(s.get(k) or [])]
-    fig, axs = plt.subplots(len(rows), 1, figsize=(11, 2.5 * len(rows) + .5), sharex=True,
-                            squeeze=False, constrained_layout=True)
-    fig.suptitle("Acquisition: temperature and rates versus time", fontsize=13, weight="bold")
-    for ax, key in zip(axs[:, 0], rows):
-        if key == "temp_c":
-            x, y = broken(t, s["temp_c"])
-            ax.plot(x / scale, y, color=COLORS["heating"], lw=1.2, label="unit temperature")
-            if len(s.get("chamber_c") or []):
-                x, y = broken(t, s["chamber_c"])
-                ax.plot(x / scale, y, color="#777", lw=1, ls="--", label="chamber / air")
-            ax.set_ylabel("temperature (°C)")
-            ax.set_title("temperature")
-        elif key == "temp_rate_c_per_min":
-            x, y = broken(t, s[key])
-            ax.plot(x / scale, y, color=COLORS["cooling"], lw=1.1, label="dT/dt (smoothed)")
-            ax.axhline(0, color="k", lw=.6)
-            ax.set_ylabel("rate (°C/min)")
-            ax.set_title("temperature rate of change")
-        else:
-            x, y = broken(s.get("sample_rate_time_s") or s["time_s"], s[key])
-            ax.plot(x / scale, y, color=COLORS["linear"], lw=1.1, label="sample rate")
-            ax.set_ylabel("rate (Hz)")
-            ax.set_title("sample rate (dips = dropped frames)")
-        for b in starts:
-            ax.axvline(b / scale, color="#aaa", lw=.8, ls=":")
-        ax.grid(alpha=.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axs[-1, 0].set_xlabel(f"time ({tunit})")
-    return fig
+    marks = [Rule(b / scale, "#aaaaaa", .8, ":") for b in starts]
+    xlim = (float(np.nanmin(t)) / scale, float(np.nanmax(t)) / scale) if t.size else None
+    panels = []
+    if len(s.get("temp_c") or []):
+        series = [Series(*broken(t, s["temp_c"]), "line", COLORS["heating"], "unit temperature",
+                         width=1.3)]
+        if len(s.get("chamber_c") or []):
+            series.append(Series(*broken(t, s["chamber_c"]), "line", "#777777",
+                                 "chamber / air", width=1.1, dash="--"))
+        panels.append(Panel("temperature", f"time ({tunit})", "temperature (°C)", series,
+                            vlines=marks, xlim=xlim))
+    if len(s.get("temp_rate_c_per_min") or []):
+        panels.append(Panel("temperature rate of change", f"time ({tunit})", "rate (°C/min)",
+                            [Series(*broken(t, s["temp_rate_c_per_min"]), "line",
+                                    COLORS["cooling"], "dT/dt (smoothed)", width=1.2)],
+                            hlines=[Rule(0.0, width=.6)], vlines=marks, xlim=xlim))
+    if len(s.get("sample_rate_hz") or []):
+        panels.append(Panel("sample rate (dips = dropped frames)", f"time ({tunit})",
+                            "rate (Hz)",
+                            [Series(*broken(s.get("sample_rate_time_s") or s["time_s"],
+                                            s["sample_rate_hz"]), "line", COLORS["linear"],
+                                    "sample rate", width=1.2)], vlines=marks, xlim=xlim))
+    return Chart("Acquisition: temperature and rates versus time", panels, cols=1, sharex=True,
+                 plot_height=170)
 
 
 # ----------------------------------------------------------------------------- sections

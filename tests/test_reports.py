@@ -6,6 +6,7 @@ the browser tests skip, except on CI (``CI=true``) where they fail.
 """
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
@@ -13,6 +14,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -139,7 +141,12 @@ def assert_self_contained(html: str) -> int:
     assert "@import" not in html and not re.search(r"url\(\s*['\"]?https?:", html)
     assert not re.search(r"<link[^>]+stylesheet", html, re.I)
     srcs = re.findall(r"<img[^>]*\ssrc=\"([^\"]*)\"", html)
-    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert srcs and all(s.startswith("data:image/svg+xml;base64,") for s in srcs)
+    for s in srcs:                        # each figure: one SVG document, nothing it fetches
+        doc = base64.b64decode(s.split(",", 1)[1]).decode("utf-8")
+        assert doc.startswith("<svg ") and doc.endswith("</svg>")
+        ElementTree.fromstring(doc)       # well-formed XML
+        assert not re.search(r"<script|<image|<foreignObject|href=|@import", doc, re.I)
     return len(srcs)
 
 
@@ -152,28 +159,33 @@ UNITLESS_LABELS = {"run", "failure reason", "number of units", "data of run",
                    "calibration of run"}
 
 
-def _audit_figure(fig, where: str) -> list[str]:
-    """Every drawn axes: a title, axis labels with units, a legend when it shows data."""
+def _audit_figure(chart, where: str) -> list[str]:
+    """Every panel drawn: a title, axis labels with units, a legend when it shows data;
+    every coordinate in the SVG finite; the same chart also draws with matplotlib (PDF)."""
+    from thermocal.reports import chart as ch
+
     problems = []
-    suptitle = fig.get_suptitle()
-    for ax in fig.axes:
-        if not ax.axison or ax.get_label() == "<colorbar>":
-            continue
-        tag = f"{where}: axes '{ax.get_title() or '?'}'"
-        if not (ax.get_title() or suptitle):
+    assert isinstance(chart, ch.Chart), f"{where}: FigureSink got {type(chart).__name__}"
+    for k, p in enumerate(chart.panels):
+        tag = f"{where}: panel '{p.title or '?'}'"
+        if not (p.title or chart.title):
             problems.append(f"{tag} has no title")
-        for name, label in (("x", ax.get_xlabel()), ("y", ax.get_ylabel())):
-            if not label and name == "x" and any(a is not ax and a.get_shared_x_axes().joined(a, ax)
-                                                  for a in fig.axes):
+        last_row = k >= len(chart.panels) - chart.cols
+        for name, label in (("x", p.xlabel), ("y", p.ylabel)):
+            if not label and name == "x" and chart.sharex and not last_row:
                 continue                      # shared x axis: labelled on the bottom panel
             if not label:
                 problems.append(f"{tag} has no {name} label")
             elif "(" not in label and label not in UNITLESS_LABELS:
                 problems.append(f"{tag}: {name} label '{label}' states no unit")
-        has_data = any(len(ln.get_xdata()) > 2 for ln in ax.lines) or ax.collections \
-            or ax.images or ax.patches
-        if has_data and ax.get_legend() is None:
+        if p.has_data() and not p.legend():
             problems.append(f"{tag} shows data without a legend")
+        for s in p.series:
+            if len(s.x) != len(s.y) + (1 if s.kind == "bars" else 0):
+                problems.append(f"{tag}: series '{s.label}' has {len(s.x)} x, {len(s.y)} y")
+    text = ch.svg(chart)
+    if re.search(r"nan|inf", re.sub(r"<text[^>]*>[^<]*</text>", "", text), re.I):
+        problems.append(f"{where}: SVG has a non-finite coordinate")
     return problems
 
 
@@ -185,9 +197,9 @@ def figure_audit():
     problems: list[str] = []
     orig = page.FigureSink.add
 
-    def add(self, fig, alt, caption=None):
-        problems.extend(_audit_figure(fig, alt))
-        return orig(self, fig, alt, caption)
+    def add(self, chart, alt, caption=None):
+        problems.extend(_audit_figure(chart, alt))
+        return orig(self, chart, alt, caption)
 
     mp = pytest.MonkeyPatch()
     mp.setattr(page.FigureSink, "add", add)
