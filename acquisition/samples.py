@@ -611,10 +611,15 @@ def check_lookalike_columns(df: pd.DataFrame, source: str) -> None:
     m = lookalike_mapping(df.columns)
     if not m:
         return
+    from .sensor import _named_time_unit
+
     flow = ", ".join(f"{k}: {v}" for k, v in m.items())
+    unit = next((u for k, v in m.items() if v == "time_s" for u in (_named_time_unit(k),) if u),
+                None)
+    also = f" and 'time_unit: {unit}'" if unit else ""
     raise SampleError(f"{source}: columns {', '.join(m)} look like sensor columns but are not "
                       f"the contract's names; rename them or pass --sensor FILE with "
-                      f"'columns: {{{flow}}}' (docs/field-calibration.md)")
+                      f"'columns: {{{flow}}}'{also} (docs/field-calibration.md)")
 
 
 def check_plausible_time(t: np.ndarray, source: str) -> None:

@@ -153,6 +153,13 @@ def parse_sensor(data: dict, source: str = "sensor description") -> SensorDescri
     if tu not in _TIME_UNITS:
         raise _bad(source, "time_unit", f"'{tu}' unknown; use {', '.join(_TIME_UNITS)}")
     sd.time_unit = tu
+    said = next((u for src, dst in sd.columns.items() if dst == "time_s"
+                 for u in (_named_time_unit(src),) if u and u != tu), None)
+    if said and "time_unit" not in data:
+        src = next(k for k, v in sd.columns.items() if v == "time_s")
+        raise _bad(source, f"columns.{src}", f"maps a column whose name says {said} onto time_s "
+                   f"(seconds) without time_unit; add 'time_unit: {said}' (or "
+                   "'time_unit: s' if it really holds seconds)")
     if data.get("axis_map") is not None:
         am = str(data["axis_map"]).upper().replace(" ", "").replace(",", "")
         if not _AXIS_RE.match(am) or len({c for c in am if c in "XYZ"}) != 3:
@@ -161,6 +168,18 @@ def parse_sensor(data: dict, source: str = "sensor description") -> SensorDescri
         sd.axis_map = am
     sd.shots = bool(data.get("shots", False))
     return sd
+
+
+def _named_time_unit(name: str) -> str | None:
+    """The time unit a column's name states (``time_ms``, ``t [us]``, ``timestamp_ns``,
+    ``millis``), or None."""
+    n = re.sub(r"[^a-zµ]", "", str(name).lower())
+    for unit, ends in (("ms", ("ms", "msec", "millis", "milliseconds")),
+                       ("us", ("us", "µs", "usec", "micros", "microseconds")),
+                       ("ns", ("ns", "nsec", "nanos", "nanoseconds"))):
+        if n.endswith(ends):
+            return unit
+    return None
 
 
 def load_sensor(path: str | Path) -> SensorDescription:

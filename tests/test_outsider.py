@@ -193,3 +193,26 @@ def test_an_interrupted_flight_log_ingest_leaves_no_folder(tmp_path, sim_unit, m
     with pytest.raises(KeyboardInterrupt):
         logs.ingest_flight_log(tmp_path / "f.ulg", tmp_path / "in")
     assert list((tmp_path / "in").iterdir()) == []
+
+
+def test_a_time_column_named_in_ms_needs_time_unit(sweep, tmp_path, capsys):
+    """'time_ms: time_s' (the mapping the look-alike message suggested) without time_unit
+    read a 5 Hz recording's milliseconds as seconds (0.005 Hz passes as plausible only
+    below 0.01 Hz; a 10-100 Hz logger in ms is not caught at all) and fitted a different
+    thermal lag with exit 0."""
+    d = sweep[["time_s", "unit_id", "temp_c", "gyro_x", "gyro_y", "gyro_z"]].copy()
+    d["time_s"] = np.round(d["time_s"] * 1000).astype(int)
+    d = d.rename(columns={"time_s": "time_ms", "temp_c": "temp"})
+    f = tmp_path / "ms.csv"
+    d.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "x.json"], capsys)
+    assert rc == 2 and "time_ms: time_s}' and 'time_unit: ms'" in err
+    sensor = tmp_path / "s.yaml"
+    sensor.write_text("columns: {time_ms: time_s, temp: temp_c}\n")
+    rc, out, err = _cli(["fit", f, "--sensor", sensor, "-o", tmp_path / "x.json"], capsys)
+    assert rc == 2 and not (tmp_path / "x.json").exists()
+    line, = err.strip().splitlines()
+    assert "s.yaml: 'columns.time_ms'" in line and "time_unit: ms" in line
+    sensor.write_text("columns: {time_ms: time_s, temp: temp_c}\ntime_unit: ms\n")
+    rc, out, err = _cli(["fit", f, "--sensor", sensor, "-o", tmp_path / "x.json"], capsys)
+    assert rc == 0, err
