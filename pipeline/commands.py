@@ -248,6 +248,7 @@ def cmd_apply(args) -> int:
         df = read_samples(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
                           fmt=args.format)
     _print_read_notes(df, args.samples)
+    _check_read_like_fit(cal, df, args.samples, args.calibration)
     ids = set(df["unit_id"].unique())
     if ids != {cal.unit_id} and not args.any_unit:
         raise ValueError(f"{args.samples}: unit {', '.join(sorted(ids))} but calibration is for "
@@ -266,6 +267,25 @@ def cmd_apply(args) -> int:
         write_samples(out, args.output)
     print(f"{args.output}: {len(out)} samples, calibrated {', '.join(summary['calibrated'])}")
     return 0
+
+
+def _check_read_like_fit(cal, df, samples, calibration) -> None:
+    """The samples must be scaled as the fit's recordings were (a raw-count file applied
+    without the fit's --sensor would be corrected in the wrong unit, silently)."""
+    from thermocal.acquisition.samples import SENSOR_ATTR, SENSORS
+
+    fitted = cal.provenance.get("input") or {}
+    was, now = fitted.get("scale") or {}, (df.attrs.get(SENSOR_ATTR) or {}).get("scale") or {}
+    for g in sorted(set(was) | set(now)):
+        cols = ["temp_c"] if g == "temp" else SENSORS.get(g, [])
+        if was.get(g) != now.get(g) and all(c in df.columns for c in cols):
+            def say(v):
+                return "no scale (values as in the file)" if v is None else f"scale {v}"
+            raise ValueError(
+                f"{samples}: {g} read with {say(now.get(g))}, but {calibration} was fitted "
+                f"from samples read with {say(was.get(g))} (sensor description "
+                f"{fitted.get('description', '(none)')}); read them the same way: pass the "
+                "fit's --sensor FILE")
 
 
 def unit_recordings(raw_dir: Path) -> dict[str, list[Path]]:

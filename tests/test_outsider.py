@@ -216,3 +216,26 @@ def test_a_time_column_named_in_ms_needs_time_unit(sweep, tmp_path, capsys):
     sensor.write_text("columns: {time_ms: time_s, temp: temp_c}\ntime_unit: ms\n")
     rc, out, err = _cli(["fit", f, "--sensor", sensor, "-o", tmp_path / "x.json"], capsys)
     assert rc == 0, err
+
+
+def test_apply_refuses_samples_read_unlike_the_fit(real_data, tmp_path, capsys):
+    """'fit mag_out.txt --sensor s.yaml' (0.15 µT/LSB) then 'apply cal mag_out.txt' without
+    the --sensor wrote a 'calibrated' field of ~360 µT (counts × the µT matrix), exit 0."""
+    mag = real_data / "mag_counts" / "mag_out.txt"
+    s = tmp_path / "s.yaml"
+    s.write_text("scale: {mag: 0.15 uT/LSB}\n")
+    cal = tmp_path / "cal.json"
+    assert _cli(["fit", mag, "--sensor", s, "-o", cal], capsys)[0] in (0, 4)
+    rc, out, err = _cli(["apply", cal, mag, "-o", tmp_path / "a.parquet"], capsys)
+    assert rc == 2 and not (tmp_path / "a.parquet").exists()
+    line = err.strip().splitlines()[-1]
+    assert "mag" in line and "0.15" in line and "--sensor" in line and "s.yaml" in line, line
+    rc, out, err = _cli(["apply", cal, mag, "--sensor", s, "-o", tmp_path / "a.parquet"], capsys)
+    assert rc == 0, err
+    b = pd.read_parquet(tmp_path / "a.parquet")[["mag_x", "mag_y", "mag_z"]].to_numpy()
+    assert 15 < np.median(np.linalg.norm(b, axis=1)) < 80      # µT, not counts
+    ingested = tmp_path / "raw"                 # ingested with it: the scale travels along
+    assert _cli(["ingest", mag, "--sensor", s, "-o", ingested], capsys)[0] == 0
+    rec, = ingested.glob("*/*.parquet")
+    rc, out, err = _cli(["apply", cal, rec, "-o", tmp_path / "b.parquet"], capsys)
+    assert rc == 0, err
