@@ -547,10 +547,12 @@ def _generator(doc: dict) -> str:
 
 
 # firmware the parameter files are written for (stated in their headers)
-PX4_VALID = ("PX4 v1.14 or later (TC_M* magnetometer thermal compensation, CAL_*_ID "
-             "matching by device id); for v1.11-v1.13 drop the TC_M* lines")
-AP_VALID = ("ArduPilot 4.1 or later (INS_TCALn with the fixed 35 degC reference, "
-            "AP_InertialSensor_tempcal.cpp)")
+PX4_VALID = ("PX4 v1.15 or later (TC_M* magnetometer thermal compensation, PX4 PR #20288, "
+             "first released in v1.15; CAL_*_ID matching by device id); for v1.11-v1.14 drop "
+             "the TC_M* lines")
+AP_VALID = ("ArduPilot 4.1 or later whose AP_InertialSensor_tempcal.cpp applies INS_TCALn "
+            "about the fixed 35 degC reference (TEMP_REFERENCE; the first INS_TCAL code "
+            "referenced (TMIN+TMAX)/2)")
 NO_ID_LINE = ("# WARNING: device ids unknown (--no-device-id): {who} will apply NONE of these "
               "values until {names} are set to the sensors' device ids")
 

@@ -169,7 +169,7 @@ def test_device_id_change_is_two_boards(tmp_path):
 
 # ============================================================================ the whole chain
 def _px4_firmware(params: dict, sensor: str, device_id: int, raw, temp_c):
-    """PX4's arithmetic, re-implemented from the sources (v1.14):
+    """PX4's arithmetic, re-implemented from the sources (v1.15):
     TemperatureCompensation::calc_thermal_offsets_3D (clamp to TMIN/TMAX, cubic in
     T - TREF) for the TC_<X>n slot whose _ID matches the sensor's device_id (no match: no
     thermal offset), then sensor_calibration Gyroscope::Correct (x - thermal - offset),
@@ -296,7 +296,7 @@ def test_px4_export_ids_and_firmware_round_trip(chain):
     assert p["TC_M0_ID"] == ids["mag"] and p["CAL_MAG0_ID"] == ids["mag"]
     assert p["CAL_GYRO0_ID"] == ids["gyro"] and p["CAL_ACC0_ID"] == ids["accel"]
     assert p["CAL_MAG0_ROT"] == -1                      # internal magnetometer
-    assert "v1.14" in text and "device ids unknown" not in text
+    assert "PX4 v1.15 or later" in text and "device ids unknown" not in text
     err = _stated(text)
     s, T, ours = _check_imu(tmp, err, lambda sensor, raw, T: _px4_firmware(
         p, sensor, ids[sensor], raw, T))
@@ -453,3 +453,89 @@ def test_dataflash_chain_ardupilot_ids_and_firmware_round_trip(ap_chain):
     # ArduPilot ids are not PX4 ids: the PX4 file of this unit has none
     px4 = (tmp / "exp" / "firmware" / "APU-3" / "APU-3.px4.params").read_text()
     assert "ArduPilot ids from ArduPilot log sweep.bin are not valid here" in px4
+
+
+def _dfreader_messages(path, types):
+    """pymavlink's DFReader on ``path``: {type: [message dicts]} in log order."""
+    import contextlib
+    import io
+
+    from pymavlink import DFReader
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        r = DFReader.DFReader_binary(str(path), zero_time_base=False)
+        out = {t: [] for t in types}
+        while True:
+            m = r.recv_match(type=list(types))
+            if m is None:
+                break
+            out[m.get_type()].append(m.to_dict())
+    return out, sorted(r.name_to_id)
+
+
+@pytest.mark.parametrize("damage", ["none", "corrupt", "truncated"])
+def test_dataflash_walk_gives_what_dfreader_gives(tmp_path, damage):
+    """The vectorised DataFlash walk against pymavlink's DFReader on the same file:
+    every IMU / MAG field of every message, every PARM and MSG, the message types."""
+    from thermocal.acquisition.logs.dataflash import BULK, read_messages
+    from thermocal.acquisition.sim.fc_logs import write_dataflash
+    df, _ = simulate_unit({"unit_id": "AP-1", "duration_s": 40.0, "rate_hz": 50.0}, seed=5)
+    p = write_dataflash(tmp_path / "x.bin", df, params=AP_ACTIVE, mag_every=2,
+                        parm_changes=[(20.0, "INS_GYROFFS_X", 0.5)],
+                        truncate_bytes=30 if damage == "truncated" else 0)
+    if damage == "corrupt":
+        raw = bytearray(p.read_bytes())
+        raw[len(raw) // 3:len(raw) // 3 + 40] = b"\xa3" * 40      # header-like garbage
+        p.write_bytes(bytes(raw))
+    ref, names = _dfreader_messages(p, ("IMU", "MAG", "PARM", "MSG"))
+    w = read_messages(p)
+    assert sorted(f.name for f in w.formats.values()) == names
+    for name, cols in BULK.items():
+        got = w.bulk(name)
+        want = ref[name]
+        assert sum(len(c["TimeUS"]) for c in got.values()) == len(want) > 100
+        for inst, c in got.items():
+            mine = [m for m in want if m["I"] == inst]
+            for col in cols:
+                if col in c:
+                    np.testing.assert_array_equal(c[col], [m[col] for m in mine], err_msg=col)
+    for name in ("PARM", "MSG"):
+        assert [{k: v for k, v in m.items() if k != "mavpackettype"} for m in ref[name]] == \
+            w.parsed[name]
+    if damage == "none":
+        assert not w.skips and w.cut is None and w.last_end == p.stat().st_size
+    elif damage == "corrupt":
+        assert len(w.skips) == 1 and w.cut is None
+        assert "corrupt" in read_flight_log(p).stopped_at
+    else:
+        assert w.cut is not None and "truncated" in read_flight_log(p).reason
+
+
+@pytest.mark.parametrize("kind", ["ulog", "dataflash"])
+def test_chunked_ingest_gives_the_whole_table(tmp_path, kind):
+    """Written chunk by chunk (here 1000 rows a chunk, the mag interpolated across chunk
+    edges, ArduPilot's corrections undone per chunk) the Parquet file holds exactly the
+    table built in one piece, one row group per chunk."""
+    import pyarrow.parquet as pq
+
+    from thermocal.acquisition.logs import plan_samples, write_samples_chunks
+    from thermocal.acquisition.sim.fc_logs import write_dataflash
+    df, _ = simulate_unit({"unit_id": "C-1", "duration_s": 120.0, "rate_hz": 50.0}, seed=6)
+    p = (write_ulog(tmp_path / "c.ulg", df, mag_every=3) if kind == "ulog" else
+         write_dataflash(tmp_path / "c.bin", df, params=AP_ACTIVE, mag_every=3))
+    log = read_flight_log(p)
+    whole, meta = log_to_samples(log)
+    f, rows = write_samples_chunks(plan_samples(log), tmp_path / "c.parquet", rows=1000)
+    assert rows == len(whole) and pq.ParquetFile(f).num_row_groups == -(-len(whole) // 1000)
+    pd.testing.assert_frame_equal(read_samples(f), whole)
+    assert read_source(f) == meta and "interpolated" in meta["time_alignment"]["sensors"]["mag"]
+
+
+def test_invalid_reading_is_one_line_naming_column_and_time(tmp_path, capsys):
+    df, _ = simulate_unit({"unit_id": "N-1", "duration_s": 60.0, "rate_hz": 50.0}, seed=7)
+    df.loc[1500, "gyro_y"] = np.nan
+    p = write_ulog(tmp_path / "nan.ulg", df)
+    assert main(["ingest", str(p), "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "column 'gyro_y' has NaN or inf at log time 30.000 s (1 such " \
+        "rows between 0.0 and 60.0 s)" in err[0]
+    assert not list((tmp_path / "o").rglob("*.parquet"))

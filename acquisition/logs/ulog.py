@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import contextlib
 import io
-import mmap
 import re
-from array import array
 from pathlib import Path
 
 import numpy as np
 
-from . import READERS, FlightLog, LogError, SensorStream
+from . import (READERS, Columns, FileWindow, FlightLog, LogError, SensorStream, as_int64,
+               scaled)
 
 RAW_TOPICS = {"gyro": "sensor_gyro", "accel": "sensor_accel", "mag": "sensor_mag"}
 CORRECTED_TOPICS = ("sensor_combined", "vehicle_imu", "vehicle_angular_velocity",
@@ -61,7 +60,14 @@ class _Dropout:
 
 # message types of a ULog (PX4 docs, "ULog File Format")
 _KNOWN_TYPES = frozenset(b"BFIMPQALCSROD")
-_CHUNK = 65536
+WINDOW = 1 << 21           # bytes of the file scanned at a time (cache-sized, reused buffers)
+# the fields of a sensor topic that a SensorStream needs (x y z and the vector fields are
+# gathered as one (n, 3) block each)
+KEEP_FIELDS = ("timestamp", "timestamp_sample", "device_id", "temperature", "is_external",
+               "accelerometer_timestamp_relative", "temperature_accel")
+VECTORS = {"xyz": ("x", "y", "z"), "gyro_rad": tuple(f"gyro_rad[{k}]" for k in range(3)),
+           "accelerometer_m_s2": tuple(f"accelerometer_m_s2[{k}]" for k in range(3)),
+           "magnetometer_ga": tuple(f"magnetometer_ga[{k}]" for k in range(3))}
 
 
 def _header(path: Path):
@@ -77,130 +83,201 @@ def _header(path: Path):
                        "file") from None
 
 
-def _read_data(path: Path, head, wanted: set[str]):
-    """The data section: pyulog's message definitions, numpy for the bulk.
-
-    Walks the message headers once (3 bytes each, over a memory map), parses
-    the subscriptions with pyulog's ``_MessageAddLogged`` (its record dtypes)
-    and gathers the data messages of the ``wanted`` topics into those dtypes.
-    Returns (data_list, topics, dropouts, complete, stopped_at, reason), or
-    None when the file needs pyulog's resynchronising parser (corrupt bytes).
-    """
-    from pyulog import ULog
-
-    size = path.stat().st_size
-    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-        buf = np.frombuffer(mm, np.uint8)
-        cand, run_end, link = _data_runs(buf)
-        pos = 16
-        dpos = array("q")
-        runs: list[tuple[int, int]] = []          # [i, j] index ranges of cand, verified
-        subs: dict[int, object] = {}
-        dropouts = []
-        cut = None
-        while pos + 3 <= size:
-            i = int(np.searchsorted(cand, pos))
-            if i < len(cand) and cand[i] == pos:   # a verified chain of data messages
-                j = int(run_end[i])
-                runs.append((i, j))
-                nxt = int(link[j])
-                end = int(cand[j]) + 3 + (mm[cand[j]] | (mm[cand[j] + 1] << 8))
-                if end > size:
-                    runs[-1] = (i, j - 1) if j > i else None
-                    if runs[-1] is None:
-                        runs.pop()
-                    cut = int(cand[j])
-                    break
-                pos = end if nxt < 0 else int(cand[nxt])
-                continue
-            typ = mm[pos + 2]
-            end = pos + 3 + (mm[pos] | (mm[pos + 1] << 8))
-            if end > size:
-                cut = pos
-                break
-            if typ == 68:                                    # 'D' not in a chain
-                dpos.append(pos)
-            elif typ == 65:                                  # 'A' subscription
-                hdr = ULog._MessageHeader()
-                hdr.initialize(mm[pos:pos + 3])
-                try:
-                    a = ULog._MessageAddLogged(mm[pos + 3:end], hdr, head.message_formats)
-                except Exception:
-                    del buf, cand, run_end, link
-                    return None
-                subs[a.msg_id] = a
-            elif typ == 79:                                  # 'O' dropout
-                dropouts.append(_Dropout(mm[pos + 3] | (mm[pos + 4] << 8)))
-            elif typ not in _KNOWN_TYPES:
-                del buf, cand, run_end, link
-                return None
-            pos = end
-        parts = [cand[i:j + 1] for i, j in runs] + [np.frombuffer(dpos, np.int64)]
-        positions = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-        del cand, run_end, link, parts
-        ids = buf[positions + 3].astype(np.int32) | (buf[positions + 4].astype(np.int32) << 8)
-        data_list = []
-        last_us = 0
-        for mid, a in sorted(subs.items()):
-            if a.message_name not in wanted:
-                continue
-            rec = gather_records(buf, positions[ids == mid] + 5, a.dtype)
-            data = {n: rec[n] for n in a.dtype.names}
-            if len(rec) and "timestamp" in data:
-                last_us = max(last_us, int(data["timestamp"][-1]))
-            data_list.append(_Data(a.message_name, a.multi_id, data))
-        del buf, ids
-    topics = sorted({a.message_name for a in subs.values()})
-    if cut is None and pos == size:
-        return data_list, topics, dropouts, True, None, None
-    t = (last_us - head.start_timestamp) / 1e6 if last_us else 0.0
-    return (data_list, topics, dropouts, False,
-            f"byte {cut if cut is not None else pos} of {size} (log time {t:.3f} s)",
-            "file truncated: the last message is incomplete (everything before it is kept)")
-
-
-def gather_records(buf: np.ndarray, starts: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """Records of ``dtype`` starting at byte offsets ``starts`` of ``buf`` (uint8): one
-    row copy each, through an overlapping strided view of the buffer."""
-    k = dtype.itemsize
-    starts = starts[starts + k <= len(buf)]
-    rows = np.lib.stride_tricks.as_strided(buf, shape=(max(len(buf) - k + 1, 0), k),
-                                           strides=(1, 1), writeable=False)
-    out = np.empty(len(starts), dtype)
-    raw = out.view(np.uint8).reshape(len(starts), k)
-    for i in range(0, len(starts), _CHUNK):
-        raw[i:i + _CHUNK] = rows[starts[i:i + _CHUNK]]
+def _fields(dtype: np.dtype) -> list[tuple[str, int, np.dtype]]:
+    """(name, byte offset, dtype) of the fields of a topic record the reader keeps;
+    ``timestamp`` only where there is no ``timestamp_sample``."""
+    names = dtype.names
+    out = []
+    for name in KEEP_FIELDS:
+        if name in names and not (name == "timestamp" and "timestamp_sample" in names):
+            out.append((name, dtype.fields[name][1], dtype.fields[name][0]))
+    for vec, parts in VECTORS.items():
+        if all(p in names for p in parts):
+            offs = [dtype.fields[p][1] for p in parts]
+            dt = dtype.fields[parts[0]][0]
+            if all(dtype.fields[p][0] == dt for p in parts) and \
+                    offs == [offs[0] + k * dt.itemsize for k in range(3)]:
+                out.append((vec, offs[0], np.dtype((dt, 3))))
+            else:
+                out += [(p, dtype.fields[p][1], dtype.fields[p][0]) for p in parts]
     return out
 
 
-def _data_runs(buf: np.ndarray):
-    """Candidate data-message starts and their verified chains, vectorised.
+class _Walker:
+    """The data section of a ULog, walked message by message without a Python step per
+    message.
 
-    A candidate is a position whose type byte is 'D' with a plausible size; its
-    successor is ``p + 3 + size``.  Where the successor is the next candidate the
-    two are chained; ``run_end[i]`` is the last index of the chain through ``i``
-    and ``link[j]`` the candidate its successor is, skipping stray candidates
-    (payload bytes that look like a header), or -1.  The reader only enters a chain
-    at a position it reached by walking, so every message it takes is exact; the
-    chains only let it skip the per-message Python step.
+    In each window of the file (:class:`FileWindow`) the candidate data messages
+    (type byte 'D', a subscribed msg_id, the size that msg_id's data messages have)
+    are found with numpy and chained where each one's end is the next one's start;
+    the walk steps in Python only where a chain breaks (other message types, the
+    first data message of a subscription, a candidate that is payload bytes of
+    another message), so every message taken is one the walk reached: nothing is
+    guessed.  Subscriptions are parsed with pyulog's ``_MessageAddLogged`` (its
+    record layouts); the fields the samples need are gathered from the window with
+    one strided view per field.
     """
-    n = len(buf)
-    cand = np.flatnonzero(buf[2:n - 2] == 0x44).astype(np.int64)
-    size = buf[cand].astype(np.int64) | (buf[cand + 1].astype(np.int64) << 8)
-    ok = (size >= 3) & (size < 4096)
-    cand, size = cand[ok], size[ok]
-    succ = cand + 3 + size
-    li = np.searchsorted(cand, succ)
-    inside = li < len(cand)
-    hit = np.zeros(len(cand), bool)
-    hit[inside] = cand[li[inside]] == succ[inside]
-    link = np.where(hit, li, -1)
-    simple = hit & (li == np.arange(len(cand)) + 1)
-    # run_end[i]: the first index at or after i whose link is not simple
-    stops = np.flatnonzero(~simple)
-    run_end = stops[np.searchsorted(stops, np.arange(len(cand)))] if len(stops) else \
-        np.full(len(cand), len(cand) - 1)
-    return cand, run_end, link
+
+    def __init__(self, f, size: int, head, wanted: set[str]):
+        self.size, self.head, self.wanted = size, head, wanted
+        self.win = FileWindow(f, size, WINDOW, 65536 + 8)
+        self.subs: dict[int, object] = {}
+        self.dsize = np.full(65536, -1, np.int64)   # subscribed msg_id -> its data size
+        self.fields: dict[int, list] = {}           # wanted msg_id -> [(name, offset, dtype)]
+        self.columns: dict[int, Columns] = {}
+        self.dropouts: list = []
+        self.last_us = 0
+        self.cut = None
+        self._cmp = np.empty(WINDOW, bool)
+
+    def _candidates(self, a: int, b: int):
+        """Chained candidate data messages starting in [a, b): (cand, end, run_end), file
+        offsets."""
+        w = self.win
+        hi = min(b + 2, self.size - 3) - w.base   # type byte at p + 2, msg_id up to p + 4
+        lo = a + 2 - w.base
+        if hi <= lo:
+            z = np.zeros(0, np.int64)
+            return z, z, z
+        m = np.equal(w.buf[lo:hi], 0x44, out=self._cmp[:hi - lo])
+        rel = np.flatnonzero(m) + (lo - 2)
+        size = w.u16[rel]
+        # a subscribed msg_id with the size its data messages have (learnt from the first
+        # one, which the walk steps to)
+        ok = size == self.dsize[w.u16[rel + 3]]
+        cand = rel[ok] + w.base
+        end = cand + 3 + size[ok]
+        nxt = np.zeros(len(cand), bool)            # chained: the next starts where this ends
+        if len(cand) > 1:
+            nxt[:-1] = cand[1:] == end[:-1]
+        stops = np.flatnonzero(~nxt)
+        run_end = stops[np.searchsorted(stops, np.arange(len(cand)))]
+        return cand, end, run_end
+
+    def _step(self, pos: int):
+        """One message the chains did not cover: parse it.  Returns its end, -1 for the
+        first data message of a subscription (taken; the candidates are found again),
+        or None (cut at the end of the file); raises _Resync for bytes only pyulog can
+        read."""
+        buf, r = self.win.buf, pos - self.win.base
+        typ = int(buf[r + 2])
+        end = pos + 3 + int(self.win.u16[r])
+        if end > self.size:
+            self.cut = pos
+            return None
+        if typ == 68:                                      # 'D' outside a chain
+            if end - pos - 3 < 2:
+                _resync()
+            mid = int(self.win.u16[r + 3])
+            if mid in self.subs:
+                if self.dsize[mid] >= 0 or end - pos - 5 < self.subs[mid].dtype.itemsize:
+                    _resync()    # sizes vary, or short of the format: pyulog decides
+                self.dsize[mid] = end - pos - 3
+                return -1
+        elif typ == 65:                                    # 'A' subscription
+            from pyulog import ULog
+
+            raw = bytes(buf[r:r + end - pos])
+            hdr = ULog._MessageHeader()
+            hdr.initialize(raw[:3])
+            try:
+                a = ULog._MessageAddLogged(raw[3:], hdr, self.head.message_formats)
+            except Exception:
+                _resync()
+            self.subs[a.msg_id] = a
+            if a.message_name in self.wanted:
+                self.fields[a.msg_id] = _fields(a.dtype)
+        elif typ == 79:                                    # 'O' dropout
+            self.dropouts.append(_Dropout(int(self.win.u16[r + 3])))
+        elif typ not in _KNOWN_TYPES:
+            _resync()
+        return end
+
+    def _take(self, positions: np.ndarray) -> None:
+        """Gather the kept fields of the data messages at ``positions`` (file offsets)."""
+        if not len(positions) or not self.fields:
+            return
+        w = self.win
+        rel = positions - w.base
+        ids = w.u16[rel + 3]
+        for mid, fields in self.fields.items():
+            p = rel[ids == mid]
+            if not len(p):
+                continue
+            if mid not in self.columns:
+                self.columns[mid] = Columns([(n, dt) for n, _, dt in fields],
+                                            self.size // (int(self.dsize[mid]) + 3) + 1)
+            p = p + 5
+            self.columns[mid].append({n: w.view(dt)[p + off] for n, off, dt in fields})
+            a = self.subs[mid]
+            if a.timestamp_idx >= 0:
+                self.last_us = max(self.last_us, int(w.view(np.dtype("<u8"))[
+                    int(p[-1]) + a.timestamp_offset]))
+
+    def run(self, pos: int = 16) -> int:
+        size = self.size
+        while pos + 3 <= size and self.cut is None:
+            b = self.win.load(pos)
+            cand, end, run_end = self._candidates(pos, b)
+            taken = []
+            while pos < b and pos + 3 <= size:
+                i = int(np.searchsorted(cand, pos))
+                if i < len(cand) and cand[i] == pos:       # a chain of data messages
+                    j = int(run_end[i])
+                    if end[j] > size:                       # the last one is cut
+                        taken.append(cand[i:j])
+                        self.cut = int(cand[j])
+                        break
+                    taken.append(cand[i:j + 1])
+                    pos = int(end[j])
+                    continue
+                nxt = self._step(pos)
+                if nxt is None:
+                    break
+                if nxt == -1:          # data of a msg_id newly known: new candidates
+                    taken.append(np.array([pos], np.int64))
+                    pos += 3 + int(self.win.u16[pos - self.win.base])
+                    break
+                pos = nxt
+            if taken:
+                self._take(np.concatenate(taken))
+        self.win.close()
+        return int(pos)
+
+    def data(self) -> list:
+        return [_Data(self.subs[mid].message_name, self.subs[mid].multi_id, c.result())
+                for mid, c in sorted(self.columns.items())]
+
+
+class _Resync(Exception):
+    """The data section needs pyulog's resynchronising parser."""
+
+
+def _resync():
+    raise _Resync
+
+
+def _read_data(path: Path, head, wanted: set[str]):
+    """The data section read by :class:`_Walker`.  Returns (data_list, topics, dropouts,
+    complete, stopped_at, reason), or None when the file needs pyulog's
+    resynchronising parser (corrupt bytes)."""
+    size = path.stat().st_size
+    with open(path, "rb", buffering=0) as f:
+        w = _Walker(f, size, head, wanted)
+        try:
+            pos = w.run()
+        except _Resync:
+            return None
+        finally:
+            w.win.close()
+    data_list = w.data()
+    topics = sorted({a.message_name for a in w.subs.values()})
+    if w.cut is None and pos == size:
+        return data_list, topics, w.dropouts, True, None, None
+    t = (w.last_us - head.start_timestamp) / 1e6 if w.last_us else 0.0
+    return (data_list, topics, w.dropouts, False,
+            f"byte {w.cut if w.cut is not None else pos} of {size} (log time {t:.3f} s)",
+            "file truncated: the last message is incomplete (everything before it is kept)")
 
 
 def _read_pyulog(path: Path, wanted: set[str]):
@@ -220,39 +297,45 @@ def _read_pyulog(path: Path, wanted: set[str]):
             "lost, the rest is kept)" if bad else None)
 
 
+def _vector(data: dict, vec: str) -> np.ndarray:
+    """The (n, 3) block ``vec`` (gathered as one, or stacked from pyulog's columns)."""
+    if vec in data:
+        return data[vec]
+    return np.stack([data[c] for c in VECTORS[vec]], axis=1)
+
+
 def _stream(d, sensor: str, t0: int, corrected: bool) -> SensorStream | None:
     data = d.data
     ts_field = "timestamp_sample" if "timestamp_sample" in data else "timestamp"
-    t = data[ts_field].astype(np.int64)
+    t = as_int64(data[ts_field])
     if not len(t):
         return None
+    has_xyz = "xyz" in data or "x" in data
     if sensor == "mag":
-        cols = ["x", "y", "z"] if "x" in data else [f"magnetometer_ga[{k}]" for k in range(3)]
-        xyz = np.stack([data[c] for c in cols], axis=1).astype(np.float64) * GAUSS_TO_UT
-    elif "x" in data:
-        xyz = np.stack([data[c] for c in ("x", "y", "z")], axis=1).astype(np.float64)
+        values = scaled(_vector(data, "xyz" if has_xyz else "magnetometer_ga"), GAUSS_TO_UT)
+    elif has_xyz:
+        values = scaled(_vector(data, "xyz"))
     else:
-        key = "gyro_rad" if sensor == "gyro" else "accelerometer_m_s2"
-        xyz = np.stack([data[f"{key}[{k}]"] for k in range(3)], axis=1).astype(np.float64)
+        values = scaled(_vector(data, "gyro_rad" if sensor == "gyro" else "accelerometer_m_s2"))
         if sensor == "accel" and "accelerometer_timestamp_relative" in data:
             t = t + data["accelerometer_timestamp_relative"].astype(np.int64)
-    temp = (data["temperature"].astype(np.float64) if "temperature" in data
-            else np.full(len(t), np.nan))
+    temp = data["temperature"] if "temperature" in data else np.full(len(t), np.nan)
     notes = []
     dev = None
     if "device_id" in data:
-        ids = np.unique(data["device_id"])
-        dev = int(data["device_id"][0])
-        if len(ids) > 1:
-            change = int(np.argmax(data["device_id"] != data["device_id"][0]))
+        ids = data["device_id"]
+        dev = int(ids[0])
+        other = ids != ids[0]
+        if other.any():
+            change = int(np.argmax(other))
             raise LogError(f"{d.name}[{d.multi_id}] changes device_id from {dev} to "
-                           f"{int(data['device_id'][change])} at log time "
+                           f"{int(ids[change])} at log time "
                            f"{(t[change] - t0) / 1e6:.3f} s: the log mixes two boards/sensors "
                            "in one instance; split the log or choose another --instance")
     ext = None
     if "is_external" in data:
         ext = bool(data["is_external"][0])
-    return SensorStream(sensor, int(d.multi_id), (t - t0) / 1e6, xyz, temp, dev,
+    return SensorStream(sensor, int(d.multi_id), t, t0, values, temp, dev,
                         f"{d.name}[{d.multi_id}]", corrected, ext, notes)
 
 
@@ -318,7 +401,8 @@ def _corrected_streams(by_name: dict, t0: int) -> dict[str, list[SensorStream]]:
     temp = None
     for d in by_name.get("vehicle_imu_status", [])[:1]:
         if "temperature_accel" in d.data:
-            temp = ((d.data["timestamp"].astype(np.int64) - t0) / 1e6,
+            ts = d.data["timestamp" if "timestamp" in d.data else "timestamp_sample"]
+            temp = ((ts.astype(np.int64) - t0) / 1e6,
                     d.data["temperature_accel"].astype(float))
     for d in by_name.get("sensor_combined", [])[:1]:
         for sensor in ("gyro", "accel"):
