@@ -137,12 +137,9 @@ def mcu_table(out=print):
         out(f"\nCortex-M4F: skipped ({why})")
         return
     vecs = onboard.load_vectors()
-    comp = (onboard.COMPENSATE_ALL,)
     with tempfile.TemporaryDirectory() as tmp:
         elf = onboard.build_arm(vecs, Path(tmp))
-        elf_c = onboard.build_arm(vecs, Path(tmp), comp)
         sizes = onboard.arm_sizes(Path(tmp) / "thermocal_fit_m4f.o")
-        sizes_c = onboard.arm_sizes(Path(tmp) / f"thermocal_fit{onboard._tag(comp)}_m4f.o")
         lean = onboard.arm_sizes(onboard.build_arm_object("thermocal_fit", Path(tmp),
                                                           ("-DTC_FIT_NO_CLASSIC",)))
         rec = onboard.arm_sizes(Path(tmp) / "thermocal_fit_record_m4f.o")
@@ -150,17 +147,14 @@ def mcu_table(out=print):
         libm = {k: v for k, v in onboard.arm_symbol_sizes(elf).items()
                 if k in ("atan2f", "atanf", "sqrtf", "fabsf", "__ieee754_atan2f", "memset")}
         res = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=900))
-        res_c = onboard.parse_selftest(onboard.run_selftest(elf_c, qemu=True, timeout=900))
         host = onboard.parse_selftest(onboard.run_selftest(onboard.build_host(vecs, Path(tmp))))
     insns, ticks = res["calib"]
     per_tick = insns / ticks
     out(f"\nCortex-M4F (qemu mps2-an386, -icount shift=0): thermocal_fit.o text "
         f"{sizes['text']} B, data {sizes['data']} B, bss (solver scratch) {sizes['bss']} B; "
         f"without the classic method (-DTC_FIT_NO_CLASSIC) text {lean['text']} B; "
-        f"with every sum compensated (-DTC_FIT_COMPENSATE_ALL) text {sizes_c['text']} B; "
         f"thermocal_fit_record.o text {rec['text']} B; "
-        f"accumulator state sizeof(tc_fit_t) = {res['sizeof_state']} B "
-        f"({res_c['sizeof_state']} B compensating all); "
+        f"accumulator state sizeof(tc_fit_t) = {res['sizeof_state']} B; "
         f"clock check: {insns} instructions = {ticks} ticks ({per_tick:.2f} per tick)\n")
     out("code by function (arm-none-eabi-nm --size-sort -S thermocal_fit.o; static helpers "
         "inlined by -Os count in their caller): " +
@@ -168,27 +162,24 @@ def mcu_table(out=print):
     out("pulled from newlib by the link (not in the text above): " +
         (", ".join(f"{k} {v} B" for k, v in libm.items()) or "none") + "\n")
     out("| vector | model | samples | status | iterations (M4F / Python / host double) | "
-        "add [instr] | solve [instr] | total [instr] | at 168 MHz [ms] | total, all "
-        "compensated |")
-    out("|---|---|---|---|---|---|---|---|---|---|")
+        "add [instr] | solve [instr] | total [instr] | at 168 MHz [ms] |")
+    out("|---|---|---|---|---|---|---|---|---|")
     for v in vecs:
-        c, cc, hd = (r["vectors"][v["name"]] for r in (res, res_c, host))
+        c, hd = (r["vectors"][v["name"]] for r in (res, host))
         a, s = c["t_add"] * per_tick, c["t_solve"] * per_tick
-        tc = (cc["t_add"] + cc["t_solve"]) * per_tick
         out(f"| {v['name']} | {v['model']} | {c['n']} | {STATUS[c['status']]} | "
             f"{c['iterations']} / {v['expected']['iterations']} / {hd['iterations']} | "
             f"{a / 1e3:.0f} k | {s / 1e3:.0f} k | {(a + s) / 1e6:.2f} M | "
-            f"{(a + s) / MCU_HZ * 1e3:.1f} | {tc / 1e6:.2f} M |")
+            f"{(a + s) / MCU_HZ * 1e3:.1f} |")
     out("\nC against the Python twin (max |Δ offset| [µT] / max |Δ matrix element|; targets "
         "1e-3 µT / 1e-5 in single precision)\n")
-    out("| vector | model | start | host double | M4F float (812 B state) | "
-        "M4F float, all sums compensated (1,292 B) |")
-    out("|---|---|---|---|---|---|")
+    out("| vector | model | start | host double | M4F float |")
+    out("|---|---|---|---|---|")
     for v in vecs:
         e = v["expected"]
         if e["offset_ut"] is None:
             continue
-        cells = [_errors(r["vectors"][v["name"]], e) for r in (host, res, res_c)]
+        cells = [_errors(r["vectors"][v["name"]], e) for r in (host, res)]
         out(f"| {v['name']} | {v['model']} | {'yes' if v['input']['start'] else 'no'} | " +
             " | ".join(f"{do:.1e} / {dm:.1e}" for do, dm in cells) + " |")
 

@@ -71,6 +71,7 @@ CHOL_EPS = 1e-12              # relative pivot below which the normal matrix is 
 JACOBI_SWEEPS = 30
 VC_ROUNDS, VC_TOL, VC_MIN, VC_MAX = 8, 1e-3, 0.1, 10.0   # constraint weight rounds (model 12)
 MIN_SAMPLES = 10
+MAX_NORM2 = 2.0 ** 32         # |m|² / scale² at or beyond this: a glitch, the sample is skipped
 N_BANDS, N_SECTORS = 4, 8     # 32 direction cells
 THICKNESS_MIN = 0.08          # as models.magnetic.check_planarity
 DIP_LIMIT_KEYS = ("field_min_ut", "field_max_ut", "offset_max_ut", "condition_max",
@@ -202,6 +203,12 @@ def accumulate(mag, accel=None, start: FitStart | None = None) -> Moments:
         centre = np.zeros(3)
     else:
         ref, scale, centre = np.zeros(3), 1.0, np.zeros(3)
+    # a reading beyond 2^16 fields is a glitch: skipped, as tc_fit_add does (it would
+    # overflow the single-precision sums)
+    sane = np.sum(m * m, axis=1) * (1.0 / scale) * (1.0 / scale) < MAX_NORM2
+    m = m[sane]
+    if a is not None:
+        a = a[sane]
     x = (m - ref) * (1.0 / scale)
     X = _monomials(x, EXPS)
     S = X.sum(axis=0)

@@ -107,9 +107,6 @@ def host_compiler() -> str | None:
     return shutil.which("cc") or shutil.which("gcc")
 
 
-COMPENSATE_ALL = "-DTC_FIT_COMPENSATE_ALL"     # every sum Kahan-compensated (1,292 B state)
-
-
 def _tag(extra) -> str:
     return "".join(e.replace("-D", "_").lower() for e in extra)
 
@@ -117,7 +114,7 @@ def _tag(extra) -> str:
 def build_host(vectors: list[dict], out: Path, real: str = "double",
                extra: tuple[str, ...] = ()) -> Path:
     """Host build of the self-test with the vectors; ``real`` "double" or "float"; ``extra``
-    preprocessor flags (e.g. :data:`COMPENSATE_ALL`)."""
+    preprocessor flags (e.g. ``-DTC_FIT_NO_CLASSIC``)."""
     cc = host_compiler()
     if cc is None:
         raise ToolchainMissing("no host C compiler (cc/gcc); install gcc")

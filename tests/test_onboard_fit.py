@@ -20,20 +20,17 @@ REAL = REPO.parent / "shared/data/real"
 VECS = onboard.load_vectors()
 NAMES = [v["name"] for v in VECS]
 
-# C single precision vs Python (double): the issue's targets are 1e-3 µT and 1e-5.  Models
-# 3, 9 and classic meet them in the default build (S compensated, 812 B of state; measured
-# ≤ 8e-6 µT, ≤ 3e-7).  Model 12 moves with the variance-component weight W, a ratio of two
-# residual costs that float sums fix only to ~0.3 % (bench_embedded.py --only floor):
-# default build 1.3–4.5e-4 µT and 0.5–1.4e-5 on the matrix, the 24-shot SAP6 vector
-# 5e-3 µT / 1.2e-4.  With every sum compensated (TC_FIT_COMPENSATE_ALL, 1,292 B) the
-# simulated vectors meet 1e-5 (≤ 8.4e-5 µT, ≤ 4.9e-6); SAP6 2.7e-3 µT / 6.2e-5 (its floor
-# with float sums is 1.5e-5 median, 4.8e-5 max).
-FLOAT_TOL = {"default": (1e-3, 1e-5), "12": (1e-3, 2.5e-5), "sap6_BB_12": (1e-2, 3e-4)}
-FLOAT_COMP_TOL = {"default": (1e-3, 1e-5), "sap6_BB_12": (1e-2, 1e-4)}
+# C single precision vs Python (double): the issue's targets are 1e-3 µT and 1e-5, met on
+# every simulated vector (every sum Kahan-compensated; measured ≤ 8.4e-5 µT, ≤ 4.9e-6).
+# The 24-shot SAP6 vector with model 12: 2.7e-3 µT / 6.2e-5 — the variance-component
+# weight W is a ratio of residual costs that float sums fix only to ~1 % there (its floor
+# with every sum rounded once to float and an exact solve is 1.5e-5 median, 4.8e-5 max:
+# bench_embedded.py --only floor, docs/embedded-fit.md): its own bound.
+FLOAT_TOL = {"default": (1e-3, 1e-5), "sap6_BB_12": (1e-2, 3e-4)}
 
 
 def _float_tol(v, table=FLOAT_TOL):
-    return table.get(v["name"]) or table.get(v["model"]) or table["default"]
+    return table.get(v["name"]) or table["default"]
 
 
 def _inputs(v):
@@ -90,11 +87,8 @@ def host_runs(tmp_path_factory):
     if onboard.host_compiler() is None:
         pytest.skip("no host C compiler (cc/gcc)")
     out = tmp_path_factory.mktemp("onboard_host")
-    runs = {real: onboard.parse_selftest(onboard.run_selftest(onboard.build_host(VECS, out, real)))
+    return {real: onboard.parse_selftest(onboard.run_selftest(onboard.build_host(VECS, out, real)))
             for real in ("double", "float")}
-    runs["float_comp"] = onboard.parse_selftest(onboard.run_selftest(
-        onboard.build_host(VECS, out, "float", (onboard.COMPENSATE_ALL,))))
-    return runs
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -110,18 +104,10 @@ def test_c_float_matches_python(host_runs, name):
     _check_c(host_runs["float"]["vectors"][name], v, off, mat, same_iterations=False)
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_c_float_all_sums_compensated_meets_1e5(host_runs, name):
-    v = VECS[NAMES.index(name)]
-    off, mat = _float_tol(v, FLOAT_COMP_TOL)
-    _check_c(host_runs["float_comp"]["vectors"][name], v, off, mat, same_iterations=False)
-
-
 def test_state_sizes(host_runs):
-    # 155 sums + 35 compensations + reference, scale, counts, cell masks, start pointer
+    # 155 sums + 155 16-bit compensations + reference, scale, counts, cell masks, start
     assert host_runs["float"]["sizeof_state"] <= 1024
     assert host_runs["double"]["sizeof_state"] <= 1700
-    assert host_runs["float_comp"]["sizeof_state"] <= 1300      # 155 compensations
 
 
 _ARM_WHY = onboard.arm_toolchain_missing()
@@ -135,8 +121,6 @@ def arm_run(tmp_path_factory):
     elf = onboard.build_arm(VECS, out)
     res = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=600))
     res["sizes"] = onboard.arm_sizes(out / "thermocal_fit_m4f.o")
-    elf = onboard.build_arm(VECS, out, (onboard.COMPENSATE_ALL,))
-    res["comp"] = onboard.parse_selftest(onboard.run_selftest(elf, qemu=True, timeout=600))
     return res
 
 
@@ -148,9 +132,6 @@ def test_cortex_m4f_under_qemu(arm_run):
         _check_c(arm_run["vectors"][v["name"]], v, off, mat, same_iterations=False)
     assert arm_run["sizeof_state"] <= 1024
     assert arm_run["sizes"]["text"] <= 8192 and arm_run["sizes"]["data"] == 0
-    for v in VECS:
-        off, mat = _float_tol(v, FLOAT_COMP_TOL)
-        _check_c(arm_run["comp"]["vectors"][v["name"]], v, off, mat, same_iterations=False)
     insns, ticks = arm_run["calib"]
     assert 35 <= insns / ticks <= 45           # qemu -icount shift=0: 1 ns each, 25 MHz timer
 
@@ -297,3 +278,24 @@ def test_export_start_apply_onboard_fleet_and_drift(tmp_path, capsys):
                  "--onboard", str(bad)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "CRC-32" in err[0] and not (tmp_path / "bad.parquet").exists()
+
+
+def test_glitch_sample_skipped_by_both_sides(tmp_path):
+    """A reading 2^16 fields away would overflow the single-precision sums: the unit and
+    the twin skip it (and nothing else); the fit is the one without it."""
+    if onboard.host_compiler() is None:
+        pytest.skip("no host C compiler (cc/gcc)")
+    v = dict(VECS[NAMES.index("sim_swing_9")])
+    mag = np.asarray(v["input"]["mag_ut"], float)
+    bad = np.insert(mag, 7, [3e7, -1e7, 2e7], axis=0)
+    v = {**v, "name": "glitch_9", "input": {**v["input"], "mag_ut": bad.tolist()}}
+    clean = solve(accumulate(mag), "9")
+    got = solve(accumulate(bad), "9")
+    assert got["n"] == clean["n"] == len(mag)
+    np.testing.assert_allclose(got["matrix"], clean["matrix"], rtol=0, atol=1e-12)
+    for real in ("double", "float"):
+        c = onboard.parse_selftest(onboard.run_selftest(onboard.build_host([v], tmp_path, real)))
+        c = c["vectors"]["glitch_9"]
+        assert c["n"] == len(mag) and STATUS[c["status"]] == clean["status"]
+        np.testing.assert_allclose([c[f"m{i}"] for i in range(9)], np.ravel(clean["matrix"]),
+                                   rtol=0, atol=1e-8 if real == "double" else 1e-5)

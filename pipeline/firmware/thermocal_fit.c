@@ -1,6 +1,7 @@
 /* thermocal on-board magnetometer fit; see thermocal_fit.h and thermocal.models.linearised
  * (every step here has its twin there, in the same order). */
 #include <tgmath.h>      /* sqrt, fabs in the precision of TC_REAL (single instructions on an M4F) */
+#include <string.h>      /* memcpy: the bit pattern of a sum for its ulp */
 #include "thermocal_fit.h"
 
 typedef TC_REAL real;
@@ -38,6 +39,7 @@ typedef TC_REAL real;
 #define TC_FIT_MAX_HALVINGS 10
 #define TC_JACOBI_SWEEPS 30
 #define TC_MIN_SAMPLES 10
+#define TC_MAX_NORM2 4294967296.0      /* |m|^2 / scale^2 beyond 2^32: a glitch, skipped */
 #define TC_THICKNESS_MIN ((real)0.08)
 #define TC_VC_ROUNDS 8
 #define TC_PI 3.14159265358979323846
@@ -626,59 +628,85 @@ static void shift_all(TC_ACC *s, const real *d)
                    b == 0 ? 35 : b < 7 ? 10 : 20, d);
 }
 
+/* ulp(x) / 2^13, the unit of the packed Kahan compensation (inv: its reciprocal), from the
+ * IEEE-754 bit pattern of x (binary32 or binary64; at least the smallest normal number) */
+static real comp_unit(real x, int inv)
+{
+    const int mb = IS_FLOAT ? 23 : 52;              /* mantissa bits */
+    unsigned lo = IS_FLOAT ? 37 : 66, e;            /* exponent field that makes the minimum */
+    uint64_t u = 0;
+    uint32_t w = 0;
+    float rf;
+    double rd;
+    if (IS_FLOAT) memcpy(&w, &x, sizeof w < sizeof x ? sizeof w : sizeof x);
+    else memcpy(&u, &x, sizeof u < sizeof x ? sizeof u : sizeof x);
+    e = (unsigned)((IS_FLOAT ? w : u) >> mb) & (IS_FLOAT ? 0xFFu : 0x7FFu);
+    e = e < lo ? lo : e;
+    e = inv ? 2 * lo + (IS_FLOAT ? 216u : 1979u) - e : e - (lo - 1);   /* 2^(13+m) / ulp, ulp / 2^13 */
+    w = (uint32_t)e << 23;
+    u = (uint64_t)e << 52;
+    memcpy(&rf, &w, sizeof w);
+    memcpy(&rd, &u, sizeof u);
+    return IS_FLOAT ? (real)rf : (real)rd;
+}
+
+/* the compensated value of sum k: sum - comp */
+NOINLINE static real sum_value(const tc_fit_t *f, int k)
+{
+    return (real)f->sum[k] - (real)f->comp[k] * comp_unit((real)f->sum[k], 0);
+}
+
 static void rereference(tc_fit_t *f)
 {
     real h[3], R;
     int i;
     fill_gram(f->sum, 0);               /* the sphere fit needs only the phi block */
     if (!sphere_start(h, &R) || !(dot3(h, h) < 16)) return;
-    for (i = 0; i < TC_FIT_NCOMP; i++) {    /* the compensation goes into the shifted sums */
-        f->sum[i] -= f->comp[i];
+    for (i = 0; i < TC_FIT_NSUMS; i++) {    /* the compensation goes into the shifted sums */
+        f->sum[i] = (TC_ACC)sum_value(f, i);
         f->comp[i] = 0;
     }
     shift_all(f->sum, h);
     for (i = 0; i < 3; i++) f->ref[i] += f->scale * h[i];
 }
 
-/* sum k += x; Kahan-compensated for the first TC_FIT_NCOMP sums */
-static void add_sum(tc_fit_t *f, int k, real x)
-{
-    TC_ACC *S = f->sum + k;
-    if (k < TC_FIT_NCOMP) {
-        real y = x - (real)f->comp[k], t = (real)*S + y;
-        f->comp[k] = (TC_ACC)((t - (real)*S) - y);
-        *S = (TC_ACC)t;
-    } else {
-        *S += x;
-    }
-}
-
 int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
 {
-    real mono[35], g[3], gn = dot3(mag, mag);
-    int i, k;
+    real mono[35], g[3], gg[6], gn = dot3(mag, mag);
+    int i, j, k, b, nk;
     if (gn - gn != 0) return 0;         /* NaN or infinite */
     if (f->n == 0 && !f->start) {
         for (i = 0; i < 3; i++) f->ref[i] = mag[i];
         f->scale = pow2_near(sqrt(gn));
         f->inv_scale = 1 / f->scale;
     }
+    if (!(gn * f->inv_scale * f->inv_scale < (real)TC_MAX_NORM2)) return 0;   /* a glitch */
     mono[0] = 1;
     diff3(mag, f->ref, f->inv_scale, g);
     for (k = 1; k < 35; k++) mono[k] = mono[mono_parent[k]] * g[mono_axis[k]];
-    for (k = 0; k < 35; k++) add_sum(f, k, mono[k]);
     f->n++;
     diff3(mag, f->centre, 1, g);
     f->cells_m |= 1u << cell_of(g);
     gn = accel ? sqrt(dot3(accel, accel)) : 0;
+    nk = 1;
     if (gn > 0 && gn - gn == 0) {
         for (i = 0; i < 3; i++) g[i] = accel[i] / gn;
-        for (i = 0; i < 6; i++)
-            for (k = 0; k < 10; k++) add_sum(f, 35 + i * 10 + k, g[qi[i]] * g[qj[i]] * mono[k]);
-        for (i = 0; i < 3; i++)
-            for (k = 0; k < 20; k++) add_sum(f, 95 + i * 20 + k, g[i] * mono[k]);
+        for (i = 0; i < 6; i++) gg[i] = g[qi[i]] * g[qj[i]];
         f->n_acc++;
         f->cells_g |= 1u << cell_of(g);
+        nk = 10;
+    }
+    /* S: monomials, T: g_i g_k x monomials < 10, V: g_i x monomials < 20; Kahan summation
+     * with the compensation kept in 16 bits: units of ulp(sum) / 2^13, |comp| <= 2^13 (the
+     * rounding error of one addition is at most half an ulp; truncation loses < 1 unit) */
+    for (k = b = 0; b < nk; b++) {      /* block b: S, the 6 T pairs, the 3 V axes */
+        real m = b == 0 ? 1 : b < 7 ? gg[b - 1] : g[b - 7];
+        for (j = 0; j < (b == 0 ? 35 : b < 7 ? 10 : 20); j++, k++) {
+            real S = (real)f->sum[k], y = mono[j] * m - (real)f->comp[k] * comp_unit(S, 0);
+            real t = S + y;
+            f->comp[k] = (int16_t)(((t - S) - y) * comp_unit(t, 1));
+            f->sum[k] = (TC_ACC)t;
+        }
     }
 #if TC_FIT_REREF_A > 0
     if (!f->start && (f->n == TC_FIT_REREF_A || f->n == TC_FIT_REREF_B)) rereference(f);
@@ -712,8 +740,7 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
         return out->status = TC_FIT_NO_ACCEL;
     g_n = (real)f->n;
     g_nacc = (real)f->n_acc;
-    for (i = 0; i < TC_FIT_NSUMS; i++) g_sums[i] = f->sum[i];
-    for (i = 0; i < TC_FIT_NCOMP; i++) g_sums[i] -= f->comp[i];   /* Kahan: sum - comp */
+    for (i = 0; i < TC_FIT_NSUMS; i++) g_sums[i] = (TC_ACC)sum_value(f, i);
     for (i = 0; i < 3; i++) cen[i] = (real)g_sums[1 + i] / g_n;
     shift_all(g_sums, cen);
     fill_gram(g_sums, g_nacc);

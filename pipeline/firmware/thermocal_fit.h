@@ -78,20 +78,14 @@ typedef struct {
 /* The accumulator state: sums of the normalised reading m' = (m - ref)/scale, in sum[]:
  * [0, 35) S: monomials of degree <= 4, [35, 95) T: g_i g_k phi(m') for the 6 pairs (i, k),
  * [95, 155) V: g_i x monomials of degree <= 3 (g the unit accelerometer vector), plus two
- * direction-cell masks.  The first TC_FIT_NCOMP sums are summed with Kahan compensation
- * (comp): they carry the rounding of one addition instead of n.  Default: S only (812 B in
- * float); -DTC_FIT_COMPENSATE_ALL (for the library and its users alike): all 155 sums
- * (1,292 B), which brings single-precision model 12 without a start within 1e-5 of the
- * double-precision fit on the simulated vectors (docs/embedded-fit.md). */
+ * direction-cell masks.  Every sum is Kahan-compensated: comp[k] holds the compensation
+ * in units of ulp(sum[k]) / 2^15 (16 bits instead of a second float per sum), so each sum
+ * carries the rounding of one addition instead of n (do not build with -ffast-math).
+ * 982 bytes in single precision. */
 #define TC_FIT_NSUMS 155
-#ifdef TC_FIT_COMPENSATE_ALL
-#define TC_FIT_NCOMP TC_FIT_NSUMS
-#else
-#define TC_FIT_NCOMP 35
-#endif
 typedef struct {
     TC_ACC sum[TC_FIT_NSUMS];
-    TC_ACC comp[TC_FIT_NCOMP];  /* Kahan compensation (do not build with -ffast-math) */
+    int16_t comp[TC_FIT_NSUMS];
     TC_REAL ref[3], centre[3];
     TC_REAL scale, inv_scale;
     uint32_t n, n_acc;
@@ -123,7 +117,8 @@ extern "C" {
 
 /* start may be NULL (limits: thermocal's defaults); it must outlive the fit. */
 void tc_fit_init(tc_fit_t *f, const tc_fit_start_t *start);
-/* returns 1 when the sample was used, 0 when skipped (non-finite mag). accel
+/* returns 1 when the sample was used, 0 when skipped (non-finite mag, or |mag| beyond
+ * 2^16 times the scale: a glitch that would overflow single-precision sums). accel
  * NULL, zero or non-finite: no accelerometer reading for this sample. */
 int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3]);
 /* never modifies f: solve as often as wanted while adding samples */
