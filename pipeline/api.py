@@ -62,11 +62,17 @@ class Calibration(_mcal.Calibration):
 
 
 def _sensor(sensor):
-    """A sensor description: as given, or read from its YAML file."""
-    if isinstance(sensor, (str, os.PathLike)):
-        from thermocal.acquisition.sensor import load_sensor
+    """A sensor description: as given, read from its YAML file, or from a mapping with the
+    file's keys (``{"scale": {"mag": "unknown"}}``)."""
+    from thermocal.acquisition.sensor import SensorDescription, load_sensor, parse_sensor
 
+    if isinstance(sensor, (str, os.PathLike)):
         return load_sensor(sensor)
+    if isinstance(sensor, dict):
+        return parse_sensor(sensor, "sensor")
+    if sensor is not None and not isinstance(sensor, SensorDescription):
+        raise ValueError(f"sensor: give a sensor-description YAML path or a mapping of its "
+                         f"keys, not {type(sensor).__name__}")
     return sensor
 
 
@@ -75,8 +81,8 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False, sensor=None
     """One recording as a samples table, checked against the contract.
 
     Parquet or CSV in the contract's columns, or an outside format (detected,
-    or named by ``format``); ``sensor`` (a sensor-description YAML path or
-    :class:`thermocal.acquisition.sensor.SensorDescription`) maps a maker's
+    or named by ``format``); ``sensor`` (a sensor-description YAML path, a mapping
+    of its keys, or :class:`thermocal.acquisition.sensor.SensorDescription`) maps a maker's
     column names, scales and time base onto the contract
     (docs/field-calibration.md).  Bad input raises :class:`SampleError`.
     """

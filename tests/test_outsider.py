@@ -239,3 +239,19 @@ def test_apply_refuses_samples_read_unlike_the_fit(real_data, tmp_path, capsys):
     rec, = ingested.glob("*/*.parquet")
     rc, out, err = _cli(["apply", cal, rec, "-o", tmp_path / "b.parquet"], capsys)
     assert rc == 0, err
+
+
+def test_api_sensor_as_a_mapping(real_data):
+    """thermocal.read_samples(path, sensor={...}) said the file was 'corrupt or truncated'
+    ('dict' object has no attribute 'columns')."""
+    import thermocal
+
+    mag = real_data / "mag_counts" / "mag_out.txt"
+    s = thermocal.read_samples(mag, sensor={"scale": {"mag": "unknown"}})
+    assert len(s) == 347
+    cal = thermocal.fit(mag, sensor={"scale": {"mag": "unknown"}})
+    assert cal.sensors == ["mag"]
+    with pytest.raises(ValueError, match="sensor: .*'scale.mag' unit 'furlong'"):
+        thermocal.read_samples(mag, sensor={"scale": {"mag": "1 furlong/LSB"}})
+    with pytest.raises(ValueError, match="sensor: give a sensor-description YAML path"):
+        thermocal.read_samples(mag, sensor=3)
