@@ -41,6 +41,8 @@ def lazy(target: str):
 
 
 _OS_HINTS = {errno.EACCES: "; check its permissions or choose a writable folder",
+             errno.EPERM: "; check its permissions or choose a writable folder",
+             errno.EDQUOT: "; free some disk space (quota exceeded)",
              errno.EROFS: "; choose a writable folder",
              errno.ENOSPC: "; free some disk space",
              errno.ENOENT: "; check the path",

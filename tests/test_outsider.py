@@ -255,3 +255,22 @@ def test_api_sensor_as_a_mapping(real_data):
         thermocal.read_samples(mag, sensor={"scale": {"mag": "1 furlong/LSB"}})
     with pytest.raises(ValueError, match="sensor: give a sensor-description YAML path"):
         thermocal.read_samples(mag, sensor=3)
+
+
+def test_an_output_folder_that_cannot_be_written_says_what_to_do(sweep, tmp_path, capsys,
+                                                                 monkeypatch):
+    """EPERM (a read-only or foreign-owned mount) printed 'error: out: Operation not
+    permitted' with nothing to do."""
+    import errno
+
+    from thermocal.pipeline import commands
+
+    def refuse(path):
+        raise PermissionError(errno.EPERM, "Operation not permitted", str(path))
+    monkeypatch.setattr(commands, "check_writable", refuse)
+    f = tmp_path / "rec.csv"
+    sweep.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "ro" / "x.json"], capsys)
+    assert rc == 2
+    assert err.strip() == (f"error: {tmp_path / 'ro' / 'x.json'}: Operation not permitted; "
+                           "check its permissions or choose a writable folder")
