@@ -412,6 +412,13 @@ def _csv_dialect(path: Path) -> tuple[str, str, list[str]]:
                                   f"{need} for '{col}'; convert it, or read the file with "
                                   "--sensor FILE giving its scale (docs/field-calibration.md)")
             name = col
+        if name in names and name not in COLUMNS:      # as pandas does: 'note', 'note.1'
+            name = next(f"{name}.{k}" for k in range(1, len(names) + 2)
+                        if f"{name}.{k}" not in names)
+        elif name in names:
+            raise SampleError(f"{path}: column '{name}' appears twice in the header (columns "
+                              f"{names.index(name) + 1} and {len(names) + 1}); rename or remove "
+                              "one of them")
         names.append(name)
     return sep, decimal, names
 

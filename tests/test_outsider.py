@@ -274,3 +274,16 @@ def test_an_output_folder_that_cannot_be_written_says_what_to_do(sweep, tmp_path
     assert rc == 2
     assert err.strip() == (f"error: {tmp_path / 'ro' / 'x.json'}: Operation not permitted; "
                            "check its permissions or choose a writable folder")
+
+
+def test_a_column_named_twice_is_named(sweep, tmp_path, capsys):
+    """Two 'temp_c' columns (a logger's board and chip temperature) were reported as
+    'cannot read as csv (Duplicate names are not allowed.); the file is corrupt'."""
+    f = tmp_path / "dup.csv"
+    d = sweep.copy()
+    d.insert(3, "temp_c ", d["temp_c"] + 1.0)          # 'temp_c' again once stripped
+    d.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "x.json"], capsys)
+    assert rc == 2
+    line, = err.strip().splitlines()
+    assert "column 'temp_c' appears twice in the header (columns 3 and 4)" in line
