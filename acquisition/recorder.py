@@ -949,7 +949,8 @@ class Recorder:
         self._event("stop", error=self.error)
         summary = self.summary()
         if self.dronecan is not None:
-            summary["dronecan"] = self.dronecan.summary()
+            summary["dronecan"] = {**self.dronecan.summary(),
+                                   "units": self.dronecan.unit_summaries()}
         summary.update({"output": str(self.out_dir), "samples": samples,
                         "raw_log": None if self.rig.raw_log == "none"
                         else str(self.out_dir / f"raw.{self.rig.raw_log}"),

@@ -46,3 +46,5 @@ simulate:
   rate_hz: 200           # IMU rate of the synthetic samples
   rates: {mag_hz: 100, temp_hz: 10}
   source: synthetic      # or: simulator (acquisition.simulator.simulate_unit with `config:`)
+  # dronecan_nodes: 2    # + simulated DroneCAN nodes 10, 11 (or a list of node ids); they
+  #                      #   answer GetNodeInfo (`acquire --simulate-dronecan N`)

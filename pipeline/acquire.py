@@ -33,6 +33,9 @@ def add_parser(sub) -> None:
                    help="start N simulated units in-process (virtual interface only)")
     p.add_argument("--speed", type=float, default=None,
                    help="simulated time per wall second for --simulate (default 1)")
+    p.add_argument("--simulate-dronecan", type=int, default=None, metavar="N",
+                   help="also start N simulated DroneCAN nodes (node ids 10, 11, ...; they "
+                        "answer GetNodeInfo) on the virtual bus (docs/flight-controller-logs.md)")
     p.set_defaults(func=run_acquire)
 
     q = sub.add_parser("ingest", help="turn CAN logs (BLF, ASC, candump .log, CSV) and flight-"
@@ -99,6 +102,9 @@ def _check_flags(args) -> None:
     if args.simulate is not None and not 1 <= args.simulate <= MAX_NODES:
         raise RecorderError(f"acquire: --simulate {args.simulate} must be 1..{MAX_NODES} (units "
                             f"on one bus, node ids 0..{MAX_NODES - 1})")
+    if args.simulate_dronecan is not None and not 1 <= args.simulate_dronecan <= 32:
+        raise RecorderError(f"acquire: --simulate-dronecan {args.simulate_dronecan} must be "
+                            "1..32 (simulated DroneCAN nodes, node ids 10 and up)")
 
 
 def run_acquire(args) -> int:
@@ -115,13 +121,15 @@ def run_acquire(args) -> int:
     refuse_output_over_input([args.out], [args.rig])
     _check_flags(args)
     rig = load_rig(args.rig)
-    if args.simulate is not None or args.speed is not None:
+    if args.simulate is not None or args.speed is not None or args.simulate_dronecan:
         if rig.interface != "virtual":
             raise RecorderError(f"{args.rig}: --simulate needs interface: virtual, the rig has "
                                 f"{rig.interface!r}")
         sim = dict(rig.simulate or {})
         if args.simulate is not None:
             sim["units"] = args.simulate
+        if args.simulate_dronecan is not None:
+            sim["dronecan_nodes"] = args.simulate_dronecan
         if args.speed is not None:
             sim["speed"] = args.speed
         if args.duration is not None:
@@ -151,11 +159,14 @@ def run_acquire(args) -> int:
             signal.signal(signal.SIGTERM, old)
     print(f"recorded {summary['frames']} frames ({summary['error_frames']} error frames, "
           f"{summary['bus_reopens']} bus reopens) into {summary['output']}")
-    print("\n".join(_unit_lines(summary["units"])))
+    dronecan = summary.get("dronecan") or {}
+    units = {**summary["units"], **dronecan.get("units", {})}     # DBC units, DroneCAN nodes
+    print("\n".join(_unit_lines(units)))
+    for w in dronecan.get("warnings", []):
+        print(f"warning: {w}", file=sys.stderr)
     if summary["error"]:
         print(f"error: {summary['error']}", file=sys.stderr)
         return 1
-    units = summary["units"]
     if not summary["frames"] or not any(u["rows"] for u in units.values()):
         print(f"error: no frames received from {', '.join(sorted(units)) or 'any unit'} on "
               f"{rig.interface}:{rig.channel} in {summary.get('wall_s', 0):.1f} s; check the "

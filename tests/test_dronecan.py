@@ -328,3 +328,46 @@ def test_ingest_of_a_recorder_raw_log_gives_its_dronecan_samples(tmp_path):
         np.testing.assert_allclose(tables[uid][cols].to_numpy(), live[uid][cols].to_numpy(),
                                    atol=1e-9, err_msg=uid)
     assert not report["dronecan"]["warnings"]
+
+
+# ----------------------------------------------------------------------------- --simulate
+def test_acquire_simulate_dronecan_nodes_then_fit(tmp_path, capsys):
+    """thermocal acquire --simulate 1 --simulate-dronecan 2: DBC unit and two DroneCAN
+    nodes on one virtual bus, unit ids from GetNodeInfo; one node's samples fitted; the
+    raw log ingests to the same DroneCAN units."""
+    import json
+
+    from thermocal.acquisition.dronecan_rx import node_serial
+    from thermocal.acquisition.samples import read_samples
+    from thermocal.acquisition.sim.dronecan_nodes import node_info
+    from thermocal.pipeline.cli import main
+
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(f"interface: virtual\nchannel: {_channel()}\nunits: {{0: A1}}\n"
+                   "simulate: {source: simulator, config: {duration_s: 240, rate_hz: 100},"
+                   " seed: 2}\n")
+    out = tmp_path / "acq"
+    assert main(["acquire", "--rig", str(rig), "-o", str(out), "--simulate", "1",
+                 "--simulate-dronecan", "2", "--speed", "inf"]) == 0
+    text = capsys.readouterr()
+    serials = [node_serial(node_info(n, 2)["name"], node_info(n, 2)["unique_id"])
+               for n in (10, 11)]
+    assert all(s in text.out for s in serials) and "A1" in text.out
+    assert "warning" not in text.err, text.err
+    summary = json.loads((out / "recording.json").read_text())
+    dc = summary["dronecan"]
+    assert not dc["warnings"] and dc["info_requests"] >= 2
+    assert {dc["nodes"][s]["id_source"] for s in serials} == {"GetNodeInfo"}
+    files = sorted(p.stem for p in (out / "samples").glob("*.parquet"))
+    assert files == sorted(["A1", *serials])
+    df = read_samples(out / "samples" / f"{serials[0]}.parquet")
+    assert len(df) == dc["units"][serials[0]]["rows"] >= 23_900       # 240 s at 100 Hz
+    assert df.temp_c.max() - df.temp_c.min() > 20                     # the simulator's sweep
+    cal = tmp_path / "cal.json"
+    assert main(["fit", str(out / "samples" / f"{serials[0]}.parquet"), "-o", str(cal)]) == 0
+    c = json.loads(cal.read_text())
+    assert c["unit_id"] == serials[0] and {"gyro", "accel", "mag"} <= set(c)
+    assert main(["ingest", str(out / "raw.blf"), "-o", str(tmp_path / "ing"),
+                 "--rig", str(rig)]) == 0
+    ing = {p.stem for p in (tmp_path / "ing" / "raw").glob("*.parquet")}
+    assert ing == set(files)

@@ -131,7 +131,7 @@ class VirtualRig:
     def __init__(self, frames, channel: str = "thermocal-sim", *, speed: float = 1.0,
                  rates: dict | None = None, node_ids: dict | None = None,
                  dbc=None, interface: str = "virtual", start_time: float | None = None,
-                 bus_kwargs: dict | None = None):
+                 bus_kwargs: dict | None = None, extra_frames=None):
         import can
 
         if not speed or speed <= 0:
@@ -145,6 +145,11 @@ class VirtualRig:
         self.t_first = min(float(p.t[0]) for p in plans if len(p.t)) if any(len(p.t) for p in plans) else 0.0
         self.frames_sent = 0
         self.frames_total = sum(len(x[2]) for p in plans for x in p.plan)
+        # further frames (e.g. simulated DroneCAN nodes), sent in one time order with the
+        # units' own: (time_s, order, arbitration id, data) sorted by time; ids > 0x7FF
+        # are 29-bit
+        self._extra = extra_frames
+        self.last_stamp = self.start_time       # time stamp of the newest frame sent
         self.error: str | None = None
         self.cpu_s = 0.0          # CPU time of the sending thread (encode + bus send)
         self._plans = plans
@@ -179,7 +184,8 @@ class VirtualRig:
         import can
 
         try:
-            stream = heapq.merge(*(p.frames(self.codec) for p in self._plans))
+            stream = heapq.merge(*(p.frames(self.codec) for p in self._plans),
+                                 *([self._extra] if self._extra is not None else []))
             wall0 = time.monotonic()
             fast = math.isinf(self.speed)
             for t, _, arb, data in stream:
@@ -192,8 +198,9 @@ class VirtualRig:
                         if self._stop.wait(delay):
                             break
                 msg = can.Message(timestamp=self.start_time + t, arbitration_id=arb, data=data,
-                                  is_extended_id=False)
+                                  is_extended_id=arb > 0x7FF)
                 self._bus.send(msg)
+                self.last_stamp = msg.timestamp
                 self.frames_sent += 1
         except Exception as exc:  # reported through .error; the thread must not die silently
             self.error = f"{type(exc).__name__}: {exc}"
@@ -236,14 +243,16 @@ def encode_frames(frames, *, rates: dict | None = None, node_ids: dict | None = 
 def start_virtual_units(frames, channel: str = "thermocal-sim", *, speed: float = 1.0,
                         rates: dict | None = None, node_ids: dict | None = None, dbc=None,
                         interface: str = "virtual", start_time: float | None = None,
-                        bus_kwargs: dict | None = None) -> VirtualRig:
+                        bus_kwargs: dict | None = None, extra_frames=None) -> VirtualRig:
     """Start simulated units sending ``frames`` (samples tables) on ``channel``.
 
     ``rates``: ``imu_hz`` (None = every row), ``mag_hz`` (100), ``temp_hz`` (10).
-    Start the recorder first: frames sent before it opens the bus are lost.
+    ``extra_frames``: further frames sent in one time order with the units' (see
+    :class:`VirtualRig`).  Start the recorder first: frames sent before it opens the bus are lost.
     """
     return VirtualRig(frames, channel, speed=speed, rates=rates, node_ids=node_ids, dbc=dbc,
-                      interface=interface, start_time=start_time, bus_kwargs=bus_kwargs)
+                      interface=interface, start_time=start_time, bus_kwargs=bus_kwargs,
+                      extra_frames=extra_frames)
 
 
 def synthetic_samples(unit_id: str = "SIM01", duration_s: float = 10.0, rate_hz: float = 200.0,
@@ -274,29 +283,44 @@ def start_simulated_rig(rig) -> VirtualRig:
     or a list of unit ids; default the rig's ``units`` or 2), ``duration_s`` (60), ``speed`` (1.0), ``seed`` (0),
     ``rate_hz`` (200), ``rates`` (mag_hz, temp_hz), ``source``
     (``synthetic`` or ``simulator`` = ``thermocal.acquisition.sim.simulator.simulate_unit``
-    with ``config``).
+    with ``config``), ``dronecan_nodes`` (a count: node ids 10, 11, ...; or a list of node
+    ids): simulated DroneCAN nodes (RawIMU 100 Hz, mag 50 Hz, temperature 1 Hz, NodeStatus
+    1 Hz) sent by the same thread in one time order with the DBC units; the returned rig's
+    ``dronecan_nodes`` lists them (:class:`SimulatedRig` answers their GetNodeInfo).
     """
     sim = dict(rig.simulate or {})
     ids = assign_simulated_units(rig)
-    duration = float(sim.get("duration_s", 60.0))
     seed = int(sim.get("seed", 0))
-    source = sim.get("source", "synthetic")
-    frames = {}
-    for i, uid in enumerate(ids):
-        if source == "simulator":
-            from thermocal.acquisition.sim.simulator import simulate_unit
-
-            df, _ = simulate_unit(sim.get("config", {}), seed + i)
-            df = df.assign(unit_id=uid)
-        elif source == "synthetic":
-            df = synthetic_samples(uid, duration, float(sim.get("rate_hz", 200.0)), seed + i)
-        else:
-            raise ValueError(f"{rig.source}: simulate.source is {source!r}; use synthetic or "
-                             "simulator")
-        frames[uid] = df
+    frames = {uid: _simulated_samples(rig, sim, uid, seed + i) for i, uid in enumerate(ids)}
     node_ids = {uid: node for node, uid in rig.units.items()}
-    return start_virtual_units(frames, str(rig.channel), speed=float(sim.get("speed", 1.0)),
-                               rates=sim.get("rates"), node_ids=node_ids, dbc=rig.dbc)
+    extra, dc_nodes = None, []
+    if sim.get("dronecan_nodes") is not None:
+        from thermocal.acquisition.sim import dronecan_nodes as dcn
+
+        dc_nodes = dcn.simulated_node_ids(sim["dronecan_nodes"])
+        extra = dcn.rig_stream(dcn.merge_frames(*(
+            dcn.node_frames(_simulated_samples(rig, sim, f"DC{n}", seed + 1000 + n), n,
+                            uptime0=3 + j) for j, n in enumerate(dc_nodes))))
+    vr = start_virtual_units(frames, str(rig.channel), speed=float(sim.get("speed", 1.0)),
+                             rates=sim.get("rates"), node_ids=node_ids, dbc=rig.dbc,
+                             extra_frames=extra)
+    vr.dronecan_nodes = dc_nodes
+    return vr
+
+
+def _simulated_samples(rig, sim: dict, uid: str, seed: int) -> pd.DataFrame:
+    """One simulated unit's samples for a rig's ``simulate`` section."""
+    source = sim.get("source", "synthetic")
+    if source == "simulator":
+        from thermocal.acquisition.sim.simulator import simulate_unit
+
+        df, _ = simulate_unit(sim.get("config", {}), seed)
+        return df.assign(unit_id=uid)
+    if source == "synthetic":
+        return synthetic_samples(uid, float(sim.get("duration_s", 60.0)),
+                                 float(sim.get("rate_hz", 200.0)), seed)
+    raise ValueError(f"{rig.source}: simulate.source is {source!r}; use synthetic or "
+                     "simulator")
 
 
 def assign_simulated_units(rig) -> list[str]:
@@ -338,6 +362,22 @@ class SimulatedRig:
         self.rig = rig
         assign_simulated_units(rig)
         self.sim: VirtualRig | None = None
+        self.info_service = None
+        spec = (rig.simulate or {}).get("dronecan_nodes")
+        if spec is not None:                 # simulated DroneCAN nodes: record them too
+            from thermocal.acquisition.dronecan_rx import dronecan_settings
+            from thermocal.acquisition.sim.dronecan_nodes import simulated_node_ids
+
+            try:
+                nodes = simulated_node_ids(spec)
+            except ValueError as exc:
+                raise ValueError(f"{rig.source}: {exc}") from None
+            if rig.dronecan is None:
+                rig.dronecan = {}
+            local = dronecan_settings(rig.dronecan, live=True)["local_node_id"]
+            if local in nodes:
+                raise ValueError(f"{rig.source}: simulated DroneCAN node {local} is the "
+                                 "recorder's dronecan.local_node_id; choose other node ids")
 
     def __call__(self, rig):
         from thermocal.acquisition.recorder import open_bus
@@ -347,6 +387,14 @@ class SimulatedRig:
     def start(self) -> None:
         if self.sim is None:
             self.sim = start_simulated_rig(self.rig)
+            if self.sim.dronecan_nodes:
+                from thermocal.acquisition.sim.dronecan_nodes import NodeInfoService, node_info
+
+                seed = int((self.rig.simulate or {}).get("seed", 0))
+                sim = self.sim
+                self.info_service = NodeInfoService(
+                    str(self.rig.channel), {n: node_info(n, seed) for n in sim.dronecan_nodes},
+                    lambda: sim.last_stamp, sim.start_time)
 
     @property
     def done(self) -> bool:
@@ -355,3 +403,6 @@ class SimulatedRig:
     def stop(self) -> None:
         if self.sim is not None:
             self.sim.stop()
+        if self.info_service is not None:
+            self.info_service.stop()
+            self.info_service = None

@@ -180,6 +180,41 @@ def to_messages(frames: dict):
             for ts, mid, d, n in zip(frames["t"], frames["id"], frames["data"], frames["dlc"])]
 
 
+class NodeInfoResponder:
+    """Answers the GetNodeInfo requests to the nodes in ``info`` that arrive on ``bus``;
+    the answers are stamped ``clock()`` (the simulated clock of the frames sent), with
+    the uptime counted from ``start``."""
+
+    def __init__(self, bus, info: dict, clock, start: float):
+        self.bus, self.info, self.clock, self.start = bus, info, clock, start
+        self.answered = 0
+
+    def answer(self, wait_s: float) -> None:
+        """Answer the requests that arrive within ``wait_s``."""
+        end = time.monotonic() + wait_s
+        while True:
+            m = self.bus.recv(timeout=max(end - time.monotonic(), 0.0))
+            if m is None:
+                return
+            mid = m.arbitration_id
+            dest = (mid >> 8) & 0x7F
+            if (m.is_extended_id and mid & 0x80 and mid & 0x8000 and (mid >> 16) & 0xFF == 1
+                    and dest in self.info and m.data):
+                now = self.clock()
+                for r in info_response(self.info[dest], dest, mid & 0x7F, m.data[-1] & 0x1F,
+                                       int(now - self.start), now):
+                    self.bus.send(r)
+                self.answered += 1
+
+
+def _infos(nodes, info: dict | None, silent_info, seed: int) -> dict:
+    out = ({int(n): node_info(int(n), seed) for n in nodes} if info is None
+           else {int(k): v for k, v in info.items()})
+    for n in silent_info:
+        out.pop(int(n), None)
+    return out
+
+
 class DroneCANNodes:
     """Send pre-built node frames on a python-can ``virtual`` channel from a thread and
     answer GetNodeInfo requests to the nodes in ``info`` ({node: :func:`node_info`},
@@ -193,20 +228,21 @@ class DroneCANNodes:
         self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True,
                            preserve_timestamps=True)
         self.speed = speed
-        nodes = sorted({int(i) & 0x7F for i in np.unique(frames["id"])}) if len(frames["id"]) else []
-        self.info = ({n: node_info(n, seed) for n in nodes} if info is None
-                     else {int(k): v for k, v in info.items()})
-        for n in silent_info:
-            self.info.pop(int(n), None)
+        self.info = _infos(frame_nodes(frames), info, silent_info, seed)
         self.sent = 0
-        self.answered = 0
         self._now = 0.0                     # time stamp of the last frame sent
         self._stop = threading.Event()
         self._all_sent = threading.Event()
         self._thread = threading.Thread(target=self._run, name="dronecan-sim", daemon=True)
 
+    @property
+    def answered(self) -> int:
+        return self._responder.answered
+
     def start(self) -> "DroneCANNodes":
-        self._start_wall = time.time()
+        self._start_wall = self._now = time.time()
+        self._responder = NodeInfoResponder(self.bus, self.info, lambda: self._now,
+                                            self._start_wall)
         self._thread.start()
         return self
 
@@ -216,7 +252,7 @@ class DroneCANNodes:
 
     def _run(self) -> None:
         t_first = self.frames[0].timestamp if self.frames else 0.0
-        self._now = self._start_wall
+        answer = self._responder.answer
         try:
             for i, msg in enumerate(self.frames):
                 if self._stop.is_set():
@@ -225,36 +261,75 @@ class DroneCANNodes:
                 if math.isfinite(self.speed):
                     lag = (ts - t_first) / self.speed - (time.time() - self._start_wall)
                     if lag > 0:
-                        self._answer(lag)
+                        answer(lag)
                 msg.timestamp = self._now = self._start_wall + ts - t_first
                 self.bus.send(msg)
                 self.sent += 1
                 if not i % 64:
-                    self._answer(0.0)
+                    answer(0.0)
         finally:
             self._all_sent.set()
         while not self._stop.is_set():          # still on the bus: keep answering
-            self._answer(0.05)
-
-    def _answer(self, wait_s: float) -> None:
-        """Answer the GetNodeInfo requests that arrive within ``wait_s``."""
-        end = time.monotonic() + wait_s
-        while True:
-            m = self.bus.recv(timeout=max(end - time.monotonic(), 0.0))
-            if m is None:
-                return
-            mid = m.arbitration_id
-            dest = (mid >> 8) & 0x7F
-            if (m.is_extended_id and mid & 0x80 and mid & 0x8000 and (mid >> 16) & 0xFF == 1
-                    and dest in self.info and m.data):
-                for r in info_response(self.info[dest], dest, mid & 0x7F, m.data[-1] & 0x1F,
-                                       int(self._now - self._start_wall), self._now):
-                    self.bus.send(r)
-                self.answered += 1
+            answer(0.05)
 
     def wait(self, timeout: float | None = None) -> bool:
         """True once every frame was sent (the nodes still answer requests until stop)."""
         return self._all_sent.wait(timeout)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.bus.shutdown()
+
+
+def frame_nodes(frames: dict) -> list[int]:
+    """The node ids sending in ``frames``."""
+    return sorted({int(i) & 0x7F for i in np.unique(frames["id"])}) if len(frames["id"]) else []
+
+
+# --------------------------------------------------------------------------- simulated rig
+DEFAULT_FIRST_NODE = 10
+
+
+def simulated_node_ids(spec) -> list[int]:
+    """Node ids of a rig's ``simulate.dronecan_nodes``: a count (ids 10, 11, ...) or a list
+    of ids 1..126; ValueError naming the setting."""
+    ids = (list(range(DEFAULT_FIRST_NODE, DEFAULT_FIRST_NODE + spec))
+           if isinstance(spec, int) and not isinstance(spec, bool) else spec)
+    if (not isinstance(ids, list) or not ids or len(set(ids)) != len(ids)
+            or not all(isinstance(n, int) and 1 <= n <= 126 for n in ids)):
+        raise ValueError(f"setting 'simulate.dronecan_nodes' = {spec!r}; give a count 1..32 "
+                         "or a list of distinct node ids 1..126")
+    if len(ids) > 32:
+        raise ValueError(f"setting 'simulate.dronecan_nodes' = {spec!r}: at most 32 nodes")
+    return ids
+
+
+def rig_stream(frames: dict):
+    """``frames`` as the virtual rig's extra frames: (time_s, order, id, data) in time
+    order (order keeps equal times apart without comparing the data)."""
+    for i, (t, mid, d, n) in enumerate(zip(frames["t"], frames["id"], frames["data"],
+                                            frames["dlc"])):
+        yield float(t), 1_000_000 + i, int(mid), bytes(d[:n])
+
+
+class NodeInfoService:
+    """GetNodeInfo answers for simulated nodes sent by the virtual rig: a thread with its
+    own bus on the rig's channel, until :meth:`stop`."""
+
+    def __init__(self, channel: str, info: dict, clock, start: float):
+        import can
+
+        self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True,
+                           preserve_timestamps=True)
+        self.responder = NodeInfoResponder(self.bus, info, clock, start)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dronecan-info", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.responder.answer(0.05)
 
     def stop(self) -> None:
         self._stop.set()
