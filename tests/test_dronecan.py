@@ -111,7 +111,10 @@ def _record(tmp_path, frames, rig_extra=None, nodes_kw=None, dbc_units=True):
         assert nodes.wait(30) and (sim is None or sim.wait(30))
         end = time.monotonic() + 15
         want = nodes.sent + (sim.frames_sent if sim else 0)
-        while time.monotonic() < end and (rec.assembler.frames < want  # every frame fed
+        # every frame fed (the DroneCAN decoder counts after the assembler) and every
+        # node's unit id settled
+        while time.monotonic() < end and (rec.assembler.frames < want
+                                          or rec.dronecan.frames < nodes.sent
                                           or rec.dronecan.pending_ids):
             time.sleep(0.05)
         summary = rec.stop()
