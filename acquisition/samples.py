@@ -361,7 +361,7 @@ def _read_text_samples(path: Path, sensor, fmt: str | None) -> pd.DataFrame:
 
     if fmt:
         return formats.read_foreign(path, sensor, formats.by_name(fmt))
-    sep, decimal, names = _csv_dialect(path)
+    sep, decimal, names = csv_dialect(path)
     mapped = set(getattr(sensor, "columns", {}) or {})
     if not (set(names) & (set(COLUMNS) | mapped)):
         reader = formats.detect(path)
@@ -387,7 +387,7 @@ _UNIT_SPELLINGS = {"s": {"s", "sec"}, "degC": {"degc", "°c", "c", "deg c", "cel
                    "uT": {"ut", "µt", "μt", "microtesla"}}
 
 
-def _csv_dialect(path: Path) -> tuple[str, str, list[str]]:
+def csv_dialect(path: Path) -> tuple[str, str, list[str]]:
     """A text table's separator (``,``, ``;`` or tab: the most frequent in the header),
     decimal mark (``,`` when the separator is not a comma and the first data line has
     ``1,5``) and column names: stripped of spaces, a UTF-8 BOM and quotes, and of a

@@ -205,9 +205,10 @@ def run_ingest(args) -> int:
 
     args.logs = [str(p) for p in expand_inputs(args.logs)]   # all found before any is read
     _refuse_ingest_over_input(args)
-    field = [p for p in args.logs if is_field_recording(p)]
+    sensor = _load_sensor_arg(args)
+    field = [p for p in args.logs if is_field_recording(p, sensor)]
     if field:
-        run_field_ingest(field, args)
+        run_field_ingest(field, args, sensor)
     flight = [p for p in args.logs if is_flight_log(p) and p not in field]
     bad = run_flight_ingest(flight, args) if flight else 0
     can_logs = [p for p in args.logs if not is_flight_log(p) and p not in field]
@@ -248,12 +249,17 @@ def _refuse_ingest_over_input(args) -> None:
                              [*args.logs, args.rig, args.dbc, getattr(args, "sensor", None)])
 
 
-def run_field_ingest(paths, args) -> None:
-    """Outside-format field recordings (x y z text, ax..mz CSV, MotionCal, shot JSON)."""
-    from thermocal.acquisition.formats import ingest_field_recording
+def _load_sensor_arg(args):
     from thermocal.acquisition.sensor import load_sensor
 
-    sensor = load_sensor(args.sensor) if getattr(args, "sensor", None) else None
+    return load_sensor(args.sensor) if getattr(args, "sensor", None) else None
+
+
+def run_field_ingest(paths, args, sensor=None) -> None:
+    """Outside-format field recordings (x y z text, ax..mz CSV, MotionCal, shot JSON) and
+    maker tables mapped by ``--sensor``."""
+    from thermocal.acquisition.formats import ingest_field_recording
+
     for p in paths:
         r = ingest_field_recording(p, args.out, sensor)
         print(f"{r['log']}: {r['format']}, {r['rows']} rows, unit {r['unit_id']} -> "

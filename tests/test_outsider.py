@@ -287,3 +287,32 @@ def test_a_column_named_twice_is_named(sweep, tmp_path, capsys):
     assert rc == 2
     line, = err.strip().splitlines()
     assert "column 'temp_c' appears twice in the header (columns 3 and 4)" in line
+
+
+def test_ingest_a_maker_csv_with_its_sensor_description(sweep, tmp_path, capsys):
+    """'ingest counts.csv --sensor s.yaml' (the documented way to make a samples folder
+    that fit/calibrate read without --sensor) took the maker CSV for a python-can CAN log:
+    'not a python-can CSV log (header 'time_ms,ax,…')'; 'fit' read the same file."""
+    d = sweep.copy()
+    maker = pd.DataFrame({"time_ms": np.round(d["time_s"] * 1000).astype(int),
+                          **{n: np.round(d[f"accel_{a}"] / 9.80665 * 16384).astype(int)
+                             for n, a in (("ax", "x"), ("ay", "y"), ("az", "z"))},
+                          **{n: np.round(d[f"mag_{a}"] / 0.15).astype(int)
+                             for n, a in (("mx", "x"), ("my", "y"), ("mz", "z"))},
+                          "temp": d["temp_c"]})
+    f = tmp_path / "board7.csv"
+    maker.to_csv(f, index=False)
+    s = tmp_path / "s.yaml"
+    s.write_text("unit_id: BOARD 7\ncolumns: {time_ms: time_s, ax: accel_x, ay: accel_y, "
+                 "az: accel_z, mx: mag_x, my: mag_y, mz: mag_z, temp: temp_c}\ntime_unit: ms\n"
+                 "scale: {accel: 1/16384 g/LSB, mag: 0.15 uT/LSB}\n")
+    raw = tmp_path / "raw"
+    rc, out, err = _cli(["ingest", f, "--sensor", s, "-o", raw], capsys)
+    assert rc == 0, err
+    rec, = (raw / "board7").glob("*.parquet")
+    assert rec.name == "BOARD%207.parquet"
+    rc, out, err = _cli(["fit", rec, "-o", tmp_path / "a.json"], capsys)
+    rc2, out2, err2 = _cli(["fit", f, "--sensor", s, "-o", tmp_path / "b.json"], capsys)
+    assert (rc, rc2) == (0, 0), (err, err2)
+    a, b = (pd.read_json(tmp_path / n, typ="series") for n in ("a.json", "b.json"))
+    np.testing.assert_allclose(a["mag"]["matrix"], b["mag"]["matrix"], rtol=1e-12)

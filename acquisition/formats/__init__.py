@@ -77,16 +77,26 @@ def read_foreign(path: str | Path, sensor=None, reader=None) -> pd.DataFrame:
     return df
 
 
-def is_field_recording(path: str | Path) -> bool:
-    """True when ``path`` is one of the outside formats (not a CAN or flight log)."""
+def is_field_recording(path: str | Path, sensor=None) -> bool:
+    """True when ``path`` is one of the outside formats, or a table whose header has a
+    column the sensor description ``sensor`` maps (not a CAN or flight log)."""
     p = Path(path)
     if not p.is_file() or p.suffix.lower() in (".parquet", ".pq", ".blf", ".asc", ".ulg",
                                                 ".bin", ".gz", ".trc", ".mf4"):
         return False
     try:
-        return detect(p) is not None
-    except OSError:
+        return detect(p) is not None or _mapped_table(p, sensor)
+    except (OSError, SampleError):
         return False
+
+
+def _mapped_table(path: Path, sensor) -> bool:
+    """A .csv/.txt table with a column that ``sensor`` maps (a maker's names)."""
+    from ..samples import csv_dialect
+
+    mapped = set(getattr(sensor, "columns", None) or {})
+    return bool(mapped) and path.suffix.lower() in (".csv", ".txt") and bool(
+        mapped & set(csv_dialect(path)[2]))
 
 
 def ingest_field_recording(path: str | Path, out_dir: str | Path, sensor=None) -> dict:
@@ -103,7 +113,13 @@ def ingest_field_recording(path: str | Path, out_dir: str | Path, sensor=None) -
     dest = out_dir / path.stem
     if dest.exists():
         raise SampleError(f"{dest}: already exists; choose another -o folder or move it away")
-    df = read_foreign(path, sensor)
+    if detect(path) is None and _mapped_table(path, sensor):   # a maker's mapped table
+        from ..samples import read_samples
+
+        df = read_samples(path, sensor=sensor, validate=False)
+        df.attrs[SENSOR_ATTR].update(format="csv", notes=[])
+    else:
+        df = read_foreign(path, sensor)
     info = dict(df.attrs[SENSOR_ATTR])
     df = validate_samples(df, str(path))
     uid = str(df["unit_id"].iloc[0])
