@@ -596,6 +596,7 @@ def svg(chart: Chart) -> str:
     height = int(math.ceil(y + 4))
     return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{chart.width}" height="{height}" '
             f'viewBox="0 0 {chart.width} {height}" font-family="{FONT}" fill="#1b1b1b">'
+            f'<title>{_x(chart.title)}</title>'
             f'<rect width="100%" height="100%" fill="#ffffff"/>{"".join(out)}</svg>')
 
 
