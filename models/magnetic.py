@@ -1414,7 +1414,9 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     "best"): err(ψ) = heading(method.correct(raw_ref(ψ, T), T)) − ψ, at t_ref_c,
     or at each of ``temps_c`` (list, or "range" = the reference's t_min, t_ref,
     t_max; then ``error_deg`` is one row per temperature).  ``raw`` uses the
-    raw readings as if calibrated.  Returns ``{"headings_deg": [...],
+    raw readings as if calibrated.  ``raw`` and the methods without an
+    accelerometer (their output is in the magnetometer's axes) are turned into
+    the body frame by the reference's ``axis_map``.  Returns ``{"headings_deg": [...],
     "temps_c": [...], "methods": {name: {"error_deg": [...], "rms_deg",
     "max_deg", "qc_pass", "residual_rms_ut" | "error" (if refused)}},
     "reference": name, "dip_deg", "dip_assumed", "field_ut", "errors"}``.
@@ -1443,6 +1445,10 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
             raise FitError("compare_methods: no method could be fitted; see the individual errors")
         ref_name = order[0]
         ref = cals[ref_name]
+    # Methods without an accelerometer correct into the magnetometer's own axes; they are
+    # scored in the body frame through the reference's axis map (the sensor mounting),
+    # as 'raw' is, so a mounting such as -Y-X-Z is not counted as their heading error.
+    mount = axis_map_matrix(ref.axis_map) if ref.axis_map else np.eye(3)
     dip_assumed = ref.dip_deg is None
     dip = 60.0 if dip_assumed else ref.dip_deg          # no accelerometer: a typical dip
     F = ref.field_ut
@@ -1473,6 +1479,8 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
             tt = np.full(len(psi), T)
             raw = ref.raw_from_body(Bb, tt)
             mb = raw if name == "raw" else cals[name].correct(raw, tt)
+            if name == "raw" or cals[name].method not in ACCEL_METHODS:
+                mb = mb @ mount.T
             per_t.append(wrap180(tilt_compensated_heading(up, mb) - hd))
         err = np.array(per_t)
         entry = {"error_deg": err.tolist() if len(temps) > 1 else err[0].tolist(),

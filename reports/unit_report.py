@@ -268,10 +268,11 @@ def _magnetic_html(mag: dict, sink: FigureSink) -> str:
     if hd and hd.get("methods"):
         out.append(sink.add(heading_figure(hd), "heading error versus heading per method",
                             hd.get("note")))
-        out.append(table(["method", "heading RMS error (°)", "max |error| (°)", "points"],
-                         [(k, m.get("rms_deg"), m.get("max_deg"), len(m.get("error_deg") or []))
-                          for k, m in hd["methods"].items()],
-                         numeric=[False, True, True, True]))
+        out.append(table(["method", "heading RMS error (°)", "max |error| (°)", "points",
+                          "note"],
+                         [(k, m.get("rms_deg"), m.get("max_deg"), len(m.get("error_deg") or []),
+                           m.get("error") or "") for k, m in hd["methods"].items()],
+                         numeric=[False, True, True, True, False]))
     else:
         out.append(no_data((hd or {}).get("note") or "no heading comparison available"))
     oi = mag.get("orientation")

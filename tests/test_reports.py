@@ -549,3 +549,33 @@ def test_report_stage_only_reads_saved_results(tmp_path, monkeypatch, capsys):
     assert main(["stage", "report", "--out", str(out), *common, "--force"]) == 1
     text = capsys.readouterr().out
     assert "report data not found; run 'thermocal stage validate'" in text
+
+
+# ----------------------------------------------------------------------------- real data
+def test_unit_report_on_real_sap6_shots(real_data, tmp_path):
+    """A real instrument (SAP6: 24 static shots, magnetometer mounted -Y-X-Z to the
+    accelerometer): the method comparison is scored in the body frame, so the mag-only
+    methods are not charged the mounting (they read ~104° RMS when they were); a method
+    that could not be fitted says why; every figure is a well-formed SVG."""
+    from thermocal.pipeline.cli import main
+
+    rec = real_data / "cave_survey_mag_grav" / "SAP6" / "BB.json"
+    cal, html_path, js = tmp_path / "cal.json", tmp_path / "r.html", tmp_path / "r.json"
+    assert main(["fit", str(rec), "-o", str(cal)]) == 0
+    assert json.loads(cal.read_text())["mag"]["axis_map"] == "-Y-X-Z"
+    assert main(["report", "unit", str(cal), str(rec), "-o", str(html_path),
+                 "--json", str(js)]) == 0
+    methods = json.loads(js.read_text())["magnetic"]["heading"]["methods"]
+    for name in ("raw", "hard iron", "9-parameter"):
+        assert methods[name]["rms_deg"] < 10, (name, methods[name]["rms_deg"])
+    html = html_path.read_text(encoding="utf-8")
+    assert assert_self_contained(html) >= 4
+    for m in methods.values():
+        if m.get("error"):
+            assert esc_text(m["error"]) in html
+
+
+def esc_text(s: str) -> str:
+    import html as _html
+
+    return _html.escape(s)
