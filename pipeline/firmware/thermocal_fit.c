@@ -697,7 +697,7 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
         nk = 10;
     }
     /* S: monomials, T: g_i g_k x monomials < 10, V: g_i x monomials < 20; Kahan summation
-     * with the compensation kept in 16 bits: units of ulp(sum) / 2^13, |comp| <= 2^13 (the
+     * with the compensation kept in 16 bits: units of ulp(sum) / 2^13, |comp| <= 2^12 (the
      * rounding error of one addition is at most half an ulp; truncation loses < 1 unit) */
     for (k = b = 0; b < nk; b++) {      /* block b: S, the 6 T pairs, the 3 V axes */
         real m = b == 0 ? 1 : b < 7 ? gg[b - 1] : g[b - 7];
