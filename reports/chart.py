@@ -108,8 +108,8 @@ class Panel:
 
     def legend(self) -> list[tuple[str, object]]:
         items = [(s.label, s) for s in self.series if s.label]
-        items += [(r.label, r) for r in self.hlines + self.vlines if r.label]
-        items += [(b.label, b) for b in self.bands if b.label]
+        items += [(r.label, r) for r in _finite_rules(self.hlines + self.vlines) if r.label]
+        items += [(b.label, b) for b in _finite_bands(self.bands) if b.label]
         if self.heat is not None and self.heat.label:
             items.append((self.heat.label, self.heat))
         return items
@@ -200,9 +200,9 @@ def _data_limits(p: Panel) -> tuple[tuple[float, float], tuple[float, float]]:
             if s.yerr is not None:
                 e = np.nan_to_num(_arr(s.yerr))
                 ys += [y - e, y + e]
-    xs += [np.array([r.value], float) for r in p.vlines]
-    ys += [np.array([r.value], float) for r in p.hlines]
-    ys += [np.array([b.lo, b.hi], float) for b in p.bands]
+    xs += [np.array([r.value], float) for r in _finite_rules(p.vlines)]
+    ys += [np.array([r.value], float) for r in _finite_rules(p.hlines)]
+    ys += [np.array([b.lo, b.hi], float) for b in _finite_bands(p.bands)]
     if p.heat is not None:
         xs.append(_arr(p.heat.x_edges))
         ys.append(_arr(p.heat.y_edges))
@@ -248,6 +248,14 @@ def _stroke(color: str, width: float, dash: str = "", alpha: float = 1.0) -> str
     if alpha < 1:
         out += f' stroke-opacity="{alpha:g}"'
     return out
+
+
+def _finite_rules(rules: list[Rule]) -> list[Rule]:
+    return [r for r in rules if r.value is not None and math.isfinite(r.value)]
+
+
+def _finite_bands(bands: list[Band]) -> list[Band]:
+    return [b for b in bands if all(v is not None and math.isfinite(v) for v in (b.lo, b.hi))]
 
 
 class _Frame:
@@ -499,7 +507,7 @@ def _panel_svg(c: _Cell, ox: float, oy: float, cw: float, top: float, ph: float,
         o.append(f'<path d="{"".join(grid)}" stroke="#000000" stroke-opacity="0.12" '
                  'stroke-width="1"/>')
     o.append(f'<g clip-path="url(#c{idx})">')
-    for b in p.bands:
+    for b in _finite_bands(p.bands):
         ya, yb = sorted((float(f.py(b.lo)), float(f.py(b.hi))))
         o.append(f'<rect x="{x0:.1f}" y="{ya:.1f}" width="{pw:.1f}" height="{yb - ya:.1f}" '
                  f'fill="{b.color}" fill-opacity="{b.alpha:g}"/>')
@@ -509,10 +517,10 @@ def _panel_svg(c: _Cell, ox: float, oy: float, cw: float, top: float, ph: float,
         o.append(cells)
     for s in p.series:
         o.append(_series_svg(s, f))
-    for r in p.hlines:
+    for r in _finite_rules(p.hlines):
         o.append(f'<path d="M{x0:.1f} {float(f.py(r.value)):.1f}h{pw:.1f}" '
                  f'{_stroke(r.color, r.width, r.dash)}/>')
-    for r in p.vlines:
+    for r in _finite_rules(p.vlines):
         o.append(f'<path d="M{float(f.px(r.value)):.1f} {y0:.1f}v{ph:.1f}" '
                  f'{_stroke(r.color, r.width, r.dash)}/>')
     o.append("</g>")
@@ -621,7 +629,7 @@ def to_matplotlib(chart: Chart):
     for ax in list(axs.flat)[len(chart.panels):]:
         ax.axis("off")
     for ax, p in zip(axs.flat, chart.panels):
-        for b in p.bands:
+        for b in _finite_bands(p.bands):
             ax.axhspan(b.lo, b.hi, color=b.color, alpha=b.alpha, label=b.label)
         if p.heat is not None:
             h = p.heat
@@ -658,9 +666,9 @@ def to_matplotlib(chart: Chart):
                 fmt = {"line": MPL_DASH[s.dash], "points": mk,
                        "linepoints": mk + MPL_DASH[s.dash]}[s.kind]
                 ax.plot(x, y, fmt, lw=s.width, ms=s.size * .75, **kw)
-        for r in p.hlines:
+        for r in _finite_rules(p.hlines):
             ax.axhline(r.value, color=r.color, lw=r.width, ls=MPL_DASH[r.dash], label=r.label)
-        for r in p.vlines:
+        for r in _finite_rules(p.vlines):
             ax.axvline(r.value, color=r.color, lw=r.width, ls=MPL_DASH[r.dash], label=r.label)
         if p.note:
             ax.text(.5, .5, "\n".join(textwrap.wrap(p.note, 40)), ha="center", va="center",
