@@ -39,6 +39,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -478,8 +479,10 @@ class FleetStore:
         except (OSError, ValueError):
             return False
         files = self._file_list() if files is None else files
-        return (m.get("files") == files and m.get("n_buckets") == N_BUCKETS and
-                all(self._index_path(b).exists() for b in range(N_BUCKETS)))
+        if m.get("files") != files or m.get("n_buckets") != N_BUCKETS:
+            return False
+        have = set(os.listdir(self._index_dir))       # one call, not N_BUCKETS stats
+        return all(self._index_path(b).name in have for b in range(N_BUCKETS))
 
     def _ensure_index(self) -> None:
         """Rebuild the key index when it is missing or not made from the current files."""
