@@ -539,3 +539,23 @@ def test_invalid_reading_is_one_line_naming_column_and_time(tmp_path, capsys):
     assert len(err) == 1 and "column 'gyro_y' has NaN or inf at log time 30.000 s (1 such " \
         "rows between 0.0 and 60.0 s)" in err[0]
     assert not list((tmp_path / "o").rglob("*.parquet"))
+
+
+@pytest.mark.parametrize("log", [SMALL, TAGGED], ids=["small", "tagged"])
+def test_ulog_walk_gives_what_pyulog_gives(log):
+    """The reader's own walk of a real log's data section against pyulog's parser: every
+    kept field of every sensor topic instance, message for message."""
+    from pyulog import ULog
+
+    from thermocal.acquisition.logs import ulog
+    wanted = set(ulog.RAW_TOPICS.values()) | set(ulog.CORRECTED_TOPICS)
+    got = ulog._read_data(log, ulog._header(log), wanted)
+    assert got is not None and got[3]                    # walked, complete
+    ref = {(d.name, d.multi_id): d.data for d in ULog(str(log), sorted(wanted)).data_list}
+    mine = {(d.name, d.multi_id): d.data for d in got[0]}
+    assert set(mine) == set(ref) and len(mine) >= 8
+    for key, data in mine.items():
+        for name, v in data.items():
+            parts = ulog.VECTORS.get(name)
+            want = np.stack([ref[key][c] for c in parts], 1) if parts else ref[key][name]
+            np.testing.assert_array_equal(v, want, err_msg=f"{key} {name}")

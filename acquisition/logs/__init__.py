@@ -3,22 +3,27 @@
 Like python-can's ``can.io`` package, each format lives in its own module and
 registers a reader for its file suffixes in :data:`READERS`:
 
-* :mod:`.ulog` — PX4 ULog (``.ulg``) with pyulog;
-* :mod:`.dataflash` — ArduPilot DataFlash (``.bin``) with pymavlink's DFReader.
+* :mod:`.ulog` — PX4 ULog (``.ulg``): pyulog's definitions, a vectorised walk of
+  the data section;
+* :mod:`.dataflash` — ArduPilot DataFlash (``.bin``): a vectorised walk with
+  pymavlink's formats (checked against pymavlink's DFReader in the tests).
 
-A reader returns a :class:`FlightLog`: per sensor the instances the log holds
-(:class:`SensorStream`: times, readings in the samples contract's SI units,
+Both read the file a window at a time (:class:`FileWindow`) into compact columns
+(:class:`Columns`).  A reader returns a :class:`FlightLog`: per sensor the
+instances the log holds (:class:`SensorStream`: the log's timestamps and
+readings, converted to the samples contract's SI units row range by row range,
 the sensor's own temperature, its ``device_id``), the autopilot's firmware
 version and calibration parameters, the topics the log has, and where reading
-stopped.  :func:`log_to_samples` then picks one instance per sensor, puts them
-on one time base and returns a samples table plus the metadata that goes into
-its Parquet schema (``thermocal.source``): device ids, firmware, parameters,
-the temperature used.  :func:`ingest_flight_log` writes it.
+stopped.  :func:`plan_samples` picks one instance per sensor, puts them on one
+time base (:class:`Alignment`) and settles the temperature and the metadata that
+goes into the Parquet schema (``thermocal.source``): device ids, firmware,
+parameters, the temperature used; :func:`write_samples_chunks` writes the table
+chunk by chunk (bounded memory), :func:`log_to_samples` builds it whole.
 
 API::
 
     log = read_flight_log("flight.ulg")                  # FlightLog
-    df, meta = log_to_samples(log, instances={"mag": 1})  # DataFrame, dict
+    df, meta = log_to_samples(log, instances={"mag": 1})  # DataFrame, dict (whole table)
     report = ingest_flight_log("flight.ulg", "out/")      # out/flight/<unit>.parquet + ingest.json
 """
 from __future__ import annotations
@@ -254,11 +259,11 @@ class Columns:
         self.arrays = {name: np.empty(capacity, dt) for name, dt in fields}
         self.n = 0
 
-    def append(self, values: dict[str, np.ndarray]) -> None:
-        m = len(next(iter(values.values())))
-        for name, v in values.items():
-            self.arrays[name][self.n:self.n + m] = v
-        self.n += m
+    def gather(self, sources: dict[str, np.ndarray], rows: np.ndarray) -> None:
+        """Append ``sources[name][rows]`` to each column (gathered straight into it)."""
+        for name, src in sources.items():    # (np.take(out=) is slow on unaligned views)
+            self.arrays[name][self.n:self.n + len(rows)] = src[rows]
+        self.n += len(rows)
 
     def result(self) -> dict[str, np.ndarray]:
         return {name: a[:self.n] for name, a in self.arrays.items()}
@@ -326,7 +331,7 @@ def choose_streams(log: FlightLog, instances: dict[str, int] | None
 
 
 # ============================================================================ time alignment
-CHUNK_ROWS = 1024 * 1024      # rows per chunk of the samples table (one Parquet row group)
+CHUNK_ROWS = 256 * 1024       # rows per chunk of the samples table (one Parquet row group)
 
 
 def _rate(t_ends, n: int) -> float:
@@ -564,7 +569,9 @@ def plan_samples(log: FlightLog, instances: dict[str, int] | None = None,
     temps, shared = {}, {}
     for s, st in al.streams.items():     # gyro and accel of one IMU share their readings
         key = id(st.temp) if (s == al.base or s in al.same) else (s,)
-        if key not in shared:
+        if not st.has_temperature:        # no readings: NaN without memory
+            shared[key] = np.broadcast_to(np.nan, (len(al),))
+        elif key not in shared:
             shared[key] = al.sensor(s, everything, temp=True)
         temps[s] = shared[key]
     del shared

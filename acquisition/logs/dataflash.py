@@ -224,7 +224,7 @@ class _Walker:
         self._cmp = np.empty(WINDOW, bool)
 
     def _candidates(self, a: int, b: int):
-        """Headers of known types starting in [a, b), chained: (cand, end, run_end)."""
+        """Headers of known types starting in [a, b), chained: (cand, end, stops)."""
         w = self.win
         lo, hi = a - w.base, min(b, self.size - 2) - w.base
         if hi <= lo:
@@ -241,8 +241,7 @@ class _Walker:
         if len(cand) > 1:
             nxt[:-1] = cand[1:] == end[:-1]
         stops = np.flatnonzero(~nxt)
-        run_end = stops[np.searchsorted(stops, np.arange(len(cand)))]
-        return cand, end, run_end
+        return cand, end, stops            # a chain through i ends at the first stop >= i
 
     def _fmt(self, pos: int) -> bool:
         """Parse the FMT message at ``pos``; True when it defines a new type."""
@@ -294,7 +293,7 @@ class _Walker:
                 if key not in self.columns:
                     self.columns[key] = Columns([(c, dt) for c, _, dt, _ in cols],
                                                 self.size // int(self.L[t]) + 1)
-                self.columns[key].append({c: w.view(dt)[q + off] for c, off, dt, _ in cols})
+                self.columns[key].gather({c: w.view(dt)[off:] for c, off, dt, _ in cols}, q)
         for name in PARSED:
             t = next((k for k, f in self.formats.items() if f.name == name), None)
             if t is None:
@@ -320,13 +319,13 @@ class _Walker:
         size, pos = self.size, 0
         while pos + 3 <= size and self.cut is None:
             b = self.win.load(pos)
-            cand, end, run_end = self._candidates(pos, b)
+            cand, end, stops = self._candidates(pos, b)
             taken = []
             reload = False
             while pos < b and pos + 3 <= size and not reload:
                 i = int(np.searchsorted(cand, pos))
                 if i < len(cand) and cand[i] == pos:       # a chain of whole messages
-                    j = int(run_end[i])
+                    j = int(stops[np.searchsorted(stops, i)])
                     if end[j] > size:
                         self.cut = int(cand[j])
                         j -= 1
@@ -461,7 +460,7 @@ def read_dataflash(path: str | Path, allow_corrected: bool = False) -> FlightLog
             "mag", i, as_int64(c["TimeUS"]), t0,
             _mag_values(undo, [c[n] for n in ("MagX", "MagY", "MagZ")],
                         [c[n] for n in ("OfsX", "OfsY", "OfsZ")], mot),
-            np.full(len(c["TimeUS"]), np.nan, np.float32), int(dev) if dev else None,
+            np.broadcast_to(np.float32(np.nan), (len(c["TimeUS"]),)), int(dev) if dev else None,
             f"MAG[{i}]", False, bool(first.get(ext_name, 0)) if ext_name in first else None,
             [f"MAG[{i}] corrections undone: {', '.join(done)}"]))
     changed = _changed_later(history, t0)

@@ -131,7 +131,7 @@ class _Walker:
         self._cmp = np.empty(WINDOW, bool)
 
     def _candidates(self, a: int, b: int):
-        """Chained candidate data messages starting in [a, b): (cand, end, run_end), file
+        """Chained candidate data messages starting in [a, b): (cand, end, stops), file
         offsets."""
         w = self.win
         hi = min(b + 2, self.size - 3) - w.base   # type byte at p + 2, msg_id up to p + 4
@@ -151,8 +151,7 @@ class _Walker:
         if len(cand) > 1:
             nxt[:-1] = cand[1:] == end[:-1]
         stops = np.flatnonzero(~nxt)
-        run_end = stops[np.searchsorted(stops, np.arange(len(cand)))]
-        return cand, end, run_end
+        return cand, end, stops            # a chain through i ends at the first stop >= i
 
     def _step(self, pos: int):
         """One message the chains did not cover: parse it.  Returns its end, -1 for the
@@ -208,7 +207,7 @@ class _Walker:
                 self.columns[mid] = Columns([(n, dt) for n, _, dt in fields],
                                             self.size // (int(self.dsize[mid]) + 3) + 1)
             p = p + 5
-            self.columns[mid].append({n: w.view(dt)[p + off] for n, off, dt in fields})
+            self.columns[mid].gather({n: w.view(dt)[off:] for n, off, dt in fields}, p)
             a = self.subs[mid]
             if a.timestamp_idx >= 0:
                 self.last_us = max(self.last_us, int(w.view(np.dtype("<u8"))[
@@ -218,12 +217,12 @@ class _Walker:
         size = self.size
         while pos + 3 <= size and self.cut is None:
             b = self.win.load(pos)
-            cand, end, run_end = self._candidates(pos, b)
+            cand, end, stops = self._candidates(pos, b)
             taken = []
             while pos < b and pos + 3 <= size:
                 i = int(np.searchsorted(cand, pos))
                 if i < len(cand) and cand[i] == pos:       # a chain of data messages
-                    j = int(run_end[i])
+                    j = int(stops[np.searchsorted(stops, i)])
                     if end[j] > size:                       # the last one is cut
                         taken.append(cand[i:j])
                         self.cut = int(cand[j])
