@@ -622,10 +622,17 @@ def to_matplotlib(chart: Chart):
 
     cols = max(1, min(chart.cols, len(chart.panels)))
     rows = math.ceil(len(chart.panels) / cols)
-    fig, axs = plt.subplots(rows, cols, figsize=(chart.width / 90, (chart.plot_height / 90
-                                                                    + 1.3) * rows + .5),
-                            squeeze=False, sharex=chart.sharex, constrained_layout=True)
-    fig.suptitle(chart.title, fontsize=12, weight="bold")
+    # fixed geometry in inches (a layout engine would double the drawing time)
+    ph, gap_h, gap_w = chart.plot_height / 90, 0.85, 0.9
+    width, height = chart.width / 90, (ph + gap_h) * rows + 0.4
+    fig, axs = plt.subplots(rows, cols, figsize=(width, height), squeeze=False,
+                            sharex=chart.sharex)
+    aw = (width - 1.05 - (cols - 1) * gap_w) / cols
+    cbar = any(p.heat is not None and p.heat.clabel for p in chart.panels)
+    fig.subplots_adjust(left=0.8 / width, right=1 - (0.25 + .6 * cbar) / width,
+                        top=1 - 0.7 / height, bottom=0.6 / height, hspace=gap_h / ph,
+                        wspace=gap_w / aw)
+    fig.suptitle(chart.title, fontsize=11, weight="bold")
     for ax in list(axs.flat)[len(chart.panels):]:
         ax.axis("off")
     for ax, p in zip(axs.flat, chart.panels):
