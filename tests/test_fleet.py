@@ -311,3 +311,24 @@ def test_single_adds_keep_each_partition_to_a_few_files(tmp_path):
     df = store.read(columns=["pass"])
     assert len(df) == 300 and not df.duplicated(["unit_id", "run_id"]).any()
     assert store.unit_runs("U00123")["gyro_bias_c0_x"].tolist() == [0.123]
+
+
+def test_reader_lists_again_when_a_merge_removed_a_file(tmp_path, monkeypatch):
+    """A reader takes no lock: a part file merged away between listing and reading makes
+    it list the files again, not fail."""
+    import thermocal.pipeline.fleet as fleet
+
+    store = FleetStore(tmp_path / "fleet")
+    store.append(_rows(5))
+    real, calls = fleet._read_table, []
+
+    def vanishing(f, *a, **k):
+        calls.append(f)
+        if len(calls) == 1:
+            raise FileNotFoundError(f)
+        return real(f, *a, **k)
+
+    monkeypatch.setattr(fleet, "_read_table", vanishing)
+    assert len(store.read(columns=["pass"])) == 5 and len(calls) == 2
+    calls.clear()
+    assert store.export_csv(tmp_path / "f.csv") == 5 and len(calls) == 2
