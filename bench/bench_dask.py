@@ -43,23 +43,29 @@ def _cpu_tree(pids: list[int]) -> float:
     return total
 
 
+def _children_cpu() -> float:
+    t = psutil.Process().cpu_times()
+    return t.children_user + t.children_system
+
+
 def run(raw: Path, tmp: Path, n_workers: int, params: Path) -> dict:
     with local_cluster(n_workers, tmp / f"logs-{n_workers}") as (addr, procs):
         workers = [p.pid for p in procs[1:]]
         cpu0 = _cpu_tree(workers)
         out = tmp / f"out-{n_workers}"
+        shutil.rmtree(out, ignore_errors=True)   # made by this bench: every unit computed
+        c0 = _children_cpu()
         t0 = time.perf_counter()
         res = subprocess.run([sys.executable, "-m", "thermocal.pipeline.cli", "calibrate",
                               str(raw), "-o", str(out), "--params", str(params),
                               "--validation", str(tmp / "no-validation"), "--scheduler", addr],
                              capture_output=True, text=True, timeout=3600)
         wall = time.perf_counter() - t0
+        ccpu = _children_cpu() - c0              # the calibrate process (reaped by run)
         wcpu = _cpu_tree(workers) - cpu0
         if res.returncode != 0:
             raise SystemExit(f"calibrate failed ({res.returncode}):\n{res.stdout}\n{res.stderr}")
-        ccpu = psutil.Process().cpu_times()
-        return {"wall": wall, "worker_cpu": wcpu,
-                "client_cpu": ccpu.children_user + ccpu.children_system,
+        return {"wall": wall, "worker_cpu": wcpu, "client_cpu": ccpu,
                 "load": os.getloadavg()[0], "last": res.stdout.strip().splitlines()[-1]}
 
 
@@ -80,10 +86,9 @@ def main(argv=None) -> int:
             make_units(raw, args.units)
         params = tmp / "params.yaml"
         params.write_text("report: {fleet: false, units: none}\n")
-        rows, prev_client = [], 0.0
+        rows = []
         for n in args.workers:
             r = run(raw, tmp, n, params)
-            r["client_cpu"], prev_client = r["client_cpu"] - prev_client, r["client_cpu"]
             rows.append((n, r))
             print(f"  {n} worker(s): {r['wall']:.1f} s — {r['last']}", flush=True)
         print(f"\n{args.units} units of 150,000 samples, calibrate --scheduler (reports off); "
