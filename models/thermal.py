@@ -136,6 +136,9 @@ class ThermalFit:
 
 
 # ----------------------------------------------------------------------------- temperature
+SELECTIONS = ("cv", "bic")      # order selection: blocked CV over temperature, or BIC
+
+
 def _pieces(t: np.ndarray, gap_factor: float = 5.0) -> list[tuple[int, int]]:
     """Contiguous recordings: split where time jumps back or by > gap_factor × median dt."""
     if len(t) < 3:
@@ -586,7 +589,8 @@ def _select_order(scores, orders, selection, nbk, skipped, what):
                                                             d.mean() <= se)
         chosen = min(o for o in orders if o == best_o or not_worse(o))
     else:
-        raise FitError(f"{what}: selection '{selection}' unknown; use cv or bic")
+        raise FitError(f"{what}: selection '{selection}' unknown; use "
+                       f"{' or '.join(SELECTIONS)}")
     sel = {"method": selection, "chosen_order": chosen, "n_blocks": nbk,
            "scores": {str(o): s for o, s in scores.items()}, "skipped": skipped,
            "rule": "lowest order whose blocked-CV error is within 2 % of the least, or whose "

@@ -272,15 +272,32 @@ def check_params(params: dict, source: str = "params.yaml") -> None:
 def _check_choices(params: dict, source: str) -> None:
     """Settings naming one of a fixed set of choices (else the fit fails later with a
     message naming the samples, not the setting)."""
+    from thermocal.models.heading import mounting_name
     from thermocal.models.magnetic import METHODS, TEMP_MODELS
+    from thermocal.models.thermal import SELECTIONS
 
     choices = {("mag", "method"): ("auto", "none", *METHODS),
-               ("mag", "temp_model"): TEMP_MODELS}
+               ("mag", "temp_model"): TEMP_MODELS, ("thermal", "selection"): SELECTIONS}
     for (section, key), allowed in choices.items():
         v = (params.get(section) or {}).get(key)
         if v is not None and str(v).lower() not in allowed:
             raise ValueError(f"{source}: setting '{section}.{key}' is {v!r}; use one of "
                              f"{', '.join(allowed)}")
+    lag = (params.get("thermal") or {}).get("lag")
+    if lag is not None and lag not in ("auto", "off") and not (_is_num(lag) and lag >= 0):
+        raise ValueError(f"{source}: setting 'thermal.lag' is {lag!r}; use auto, off (or 0) "
+                         "or the sensor's time constant in seconds")
+    order = (params.get("mag") or {}).get("offset_order")
+    if order is not None and order != "auto" and not (
+            isinstance(order, int) and not isinstance(order, bool) and order >= 0):
+        raise ValueError(f"{source}: setting 'mag.offset_order' is {order!r}; use auto or an "
+                         "order 0, 1, 2, …")
+    mounting = (params.get("fit") or {}).get("mounting")
+    if mounting:
+        try:
+            mounting_name(mounting)
+        except ValueError as exc:
+            raise ValueError(f"{source}: setting 'fit.mounting': {exc}") from None
 
 
 def _check_limits(section: str, limits: dict, source: str) -> None:

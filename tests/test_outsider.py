@@ -110,6 +110,10 @@ def test_raw_temperature_counts_say_how_to_scale_them(sweep, tmp_path, capsys):
     ("mag:\n  method: magneto\n", "'mag.method'"),
     ("mag:\n  temp_model: linear\n", "'mag.temp_model'"),
     ("mag: auto\n", "section 'mag'"),
+    ("thermal:\n  lag: sometimes\n", "'thermal.lag'"),        # was accepted as 'auto'
+    ("thermal:\n  selection: aic\n", "'thermal.selection'"),
+    ("mag:\n  offset_order: many\n", "'mag.offset_order'"),  # was "invalid literal for int()"
+    ("fit:\n  mounting: down=-q\n", "'fit.mounting'"),
 ])
 def test_a_wrong_setting_value_names_the_params_file_and_setting(sweep, tmp_path, capsys,
                                                                  yaml_text, where):
