@@ -211,6 +211,11 @@ def cmd_fit(args) -> int:
     if args.mag_method:
         params = merge_params({"mag": {"method": args.mag_method}}, "--mag-method", base=params)
     refuse_output_over_input([args.output], args.samples)
+    if Path(args.output).suffix.lower() in (".parquet", ".pq", ".csv", ".txt", ".ulg", ".bin"):
+        raise ValueError(f"{args.output}: a calibration file is JSON, not "
+                         f"{Path(args.output).suffix}; name the output "
+                         f"{Path(args.output).with_suffix('.json')} (calibrated samples come "
+                         "from 'thermocal apply')")
     sensor = _sensor_arg(args)
     expected = expected_field_from_args(args, args.samples)
     check_writable(args.output)          # before the fit, not after it

@@ -320,3 +320,13 @@ def test_ingest_a_maker_csv_with_its_sensor_description(sweep, tmp_path, capsys)
     assert (rc, rc2) == (0, 0), (err, err2)
     a, b = (pd.read_json(tmp_path / n, typ="series") for n in ("a.json", "b.json"))
     np.testing.assert_allclose(a["mag"]["matrix"], b["mag"]["matrix"], rtol=1e-12)
+
+
+def test_fit_refuses_a_samples_file_name_for_the_calibration(sweep, tmp_path, capsys):
+    """'fit rec.csv -o calibrated.parquet' wrote JSON into a .parquet file (which calibrate
+    then reads as a corrupt recording)."""
+    f = tmp_path / "rec.csv"
+    sweep.to_csv(f, index=False)
+    rc, out, err = _cli(["fit", f, "-o", tmp_path / "calibrated.parquet"], capsys)
+    assert rc == 2 and not (tmp_path / "calibrated.parquet").exists()
+    assert "calibrated.json" in err and "thermocal apply" in err
