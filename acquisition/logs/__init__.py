@@ -236,7 +236,14 @@ class FileWindow:
         """Read from file offset ``pos``; returns the window's end (file offset)."""
         self.buf = self.u16 = None           # release the views before refilling
         self.f.seek(pos)
-        self.n = self.f.readinto(memoryview(self._raw)) or 0
+        view, n = memoryview(self._raw), 0
+        while n < len(view):                 # a raw read may return less than asked
+            k = self.f.readinto(view[n:])
+            if not k:
+                break
+            n += k
+        del view
+        self.n = n
         self.base = pos
         self.buf = np.frombuffer(self._raw, np.uint8, self.n)
         self.u16 = self.view(np.dtype("<u2"))
