@@ -442,15 +442,20 @@ class DroneCANDecoder:
         return [st.node for st in self.nodes.values()
                 if st.unit_id is None and st.first_t is not None]
 
-    def requests(self, now: float | None = None) -> list:
-        """GetNodeInfo request frames (python-can Messages) due now for the nodes whose
-        unit id is not known; a node that has not answered ``info_tries`` requests gets
-        its fallback id.  Empty for a passive decoder."""
+    def requests(self, batch_time: float | None = None) -> list:
+        """GetNodeInfo request frames (python-can Messages) due for the nodes whose unit
+        id is not known; a node that has not answered ``info_tries`` requests gets its
+        fallback id.  Empty for a passive decoder.
+
+        ``batch_time``: when the frames just fed were taken off the bus (monotonic clock;
+        default now).  A request counts as unanswered only once a batch taken at least
+        ``info_timeout_s`` after it was sent has been fed, so a receiver running behind
+        its bus (a backlog of frames) does not give up on answers still queued."""
         import can
 
         if self.local_node_id is None:
             return []
-        now = time.monotonic() if now is None else now
+        now = time.monotonic() if batch_time is None else batch_time
         out = []
         for st in self.nodes.values():
             if st.unit_id is not None or st.first_t is None or now < st.next_ask:
@@ -468,7 +473,7 @@ class DroneCANDecoder:
             out += [can.Message(arbitration_id=f.message_id, data=bytes(f.bytes),
                                 is_extended_id=True) for f in x.to_frames()]
             st.asked += 1
-            st.next_ask = now + self.info_timeout_s
+            st.next_ask = time.monotonic() + self.info_timeout_s     # from when it is sent
             self.info_requests += 1
         return out
 

@@ -1129,7 +1129,7 @@ class Recorder:
             ev = self.assembler.feed(arrays, wall=wall)
             rows = self.assembler.emit(final=final)
             if self.dronecan is not None:            # DroneCAN nodes beside the DBC units
-                rows = self._dronecan_rows(batch, rows, final)
+                rows = self._dronecan_rows(batch, rows, final, wall)
         for uid, name, lost in ev["gaps"]:
             self._event("gap", unit_id=uid, message=name, lost_frames=lost)
         if ev["error_frames"]:
@@ -1137,13 +1137,13 @@ class Recorder:
         if rows is not None and len(rows):
             self._write_chunk(rows)
 
-    def _dronecan_rows(self, batch, rows, final: bool):
+    def _dronecan_rows(self, batch, rows, final: bool, batch_time: float):
         """DroneCAN rows beside the DBC rows; GetNodeInfo requests to unmapped nodes sent,
         warnings and each node's identity written as events."""
         dc = self.dronecan
         n_warn = len(dc.warnings)
         rows = dc.rows_beside(batch, rows, self.assembler.t0, final)
-        for msg in ([] if final else dc.requests()):
+        for msg in ([] if final else dc.requests(batch_time)):
             try:
                 self._bus.send(msg)
             except Exception as exc:              # a bus that cannot send: the node falls back

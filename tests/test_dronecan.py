@@ -374,3 +374,66 @@ def test_acquire_simulate_dronecan_nodes_then_fit(tmp_path, capsys):
                  "--rig", str(rig)]) == 0
     ing = {p.stem for p in (tmp_path / "ing" / "raw").glob("*.parquet")}
     assert ing == set(files)
+
+
+def test_ingest_of_frames_serialised_by_the_dronecan_package(tmp_path):
+    """Frames made only by the dronecan package (its own Transfer.to_frames, covariance
+    arrays filled as a node may send them, float16 mag) in a candump log written by
+    python-can's CanutilsLogWriter decode to the values that were sent."""
+    import can
+    import dronecan
+
+    from thermocal.acquisition.ingest import ingest_log
+
+    u = dronecan.uavcan
+    msgs, sent = [], []
+    tid = {}
+
+    def put(t, payload, node=25):
+        k = type(payload).__name__ + str(dronecan.get_dronecan_data_type(payload).default_dtid)
+        tid[k] = (tid.get(k, -1) + 1) & 0x1F
+        x = dronecan.transport.Transfer(transfer_id=tid[k], source_node_id=node,
+                                        payload=payload, transfer_priority=16)
+        for f in x.to_frames():
+            msgs.append(can.Message(timestamp=1.7e9 + t, arbitration_id=f.message_id,
+                                    data=bytes(f.bytes), is_extended_id=True, channel=0))
+
+    rng = np.random.default_rng(3)
+    for i in range(300):                                    # 3 s at 100 Hz
+        t = i / 100
+        if i % 100 == 0:
+            st = u.protocol.NodeStatus(uptime_sec=10 + i // 100)
+            put(t, st)
+            tm = u.equipment.device.Temperature(device_id=0, temperature=300.0 + i / 100)
+            put(t, tm)
+        if i % 2 == 0:
+            mg = u.equipment.ahrs.MagneticFieldStrength2()
+            mg.magnetic_field_ga = [0.2, -0.05, 0.4]
+            mg.magnetic_field_covariance = [1e-4, 1e-4, 1e-4]
+            put(t, mg)
+        g, a = rng.normal(0, 0.01, 3), np.array([0.1, -0.2, 9.8]) + rng.normal(0, 0.01, 3)
+        r = u.equipment.ahrs.RawIMU(integration_interval=0.01)
+        r.timestamp.usec = int(t * 1e6)
+        r.rate_gyro_latest, r.rate_gyro_integral = list(g), list(g * 0.01)
+        r.accelerometer_latest, r.accelerometer_integral = list(a), list(a * 0.01)
+        r.rate_gyro_covariance = [1e-6] * 3
+        r.accelerometer_covariance = [1e-4] * 9
+        put(t, r)
+        sent.append((t, *g, *a))
+    log = tmp_path / "node25.log"
+    w = can.CanutilsLogWriter(log)
+    for m in msgs:
+        w.on_message_received(m)
+    w.stop()
+    tables, report = ingest_log(log, {"interface": "virtual",
+                                      "dronecan": {"nodes": {25: "IMU-25"}}})
+    assert report["complete"] and set(tables) == {"IMU-25"}
+    df = tables["IMU-25"]
+    ref = np.array(sent)
+    assert len(df) == len(ref) and not report["dronecan"]["warnings"]
+    np.testing.assert_allclose(df[["gyro_x", "gyro_y", "gyro_z"]].to_numpy(), ref[:, 1:4],
+                               atol=1e-7)                  # float32 integral / interval
+    np.testing.assert_allclose(df["accel_z"].to_numpy(), ref[:, 6], rtol=1e-6)
+    np.testing.assert_allclose(df[["mag_x", "mag_y", "mag_z"]].to_numpy()[0],
+                               [20.0, -5.0, 40.0], atol=0.02)   # float16 gauss -> µT
+    assert abs(df["temp_c"].iloc[-1] - (302.0 - 273.15)) < 0.3       # float16 K: 0.25 K steps
