@@ -186,6 +186,13 @@ def axis_map_name(P: np.ndarray) -> str:
     return s
 
 
+def mounting_matrix(cal: MagCalibration) -> np.ndarray:
+    """Body = P · magnetometer axes, from an accelerometer-aided fit's ``axis_map``
+    (identity without one).  Raw readings and magnetometer-only fits, which know no
+    body frame, are compared with body-frame headings through it."""
+    return axis_map_matrix(cal.axis_map) if cal.axis_map else np.eye(3)
+
+
 def axis_map_matrix(name: str) -> np.ndarray:
     """Inverse of :func:`axis_map_name`: "+X-Y-Z" → the signed permutation P (body = P raw)."""
     t = str(name).upper().replace(" ", "")
@@ -1448,7 +1455,7 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     # Methods without an accelerometer correct into the magnetometer's own axes; they are
     # scored in the body frame through the reference's axis map (the sensor mounting),
     # as 'raw' is, so a mounting such as -Y-X-Z is not counted as their heading error.
-    mount = axis_map_matrix(ref.axis_map) if ref.axis_map else np.eye(3)
+    mount = mounting_matrix(ref)
     dip_assumed = ref.dip_deg is None
     dip = 60.0 if dip_assumed else ref.dip_deg          # no accelerometer: a typical dip
     F = ref.field_ut

@@ -396,12 +396,15 @@ def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth
                    "the true heading. Lines: median over 20° of heading.")
     items = [("raw", None)] + [(k, cals.get(k)) for k, _ in HEADING_METHODS]
     items.append((chosen_label, cal.mag))
+    mount = mmag.mounting_matrix(cal.mag)    # raw and mag-only fits are in the mag's axes
     for name, mc in items:
         if mc is None and name != "raw":
             out["methods"][name] = {"error": errors.get(name, "not fitted"), "heading_deg": [],
                                     "error_deg": []}
             continue
         mb = mag_h if mc is None else mc.correct(mag_h, T_h if mc is cal.mag else None)
+        if mc is None or mc.method not in mmag.ACCEL_METHODS:
+            mb = mb @ mount.T
         est = mheading.tilt_compensated_heading(acc_h, mb)
         err = mheading.wrap180(est - ref)
         ch, ce = _curve_by_heading(ref, err)

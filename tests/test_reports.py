@@ -579,3 +579,19 @@ def esc_text(s: str) -> str:
     import html as _html
 
     return _html.escape(s)
+
+
+def test_heading_comparison_with_truth_is_in_the_body_frame_for_a_rotated_magnetometer():
+    """Magnetometer axes +X-Y-Z in the body (AK09916 in an ICM-20948): against simulator
+    truth, raw and the mag-only fits are turned into the body frame through the unit's
+    axis map, so they are not charged the mounting (they read ~130° RMS when they were)."""
+    df, truth = simulate_unit({"unit_id": "AX1", "mag_axes": "+X-Y-Z", **SHORT}, seed=3)
+    df["recording"] = "s.parquet"
+    params = load_params(None)
+    cal = fit_unit(df.drop(columns="recording"), params)
+    assert cal.mag.axis_map == "+X-Y-Z"
+    hd = unit_report_data(cal, df, params, truth={"s.parquet": truth})["magnetic"]["heading"]
+    assert hd["reference"] == "simulator truth"
+    rms = {k: m["rms_deg"] for k, m in hd["methods"].items()}
+    assert rms["hard iron"] < 10 and rms["9-parameter"] < 10 and rms["12-parameter"] < 3
+    assert rms["12-parameter"] < rms["hard iron"] < rms["raw"]
