@@ -196,7 +196,11 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike,
     with atomic_output(path) as tmp:
         # row group by row group: Arrow holds one group at a time, not a copy of the table
         first = to_arrow(df.iloc[:ROW_GROUP_ROWS], metadata)
-        with pq.ParquetWriter(tmp, first.schema) as writer:
+        # dictionary encoding for text (unit_id) only: tried on float columns it is given
+        # up after the first pages, and those files are ~25 % larger and slower to read
+        text = [f.name for f in first.schema
+                if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+        with pq.ParquetWriter(tmp, first.schema, use_dictionary=text) as writer:
             writer.write_table(first, row_group_size=ROW_GROUP_ROWS)
             del first
             for a in range(ROW_GROUP_ROWS, len(df), ROW_GROUP_ROWS):

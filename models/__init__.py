@@ -9,8 +9,10 @@ values as numpy's, without its general-axis overhead on long arrays) and
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import threading
 
 import numpy as np
 
@@ -48,6 +50,16 @@ def unique_labels(values) -> np.ndarray:
         return a[:1].copy()
     import pandas as pd
     return pd.unique(a)
+
+
+def finite_rows(x) -> np.ndarray:
+    """(n,) bool: rows of an (n, k) array with every value finite —
+    ``np.all(np.isfinite(x), axis=1)``, with one quick pass when all are (the usual case;
+    numpy's row-wise ``all`` of a narrow array is slow)."""
+    x = np.asarray(x)
+    if np.isfinite(x).all():
+        return np.ones(len(x), bool)
+    return np.all(np.isfinite(x), axis=1)
 
 
 def median(x) -> float:
@@ -88,8 +100,73 @@ def median_dt(time_s) -> float:
     """Median sample interval (s) of a time series, np.median(np.diff(time_s)).
 
     The intervals are mostly equal, which numpy's single-index partition handles
-    slowly, so this keeps np.median."""
-    return float(np.median(np.diff(np.asarray(time_s, float))))
+    slowly, so this keeps np.median.  Inside :func:`time_memo` computed once per array."""
+    return memoised("median_dt", time_s,
+                    lambda t: float(np.median(np.diff(np.asarray(t, float)))))
+
+
+def gradient(f, t) -> np.ndarray:
+    """``np.gradient(f, t)`` of a 1-D float series over 1-D float times (the same values:
+    numpy's formulas, first-order edges); the spacing coefficients, which depend on ``t``
+    only, are computed once per time array inside :func:`time_memo`."""
+    f = np.asarray(f)
+    t = np.asarray(t)
+    if (f.ndim != 1 or t.shape != f.shape or len(f) < 3 or f.dtype != np.float64
+            or t.dtype != np.float64):
+        return np.gradient(f, t)
+    coef = memoised("gradient", t, _gradient_coefficients)
+    out = np.empty_like(f)
+    if len(coef) == 1:                  # constant spacing: numpy's scalar case
+        dx = coef[0]
+        out[1:-1] = (f[2:] - f[:-2]) / (2. * dx)
+        dx0 = dxn = dx
+    else:
+        a, b, c, dx0, dxn = coef
+        out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
+    out[0] = (f[1] - f[0]) / dx0
+    out[-1] = (f[-1] - f[-2]) / dxn
+    return out
+
+
+def _gradient_coefficients(t: np.ndarray) -> tuple:
+    dx = np.diff(t)
+    if (dx == dx[0]).all():
+        return (dx[0],)
+    dx1, dx2 = dx[0:-1], dx[1:]
+    return (-(dx2) / (dx1 * (dx1 + dx2)), (dx2 - dx1) / (dx1 * dx2),
+            dx1 / (dx2 * (dx1 + dx2)), dx[0], dx[-1])
+
+
+_MEMO = threading.local()
+
+
+@contextlib.contextmanager
+def time_memo():
+    """Within the block, values derived from one time array (:func:`median_dt`, the
+    recording pieces of ``thermal``) are computed once per array object instead of at
+    every step that needs them.  The arrays must not be changed inside the block (the
+    fit only reads them); nested blocks share the outer memo."""
+    outer = getattr(_MEMO, "d", None)
+    if outer is None:
+        _MEMO.d = {}
+    try:
+        yield
+    finally:
+        if outer is None:
+            _MEMO.d = None
+
+
+def memoised(kind: str, arr, fn):
+    """``fn(arr)``, remembered for this array object inside :func:`time_memo`."""
+    d = getattr(_MEMO, "d", None)
+    if d is None or not isinstance(arr, np.ndarray):
+        return fn(arr)
+    hit = d.get((kind, id(arr)))
+    if hit is not None and hit[0] is arr:      # the very object (a reference is kept)
+        return hit[1]
+    value = fn(arr)
+    d[(kind, id(arr))] = (arr, value)
+    return value
 
 
 def jsonable(obj):

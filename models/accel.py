@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 from scipy.linalg import polar
 
-from . import FitError, qc_result
+from . import FitError, finite_rows, qc_result
 from .constants import GRAVITY
-from .segmentation import runs, segment_medians
+from .segmentation import run_edges, segment_medians, split_runs
 from . import jsonable as _jsonable, median as _median, polyval, row_norm
 
 
@@ -103,14 +103,8 @@ def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 5
     """
     a = np.asarray(accel, float)
     T = None if temp_c is None else np.asarray(temp_c, float)
-    c0s, c1s = [], []
-    for s, e in runs(mask):
-        nch = max(1, int(np.ceil((e - s) / max_chunk)))
-        cuts = np.linspace(s, e, nch + 1).astype(int) if nch > 1 else np.array([s, e])
-        c0s.append(cuts[:-1])
-        c1s.append(cuts[1:])
-    c0 = np.concatenate(c0s) if c0s else np.zeros(0, int)
-    c1 = np.concatenate(c1s) if c1s else np.zeros(0, int)
+    lo, hi = split_runs(*run_edges(mask), max_chunk)     # chunks of <= max_chunk samples
+    c0, c1 = lo.astype(int), hi.astype(int)
     keep = c1 - c0 >= min_count
     c0, c1 = c0[keep], c1[keep]
     pts = segment_medians(a, c0, c1)
@@ -172,7 +166,7 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
         raise FitError("accel fit: accel must be (n, 3) m/s² (accel_x/y/z columns)")
     n = len(a)
     mask = np.ones(n, bool) if static_mask is None else np.asarray(static_mask, bool).copy()
-    mask &= np.all(np.isfinite(a), axis=1)
+    mask &= finite_rows(a)
     T = None
     if temp_c is not None:
         T = np.asarray(temp_c, float)
@@ -183,11 +177,13 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     if mask.sum() < 50:
         raise FitError(f"accel fit: only {int(mask.sum())} static samples; need at least 50 "
                        "(record static holds)")
+    am = np.compress(mask, a, axis=0)          # the static rows once (faster than a[mask])
     for k, name in enumerate("xyz"):
-        if np.ptp(a[mask, k]) == 0:
-            raise FitError(f"accel fit: axis {name} is stuck at {a[mask, k][0]:.6g} m/s² "
+        if np.max(am[:, k]) == np.min(am[:, k]):
+            raise FitError(f"accel fit: axis {name} is stuck at {am[0, k]:.6g} m/s² "
                            "(constant output); check the sensor")
-    med = _median(row_norm(a[mask]))
+    med = _median(row_norm(am))
+    del am
     if med < 3.0:
         raise FitError(f"accel fit: static |accel| is {med:.3g}; expected about 9.81 m/s² "
                        "(is the accelerometer in g? convert to m/s²)")

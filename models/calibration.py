@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import FitError, qc_passed, qc_result, row_norm, unique_labels
+from . import FitError, qc_passed, qc_result, row_norm, time_memo, unique_labels
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
                     quasi_static_mask)
@@ -142,6 +142,11 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None, *,
     Magnetic Model's or the user's {"field_ut", "dip_deg"}) scales the field
     and makes the magnetic QC absolute.
     """
+    with time_memo():             # the time series' median step and pieces: found once
+        return _fit_unit(samples, params, expected_field)
+
+
+def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict | None):
     p = params or {}
     pf = {**FIT_DEFAULTS, **(p.get("fit") or {})}
     t_ref = float(pf["t_ref_c"])
@@ -327,11 +332,12 @@ def orientation_problem(accel_body: np.ndarray | None, mask: np.ndarray,
     """
     if accel_body is None or min_deg <= 0:
         return None
-    g = accel_body[mask] if np.count_nonzero(mask) >= 10 else accel_body
+    g = np.compress(mask, accel_body, axis=0) if np.count_nonzero(mask) >= 10 else accel_body
     u = g / row_norm(g)[:, None]
     mean = u.mean(axis=0)
     mean /= np.linalg.norm(mean)
-    spread = float(np.degrees(np.arccos(np.clip(u @ mean, -1, 1))).max())
+    # the largest angle is the arccos of the smallest cosine (arccos decreases): one arccos
+    spread = float(np.degrees(np.arccos(np.clip(np.min(u @ mean), -1, 1))))
     if spread < min_deg:
         return (f"not calibrated: the unit held one orientation (gravity direction within "
                 f"{spread:.1f}° of its mean, fit.min_orientation_deg = {min_deg:g}); rotate it "

@@ -51,8 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from . import FitError, jsonable as _jsonable, polyval as _poly_eval, qc_result
+from . import FitError, finite_rows, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
 from .heading import tilt_compensated_heading, wrap180
+from .segmentation import run_edges, split_runs
 
 METHODS = ("hard_iron", "classic", "ellipsoid_dls", "iterative9", "iterative12",
            "accel_dot", "accel_cross", "accel_det", "planar2d", "linearised")
@@ -222,57 +223,53 @@ class _Data:
     n_spikes: int = 0        # samples dropped inside static runs before averaging
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    m = np.asarray(mask, bool).astype(np.int8)
-    d = np.diff(np.concatenate([[0], m, [0]]))
-    starts = np.flatnonzero(d == 1)
-    stops = np.flatnonzero(d == -1)
-    return list(zip(starts.tolist(), stops.tolist()))
-
-
 def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks)."""
-    runs = []
-    for s, e in _runs(mask):
-        if e - s > 2 * trim + 2:
-            s, e = s + trim, e - trim
-        if e - s < 2:
-            continue
-        k = max(1, int(math.ceil((e - s) / max_run)))
-        edges = np.linspace(s, e, k + 1).round().astype(int)
-        runs += [(edges[i], edges[i + 1]) for i in range(k) if edges[i + 1] - edges[i] >= 2]
-    if not runs:
+    s, e = run_edges(mask)
+    cut = e - s > 2 * trim + 2                          # trimmed runs
+    s, e = np.where(cut, s + trim, s), np.where(cut, e - trim, e)
+    s, e = s[e - s >= 2], e[e - s >= 2]
+    lo, hi = split_runs(s, e, max_run)                  # runs of <= max_run samples
+    lo, hi = lo.round().astype(int), hi.round().astype(int)
+    starts, stops = lo[hi - lo >= 2], hi[hi - lo >= 2]
+    if not len(starts):
         return None
-    starts = np.array([r[0] for r in runs])
-    stops = np.array([r[1] for r in runs])
     # the samples inside the runs, packed run after run (runs are sorted and disjoint)
     lens = stops - starts
     offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
     sel = np.repeat(starts - offs, lens) + np.arange(int(lens.sum()))
-    seg_id = np.repeat(np.arange(len(runs)), lens)
+    seg_id = np.repeat(np.arange(len(starts)), lens)
     good = np.asarray(mask, bool)[sel]
-    m = np.where(good[:, None], m[sel], 0.0)            # keep NaN out of the sums
-    T = None if T is None else np.where(good, T[sel], 0.0)
-    acc = None if acc is None else np.where(good[:, None], acc[sel], 0.0)
+    every = bool(good.all())          # the usual case: no NaN row inside the runs
+    # (np.take: ~4x faster than fancy indexing rows of an (n, 3) array)
+    m = np.take(m, sel, axis=0) if every else np.where(good[:, None], np.take(m, sel, axis=0),
+                                                       0.0)    # keep NaN out of the sums
+    if T is not None:
+        T = T[sel] if every else np.where(good, T[sel], 0.0)
+    if acc is not None:
+        acc = np.take(acc, sel, axis=0) if every else np.where(good[:, None],
+                                                               np.take(acc, sel, axis=0), 0.0)
 
     def seg_sum(x):
         return np.add.reduceat(x, offs, axis=0)
 
     def seg_mean(x, wt):
+        if wt is None:                # every weight 1: x · 1 and the count are exact
+            return seg_sum(x) / (lens if x.ndim == 1 else lens[:, None])
         cnt = np.maximum(seg_sum(wt), 1e-300)
         xw = x * (wt if x.ndim == 1 else wt[:, None])
         return seg_sum(xw) / (cnt if x.ndim == 1 else cnt[:, None])
 
-    wt = good.astype(float)
+    wt = None if every else good.astype(float)
     mm = seg_mean(m, wt)
     # spikes: drop samples far from their run mean (robust scale over all runs), re-average
-    d = m - mm[seg_id]
+    d = m - np.take(mm, seg_id, axis=0)
     dev = np.sqrt(np.einsum("ij,ij->i", d, d))
-    scale = 1.4826 * np.median(dev) + 1e-12
+    scale = 1.4826 * _median(dev) + 1e-12
     spikes = dev > 6.0 * scale
     n_spikes = int(spikes.sum())
     if n_spikes:
-        wt = wt * ~spikes
+        wt = (good.astype(float) if wt is None else wt) * ~spikes
         mm = seg_mean(m, wt)
     var = seg_mean(m * m, wt) - mm * mm
     noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
@@ -316,11 +313,11 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         acc = _as_n3(accel, "accel_body")
         if len(acc) != n:
             raise ValueError(f"mag fit: accel_body has {len(acc)} rows for {n} mag samples")
-    ok = np.all(np.isfinite(m), axis=1)
+    ok = finite_rows(m)
     if T is not None:
         ok &= np.isfinite(T)
     if acc is not None:
-        ok &= np.all(np.isfinite(acc), axis=1)
+        ok &= finite_rows(acc)
     noise, n_spikes = None, 0
     if use_static and static_mask is not None:
         mask = np.asarray(static_mask, bool).reshape(-1)
@@ -810,7 +807,7 @@ def _auto_mag_only(mag, temp_c, static_mask, o: FitOptions) -> MagCalibration:
         raise FitError(next(iter(errors.values())))
     pts = _as_n3(mag, "mag")
     T = None if temp_c is None else np.asarray(temp_c, float).reshape(-1)
-    ok = np.all(np.isfinite(pts), axis=1) & (np.isfinite(T) if T is not None else True)
+    ok = finite_rows(pts) & (np.isfinite(T) if T is not None else True)
     idx = np.flatnonzero(ok)
     if len(idx) > o.max_points:
         idx = idx[np.linspace(0, len(idx) - 1, o.max_points).round().astype(int)]
@@ -1305,13 +1302,16 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
 def _clipped_axes(m: np.ndarray, min_frac: float = 0.03, min_count: int = 5) -> list[dict]:
     """Axes whose readings pile up at their extreme value (stuck at the part's full scale)."""
     out = []
-    m = m[np.all(np.isfinite(m), axis=1)]
+    if not np.isfinite(m).all():
+        m = m[np.all(np.isfinite(m), axis=1)]
     if len(m) < 10:
         return out
     for j, ax in enumerate("xyz"):
-        for end, v in (("max", float(np.max(m[:, j]))), ("min", float(np.min(m[:, j])))):
-            k = int(np.count_nonzero(m[:, j] == v))
-            if k >= max(min_count, min_frac * len(m)) and np.ptp(m[:, j]) > 0:
+        x = m[:, j]                # column by column: numpy's axis-0 reductions of (n, 3)
+        hi, lo = float(np.max(x)), float(np.min(x))                # are ~8x slower
+        for end, v in (("max", hi), ("min", lo)):
+            k = int(np.count_nonzero(x == v))
+            if k >= max(min_count, min_frac * len(m)) and hi > lo:
                 out.append({"axis": ax, "end": end, "value": v, "count": k})
     return out
 

@@ -62,13 +62,49 @@ class StaticSegments:
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Contiguous True runs of a bool array as [(start, stop)] (stop exclusive)."""
-    m = np.asarray(mask, bool)
-    if m.size == 0:
-        return []
-    d = np.diff(np.concatenate([[0], m.view(np.int8), [0]]))
-    starts = np.flatnonzero(d == 1)
-    stops = np.flatnonzero(d == -1)
+    starts, stops = run_edges(mask)
     return list(zip(starts.tolist(), stops.tolist()))
+
+
+def run_edges(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, stops) int64 arrays of the True runs of a 1-D bool array (stop exclusive),
+    from the positions where the value changes (one comparison pass, no int copy)."""
+    m = np.asarray(mask, bool).reshape(-1)
+    if m.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ch = np.flatnonzero(m[1:] != m[:-1]) + 1
+    if m[0] or m[-1]:
+        ch = np.concatenate([[0] if m[0] else [], ch, [len(m)] if m[-1] else []])
+    ch = ch.astype(np.int64)
+    return ch[0::2], ch[1::2]
+
+
+def runs_mask(starts, stops, n: int) -> np.ndarray:
+    """(n,) bool, True on the given sorted disjoint runs [start, stop) (np.repeat of the
+    alternating gaps and runs)."""
+    b = np.empty(2 * len(starts) + 2, np.int64)
+    b[0], b[-1] = 0, n
+    b[1:-1:2], b[2:-1:2] = starts, stops
+    vals = np.zeros(len(b) - 1, bool)
+    vals[1::2] = True
+    return np.repeat(vals, np.diff(b))
+
+
+def split_runs(starts, stops, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every run [s, e) cut into k = ceil((e − s) / max_len) near-equal pieces: the (start,
+    stop) edges of ``np.linspace(s, e, k + 1)`` for all runs at once (the same floats,
+    not rounded; no Python loop over the runs)."""
+    s = np.asarray(starts, np.int64).reshape(-1)
+    e = np.asarray(stops, np.int64).reshape(-1)
+    k = np.maximum(1, np.ceil((e - s) / max_len).astype(np.int64))
+    ends = np.cumsum(k)
+    i = (np.arange(int(ends[-1]) if len(k) else 0) - np.repeat(ends - k, k)).astype(float)
+    step = np.repeat((e - s).astype(float) / k, k)     # linspace: i * step + start
+    start = np.repeat(s.astype(float), k)
+    lo = i * step + start
+    hi = (i + 1.0) * step + start
+    hi[ends - 1] = e                                    # and the stop exactly
+    return lo, hi
 
 
 def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
@@ -228,7 +264,10 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
         if q <= 0:
             q = float(np.max(s)) * 1e-12 + 1e-30
         quiet[k] = q
-    ratio = np.max(np.stack([stats[k] / quiet[k] for k in stats]), axis=0)
+    ratio = None                           # the larger of the two ratios, sample by sample
+    for k in stats:
+        r = stats[k] / quiet[k]
+        ratio = r if ratio is None else np.maximum(ratio, r, out=ratio)
 
     cands = [float(threshold)] if threshold is not None else sorted(float(m) for m in multiples)
     chunk = max(4 * w, int(round(10.0 / dt)))
@@ -250,7 +289,8 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     best = {c: min(scores[i][c] for i in finite) for c in comps}
     # slack: relative tolerance, plus an absolute floor (scatter is ~1 when quiet; the
     # gravity misfit cannot beat the noise of a window mean)
-    typical = {k: _median(stats[k][ratio < cands[-1]]) / quiet[k] for k in stats}
+    below = ratio < cands[-1]
+    typical = {k: _median(stats[k][below]) / quiet[k] for k in stats}
     floor = {c: (typical[c[:-len("_scatter")]] if c.endswith("_scatter") else
                  3.0 * np.sqrt(quiet.get("accel", 0.0) / w)) for c in comps}
     ok = [i for i in finite if all(scores[i][c] <= max(best[c], floor[c]) * (1 + tolerance)
@@ -272,22 +312,14 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
 def _clean(mask: np.ndarray, min_hold: int) -> np.ndarray:
     """``mask`` with its True runs shorter than ``min_hold`` samples removed."""
     m = np.asarray(mask, bool)
-    d = np.diff(np.concatenate([[0], m.view(np.int8), [0]]))
-    starts = np.flatnonzero(d == 1)
-    stops = np.flatnonzero(d == -1)
+    starts, stops = run_edges(m)
     long = stops - starts >= min_hold
-    edge = np.zeros(len(m) + 1, np.int8)
-    edge[starts[long]] = 1
-    edge[stops[long]] = -1
-    return np.cumsum(edge[:-1], dtype=np.int8).astype(bool)
+    return runs_mask(starts[long], stops[long], len(m))
 
 
 def _hold_chunks(mask: np.ndarray, chunk: int):
     """Holds (starts, stops) of a mask and their chunks of <= ``chunk`` samples (>= 3)."""
-    m = np.asarray(mask, bool)
-    d = np.diff(np.concatenate([[0], m.view(np.int8), [0]]))
-    a_s = np.flatnonzero(d == 1)
-    b_s = np.flatnonzero(d == -1)
+    a_s, b_s = run_edges(mask)
     nch = (b_s - a_s + chunk - 1) // chunk
     first = np.repeat(np.cumsum(nch) - nch, nch)
     starts = np.repeat(a_s, nch) + (np.arange(int(nch.sum())) - first) * chunk

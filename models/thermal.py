@@ -30,7 +30,8 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
-from . import FitError, jsonable as _jsonable, median_dt, polyval, qc_result
+from . import (FitError, gradient, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
+               quantile as _quantile, time_memo)
 from .constants import AXES, MG_PER_MS2, RAD2DEG
 from .segmentation import row_medians, segment_medians
 
@@ -140,14 +141,21 @@ SELECTIONS = ("cv", "bic")      # order selection: blocked CV over temperature, 
 
 
 def _pieces(t: np.ndarray, gap_factor: float = 5.0) -> list[tuple[int, int]]:
-    """Contiguous recordings: split where time jumps back or by > gap_factor × median dt."""
+    """Contiguous recordings: split where time jumps back or by > gap_factor × median dt
+    (once per array inside ``models.time_memo``)."""
+    if gap_factor != 5.0:
+        return list(_find_pieces(t, gap_factor))
+    return list(memoised("pieces", t, _find_pieces))
+
+
+def _find_pieces(t: np.ndarray, gap_factor: float = 5.0) -> tuple[tuple[int, int], ...]:
     if len(t) < 3:
-        return [(0, len(t))]
+        return ((0, len(t)),)
     d = np.diff(t)
     dt = float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
     cut = np.flatnonzero((d <= 0) | (d > gap_factor * dt)) + 1
     edges = [0] + cut.tolist() + [len(t)]
-    return list(zip(edges[:-1], edges[1:]))
+    return tuple(zip(edges[:-1], edges[1:]))
 
 
 def _piecewise(fn):
@@ -233,7 +241,7 @@ def lag_filter(time_s, temp_c, tau_s: float, smooth_s: float | None = None) -> n
     sm = max(tau, 5.0) if smooth_s is None else float(smooth_s)
     w = max(3, int(round(sm / dt)) | 1)
     Ts = uniform_filter1d(T, w, mode="nearest")
-    dT = np.gradient(Ts, t)
+    dT = gradient(Ts, t)
     # the moving average's edge effects: hold the derivative at the edges
     h = w // 2
     if len(T) > 2 * h + 2:
@@ -272,7 +280,7 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     cut = np.flatnonzero(np.diff(ks)) + 1
     starts = np.concatenate([[0], cut])
     stops = np.concatenate([cut, [len(ks)]])
-    Ts, Vs = T[order], V[order]
+    Ts, Vs = T[order], np.take(V, order, axis=0)    # take: ~4x faster than V[order]
     k = V.shape[1]
     if len(ks) == 0:
         return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
@@ -299,20 +307,21 @@ def _design(dT: np.ndarray, order: int) -> np.ndarray:
     return np.vander(dT, order + 1, increasing=True)
 
 
-def _wls(dT, y, w, order, huber: float = 2.5, iters: int = 3):
+def _wls(dT, y, w, order, huber: float = 2.5, iters: int = 3, cov: bool = True):
     """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov.
 
     All axes are solved together (batched QR); a rank-deficient design falls back to
-    per-axis least squares (minimum-norm solution).
+    per-axis least squares (minimum-norm solution).  ``cov=False``: the covariance and
+    residual variance are not computed (returned as None; the coefficients are the same).
     """
     X = _design(dT, order)
     try:
-        return _wls_batched(X, y, w, order, huber, iters)
+        return _wls_batched(X, y, w, order, huber, iters, cov)
     except np.linalg.LinAlgError:
         return _wls_loop(X, y, w, order, huber, iters)
 
 
-def _wls_batched(X, y, w, order, huber, iters):
+def _wls_batched(X, y, w, order, huber, iters, want_cov=True):
     y = np.asarray(y, float)
     wT = np.asarray(w, float).T                          # (k, nb)
     yT = y.T
@@ -325,9 +334,14 @@ def _wls_batched(X, y, w, order, huber, iters):
             raise np.linalg.LinAlgError("rank-deficient design")
         c = np.linalg.solve(R, np.einsum("knp,kn->kp", Q, yT * sw)[:, :, None])[:, :, 0]
         r = yT - c @ X.T                                  # (k, nb)
-        s = 1.4826 * np.median(np.abs(r), axis=1, keepdims=True) + 1e-300
-        u = np.abs(r) / (huber * s)
+        ar = np.abs(r)
+        # np.median(ar, axis=1) (the same values for finite residuals, less overhead)
+        med = row_medians(ar) if np.isfinite(r).all() else np.median(ar, axis=1)
+        s = 1.4826 * med[:, None] + 1e-300
+        u = ar / (huber * s)
         rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+    if not want_cov:
+        return c, None, None
     ww = wT * rw
     dof = max(1, len(y) - (order + 1))
     s2s = np.sum(ww * r ** 2, axis=1) / dof
@@ -379,7 +393,7 @@ def _cv_score(dT, y, w, order, blocks):
         tr = blocks != b
         if tr.sum() < order + 2:
             return np.full(y.shape[1], np.inf), np.full(len(np.unique(blocks)), np.inf)
-        c, _, _ = _wls(dT[tr], y[tr], w[tr], order, iters=2)
+        c, _, _ = _wls(dT[tr], y[tr], w[tr], order, iters=2, cov=False)
         r = y[~tr] - polyval(c, dT[~tr])
         e = np.sum(w[~tr] * r ** 2, axis=0)
         ws = np.sum(w[~tr], axis=0)
@@ -405,7 +419,10 @@ def _check_inputs(temp_c, values, mask, what: str):
     if not np.isfinite(T).any():
         raise FitError(f"{what}: temperature missing (temp_c is all NaN); record the unit's "
                        "temperature sensor")
-    m &= np.isfinite(T) & np.all(np.isfinite(V), axis=1)
+    if not np.isfinite(T).all():
+        m &= np.isfinite(T)
+    if not np.isfinite(V).all():
+        m &= np.all(np.isfinite(V), axis=1)
     return T, V, m
 
 
@@ -432,8 +449,19 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
     clipped to [0.25, 2]); selection "cv" (blocked cross-validation) or "bic";
     limits: see :func:`check_limits` (in ``unit``).
     """
+    with time_memo():             # the time series' median step and pieces: found once
+        return _fit_bias(temp_c, values, mask, t_ref_c=t_ref_c, unit=unit, orders=orders,
+                         time_s=time_s, bin_c=bin_c, selection=selection, n_blocks=n_blocks,
+                         min_samples=min_samples, span_per_order_c=span_per_order_c,
+                         lag=lag, lag_grid_s=lag_grid_s, quantum_c=quantum_c, limits=limits,
+                         axes=axes)
+
+
+def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, selection,
+              n_blocks, min_samples, span_per_order_c, lag, lag_grid_s, quantum_c, limits,
+              axes) -> ThermalFit:
     what = "thermal fit"
-    T, V, m, axes = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
+    T, V, m, axes, Vm = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
     t = None if time_s is None else np.asarray(time_s, float)
     Tm, temperature = _dequantised(t, T, quantum_c)
     span = float(np.ptp(Tm[m]))
@@ -444,7 +472,7 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
     Tm, lag_info = _lag_compensated(t, Tm, V, m, lag, temperature, t_ref_c=t_ref_c,
                                     bin_c=bin_c, order=max(orders), grid_s=lag_grid_s,
                                     chunks=chunks)
-    b, w = _temperature_bins(Tm[m], V[m], bin_c, max(orders), what)
+    b, w = _temperature_bins(Tm[m], Vm, bin_c, max(orders), what)
     fits, scores, nbk = _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks,
                                     t_min=float(np.min(Tm[m])), t_max=float(np.max(Tm[m])))
     chosen, sel = _select_order(scores, orders, selection, nbk, skipped, what)
@@ -460,7 +488,8 @@ def fit_bias_vs_temperature(temp_c, values, mask=None, *, t_ref_c: float = 25.0,
 
 
 def _checked_samples(temp_c, values, mask, axes, unit, min_samples, what):
-    """Step 1: finite inputs, enough static samples, no stuck axis → (T, V, mask, axes)."""
+    """Step 1: finite inputs, enough static samples, no stuck axis → (T, V, mask, axes,
+    V's static rows)."""
     T, V, m = _check_inputs(temp_c, values, mask, what)
     k = V.shape[1]
     axes = list(axes) if axes is not None else (list(AXES[:k]) if k <= 3 else
@@ -468,12 +497,13 @@ def _checked_samples(temp_c, values, mask, axes, unit, min_samples, what):
     if m.sum() < min_samples:
         raise FitError(f"{what}: only {int(m.sum())} static samples with finite values; need at "
                        f"least {min_samples} (record longer static holds)")
-    for j in range(k):
-        vj = V[m, j]
-        if np.ptp(vj) == 0:
-            raise FitError(f"{what}: axis {axes[j]} is stuck at {vj[0]:.6g} {unit} (constant "
-                           "output); check the sensor or its wiring")
-    return T, V, m, axes
+    Vm = np.compress(m, V, axis=0)             # the static rows once (faster than V[m])
+    stuck = [j for j in range(k) if np.max(Vm[:, j]) == np.min(Vm[:, j])]   # per column:
+    if stuck:                                  # numpy's axis-0 reductions of (n, 3) are slow
+        j = stuck[0]
+        raise FitError(f"{what}: axis {axes[j]} is stuck at {Vm[0, j]:.6g} {unit} (constant "
+                       "output); check the sensor or its wiring")
+    return T, V, m, axes, Vm
 
 
 def _dequantised(t, T, quantum_c):
@@ -641,18 +671,23 @@ def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     dt = median_dt(t)
     w = max(3, int(round(smooth_s / dt)) | 1)
     Ts = uniform_filter1d(T, w, mode="nearest")
-    d = np.gradient(Ts, t)
-    thr = max(1e-4, 0.05 * float(np.quantile(np.abs(d), 0.9)))
-    return np.where(d > thr, 1.0, np.where(d < -thr, 2.0, 0.0))
+    d = gradient(Ts, t)
+    thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9))
+    out = np.zeros(len(d))
+    out[d > thr] = 1.0
+    out[d < -thr] = 2.0
+    return out
 
 
 def _static_chunks(t, m, V, chunk_s: float = 2.0):
     """Equal-length chunks of static runs: (start indices, length, per-chunk median values)."""
-    from .segmentation import runs
+    from .segmentation import run_edges
     dt = median_dt(t)
     L = max(5, int(round(chunk_s / dt)))
-    starts = np.concatenate([np.arange(a, b - L + 1, L) for a, b in runs(m)] or
-                            [np.zeros(0, int)]).astype(int)
+    a, b = run_edges(m)
+    k = (b - a) // L                           # whole chunks per run: arange(a, b - L + 1, L)
+    first = np.repeat(np.cumsum(k) - k, k)
+    starts = (np.repeat(a, k) + L * (np.arange(int(k.sum())) - first)).astype(int)
     if len(starts) == 0:
         return starts, L, np.zeros((0, V.shape[1]))
     idx = starts[:, None] + np.arange(L)[None, :]
@@ -701,7 +736,16 @@ class _ChunkTemperature:
 
 def _bin_means(Tc, Vc, bin_c, groups):
     key = np.floor(Tc / bin_c).astype(np.int64) * 4 + groups
-    uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    lo = int(key.min()) if len(key) else 0
+    if len(key) and int(key.max()) - lo < 4 * len(key) + 1024:
+        # np.unique(key, return_inverse=True, return_counts=True) by counting (no sort):
+        # the same sorted keys, labels and counts
+        full = np.bincount(key - lo)
+        present = np.flatnonzero(full)
+        uk, cnt = present + lo, full[present]
+        inv = (np.cumsum(full > 0) - 1)[key - lo]
+    else:
+        uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
     tb = np.bincount(inv, Tc) / cnt
     vb = np.stack([np.bincount(inv, Vc[:, j]) / cnt for j in range(Vc.shape[1])], 1)
     return tb, vb, cnt, (uk % 4).astype(int)
@@ -727,7 +771,8 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     for g, name in ((1, "heating"), (2, "cooling")):
         sel = (gb == g) & (cnt >= 2)
         if sel.sum() >= order + 3:
-            c, _, _ = _wls(tb[sel] - t_ref_c, vb[sel], np.ones((sel.sum(), vb.shape[1])), order)
+            c, _, _ = _wls(tb[sel] - t_ref_c, vb[sel], np.ones((sel.sum(), vb.shape[1])), order,
+                           cov=False)
             fits[name] = (c, float(tb[sel].min()), float(tb[sel].max()))
     if len(fits) < 2:
         return {"available": False, "reason": "needs both heating and cooling samples"}
@@ -778,7 +823,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         if ok.sum() < order + 3:
             return np.inf
         w = np.ones((ok.sum(), Vc.shape[1]))
-        c, _, _ = _wls(tb[ok] - t_ref_c, vb[ok], w, order, iters=2)
+        c, _, _ = _wls(tb[ok] - t_ref_c, vb[ok], w, order, iters=2, cov=False)
         r = vb[ok] - polyval(c, tb[ok] - t_ref_c)
         return float(np.sqrt(np.mean(r ** 2)))
 
