@@ -182,6 +182,16 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike,
                   metadata: dict | None = None) -> Path:
     """Write a samples table to Parquet atomically, units (and the source ``metadata``,
     see :func:`read_source`) in the schema metadata."""
+    # row group by row group: Arrow holds one group at a time, not a copy of the table
+    parts = (df.iloc[a:a + ROW_GROUP_ROWS] for a in range(0, max(len(df), 1), ROW_GROUP_ROWS))
+    return write_samples_chunks(parts, path, metadata)
+
+
+def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None = None) -> Path:
+    """:func:`write_samples` of the concatenation of ``frames`` (an iterable of frames with
+    the same columns, e.g. ``thermocal.models.calibration.apply_calibration_chunks``),
+    each converted and written when it comes, in row groups of ``ROW_GROUP_ROWS``: only
+    one frame is in memory at a time.  The schema is the first frame's."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -189,24 +199,31 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike,
     if path.suffix.lower() not in (".parquet", ".pq"):
         raise SampleError(f"{path}: samples are written as Parquet; name the output "
                           f"{path.with_suffix('.parquet').name}")
-    if ("unit_id" in df.columns
-            and pd.api.types.infer_dtype(df["unit_id"], skipna=False) != "string"):
-        df = df.copy(deep=False)          # the caller's frame is left as it is
-        df["unit_id"] = df["unit_id"].astype(str)
     with atomic_output(path) as tmp:
-        # row group by row group: Arrow holds one group at a time, not a copy of the table
-        first = to_arrow(df.iloc[:ROW_GROUP_ROWS], metadata)
-        # dictionary encoding for text (unit_id) only: tried on float columns it is given
-        # up after the first pages, and those files are ~25 % larger and slower to read
-        text = [f.name for f in first.schema
-                if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-        with pq.ParquetWriter(tmp, first.schema, use_dictionary=text) as writer:
-            writer.write_table(first, row_group_size=ROW_GROUP_ROWS)
-            del first
-            for a in range(ROW_GROUP_ROWS, len(df), ROW_GROUP_ROWS):
-                part = pa.Table.from_pandas(df.iloc[a:a + ROW_GROUP_ROWS],
-                                            schema=writer.schema, preserve_index=False)
-                writer.write_table(part, row_group_size=ROW_GROUP_ROWS)
+        writer = None
+        try:
+            for part in frames:
+                if ("unit_id" in part.columns and
+                        pd.api.types.infer_dtype(part["unit_id"], skipna=False) != "string"):
+                    part = part.copy(deep=False)          # the caller's frame stays as it is
+                    part["unit_id"] = part["unit_id"].astype(str)
+                if writer is None:
+                    table = to_arrow(part, metadata)
+                    # dictionary encoding for text (unit_id) only: tried on float columns it
+                    # is given up after the first pages; those files are ~25 % larger and
+                    # slower to read
+                    text = [f.name for f in table.schema
+                            if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+                    writer = pq.ParquetWriter(tmp, table.schema, use_dictionary=text)
+                else:
+                    table = pa.Table.from_pandas(part, schema=writer.schema, preserve_index=False)
+                writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
+                del table, part
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise SampleError(f"{path}: no samples to write")
     return path
 
 
@@ -351,6 +368,7 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
                 table = table.cast(pa.schema([schema.field(name)]))   # back to plain text
             frame[name] = table.to_pandas(split_blocks=True, self_destruct=True)[name]
         del table, col
+    pa.default_memory_pool().release_unused()    # the decode buffers, back to the system
     return pd.DataFrame(frame, copy=False), meta
 
 

@@ -52,6 +52,18 @@ def unique_labels(values) -> np.ndarray:
     return pd.unique(a)
 
 
+ROW_BLOCK = 1 << 18       # rows per block for row-by-row work on long recordings
+
+
+def row_blocks(n: int, rows: int = ROW_BLOCK) -> list[tuple[int, int]]:
+    """[(start, stop)] blocks of about ``rows`` rows covering ``n`` rows, none of one row
+    (a matrix product of a single row takes another BLAS path, whose last bits differ)."""
+    edges = list(range(0, n, max(2, int(rows)))) + [n]
+    if len(edges) > 2 and edges[-1] - edges[-2] < 2:
+        del edges[-2]
+    return list(zip(edges[:-1], edges[1:]))
+
+
 def finite_rows(x) -> np.ndarray:
     """(n,) bool: rows of an (n, k) array with every value finite —
     ``np.all(np.isfinite(x), axis=1)``, with one quick pass when all are (the usual case;
@@ -80,15 +92,20 @@ def median(x) -> float:
     return float((p[:h].max() + p[h]) / 2.0)
 
 
-def quantile(x, q: float) -> float:
-    """np.quantile(x, q) (default linear method, same value) of a 1-D array, faster."""
+def quantile(x, q: float, overwrite: bool = False) -> float:
+    """np.quantile(x, q) (default linear method, same value) of a 1-D array, faster.
+    ``overwrite``: a C-contiguous float ``x`` is reordered in place instead of copied."""
     x = np.asarray(x, float).ravel()
     n = x.size
     if n == 0 or np.isnan(x).any():
         return float(np.quantile(x, q))
     vi = (n - 1) * float(q)
     lo = int(np.floor(vi))
-    p = np.partition(x, lo)
+    if overwrite and x.flags.c_contiguous and x.flags.writeable:
+        x.partition(lo)
+        p = x
+    else:
+        p = np.partition(x, lo)
     a = p[lo]
     b = p[lo + 1:].min() if lo + 1 < n else a
     g = vi - lo
@@ -107,30 +124,51 @@ def median_dt(time_s) -> float:
 
 def gradient(f, t) -> np.ndarray:
     """``np.gradient(f, t)`` of a 1-D float series over 1-D float times (the same values:
-    numpy's formulas, first-order edges); the spacing coefficients, which depend on ``t``
-    only, are computed once per time array inside :func:`time_memo`."""
+    numpy's formulas, first-order edges).  The spacing coefficients depend on ``t`` only:
+    inside :func:`time_memo` they are computed once per time array of up to
+    ``GRADIENT_MEMO_MAX`` samples; longer series are done block by block (three arrays of
+    their length are not worth keeping in memory for the time they save)."""
     f = np.asarray(f)
     t = np.asarray(t)
     if (f.ndim != 1 or t.shape != f.shape or len(f) < 3 or f.dtype != np.float64
             or t.dtype != np.float64):
         return np.gradient(f, t)
-    coef = memoised("gradient", t, _gradient_coefficients)
     out = np.empty_like(f)
-    if len(coef) == 1:                  # constant spacing: numpy's scalar case
-        dx = coef[0]
-        out[1:-1] = (f[2:] - f[:-2]) / (2. * dx)
-        dx0 = dxn = dx
+    if len(t) <= GRADIENT_MEMO_MAX:
+        coef = memoised("gradient", t, _gradient_coefficients)
+        if len(coef) == 1:              # constant spacing: numpy's scalar case
+            dx0 = dxn = coef[0]
+            out[1:-1] = (f[2:] - f[:-2]) / (2. * dx0)
+        else:
+            a, b, c, dx0, dxn = coef
+            out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
     else:
-        a, b, c, dx0, dxn = coef
-        out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
+        n = len(t)
+        dx = np.diff(t)
+        uniform = bool((dx == dx[0]).all())
+        dx0, dxn = (dx[0], dx[0]) if uniform else (dx[0], dx[-1])
+        for i in range(1, n - 1, GRADIENT_MEMO_MAX):   # interior points i … j − 1
+            j = min(n - 1, i + GRADIENT_MEMO_MAX)
+            if uniform:
+                out[i:j] = (f[i + 1:j + 1] - f[i - 1:j - 1]) / (2. * dx0)
+            else:
+                a, b, c, _, _ = _gradient_coefficients(t[i - 1:j + 1], uniform=False)
+                out[i:j] = a * f[i - 1:j - 1] + b * f[i:j] + c * f[i + 1:j + 1]
+        del dx
     out[0] = (f[1] - f[0]) / dx0
     out[-1] = (f[-1] - f[-2]) / dxn
     return out
 
 
-def _gradient_coefficients(t: np.ndarray) -> tuple:
+GRADIENT_MEMO_MAX = 1 << 19
+
+
+def _gradient_coefficients(t: np.ndarray, uniform: bool | None = None) -> tuple:
+    """numpy's spacing coefficients of ``t`` (or its constant spacing when uniform)."""
     dx = np.diff(t)
-    if (dx == dx[0]).all():
+    if uniform is None:
+        uniform = bool((dx == dx[0]).all())
+    if uniform:
         return (dx[0],)
     dx1, dx2 = dx[0:-1], dx[1:]
     return (-(dx2) / (dx1 * (dx1 + dx2)), (dx2 - dx1) / (dx1 * dx2),

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import polar
 
-from . import FitError, finite_rows, qc_result
+from . import ROW_BLOCK, FitError, finite_rows, qc_result, row_blocks
 from .constants import GRAVITY
 from .segmentation import run_edges, segment_medians, split_runs
 from . import jsonable as _jsonable, median as _median, polyval, row_norm
@@ -50,8 +50,20 @@ class AccelCalibration:
     qc: dict[str, Any] = field(default_factory=dict)
 
     def correct(self, accel, temp_c=None) -> np.ndarray:
-        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s²."""
+        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s².
+
+        Long inputs are corrected block by block (every step works row by row: the same
+        values, with the temporaries of one block)."""
         a = np.atleast_2d(np.asarray(accel, float))
+        if len(a) > ROW_BLOCK:
+            T = None if temp_c is None else np.asarray(temp_c, float)
+            out = np.empty((len(a), 3))
+            for i, j in row_blocks(len(a)):
+                out[i:j] = self._correct(a[i:j], None if T is None else T[i:j])
+            return out
+        return self._correct(a, temp_c)
+
+    def _correct(self, a, temp_c) -> np.ndarray:
         dT = self._dT(temp_c, len(a))
         b = polyval(np.asarray(self.bias_coeffs, float), dT)
         f = (a - b) @ np.asarray(self.matrix, float).T
@@ -177,13 +189,19 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     if mask.sum() < 50:
         raise FitError(f"accel fit: only {int(mask.sum())} static samples; need at least 50 "
                        "(record static holds)")
-    am = np.compress(mask, a, axis=0)          # the static rows once (faster than a[mask])
-    for k, name in enumerate("xyz"):
-        if np.max(am[:, k]) == np.min(am[:, k]):
-            raise FitError(f"accel fit: axis {name} is stuck at {am[0, k]:.6g} m/s² "
+    for k, name in enumerate("xyz"):           # static values, one axis at a time
+        col = np.compress(mask, a[:, k])
+        if np.max(col) == np.min(col):
+            raise FitError(f"accel fit: axis {name} is stuck at {col[0]:.6g} m/s² "
                            "(constant output); check the sensor")
-    med = _median(row_norm(am))
-    del am
+    del col
+    norms, pos = np.empty(int(np.count_nonzero(mask))), 0     # |a| of the static rows,
+    for i, j in row_blocks(n):                                 # block by block
+        nb = row_norm(np.compress(mask[i:j], a[i:j], axis=0))
+        norms[pos:pos + len(nb)] = nb
+        pos += len(nb)
+    med = _median(norms)
+    del norms
     if med < 3.0:
         raise FitError(f"accel fit: static |accel| is {med:.3g}; expected about 9.81 m/s² "
                        "(is the accelerometer in g? convert to m/s²)")

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import FitError, qc_passed, qc_result, row_norm, time_memo, unique_labels
+from . import (FitError, qc_passed, qc_result, row_blocks, row_norm, time_memo,
+               unique_labels)
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
                     quasi_static_mask)
@@ -293,7 +294,11 @@ def samples_time(samples: pd.DataFrame) -> np.ndarray:
     """``time_s`` made monotonic across concatenated recordings (``recording`` column)."""
     t = samples["time_s"].to_numpy(float)
     if "recording" in samples.columns:
-        t = stitch_time(t, samples["recording"].to_numpy())
+        rec = samples["recording"]
+        # a categorical column: its codes label the same recordings (no strings made)
+        rec = rec.cat.codes.to_numpy() if isinstance(rec.dtype, pd.CategoricalDtype) else \
+            rec.to_numpy()
+        t = stitch_time(t, rec)
     return t
 
 
@@ -312,9 +317,13 @@ def static_samples(samples: pd.DataFrame, segmentation: dict | None = None):
 
 def stitch_time(time_s: np.ndarray, rec: np.ndarray) -> np.ndarray:
     """Make time monotonic across concatenated recordings (gap of 1 s between)."""
+    labels = pd.unique(rec)
+    if len(labels) == 1:              # one recording: (t − t0) + 0, without masks and copies
+        t = np.asarray(time_s, float)
+        return (t - t[0]) + 0.0
     out = time_s.astype(float).copy()
     offset = 0.0
-    for r in pd.unique(rec):
+    for r in labels:
         m = rec == r
         t = out[m]
         out[m] = t - t[0] + offset
@@ -332,12 +341,30 @@ def orientation_problem(accel_body: np.ndarray | None, mask: np.ndarray,
     """
     if accel_body is None or min_deg <= 0:
         return None
-    g = np.compress(mask, accel_body, axis=0) if np.count_nonzero(mask) >= 10 else accel_body
-    u = g / row_norm(g)[:, None]
-    mean = u.mean(axis=0)
+    sel = mask if np.count_nonzero(mask) >= 10 else None
+    blocks = row_blocks(len(accel_body))
+
+    def unit_vectors(a, b):
+        if sel is None:
+            return accel_body[a:b] / row_norm(accel_body[a:b])[:, None]
+        u = np.compress(sel[a:b], accel_body[a:b], axis=0)
+        u /= row_norm(u)[:, None]              # in place: the copy is ours
+        return u
+
+    # u.mean(axis=0) block by block: numpy sums the rows in order, so the running sum
+    # continued over each block (its first row) gives the same value
+    total, count = None, 0
+    for a, b in blocks:
+        u = unit_vectors(a, b)
+        if len(u):
+            total = np.add.reduce(u if total is None else np.vstack([total[None], u]), axis=0)
+            count += len(u)
+    mean = total / count
     mean /= np.linalg.norm(mean)
     # the largest angle is the arccos of the smallest cosine (arccos decreases): one arccos
-    spread = float(np.degrees(np.arccos(np.clip(np.min(u @ mean), -1, 1))))
+    again = (unit_vectors(a, b) for a, b in blocks) if len(blocks) > 1 else [u]
+    cmin = min(float(np.min(v @ mean)) for v in again if len(v))
+    spread = float(np.degrees(np.arccos(np.clip(cmin, -1, 1))))
     if spread < min_deg:
         return (f"not calibrated: the unit held one orientation (gravity direction within "
                 f"{spread:.1f}° of its mean, fit.min_orientation_deg = {min_deg:g}); rotate it "
@@ -368,35 +395,83 @@ def apply_calibration(cal: Calibration, samples: pd.DataFrame) -> tuple[pd.DataF
     unchanged and are listed in ``summary['passed_through']``.
     """
     out = samples.copy(deep=False)    # columns are replaced, never written into: no full copy
+    plan = _apply_plan(cal, samples)
+    if plan["extrap"] is not None:
+        out["temp_extrapolated"] = plan["extrap"]
+    for sensor, raw in plan["raw"].items():
+        corrected = _calibrated(cal, sensor, raw, plan["t_eff"], plan["rot"])
+        for i, c in enumerate(COLS[sensor]):   # one new column each (samples untouched)
+            out[c] = corrected[:, i].copy()
+        del corrected
+    return out, plan["summary"]
+
+
+APPLY_CHUNK_ROWS = 1024 * 1024     # rows calibrated at a time by apply_calibration_chunks
+
+
+def apply_calibration_chunks(cal: Calibration, samples: pd.DataFrame,
+                             rows: int = APPLY_CHUNK_ROWS):
+    """``(summary, chunks)``: :func:`apply_calibration`'s result as an iterator of frames
+    of about ``rows`` rows, each calibrated when it is asked for, so that a writer can
+    write each as it comes and the calibrated copy is never whole in memory.  The
+    chunks, concatenated, equal ``apply_calibration(cal, samples)[0]`` (every step works
+    row by row; the effective temperature, which needs the whole series, is made once)."""
+    plan = _apply_plan(cal, samples)
+    n = len(samples)
+    cols = list(samples.columns)
+    values = {c: samples[c].to_numpy() for c in cols}
+    if plan["extrap"] is not None:
+        cols.append("temp_extrapolated")
+        values["temp_extrapolated"] = plan["extrap"]
+
+    def chunks():
+        for a, b in row_blocks(n, rows):   # no one-row chunk (see row_blocks)
+            part = {c: values[c][a:b] for c in cols}
+            t_eff = None if plan["t_eff"] is None else plan["t_eff"][a:b]
+            for sensor, raw in plan["raw"].items():
+                corrected = _calibrated(cal, sensor, raw[a:b], t_eff, plan["rot"])
+                part.update({c: corrected[:, i] for i, c in enumerate(COLS[sensor])})
+            yield pd.DataFrame(part, index=samples.index[a:b], columns=cols, copy=False)
+
+    return plan["summary"], chunks()
+
+
+def _apply_plan(cal: Calibration, samples: pd.DataFrame) -> dict:
+    """What applying ``cal`` to ``samples`` takes: the summary, the effective temperature,
+    the out-of-range flags, the mounting rotation and the raw (n, 3) array of each sensor
+    the calibration covers."""
     summary: dict[str, Any] = {"unit_id": cal.unit_id, "n_samples": int(len(samples)),
                                "calibrated": [], "passed_through": []}
     temp = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
     time_s = samples["time_s"].to_numpy(float)
+    extrap = None
     if temp is not None and cal.temp_range_c:
         lo, hi = cal.temp_range_c
         extrap = (temp < lo) | (temp > hi)
-        out["temp_extrapolated"] = extrap
         summary["n_extrapolated"] = int(extrap.sum())
         summary["validity_range_c"] = [lo, hi]
     t_eff = cal.effective_temperature(time_s, temp)
-    rot = mounting_matrix(cal.mounting) if cal.mounting else None
+    raw = {}
     for sensor in ("gyro", "accel", "mag"):
-        raw = _arr(samples, sensor)
-        if raw is None:
+        r = _arr(samples, sensor)
+        if r is None:
             continue
-        model = getattr(cal, sensor)
-        if model is None:
+        if getattr(cal, sensor) is None:
             summary["passed_through"].append(sensor)
             continue
-        if sensor == "gyro":
-            t = t_eff if t_eff is not None else np.full(len(raw), cal.t_ref_c)
-            corrected = raw - cal.gyro.model.evaluate(t, clamp=True)
-        else:
-            corrected = model.correct(raw, t_eff)
-        if rot is not None:            # body → device axes (right, forward, up)
-            corrected = corrected @ rot
-        for i, c in enumerate(COLS[sensor]):   # one new column each (samples untouched)
-            out[c] = corrected[:, i].copy()
-        del corrected
+        raw[sensor] = r
         summary["calibrated"].append(sensor)
-    return out, summary
+    return {"summary": summary, "t_eff": t_eff, "extrap": extrap, "raw": raw,
+            "rot": mounting_matrix(cal.mounting) if cal.mounting else None}
+
+
+def _calibrated(cal: Calibration, sensor: str, raw: np.ndarray, t_eff, rot) -> np.ndarray:
+    """One sensor's calibrated (n, 3) values (body frame, or device axes with a mounting)."""
+    if sensor == "gyro":
+        t = t_eff if t_eff is not None else np.full(len(raw), cal.t_ref_c)
+        corrected = raw - cal.gyro.model.evaluate(t, clamp=True)
+    else:
+        corrected = getattr(cal, sensor).correct(raw, t_eff)
+    if rot is not None:            # body → device axes (right, forward, up)
+        corrected = corrected @ rot
+    return corrected

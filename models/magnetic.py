@@ -223,8 +223,12 @@ class _Data:
     n_spikes: int = 0        # samples dropped inside static runs before averaging
 
 
-def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
-    """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks)."""
+def _static_means(m, T, acc, mask, *, max_run: int, trim: int, batch: int = 1 << 18):
+    """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks).
+
+    The runs are handled in batches of about ``batch`` samples (each run's sums are its
+    own, so the values do not depend on the batching): memory stays a few batch-sized
+    buffers, not copies of every static sample."""
     s, e = run_edges(mask)
     cut = e - s > 2 * trim + 2                          # trimmed runs
     s, e = np.where(cut, s + trim, s), np.where(cut, e - trim, e)
@@ -234,47 +238,81 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     starts, stops = lo[hi - lo >= 2], hi[hi - lo >= 2]
     if not len(starts):
         return None
-    # the samples inside the runs, packed run after run (runs are sorted and disjoint)
     lens = stops - starts
-    offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
-    sel = np.repeat(starts - offs, lens) + np.arange(int(lens.sum()))
-    seg_id = np.repeat(np.arange(len(starts)), lens)
-    good = np.asarray(mask, bool)[sel]
-    every = bool(good.all())          # the usual case: no NaN row inside the runs
-    # (np.take: ~4x faster than fancy indexing rows of an (n, 3) array)
-    m = np.take(m, sel, axis=0) if every else np.where(good[:, None], np.take(m, sel, axis=0),
-                                                       0.0)    # keep NaN out of the sums
-    if T is not None:
-        T = T[sel] if every else np.where(good, T[sel], 0.0)
-    if acc is not None:
-        acc = np.take(acc, sel, axis=0) if every else np.where(good[:, None],
-                                                               np.take(acc, sel, axis=0), 0.0)
+    ends = np.cumsum(lens)
+    # batches of whole runs: run g0 … g1 − 1, about ``batch`` samples each
+    cuts = np.unique(np.searchsorted(ends, np.arange(batch, int(ends[-1]), batch), "right"))
+    groups = list(zip(np.concatenate([[0], cuts]).tolist(),
+                      np.concatenate([cuts, [len(starts)]]).tolist()))
+    groups = [(g0, g1) for g0, g1 in groups if g1 > g0]
+    mask = np.asarray(mask, bool)
 
-    def seg_sum(x):
-        return np.add.reduceat(x, offs, axis=0)
+    def gather(g0, g1):
+        """The samples inside runs g0 … g1 − 1, packed run after run, and run offsets."""
+        ln = lens[g0:g1]
+        offs = np.concatenate([[0], np.cumsum(ln)[:-1]])
+        sel = np.repeat(starts[g0:g1] - offs, ln) + np.arange(int(ln.sum()))
+        good = mask[sel]
+        every = bool(good.all())          # the usual case: no NaN row inside the runs
+        # (np.take: ~4x faster than fancy indexing rows of an (n, 3) array)
+        mb = np.take(m, sel, axis=0)
+        if not every:
+            mb[~good] = 0.0                               # keep NaN out of the sums
+        Tb = None if T is None else np.where(good, T[sel], 0.0) if not every else T[sel]
+        ab = None
+        if acc is not None:
+            ab = np.take(acc, sel, axis=0)
+            if not every:
+                ab[~good] = 0.0
+        return mb, Tb, ab, good, every, offs, ln
 
-    def seg_mean(x, wt):
+    def seg_mean(x, wt, offs, ln):
         if wt is None:                # every weight 1: x · 1 and the count are exact
-            return seg_sum(x) / (lens if x.ndim == 1 else lens[:, None])
-        cnt = np.maximum(seg_sum(wt), 1e-300)
+            s_ = np.add.reduceat(x, offs, axis=0)
+            return s_ / (ln if x.ndim == 1 else ln[:, None])
+        cnt = np.maximum(np.add.reduceat(wt, offs, axis=0), 1e-300)
         xw = x * (wt if x.ndim == 1 else wt[:, None])
-        return seg_sum(xw) / (cnt if x.ndim == 1 else cnt[:, None])
+        return np.add.reduceat(xw, offs, axis=0) / (cnt if x.ndim == 1 else cnt[:, None])
 
-    wt = None if every else good.astype(float)
-    mm = seg_mean(m, wt)
+    def means(b, wt):
+        mb, Tb, ab, good, every, offs, ln = b
+        mm = seg_mean(mb, wt, offs, ln)
+        var = seg_mean(mb * mb, wt, offs, ln) - mm * mm
+        Tm = seg_mean(Tb, wt, offs, ln) if Tb is not None else None
+        am = seg_mean(ab, wt, offs, ln) if ab is not None else None
+        return mm, var, Tm, am
+
+    # pass 1: run means and every sample's distance from its run mean
+    dev = np.empty(int(ends[-1]))
+    parts, pos = [], 0
+    for g0, g1 in groups:
+        b = gather(g0, g1)
+        mb, _, _, good, every, offs, ln = b
+        wt = None if every else good.astype(float)
+        mm, var, Tm, am = means(b, wt)
+        d = mb - np.repeat(mm, ln, axis=0)
+        dev[pos:pos + len(d)] = np.sqrt(np.einsum("ij,ij->i", d, d))
+        pos += len(d)
+        del d, b
+        parts.append((mm, var, Tm, am))
     # spikes: drop samples far from their run mean (robust scale over all runs), re-average
-    d = m - np.take(mm, seg_id, axis=0)
-    dev = np.sqrt(np.einsum("ij,ij->i", d, d))
     scale = 1.4826 * _median(dev) + 1e-12
     spikes = dev > 6.0 * scale
     n_spikes = int(spikes.sum())
     if n_spikes:
-        wt = (good.astype(float) if wt is None else wt) * ~spikes
-        mm = seg_mean(m, wt)
-    var = seg_mean(m * m, wt) - mm * mm
+        parts, pos = [], 0
+        for g0, g1 in groups:
+            b = gather(g0, g1)
+            n_b = len(b[0])
+            wt = b[3].astype(float) * ~spikes[pos:pos + n_b]
+            pos += n_b
+            parts.append(means(b, wt))
+            del b
+    mm = np.concatenate([p[0] for p in parts])
+    var = np.concatenate([p[1] for p in parts])
     noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
-    Tm = seg_mean(T, wt) if T is not None else None
-    am = seg_mean(acc, wt) if acc is not None else None
+    Tm = np.concatenate([p[2] for p in parts]) if T is not None else None
+    am = np.concatenate([p[3] for p in parts]) if acc is not None else None
     return mm, Tm, am, noise, n_spikes
 
 

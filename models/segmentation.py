@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import median_filter, uniform_filter1d
 
-from . import FitError, median as _median, median_dt, quantile as _quantile
+from . import ROW_BLOCK, FitError, median as _median, median_dt, quantile as _quantile, row_blocks
 from .constants import GRAVITY
 from . import jsonable as _jsonable
 
 DEFAULT_MULTIPLES = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
+KEEP_MEANS_MAX = 1 << 19    # longer recordings: window means recomputed, not kept (memory)
 
 
 @dataclass
@@ -121,6 +122,10 @@ def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
     out = np.empty((len(starts),) + x.shape[1:], float)
     if len(starts) == 0:
         return out
+    if x.ndim > 1 and x.shape[0] > ROW_BLOCK:    # long: one column at a time (less memory)
+        for j in range(x.shape[1]):
+            out[:, j] = segment_medians(x[:, j], starts, starts + lengths)
+        return out
     if np.isnan(x).any():                   # np.median's NaN rule: one median per segment
         for i in range(len(starts)):
             out[i] = np.median(x[starts[i]:starts[i] + lengths[i]], axis=0)
@@ -183,12 +188,25 @@ def _block_running_median(x: np.ndarray, block: int, n_blocks_window: int) -> np
     return out
 
 
-def _col_sum(x: np.ndarray) -> np.ndarray:
-    """x.sum(axis=1) of an (n, k) array, column by column (the same additions, faster)."""
-    out = x[:, 0].copy()
-    for j in range(1, x.shape[1]):
-        out += x[:, j]
-    return out
+class _Columns:
+    """An (n, k) array handed out column by column, each made when it is asked for
+    (``cols[:, j]``), so the whole array is never in memory."""
+
+    def __init__(self, like: np.ndarray, column):
+        self.shape = like.shape
+        self._column = column
+
+    def __getitem__(self, key):
+        rows, j = key
+        if rows != slice(None) or not isinstance(j, (int, np.integer)):
+            raise IndexError("_Columns gives whole columns only: [:, j]")
+        return self._column(int(j))
+
+
+def _minus_baseline(g: np.ndarray, j: int, block: int, n_blocks_window: int) -> np.ndarray:
+    """Column j of g − _block_running_median(g) (the same values: every step is per axis)."""
+    c = _block_running_median(g[:, j:j + 1], block, n_blocks_window)[:, 0]
+    return np.subtract(g[:, j], c, out=c)
 
 
 def _axis_ellipsoid_residual(points: np.ndarray) -> float:
@@ -240,25 +258,48 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
         a = np.asarray(accel, float)
         if not np.isfinite(a).all():
             a = np.where(np.isfinite(a), a, np.nanmedian(a, axis=0))
-        m1 = uniform_filter1d(a, w, axis=0, mode="nearest")
-        m2 = np.multiply(a, a)
-        m2 = uniform_filter1d(m2, w, axis=0, mode="nearest", output=m2)
-        np.subtract(m2, m1 * m1, out=m2)           # in place: the same operations, one buffer
-        stats["accel"] = _col_sum(np.clip(m2, 0, None, out=m2))
-        del m2
+        # per axis (the same line filters and sums as on the (n, 3) array, column by
+        # column): moving variance E[x²] − E[x]², clipped at 0, summed over the axes
+        keep = len(a) <= KEEP_MEANS_MAX   # longer: window means recomputed per axis later
+        m1 = np.empty(a.shape) if keep else None
+        total = None
+        for j in range(a.shape[1]):
+            x = a[:, j]
+            mj = uniform_filter1d(x, w, mode="nearest")
+            vj = np.multiply(x, x)
+            vj = uniform_filter1d(vj, w, mode="nearest", output=vj)
+            vj -= mj * mj
+            np.clip(vj, 0, None, out=vj)
+            total = vj if total is None else np.add(total, vj, out=total)
+            if keep:
+                m1[:, j] = mj
+            del mj
+        stats["accel"] = total
         arrays["accel"] = a
-        means["accel"] = m1
+        if keep:
+            means["accel"] = m1
+        del m1, total
     if gyro is not None:
         g = np.asarray(gyro, float)
         if not np.isfinite(g).all():
             g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
         blk = max(w, int(round(1.0 / dt)))
-        gb = _block_running_median(g, blk, max(3, int(baseline_s / (blk * dt))))
-        np.subtract(g, gb, out=gb)                 # g − baseline, in the baseline's buffer
-        sq = np.multiply(gb, gb)
-        stats["gyro"] = _col_sum(uniform_filter1d(sq, w, axis=0, mode="nearest", output=sq))
-        del sq
-        arrays["gyro"] = gb
+        nbw = max(3, int(baseline_s / (blk * dt)))
+        if len(g) <= KEEP_MEANS_MAX:
+            gb = _block_running_median(g, blk, nbw)
+            np.subtract(g, gb, out=gb)             # g − baseline, in the baseline's buffer
+            arrays["gyro"] = gb
+        else:   # long: g − baseline made one axis at a time, whenever it is needed
+            arrays["gyro"] = _Columns(g, lambda j, g=g: _minus_baseline(g, j, blk, nbw))
+        total = None                               # moving mean of (g − baseline)², axis sum
+        for j in range(g.shape[1]):
+            d = arrays["gyro"][:, j]
+            sq = np.multiply(d, d)
+            del d
+            sq = uniform_filter1d(sq, w, mode="nearest", output=sq)
+            total = sq if total is None else np.add(total, sq, out=total)
+        stats["gyro"] = total
+        del sq, total
     for k, s in stats.items():
         q = _quantile(s, quiet_quantile)
         if q <= 0:
@@ -276,6 +317,10 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
         mask = _clean(ratio < k, min_hold)
         same.append(bool(masks) and np.array_equal(mask, masks[-1]))
         masks.append(masks[-1] if same[-1] else mask)  # same holds as the previous multiple
+    # the quiet samples' typical level (for the slack below), then the statistics are freed
+    below = ratio < cands[-1]
+    typical = {k: _median(stats[k][below]) / quiet[k] for k in stats}
+    del below, ratio, stats
     distinct = [i for i, s in enumerate(same) if not s]
     found = _residuals([masks[i] for i in distinct], arrays, quiet, w, means, chunk)
     scores = []
@@ -289,8 +334,6 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     best = {c: min(scores[i][c] for i in finite) for c in comps}
     # slack: relative tolerance, plus an absolute floor (scatter is ~1 when quiet; the
     # gravity misfit cannot beat the noise of a window mean)
-    below = ratio < cands[-1]
-    typical = {k: _median(stats[k][below]) / quiet[k] for k in stats}
     floor = {c: (typical[c[:-len("_scatter")]] if c.endswith("_scatter") else
                  3.0 * np.sqrt(quiet.get("accel", 0.0) / w)) for c in comps}
     ok = [i for i in finite if all(scores[i][c] <= max(best[c], floor[c]) * (1 + tolerance)
@@ -346,14 +389,14 @@ def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
         m_all = (means or {}).get(name)
         lim = 5.0 * np.sqrt(quiet[name] / x.shape[1])
         k, n = x.shape[1], x.shape[0]
-        ramp = np.arange(n, dtype=float)
         sums = {}                               # per candidate and sum: rows of (k, m)
         pts_rows = {j: [] for j in live}        # accel hold means, one axis at a time
         for r in range(k):                      # one axis at a time: buffers of n, not k × n
             # the window mean of one column is the same line filter as on all columns
-            m = (m_all[:, r] if m_all is not None else
-                 uniform_filter1d(x[:, r], w, mode="nearest"))
-            xw = np.subtract(x[:, r], m)        # m + clip(x − m, ±lim), in place
+            col = x[:, r]
+            m = m_all[:, r] if m_all is not None else uniform_filter1d(col, w, mode="nearest")
+            xw = np.subtract(col, m)            # m + clip(x − m, ±lim), in place
+            del col
             np.clip(xw, -lim, lim, out=xw)
             xw += m
             del m
@@ -365,8 +408,9 @@ def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
                 elif q == "S2":
                     np.multiply(xw, xw, out=tmp)
                     np.cumsum(tmp, out=buf[1:])
-                else:
-                    np.multiply(ramp, xw, out=tmp)
+                else:                           # i · x, block by block (no ramp array)
+                    for i, j in row_blocks(n):
+                        np.multiply(np.arange(i, j, dtype=float), xw[i:j], out=tmp[i:j])
                     np.cumsum(tmp, out=buf[1:])
                 for j in live:
                     a_s, b_s, c0, c1 = bounds[j]

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from . import (FitError, gradient, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
-               quantile as _quantile, time_memo)
+               quantile as _quantile, row_blocks, time_memo)
 from .constants import AXES, MG_PER_MS2, RAD2DEG
 from .segmentation import row_medians, segment_medians
 
@@ -176,21 +176,42 @@ def _piecewise(fn):
 
 
 def detect_quantum(temp_c, min_quantum_c: float = 0.05) -> float:
-    """Reading resolution (°C) when the readings sit on a coarse grid, else 0."""
+    """Reading resolution (°C) when the readings sit on a coarse grid, else 0.
+
+    The readings are looked at block by block (a few block-sized buffers, not copies of
+    the series)."""
     T = np.asarray(temp_c, float)
-    T = T[np.isfinite(T)]
+    if not np.isfinite(T).all():
+        T = T[np.isfinite(T)]
     if T.size < 10:
         return 0.0
-    steps = np.abs(np.diff(T))
-    steps = steps[steps > 1e-9]
-    if steps.size == 0:
+    steps = np.diff(T)
+    np.abs(steps, out=steps)
+    big = steps > 1e-9
+    if not big.any():
         return 0.0
-    q = float(np.min(steps))
+    q = float(np.min(steps, where=big, initial=np.inf))     # the smallest step > 1e-9
+    del steps, big
     if q < min_quantum_c:
         return 0.0
-    # all readings on the grid k*q (within 1 % of q)?
-    frac = np.abs(T / q - np.round(T / q))
-    if np.max(frac) > 0.01 or np.unique(np.round(T / q)).size > T.size / 5:
+    # all readings on the grid k*q (within 1 % of q)?  And how many levels k are used
+    # (np.unique of the rounded readings, counted on a table of the levels' range)
+    lo, hi, ks = np.inf, -np.inf, []
+    for a, b in row_blocks(T.size):
+        r = T[a:b] / q
+        k = np.round(r)
+        if np.max(np.abs(r - k)) > 0.01:
+            return 0.0
+        lo, hi = min(lo, float(k.min())), max(hi, float(k.max()))
+        ks.append(k)
+    if hi - lo < 4 * T.size + 1024 and max(abs(lo), abs(hi)) < 2.0 ** 52:
+        seen = np.zeros(int(hi - lo) + 1, bool)
+        for k in ks:
+            seen[(k - lo).astype(np.int64)] = True
+        n_levels = int(np.count_nonzero(seen))
+    else:
+        n_levels = np.unique(np.concatenate(ks)).size
+    if n_levels > T.size / 5:
         return 0.0
     return round(q, 6)
 
@@ -273,25 +294,32 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     """
     T = np.asarray(temp_c, float)
     V = np.asarray(values, float)
-    idx = np.floor(T / bin_c).astype(np.int64)
-    key = idx * 4 + (0 if groups is None else np.asarray(groups, np.int64))
+    key = np.floor(T / bin_c).astype(np.int64) * 4
+    if groups is not None:
+        key += np.asarray(groups, np.int64)
     order = np.argsort(key, kind="stable")
     ks = key[order]
+    del key
     cut = np.flatnonzero(np.diff(ks)) + 1
     starts = np.concatenate([[0], cut])
     stops = np.concatenate([cut, [len(ks)]])
-    Ts, Vs = T[order], np.take(V, order, axis=0)    # take: ~4x faster than V[order]
     k = V.shape[1]
     if len(ks) == 0:
         return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
                 "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
-    med = segment_medians(Vs, starts, stops)
-    dev = np.abs(Vs - np.repeat(med, stops - starts, axis=0))
     keep = (stops - starts) >= min_count
     a, b = starts[keep], stops[keep]
-    return {"t": segment_medians(Ts, a, b), "v": med[keep].reshape(-1, k),
+    med = np.empty((len(starts), k))
+    mad = np.empty((len(a), k))
+    for j in range(k):            # one axis at a time: buffers of n, not k × n (the same values)
+        vs = np.take(V[:, j], order)               # this axis in bin order
+        med[:, j] = segment_medians(vs, starts, stops)
+        np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
+        mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
+        del vs
+    return {"t": segment_medians(T[order], a, b), "v": med[keep].reshape(-1, k),
             "count": (b - a).astype(float),
-            "mad": (1.4826 * segment_medians(dev, a, b)).reshape(-1, k),
+            "mad": (1.4826 * mad).reshape(-1, k),
             "group": (ks[a] % 4).astype(int)}
 
 
@@ -512,7 +540,7 @@ def _dequantised(t, T, quantum_c):
     temperature = {"quantum_c": 0.0, "lag_tau_s": 0.0}
     Tm = T.copy()
     if t is not None:
-        q = detect_quantum(T[np.isfinite(T)]) if quantum_c is None else float(quantum_c)
+        q = detect_quantum(T) if quantum_c is None else float(quantum_c)   # (finite ones)
         if q:
             Tm = dequantise(t, np.where(np.isfinite(T), T, np.nanmedian(T)), q)
             temperature["quantum_c"] = q
@@ -672,7 +700,8 @@ def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     w = max(3, int(round(smooth_s / dt)) | 1)
     Ts = uniform_filter1d(T, w, mode="nearest")
     d = gradient(Ts, t)
-    thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9))
+    del Ts
+    thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9, overwrite=True))
     out = np.zeros(len(d))
     out[d > thr] = 1.0
     out[d < -thr] = 2.0
@@ -691,7 +720,11 @@ def _static_chunks(t, m, V, chunk_s: float = 2.0):
     if len(starts) == 0:
         return starts, L, np.zeros((0, V.shape[1]))
     idx = starts[:, None] + np.arange(L)[None, :]
-    return starts, L, row_medians(np.asarray(V, float).T[:, idx], overwrite=True).T
+    V = np.asarray(V, float)
+    med = np.empty((len(starts), V.shape[1]))
+    for j in range(V.shape[1]):               # one axis at a time (the same row medians)
+        med[:, j] = row_medians(np.take(V[:, j], idx), overwrite=True)
+    return starts, L, med
 
 
 def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):

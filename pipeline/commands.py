@@ -6,13 +6,14 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from thermocal.acquisition.samples import (check_writable, read_samples, read_yaml_file, write_json_atomic,
-                                 write_samples)
-from thermocal.models import qc_passed
+                                 write_samples, write_samples_chunks)
+from thermocal.models import qc_passed, unique_labels
 from thermocal.acquisition.unit_ids import unit_filename
-from thermocal.models.calibration import Calibration, apply_calibration, fit_unit
+from thermocal.models.calibration import Calibration, apply_calibration_chunks, fit_unit
 
 from .config import load_params, merge_params, provenance
 from .safety import EXIT_ACCEPTANCE_FAILED, refuse_output_over_input
@@ -25,17 +26,23 @@ RECORDING_SUFFIXES = (".parquet", ".pq", ".csv")
 
 # ----------------------------------------------------------------------------- helpers
 def read_recordings(paths: list[str | Path], *, drop_nan: bool = False, sensor=None,
-                    fmt: str | None = None) -> pd.DataFrame:
+                    fmt: str | None = None, compact: bool = False) -> pd.DataFrame:
     """Read one unit's recordings and concatenate them (adds a ``recording`` column).
 
     ``sensor``/``fmt``: see :func:`thermocal.acquisition.samples.read_samples`; what
-    the sensor description did is kept in ``attrs["thermocal.sensor"]``."""
+    the sensor description did is kept in ``attrs["thermocal.sensor"]``.  ``compact``:
+    the ``recording`` column of a single recording is categorical (one byte a row, not
+    a pointer to a string)."""
     frames = []
     attrs = {}
     for p in paths:
         df = read_samples(p, drop_nan=drop_nan, sensor=sensor, fmt=fmt)
         attrs = attrs or dict(df.attrs)
-        df["recording"] = Path(p).name
+        if compact and len(paths) == 1:
+            df["recording"] = pd.Categorical.from_codes(np.zeros(len(df), np.int8),
+                                                        [Path(p).name])
+        else:
+            df["recording"] = Path(p).name
         frames.append(df)
     if not frames:
         raise ValueError("no recordings given; pass one or more samples files")
@@ -43,7 +50,7 @@ def read_recordings(paths: list[str | Path], *, drop_nan: bool = False, sensor=N
     df = frames[0] if len(frames) == 1 else pd.concat(frames, ignore_index=True)
     del frames
     df.attrs = attrs
-    units = df["unit_id"].unique()
+    units = unique_labels(df["unit_id"].to_numpy())
     if len(units) > 1:
         raise ValueError(f"{', '.join(map(str, paths))}: recordings of {len(units)} units "
                          f"({', '.join(units[:4])}); fit one unit at a time")
@@ -114,7 +121,7 @@ def fit_files(paths: list[str | Path], params: dict, *, sensor=None, fmt: str | 
     source = recordings_source(paths, bool(params["fit"].get("allow_corrected")))
     with step(f"read {len(paths)} recording(s)"):
         df = read_recordings(paths, drop_nan=bool(params["fit"].get("drop_nan")),
-                             sensor=sensor, fmt=fmt)
+                             sensor=sensor, fmt=fmt, compact=True)
     _print_read_notes(df, ", ".join(map(str, paths)))
     try:
         with step(f"fit {len(df)} samples"):
@@ -254,13 +261,11 @@ def cmd_apply(args) -> int:
                           fmt=args.format)
     _print_read_notes(df, args.samples)
     _check_read_like_fit(cal, df, args.samples, args.calibration)
-    ids = set(df["unit_id"].unique())
+    ids = set(unique_labels(df["unit_id"].to_numpy()))
     if ids != {cal.unit_id} and not args.any_unit:
-        raise ValueError(f"{args.samples}: unit {', '.join(sorted(ids))} but calibration is for "
-                         f"{cal.unit_id}; pass --any-unit to apply it anyway")
-    with step(f"apply to {len(df)} samples"):
-        out, summary = apply_calibration(cal, df)
-    del df
+        raise ValueError(f"{args.samples}: unit {', '.join(sorted(map(str, ids)))} but "
+                         f"calibration is for {cal.unit_id}; pass --any-unit to apply it anyway")
+    summary, chunks = apply_calibration_chunks(cal, df)
     for s in summary["passed_through"]:
         print(f"warning: {args.calibration} has no {s} calibration; {s} passed through "
               "unchanged", file=sys.stderr)
@@ -268,9 +273,11 @@ def cmd_apply(args) -> int:
         lo, hi = summary["validity_range_c"]
         print(f"warning: {summary['n_extrapolated']} samples outside the calibrated range "
               f"{lo:.1f}..{hi:.1f} °C were clamped (column temp_extrapolated)", file=sys.stderr)
-    with step(f"write {args.output}"):
-        write_samples(out, args.output)
-    print(f"{args.output}: {len(out)} samples, calibrated {', '.join(summary['calibrated'])}")
+    # calibrated and written row group by row group: the calibrated copy is never whole
+    with step(f"apply to {len(df)} samples"):
+        write_samples_chunks(chunks, args.output)
+    print(f"{args.output}: {summary['n_samples']} samples, calibrated "
+          f"{', '.join(summary['calibrated'])}")
     return 0
 
 

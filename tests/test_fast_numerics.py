@@ -57,3 +57,139 @@ def test_polyval_horner():
     dT = np.array([-1.0, 0.0, 2.0])
     want = np.stack([np.polyval(row[::-1], dT) for row in c], axis=1)
     assert np.allclose(polyval(c, dT), want, rtol=0, atol=1e-12)
+
+
+def _ref_runs(mask):
+    d = np.diff(np.concatenate([[0], np.asarray(mask, np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_run_helpers_equal_the_plain_loops(seed):
+    """runs / run_edges / split_runs / gradient / finite_rows / unique_labels give what the
+    plain numpy code they replaced gives."""
+    from thermocal.models import finite_rows, gradient, unique_labels
+    from thermocal.models.segmentation import run_edges, split_runs
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 3000))
+    mask = np.repeat(rng.random(n // 7 + 1) < 0.6, 7)[:n]
+    assert runs(mask) == _ref_runs(mask)
+    s, e = run_edges(mask)
+    assert list(zip(s.tolist(), e.tolist())) == _ref_runs(mask)
+    lo, hi = split_runs(s, e, 5)
+    want = [np.linspace(a, b, max(1, int(np.ceil((b - a) / 5))) + 1) for a, b in zip(s, e)]
+    assert np.array_equal(lo, np.concatenate([w[:-1] for w in want] or [np.zeros(0)]))
+    assert np.array_equal(hi, np.concatenate([w[1:] for w in want] or [np.zeros(0)]))
+    if n >= 3:
+        t = np.cumsum(rng.random(n)) if seed % 2 else np.arange(n) * 0.02
+        f = rng.normal(size=n)
+        assert np.array_equal(gradient(f, t), np.gradient(f, t))
+    x = rng.normal(size=(n, 3))
+    assert np.array_equal(finite_rows(x), np.all(np.isfinite(x), axis=1))
+    x[n // 2, 1] = np.nan
+    assert np.array_equal(finite_rows(x), np.all(np.isfinite(x), axis=1))
+    ids = np.array(["U7"] * n, dtype=object)
+    assert list(unique_labels(ids)) == ["U7"]
+    ids[n // 2] = "U8" if n > 1 else "U7"
+    assert list(unique_labels(ids)) == list(dict.fromkeys(ids))
+
+
+def _ref_static_means(m, T, acc, mask, max_run, trim):
+    """The per-run means as written before batching (one packed copy of every sample)."""
+    import math
+    runs_ = []
+    for s, e in _ref_runs(mask):
+        if e - s > 2 * trim + 2:
+            s, e = s + trim, e - trim
+        if e - s < 2:
+            continue
+        k = max(1, int(math.ceil((e - s) / max_run)))
+        edges = np.linspace(s, e, k + 1).round().astype(int)
+        runs_ += [(edges[i], edges[i + 1]) for i in range(k) if edges[i + 1] - edges[i] >= 2]
+    starts = np.array([r[0] for r in runs_])
+    stops = np.array([r[1] for r in runs_])
+    lens = stops - starts
+    offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    sel = np.repeat(starts - offs, lens) + np.arange(int(lens.sum()))
+    seg_id = np.repeat(np.arange(len(runs_)), lens)
+    good = mask[sel]
+    m = np.where(good[:, None], m[sel], 0.0)
+    T = np.where(good, T[sel], 0.0)
+    acc = np.where(good[:, None], acc[sel], 0.0)
+
+    def seg_mean(x, wt):
+        cnt = np.maximum(np.add.reduceat(wt, offs, axis=0), 1e-300)
+        xw = x * (wt if x.ndim == 1 else wt[:, None])
+        return np.add.reduceat(xw, offs, axis=0) / (cnt if x.ndim == 1 else cnt[:, None])
+
+    wt = good.astype(float)
+    mm = seg_mean(m, wt)
+    d = m - mm[seg_id]
+    dev = np.sqrt(np.einsum("ij,ij->i", d, d))
+    spikes = dev > 6.0 * (1.4826 * np.median(dev) + 1e-12)
+    if spikes.sum():
+        wt = wt * ~spikes
+        mm = seg_mean(m, wt)
+    var = seg_mean(m * m, wt) - mm * mm
+    noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
+    return mm, seg_mean(T, wt), seg_mean(acc, wt), noise, int(spikes.sum())
+
+
+@pytest.mark.parametrize("case", ["clean", "spikes", "nan rows"])
+def test_mag_static_means_batched_equal_the_packed_copy(case):
+    from thermocal.models.magnetic import _static_means
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    mask = np.repeat(rng.random(n // 250) < 0.7, 250)
+    m = rng.normal(size=(n, 3)) + 40.0
+    T = rng.normal(size=n) + 20.0
+    acc = rng.normal(size=(n, 3))
+    if case == "spikes":
+        m[rng.integers(0, n, 40)] += 50.0
+    if case == "nan rows":
+        bad = rng.integers(0, n, 30)
+        m[bad, 0] = np.nan
+        mask = mask & np.isfinite(m).all(axis=1)   # as _prepare hands it over
+    want = _ref_static_means(m, T, acc, mask, 100, 1)
+    for batch in (1 << 18, 1000, 7):               # one batch, several, one run each
+        got = _static_means(m, T, acc, mask, max_run=100, trim=1, batch=batch)
+        for g, w in zip(got, want):
+            assert np.array_equal(g, w)
+    if case == "spikes":
+        assert want[4] > 0
+
+
+def _ref_detect_quantum(temp_c, min_quantum_c=0.05):
+    T = np.asarray(temp_c, float)
+    T = T[np.isfinite(T)]
+    if T.size < 10:
+        return 0.0
+    steps = np.abs(np.diff(T))
+    steps = steps[steps > 1e-9]
+    if steps.size == 0:
+        return 0.0
+    q = float(np.min(steps))
+    if q < min_quantum_c:
+        return 0.0
+    frac = np.abs(T / q - np.round(T / q))
+    if np.max(frac) > 0.01 or np.unique(np.round(T / q)).size > T.size / 5:
+        return 0.0
+    return round(q, 6)
+
+
+@pytest.mark.parametrize("case", ["whole degrees", "0.25 grid", "fine", "nan", "constant",
+                                  "many levels", "off grid", "long"])
+def test_detect_quantum_blockwise_equals_the_plain_version(case):
+    from thermocal.models import thermal
+
+    rng = np.random.default_rng(5)
+    n = 700_000 if case == "long" else 5000
+    T = 20 + np.cumsum(rng.normal(scale=0.05, size=n))
+    T = {"whole degrees": np.round(T), "0.25 grid": np.round(T * 4) / 4, "fine": T,
+         "nan": np.where(rng.random(n) < 0.01, np.nan, np.round(T)),
+         "constant": np.full(n, 21.0), "many levels": np.round(np.linspace(-50, 150, n), 1),
+         "off grid": np.round(T) + np.where(rng.random(n) < 0.001, 0.3, 0.0),
+         "long": np.round(T * 16) / 16}[case]
+    assert thermal.detect_quantum(T) == _ref_detect_quantum(T)

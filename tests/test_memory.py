@@ -68,3 +68,37 @@ def test_fit_temporaries_stay_a_few_copies(measured):
     samples = measured["rows"] * 11 * 8.0
     # the sensor arrays (9 columns), accel in the body frame, times, then each step's buffers
     assert measured["fit_peak"] < 3.3 * samples, measured
+
+
+def test_apply_in_chunks_writes_what_the_whole_frame_gives(tmp_path):
+    """`apply` calibrates and writes row group by row group (apply_calibration_chunks +
+    write_samples_chunks): the file equals writing apply_calibration's whole frame, with
+    chunks of any size (a one-row tail is folded into the chunk before it)."""
+    import numpy as np
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    from thermocal.acquisition.samples import (read_samples, write_samples,
+                                               write_samples_chunks)
+    from thermocal.acquisition.sim.simulator import simulate_unit
+    from thermocal.models.calibration import (apply_calibration, apply_calibration_chunks,
+                                              fit_unit)
+    from thermocal.pipeline.config import load_params
+
+    df, _ = simulate_unit({"unit_id": "CH1", "duration_s": 1200.0}, seed=2)
+    path = write_samples(df, tmp_path / "rec.parquet")
+    df = read_samples(path)
+    cal = fit_unit(df, load_params(None))
+    cal.mounting = "down=-z,forward=+y"              # the rotation step too
+    whole, summary = apply_calibration(cal, df)
+    want = write_samples(whole, tmp_path / "whole.parquet")
+    for rows in (len(df) - 1, 1001, 7):
+        got_summary, chunks = apply_calibration_chunks(cal, df, rows=rows)
+        frames = list(chunks)
+        assert min(len(f) for f in frames) >= 2 and sum(map(len, frames)) == len(df)
+        pd.testing.assert_frame_equal(pd.concat(frames), whole, check_exact=True)
+        assert got_summary == summary
+        _, chunks = apply_calibration_chunks(cal, df, rows=rows)
+        got = write_samples_chunks(chunks, tmp_path / f"chunks{rows}.parquet")
+        assert pq.read_table(got).equals(pq.read_table(want), check_metadata=True)
+    assert np.isfinite(whole["mag_x"]).all() and "temp_extrapolated" in whole
