@@ -430,7 +430,10 @@ def apply_calibration_chunks(cal: Calibration, samples: pd.DataFrame,
             t_eff = None if plan["t_eff"] is None else plan["t_eff"][a:b]
             for sensor, raw in plan["raw"].items():
                 corrected = _calibrated(cal, sensor, raw[a:b], t_eff, plan["rot"])
-                part.update({c: corrected[:, i] for i, c in enumerate(COLS[sensor])})
+                # contiguous columns (as apply_calibration makes them): Arrow takes them
+                # without another copy
+                part.update({c: corrected[:, i].copy() for i, c in enumerate(COLS[sensor])})
+                del corrected
             yield pd.DataFrame(part, index=samples.index[a:b], columns=cols, copy=False)
 
     return plan["summary"], chunks()

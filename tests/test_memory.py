@@ -102,3 +102,38 @@ def test_apply_in_chunks_writes_what_the_whole_frame_gives(tmp_path):
         got = write_samples_chunks(chunks, tmp_path / f"chunks{rows}.parquet")
         assert pq.read_table(got).equals(pq.read_table(want), check_metadata=True)
     assert np.isfinite(whole["mag_x"]).all() and "temp_extrapolated" in whole
+
+
+def test_apply_in_chunks_never_holds_the_calibrated_copy(recording, tmp_path):
+    """The calibrated samples are made and written a chunk at a time: the traced peak of
+    calibrating + writing in 50,000-row chunks stays well under the whole-frame way
+    (which holds the nine calibrated columns and each sensor's temporaries at once)."""
+    import tracemalloc
+
+    from thermocal.acquisition.samples import read_samples, write_samples, write_samples_chunks
+    from thermocal.models.calibration import (apply_calibration, apply_calibration_chunks,
+                                              fit_unit)
+    from thermocal.pipeline.config import load_params
+
+    df = read_samples(recording)
+    cal = fit_unit(df, load_params(None))
+
+    def peak(fn):
+        tracemalloc.start()
+        start = tracemalloc.get_traced_memory()[0]
+        fn()
+        top = tracemalloc.get_traced_memory()[1] - start
+        tracemalloc.stop()
+        return top
+
+    def whole():
+        out, _ = apply_calibration(cal, df)
+        write_samples(out, tmp_path / "whole.parquet")
+
+    def chunked():
+        _, chunks = apply_calibration_chunks(cal, df, rows=50_000)
+        write_samples_chunks(chunks, tmp_path / "chunks.parquet")
+
+    samples = len(df) * 11 * 8.0
+    p_whole, p_chunks = peak(whole), peak(chunked)
+    assert p_chunks < 0.5 * p_whole and p_chunks < 0.6 * samples, (p_whole, p_chunks)
