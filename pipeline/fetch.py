@@ -13,13 +13,15 @@ Never loses data: a file already in FOLDER with the same SHA-256 is left as it
 is (a second fetch copies only what is new); one with other content is not
 replaced — the fetch refuses before it writes anything, naming the file.  Each
 file is written under a temporary name and renamed when complete.  The source
-URL and every file's SHA-256 are recorded in ``FOLDER/.thermocal-fetch.json``.
+URL and every file's SHA-256 are recorded in ``FOLDER/.thermocal-fetch.json`` (one
+entry per fetch into the folder).
 
 The command's parser is in ``parsers.py`` (with the stages' refusal of URLs).
 """
 from __future__ import annotations
 
 import hashlib
+import json
 from datetime import datetime, timezone
 from pathlib import Path, PurePosixPath
 
@@ -115,11 +117,15 @@ def fetch(url: str, folder: str | Path) -> dict:
             raise ValueError(f"{url.rstrip('/')}/{rel}: cannot read ({exc}); the "
                              f"{len(fetched)} files fetched before it are complete") from None
         fetched.append((rel, h.hexdigest()))
-    write_json_atomic(folder / MANIFEST, {
-        "format": "thermocal.fetch", "version": 1, "url": url,
-        "fetched_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "files": [{"path": rel, "sha256": sha, "fetched": k < len(fetched)}
-                  for k, (rel, sha) in enumerate(fetched + same)]})
+    try:                                    # every fetch into the folder is kept
+        earlier = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))["fetches"]
+    except (OSError, ValueError, KeyError, TypeError):
+        earlier = []
+    write_json_atomic(folder / MANIFEST, {"format": "thermocal.fetch", "version": 1, "fetches": [
+        *earlier, {"url": url,
+                   "fetched_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                   "files": [{"path": rel, "sha256": sha, "fetched": k < len(fetched)}
+                             for k, (rel, sha) in enumerate(fetched + same)]}]})
     return {"fetched": len(fetched), "bytes": n_bytes, "already": len(same)}
 
 

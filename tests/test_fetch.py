@@ -37,12 +37,14 @@ def test_fetch_from_memory_url_then_calibrate(memfs, tmp_path, capsys):
     assert "2 file(s) fetched" in capsys.readouterr().out
     assert (raw / "M1" / "sweep.parquet").read_bytes() == blob
     assert not (raw / ".hidden").exists()
-    man = json.loads((raw / ".thermocal-fetch.json").read_text())
-    assert man["url"] == "memory://fetchtest/raw"
-    assert {f["path"]: f["sha256"] for f in man["files"]}["M1/sweep.parquet"] == _sha(blob)
-    # again: nothing copied
+    man = json.loads((raw / ".thermocal-fetch.json").read_text())["fetches"]
+    assert [m["url"] for m in man] == ["memory://fetchtest/raw"]
+    assert {f["path"]: f["sha256"] for f in man[0]["files"]}["M1/sweep.parquet"] == _sha(blob)
+    # again: nothing copied, the second fetch recorded beside the first
     assert main(["fetch", "memory://fetchtest/raw", "-o", str(raw)]) == 0
     assert "0 file(s) fetched" in capsys.readouterr().out
+    man = json.loads((raw / ".thermocal-fetch.json").read_text())["fetches"]
+    assert len(man) == 2 and not any(f["fetched"] for f in man[1]["files"])
     # a local file with other content is never replaced; nothing else is written either
     (raw / "M1" / "notes.txt").write_text("edited here\n")
     memfs.pipe("/fetchtest/raw/M2/sweep.parquet", blob)
