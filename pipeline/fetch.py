@@ -97,8 +97,9 @@ def fetch(url: str, folder: str | Path) -> dict:
             raise ValueError(f"{dst}: a folder where {url.rstrip('/')}/{rel} is to be "
                              "copied; fetch into another folder")
         if dst.exists():
-            if dst.stat().st_size == size and _sha256_local(dst) == _sha256_remote(fs, path):
-                same.append((rel, _sha256_local(dst)))
+            sha = _sha256_local(dst) if dst.stat().st_size == size else None
+            if sha is not None and sha == _sha256_remote(fs, path):
+                same.append((rel, sha))
                 continue
             raise ValueError(f"{dst}: exists with other content than {url.rstrip('/')}/{rel}; "
                              "not replaced (move it away or fetch into another folder)")
