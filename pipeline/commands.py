@@ -260,7 +260,7 @@ def cmd_apply(args) -> int:
         df = read_samples(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
                           fmt=args.format)
     _print_read_notes(df, args.samples)
-    _check_read_like_fit(cal, df, args.samples, args.calibration)
+    check_read_like_fit(cal, df, args.samples, args.calibration)
     ids = set(unique_labels(df["unit_id"].to_numpy()))
     if ids != {cal.unit_id} and not args.any_unit:
         raise ValueError(f"{args.samples}: unit {', '.join(sorted(map(str, ids)))} but "
@@ -281,7 +281,7 @@ def cmd_apply(args) -> int:
     return 0
 
 
-def _check_read_like_fit(cal, df, samples, calibration) -> None:
+def check_read_like_fit(cal, df, samples, calibration) -> None:
     """The samples must be scaled as the fit's recordings were (a raw-count file applied
     without the fit's --sensor would be corrected in the wrong unit, silently)."""
     from thermocal.acquisition.samples import SENSOR_ATTR, SENSORS

@@ -59,14 +59,16 @@ def _write_json(args, data: dict) -> None:
 def cmd_unit(args) -> int:
     from thermocal.reports.unit_report import write_unit_report
 
-    from .commands import load_calibration, read_recordings
+    from .commands import check_read_like_fit, _sensor_arg, load_calibration, read_recordings
     from .unit_diagnostics import unit_report_data
 
     refuse_output_over_input([args.output, args.pdf, args.json],
-                             [args.calibration, *args.samples])
+                             [args.calibration, *args.samples, args.sensor])
     params = _params(args)
     cal = load_calibration(args.calibration)
-    df = read_recordings(args.samples, drop_nan=args.drop_nan)
+    df = read_recordings(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
+                         fmt=args.format)
+    check_read_like_fit(cal, df, ", ".join(map(str, args.samples)), args.calibration)
     data = unit_report_data(cal, df, params, truth=_truth_for(args.samples, args.truth),
                             calibration_file=str(args.calibration))
     _write_json(args, data)
@@ -227,6 +229,8 @@ def add_parser(sub) -> None:
                    help="use simulator truth files (<recording>.truth.json) when present")
     u.add_argument("--json", help="also write the report data (JSON) here")
     u.add_argument("--drop-nan", action="store_true", help="drop rows with NaN instead of failing")
+    from .parsers import _input_args
+    _input_args(u)                     # --sensor/--format: read the recordings as the fit did
     u.set_defaults(func=cmd_unit)
 
     fl = rs.add_parser("fleet", formatter_class=f, help="fleet report over many units",

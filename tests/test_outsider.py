@@ -330,3 +330,19 @@ def test_fit_refuses_a_samples_file_name_for_the_calibration(sweep, tmp_path, ca
     rc, out, err = _cli(["fit", f, "-o", tmp_path / "calibrated.parquet"], capsys)
     assert rc == 2 and not (tmp_path / "calibrated.parquet").exists()
     assert "calibrated.json" in err and "thermocal apply" in err
+
+
+def test_report_unit_reads_the_recordings_as_the_fit_did(real_data, tmp_path, capsys):
+    """'report unit cal.json mag_out.txt' of a fit made with --sensor (0.15 µT/LSB) plotted
+    the raw counts against the µT calibration (report unit had no --sensor), exit 0."""
+    mag = real_data / "mag_counts" / "mag_out.txt"
+    s = tmp_path / "s.yaml"
+    s.write_text("scale: {mag: 0.15 uT/LSB}\n")
+    cal = tmp_path / "cal.json"
+    assert _cli(["fit", mag, "--sensor", s, "-o", cal], capsys)[0] in (0, 4)
+    rc, out, err = _cli(["report", "unit", cal, mag, "-o", tmp_path / "r.html"], capsys)
+    assert rc == 2 and not (tmp_path / "r.html").exists()
+    assert "pass the fit's --sensor FILE" in err
+    rc, out, err = _cli(["report", "unit", cal, mag, "--sensor", s, "-o", tmp_path / "r.html"],
+                        capsys)
+    assert rc == 0, err
