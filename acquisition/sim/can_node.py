@@ -276,7 +276,7 @@ def synthetic_samples(unit_id: str = "SIM01", duration_s: float = 10.0, rate_hz:
     return df.drop(columns=["chamber_c"])
 
 
-def start_simulated_rig(rig) -> VirtualRig:
+def start_simulated_rig(rig, plan: dict | None = None) -> VirtualRig:
     """Start the in-process units of a rig's ``simulate`` section.
 
     ``simulate``: ``units`` (count: the rig's first N ``units``, then SIMnn;
@@ -288,11 +288,20 @@ def start_simulated_rig(rig) -> VirtualRig:
     1 Hz) sent by the same thread in one time order with the DBC units; the returned rig's
     ``dronecan_nodes`` lists them (:class:`SimulatedRig` answers their GetNodeInfo).
     """
+    plan = dict(plan or simulated_rig_plan(rig))
+    dc_nodes = plan.pop("dronecan_nodes")
+    vr = start_virtual_units(**plan)
+    vr.dronecan_nodes = dc_nodes
+    return vr
+
+
+def simulated_rig_plan(rig) -> dict:
+    """What :func:`start_simulated_rig` sends, built before anything is sent (the samples
+    take a while: built while the recorder is not yet listening, no unit looks silent)."""
     sim = dict(rig.simulate or {})
     ids = assign_simulated_units(rig)
     seed = int(sim.get("seed", 0))
     frames = {uid: _simulated_samples(rig, sim, uid, seed + i) for i, uid in enumerate(ids)}
-    node_ids = {uid: node for node, uid in rig.units.items()}
     extra, dc_nodes = None, []
     if sim.get("dronecan_nodes") is not None:
         from thermocal.acquisition.sim import dronecan_nodes as dcn
@@ -301,11 +310,9 @@ def start_simulated_rig(rig) -> VirtualRig:
         extra = dcn.rig_stream(dcn.merge_frames(*(
             dcn.node_frames(_simulated_samples(rig, sim, f"DC{n}", seed + 1000 + n), n,
                             uptime0=3 + j) for j, n in enumerate(dc_nodes))))
-    vr = start_virtual_units(frames, str(rig.channel), speed=float(sim.get("speed", 1.0)),
-                             rates=sim.get("rates"), node_ids=node_ids, dbc=rig.dbc,
-                             extra_frames=extra)
-    vr.dronecan_nodes = dc_nodes
-    return vr
+    return {"frames": frames, "channel": str(rig.channel), "speed": float(sim.get("speed", 1.0)),
+            "rates": sim.get("rates"), "node_ids": {uid: node for node, uid in rig.units.items()},
+            "dbc": rig.dbc, "extra_frames": extra, "dronecan_nodes": dc_nodes}
 
 
 def _simulated_samples(rig, sim: dict, uid: str, seed: int) -> pd.DataFrame:
@@ -378,6 +385,7 @@ class SimulatedRig:
             if local in nodes:
                 raise ValueError(f"{rig.source}: simulated DroneCAN node {local} is the "
                                  "recorder's dronecan.local_node_id; choose other node ids")
+        self._plan = simulated_rig_plan(rig)
 
     def __call__(self, rig):
         from thermocal.acquisition.recorder import open_bus
@@ -386,7 +394,8 @@ class SimulatedRig:
 
     def start(self) -> None:
         if self.sim is None:
-            self.sim = start_simulated_rig(self.rig)
+            self.sim = start_simulated_rig(self.rig, self._plan)
+            self._plan = None
             if self.sim.dronecan_nodes:
                 from thermocal.acquisition.sim.dronecan_nodes import NodeInfoService, node_info
 
