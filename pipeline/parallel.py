@@ -114,91 +114,154 @@ def run_units(func: Callable, items: Iterable, *, key: Callable = lambda x: x,
 
     ``key(item)`` names an item in the result dicts (default: the item).
     ``progress(key, ok, result_or_reason)`` is called as each unit finishes.
+    A pool is started for this call and stopped after it; a run of several
+    steps shares one :class:`UnitPool` instead.
     """
     items = list(items)
-    results: dict = {}
-    failures: dict = {}
-
-    from .progress import bar
-    units_bar = bar(len(items), "units", unit="unit") if len(items) > 1 else None
-
-    def record(item, ok, value):
-        k = key(item)
-        if units_bar is not None:
-            units_bar.update(1)
-        if ok:
-            results[k] = value
-        else:
-            failures[k] = value
-            log.info("unit %s failed: %s", k, value)   # the caller reports it once
-        if progress:
-            progress(k, ok, value)
-
     if not items:
-        return results, failures
-    call = _Call(func)
-    if scheduler is not None:
-        _run_dask(call, items, scheduler, record)
-    else:
+        return {}, {}
+    with UnitPool(workers, scheduler, max_items=len(items)) as pool:
+        return pool.run(func, items, key=key, progress=progress)
+
+
+class UnitPool:
+    """One executor for a whole run: a process pool, this process, or a Dask client.
+
+    Worker processes (or the connection to the cluster) are started once, on
+    first use, and reused by every :meth:`run` until the pool is closed, so a
+    run of several stages pays process start-up once, not per stage or unit.
+    ``workers``/``scheduler`` as :func:`run_units`; ``max_items`` caps the
+    number of processes when the amount of work is known.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: Any = None,
+                 max_items: int | None = None):
+        self.scheduler = scheduler
         n = default_workers() if workers is None else int(workers)
         if n < 1:
             raise ValueError(f"--workers {workers}: need at least 1 worker")
-        n = min(n, len(items))
-        if n == 1:
-            for item in items:
+        self.workers = min(n, max_items) if max_items else n
+        self._pool = None
+        self._client = None
+        self._own_client = False
+
+    def __enter__(self) -> "UnitPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def in_process(self) -> bool:
+        return self.scheduler is None and self.workers == 1
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        if self._client is not None and self._own_client:
+            self._client.close()
+        self._client = None
+
+    def _terminate(self) -> None:
+        """Ctrl-C: stop the worker processes without waiting for them."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+
+    def run(self, func: Callable, items: Iterable, *, key: Callable = lambda x: x,
+            progress: Callable | None = None) -> tuple[dict, dict]:
+        """``func`` over ``items``: ``(results, failures)`` keyed by ``key(item)``, in input
+        order; a failing item is a one-line reason, the others complete."""
+        items = list(items)
+        results: dict = {}
+        failures: dict = {}
+
+        from .progress import bar
+        units_bar = bar(len(items), "units", unit="unit") if len(items) > 1 else None
+
+        def record(item, ok, value):
+            k = key(item)
+            if units_bar is not None:
+                units_bar.update(1)
+            if ok:
+                results[k] = value
+            else:
+                failures[k] = value
+                log.info("unit %s failed: %s", k, value)   # the caller reports it once
+            if progress:
+                progress(k, ok, value)
+
+        if not items:
+            return results, failures
+        call = _Call(func)
+        if self.scheduler is not None:
+            if self._client is None:
+                self._client, self._own_client = _dask_client(self.scheduler)
+            _run_dask(call, items, self._client, record)
+        elif self.workers == 1 or len(items) == 1 and self._pool is None:
+            for item in items:        # one unit, no pool running: not worth starting one
                 record(item, *call(item))
         else:
-            pool = ProcessPoolExecutor(max_workers=n, initializer=_worker_init)
-            try:
-                futs = {pool.submit(call, item): item for item in items}
-                for fut in as_completed(futs):
-                    item = futs[fut]
-                    try:
-                        ok, value = fut.result()
-                    except Exception as exc:  # worker died (e.g. killed, out of memory)
-                        ok, value = False, f"worker process failed: {_reason(exc)}"
-                    record(item, ok, value)
-            except BaseException:     # Ctrl-C: stop the workers, do not wait for them
-                for proc in list((getattr(pool, "_processes", None) or {}).values()):
-                    proc.terminate()
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            pool.shutdown(wait=True)
-    if units_bar is not None:
-        units_bar.close()
-    # keep the input order in the returned dicts
-    order = {key(i): n for n, i in enumerate(items)}
-    return (dict(sorted(results.items(), key=lambda kv: order[kv[0]])),
-            dict(sorted(failures.items(), key=lambda kv: order[kv[0]])))
+            self._run_pool(call, items, record)
+        if units_bar is not None:
+            units_bar.close()
+        # keep the input order in the returned dicts
+        order = {key(i): n for n, i in enumerate(items)}
+        return (dict(sorted(results.items(), key=lambda kv: order[kv[0]])),
+                dict(sorted(failures.items(), key=lambda kv: order[kv[0]])))
+
+    def _run_pool(self, call: "_Call", items: list, record: Callable) -> None:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             initializer=_worker_init)
+        broken = False
+        try:
+            futs = {self._pool.submit(call, item): item for item in items}
+            for fut in as_completed(futs):
+                item = futs[fut]
+                try:
+                    ok, value = fut.result()
+                except Exception as exc:  # worker died (e.g. killed, out of memory)
+                    ok, value = False, f"worker process failed: {_reason(exc)}"
+                    broken = True
+                record(item, ok, value)
+        except BaseException:     # Ctrl-C: stop the workers, do not wait for them
+            self._terminate()
+            raise
+        if broken:                # a dead worker breaks the pool: a new one next time
+            pool, self._pool = self._pool, None
+            pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _run_dask(call: _Call, items: list, scheduler: Any, record: Callable) -> None:
+def _dask_client(scheduler: Any):
+    """(client, owned): a ``distributed.Client`` given, or one connected to the address."""
     try:
-        from distributed import Client, as_completed as dask_completed
+        from distributed import Client
     except ImportError:  # pragma: no cover - optional dependency
         raise ValueError("--scheduler needs dask.distributed; pip install "
                          "'thermocal[pipeline]'") from None
-    own = False
     if isinstance(scheduler, Client):
-        client = scheduler
-    else:
-        address = _check_scheduler(scheduler)
-        try:
-            client = Client(address, timeout="10s")
-        except (OSError, TimeoutError) as exc:
-            raise ValueError(f"--scheduler {address}: cannot connect to the Dask scheduler "
-                             f"({exc}); is it running?") from None
-        own = True
+        return scheduler, False
+    address = _check_scheduler(scheduler)
     try:
-        futs = client.map(call, items, pure=False)
-        index = {f.key: item for f, item in zip(futs, items)}
-        for fut in dask_completed(futs):
-            item = index[fut.key]
-            try:
-                ok, value = fut.result()
-            except Exception as exc:  # noqa: BLE001 - worker lost, unpicklable result …
-                ok, value = False, f"dask worker failed: {_reason(exc)}"
-            record(item, ok, value)
-    finally:
-        if own:
-            client.close()
+        return Client(address, timeout="10s"), True
+    except (OSError, TimeoutError) as exc:
+        raise ValueError(f"--scheduler {address}: cannot connect to the Dask scheduler "
+                         f"({exc}); is it running?") from None
+
+
+def _run_dask(call: _Call, items: list, client: Any, record: Callable) -> None:
+    from distributed import as_completed as dask_completed
+
+    futs = client.map(call, items, pure=False)
+    index = {f.key: item for f, item in zip(futs, items)}
+    for fut in dask_completed(futs):
+        item = index[fut.key]
+        try:
+            ok, value = fut.result()
+        except Exception as exc:  # noqa: BLE001 - worker lost, unpicklable result …
+            ok, value = False, f"dask worker failed: {_reason(exc)}"
+        record(item, ok, value)

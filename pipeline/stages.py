@@ -20,16 +20,18 @@ fleet      out/cal, out/validate                  out/fleet/ (Parquet store), ou
                                                   out/fleet_summary.json, out/fleet_report.html
 =========  =====================================  ==========================================
 
-Incremental per unit: every stage keeps ``<its output folder>/.thermocal-state.json``
-with, per unit, a key hashing exactly what that unit's output depends on (input
-file SHA-256s, the params sections used, the software version).  DVC reruns a
-stage when any of its dependencies changes (a new unit's recording changes
-``data/raw``), but the outputs are ``persist: true`` and the stage recomputes
-only the units whose key changed.  Outputs of units a run did not see (their
-recordings moved or deleted, another batch calibrated into the same folder) are
-kept: they are removed only with ``--prune``, which lists what it removes.
-A unit that fails keeps its previous outputs (it is retried next run).  The
-state's ``last_run`` lists what was computed, skipped, failed and removed.
+Every per-unit stage is a :class:`~thermocal.pipeline.engine.Stage` run by the
+stage engine (:mod:`thermocal.pipeline.engine`): its key function (``_plan_*``:
+per unit, a key hashing exactly what that unit's output depends on — input file
+SHA-256s, the params sections used, the software version — its outputs and its
+job), its job function (``_*_job``: one unit) and its outputs (what ``--prune``
+removes).  DVC reruns a stage when any of its dependencies changes (a new unit's
+recording changes ``data/raw``), but the outputs are ``persist: true`` and the
+engine recomputes only the units whose key changed.  Outputs of units a run did
+not see (their recordings moved or deleted, another batch calibrated into the
+same folder) are kept: they are removed only with ``--prune``, which lists what
+it removes.  A unit that fails keeps its previous outputs (it is retried next
+run).  The state's ``last_run`` lists what was computed, skipped, failed and removed.
 
 Unit identity: the unit is the ``unit_id`` in the data; each recording folder
 ``RAW/<run>/`` (or file ``RAW/<run>.parquet``) is one run of it.  Per-run
@@ -45,16 +47,17 @@ complete.  Each stage exits 1 when a unit failed in it, unless
 ``--keep-going`` (used in dvc.yaml so the fleet completes); the fleet stage
 exits 1 when any unit failed in any stage (``fleet.fail_on_unit_errors``).
 
-``thermocal calibrate RAW -o OUT`` runs all stages in order without DVC.
+``thermocal calibrate RAW -o OUT`` runs the same stages without DVC, each unit's
+ingest → fit → validate → export → report in one worker task
+(:mod:`thermocal.pipeline.onepass`).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -64,11 +67,11 @@ from thermocal.models import jsonable as _json_safe, qc_passed
 
 from thermocal.acquisition.unit_ids import unit_filename
 
+from . import engine
 from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
-from .config import file_sha256, load_params, setting, software_version
-from .parallel import run_units
-from .parsers import STAGES
-from .progress import step
+from .config import load_params, setting, software_version
+from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
+                     key_hash, remove_paths, rel_path)
 from .validation import (acceptance, bias_curve, heading_curve, residual_metrics,
                          static_mask)
 from .truth import truth_beside, truth_path
@@ -76,89 +79,36 @@ from .safety import refuse_nested_folders
 
 log = logging.getLogger("thermocal")
 
-STATE_NAME = ".thermocal-state.json"
+__all__ = ["Layout", "State", "STAGES_BY_NAME", "run_stage", "report_units", "report_mode",
+           "report_wanted", "REPORT_ALL_UP_TO", "recordings_by_unit", "read_unit_samples"]
+
 FIT_SECTIONS = ("fit", "segmentation", "thermal", "accel", "mag")
+INGEST_SUFFIXES = (".parquet", ".json")
 
 
-# ============================================================================ layout & state
-class Layout:
-    """Paths of one project: raw recordings, validation recordings, outputs."""
-
-    def __init__(self, raw="data/raw", validation="data/validation", out="out"):
-        self.raw, self.validation, self.out = Path(raw), Path(validation), Path(out)
-
-    def __getattr__(self, name):  # out sub-folders: samples, cal, validate, …
-        if name == "report_data":
-            return self.out / "report-data"
-        if name in ("samples", "cal", "validate", "tables", "firmware", "reports", "plots",
-                    "fleet", "metrics"):
-            return self.out / name
-        raise AttributeError(name)
+# ============================================================================ keys
+# What each stage's outputs depend on; the stage planners and calibrate's one pass
+# (thermocal.pipeline.onepass) compute them with these functions only.
+def ingest_key(inputs: list[dict], params: dict) -> str:
+    return key_hash(inputs, params["fit"].get("drop_nan"))
 
 
-def _hash(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+def fit_key(ingested_key: str, params: dict) -> str:
+    return key_hash(ingested_key, {s: params.get(s) for s in FIT_SECTIONS}, software_version())
 
 
-class State:
-    """Per-unit input keys of one stage's outputs (``<dir>/.thermocal-state.json``)."""
-
-    def __init__(self, folder: Path, stage: str):
-        self.path = Path(folder) / STATE_NAME
-        self.stage = stage
-        try:
-            self.data = json.loads(self.path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            self.data = {}
-        self.data.setdefault("units", {})
-        self.data.setdefault("files", {})
-        self.data["stage"] = stage
-
-    def fresh(self, unit: str, key: str, outputs: list[Path], force: bool = False) -> bool:
-        return (not force and self.data["units"].get(unit, {}).get("key") == key
-                and all(p.exists() for p in outputs))
-
-    def set(self, unit: str, key: str) -> None:
-        self.data["units"][unit] = {"key": key}
-
-    def drop(self, unit: str) -> None:
-        self.data["units"].pop(unit, None)
-
-    def file_sha(self, path: Path) -> str:
-        """SHA-256 of a file, cached on (size, mtime)."""
-        st = path.stat()
-        k = str(path)
-        c = self.data["files"].get(k)
-        if c and c[0] == st.st_size and c[1] == st.st_mtime_ns:
-            return c[2]
-        sha = file_sha256(path)
-        self.data["files"][k] = [st.st_size, st.st_mtime_ns, sha]
-        return sha
-
-    def save(self, computed, skipped, failed: dict, removed=()) -> None:
-        self.data["last_run"] = {"computed": sorted(computed), "skipped": sorted(skipped),
-                                 "failed": dict(sorted(failed.items())),
-                                 "removed": sorted(removed)}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.path, self.data)
-
-    @property
-    def failed(self) -> dict:
-        return (self.data.get("last_run") or {}).get("failed", {})
+def validate_key(cal_sha: str, validation_shas: list[str], params: dict, mode: str,
+                 figures: bool, truth_shas: dict) -> str:
+    return key_hash(cal_sha, validation_shas, params.get("acceptance") or {},
+                    params.get("segmentation"), software_version(), mode, figures, truth_shas)
 
 
-def _remove(paths: list[Path]) -> None:
-    import shutil
-
-    for p in paths:
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        elif p.exists():
-            p.unlink()
+def export_key(cal_sha: str, acc: dict, info: dict, params: dict) -> str:
+    return key_hash(cal_sha, acc, info, params.get("tables"), software_version())
 
 
-def _params_key(params: dict, sections) -> dict:
-    return {s: params.get(s) for s in sections}
+def report_key(cal_sha: str, data_sha: str | None, params: dict) -> str:
+    return key_hash(cal_sha, data_sha, params.get("report") or {}, software_version())
 
 
 def _exec(params: dict, args) -> dict:
@@ -172,7 +122,6 @@ def _exec(params: dict, args) -> dict:
     return {"workers": None if w in (None, "auto", 0) else int(w),
             "scheduler": p.get("scheduler") or None}
 
-
 def _report(stage: str, res: dict, errors: bool = True) -> None:
     computed, skipped, failed = res["computed"], res["skipped"], res["failed"]
     print(f"{stage}: {len(computed)} computed, {len(skipped)} up to date"
@@ -184,12 +133,6 @@ def _report(stage: str, res: dict, errors: bool = True) -> None:
     if errors:
         for unit, why in failed.items():
             print(f"error: unit {unit}: {why}")
-
-
-def _run(func: Callable, jobs: list[dict], ex: dict) -> tuple[dict, dict]:
-    return run_units(func, jobs, key=lambda j: j["unit"], workers=ex["workers"],
-                     scheduler=ex["scheduler"])
-
 
 # ============================================================================ ingest
 def recordings_by_unit(raw_dir: Path) -> dict[str, list[Path]]:
@@ -209,7 +152,6 @@ def recordings_by_unit(raw_dir: Path) -> dict[str, list[Path]]:
                          f"under {raw_dir}/<unit>/ (nothing was changed)")
     return units
 
-
 def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
     """When a run was recorded: its ``run.json`` start time, else the newest file's time."""
     from datetime import datetime, timezone
@@ -225,8 +167,9 @@ def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
     newest = max(p.stat().st_mtime for p in paths)
     return datetime.fromtimestamp(newest, timezone.utc).isoformat(timespec="seconds")
 
-
-def _ingest_job(job: dict) -> dict:
+def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
+    """Read and check one run's recordings, write its manifest (and combined samples);
+    (the manifest, the samples read)."""
     df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
     ids = df["unit_id"].astype(str).unique()
     recs = []
@@ -254,40 +197,42 @@ def _ingest_job(job: dict) -> dict:
                 "inputs": job["inputs"], "samples": samples, "n_samples": int(len(df)),
                 "recordings": recs, "columns": list(df.columns)}
     write_json_atomic(job["manifest"], manifest)
-    return manifest
+    return manifest, df
 
 
-def stage_ingest(lay: Layout, params: dict, ex: dict, force: bool = False,
-                 prune: bool = False) -> dict:
+def _ingest_job(job: dict) -> dict:
+    return ingest_unit(job)[0]
+
+
+def ingest_work(lay: Layout, params: dict, state: State, unit: str, paths: list[Path]) -> Work:
+    """One run's ingest: key of its recordings (SHA-256) and ``fit.drop_nan``."""
+    inputs = [{"path": str(p), "sha256": state.file_sha(p)} for p in paths]
+    key = ingest_key(inputs, params)
+    out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
+    return Work(unit, key, [man],
+                {"paths": [str(p) for p in paths], "inputs": inputs, "out": str(out),
+                 "manifest": str(man), "recorded_utc": _recorded_utc(lay.raw, unit, paths),
+                 "drop_nan": bool(params["fit"].get("drop_nan"))},
+                check=lambda: _samples_of(man).exists())
+
+
+def _plan_ingest(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     units = recordings_by_unit(lay.raw)
     lay.validation.mkdir(parents=True, exist_ok=True)   # optional, but a dvc.yaml dependency
-    state = State(lay.samples, "ingest")
-    jobs, skipped = [], []
-    for unit, paths in units.items():
-        inputs = [{"path": str(p), "sha256": state.file_sha(p)} for p in paths]
-        key = _hash(inputs, params["fit"].get("drop_nan"))
-        out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
-        if state.fresh(unit, key, [man], force) and _samples_of(man).exists():
-            skipped.append(unit)
-            continue
-        jobs.append({"unit": unit, "paths": [str(p) for p in paths], "inputs": inputs,
-                     "key": key, "out": str(out), "manifest": str(man),
-                     "recorded_utc": _recorded_utc(lay.raw, unit, paths),
-                     "drop_nan": bool(params["fit"].get("drop_nan"))})
-    results, failed = _run(_ingest_job, jobs, ex)
-    _commit(state, results, failed)
-    notes = [f"{lay.raw / run}: recordings of unit {m['unit_id']} (the unit_id in the data), "
-             f"filed as a run of {m['unit_id']}"
-             for run, m in sorted(results.items()) if m["unit_id"] != run]
-    absent = _absent(lay.samples, state, set(units), (".parquet", ".json"))
-    if absent and not prune:
+    work = [ingest_work(lay, params, state, unit, paths) for unit, paths in units.items()]
+    notes = []
+    absent = absent_units(lay.samples, state, set(units), INGEST_SUFFIXES)
+    if absent and not opt.prune:
         notes.append(f"{len(absent)} run(s) with outputs in {lay.out} are not in {lay.raw} "
                      f"({', '.join(absent[:8])}{', …' if len(absent) > 8 else ''}); their "
                      "outputs are kept (pass --prune to remove them)")
-    removed = _prune(lay.samples, state, set(units), (".parquet", ".json"), prune)
-    state.save(results, skipped, failed, removed)
-    return {"computed": list(results), "skipped": skipped, "failed": failed,
-            "removed": removed, "notes": notes}
+    return Plan(work, set(units), notes=notes)
+
+
+def _finish_ingest(lay: Layout, params: dict, results: dict, plan: Plan) -> list[str]:
+    return [f"{lay.raw / run}: recordings of unit {m['unit_id']} (the unit_id in the data), "
+            f"filed as a run of {m['unit_id']}"
+            for run, m in sorted(results.items()) if m["unit_id"] != run]
 
 
 def _samples_of(manifest: Path) -> Path:
@@ -297,75 +242,9 @@ def _samples_of(manifest: Path) -> Path:
     except (OSError, KeyError, json.JSONDecodeError):
         return manifest.with_suffix(".parquet")
 
-
 def read_unit_samples(path: str | Path) -> pd.DataFrame:
     """One unit's samples (validated at ingest); 'recording' column when several were joined."""
     return pd.read_parquet(path)
-
-
-def _stale(folder: Path, keep: set, suffixes) -> list[Path]:
-    """Files (and folders) in ``folder`` named after a unit or run not in ``keep``."""
-    out = []
-    if folder.exists():
-        for p in sorted(folder.iterdir()):
-            if p.name.startswith("."):
-                continue
-            name = p.name
-            for s in suffixes:
-                if name.endswith(s):
-                    name = name[: -len(s)]
-                    break
-            else:
-                if not p.is_dir():
-                    continue
-            if name not in keep:
-                out.append(p)
-    return out
-
-
-def _absent(folder: Path, state: State, keep: set, suffixes) -> list[str]:
-    """Units or runs with outputs (or state) in ``folder`` that are not in ``keep``."""
-    names = {u for u in state.data["units"] if u not in keep}
-    for p in _stale(folder, keep, suffixes):
-        name = p.name
-        for s in suffixes:
-            if name.endswith(s):
-                name = name[: -len(s)]
-        names.add(name)
-    return sorted(names)
-
-
-def _prune(folder: Path, state: State, keep: set, suffixes, prune: bool = False) -> list[str]:
-    """With ``prune``: remove outputs (and state) of units not in ``keep``; the paths removed.
-
-    Without it nothing is removed: outputs of units this run did not see stay.
-    """
-    if not prune:
-        return []
-    for unit in list(state.data["units"]):
-        if unit not in keep:
-            state.drop(unit)
-    stale = _stale(folder, keep, suffixes)
-    names = [_rel(p, state.path.parent.parent) for p in stale]
-    _remove(stale)
-    return names
-
-
-def _rel(p: Path, base: Path) -> str:
-    try:
-        return str(p.relative_to(base)) + ("/" if p.is_dir() else "")
-    except ValueError:
-        return str(p)
-
-
-def _prune_files(folder: Path, keep: set, suffix: str, prune: bool, base: Path) -> list[str]:
-    if not prune or not folder.exists():
-        return []
-    gone = [p for p in sorted(folder.glob(f"*{suffix}")) if p.stem not in keep]
-    names = [_rel(p, base) for p in gone]
-    _remove(gone)
-    return names
-
 
 def _cal_units(lay: Layout) -> list[str]:
     """Units with a calibration file (the fit stage's outputs)."""
@@ -373,22 +252,12 @@ def _cal_units(lay: Layout) -> list[str]:
         return []
     return sorted(p.stem for p in lay.cal.glob("*.json") if not p.name.startswith("."))
 
-
-def _commit(state: State, results: dict, failed: dict) -> None:
-    """Record the keys of the units computed; forget the failed ones (retried next run)."""
-    for unit, r in results.items():
-        state.set(unit, r["key"])
-    for unit in failed:
-        state.drop(unit)
-
-
 def _manifests_of(lay: Layout, run: str) -> dict:
     """The ingest manifest of one run ({} when absent or unreadable)."""
     try:
         return json.loads((lay.samples / f"{run}.json").read_text())
     except (OSError, ValueError):
         return {}
-
 
 def _manifests(lay: Layout) -> dict[str, dict]:
     out = {}
@@ -402,14 +271,16 @@ def _manifests(lay: Layout) -> dict[str, dict]:
                 continue
     return out
 
-
 # ============================================================================ fit
-def _fit_job(job: dict) -> dict:
+def fit_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
+    """Fit one run (its samples ``df``, read from ``job['samples']`` when not given) and
+    write its calibration file."""
     from thermocal.models.calibration import fit_unit
 
     from .config import provenance
 
-    df = read_unit_samples(job["samples"])
+    if df is None:
+        df = read_unit_samples(job["samples"])
     try:
         cal = fit_unit(df, job["params"])
     except ValueError as exc:
@@ -421,43 +292,38 @@ def _fit_job(job: dict) -> dict:
     return {"key": job["key"], "pass": qc_passed(cal.qc)}
 
 
+def _fit_job(job: dict) -> dict:
+    return fit_samples(job)
+
+
 def _require(folder: Path, what: str, stage: str) -> None:
     """A stage run where its input folder does not exist (wrong folder) is an error."""
     if not folder.is_dir():
         raise ValueError(f"{folder}: {what} not found; run 'thermocal stage {stage}' first, "
                          "from the project folder (the one holding dvc.yaml), or pass --out")
 
+def fit_work(lay: Layout, params: dict, unit: str, man: dict) -> Work:
+    return Work(unit, fit_key(man["key"], params), [lay.cal / f"{unit}.json"],
+                {"samples": man.get("samples") or str(lay.samples / f"{unit}.parquet"),
+                 "inputs": man["inputs"], "params": params, "out": str(lay.cal / f"{unit}.json")})
 
-def stage_fit(lay: Layout, params: dict, ex: dict, force: bool = False,
-              prune: bool = False) -> dict:
+
+def _plan_fit(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     _require(lay.samples, "ingested samples", "ingest")
     mans = _manifests(lay)
-    state = State(lay.cal, "fit")
-    pkey = _params_key(params, FIT_SECTIONS)
-    jobs, skipped = [], []
-    for unit, man in mans.items():
-        key = _hash(man["key"], pkey, software_version())
-        out = lay.cal / f"{unit}.json"
-        if state.fresh(unit, key, [out], force):
-            skipped.append(unit)
-            continue
-        jobs.append({"unit": unit, "samples": man.get("samples") or
-                     str(lay.samples / f"{unit}.parquet"),
-                     "inputs": man["inputs"], "params": params, "key": key, "out": str(out)})
-    results, failed = _run(_fit_job, jobs, ex)
-    _commit(state, results, failed)
-    removed = _prune(lay.cal, state, set(mans), (".json",), prune)
-    state.save(results, skipped, failed, removed)
-    return {"computed": list(results), "skipped": skipped, "failed": failed, "removed": removed}
+    return Plan([fit_work(lay, params, unit, man) for unit, man in mans.items()], set(mans))
 
 
 # ============================================================================ validate
-def _validate_job(job: dict) -> dict:
+def validate_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
+    """Validate one run's calibration on its samples (``df``, read when not given) and its
+    validation recordings; write its metrics, plots and (if reported) report data."""
     cal = load_calibration(job["cal"])
     params = job["params"]
     from thermocal.models.calibration import apply_calibration
 
-    df = read_unit_samples(job["samples"])
+    if df is None:
+        df = read_unit_samples(job["samples"])
     metrics: dict[str, Any] = {"unit_id": cal.unit_id}
     st, applied = static_mask(df, params), apply_calibration(cal, df)
     metrics["self"] = residual_metrics(cal, df, st, applied)
@@ -497,6 +363,10 @@ def _validate_job(job: dict) -> dict:
     return {"key": job["key"], "metrics": metrics}
 
 
+def _validate_job(job: dict) -> dict:
+    return validate_samples(job)
+
+
 def _save_report_data(job: dict, cal, df: pd.DataFrame, metrics: dict) -> None:
     """``out/report-data/<unit>.json``: everything the unit report shows, computed once here
     (thermal refits, the magnetic methods and their comparison, mounting test), so the
@@ -509,14 +379,12 @@ def _save_report_data(job: dict, cal, df: pd.DataFrame, metrics: dict) -> None:
     data["validation"] = _json_safe(metrics)
     save_unit_report_data(job["report_data"], data)
 
-
 def validation_recordings(lay: Layout, unit: str) -> list[Path]:
     d = lay.validation / unit
     if not d.is_dir():
         return []
     return sorted(p for p in d.iterdir() if p.suffix.lower() in RECORDING_SUFFIXES
                   and not p.name.startswith("."))
-
 
 def metrics_table(lay: Layout) -> dict:
     """``out/metrics.json``: fleet counts plus each unit's numeric metrics (dvc metrics show)."""
@@ -538,50 +406,41 @@ def metrics_table(lay: Layout) -> dict:
     return {"n_units": len(units), "n_pass": sum(u["pass"] for u in units.values()),
             "units": units}
 
+def validate_work(lay: Layout, params: dict, unit: str, cal_sha: str, mode: str,
+                  figures: bool, sha) -> Work:
+    """One run's validation; ``sha(path)``: the (cached) SHA-256 of a file."""
+    cal_p = lay.cal / f"{unit}.json"
+    val = validation_recordings(lay, unit)
+    truth = [t for t in map(truth_path, val) if t.exists()]
+    sweep_truth = _sweep_truth(lay, unit) if figures and mode != "none" else {}
+    key = validate_key(cal_sha, [sha(v) for v in val + truth], params, mode, figures,
+                       {k: sha(Path(v)) for k, v in sweep_truth.items()})
+    outs = [lay.validate / f"{unit}.json", lay.plots / "bias" / f"{unit}_x.csv",
+            lay.metrics / f"{unit}.json"]
+    data_p = lay.report_data / f"{unit}.json"
+    if figures and mode == "all":
+        outs.append(data_p)
+    return Work(unit, key, outs,
+                {"cal": str(cal_p), "samples": str(_samples_of(lay.samples / f"{unit}.json")),
+                 "validation": [str(v) for v in val], "params": params,
+                 "out": str(outs[0]), "bias_plot": str(lay.plots / "bias"),
+                 "heading_plot": str(lay.plots / "heading" / f"{unit}.csv"),
+                 "report_data": str(data_p) if figures and mode != "none" else None,
+                 "report_mode": mode, "truth": sweep_truth})
 
-def stage_validate(lay: Layout, params: dict, ex: dict, force: bool = False,
-                   prune: bool = False) -> dict:
+
+def _plan_validate(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     _require(lay.cal, "calibrations", "fit")
     cals = _cal_units(lay)
-    state = State(lay.validate, "validate")
     fstate = State(lay.cal, "fit")
-    acc = params.get("acceptance") or {}
     mode, _ = report_mode(setting(params, "report", "units"), len(cals))
     figures = bool(setting(params, "report", "figures"))
-    jobs, skipped = [], []
-    for unit in cals:
-        cal_p = lay.cal / f"{unit}.json"
-        val = validation_recordings(lay, unit)
-        truth = [t for t in map(truth_path, val) if t.exists()]
-        sweep_truth = _sweep_truth(lay, unit) if figures and mode != "none" else {}
-        key = _hash(fstate.file_sha(cal_p), [fstate.file_sha(v) for v in val + truth], acc,
-                    params.get("segmentation"), software_version(), mode, figures,
-                    {k: fstate.file_sha(Path(v)) for k, v in sweep_truth.items()})
-        outs = [lay.validate / f"{unit}.json", lay.plots / "bias" / f"{unit}_x.csv",
-                lay.metrics / f"{unit}.json"]
-        data_p = lay.report_data / f"{unit}.json"
-        if figures and mode == "all":
-            outs.append(data_p)
-        if state.fresh(unit, key, outs, force):
-            skipped.append(unit)
-            continue
-        jobs.append({"unit": unit, "cal": str(cal_p),
-                     "samples": str(_samples_of(lay.samples / f"{unit}.json")),
-                     "validation": [str(v) for v in val], "params": params, "key": key,
-                     "out": str(outs[0]), "bias_plot": str(lay.plots / "bias"),
+    work = [validate_work(lay, params, unit, fstate.file_sha(lay.cal / f"{unit}.json"), mode,
+                          figures, fstate.file_sha) for unit in cals]
+    return Plan(work, set(cals))
 
-                     "heading_plot": str(lay.plots / "heading" / f"{unit}.csv"),
-                     "report_data": str(data_p) if figures and mode != "none" else None,
-                     "report_mode": mode, "truth": sweep_truth})
-    results, failed = _run(_validate_job, jobs, ex)
-    _commit(state, results, failed)
-    keep = set(cals)
-    removed = _prune(lay.validate, state, keep, (".json",), prune)
-    removed += _prune_files(lay.plots / "heading", keep, ".csv", prune, lay.out)
-    removed += _prune_files(lay.metrics, keep, ".json", prune, lay.out)
-    removed += _prune_files(lay.report_data, keep, ".json", prune, lay.out)
-    removed += _prune_files(lay.plots / "bias", {f"{u}_{a}" for u in keep for a in "xyz"},
-                            ".csv", prune, lay.out)
+
+def _finish_validate(lay: Layout, params: dict, results: dict, plan: Plan) -> list[str]:
     _ensure_plot_dirs(lay)
     table = metrics_table(lay)
     for unit, flat in table["units"].items():
@@ -590,15 +449,13 @@ def stage_validate(lay: Layout, params: dict, ex: dict, force: bool = False,
             write_json_atomic(p, flat)
     write_json_atomic(lay.out / "metrics.json", {k: v for k, v in table.items()
                                                  if k != "units"})
-    state.save(results, skipped, failed, removed)
-    return {"computed": list(results), "skipped": skipped, "failed": failed, "removed": removed}
+    return []
 
 
 def _ensure_plot_dirs(lay: Layout) -> None:
     """Declared outputs exist even when no unit produced a file (DVC requires them)."""
     for d in (lay.plots / "bias", lay.plots / "heading", lay.metrics, lay.report_data):
         d.mkdir(parents=True, exist_ok=True)
-
 
 # ============================================================================ export
 def _export_job(job: dict) -> dict:
@@ -608,7 +465,6 @@ def _export_job(job: dict) -> dict:
     s = export_unit(cal, Path(job["out"]), job["params"], acceptance=job["acceptance"],
                     run=job["run"], allow_fail=job["allow_fail"])
     return {"key": job["key"], "summary": s}
-
 
 def run_info(lay: Layout, run: str) -> dict:
     """One run of a unit: its name, unit id, times, pass/fail (validate stage, else fit QC)."""
@@ -643,7 +499,6 @@ def run_info(lay: Layout, run: str) -> dict:
             "fitted_utc": prov.get("created_utc") or "", "pass": ok, "reasons": reasons,
             "cal": str(path)}
 
-
 def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], dict]:
     """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations."""
     units: dict[str, list[dict]] = {}
@@ -659,12 +514,10 @@ def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], d
         infos.sort(key=lambda r: (r["recorded_utc"], r["fitted_utc"], r["name"]))
     return units, bad
 
-
 def chosen_run(runs: list[dict]) -> dict | None:
     """The run a unit's exports are made from: its latest passing run (None if none passes)."""
     passing = [r for r in runs if r["pass"]]
     return passing[-1] if passing else None
-
 
 def _choice_text(run: dict, runs: list[dict]) -> str:
     if len(runs) == 1:
@@ -672,15 +525,25 @@ def _choice_text(run: dict, runs: list[dict]) -> str:
     return (f"latest passing of {len(runs)} runs ({', '.join(r['name'] for r in runs)})"
             if run["pass"] else f"latest of {len(runs)} runs, none passing")
 
+def export_work(lay: Layout, params: dict, name: str, run: dict, runs: list[dict],
+                cal_sha: str) -> Work:
+    """A unit's exports from its chosen run (``run``, one of its ``runs``)."""
+    acc = {"pass": run["pass"], "reasons": run["reasons"]}
+    info = {"name": run["name"], "run_id": run["run_id"],
+            "recorded_utc": run["recorded_utc"], "choice": _choice_text(run, runs)}
+    outs = [lay.tables / f"{name}.csv", lay.tables / f"{name}.json",
+            lay.firmware / name / "export.json"]
+    return Work(name, export_key(cal_sha, acc, info, params), outs,
+                {"cal": run["cal"], "out": str(lay.out), "params": params,
+                 "acceptance": acc, "run": info, "allow_fail": not run["pass"]})
 
-def stage_export(lay: Layout, params: dict, ex: dict, force: bool = False,
-                 prune: bool = False) -> dict:
+
+def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     _require(lay.cal, "calibrations", "fit")
     units, bad = runs_by_unit(lay, _cal_units(lay))
-    state = State(lay.tables, "export")
     fstate = State(lay.cal, "fit")
     allow_fail = bool(setting(params, "tables", "allow_fail"))
-    jobs, skipped, notes, withdrawn = [], [], [], []
+    work, notes, withdrawn = [], [], []
     names = {uid: unit_filename(uid) for uid in units}
     for uid, runs in sorted(units.items()):
         name = names[uid]
@@ -692,43 +555,23 @@ def stage_export(lay: Layout, params: dict, ex: dict, force: bool = False,
                          "true exports it marked FAIL")
             old = [p for p in (lay.tables / f"{name}.csv", lay.tables / f"{name}.json",
                                lay.firmware / name) if p.exists()]
-            withdrawn += [_rel(p, lay.out) for p in old]
-            _remove(old)          # exports of this unit would claim a pass it no longer has
+            withdrawn += [rel_path(p, lay.out) for p in old]
+            remove_paths(old)     # exports of this unit would claim a pass it no longer has
             state.drop(name)
             continue
         run = run or runs[-1]
-        acc = {"pass": run["pass"], "reasons": run["reasons"]}
-        info = {"name": run["name"], "run_id": run["run_id"],
-                "recorded_utc": run["recorded_utc"], "choice": _choice_text(run, runs)}
-        key = _hash(fstate.file_sha(Path(run["cal"])), acc, info, params.get("tables"),
-                    software_version())
-        outs = [lay.tables / f"{name}.csv", lay.tables / f"{name}.json",
-                lay.firmware / name / "export.json"]
-        if state.fresh(name, key, outs, force):
-            skipped.append(name)
-            continue
-        if len(runs) > 1:
+        w = export_work(lay, params, name, run, runs, fstate.file_sha(Path(run["cal"])))
+        if len(runs) > 1 and opt.stale(state, w):
             notes.append(f"unit {uid}: exporting run {run['name']} ({_choice_text(run, runs)})")
-        jobs.append({"unit": name, "cal": run["cal"], "out": str(lay.out), "params": params,
-                     "key": key, "acceptance": acc, "run": info,
-                     "allow_fail": not run["pass"]})
-    # exports are light (~50 ms a unit): a pool only pays off for many units
-    local = ex["scheduler"] or len(jobs) >= 16
-    results, failed = _run(_export_job, jobs, ex if local else {**ex, "workers": 1})
-    failed = {**bad, **failed}
-    _commit(state, results, failed)
-    keep = set(names.values())
-    removed = withdrawn + _prune(lay.tables, state, keep, (".csv", ".json"), prune)
-    if prune:
-        stale = _stale(lay.firmware, keep, ())
-        removed += [_rel(p, lay.out) for p in stale]
-        _remove(stale)
+        work.append(w)
+    return Plan(work, set(names.values()), failed=bad, removed=withdrawn, notes=notes)
+
+
+def _finish_export(lay: Layout, params: dict, results: dict, plan: Plan) -> list[str]:
     if not (lay.firmware / "thermocal_apply.c").exists():
         from .exports import copy_c_sources
         copy_c_sources(lay.firmware)
-    state.save(results, skipped, failed, removed)
-    return {"computed": list(results), "skipped": skipped, "failed": failed,
-            "removed": removed, "notes": notes}
+    return []
 
 
 # ============================================================================ report
@@ -746,7 +589,6 @@ def _report_job(job: dict) -> dict:
     write_unit_report(data, job["out"], pdf) if pdf else write_unit_report(data, job["out"])
     return {"key": job["key"]}
 
-
 def _sweep_truth(lay: Layout, unit: str) -> dict[str, str]:
     """{recording file name: its ``<stem>.truth.json``} for the unit's recordings."""
     try:
@@ -761,38 +603,32 @@ def _sweep_truth(lay: Layout, unit: str) -> dict[str, str]:
             out[p.name] = str(t)
     return out
 
+def report_work(lay: Layout, params: dict, unit: str, cal_sha: str, data_sha) -> Work:
+    """One run's report; ``data_sha``: SHA-256 of its saved report data (None: none used)."""
+    figures = bool(setting(params, "report", "figures"))
+    out = lay.reports / f"{unit}.html"
+    return Work(unit, report_key(cal_sha, data_sha, params), [out],
+                {"cal": str(lay.cal / f"{unit}.json"),
+                 "data": str(lay.report_data / f"{unit}.json"), "out": str(out),
+                 "pdf": bool(setting(params, "report", "pdf")), "figures": figures})
 
-def stage_report(lay: Layout, params: dict, ex: dict, force: bool = False,
-                 prune: bool = False) -> dict:
+
+def _plan_report(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     _require(lay.cal, "calibrations", "fit")
     cals = _cal_units(lay)
-    state = State(lay.reports, "report")
     fstate = State(lay.cal, "fit")
-    rp = params.get("report") or {}
     figures = bool(setting(params, "report", "figures"))
     wanted, why = report_units(lay, cals, setting(params, "report", "units"))
     print(f"report: unit reports for {len(wanted)} of {len(cals)} units ({why})")
-    jobs, skipped = [], []
+    work = []
     for unit in cals:
         if unit not in wanted:
             continue
-        cal_p = lay.cal / f"{unit}.json"
         data_p = lay.report_data / f"{unit}.json"     # saved by the validate stage
-        key = _hash(fstate.file_sha(cal_p), fstate.file_sha(data_p) if figures and
-                    data_p.exists() else None, rp, software_version())
-        out = lay.reports / f"{unit}.html"
-        if state.fresh(unit, key, [out], force):
-            skipped.append(unit)
-            continue
-        jobs.append({"unit": unit, "cal": str(cal_p), "data": str(data_p), "key": key,
-                     "out": str(out), "pdf": bool(setting(params, "report", "pdf")),
-                     "figures": figures})
-    results, failed = _run(_report_job, jobs, ex)
-    _commit(state, results, failed)
-    keep = set(cals)
-    removed = _prune(lay.reports, state, keep, (".html", ".pdf"), prune)
-    state.save(results, skipped, failed, removed)
-    return {"computed": list(results), "skipped": skipped, "failed": failed, "removed": removed}
+        work.append(report_work(lay, params, unit, fstate.file_sha(lay.cal / f"{unit}.json"),
+                                fstate.file_sha(data_p) if figures and data_p.exists()
+                                else None))
+    return Plan(work, set(cals))
 
 
 REPORT_ALL_UP_TO = 50     # report.units: auto renders every unit's report up to this many
@@ -810,7 +646,6 @@ def report_mode(setting, n_units: int) -> tuple[str, str]:
                 f"{'at most' if mode == 'all' else 'more than'} {REPORT_ALL_UP_TO} units")
     return mode, rule
 
-
 def report_wanted(mode: str, qc_pass: bool, validation_pass: bool | None) -> bool:
     """Whether a unit's report is rendered under the resolved ``report.units`` mode."""
     if mode == "all":
@@ -818,7 +653,6 @@ def report_wanted(mode: str, qc_pass: bool, validation_pass: bool | None) -> boo
     if mode == "none":
         return False
     return not qc_pass or validation_pass is False
-
 
 def report_units(lay: Layout, units, setting) -> tuple[set, str]:
     """The units whose report is rendered, and the rule that chose them (for the output).
@@ -843,6 +677,32 @@ def report_units(lay: Layout, units, setting) -> tuple[set, str]:
         if report_wanted(mode, qc_passed(cal.get("qc")), val.get("pass")):
             failed.add(u)
     return failed, rule + " (QC or validation failed)"
+
+# ============================================================================ the stages
+def _files(folder, suffix: str, names=None) -> Outputs:
+    return Outputs(folder, (suffix,), "files", names)
+
+
+STAGES_BY_NAME: dict[str, Stage] = {s.name: s for s in (
+    Stage("ingest", lambda lay: lay.samples, _plan_ingest, _ingest_job,
+          (Outputs(lambda lay: lay.samples, INGEST_SUFFIXES),), _finish_ingest),
+    Stage("fit", lambda lay: lay.cal, _plan_fit, _fit_job,
+          (Outputs(lambda lay: lay.cal, (".json",)),)),
+    Stage("validate", lambda lay: lay.validate, _plan_validate, _validate_job,
+          (Outputs(lambda lay: lay.validate, (".json",)),
+           _files(lambda lay: lay.plots / "heading", ".csv"),
+           _files(lambda lay: lay.metrics, ".json"),
+           _files(lambda lay: lay.report_data, ".json"),
+           _files(lambda lay: lay.plots / "bias", ".csv",
+                  lambda keep: {f"{u}_{a}" for u in keep for a in "xyz"})),
+          _finish_validate),
+    # exports are light (~50 ms a unit): a pool only pays off for many units
+    Stage("export", lambda lay: lay.tables, _plan_export, _export_job,
+          (Outputs(lambda lay: lay.tables, (".csv", ".json")),
+           Outputs(lambda lay: lay.firmware, (), "dirs")), _finish_export, pool_from=16),
+    Stage("report", lambda lay: lay.reports, _plan_report, _report_job,
+          (Outputs(lambda lay: lay.reports, (".html", ".pdf")),)),
+)}
 
 
 # ============================================================================ fleet
@@ -893,7 +753,6 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
           f"{summary['n_pass']}/{summary['n_units']} units pass")
     return {"computed": [], "skipped": [], "failed": failed, "summary": summary}
 
-
 def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
     """out/fleet_report.html (thermocal.reports.fleet_report); a short placeholder when disabled."""
     from thermocal.acquisition.samples import write_text_atomic
@@ -927,22 +786,18 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
               file=sys.stderr)
         placeholder(f"Fleet report failed: {type(exc).__name__}: {exc}")
 
-
 # ============================================================================ CLI
-RUNNERS = {"ingest": stage_ingest, "fit": stage_fit, "validate": stage_validate,
-           "export": stage_export, "report": stage_report, "fleet": stage_fleet}
-
-
 def run_stage(name: str, lay: Layout, params: dict, ex: dict, force: bool = False,
-              prune: bool = False) -> dict:
-    return RUNNERS[name](lay, params, ex, force, prune)
+              prune: bool = False, done: Done | None = None) -> dict:
+    if name == "fleet":
+        return stage_fleet(lay, params, ex, force, prune)
+    return engine.run(STAGES_BY_NAME[name], lay, params, ex, force, prune, done)
 
 
 def check_layout(lay: Layout) -> None:
     """Outputs never go into (or around) the recordings: refused before anything is written."""
     refuse_nested_folders(lay.out, {"recordings folder": lay.raw,
                                     "validation folder": lay.validation})
-
 
 def cmd_stage(args) -> int:
     params = load_params(args.params)
@@ -958,25 +813,7 @@ def cmd_stage(args) -> int:
     fail = setting(params, "fleet", "fail_on_unit_errors")
     return 1 if res["failed"] and fail and not args.keep_going else 0
 
-
 def cmd_calibrate(args) -> int:
-    params = load_params(args.params)
-    lay = Layout(args.raw, args.validation, args.out)
-    check_layout(lay)
-    recordings_by_unit(lay.raw)        # an empty or missing folder: an error, nothing touched
-    ex = _exec(params, args)
-    failed: dict[str, str] = {}
-    for name in STAGES:
-        with step(f"stage {name}"):
-            res = run_stage(name, lay, params, ex, args.force, args.prune)
-        if name != "fleet":
-            _report(name, res, errors=False)     # each unit error is printed once, below
-        for u, why in res["failed"].items():
-            failed.setdefault(u, why if name == "fleet" else f"{name}: {why}")
-    s = json.loads((lay.out / "fleet_summary.json").read_text())
-    print(f"{args.out}: {s['n_units']} units, {s['n_pass']} pass")
-    for unit, why in (s.get("failed") or {}).items():   # acceptance failures: said, not hidden
-        print(f"FAIL: unit {unit}: {why}")
-    for unit, why in failed.items():
-        print(f"error: unit {unit}: {why}")
-    return 1 if failed else 0
+    from .onepass import calibrate
+
+    return calibrate(args)

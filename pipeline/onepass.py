@@ -1,0 +1,301 @@
+"""``thermocal calibrate``: every per-unit stage of a run in one worker task, one pool.
+
+``calibrate RAW -o OUT`` gives the same outputs as running the stages one after
+the other (``dvc repro``, ``thermocal stage NAME``), but
+
+* one :class:`~thermocal.pipeline.parallel.UnitPool` (process pool or Dask
+  client) serves the whole run: worker start-up is paid once, not per stage;
+* each run's ingest → fit → validate → export → report runs in ONE worker task
+  (:func:`unit_pass`), the samples read once (by ingest, which checks them) and
+  handed to the fit and the validation; a step whose outputs are up to date is
+  skipped by the same keys the stages use (:mod:`thermocal.pipeline.stages`);
+* then every stage runs through the stage engine as usual, told what the pass
+  computed (:class:`~thermocal.pipeline.engine.Done`): it records it, redoes
+  nothing that is fresh, and does the stage-wide work (pruning, the metrics
+  table, the firmware sources) and whatever the pass could not decide alone —
+  a unit with several runs is exported from its latest passing run once all
+  runs are validated, and a task lost with its worker process is run again
+  stage by stage; the fleet stage (store, summary, fleet report) comes last.
+
+A step that fails ends its run's task; the failure is reported once, under its
+stage, and the stage engine does not try the unit again in the same run.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+import traceback
+
+from thermocal.acquisition.unit_ids import unit_filename
+from thermocal.models import qc_passed
+
+from .config import file_sha256, load_params, setting
+from .engine import Done, Layout, State
+from .parallel import UnitPool, _reason
+from .progress import step
+from .stages import (_cal_units, _exec, _export_job, _report, _report_job, check_layout, export_work, fit_samples, fit_work,
+                     ingest_unit, ingest_work, read_unit_samples, recordings_by_unit,
+                     report_mode, report_wanted, report_work, run_info, run_stage,
+                     validate_samples, validate_work, validation_recordings)
+from .truth import truth_path
+
+log = logging.getLogger("thermocal")
+
+PER_UNIT = ("ingest", "fit", "validate", "export", "report")
+STAGES = PER_UNIT + ("fleet",)
+
+
+class _Failed(Exception):
+    def __init__(self, stage: str, reason: str):
+        super().__init__(reason)
+        self.stage, self.reason = stage, reason
+
+
+class _Steps:
+    """Times one task's steps (wall and CPU) and names the step a failure belongs to."""
+
+    def __init__(self, out: dict):
+        self.out = out
+
+    def __call__(self, stage: str, func, *a):
+        w0, c0 = time.perf_counter(), time.process_time()
+        try:
+            return func(*a)
+        except Exception as exc:  # noqa: BLE001 - becomes this unit's reported reason
+            log.debug("unit failed:\n%s", traceback.format_exc())
+            raise _Failed(stage, _reason(exc)) from None
+        finally:
+            t = self.out["times"].setdefault(stage, [0.0, 0.0])
+            t[0] += time.perf_counter() - w0
+            t[1] += time.process_time() - c0
+
+
+def _stale(job: dict, stage: str, w) -> bool:
+    return (job["force"] or job["prior"].get(stage) != w.key
+            or not all(p.exists() for p in w.outputs))
+
+
+def unit_pass(job: dict) -> dict:
+    """One run through ingest → fit → validate → export → report (the stale steps only).
+
+    Returns ``{stage: result}`` for the steps computed, ``failed: (stage, reason)``
+    when a step failed (the later steps are then not tried), ``times: {stage: [wall,
+    CPU]}``.  Runs in a worker process; the parent records the results.
+    """
+    out: dict = {"times": {}}
+    try:
+        _unit_pass(job, out, _Steps(out))
+    except _Failed as f:
+        out["failed"] = (f.stage, f.reason)
+    return out
+
+
+def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
+    lay = Layout(*job["layout"])
+    params, run = job["params"], job["unit"]
+    shas = job["shas"]
+
+    def sha(p):
+        return shas.get(str(p)) or file_sha256(p)
+
+    df = None
+    if job["ingest"] is not None:
+        man, df = steps("ingest", ingest_unit, job["ingest"])
+        out["ingest"] = man
+        if man["samples"] != job["ingest"]["out"]:
+            df = _as_stored(df, man["samples"], job["ingest"]["drop_nan"])
+    else:
+        man = steps("ingest", lambda: json.loads((lay.samples / f"{run}.json").read_text()))
+
+    def samples():
+        nonlocal df
+        if df is None:
+            df = read_unit_samples(man.get("samples") or lay.samples / f"{run}.parquet")
+        return df
+
+    w = fit_work(lay, params, run, man)
+    if _stale(job, "fit", w):
+        out["fit"] = steps("fit", lambda: fit_samples({**w.job, "unit": run, "key": w.key},
+                                                      samples()))
+    cal_p = lay.cal / f"{run}.json"
+    cal_sha = file_sha256(cal_p)
+    if "validate" in job["stages"]:
+        w = validate_work(lay, params, run, cal_sha, job["mode"], job["figures"], sha)
+        if _stale(job, "validate", w):
+            out["validate"] = steps("validate", lambda: validate_samples(
+                {**w.job, "unit": run, "key": w.key}, samples()))
+    df = None                                  # the samples are not needed any more
+    if "export" in job["stages"] and job["solo_uid"] is not None:
+        _export_solo(job, lay, params, run, cal_sha, out, steps)
+    if "report" in job["stages"]:
+        _report_one(job, lay, params, run, cal_sha, out, steps)
+
+
+def _as_stored(df, path: str, drop_nan: bool):
+    """The samples as the stages read a recording used in place (None: read it again).
+
+    Ingest adds a ``recording`` column and may drop rows with NaN (``fit.drop_nan``);
+    the fit and validate stages read the Parquet file as stored."""
+    import pyarrow.parquet as pq
+
+    if drop_nan or "recording" in pq.read_schema(path).names:
+        return None
+    del df["recording"]
+    return df
+
+
+def _export_solo(job, lay, params, run, cal_sha, out, steps) -> None:
+    """Export the run when it is its unit's only run (else the export stage chooses)."""
+    info = steps("export", run_info, lay, run)
+    if info["unit_id"] != job["solo_uid"] or not (info["pass"] or job["allow_fail"]):
+        return      # another unit id than expected, or a withdrawal: the export stage decides
+    name = unit_filename(info["unit_id"])
+    w = export_work(lay, params, name, info, [info], cal_sha)
+    if job["force"] or job["prior_export"] != w.key or not all(p.exists() for p in w.outputs):
+        out["export"] = (name, steps("export", _export_job, {**w.job, "unit": name,
+                                                             "key": w.key}))
+
+
+def _report_one(job, lay, params, run, cal_sha, out, steps) -> None:
+    def wanted():
+        cal = json.loads((lay.cal / f"{run}.json").read_text())
+        vp = lay.validate / f"{run}.json"
+        val = json.loads(vp.read_text()) if vp.exists() else {}
+        return report_wanted(job["mode"], qc_passed(cal.get("qc")), val.get("pass"))
+
+    if not steps("report", wanted):
+        return
+    data_p = lay.report_data / f"{run}.json"
+    w = report_work(lay, params, run, cal_sha,
+                    file_sha256(data_p) if job["figures"] and data_p.exists() else None)
+    if _stale(job, "report", w):
+        out["report"] = steps("report", _report_job, {**w.job, "unit": run, "key": w.key})
+
+
+# ============================================================================ the parent
+def _unit_ids_of_other_runs(lay: Layout, runs: set) -> set:
+    """Unit ids of the calibrated runs that are not in this run's recordings."""
+    ids = set()
+    for run in _cal_units(lay):
+        if run not in runs:
+            try:
+                ids.add(str(json.loads((lay.cal / f"{run}.json").read_text())["unit_id"]))
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+    return ids
+
+
+def plan_pass(lay: Layout, params: dict, stages, force: bool) -> tuple[list[dict], dict]:
+    """The per-run task of every run under RAW; (tasks, {stage: SHA-256 cache entries})."""
+    units = recordings_by_unit(lay.raw)
+    lay.validation.mkdir(parents=True, exist_ok=True)
+    states = {"ingest": State(lay.samples, "ingest"), "fit": State(lay.cal, "fit"),
+              "validate": State(lay.validate, "validate"), "export": State(lay.tables, "export"),
+              "report": State(lay.reports, "report")}
+    n_cals = len(set(_cal_units(lay)) | set(units))
+    mode, _ = report_mode(setting(params, "report", "units"), n_cals)
+    figures = bool(setting(params, "report", "figures"))
+    others = _unit_ids_of_other_runs(lay, set(units))
+    guess = {}
+    for run in units:                        # the unit id: as last ingested, else the name
+        try:
+            guess[run] = str(json.loads((lay.samples / f"{run}.json").read_text())["unit_id"])
+        except (OSError, ValueError, KeyError, TypeError):
+            guess[run] = run
+    counts: dict = {}
+    for uid in guess.values():
+        counts[uid] = counts.get(uid, 0) + 1
+    fsha = states["fit"].file_sha
+    tasks = []
+    for run, paths in units.items():
+        iw = ingest_work(lay, params, states["ingest"], run, paths)
+        fresh = states["ingest"].fresh(run, iw.key, iw.outputs, force) and iw.check()
+        val = validation_recordings(lay, run)
+        files = val + [t for t in map(truth_path, val) if t.exists()]
+        if figures and mode != "none":
+            files += [truth_path(p) for p in paths if truth_path(p).exists()]
+        uid = guess[run]
+        solo = uid not in others and counts[uid] == 1
+        tasks.append({
+            "unit": run, "layout": (str(lay.raw), str(lay.validation), str(lay.out)),
+            "params": params, "stages": tuple(stages), "force": force, "mode": mode,
+            "figures": figures, "shas": {str(f): fsha(f) for f in files},
+            "ingest": None if fresh else {**iw.job, "unit": run, "key": iw.key},
+            "prior": {s: states[s].key(run) for s in ("fit", "validate", "report")},
+            "solo_uid": uid if solo else None,
+            "prior_export": states["export"].key(unit_filename(uid)),
+            "allow_fail": bool(setting(params, "tables", "allow_fail"))})
+    return tasks, {"ingest": states["ingest"].data["files"],
+                   "validate": states["fit"].data["files"]}
+
+
+def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool = False
+             ) -> tuple[dict[str, Done], dict]:
+    """Run every run's task on the run's pool; ({stage: Done}, {stage: [wall, CPU] summed})."""
+    tasks, files = plan_pass(lay, params, stages, force)
+    done = {s: Done() for s in PER_UNIT}
+    done["ingest"].files = files["ingest"]
+    for s in ("validate", "export", "report"):
+        done[s].files = files["validate"]
+    results, lost = ex["pool"].run(unit_pass, tasks, key=lambda t: t["unit"])
+    solo = {t["unit"]: t["solo_uid"] for t in tasks}
+    times: dict = {}
+    for run, r in results.items():
+        for s in ("ingest", "fit", "validate", "report"):
+            if s in r:
+                done[s].results[run] = r[s]
+        if "export" in r:
+            name, er = r["export"]
+            done["export"].results[name] = er
+        if "failed" in r:
+            stage, why = r["failed"]
+            done[stage].failed[unit_filename(solo[run]) if stage == "export" else run] = why
+        for s, (wall, cpu) in r["times"].items():
+            t = times.setdefault(s, [0.0, 0.0])
+            t[0] += wall
+            t[1] += cpu
+    for run, why in lost.items():       # the task itself was lost (its worker died):
+        log.info("unit %s: %s; its stages run again one by one", run, why)
+    return done, times
+
+
+def calibrate_project(lay: Layout, params: dict, ex: dict, force: bool = False,
+                      prune: bool = False, stages=STAGES, report=_report) -> dict:
+    """All ``stages`` over the project on one pool; {stage: its result, 'times': …}."""
+    out: dict = {}
+    with UnitPool(ex["workers"], ex["scheduler"]) as pool:
+        ex = {**ex, "pool": pool}
+        per_unit = [s for s in stages if s in PER_UNIT]
+        with step(f"one pass over the units ({', '.join(per_unit)})"):
+            done, times = one_pass(lay, params, ex, per_unit, force)
+        if times:
+            log.info("per-unit steps (wall / CPU in the workers, summed over units): " +
+                     ", ".join(f"{s} {w:.1f} / {c:.1f} s" for s, (w, c) in times.items()))
+        out["times"] = times
+        for name in stages:
+            with step(f"stage {name}"):
+                out[name] = run_stage(name, lay, params, ex, force, prune, done.get(name))
+            if name != "fleet" and report:
+                report(name, out[name], errors=False)   # each unit error is printed once
+    return out
+
+
+def calibrate(args) -> int:
+    """``thermocal calibrate RAW -o OUT``."""
+    params = load_params(args.params)
+    lay = Layout(args.raw, args.validation, args.out)
+    check_layout(lay)
+    recordings_by_unit(lay.raw)        # an empty or missing folder: an error, nothing touched
+    res = calibrate_project(lay, params, _exec(params, args), args.force, args.prune)
+    failed: dict[str, str] = {}
+    for name in STAGES:
+        for u, why in res[name]["failed"].items():
+            failed.setdefault(u, why if name == "fleet" else f"{name}: {why}")
+    s = json.loads((lay.out / "fleet_summary.json").read_text())
+    print(f"{args.out}: {s['n_units']} units, {s['n_pass']} pass")
+    for unit, why in (s.get("failed") or {}).items():   # acceptance failures: said, not hidden
+        print(f"FAIL: unit {unit}: {why}")
+    for unit, why in failed.items():
+        print(f"error: unit {unit}: {why}")
+    return 1 if failed else 0
