@@ -1,9 +1,14 @@
 """Fleet throughput: the pipeline stages over simulated units of 150,000 samples.
 
-Measures the per-unit pipeline work (ingest → fit → validate → export → fleet
-store; the HTML reports are rendered by the reports stage and timed
-separately) in this process's stage functions, as ``thermocal calibrate``
-runs them:
+Measures ``thermocal calibrate``'s work (ingest → fit → validate → export → fleet
+store; with ``--reports`` the unit reports and the fleet report too) in this
+process, as the command runs it (``pipeline.onepass.calibrate_project``): one
+pool for the whole run, each unit's per-unit steps in one worker task, then the
+stage engine's bookkeeping and the fleet stage.  Printed per run: the wall time,
+units/min, CPU per unit (this process and the workers), and the split —
+the per-unit steps' CPU summed over the units (in the workers), ``pass`` the
+wall time of the one pass, ``stages`` the wall time of the stage engine after it
+(recording, metrics table, firmware sources) and ``fleet`` the fleet stage.
 
 1. units per minute with 1 and 2 worker processes, and the scaling ratio;
 2. wall time versus the number of units (10, 50, 200) with 2 workers.
@@ -32,9 +37,11 @@ from thermocal.acquisition.samples import write_samples  # noqa: E402
 from thermocal.acquisition.sim.simulator import simulate_unit  # noqa: E402
 from thermocal.pipeline.config import load_params  # noqa: E402
 from thermocal.pipeline.parallel import limit_blas_threads, run_units  # noqa: E402
-from thermocal.pipeline.stages import Layout, run_stage  # noqa: E402
+from thermocal.pipeline.onepass import calibrate_project  # noqa: E402
+from thermocal.pipeline.stages import Layout  # noqa: E402
 
 STAGES = ("ingest", "fit", "validate", "export", "fleet")
+SPLIT = ("pass", "stages", "fleet")
 
 
 def _simulate(job):
@@ -62,19 +69,38 @@ def run_pipeline(raw: Path, out: Path, workers: int, params: dict,
                  stages: tuple = STAGES) -> dict:
     lay = Layout(raw, raw.parent / "validation", out)
     ex = {"workers": workers, "scheduler": None}
-    times = {}
     c0 = _cpu()
     t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):   # the stages' own one-line summaries
+        res = calibrate_project(lay, params, ex, stages=stages)
+    times = {"total": time.perf_counter() - t0, "cpu": _cpu() - c0}
     for name in stages:
-        t = time.perf_counter()
-        with contextlib.redirect_stdout(io.StringIO()):   # the stages' own one-line summaries
-            res = run_stage(name, lay, params, ex)
-        times[name] = time.perf_counter() - t
-        if res["failed"]:
-            raise SystemExit(f"{name}: units failed: {res['failed']}")
-    times["total"] = time.perf_counter() - t0
-    times["cpu"] = _cpu() - c0
+        if res[name]["failed"]:
+            raise SystemExit(f"{name}: units failed: {res[name]['failed']}")
+    for name in stages:                                # CPU of each step in the workers
+        times[name] = res["times"].get(name, [0.0, 0.0])[1]
+    times["pass"] = res["walls"]["pass"]
+    times["stages"] = sum(w for k, w in res["walls"].items() if k not in ("pass", "fleet"))
+    times["fleet"] = res["walls"].get("fleet", 0.0)
     return times
+
+
+def _per_unit() -> tuple:
+    return tuple(s for s in STAGES if s != "fleet")
+
+
+def _legend() -> str:
+    return (f"split: {' '.join(_per_unit())} = CPU s in the workers (sum over units); "
+            "pass = wall s of the one pass; stages = wall s of the stage engine after it; "
+            "fleet = wall s of the fleet stage")
+
+
+def _head() -> str:
+    return " ".join(f"{s:>8}" for s in _per_unit() + SPLIT)
+
+
+def _cols(t: dict) -> str:
+    return " ".join(f"{t[s]:>8.1f}" for s in _per_unit() + SPLIT)
 
 
 def _cpu() -> float:
@@ -96,7 +122,7 @@ def main() -> int:
     params = load_params(None)
     global STAGES
     if args.reports == "none":
-        params["report"] = {"fleet": False}
+        params["report"] = {"fleet": False, "units": "none"}   # no report data either
     else:
         params["report"] = {**(params.get("report") or {}), "units": args.reports}
         STAGES = ("ingest", "fit", "validate", "export", "report", "fleet")
@@ -113,8 +139,9 @@ def main() -> int:
         rows = []
         print(f"\n## Scaling: {args.scaling_units} units, 150,000 samples each")
         print(f"load average before: {os.getloadavg()[0]:.1f} (2 cores; others share them)")
+        print(_legend())
         print(f"{'workers':>7} {'time (s)':>9} {'units/min':>10} {'CPU s/unit':>10} " +
-              " ".join(f"{s:>8}" for s in STAGES))
+              _head())
         base = None
         for w in (1, 2):
             d = work / f"scale_w{w}"
@@ -125,15 +152,14 @@ def main() -> int:
             base = base or upm
             rows.append((w, t, upm))
             print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} "
-                  f"{t['cpu'] / args.scaling_units:>10.2f} " +
-                  " ".join(f"{t[s]:>8.1f}" for s in STAGES))
+                  f"{t['cpu'] / args.scaling_units:>10.2f} " + _cols(t))
             shutil.rmtree(d, ignore_errors=True)
         print(f"scaling ratio (2 workers / 1 worker): {rows[1][2] / rows[0][2]:.2f}; "
               f"2 free cores at the measured CPU cost would give "
               f"{2 * 60 / (rows[1][1]['cpu'] / args.scaling_units):.0f} units/min")
         print("\n## Time versus number of units (2 workers)")
         print(f"{'units':>6} {'time (s)':>9} {'s/unit':>7} {'units/min':>10} {'CPU s/unit':>10} "
-              f"{'load':>5} " + " ".join(f"{s:>8}" for s in STAGES))
+              f"{'load':>5} " + _head())
         for n in args.units:
             d = work / f"n{n}"
             shutil.rmtree(d, ignore_errors=True)
@@ -142,7 +168,7 @@ def main() -> int:
             t = run_pipeline(d / "raw", d / "out", 2, params, STAGES)
             print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} {n / t['total'] * 60:>10.1f} "
                   f"{t['cpu'] / n:>10.2f} {load:>5.1f} "
-                  + " ".join(f"{t[s]:>8.1f}" for s in STAGES))
+                  + _cols(t))
             # re-run: nothing changed, every unit up to date
             if n == args.units[0]:
                 t2 = run_pipeline(d / "raw", d / "out", 2, params, STAGES)

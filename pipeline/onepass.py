@@ -267,15 +267,18 @@ def calibrate_project(lay: Layout, params: dict, ex: dict, force: bool = False,
     with UnitPool(ex["workers"], ex["scheduler"]) as pool:
         ex = {**ex, "pool": pool}
         per_unit = [s for s in stages if s in PER_UNIT]
+        t0 = time.perf_counter()
         with step(f"one pass over the units ({', '.join(per_unit)})"):
             done, times = one_pass(lay, params, ex, per_unit, force)
         if times:
             log.info("per-unit steps (wall / CPU in the workers, summed over units): " +
                      ", ".join(f"{s} {w:.1f} / {c:.1f} s" for s, (w, c) in times.items()))
-        out["times"] = times
+        out["times"], out["walls"] = times, {"pass": time.perf_counter() - t0}
         for name in stages:
+            t0 = time.perf_counter()
             with step(f"stage {name}"):
                 out[name] = run_stage(name, lay, params, ex, force, prune, done.get(name))
+            out["walls"][name] = time.perf_counter() - t0
             if name != "fleet" and report:
                 report(name, out[name], errors=False)   # each unit error is printed once
     return out
