@@ -339,6 +339,7 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
             metrics["validation"].update(hm)
     elif compass:
         curve, _ = heading_curve(cal, df, None, st, applied=applied)
+    applied = vdf = vapplied = None       # free the calibrated copies before the report data
     ok, reasons = acceptance(cal, metrics, params.get("acceptance") or {})
     metrics["pass"], metrics["reasons"] = ok, reasons
     if cal.mag is not None:
@@ -348,7 +349,7 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
     if cal.temp_range_c:
         metrics["temp_span_c"] = float(cal.temp_range_c[1] - cal.temp_range_c[0])
     if job.get("report_data") and report_wanted(job["report_mode"], qc_passed(cal.qc), ok):
-        _save_report_data(job, cal, df, metrics)
+        _save_report_data(job, cal, df, metrics, st)
     bias = bias_curve(cal)
     for a in "xyz":   # one file per axis: dvc plots draws one series per file
         cols = {"temp_c": "temp_c", f"gyro_{a}_dps": "gyro_bias_dps",
@@ -367,7 +368,7 @@ def _validate_job(job: dict) -> dict:
     return validate_samples(job)
 
 
-def _save_report_data(job: dict, cal, df: pd.DataFrame, metrics: dict) -> None:
+def _save_report_data(job: dict, cal, df: pd.DataFrame, metrics: dict, static=None) -> None:
     """``out/report-data/<unit>.json``: everything the unit report shows, computed once here
     (thermal refits, the magnetic methods and their comparison, mounting test), so the
     report stage only reads and renders."""
@@ -375,7 +376,8 @@ def _save_report_data(job: dict, cal, df: pd.DataFrame, metrics: dict) -> None:
 
     truth = {name: json.loads(Path(t).read_text()) for name, t in
              (job.get("truth") or {}).items()} or None
-    data = unit_report_data(cal, df, job["params"], truth, calibration_file=job["cal"])
+    data = unit_report_data(cal, df, job["params"], truth, calibration_file=job["cal"],
+                            static=static)
     data["validation"] = _json_safe(metrics)
     save_unit_report_data(job["report_data"], data)
 

@@ -55,7 +55,8 @@ from thermocal.models.constants import AXES, GRAVITY, MG_PER_MS2, RAD2DEG
 from thermocal.models import heading as mheading
 from thermocal.models import magnetic as mmag
 from thermocal.models import thermal as mthermal
-from thermocal.models.calibration import COLS, Calibration, static_samples, stitch_time
+from thermocal.models.calibration import (COLS, Calibration, sensor_array, static_samples,
+                                          stitch_time)
 from thermocal.models import jsonable as _clean  # JSON-safe: numpy → Python, NaN → None
 
 from .config import software_version
@@ -67,12 +68,14 @@ HEADING_METHODS = (("hard iron", "hard_iron"), ("9-parameter", "iterative9"),
                    ("12-parameter", "accel_dot"))
 FIT_NAMES = {1: "linear", 2: "parabolic", 3: "cubic"}
 MAX_POINTS = 1500        # samples drawn per scatter
+OBSERVED_CHUNK = 65_536  # rows per chunk of the observed-bias solve (memory, not results)
 SERIES_POINTS = 1200     # points per time series
 
 
 def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
+    """A sensor's (n, 3) readings: the frame's own array (read-only) when it holds one."""
     cols = COLS[sensor]
-    return df[cols].to_numpy(float) if all(c in df.columns for c in cols) else None
+    return sensor_array(df, cols) if all(c in df.columns for c in cols) else None
 
 
 def recording_labels(df: pd.DataFrame) -> np.ndarray:
@@ -130,6 +133,16 @@ def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: floa
     It equals the model bias plus the magnitude misfit along the sensed
     direction (the only component a magnitude constraint can see).
     """
+    out = np.empty((len(raw), 3))
+    for a in range(0, len(raw), OBSERVED_CHUNK):   # (n, 3, 3) per chunk, not per recording
+        b = min(len(raw), a + OBSERVED_CHUNK)
+        out[a:b] = _observed_bias_rows(model, raw[a:b], None if T is None else T[a:b],
+                                       magnitude)
+    return out
+
+
+def _observed_bias_rows(model, raw: np.ndarray, T: np.ndarray | None,
+                        magnitude: float) -> np.ndarray:
     n = len(raw)
     zero = model.correct(np.zeros((n, 3)), T)
     L = np.empty((n, 3, 3))
@@ -636,14 +649,16 @@ def _models_and_checks(cal: Calibration) -> tuple[list, list]:
 
 
 def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | None = None,
-                     truth: dict | None = None, calibration_file: str | None = None) -> dict:
+                     truth: dict | None = None, calibration_file: str | None = None,
+                     static: np.ndarray | None = None) -> dict:
     """Gather the per-unit report dict from a calibration and the recordings it came from.
 
     ``samples``: the unit's recordings concatenated (``thermocal.pipeline.commands.read_recordings``;
     column ``recording`` optional); ``params``: the params used for the fit (static
     detection is repeated with them); ``truth``: simulator truth, one dict or
     {recording name: truth dict}, enabling truth-referenced heading and the
-    orientation-independence test.
+    orientation-independence test; ``static``: the static mask when the caller has it
+    (``static_samples(samples, params['segmentation']).mask``), else detected here.
     """
     params = params or {}
     ids = samples["unit_id"].astype(str).unique()
@@ -655,7 +670,8 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
     T = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
     mask = None
     if gyro is not None or accel is not None:
-        mask = static_samples(samples, params.get("segmentation")).mask
+        mask = static if static is not None else \
+            static_samples(samples, params.get("segmentation")).mask
     models, checks = _models_and_checks(cal)
     prov = cal.provenance or {}
     recs = [str(r) for r in pd.unique(recording_labels(samples))]

@@ -50,14 +50,16 @@ def project(tmp_path_factory):
 def _normalised(path: Path, roots) -> str:
     if path.suffix == ".parquet" or path.name == "fleet.csv":
         df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
-        return df.drop(columns=[c for c in df.columns if c in ("time_utc", "calibration_json",
-                                                                "content_sha256")]).to_csv()
+        df = df.drop(columns=[c for c in df.columns if c in ("time_utc", "calibration_json",
+                                                              "content_sha256")])
+        keys = [c for c in ("unit_id", "run_id") if c in df.columns]
+        return (df.sort_values(keys) if keys else df).to_csv(index=False)
     text = path.read_text(errors="replace")
     for r in roots:
         text = text.replace(str(r), "ROOT")
     text = STAMP.sub("T", text)
     if path.suffix != ".json":
-        return text
+        return re.sub(r"\d+\.\d+ s\b", "X s", text)     # timings shown in the reports
 
     def strip(x):
         if isinstance(x, dict):
