@@ -240,7 +240,8 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     if gyro is None and accel is None:
         raise FitError("detect_static: give gyro (rad/s) or accel (m/s²) samples")
     if n < 20:
-        raise FitError(f"detect_static: only {n} samples; need at least 20")
+        raise FitError(f"only {n} samples: finding the still periods needs at least 20 "
+                       "(record longer; a flight log's sensor topics may hold only a few rows)")
     dt = median_dt(t)
     if not np.isfinite(dt) or dt <= 0:
         raise FitError("detect_static: time_s must increase (check the time_s column)")

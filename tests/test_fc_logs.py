@@ -387,6 +387,9 @@ def test_dataflash_undoes_active_corrections(tmp_path):
     for c, tol in (("gyro_x", 1e-6), ("accel_x", 2e-6), ("accel_z", 2e-6), ("mag_x", 0.051)):
         np.testing.assert_allclose(s[c], df[c].iloc[:n], atol=tol, rtol=0, err_msg=c)
     assert any("MAG" in n_ and "no temperature" in n_ for n_ in meta["temperature"]["notes"])
+    # one IMU's gyro and accel share their note: said once, not once per sensor
+    undone = [w for w in meta["warnings"] if w.startswith("IMU[0] corrections undone")]
+    assert len(undone) == 1
 
 
 def test_dataflash_bad_input(tmp_path):

@@ -604,7 +604,8 @@ def plan_samples(log: FlightLog, instances: dict[str, int] | None = None,
         "temperature": {"temp_c_from": src, "source": chosen[src].source, "notes": tnotes},
         "time_alignment": al.desc, "params": log.params, "corrected": corrected,
         "complete": log.complete, "stopped_at": log.stopped_at, "reason": log.reason,
-        "warnings": log.warnings + warnings + [n for c in chosen.values() for n in c.notes],
+        "warnings": list(dict.fromkeys(   # one IMU's gyro and accel share their notes
+            log.warnings + warnings + [n for c in chosen.values() for n in c.notes])),
     }
     source = f"{log.path} ({', '.join(c.source for c in chosen.values())})"
     return SamplesPlan(al, uid, src, temps, keep, json_safe(meta), source)
