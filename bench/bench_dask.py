@@ -84,6 +84,7 @@ def main(argv=None) -> int:
         if not raw.exists():
             print(f"simulating {args.units} units of 150,000 samples ...", flush=True)
             make_units(raw, args.units)
+        args.units = sum(1 for d in raw.iterdir() if d.is_dir())   # a kept folder's count
         params = tmp / "params.yaml"
         params.write_text("report: {fleet: false, units: none}\n")
         rows = []
