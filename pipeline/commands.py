@@ -298,18 +298,3 @@ def check_read_like_fit(cal, df, samples, calibration) -> None:
                 f"from samples read with {say(was.get(g))} (sensor description "
                 f"{fitted.get('description', '(none)')}); read them the same way: pass the "
                 "fit's --sensor FILE")
-
-
-def unit_recordings(raw_dir: Path) -> dict[str, list[Path]]:
-    """Recordings under ``raw_dir``: ``<unit>/<rec>.parquet`` or ``<unit>.parquet``."""
-    if not raw_dir.is_dir():
-        raise ValueError(f"{raw_dir}: recordings folder not found")
-    units: dict[str, list[Path]] = {}
-    for p in sorted(raw_dir.rglob("*")):
-        if p.suffix.lower() in RECORDING_SUFFIXES and p.is_file() and not p.name.startswith("."):
-            rel = p.relative_to(raw_dir)
-            unit = rel.parts[0] if len(rel.parts) > 1 else p.stem
-            units.setdefault(unit, []).append(p)
-    if not units:
-        raise ValueError(f"{raw_dir}: no recordings (*.parquet, *.csv) found")
-    return units

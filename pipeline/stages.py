@@ -149,8 +149,20 @@ def recordings_by_unit(raw_dir: Path) -> dict[str, list[Path]]:
             units.setdefault(unit, []).append(p)
     if not units:   # an empty folder is a mistake, not "every unit disappeared"
         raise ValueError(f"{raw_dir}: no recordings (*.parquet, *.csv) found; put recordings "
-                         f"under {raw_dir}/<unit>/ (nothing was changed)")
+                         f"under {raw_dir}/<unit>/ (nothing was changed)"
+                         + _convert_hint(raw_dir))
     return units
+
+
+def _convert_hint(raw_dir: Path) -> str:
+    """What to run when the folder holds recordings in other formats (logs, captures)."""
+    other = sorted({p.suffix.lower() for p in raw_dir.rglob("*")
+                    if p.is_file() and p.suffix and not p.name.startswith(".")})
+    if not other:
+        return ""
+    return (f"; it holds {', '.join('*' + s for s in other[:6])} files: convert them first "
+            f"with `thermocal ingest FILE... -o {raw_dir}` (add --sensor S.yaml or --format "
+            "for captures in other layouts)")
 
 def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
     """When a run was recorded: its ``run.json`` start time, else the newest file's time."""
@@ -170,7 +182,13 @@ def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
 def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
     """Read and check one run's recordings, write its manifest (and combined samples);
     (the manifest, the samples read)."""
-    df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
+    try:
+        df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
+    except ValueError as e:   # calibrate/stage take no --sensor: the file needs ingest first
+        if "--sensor" not in str(e):
+            raise
+        raise type(e)(f"{e}; calibrate reads samples tables only: convert the file first with "
+                      "`thermocal ingest FILE --sensor S.yaml -o RECORDINGS/<unit>`") from None
     ids = df["unit_id"].astype(str).unique()
     recs = []
     for name, g in df.groupby("recording", sort=False):

@@ -346,3 +346,28 @@ def test_report_unit_reads_the_recordings_as_the_fit_did(real_data, tmp_path, ca
     rc, out, err = _cli(["report", "unit", cal, mag, "--sensor", s, "-o", tmp_path / "r.html"],
                         capsys)
     assert rc == 0, err
+
+
+def test_calibrate_of_outside_formats_points_to_ingest(real_data, sweep, tmp_path, capsys):
+    """calibrate of a folder of SAP6 *.json shots said only 'no recordings (*.parquet, *.csv)',
+    and of a maker CSV 'pass --sensor FILE', an option calibrate does not take."""
+    import shutil
+
+    raw = tmp_path / "raw"
+    (raw / "sap6").mkdir(parents=True)
+    for p in sorted((real_data / "cave_survey_mag_grav" / "SAP6").glob("*.json"))[:2]:
+        shutil.copy(p, raw / "sap6" / p.name)
+    rc, out, err = _cli(["calibrate", raw, "-o", tmp_path / "out"], capsys)
+    assert rc == 2 and not (tmp_path / "out").exists()
+    line, = err.strip().splitlines()
+    assert "no recordings" in line and "*.json" in line and "thermocal ingest" in line
+
+    raw2 = tmp_path / "raw2"
+    (raw2 / "M1").mkdir(parents=True)
+    cols = {"accel_x": "ax", "accel_y": "ay", "accel_z": "az", "gyro_x": "gx",
+            "gyro_y": "gy", "gyro_z": "gz"}
+    sweep[["time_s", *cols]].rename(columns=cols).to_csv(raw2 / "M1" / "maker.csv", index=False)
+    rc, out, err = _cli(["calibrate", raw2, "-o", tmp_path / "out2"], capsys)
+    assert rc != 0
+    msg = [ln for ln in (out + err).splitlines() if "maker.csv" in ln]
+    assert msg and all("thermocal ingest FILE --sensor" in ln for ln in msg), err
