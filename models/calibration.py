@@ -165,7 +165,7 @@ def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict |
         raise FitError("samples have no gyro, accel or mag columns; nothing to calibrate")
     mounting = pf.get("mounting")
     mounting = mounting_name(mounting) if mounting else None
-    static = _static_samples(time_s, gyro, accel, sensor, p)
+    static, qs = _holds_and_quasi_static(time_s, gyro, accel, sensor, p)
     n_static = int(np.count_nonzero(static.mask))
     temp_range = ([float(np.min(temp)), float(np.max(temp))] if temp is not None else None)
     cal = Calibration(unit_id=str(ids[0]), t_ref_c=t_ref, temp_range_c=temp_range,
@@ -174,12 +174,6 @@ def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict |
                               "threshold": static.threshold})
     warnings: list[str] = []
     tp = dict(p.get("thermal", {}))
-    few_holds = accel is not None and len(static.segments) < MIN_STATIC_HOLDS \
-        and not sensor.get("shots")
-    qs = quasi_static_mask(time_s, accel, gyro) if few_holds else None
-    if qs is not None and (qs["n_kept"] < MIN_ACCEL_STATIC
-                           or gravity_spread_deg(accel[qs["mask"]]) < HAND_MIN_SPREAD_DEG):
-        qs = None                     # not turned about: a still unit, or too short
     # turned by hand (mostly moving, or a field recording read through a sensor
     # description / outside format): the gyro bias may be unobtainable, the compass is not
     hand_turned = qs is not None and (n_static < HAND_MAX_STATIC_FRACTION * len(samples)
@@ -247,24 +241,42 @@ def _static_samples(time_s, gyro, accel, sensor: dict, p: dict) -> StaticSegment
     return detect_static(time_s, gyro, accel, **p.get("segmentation", {}))
 
 
-def _fit_mag(mag, t_eff, accel_body, static, qs, t_ref, mp, sensor, expected_field):
-    """The magnetometer fit with the points the recording supports: static-hold means,
-    static shots, quasi-static samples (hand-turned, few holds) or every sample."""
-    kw = dict(t_ref_c=t_ref, **mp)
-    if expected_field:
-        kw["expected_field"] = expected_field
-    if (sensor.get("scale") or {}).get("mag") == "unknown":
-        kw["raw_unit"] = "counts"
-    if sensor.get("axis_map"):
-        kw["axis_map_hint"] = sensor["axis_map"]
-    if accel_body is None:
-        return fit_magnetic(mag, t_eff, None, None, **kw)
+def _holds_and_quasi_static(time_s, gyro, accel, sensor: dict, p: dict,
+                            static: StaticSegments | None = None):
+    """Static holds (``static``: already detected) and, when there are few holds
+    (turned by hand), the quasi-static samples (``quasi_static_mask``'s dict) or None."""
+    if static is None:
+        static = _static_samples(time_s, gyro, accel, sensor, p)
+    few_holds = accel is not None and len(static.segments) < MIN_STATIC_HOLDS \
+        and not sensor.get("shots")
+    qs = quasi_static_mask(time_s, accel, gyro) if few_holds else None
+    if qs is not None and (qs["n_kept"] < MIN_ACCEL_STATIC
+                           or gravity_spread_deg(accel[qs["mask"]]) < HAND_MIN_SPREAD_DEG):
+        qs = None                     # not turned about: a still unit, or too short
+    return static, qs
+
+
+@dataclass
+class MagPoints:
+    """The samples the magnetometer fit uses: ``rows`` (bool, None = every sample),
+    ``static_mask`` over those rows (static runs averaged into one point each; None =
+    every row a point) and ``selection`` (what they are, in the fit's stats)."""
+    rows: np.ndarray | None
+    static_mask: np.ndarray | None
+    selection: dict | None
+
+
+def mag_points(static: StaticSegments, qs: dict | None, sensor: dict,
+               has_accel: bool) -> MagPoints:
+    """The magnetometer fit's point selection: static-hold means, static shots,
+    quasi-static samples (hand-turned, few holds) or every sample (no accelerometer)."""
+    if not has_accel:
+        return MagPoints(None, None, None)
     if sensor.get("shots"):
-        return fit_magnetic(mag, t_eff, accel_body, None,
-                            selection={"kind": "static shots", "n_kept": int(len(mag))}, **kw)
+        n = len(static.mask)
+        return MagPoints(None, None, {"kind": "static shots", "n_kept": int(n)})
     if qs is None:
-        return fit_magnetic(mag, t_eff, accel_body, static.mask, **kw)
-    sel = qs["mask"]
+        return MagPoints(None, static.mask, None)
     info = {"kind": "quasi-static samples", "n_kept": qs["n_kept"],
             "n_samples": qs["n_samples"], "n_static_holds": len(static.segments),
             "criteria": qs["criteria"]}
@@ -274,8 +286,43 @@ def _fit_mag(mag, t_eff, accel_body, static, qs, t_ref, mp, sensor, expected_fie
                        f"{qs['criteria']['max_turn_rad_s']:g} rad/s) and "
                        f"{len(static.segments)} static holds; turn the unit more slowly or "
                        "pause at several attitudes")
+    return MagPoints(np.asarray(qs["mask"], bool), None, info)
+
+
+def mag_points_of(samples: pd.DataFrame, params: dict | None = None,
+                  static_mask: np.ndarray | None = None) -> MagPoints:
+    """:func:`mag_points` of a samples table, found as :func:`fit_unit` finds them
+    (so a comparison of methods uses the calibration's points).  ``static_mask``:
+    the :func:`static_samples` mask when the caller has it (not detected again)."""
+    p = params or {}
+    gyro, accel = _arr(samples, "gyro"), _arr(samples, "accel")
+    sensor = dict(samples.attrs.get("thermocal.sensor") or {})
+    static = None
+    if static_mask is not None and not sensor.get("shots"):
+        mask = np.asarray(static_mask, bool)
+        static = StaticSegments(mask=mask, segments=runs(mask), threshold={})
+    static, qs = _holds_and_quasi_static(samples_time(samples), gyro, accel, sensor, p,
+                                         static)
+    return mag_points(static, qs, sensor, accel is not None)
+
+
+def _fit_mag(mag, t_eff, accel_body, static, qs, t_ref, mp, sensor, expected_field):
+    """The magnetometer fit on the points :func:`mag_points` selects."""
+    kw = dict(t_ref_c=t_ref, **mp)
+    if expected_field:
+        kw["expected_field"] = expected_field
+    if (sensor.get("scale") or {}).get("mag") == "unknown":
+        kw["raw_unit"] = "counts"
+    if sensor.get("axis_map"):
+        kw["axis_map_hint"] = sensor["axis_map"]
+    pts = mag_points(static, qs, sensor, accel_body is not None)
+    if pts.selection:
+        kw["selection"] = pts.selection
+    if pts.rows is None:
+        return fit_magnetic(mag, t_eff, accel_body, pts.static_mask, **kw)
+    sel = pts.rows
     T = None if t_eff is None else np.asarray(t_eff)[sel]
-    return fit_magnetic(mag[sel], T, accel_body[sel], None, selection=info, **kw)
+    return fit_magnetic(mag[sel], T, accel_body[sel], pts.static_mask, **kw)
 
 
 def _constant_bias(gyro: np.ndarray, mask: np.ndarray, t_ref: float) -> ThermalFit:

@@ -1463,8 +1463,12 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     accelerometer (their output is in the magnetometer's axes) are turned into
     the body frame by the reference's ``axis_map``.  Returns ``{"headings_deg": [...],
     "temps_c": [...], "methods": {name: {"error_deg": [...], "rms_deg",
-    "max_deg", "qc_pass", "residual_rms_ut" | "error" (if refused)}},
-    "reference": name, "dip_deg", "dip_assumed", "field_ut", "errors"}``.
+    "max_deg", "qc_pass", "residual_rms_ut", "dip_std_deg" (accel-aided) | "error" (if
+    refused)}}, "reference": name, "dip_deg", "dip_assumed", "field_ut", "errors"}``.
+
+    Pass the points the compared calibration was fitted on (static shots, quasi-static
+    samples or static-hold means: ``thermocal.models.calibration.mag_points``, with its
+    ``selection`` in ``fit_kw``) so every method is fitted on the same points.
     """
     hd = np.arange(0.0, 360.0, 5.0) if headings_deg is None else np.asarray(headings_deg, float)
     cals: dict[str, MagCalibration | None] = {}
@@ -1534,5 +1538,6 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
         if name != "raw":
             entry["qc_pass"] = bool(cals[name].qc.get("pass"))
             entry["residual_rms_ut"] = cals[name].residual_rms_ut
+            entry["dip_std_deg"] = cals[name].stats.get("dip_std_deg")
         out["methods"][name] = entry
     return out

@@ -55,8 +55,8 @@ from thermocal.models.constants import AXES, GRAVITY, MG_PER_MS2, RAD2DEG
 from thermocal.models import heading as mheading
 from thermocal.models import magnetic as mmag
 from thermocal.models import thermal as mthermal
-from thermocal.models.calibration import (COLS, Calibration, sensor_array, static_samples,
-                                          stitch_time)
+from thermocal.models.calibration import (COLS, Calibration, mag_points_of, sensor_array,
+                                          static_samples, stitch_time)
 from thermocal.models import jsonable as _clean  # JSON-safe: numpy → Python, NaN → None
 
 from .config import software_version
@@ -311,9 +311,22 @@ def _curve_by_heading(hd, err, width=20.0):
     return out_h, out_e
 
 
-def _method_cals(mag, T, acc, mask, t_ref, mp: dict) -> tuple[dict, dict]:
+def _fit_points(df, T, mag, acc, mask, params: dict):
+    """The points the unit's magnetometer calibration used (``mag_points_of``; ``mask``:
+    the static mask found for the report), for the method fits: (T, mag, acc,
+    static_mask, selection)."""
+    pts = mag_points_of(df, params, mask)
+    r = pts.rows
+    if r is None:
+        return T, mag, acc, pts.static_mask, pts.selection
+    return None if T is None else T[r], mag[r], acc[r], pts.static_mask, pts.selection
+
+
+def _method_cals(mag, T, acc, mask, t_ref, mp: dict, selection=None) -> tuple[dict, dict]:
     cals, errors = {}, {}
     kw = {k: v for k, v in mp.items() if k not in ("method",)}
+    if selection:
+        kw["selection"] = selection
     for label, method in HEADING_METHODS:
         try:
             cals[label] = mmag.fit_magnetic(mag, None, acc if method in mmag.ACCEL_METHODS
@@ -357,15 +370,19 @@ def _one_truth(truth) -> dict | None:
     return vals[0] if vals else None
 
 
-def heading_by_model(cal: Calibration, T, mag, acc, mask, params: dict) -> dict | None:
+def heading_by_model(cal: Calibration, df, T, mag, acc, mask, params: dict) -> dict | None:
     """Without truth: the magnetic model's own comparison (``compare_methods``).
 
-    Each method is fitted on the unit's data and evaluated on level readings
-    every 5° of heading, made raw through the unit's calibration at T_ref.
+    Each method is fitted on the points the unit's calibration used (static-hold
+    means, static shots or quasi-static samples: ``mag_points_of``) and evaluated on
+    level readings every 5° of heading, made raw through the unit's calibration at T_ref.
     """
     mp = {k: v for k, v in ((params or {}).get("mag") or {}).items() if k != "method"}
     names = [("raw", "raw")] + [(label, m) for label, m in HEADING_METHODS]
     try:
+        T, mag, acc, mask, sel = _fit_points(df, T, mag, acc, mask, params)
+        if sel:
+            mp["selection"] = sel
         res = mmag.compare_methods(mag, T, acc, mask, methods=[m for _, m in names],
                                    t_ref_c=cal.t_ref_c, reference=cal.mag, **mp)
     except (FitError, TypeError) as exc:
@@ -373,6 +390,8 @@ def heading_by_model(cal: Calibration, T, mag, acc, mask, params: dict) -> dict 
     hd = res["headings_deg"]
     out = {"reference": f"this unit's calibration ({cal.mag.method}), level, at "
                         f"{cal.t_ref_c:g} °C",
+           "points": (f"{sel['kind']}: {len(mag)}" if sel else
+                      f"static-hold means of {int(np.count_nonzero(mask))} static samples"),
            "note": "No truth for these recordings: each method is fitted on the unit's own data "
                    "and scored on level readings every 5° of heading synthesised through the "
                    "unit's calibration (thermocal.models.magnetic.compare_methods).",
@@ -387,15 +406,21 @@ def heading_by_model(cal: Calibration, T, mag, acc, mask, params: dict) -> dict 
                                  "curve_heading_deg": _r(hd, 5),
                                  "curve_error_deg": _r(e["error_deg"], 5),
                                  "rms_deg": e["rms_deg"], "max_deg": e["max_deg"]}
+        if e.get("dip_std_deg") is not None:
+            out["methods"][label]["dip_std_deg"] = e["dip_std_deg"]
     return out
 
 
 def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth) -> dict:
     R = _truth_rotations(df, truth)
     if R is None:
-        return heading_by_model(cal, T, mag, acc, mask, params)
+        return heading_by_model(cal, df, T, mag, acc, mask, params)
     mp = dict((params or {}).get("mag") or {})
-    cals, errors = _method_cals(mag, T, acc, mask, cal.t_ref_c, mp)
+    try:
+        fT, fmag, facc, fmask, sel = _fit_points(df, T, mag, acc, mask, params)
+    except FitError as exc:
+        return {"note": f"no method comparison: {exc}"}
+    cals, errors = _method_cals(fmag, fT, facc, fmask, cal.t_ref_c, mp, sel)
     chosen_label = f"calibration ({cal.mag.method})"
     idx, (acc_h, mag_h, T_h) = _hold_medians(mask, acc, mag, T if T is not None else
                                              np.zeros(len(mag)))

@@ -575,6 +575,57 @@ def test_unit_report_on_real_sap6_shots(real_data, tmp_path):
             assert esc_text(m["error"]) in html
 
 
+@pytest.mark.parametrize("run", ["BB", "HC"])
+def test_sap6_method_comparison_uses_the_calibrations_shots(real_data, tmp_path, run):
+    """SAP6 (24 static shots): the unit's calibration uses every shot, and so does the
+    method comparison: the 12-parameter (accelerometer-aided) method is fitted on the
+    same 24 shots (it was refused with "only 1 usable points (static_means)" when the
+    comparison averaged the one 'static run' the shots make), so it reproduces the
+    calibration (same method, same points) with a finite dip spread."""
+    from thermocal.pipeline.cli import main
+
+    rec = real_data / "cave_survey_mag_grav" / "SAP6" / f"{run}.json"
+    cal, js = tmp_path / "cal.json", tmp_path / "r.json"
+    assert main(["fit", str(rec), "-o", str(cal)]) == 0
+    c = json.loads(cal.read_text())["mag"]
+    assert c["stats"]["selection"] == {"kind": "static shots", "n_kept": 24}
+    assert main(["report", "unit", str(cal), str(rec), "-o", str(tmp_path / "r.html"),
+                 "--json", str(js)]) == 0
+    hd = json.loads(js.read_text())["magnetic"]["heading"]
+    m12 = hd["methods"]["12-parameter"]
+    assert "error" not in m12, m12.get("error")
+    assert np.isfinite(m12["rms_deg"]) and np.isfinite(m12["max_deg"])
+    assert m12["max_deg"] < 1e-6                 # the calibration itself, on the same shots
+    assert np.isfinite(m12["dip_std_deg"])
+    assert abs(m12["dip_std_deg"] - c["stats"]["dip_std_deg"]) < 1e-9
+    assert hd["points"] == "static shots: 24"
+    for name in ("raw", "hard iron", "9-parameter"):
+        assert np.isfinite(hd["methods"][name]["rms_deg"]), name
+
+
+def test_hand_turned_method_comparison_uses_the_quasi_static_samples():
+    """A hand-turned unit (few holds: the calibration fits the quasi-static samples):
+    the comparison fits every method on those samples, so the 12-parameter method is
+    there (it was refused on the few hold means) and, against truth, equals the
+    calibration's heading error."""
+    from thermocal.acquisition.sim.simulator import HAND_PRESET
+
+    df, truth = simulate_unit({"unit_id": "H1", **HAND_PRESET}, seed=3)
+    df = df.drop(columns=[c for c in df.columns if c.startswith("gyro_")])
+    params = load_params(None)
+    cal = fit_unit(df, params)
+    sel = cal.mag.stats["selection"]
+    assert sel["kind"] == "quasi-static samples"
+    df["recording"] = "s.parquet"
+    by_model = unit_report_data(cal, df, params)["magnetic"]["heading"]
+    assert by_model["methods"]["12-parameter"].get("max_deg", 1.0) < 1e-6, \
+        by_model["methods"]["12-parameter"].get("error")
+    assert by_model["points"] == f"quasi-static samples: {sel['n_kept']}"
+    by_truth = unit_report_data(cal, df, params, truth={"s.parquet": truth})
+    rms = {k: m.get("rms_deg") for k, m in by_truth["magnetic"]["heading"]["methods"].items()}
+    assert rms["12-parameter"] == pytest.approx(rms["calibration (accel_dot)"], abs=1e-9)
+
+
 def esc_text(s: str) -> str:
     import html as _html
 
