@@ -89,7 +89,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# thermocal's array work is many small (n,3) products: a multi-threaded BLAS spins its
+# threads for them and costs CPU (export of one unit 1.28 -> 0.90 s CPU with one thread,
+# docs/performance.md); one thread per process, as the pool's workers have, unless the
+# user set the variable.  Set before numpy is imported (the commands import it lazily).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    for var in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(var, "1")
+
+
 def main(argv: list[str] | None = None) -> int:
+    single_threaded_blas()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

@@ -38,6 +38,7 @@ Outputs (:func:`export_unit`):
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -486,29 +487,35 @@ def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
         form_bias(form, T)
 
 
+@functools.lru_cache(maxsize=1)
+def _attitude_grid():
+    """Inverse rotations of every attitude where the heading is defined: yaw 0..360,
+    pitch ±80, roll ±180 (the same grid for every unit: built once per process)."""
+    from scipy.spatial.transform import Rotation
+
+    h, p, r = np.meshgrid(np.arange(0, 360, 10), np.arange(-80, 81, 10),
+                          np.arange(-180, 180, 15), indexing="ij")
+    return Rotation.from_euler("zyx", np.stack([h.ravel(), p.ravel(), r.ravel()], axis=1),
+                               degrees=True).inv()
+
+
 def _heading_error(form_mag: dict, apply_fn, T, dirs_up) -> float:
     """Max heading error (deg) of ``apply_fn`` against the full model over all attitudes
     (pitch up to ±80°, any roll and yaw) and the validity range.
 
     The field is the one seen during calibration (magnitude and dip)."""
-    from scipy.spatial.transform import Rotation
-
     F = form_mag.get("field_ut") or 50.0
     F = F if math.isfinite(F) else 50.0
     dip = math.radians(form_mag.get("dip_deg", 60.0))   # the field the unit saw
     b_world = F * np.array([0.0, math.cos(dip), -math.sin(dip)])
-    # every attitude where the heading is defined: yaw 0..360, pitch ±80, roll ±180
-    h, p, r = np.meshgrid(np.arange(0, 360, 10), np.arange(-80, 81, 10),
-                          np.arange(-180, 180, 15), indexing="ij")
-    R = Rotation.from_euler("zyx", np.stack([h.ravel(), p.ravel(), r.ravel()], axis=1),
-                            degrees=True)
+    R_inv = _attitude_grid()
+    bb = R_inv.apply(b_world)             # the attitudes do not change with temperature
+    fb = R_inv.apply(np.array([0.0, 0.0, GRAVITY]))
+    h_true = tilt_compensated_heading(fb, bb)
     worst = 0.0
     for temp in np.linspace(form_mag["t_min_c"], form_mag["t_max_c"], 9):
-        bb = R.inv().apply(b_world)
-        fb = R.inv().apply(np.array([0.0, 0.0, GRAVITY]))
         Tn = np.full(len(bb), temp)
-        raw = _raw_from_body(form_mag, bb, Tn)
-        h_true = tilt_compensated_heading(fb, bb)
+        raw = _raw_from_body(form_mag, bb, Tn[:1])    # one temperature: b(T), k(T) once
         h_rep = tilt_compensated_heading(fb, apply_fn(raw, Tn))
         err = (h_rep - h_true + 180.0) % 360.0 - 180.0
         worst = max(worst, float(np.max(np.abs(err))))

@@ -52,3 +52,17 @@ def test_fit_checks_the_output_before_fitting(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("error: ") and "cal.json" in err
     assert list(tmp_path.iterdir()) == [blocker]
+
+
+def test_blas_runs_one_thread_unless_the_user_says_otherwise(tmp_path, monkeypatch, capsys):
+    """A multi-threaded BLAS spun its threads on the many small (n,3) products (export of
+    one unit 1.28 s CPU, 0.90 s with one thread); a user's own setting is kept."""
+    from thermocal.pipeline.cli import BLAS_THREAD_VARIABLES
+
+    for var in BLAS_THREAD_VARIABLES:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "4")
+    assert main(["fit", str(tmp_path / "nope.parquet"), "-o", str(tmp_path / "c.json")]) == 2
+    import os
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "1" and os.environ["OMP_NUM_THREADS"] == "1"
+    assert os.environ["MKL_NUM_THREADS"] == "4"
