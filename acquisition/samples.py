@@ -60,6 +60,11 @@ class SampleError(ValueError):
     """Bad samples input; the message names the file, the column and the fix."""
 
 
+class NeedsSensorDescription(SampleError):
+    """Bad samples input that a sensor description (``--sensor FILE``) would read: maker
+    column names, other units, a time base or raw counts; the message says what to write."""
+
+
 def sensors_present(df: pd.DataFrame) -> list[str]:
     """Sensor groups whose three columns are all present."""
     return [s for s, cols in SENSORS.items() if all(c in df.columns for c in cols)]
@@ -430,7 +435,7 @@ def csv_dialect(path: Path) -> tuple[str, str, list[str]]:
             col, unit = m.group(1), m.group(2)
             need = COLUMNS[col][1]
             if need and unit.lower() not in _UNIT_SPELLINGS[need]:
-                raise SampleError(f"{path}: column '{name}' is in {unit}, the contract needs "
+                raise NeedsSensorDescription(f"{path}: column '{name}' is in {unit}, the contract needs "
                                   f"{need} for '{col}'; convert it, or read the file with "
                                   "--sensor FILE giving its scale (docs/field-calibration.md)")
             name = col
@@ -646,7 +651,7 @@ def check_lookalike_columns(df: pd.DataFrame, source: str) -> None:
     unit = next((u for k, v in m.items() if v == "time_s" for u in (_named_time_unit(k),) if u),
                 None)
     also = f" and 'time_unit: {unit}'" if unit else ""
-    raise SampleError(f"{source}: columns {', '.join(m)} look like sensor columns but are not "
+    raise NeedsSensorDescription(f"{source}: columns {', '.join(m)} look like sensor columns but are not "
                       f"the contract's names; rename them or pass --sensor FILE with "
                       f"'columns: {{{flow}}}'{also} (docs/field-calibration.md)")
 
@@ -661,7 +666,7 @@ def check_plausible_time(t: np.ndarray, source: str) -> None:
     rate = 1.0 / dt
     lo, hi = RATE_RANGE_HZ
     if rate < lo:
-        raise SampleError(f"{source}: column 'time_s' has a median sample interval of {dt:.4g} "
+        raise NeedsSensorDescription(f"{source}: column 'time_s' has a median sample interval of {dt:.4g} "
                           f"s ({rate:.3g} Hz); it looks like milliseconds: the contract needs "
                           "seconds (divide by 1000, or time_unit: ms in --sensor)")
     if rate > hi:
@@ -679,10 +684,11 @@ def check_plausible_temperature(temp: np.ndarray, source: str, col: str = "temp_
     if lo >= TEMP_RANGE_C[0] and hi <= TEMP_RANGE_C[1]:
         return
     med = float(np.median(v))
+    counts = not 0 < med <= 600.0
     guess = ("it looks like kelvin: subtract 273.15" if 150.0 <= med <= 500.0 else
-             "it looks like °F: subtract 32 and multiply by 5/9" if 0 < med <= 600.0 else
+             "it looks like °F: subtract 32 and multiply by 5/9" if not counts else
              "it looks like raw sensor counts: give 'scale.temp: {scale: …, offset_c: …}' "
              "(°C per count, °C at 0) in --sensor FILE")
-    raise SampleError(f"{source}: column '{col}' ranges {lo:.4g}..{hi:.4g}, outside "
+    raise (NeedsSensorDescription if counts else SampleError)(f"{source}: column '{col}' ranges {lo:.4g}..{hi:.4g}, outside "
                       f"{TEMP_RANGE_C[0]:g}..{TEMP_RANGE_C[1]:g} °C; {guess} "
                       "(the contract needs °C)")

@@ -62,7 +62,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from thermocal.acquisition.samples import atomic_output, write_json_atomic, write_samples
+from thermocal.acquisition.samples import (NeedsSensorDescription, atomic_output,
+                                           write_json_atomic, write_samples)
 from thermocal.models import jsonable as _json_safe, qc_passed
 
 from thermocal.acquisition.unit_ids import unit_filename
@@ -184,11 +185,10 @@ def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
     (the manifest, the samples read)."""
     try:
         df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
-    except ValueError as e:   # calibrate/stage take no --sensor: the file needs ingest first
-        if "--sensor" not in str(e):
-            raise
-        raise type(e)(f"{e}; calibrate reads samples tables only: convert the file first with "
-                      "`thermocal ingest FILE --sensor S.yaml -o RECORDINGS/<unit>`") from None
+    except NeedsSensorDescription as e:   # calibrate/stage take no --sensor: ingest first
+        raise NeedsSensorDescription(
+            f"{e}; calibrate reads samples tables only: convert the file first with "
+            "`thermocal ingest FILE --sensor S.yaml -o RECORDINGS/<unit>`") from None
     ids = df["unit_id"].astype(str).unique()
     recs = []
     for name, g in df.groupby("recording", sort=False):
