@@ -312,15 +312,17 @@ def _read_part(f: Path, columns: list[str] | None = None) -> pd.DataFrame:
 
 
 def _write_part(df, path: Path) -> None:
-    """A part file (frame or Arrow table), rows sorted by unit (row groups of ROW_GROUP
-    rows, zstd), atomically."""
+    """A part file (frame or Arrow table), rows sorted by unit and then by time (a stable
+    sort: runs made within one second keep the order they were added in), row groups of
+    ROW_GROUP rows, zstd, written atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = (df if isinstance(df, pa.Table) else
              pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False))
     if "unit_id" in table.column_names:
-        table = table.sort_by([("unit_id", "ascending"), ("run_id", "ascending")])
+        then = "time_utc" if "time_utc" in table.column_names else "run_id"
+        table = table.sort_by([("unit_id", "ascending"), (then, "ascending")])
     with atomic_output(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP)
 
