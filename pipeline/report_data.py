@@ -159,13 +159,18 @@ def _run_id(cal: Calibration, path: str | None) -> str:
 
 def fleet_report_data(cals: Sequence[tuple[Calibration, str | None]], params: dict | None = None,
                       *, title: str = "Fleet report", z_outlier: float = 4.0,
-                      source: str | None = None) -> dict:
-    """Fleet dict from calibrations (one per unit: the latest run of each is used)."""
+                      source: str | None = None,
+                      run_rule: str = "latest calibration of each unit") -> dict:
+    """Fleet dict from calibrations (one per unit: the latest run of each is used, by
+    fitting time, then by path)."""
     latest: dict[str, tuple[Calibration, str | None]] = {}
+
+    def order(item) -> tuple:
+        return (str((item[0].provenance or {}).get("created_utc") or ""), str(item[1] or ""))
+
     for cal, path in cals:
         prev = latest.get(cal.unit_id)
-        key = str((cal.provenance or {}).get("created_utc") or "")
-        if prev is None or key >= str((prev[0].provenance or {}).get("created_utc") or ""):
+        if prev is None or order((cal, path)) >= order(prev):
             latest[cal.unit_id] = (cal, path)
     units = sorted(latest)
     if not units:
@@ -187,7 +192,7 @@ def fleet_report_data(cals: Sequence[tuple[Calibration, str | None]], params: di
                            "time": (cal.provenance or {}).get("created_utc"),
                            "reasons": list(cal.qc.get("reasons") or ["failed"])})
     return _fleet_doc(units, table, failed, params, title=title, z_outlier=z_outlier,
-                      source=source, run_rule="latest calibration of each unit")
+                      source=source, run_rule=run_rule)
 
 
 # store column -> (key coefficient name, label, group, unit, factor); the same names as

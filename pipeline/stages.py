@@ -794,11 +794,16 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
         return placeholder("Fleet report renderer not installed.")
     from thermocal.models.calibration import Calibration
 
-    items = [(Calibration.from_dict(json.loads(p.read_text())), str(p)) for p in cals]
+    units, _ = runs_by_unit(lay, [p.stem for p in cals])   # unreadable ones: said by export
+    judged = [chosen_run(runs) or runs[-1] for runs in units.values()]
+    items = [(Calibration.from_dict(json.loads(Path(r["cal"]).read_text())), r["cal"])
+             for r in judged]
     if not items:
         return placeholder("No calibrated units yet.")
     try:
-        data = fleet_report_data(items, params, source=str(lay.cal))
+        data = fleet_report_data(items, params, source=str(lay.cal), run_rule=(
+            "the run each unit is judged by: its latest passing run by recording time, "
+            "else its latest run (as the exports)"))
         write_fleet_report(data, path)
     except Exception as exc:  # noqa: BLE001 - the store and summary are already written
         log.warning("fleet report failed: %s", exc)

@@ -169,3 +169,36 @@ def test_real_recording_the_same_error_in_one_pass_and_by_stages(tmp_path, capsy
         assert e.replace(str(tmp_path / "one"), "OUT") in \
             staged.replace(str(tmp_path / "st"), "OUT"), (e, staged)
     assert code == (1 if errors else 0)
+
+
+def test_fleet_report_judges_each_unit_by_the_exports_run_not_the_fitting_time(
+        project, capsys, monkeypatch):
+    """P1 has two runs; the second was recorded later.  The fleet report shows the run
+    the exports use (latest passing by recording time), even when the first run's
+    calibration was fitted later (fits run in parallel, in any order)."""
+    out = project / "judged"
+    assert main(["calibrate", str(project / "raw"), "-o", str(out), "--workers", "1",
+                 "--params", str(project / "p.yaml"), "--validation",
+                 str(project / "validation")]) == 1
+    capsys.readouterr()
+    first = out / "cal" / "P1.json"
+    cal = json.loads(first.read_text())
+    cal["provenance"]["created_utc"] = "2099-01-01T00:00:00+00:00"   # fitted "last"
+    first.write_text(json.dumps(cal))
+    seen = {}
+    from thermocal.reports import fleet_report
+
+    monkeypatch.setattr(fleet_report, "write_fleet_report",
+                        lambda data, path: seen.update(data))
+    main(["stage", "fleet", "--raw", str(project / "raw"), "--out", str(out),
+          "--params", str(project / "p.yaml")])
+    second = json.loads((out / "cal" / "P1-second.json").read_text())
+    bias = next(c for c in seen["coefficients"] if c["name"] == "gyro_bias_x")
+    got = bias["values"][bias["unit_ids"].index("P1")]
+    from thermocal.models.calibration import Calibration
+    from thermocal.pipeline.report_data import key_coefficients
+
+    want = next(c["value"] for c in key_coefficients(Calibration.from_dict(second))
+                if c["name"] == "gyro_bias_x")
+    assert got == want
+    assert "latest passing run by recording time" in seen["run_rule"]
