@@ -129,7 +129,7 @@ HAND_MAX_STATIC_FRACTION = 0.5   # ... and static holds cover less than this of 
 
 
 def fit_unit(samples: pd.DataFrame, params: dict | None = None, *,
-             expected_field: dict | None = None) -> Calibration:
+             expected_field: dict | None = None, detected: dict | None = None) -> Calibration:
     """Fit gyro bias(T), accelerometer and magnetometer models for one unit.
 
     ``samples`` is one unit's samples table (several recordings concatenated
@@ -141,13 +141,17 @@ def fit_unit(samples: pd.DataFrame, params: dict | None = None, *,
     (from the sensor description) may say the rows are static shots, the mag
     scale is unknown and give an axis-map hint.  ``expected_field`` (the World
     Magnetic Model's or the user's {"field_ut", "dip_deg"}) scales the field
-    and makes the magnetic QC absolute.
+    and makes the magnetic QC absolute.  ``detected``: a dict that receives
+    ``"static"``, the :class:`StaticSegments` the fit used, when they are what
+    :func:`static_samples` finds on ``samples`` (always, except for static shots), so
+    a caller validating on the same samples need not detect them again (read only).
     """
     with time_memo():             # the time series' median step and pieces: found once
-        return _fit_unit(samples, params, expected_field)
+        return _fit_unit(samples, params, expected_field, detected)
 
 
-def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict | None):
+def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict | None,
+              detected: dict | None = None):
     p = params or {}
     pf = {**FIT_DEFAULTS, **(p.get("fit") or {})}
     t_ref = float(pf["t_ref_c"])
@@ -166,6 +170,8 @@ def _fit_unit(samples: pd.DataFrame, params: dict | None, expected_field: dict |
     mounting = pf.get("mounting")
     mounting = mounting_name(mounting) if mounting else None
     static, qs = _holds_and_quasi_static(time_s, gyro, accel, sensor, p)
+    if detected is not None and not sensor.get("shots"):
+        detected["static"] = static        # = static_samples(samples, p["segmentation"])
     n_static = int(np.count_nonzero(static.mask))
     temp_range = ([float(np.min(temp)), float(np.max(temp))] if temp is not None else None)
     cal = Calibration(unit_id=str(ids[0]), t_ref_c=t_ref, temp_range_c=temp_range,

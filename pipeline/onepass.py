@@ -115,17 +115,19 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
         return df
 
     w = fit_work(lay, params, run, man)
+    fitted: dict = {}                          # the fit's static holds, for validate
     if _stale(job, "fit", w):
         out["fit"] = steps("fit", lambda: fit_samples({**w.job, "unit": run, "key": w.key},
-                                                      samples()))
+                                                      samples(), fitted))
     cal_p = lay.cal / f"{run}.json"
     cal_sha = file_sha256(cal_p)
     if "validate" in job["stages"]:
         w = validate_work(lay, params, run, cal_sha, job["mode"], job["figures"], sha)
         if _stale(job, "validate", w):
+            static = fitted["static"].mask if "static" in fitted else None
             out["validate"] = steps("validate", lambda: validate_samples(
-                {**w.job, "unit": run, "key": w.key}, samples()))
-    df = None                                  # the samples are not needed any more
+                {**w.job, "unit": run, "key": w.key}, samples(), static))
+    df = fitted = None                         # the samples are not needed any more
     if "export" in job["stages"] and job["solo_uid"] is not None:
         _export_solo(job, lay, params, run, cal_sha, out, steps)
     if "report" in job["stages"]:

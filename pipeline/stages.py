@@ -290,9 +290,11 @@ def _manifests(lay: Layout) -> dict[str, dict]:
     return out
 
 # ============================================================================ fit
-def fit_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
+def fit_samples(job: dict, df: pd.DataFrame | None = None, detected: dict | None = None
+                ) -> dict:
     """Fit one run (its samples ``df``, read from ``job['samples']`` when not given) and
-    write its calibration file."""
+    write its calibration file.  ``detected``: receives the fit's static holds
+    (``fit_unit``'s ``detected``), for the validation of the same samples."""
     from thermocal.models.calibration import fit_unit
 
     from .config import provenance
@@ -300,7 +302,7 @@ def fit_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
     if df is None:
         df = read_unit_samples(job["samples"])
     try:
-        cal = fit_unit(df, job["params"])
+        cal = fit_unit(df, job["params"], detected=detected)
     except ValueError as exc:
         raise ValueError(f"{', '.join(i['path'] for i in job['inputs'])}: {exc}") from None
     prov = provenance([], job["params"])
@@ -333,9 +335,11 @@ def _plan_fit(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
 
 
 # ============================================================================ validate
-def validate_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
+def validate_samples(job: dict, df: pd.DataFrame | None = None, static=None) -> dict:
     """Validate one run's calibration on its samples (``df``, read when not given) and its
-    validation recordings; write its metrics, plots and (if reported) report data."""
+    validation recordings; write its metrics, plots and (if reported) report data.
+    ``static``: the static mask of ``df`` when the caller has it (the fit's, in
+    calibrate's one pass: what :func:`static_mask` would find), else it is detected."""
     cal = load_calibration(job["cal"])
     params = job["params"]
     from thermocal.models.calibration import apply_calibration
@@ -343,7 +347,8 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None) -> dict:
     if df is None:
         df = read_unit_samples(job["samples"])
     metrics: dict[str, Any] = {"unit_id": cal.unit_id}
-    st, applied = static_mask(df, params), apply_calibration(cal, df)
+    st = static_mask(df, params) if static is None else static
+    applied = apply_calibration(cal, df)
     metrics["self"] = residual_metrics(cal, df, st, applied)
     curve = None
     compass = cal.mag is not None and cal.accel is not None
