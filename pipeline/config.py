@@ -325,7 +325,7 @@ def provenance(inputs: list[str | Path], params: dict) -> dict:
     """Who/what/when made an output: input hashes, software version, time, params."""
     return {
         "software": "thermocal", "software_version": software_version(),
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="microseconds"),  # orders runs
         "inputs": [{"path": str(p), "sha256": file_sha256(p)} for p in inputs],
         "params": json.loads(json.dumps(params, default=str)),
     }

@@ -129,7 +129,7 @@ def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = 
     when it was recorded (``run_name``, ``recorded_utc``; a retest is its own row).
     """
     prov = cal.get("provenance") or {}
-    created = prov.get("created_utc") or datetime.now(timezone.utc).isoformat(timespec="seconds")
+    created = prov.get("created_utc") or datetime.now(timezone.utc).isoformat(timespec="microseconds")
     metrics = metrics or {}
     reasons = list(metrics.get("reasons", (cal.get("qc") or {}).get("reasons", [])))
     passed = bool(metrics.get("pass", _qc_pass(cal.get("qc"))))
@@ -403,7 +403,8 @@ class FleetStore:
         df = pa.concat_tables(tables, promote_options="default").to_pandas()
         df = df.drop_duplicates(subset=[c for c in KEY if c in df.columns], keep="first")
         if {"time_utc", "unit_id"} <= set(df.columns):
-            df = df.sort_values(["time_utc", "unit_id"], kind="stable")
+            df = df.sort_values([c for c in ("time_utc", "unit_id", "run_id")
+                                 if c in df.columns], kind="stable")
         df = df.reset_index(drop=True)
         if columns:
             df = df[[c for c in columns if c in df.columns]]
@@ -678,7 +679,8 @@ class FleetStore:
                 Path(tmp).write_text(",".join(KEY) + "\n")
             return 0
         t = _unique_keys(pa.concat_tables(tables, promote_options="default"))
-        t = t.sort_by([(c, "ascending") for c in ("time_utc", "unit_id") if c in t.column_names])
+        t = t.sort_by([(c, "ascending") for c in ("time_utc", "unit_id", "run_id")
+                       if c in t.column_names])
         front = [c for c in ("unit_id", "run_id", "time_utc", "date", "batch",
                              "software_version", "pass", "reasons") if c in t.column_names]
         t = t.select(front + [c for c in t.column_names if c not in front])
@@ -693,19 +695,28 @@ class FleetStore:
         without it by ``time_utc``), the rule the exports follow too.  ``columns``:
         read only these (plus what the rule needs), e.g. not ``calibration_json``.
         """
-        df = (self.read([*columns, "pass", "recorded_utc"]) if columns else self.read())
+        df = (self.read([*columns, "pass", "recorded_utc", "run_name"]) if columns
+              else self.read())
         if df.empty:
             return df
-        t = df["time_utc"].astype(str)
-        if "recorded_utc" in df.columns:
-            rec = df["recorded_utc"].astype(str)
-            t = rec.where(df["recorded_utc"].notna() & (rec != "") & (rec != "nan"), t)
-        df = df.assign(_order=t).sort_values(["_order", "time_utc"], kind="stable")
+        df = in_run_order(df)
         ok = df["pass"].astype(bool) if "pass" in df.columns else pd.Series(True, df.index)
         best = df[ok].groupby("unit_id", sort=True).tail(1)
         rest = df[~df["unit_id"].isin(best["unit_id"])].groupby("unit_id", sort=True).tail(1)
-        out = pd.concat([best, rest]).drop(columns="_order")
+        out = pd.concat([best, rest])
         return out.sort_values("unit_id", kind="stable").reset_index(drop=True)
+
+
+def in_run_order(df: pd.DataFrame) -> pd.DataFrame:
+    """Store rows oldest run first: by ``recorded_utc`` (rows without it by ``time_utc``),
+    then run name (the stages' rule), fitting time, run id.  Never by file order: runs
+    fitted in parallel, or added by separate ``fleet add`` calls, come in any order."""
+    t = df["time_utc"].astype(str)
+    if "recorded_utc" in df.columns:
+        rec = df["recorded_utc"].astype(str)
+        t = rec.where(df["recorded_utc"].notna() & (rec != "") & (rec != "nan"), t)
+    keys = ["_order"] + [c for c in ("run_name", "time_utc", "run_id") if c in df.columns]
+    return df.assign(_order=t).sort_values(keys, kind="stable").drop(columns="_order")
 
 
 def _safe(v: str) -> str:
@@ -889,7 +900,7 @@ def drift_unit(runs: pd.DataFrame, *, cross_apply: bool = True,
     """Drift study of one unit's runs (rows of the store, any order)."""
     from thermocal.models.calibration import Calibration
 
-    runs = runs.sort_values("time_utc", kind="stable").reset_index(drop=True)
+    runs = in_run_order(runs).reset_index(drop=True)
     uid = str(runs["unit_id"].iloc[0])
     doc: dict[str, Any] = {
         "format": DRIFT_FORMAT, "version": 1, "unit_id": uid,

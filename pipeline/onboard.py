@@ -390,6 +390,6 @@ def field_calibration(factory, rec: dict, source) -> "object":
     prov = dict(factory.provenance or {})
     prov.update(source="onboard", base_run_id=rec.get("base_run_id") or "",
                 onboard={"path": str(source), "sha256": rec["sha256"]},
-                created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+                created_utc=datetime.now(timezone.utc).isoformat(timespec="microseconds"))
     cal.provenance = prov
     return cal

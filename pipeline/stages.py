@@ -177,8 +177,8 @@ def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
                 return str(t)
         except (OSError, ValueError, AttributeError):
             pass
-    newest = max(p.stat().st_mtime for p in paths)
-    return datetime.fromtimestamp(newest, timezone.utc).isoformat(timespec="seconds")
+    newest = max(p.stat().st_mtime for p in paths)     # sub-second: orders a unit's runs
+    return datetime.fromtimestamp(newest, timezone.utc).isoformat(timespec="microseconds")
 
 def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
     """Read and check one run's recordings, write its manifest (and combined samples);
@@ -525,7 +525,10 @@ def run_info(lay: Layout, run: str) -> dict:
             "cal": str(path)}
 
 def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], dict]:
-    """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations."""
+    """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations.
+
+    Oldest by recording time, then by run name: never by fitting time (runs are fitted in
+    parallel, in any order)."""
     units: dict[str, list[dict]] = {}
     bad = {}
     for run in runs:
@@ -536,7 +539,7 @@ def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], d
             continue
         units.setdefault(info["unit_id"], []).append(info)
     for infos in units.values():
-        infos.sort(key=lambda r: (r["recorded_utc"], r["fitted_utc"], r["name"]))
+        infos.sort(key=lambda r: (r["recorded_utc"], r["name"]))
     return units, bad
 
 def chosen_run(runs: list[dict]) -> dict | None:
