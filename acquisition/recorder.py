@@ -908,12 +908,25 @@ class Recorder:
         while not self._stop_evt.is_set():
             if self.source_done:
                 time.sleep(max(2 * self.rig.flush_interval_s, 0.2))   # let the last frames land
+                self._wait_frames_taken_in()
                 self._wait_dronecan_ids()
                 return True
             if end is not None and time.monotonic() >= end:
                 return False
             time.sleep(0.05)
         return False
+
+    def _wait_frames_taken_in(self, limit_s: float = 60.0) -> None:
+        """A finite source that counts what it sent (``frames_sent``): wait until the
+        receiver has taken in that many frames (a loaded machine lags behind its bus), at
+        most ``limit_s`` (a safety net; frames lost on the bus never arrive)."""
+        sent = getattr(self._bus_factory, "frames_sent", None)
+        if not isinstance(sent, int):
+            return
+        end = time.monotonic() + limit_s
+        while (self.assembler.frames < sent and time.monotonic() < end
+               and not self._stop_evt.is_set()):
+            time.sleep(0.02)
 
     def _wait_dronecan_ids(self) -> None:
         """Give DroneCAN nodes still asked for GetNodeInfo the time to answer (or to run out

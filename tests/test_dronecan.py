@@ -97,19 +97,25 @@ def _channel():
     return f"dc-{os.getpid()}-{time.monotonic_ns()}"
 
 
+# nodes that answer get a generous GetNodeInfo timeout (a safety net: a loaded machine can
+# keep the simulated node's thread off the CPU for longer than a real node would take);
+# a test of a node that never answers sets a short one
+ANSWER_S = 10.0
+
+
 def _record(tmp_path, frames, rig_extra=None, nodes_kw=None, dbc_units=True):
     """Record DroneCAN node frames (and a DBC unit) with a real Recorder on a virtual
     bus; the simulated nodes answer GetNodeInfo.  Returns (summary, nodes, folder)."""
     ch = _channel()
     data = {"U000": synthetic_samples("U000", 3.0, 200.0, seed=3)}
     rig = {"interface": "virtual", "channel": ch, "units": {0: "U000"} if dbc_units else {},
-           "dronecan": {"info_timeout_s": 0.3, **(rig_extra or {})}}
+           "dronecan": {"info_timeout_s": ANSWER_S, **(rig_extra or {})}}
     out = tmp_path / "rec"
     with Recorder(rig, out) as rec:
         nodes = DroneCANNodes(frames, ch, **(nodes_kw or {})).start()
         sim = start_virtual_units(data, ch, speed=math.inf) if dbc_units else None
         assert nodes.wait(30) and (sim is None or sim.wait(30))
-        end = time.monotonic() + 15
+        end = time.monotonic() + 120           # safety net only: the loop ends on the counts
         want = nodes.sent + (sim.frames_sent if sim else 0)
         # every frame fed (the DroneCAN decoder counts after the assembler) and every
         # node's unit id settled
@@ -155,7 +161,7 @@ def test_recorder_records_dronecan_nodes_beside_dbc_units(tmp_path):
 
 def test_node_that_does_not_answer_getnodeinfo_falls_back_with_a_warning(tmp_path):
     frames = node_frames(_unit(seed=5, duration=3.0), 13)
-    summary, nodes, out = _record(tmp_path, frames, {"info_tries": 2},
+    summary, nodes, out = _record(tmp_path, frames, {"info_tries": 2, "info_timeout_s": 0.3},
                                   {"silent_info": [13]}, dbc_units=False)
     dc = summary["dronecan"]
     assert nodes.answered == 0 and dc["info_requests"] == 2
@@ -348,7 +354,7 @@ def test_acquire_simulate_dronecan_nodes_then_fit(tmp_path, capsys):
     rig = tmp_path / "rig.yaml"
     rig.write_text(f"interface: virtual\nchannel: {_channel()}\nunits: {{0: A1}}\n"
                    "simulate: {source: simulator, config: {duration_s: 240, rate_hz: 100},"
-                   " seed: 2}\n")
+                   f" seed: 2}}\ndronecan: {{info_timeout_s: {ANSWER_S}}}\n")
     out = tmp_path / "acq"
     assert main(["acquire", "--rig", str(rig), "-o", str(out), "--simulate", "1",
                  "--simulate-dronecan", "2", "--speed", "inf"]) == 0

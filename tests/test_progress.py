@@ -44,15 +44,19 @@ def test_verbose_logs_each_step_with_time_and_peak_memory(samples, tmp_path):
 
 
 def test_bar_appears_only_for_long_steps_on_a_terminal(monkeypatch, capsys):
-    monkeypatch.setattr(progress, "PROGRESS_AFTER_S", 0.3)
     monkeypatch.setattr(progress, "REFRESH_S", 0.05)
     monkeypatch.setenv("THERMOCAL_PROGRESS", "always")      # stand-in for a terminal
+    monkeypatch.setattr(progress, "PROGRESS_AFTER_S", 60.0)  # far longer than the step
     with progress.step("quick"):
         pass
-    with progress.step("slow step"):
-        time.sleep(0.8)
-    err = capsys.readouterr().err
-    assert "slow step" in err and "quick" not in err
+    assert "quick" not in capsys.readouterr().err
+    monkeypatch.setattr(progress, "PROGRESS_AFTER_S", 0.3)
+    err, end = "", time.monotonic() + 60                    # 60 s: a safety net only
+    with progress.step("slow step"):                         # runs until its bar is drawn
+        while "slow step" not in err and time.monotonic() < end:
+            time.sleep(0.05)
+            err += capsys.readouterr().err
+    assert "slow step" in err
     monkeypatch.setenv("THERMOCAL_PROGRESS", "off")
     with progress.step("slow step"):
         time.sleep(0.5)

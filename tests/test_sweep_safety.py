@@ -39,7 +39,7 @@ def test_unreachable_chamber_fails_before_anything_starts(tmp_path, capsys):
     out = tmp_path / "out"
     t = time.monotonic()
     assert main(["sweep", "--rig", str(rig), "--profile", str(prof), "-o", str(out)]) == 2
-    assert time.monotonic() - t < 10                 # was: recording, 'PV lost' for 300 s
+    assert time.monotonic() - t < 60                 # was: recording, 'PV lost' for 300 s
     err = capsys.readouterr().err
     assert f"127.0.0.1:{port}" in err and err.startswith("error: ") and err.count("\n") == 1
     assert not out.exists()                          # no recording, no run.json

@@ -409,6 +409,11 @@ class SimulatedRig:
     def done(self) -> bool:
         return self.sim is not None and self.sim.done
 
+    @property
+    def frames_sent(self) -> int:
+        """Frames the simulated units (and nodes) have put on the bus."""
+        return self.sim.frames_sent if self.sim is not None else 0
+
     def stop(self) -> None:
         if self.sim is not None:
             self.sim.stop()
