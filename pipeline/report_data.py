@@ -90,8 +90,8 @@ def key_coefficients(cal: Calibration) -> list[dict]:
             s = se[k] if k < len(se) else []
             add(f"gyro_bias_{a}", f"gyro {a} bias at T_ref", "gyro", "°/s", d * c[0],
                 d * s[0] if len(s) > 0 else None)
-            add(f"gyro_tempco_{a}", f"gyro {a} tempco at T_ref", "gyro", "°/s/°C", d * c[1],
-                d * s[1] if len(s) > 1 else None)
+            add(f"gyro_tempco_{a}", f"gyro {a} tempco at T_ref", "gyro", "°/s/°C",
+                d * c[1] if len(c) > 1 else None, d * s[1] if len(s) > 1 else None)
             add(f"gyro_curv_{a}", f"gyro {a} curvature", "gyro", "°/s/°C²",
                 d * c[2] if len(c) > 2 else None, d * s[2] if len(s) > 2 else None)
         st = cal.gyro.model.stats
@@ -100,7 +100,7 @@ def key_coefficients(cal: Calibration) -> list[dict]:
                 "°/s/°C", d * st["tempco_max"][k] if st.get("tempco_max") else None)
         for k, a in enumerate(AXES):
             add(f"gyro_resid_rms_{a}", f"gyro {a} residual RMS", "gyro", "°/s",
-                d * st["residual_rms"][k])
+                d * st["residual_rms"][k] if st.get("residual_rms") else None)
     if cal.accel is not None:
         A = cal.accel
         mg = MG_PER_MS2

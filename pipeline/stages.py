@@ -64,7 +64,7 @@ import pandas as pd
 
 from thermocal.acquisition.samples import (NeedsSensorDescription, atomic_output,
                                            write_json_atomic, write_samples)
-from thermocal.models import jsonable as _json_safe, qc_passed
+from thermocal.models import QC_PASS, jsonable as _json_safe, qc_passed
 
 from thermocal.acquisition.unit_ids import unit_filename
 
@@ -804,8 +804,13 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
 
     units, _ = runs_by_unit(lay, [p.stem for p in cals])   # unreadable ones: said by export
     judged = [chosen_run(runs) or runs[-1] for runs in units.values()]
-    items = [(Calibration.from_dict(json.loads(Path(r["cal"]).read_text())), r["cal"])
-             for r in judged]
+    items = []
+    for r in judged:
+        cal = Calibration.from_dict(json.loads(Path(r["cal"]).read_text()))
+        # the run's verdict (the validate stage's acceptance, as the summary and exports),
+        # not the fit's own QC alone
+        cal.qc = {**(cal.qc or {}), QC_PASS: r["pass"], "reasons": list(r["reasons"])}
+        items.append((cal, r["cal"]))
     if not items:
         return placeholder("No calibrated units yet.")
     try:
@@ -814,7 +819,6 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
             "else its latest run (as the exports)"))
         write_fleet_report(data, path)
     except Exception as exc:  # noqa: BLE001 - the store and summary are already written
-        log.warning("fleet report failed: %s", exc)
         print(f"warning: fleet report not rendered ({type(exc).__name__}: {exc})",
               file=sys.stderr)
         placeholder(f"Fleet report failed: {type(exc).__name__}: {exc}")

@@ -371,3 +371,32 @@ def test_calibrate_of_outside_formats_points_to_ingest(real_data, sweep, tmp_pat
     assert rc != 0
     msg = [ln for ln in (out + err).splitlines() if "maker.csv" in ln]
     assert msg and all("thermocal ingest FILE --sensor" in ln for ln in msg), err
+
+
+SIX_POSITION_SENSOR = ("columns: {acc_x: accel_x, acc_y: accel_y, acc_z: accel_z, "
+                       "gyr_x: gyro_x, gyr_y: gyro_y, gyr_z: gyro_z}\n"
+                       "scale: {gyro: 1 deg/s/LSB}\nrate_hz: 204.8\n")
+
+
+def test_real_six_position_session_gets_a_fleet_report_with_its_verdict(real_data, tmp_path,
+                                                                          capsys):
+    """The real six-position session (no temperature: a constant gyro model), ingested as
+    the field-calibration page says and calibrated: the fleet report was not rendered
+    ('list index out of range', printed twice: gyro tempco/residual taken from a model that
+    has neither), and once rendered it said 'Failed units (0)' while the summary said
+    0 of 1 pass (the fleet report judged by the fit's QC, not by the run's acceptance)."""
+    sensor = tmp_path / "six.yaml"
+    sensor.write_text(SIX_POSITION_SENSOR)
+    rec = real_data / "imu_six_position" / "session.csv"
+    rc, out, err = _cli(["ingest", rec, "--sensor", sensor, "-o", tmp_path / "raw"], capsys)
+    assert rc == 0, err
+    rc, out, err = _cli(["calibrate", tmp_path / "raw", "-o", tmp_path / "out"], capsys)
+    assert "fleet report" not in err.lower(), err
+    assert "FAIL: unit session: temperature span 0.0" in out
+    html = (tmp_path / "out" / "fleet_report.html").read_text(encoding="utf-8")
+    assert "Failed units (1)" in html and "min_temp_span_c" in html
+    assert "Fleet report failed" not in html
+    # the calibration file itself passes the fit's QC: `report fleet` of it renders
+    cal = tmp_path / "out" / "cal" / "session.json"
+    rc, out, err = _cli(["report", "fleet", cal, "-o", tmp_path / "f.html"], capsys)
+    assert rc == 0 and "1 units" in out, err
