@@ -192,6 +192,16 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike,
     return write_samples_chunks(parts, path, metadata)
 
 
+def _compression(schema) -> dict[str, str]:
+    """Per column: float columns other than ``time_s`` uncompressed (snappy finds nothing
+    in sensor noise: 0.01 % smaller, and their decode took 1.6 times as long), the rest
+    snappy (regular time steps, text)."""
+    import pyarrow as pa
+
+    return {f.name: "none" if pa.types.is_float64(f.type) and f.name != "time_s"
+            else "snappy" for f in schema}
+
+
 def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None = None) -> Path:
     """:func:`write_samples` of the concatenation of ``frames`` (an iterable of frames with
     the same columns, e.g. ``thermocal.models.calibration.apply_calibration_chunks``),
@@ -219,7 +229,8 @@ def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None 
                     # slower to read
                     text = [f.name for f in table.schema
                             if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-                    writer = pq.ParquetWriter(tmp, table.schema, use_dictionary=text)
+                    writer = pq.ParquetWriter(tmp, table.schema, use_dictionary=text,
+                                              compression=_compression(table.schema))
                 else:
                     table = pa.Table.from_pandas(part, schema=writer.schema, preserve_index=False)
                 writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
@@ -233,6 +244,7 @@ def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None 
 
 
 ROW_GROUP_ROWS = 1024 * 1024      # pyarrow's default row group size
+RELEASE_DECODE_ROWS = 1 << 19     # longer files give Arrow's decode buffers back after reading
 
 
 def read_units(path: str | os.PathLike) -> dict[str, str]:
@@ -373,7 +385,10 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
                 table = table.cast(pa.schema([schema.field(name)]))   # back to plain text
             frame[name] = table.to_pandas(split_blocks=True, self_destruct=True)[name]
         del table, col
-    pa.default_memory_pool().release_unused()    # the decode buffers, back to the system
+    # the decode buffers go back to the system after a long file; a short file's are kept
+    # for the next read (giving them back costs fresh page faults on every file)
+    if n > RELEASE_DECODE_ROWS:
+        pa.default_memory_pool().release_unused()
     return pd.DataFrame(frame, copy=False), meta
 
 
@@ -501,7 +516,10 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
                           + "; ".join(", ".join(c) for c in SENSORS.values()))
     if copy:
         df = df.copy()
-    df["unit_id"] = _checked_unit_ids(df["unit_id"], source)
+    ids = _checked_unit_ids(df["unit_id"], source)
+    if ids is not df["unit_id"]:          # the same column back: not set again (a copy)
+        df["unit_id"] = ids
+    del ids
     numeric = ["time_s"] + [c for g in present for c in SENSORS[g]]
     numeric += [c for c in ("temp_c", "chamber_c") if c in df.columns]
     dtypes = df.dtypes
@@ -516,8 +534,11 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             df[col] = conv
         if df[col].dtype != np.float64:
             df[col] = df[col].astype("float64")
-    # one finiteness pass per column; only columns with NaN or inf are looked at again
-    unfinite = [c for c in numeric if not np.isfinite(df[c].to_numpy()).all()]
+    # one finiteness pass per column (a sensor's three at once); only columns with NaN or
+    # inf are looked at again
+    finite = _finite_groups(df, present)
+    unfinite = [c for c in numeric if c not in finite and not np.isfinite(df[c].to_numpy()).all()]
+    del finite
     n_inf = {}                             # inf is treated like NaN (a missing reading)
     for col in unfinite:                   # column by column: no 2-D copy of the table
         inf = np.isinf(df[col].to_numpy())
@@ -545,7 +566,8 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
         i = int(np.argmax(dt <= 0)) + 1
         raise SampleError(f"{source}: column 'time_s' is not strictly increasing at row {i} "
                           f"({t[i-1]:.6g} then {t[i]:.6g} s); sort the samples or fix the clock")
-    check_plausible_time(t, source)
+    check_plausible_time(t, source, dt)
+    del dt
     if "temp_c" in df.columns:
         check_plausible_temperature(df["temp_c"].to_numpy(), source, "temp_c")
     units = units or {}
@@ -568,8 +590,9 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
     if "gyro" in present:
         # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s.  The 99.9th
         # percentile of |rate| is computed only when the largest |rate| exceeds the limit.
-        if max(max(float(x.max()), -float(x.min()))
-               for x in (df[c].to_numpy() for c in SENSORS["gyro"])) > 35.0:
+        g = _group_base(df, SENSORS["gyro"])     # the (n, 3) array of the columns, if any
+        xs = [g.reshape(-1)] if g is not None else [df[c].to_numpy() for c in SENSORS["gyro"]]
+        if max(max(float(x.max()), -float(x.min())) for x in xs) > 35.0:
             rates = np.empty((len(df), 3))
             for i, c in enumerate(SENSORS["gyro"]):
                 np.abs(df[c].to_numpy(), out=rates[:, i])
@@ -580,6 +603,27 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
                                   "percentile); they look like deg/s, the contract needs rad/s "
                                   "(multiply by pi/180)")
     return df
+
+
+def _group_base(df: pd.DataFrame, cols) -> np.ndarray | None:
+    """The C-contiguous (n, 3) float array whose columns ``cols`` are (as
+    :func:`read_samples` builds a sensor's columns), or None."""
+    from thermocal.models.calibration import sensor_array
+
+    a = sensor_array(df, cols, copy=False)
+    return a if a is not None and a.flags.c_contiguous else None
+
+
+def _finite_groups(df: pd.DataFrame, present) -> set[str]:
+    """Columns of the sensor groups whose (n, 3) array is finite everywhere, found with one
+    sum of each contiguous array (a sum is finite only when every value is: NaN and inf
+    propagate); a group whose sum is not finite is left to the column-by-column check."""
+    out = set()
+    for g in present:
+        a = _group_base(df, SENSORS[g])
+        if a is not None and np.isfinite(np.add.reduce(a.reshape(-1))):
+            out.update(SENSORS[g])
+    return out
 
 
 def _check_accel_median(med: float, n: int, source: str) -> None:
@@ -656,11 +700,12 @@ def check_lookalike_columns(df: pd.DataFrame, source: str) -> None:
                       f"'columns: {{{flow}}}'{also} (docs/field-calibration.md)")
 
 
-def check_plausible_time(t: np.ndarray, source: str) -> None:
-    """Sample intervals implying > 10 kHz or < 0.01 Hz: time_s is not in seconds."""
+def check_plausible_time(t: np.ndarray, source: str, steps: np.ndarray | None = None) -> None:
+    """Sample intervals implying > 10 kHz or < 0.01 Hz: time_s is not in seconds.
+    ``steps``: ``np.diff(t)`` when the caller has it."""
     if len(t) < 3:
         return
-    dt = float(np.median(np.diff(t)))
+    dt = float(np.median(np.diff(t) if steps is None else steps))
     if not dt > 0:
         return
     rate = 1.0 / dt

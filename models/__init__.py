@@ -21,11 +21,26 @@ class FitError(ValueError):
     """The data cannot support the requested fit; the message says what is needed."""
 
 
+POLYVAL_COLUMNS_MIN = 2048    # from this many values on, polyval works one axis at a time
+
+
 def polyval(coeffs, dT) -> np.ndarray:
-    """Per-axis polynomials: coeffs (n_axes, k) low order first, dT (n,) → (n, n_axes)."""
+    """Per-axis polynomials: coeffs (n_axes, k) low order first, dT (n,) → (n, n_axes).
+
+    Long inputs are evaluated one axis at a time on contiguous buffers (the same
+    operations on every value: numpy's loops over a row of 3 are slow)."""
     c = np.asarray(coeffs, float)
     dT = np.asarray(dT, float)
     out = np.zeros((len(dT), c.shape[0]))
+    if len(dT) >= POLYVAL_COLUMNS_MIN and dT.ndim == 1:
+        acc = np.empty(len(dT))
+        for j in range(c.shape[0]):
+            acc.fill(0.0)
+            for k in range(c.shape[1] - 1, -1, -1):    # Horner, in place
+                acc *= dT
+                acc += c[j, k]
+            out[:, j] = acc
+        return out
     d = dT[:, None]
     for k in range(c.shape[1] - 1, -1, -1):        # Horner, in place
         out *= d

@@ -66,11 +66,12 @@ class AccelCalibration:
     def _correct(self, a, temp_c) -> np.ndarray:
         dT = self._dT(temp_c, len(a))
         b = polyval(np.asarray(self.bias_coeffs, float), dT)
-        f = (a - b) @ np.asarray(self.matrix, float).T
+        f = np.subtract(a, b, out=b) @ np.asarray(self.matrix, float).T
         sc = np.asarray(self.scale_coeffs, float)
         if sc.size:
             s = polyval(np.concatenate([np.zeros((3, 1)), sc], axis=1), dT)
-            f = f / (1.0 + s)
+            s += 1.0
+            f /= s                                  # f / (1 + s), in place
         return f
 
     def _dT(self, temp_c, n):
@@ -153,6 +154,10 @@ def _is_six_position(centres: np.ndarray) -> bool:
             if not np.any(sgn * centres[:, k] > np.cos(np.deg2rad(20))):
                 return False
     return True
+
+
+_SYM6 = {(0, 0): 0, (1, 1): 1, (2, 2): 2, (0, 1): 3, (1, 0): 3, (0, 2): 4, (2, 0): 4,
+         (1, 2): 5, (2, 1): 5}     # _sym_from6's layout: matrix entry → parameter
 
 
 def _sym_from6(p):
@@ -315,11 +320,30 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):
             r = np.concatenate([r, x[6 + nb:] / prior * prior_w[0]])
         return r
 
-    x, fun, _ = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15)
+    def resid_many(X):
+        """resid of each row of X (P, n_params) → (P, n_residuals): the same operations
+        on each parameter vector (stacked products: the same BLAS call per slice)."""
+        P = len(X)
+        C = np.empty((P, 3, 3))
+        for (i, j), k in _SYM6.items():
+            C[:, i, j] = X[:, k]
+        b = X[:, 6:6 + nb].reshape(P, 3, bo + 1)
+        f = (pts[None] - Vb[None] @ b.transpose(0, 2, 1)) @ C.transpose(0, 2, 1)
+        if so:
+            s = X[:, 6 + nb:].reshape(P, 3, so)
+            f = f / (1 + Vs[None] @ s.transpose(0, 2, 1))
+        r = (np.sqrt(np.einsum("pij,pij->pi", f, f)) - g) * sw
+        if so:
+            r = np.concatenate([r, X[:, 6 + nb:] / prior * prior_w[0]], axis=1)
+        return r
+
+    x, fun, _ = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15,
+                           fun_many=resid_many)
     r0 = fun[:len(pts)]
     noise = max(1e-4, 1.4826 * float(np.median(np.abs(r0 - np.median(r0)))))
     prior_w[0] = noise * np.sqrt(len(pts)) * prior_gain
-    x, fun, jac = _robust_lm(resid, x, f_scale=3 * noise, n_data=len(pts))
+    x, fun, jac = _robust_lm(resid, x, f_scale=3 * noise, n_data=len(pts),
+                             fun_many=resid_many)
     C, b, s = unpack(x)
     stats = {}
     try:
@@ -339,10 +363,12 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):
 
 
 def _robust_lm(fun, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
-               tol: float = 1e-9):
+               tol: float = 1e-9, fun_many=None):
     """Levenberg–Marquardt with soft-L1 IRLS weights on the first ``n_data`` residuals.
 
     Returns x, residuals at x and the (unweighted) forward-difference Jacobian.
+    ``fun_many(X)``: ``fun`` of each row of X at once (the same values), for the
+    Jacobian's perturbed parameter vectors.
     """
     x = np.asarray(x0, float).copy()
     lam = 1e-3
@@ -357,11 +383,17 @@ def _robust_lm(fun, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
     J = None
     for _ in range(max_iter):
         h = 1e-7 * np.maximum(1.0, np.abs(x))
-        J = np.empty((len(r), len(x)))
-        for i in range(len(x)):
-            xp = x.copy()
-            xp[i] += h[i]
-            J[:, i] = (fun(xp) - r) / h[i]
+        if fun_many is not None:     # every perturbed vector in one evaluation
+            X = np.tile(x, (len(x), 1))
+            X[np.arange(len(x)), np.arange(len(x))] += h
+            # C order, as the loop fills it (the sums over its rows below depend on it)
+            J = np.ascontiguousarray(((fun_many(X) - r) / h[:, None]).T)
+        else:
+            J = np.empty((len(r), len(x)))
+            for i in range(len(x)):
+                xp = x.copy()
+                xp[i] += h[i]
+                J[:, i] = (fun(xp) - r) / h[i]
         wv = np.concatenate([sw, np.ones(len(r) - n_data)])
         Jw, rw = J * wv[:, None], r * wv
         d = np.sqrt(np.sum(Jw * Jw, axis=0)) + 1e-300

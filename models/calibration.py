@@ -103,9 +103,10 @@ def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
     return None
 
 
-def sensor_array(df: pd.DataFrame, cols) -> np.ndarray:
+def sensor_array(df: pd.DataFrame, cols, copy: bool = True) -> np.ndarray | None:
     """The (n, 3) float array of ``cols`` — read-only and without a copy when the frame's
-    columns are views of one such array (as ``read_samples`` builds them), else a copy."""
+    columns are views of one such array (as ``read_samples`` builds them), else a copy
+    (``copy=False``: else None)."""
     views = [df[c].to_numpy() for c in cols]
     base = views[0].base
     while base is not None and getattr(base, "base", None) is not None and base.ndim != 2:
@@ -119,7 +120,7 @@ def sensor_array(df: pd.DataFrame, cols) -> np.ndarray:
         out = base.view()
         out.flags.writeable = False       # the frame's own data: never changed in place
         return out
-    return df[list(cols)].to_numpy(dtype=float)
+    return df[list(cols)].to_numpy(dtype=float) if copy else None
 
 
 MIN_STATIC_HOLDS = 12       # fewer holds: accel-aided mag fits use quasi-static samples
