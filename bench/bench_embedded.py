@@ -184,82 +184,108 @@ def mcu_table(out=print):
             " | ".join(f"{do:.1e} / {dm:.1e}" for do, dm in cells) + " |")
 
 
-def float_floor_table(out=print, trials: int = 20):
-    """What single precision can give for model 12 without a start: the Python twin (exact
-    double arithmetic) on the vector's sums taken about the solution's centre and rounded
-    once to float (every sum × (1 + u), u uniform in ±2⁻²⁴), with and without the
-    variance-component rounds (VC_ROUNDS = 1: W fixed at W0), and the relative error that
-    the rounding puts into the two costs and the balance λ that sets W."""
-    import copy
+_PARENT = [0, 0, 0, 0, 1, 2, 3, 2, 3, 3, 4, 5, 6, 7, 8, 9, 7, 8, 9, 9, 10, 11, 12, 13, 14, 15, 16,
+           17, 18, 19, 16, 17, 18, 19, 19]          # monomial k = parent[k] x axis[k] (as the C)
+_AXIS = [0, 0, 1, 2, 0, 0, 0, 1, 1, 2, 0, 0, 0, 0, 0, 0, 1, 1, 1, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+         0, 1, 1, 1, 1, 2]
+
+
+def emulated_sums(mag, acc, rounded: str):
+    """The 155 sums of tc_fit_add (no start: about the first sample) with the per-sample
+    arithmetic in float32 as the C does it, summed exactly: ``rounded`` "inputs" (only the
+    readings rounded to float32), "monomials" (also the monomial chain), "products" (also
+    the accelerometer direction and the products g_i g_k x monomial, g_i x monomial: the C
+    before its product errors were compensated).  Returns a Moments for the Python solve."""
+    from thermocal.models import linearised as L
+    f32 = np.float32
+    m32, a32 = np.asarray(mag).astype(f32), np.asarray(acc).astype(f32)
+    mo = L.accumulate(mag, acc)
+    scale = f32(L.pow2_near(float(np.sqrt(m32[0].astype(float) @ m32[0]))))
+    x = ((m32 - m32[0]) * (f32(1) / scale)).astype(f32)
+    rm, rp = rounded in ("monomials", "products"), rounded == "products"
+    mono = [np.ones(len(x), f32 if rm else float)]
+    for k in range(1, 35):
+        v = mono[_PARENT[k]] * (x[:, _AXIS[k]] if rm else x[:, _AXIS[k]].astype(float))
+        mono.append(v.astype(f32) if rm else v)
+    mono = np.column_stack(mono).astype(float)
+    a = a32.astype(float)
+    if rp:
+        gn = np.sqrt((a32[:, 0] * a32[:, 0] + a32[:, 1] * a32[:, 1]) + a32[:, 2] * a32[:, 2])
+        g = (a32 / gn[:, None]).astype(f32)
+    else:
+        g = a / np.sqrt(np.sum(a * a, axis=1))[:, None]
+
+    def prod(u, v):
+        return (u.astype(f32) * v.astype(f32)).astype(float) if rp else u * v
+    phi = [L._EIDX[e] for e in L.PHI]
+    mo.S = mono.sum(axis=0)
+    mo.T = np.array([prod(mono[:, phi], prod(g[:, i], g[:, k])[:, None]).sum(axis=0)
+                     for i, k in L._QIDX])
+    mo.V = np.array([prod(mono[:, :20], g[:, i][:, None]).sum(axis=0) for i in range(3)])
+    mo.ref, mo.scale = m32[0].astype(float), float(scale)
+    return mo
+
+
+def float_table(out=print):
+    """Model 12 in single precision on the real SAP6 runs (24 shots: few samples, residuals
+    ~1e-3 of the field, so the residual costs that set the variance-component weight cancel
+    by ~1e6 in the moment sums): the exact (double) Python solve of sums formed with the C's
+    float32 per-sample arithmetic (emulated), with every sum rounded once to float, and the
+    host float build of the C as it is, each against the Python twin."""
     from thermocal.models import linearised as L
     from thermocal.pipeline import onboard
-    out("\nFloat floor of model 12 without a start: sums rounded once to float, solved "
-        f"exactly ({trials} draws; max |Δ matrix| median / max)\n")
-    out("| vector | samples | rms \\|u\\|−1 | Δ matrix, VC rounds | Δ matrix, W fixed | "
-        "cost_m error | cost_d error | λ error |")
-    out("|---|---|---|---|---|---|---|---|")
-    rounds = L.VC_ROUNDS
-    for v in onboard.load_vectors():
-        if v["model"] != "12" or v["input"]["start"] or v["expected"]["matrix"] is None:
-            continue
+    vecs = [v for v in onboard.load_vectors() if v["name"].startswith("sap6_")
+            and v["model"] == "12"]
+    if not vecs:
+        out("\nSAP6 vectors not present: skipped")
+        return
+    res = None
+    if onboard.host_compiler():
+        with tempfile.TemporaryDirectory() as tmp:
+            res = onboard.parse_selftest(onboard.run_selftest(
+                onboard.build_host(vecs, Path(tmp), real="float")))
+    out("\nModel 12 in single precision on SAP6 (max |Δ offset| [µT] / max |Δ matrix| against "
+        "the Python twin; targets 1e-3 µT / 1e-5)\n")
+    out("| run | float32 inputs | + monomials | + products (sums exact) | every sum rounded "
+        "once to float | C float (host) | iterations C float / Python |")
+    out("|---|---|---|---|---|---|---|")
+    for v in vecs:
         mag, acc = np.asarray(v["input"]["mag_ut"]), np.asarray(v["input"]["accel"])
-        base = L.solve(L.accumulate(mag, acc), "12")
-        st = L.FitStart(offset_ut=base["offset_ut"], matrix=base["matrix"],
-                        field_ut=base["field_ut"])
-        mo = L.accumulate(mag, acc, st)             # the sums about the centre, as the C keeps them
-        G, H, cen = L.gram(mo)
-        A = np.asarray(base["matrix"]) * mo.scale / base["field_ut"]
-        h = (np.asarray(base["offset_ut"]) - mo.ref) / mo.scale - cen
-        c = float(H[0, :13] @ L._dot_coeffs(A, h, 0.0)) / mo.n_acc
+        e = v["expected"]
 
-        def costs(G, H):
-            rm = L._quad_coeffs(A.T @ A, h)
-            rm[0] -= 1.0
-            rc = L._dir_coeffs(A, h, c)
-            return float(rm @ G @ rm), float(rc @ H @ rc)
-
-        cm0, cd0 = costs(G, H)
-        rng = np.random.default_rng(1)
-        dm = {rounds: [], 1: []}
-        err = []
-        for _ in range(trials):
-            m2 = copy.deepcopy(mo)
-            for k in "STV":
-                a = getattr(m2, k)
-                setattr(m2, k, a * (1 + 2.0 ** -24 * rng.uniform(-1, 1, a.shape)))
-            for r in dm:
-                L.VC_ROUNDS = r
-                try:
-                    ref = L.solve(mo, "12")["matrix"]
-                    dm[r].append(float(np.max(np.abs(np.subtract(L.solve(m2, "12")["matrix"],
-                                                                 ref)))))
-                finally:
-                    L.VC_ROUNDS = rounds
-            cm, cd = costs(*L.gram(m2)[:2])
-            err.append((abs(cm / cm0 - 1), abs(cd / cd0 - 1),
-                        abs(0.5 * ((cm / cm0 - 1) - (cd / cd0 - 1)))))
-        e = np.asarray(err)
-
-        def mm(x):
-            return f"{np.median(x):.1e} / {np.max(x):.1e}"
-        out(f"| {v['name']} | {mo.n} | {np.sqrt(cm0 / mo.n) / 2:.1e} | {mm(dm[rounds])} | "
-            f"{mm(dm[1])} | {mm(e[:, 0])} | {mm(e[:, 1])} | {mm(e[:, 2])} |")
+        def err(r):
+            return (f"{np.max(np.abs(np.subtract(r['offset_ut'], e['offset_ut']))):.1e} / "
+                    f"{np.max(np.abs(np.ravel(r['matrix']) - np.ravel(e['matrix']))):.1e}")
+        cells = [err(L.solve(emulated_sums(mag, acc, k), "12"))
+                 for k in ("inputs", "monomials", "products")]
+        mo = L.accumulate(mag, acc)
+        for k in "STV":
+            setattr(mo, k, getattr(mo, k).astype(np.float32).astype(float))
+        cells.append(err(L.solve(mo, "12")))
+        if res:
+            c = res["vectors"][v["name"]]
+            cells.append(err({"offset_ut": [c["ox"], c["oy"], c["oz"]],
+                              "matrix": [c[f"m{i}"] for i in range(9)]}))
+            cells.append(f"{c['iterations']} / {e['iterations']}")
+        else:
+            cells += ["no host compiler", ""]
+        out(f"| {v['name'].split('_', 1)[1].rsplit('_', 1)[0]} | " + " | ".join(cells) + " |")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--units", type=int, default=4)
     ap.add_argument("--no-mcu", action="store_true", help="skip the Cortex-M4F table")
-    ap.add_argument("--only", choices=("heading", "sap6", "floor", "mcu"),
+    ap.add_argument("--only", choices=("heading", "sap6", "float", "mcu"),
                     help="print only this table")
     a = ap.parse_args(argv)
     if a.only:
         {"heading": lambda: heading_table(a.units), "sap6": sap6_table,
-         "floor": float_floor_table, "mcu": mcu_table}[a.only]()
+         "float": float_table, "mcu": mcu_table}[a.only]()
         return
     heading_table(a.units)
     sap6_table()
-    float_floor_table()
+    float_table()
     if not a.no_mcu:
         mcu_table()
 

@@ -15,7 +15,11 @@ of two nearest the start field, or |first sample| (exact in binary).  Because
 every residual below is a polynomial of degree ≤ 2 in m' (times ĝ), its sums of
 squares and its Jacobian products are linear in these sums, so each iteration
 works on two small Gram matrices — G (10×10) over φ(w) = [1, w, w⊗w] and H (13×13)
-over ψ = [1, ĝ, ĝ⊗w], w = m' − centroid — never on the samples (:func:`solve`).
+over ψ = [1, ĝ, ĝ⊗w], w = m' − c (c the centroid cut to 6 significant bits, so that
+the C shifts its single-precision sums there exactly) — never on the samples
+(:func:`solve`).  The C carries every sum with a low part (compensated sums and
+products, a compensated shift and compensated quadratic forms); these are rounding
+details with no Python counterpart.
 
 Models (``model=``):
 
@@ -33,7 +37,8 @@ Models (``model=``):
 The iterative models are the linearised (Gauss–Newton) fit of the offsets and
 matrix themselves (no ellipsoid polynomial, no eigen problem), residuals
 r = |A(m − h)|² − 1 (≈ 2× the relative magnitude error) and, for 12,
-W (ĝ·A(m − h) − c) with W = 2 / max(cos I₀, 0.2) so both count as angles.
+W (ĝ·û − c) to first order in the direction û, W by variance components (the weighted
+dot residuals as large as the magnitude residuals), started at 2 / max(cos I₀, 0.2).
 Start: the linear sphere fit (closed form from G).  A step that raises the
 cost (beyond rounding) is halved (≤ 10 times).  Converged when the largest
 parameter change, in the normalised units, is below ``xtol`` (1e-10).  The
@@ -96,16 +101,11 @@ def proper_permutations() -> list[np.ndarray]:
 
 
 def pow2_near(x: float) -> float:
-    """Power of two within √2 of x (1 for x ≤ 0 or not finite); the C loop exactly."""
-    s = 1.0
+    """The power of two within √2 of x, 2^⌊log₂(x√2)⌋ (1 for x ≤ 0 or not finite): the C
+    takes it from the exponent bits of x√2."""
     if not (x > 0 and math.isfinite(x)):
-        return s
-    r2 = math.sqrt(2.0)
-    while s < x / r2:
-        s *= 2.0
-    while s > x * r2:
-        s *= 0.5
-    return s
+        return 1.0
+    return math.ldexp(1.0, math.frexp(x * math.sqrt(2.0))[1] - 1)
 
 
 # ---------------------------------------------------------------- start point
@@ -284,16 +284,24 @@ def jacobi_eigen(M) -> tuple[np.ndarray, np.ndarray, int]:
     return np.diag(a).copy(), V, sweeps
 
 
+def trunc6(x: float) -> float:
+    """x with its significand cut to 6 bits (toward zero), as the C trunc6: the centring
+    point's powers and their binomial multiples are then exact in single precision."""
+    m, e = math.frexp(x)
+    return math.ldexp(math.trunc(m * 64.0) / 64.0, e)
+
+
 def _cbrt(x: float) -> float:
     return math.copysign(abs(x) ** (1.0 / 3.0), x)
 
 
 # ---------------------------------------------------------------- Gram matrices
 def gram(mo: Moments) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(G, H, centroid): the Gram matrices in coordinates centred on the centroid."""
+    """(G, H, c): the Gram matrices in coordinates centred on c, the centroid cut to 6
+    significant bits (:func:`trunc6`)."""
     S = mo.S
     n = max(S[0], 1.0)
-    cen = np.array([S[_EIDX[(1, 0, 0)]], S[_EIDX[(0, 1, 0)]], S[_EIDX[(0, 0, 1)]]]) / n
+    cen = np.array([trunc6(S[_EIDX[e]] / n) for e in ((1, 0, 0), (0, 1, 0), (0, 0, 1))])
     G = np.empty((10, 10))
     for k, ek in enumerate(PHI):
         for l_, el in enumerate(PHI):
@@ -529,7 +537,7 @@ def solve(mo: Moments, model="12", start: FitStart | None = None, limits: dict |
         out["status"] = "no_accel"
         return out
     G, H, cen = gram(mo)
-    ev, _, _ = jacobi_eigen(G[1:4, 1:4] / G[0, 0])
+    ev, _, _ = jacobi_eigen(G[1:4, 1:4])             # a ratio of eigenvalues: no 1/n
     thick = math.sqrt(max(ev.min(), 0.0) / ev.max()) if ev.max() > 0 else 0.0
     out["thickness"] = thick
     cov_mask = mo.cells_g if mo.n_acc > 0 else mo.cells_m

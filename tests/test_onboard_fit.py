@@ -20,13 +20,10 @@ REAL = REPO.parent / "shared/data/real"
 VECS = onboard.load_vectors()
 NAMES = [v["name"] for v in VECS]
 
-# C single precision vs Python (double): the issue's targets are 1e-3 µT and 1e-5, met on
-# every simulated vector (every sum Kahan-compensated; measured ≤ 8.4e-5 µT, ≤ 4.9e-6).
-# The 24-shot SAP6 vector with model 12: 2.7e-3 µT / 6.2e-5 — the variance-component
-# weight W is a ratio of residual costs that float sums fix only to ~1 % there (its floor
-# with every sum rounded once to float and an exact solve is 1.5e-5 median, 4.8e-5 max:
-# bench_embedded.py --only floor, docs/embedded-fit.md): its own bound.
-FLOAT_TOL = {"default": (1e-3, 1e-5), "sap6_BB_12": (1e-2, 3e-4)}
+# C single precision vs Python (double): the issue's targets, 1e-3 µT and 1e-5, on every
+# vector, the real 24-shot SAP6 one included (every sum Kahan-compensated; the centring
+# shift and the residual costs that set the variance-component weight compensated too).
+FLOAT_TOL = {"default": (1e-3, 1e-5)}
 
 
 def _float_tol(v, table=FLOAT_TOL):
@@ -105,7 +102,7 @@ def test_c_float_matches_python(host_runs, name):
 
 
 def test_state_sizes(host_runs):
-    # 155 sums + 155 16-bit compensations + reference, scale, counts, cell masks, start
+    # 155 sums + their 155 16-bit low parts + reference, scale, counts, cell masks, start
     assert host_runs["float"]["sizeof_state"] <= 1024
     assert host_runs["double"]["sizeof_state"] <= 1700
 
@@ -157,6 +154,25 @@ def test_sap6_linearised_within_5_percent_of_best(run):
     fl, dl = _spreads(lin.correct(mag), acc)
     assert fl <= 1.05 * fb and dl <= 1.05 * db, (fl, fb, dl, db)
     assert abs(lin.dip_deg - best.dip_deg) < 0.1
+
+
+def test_scale_and_centring_point_are_the_c_bit_operations():
+    """pow2_near = the exponent bits of x√2 (C: binary32), trunc6 = the significand cut to
+    6 bits (C: the bit mask), so both sides normalise and centre at the same points."""
+    from thermocal.models.linearised import pow2_near, trunc6
+    rng = np.random.default_rng(5)
+    x = np.exp(rng.uniform(-30, 30, 2000)) * rng.choice([-1.0, 1.0], 2000)
+    for v in x:
+        bits = np.array([v]).view(np.uint64) & np.uint64(0xFFFF800000000000)
+        assert trunc6(float(v)) == float(bits.view(np.float64)[0])
+        assert abs(trunc6(float(v))) <= abs(v) < abs(trunc6(float(v))) * (1 + 2.0 ** -5)
+        if v > 0:
+            p = pow2_near(float(v))
+            assert p / np.sqrt(2) <= v <= p * np.sqrt(2) and np.log2(p) == int(np.log2(p))
+            f = np.array([v * np.sqrt(2)], np.float32).view(np.uint32) & np.uint32(0x7F800000)
+            assert p == float(f.view(np.float32)[0])
+    assert trunc6(0.0) == 0.0 and pow2_near(0.0) == pow2_near(float("nan")) == 1.0
+    assert pow2_near(43.36) == 32.0
 
 
 def test_fit_magnetic_linearised_refusals():

@@ -24,16 +24,7 @@ typedef TC_REAL real;
 #endif
 #define TC_JACOBI_TOL (IS_FLOAT ? (real)1e-13 : (real)1e-30)
 #ifndef TC_VC_TOL
-#define TC_VC_TOL (IS_FLOAT ? (real)1e-2 : (real)1e-3)
-#endif
-/* without a start the sums are first taken about the first sample; at these counts they
- * are moved (exactly, by the binomial shift) to the centre of the sphere fit so far,
- * which keeps single-precision sums about the centre (0: never) */
-#ifndef TC_FIT_REREF_A
-#define TC_FIT_REREF_A 16
-#endif
-#ifndef TC_FIT_REREF_B
-#define TC_FIT_REREF_B 64
+#define TC_VC_TOL ((real)1e-3)
 #endif
 #define TC_FIT_MAX_ITER 30
 #define TC_FIT_MAX_HALVINGS 10
@@ -76,16 +67,6 @@ static int eidx(int a, int b, int c)
     return d * (d + 1) * (d + 2) / 6 + (d - a) * (d - a + 1) / 2 + (d - a - b);
 }
 
-/* the power of two within sqrt(2) of x (1 for x <= 0 or not finite) */
-static real pow2_near(real x)
-{
-    real s = 1, r2 = (real)1.4142135623730951;
-    if (!(x > 0) || x - x != 0) return s;
-    while (s < x / r2) s *= 2;
-    while (s > x * r2) s *= (real)0.5;
-    return s;
-}
-
 static real dot3(const real *a, const real *b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
 
 NOINLINE static real clamp(real x, real lo, real hi) { return x < lo ? lo : x > hi ? hi : x; }
@@ -101,6 +82,47 @@ NOINLINE static void diff3(const real *a, const real *b, real s, real *out)
 
 /* sqrt(max(x, 0) / d) */
 NOINLINE static real sqrt_pos(real x, real d) { return sqrt(x > 0 ? x / d : 0); }
+
+/* s + a b, its rounding errors added to *e: Knuth's two-sum, and in single precision the
+ * product's error by one fused multiply-add (vfma.f32 on the M4F).  Every sum is carried as
+ * a value and a low part this way ("double-float"), so what cancels in the solve is known
+ * to about 2^-32 instead of 2^-24.  Do not build with -ffast-math. */
+NOINLINE static real acc2(real s, real a, real b, real *e)
+{
+    real t = a * b, r = s + t, z = r - s;
+    *e += (s - (r - z)) + (t - z) + (IS_FLOAT ? fma(a, b, -t) : 0);
+    return r;
+}
+
+/* the low part of a sum in 16 bits: the upper half of its binary32 pattern, rounded to
+ * nearest (sign, exponent, 7 bits; relative 2^-8 of a part below half an ulp of the sum) */
+static int16_t pack_lo(real x)
+{
+    float v = (float)x;
+    uint32_t w;
+    memcpy(&w, &v, sizeof w);
+    return (int16_t)((w + 0x8000u) >> 16);
+}
+
+static real unpack_lo(int16_t c)
+{
+    uint32_t w = (uint32_t)(uint16_t)c << 16;
+    float v;
+    memcpy(&v, &w, sizeof v);
+    return (real)v;
+}
+
+/* the power of two within sqrt(2) of x: 2^floor(log2(x sqrt 2)), the exponent bits of
+ * x sqrt 2 in binary32 (1 unless 2^-126 <= x sqrt 2 < 2^128) */
+static real pow2_near(real x)
+{
+    float v = (float)(x * (real)1.4142135623730951);
+    uint32_t w;
+    memcpy(&w, &v, sizeof w);
+    w &= 0x7F800000u;
+    memcpy(&v, &w, sizeof v);
+    return x > 0 && w && w < 0x7F800000u ? (real)v : 1;
+}
 
 /* direction cell 0..31: 4 equal-z bands (z/|v| from -1 at -1/2, 0, 1/2) x 8 azimuth sectors
  * of 45 degrees, sector k holding atan2(y, x) + pi in [k pi/4, (k+1) pi/4); by comparisons */
@@ -121,8 +143,8 @@ void tc_fit_default_limits(tc_fit_limits_t *lim) { *lim = default_limits; }
 
 void tc_fit_init(tc_fit_t *f, const tc_fit_start_t *start)
 {
-    unsigned i;
-    for (i = 0; i < sizeof(*f); i++) ((unsigned char *)f)[i] = 0;
+    int i;
+    memset(f, 0, sizeof(*f));
     f->scale = f->inv_scale = 1;
     f->start = start;
     if (start) {
@@ -141,8 +163,10 @@ typedef struct {
 } work_t;
 
 static real g_H[NCHI * NCHI];   /* sum chi chi^T about the centroid; phi block = G */
+static real g_L[NCHI * NCHI];   /* the low parts of g_H's entries (compensated sums) */
 static real g_n, g_nacc;
 static TC_ACC g_sums[TC_FIT_NSUMS]; /* the sums moved to the centroid */
+static real g_lo[TC_FIT_NSUMS]; /* their low parts: sum k = g_sums[k] + g_lo[k] */
 static work_t g_work;
 #define GG(k, l) (g_H[(13 + (k)) * NCHI + 13 + (l)])
 
@@ -153,15 +177,18 @@ static const unsigned char gram_base[5][5] = {{35, 65, 75, 95, 95}, {65, 45, 85,
                                               {75, 85, 55, 135, 135}, {95, 115, 135, 255, 0},
                                               {95, 115, 135, 0, 0}};
 
-/* H from the sums (about whatever point they were taken) */
-static void fill_gram(const TC_ACC *S, real n_acc)
+/* H and its low parts from the centred sums g_sums, g_lo */
+static void fill_gram(void)
 {
+    const TC_ACC *S = g_sums;
     int a, b, e[3], i;
     for (a = 0; a < NCHI; a++)
         for (b = 0; b < NCHI; b++) {
             int base = gram_base[chi_g[a]][chi_g[b]];
             for (i = 0; i < 3; i++) e[i] = phi_exp[chi_k[a]][i] + phi_exp[chi_k[b]][i];
-            g_H[a * NCHI + b] = base == 255 ? n_acc : (real)S[base + eidx(e[0], e[1], e[2])];
+            i = base + eidx(e[0], e[1], e[2]);
+            g_H[a * NCHI + b] = base == 255 ? g_nacc : (real)S[i];
+            g_L[a * NCHI + b] = base == 255 ? 0 : g_lo[i];
         }
 }
 
@@ -217,7 +244,7 @@ NOINLINE static void eye3(real *E, real d)
     for (i = 0; i < 9; i++) E[i] = (i % 4 == 0) ? d : 0;
 }
 
-static real det3(const real *A)
+NOINLINE static real det3(const real *A)
 {
     return A[0] * (A[4] * A[8] - A[5] * A[7]) - A[1] * (A[3] * A[8] - A[5] * A[6]) +
            A[2] * (A[3] * A[7] - A[4] * A[6]);
@@ -362,17 +389,22 @@ static void dir_coeffs(const real *A, const real *h, real c, real W, real *out)
     for (i = 0; i < NCHI; i++) out[i] *= (i < NPSI ? W : -(real)0.5 * c * W);
 }
 
-/* x^T H x over chi entries [lo, hi) */
+/* x^T H x over chi entries [lo, hi), compensated: with the entries' low parts, the
+ * result carries the rounding of the sums (and of x), not the cancellation of its terms */
 static real quad(const real *x, int lo, int hi)
 {
-    real s = 0;
+    real s = 0, e = 0;
     int i, j;
     for (i = lo; i < hi; i++) {
-        real t = 0;
-        for (j = lo; j < hi; j++) t += g_H[i * NCHI + j] * x[j];
-        s += x[i] * t;
+        real t = 0, te = 0;
+        for (j = lo; j < hi; j++) {
+            t = acc2(t, g_H[i * NCHI + j], x[j], &te);
+            te += g_L[i * NCHI + j] * x[j];
+        }
+        s = acc2(s, x[i], t, &e);
+        e += x[i] * te;
     }
-    return s;
+    return s + e;
 }
 
 /* mean and variance over the accel samples of the chi polynomial x (entries below hi) */
@@ -595,9 +627,10 @@ static void scan_axes(real *A, const real *h)
     for (pi = 0; pi < 9; pi++) A[pi] = B[pi];
 }
 
-/* sums of monomials (EXPS order, the first nk) about a point moved by d: one axis at a
- * time, sum (x - d)^e ... = sum_t C(e, t) (-d)^(e - t) sum x^t ... */
-static void shift_sums(TC_ACC *sums, int nk, const real *d)
+/* sums of monomials (EXPS order, the first nk; low parts lo) about a point moved by d (6
+ * significant bits: the powers and their binomial multiples are exact): one axis at a time,
+ * sum (x - d)^e ... = sum_t C(e, t) (-d)^(e - t) sum x^t ..., compensated */
+static void shift_sums(TC_ACC *sums, real *lo, int nk, const real *d)
 {
     static const unsigned char binom[5][5] = {{1}, {1, 1}, {1, 2, 1}, {1, 3, 3, 1}, {1, 4, 6, 4, 1}};
     unsigned char ex[35][3];
@@ -606,73 +639,66 @@ static void shift_sums(TC_ACC *sums, int nk, const real *d)
         for (ax = 0; ax < 3; ax++) ex[k][ax] = k ? ex[mono_parent[k]][ax] + (mono_axis[k] == ax) : 0;
     for (ax = 0; ax < 3; ax++)
         for (k = nk - 1; k >= 0; k--) { /* higher exponents first: they read the lower ones */
-            real s = 0, p = 1;
+            real s = 0, p = 1, er = 0, q;
             for (t = ex[k][ax]; t >= 0; t--) {
+                int j;
                 e[0] = ex[k][0];
                 e[1] = ex[k][1];
                 e[2] = ex[k][2];
                 e[ax] = t;
-                s += (real)binom[ex[k][ax]][t] * p * (real)sums[eidx(e[0], e[1], e[2])];
+                j = eidx(e[0], e[1], e[2]);
+                q = (real)binom[ex[k][ax]][t] * p;
+                s = acc2(s, q, (real)sums[j], &er);
+                er += q * lo[j];
                 p *= -d[ax];
             }
-            sums[k] = (TC_ACC)s;
+            sums[k] = (TC_ACC)(s + er);
+            lo[k] = er - ((real)sums[k] - s);
         }
 }
 
-/* all 155 sums (S: 35, T: 6 x 10, V: 3 x 20) moved by d */
-static void shift_all(TC_ACC *s, const real *d)
+/* the value of x with its significand cut to 6 bits (toward zero) */
+static real trunc6(real x)
+{
+    uint32_t w;
+    uint64_t u;
+    if (IS_FLOAT) {
+        memcpy(&w, &x, sizeof w < sizeof x ? sizeof w : sizeof x);
+        w &= 0xFFFC0000u;
+        memcpy(&x, &w, sizeof w < sizeof x ? sizeof w : sizeof x);
+    } else {
+        memcpy(&u, &x, sizeof u < sizeof x ? sizeof u : sizeof x);
+        u &= 0xFFFF800000000000ull;
+        memcpy(&x, &u, sizeof u < sizeof x ? sizeof u : sizeof x);
+    }
+    return x;
+}
+
+/* all 155 sums (S: 35, T: 6 x 10, V: 3 x 20; low parts g_lo) moved by d, which is first cut
+ * to 6 significant bits (in place: the caller uses the point the sums are about) */
+static void shift_all(TC_ACC *s, real *d)
 {
     int b;
-    for (b = 0; b < 10; b++)
-        shift_sums(s + (b == 0 ? 0 : b < 7 ? 25 + 10 * b : 95 + 20 * (b - 7)),
-                   b == 0 ? 35 : b < 7 ? 10 : 20, d);
-}
-
-/* ulp(x) / 2^13, the unit of the packed Kahan compensation (inv: its reciprocal), from the
- * IEEE-754 bit pattern of x (binary32 or binary64; at least the smallest normal number) */
-static real comp_unit(real x, int inv)
-{
-    const int mb = IS_FLOAT ? 23 : 52;              /* mantissa bits */
-    unsigned lo = IS_FLOAT ? 37 : 66, e;            /* exponent field that makes the minimum */
-    uint64_t u = 0;
-    uint32_t w = 0;
-    float rf;
-    double rd;
-    if (IS_FLOAT) memcpy(&w, &x, sizeof w < sizeof x ? sizeof w : sizeof x);
-    else memcpy(&u, &x, sizeof u < sizeof x ? sizeof u : sizeof x);
-    e = (unsigned)((IS_FLOAT ? w : u) >> mb) & (IS_FLOAT ? 0xFFu : 0x7FFu);
-    e = e < lo ? lo : e;
-    e = inv ? 2 * lo + (IS_FLOAT ? 216u : 1979u) - e : e - (lo - 1);   /* 2^(13+m) / ulp, ulp / 2^13 */
-    w = (uint32_t)e << 23;
-    u = (uint64_t)e << 52;
-    memcpy(&rf, &w, sizeof w);
-    memcpy(&rd, &u, sizeof u);
-    return IS_FLOAT ? (real)rf : (real)rd;
-}
-
-/* the compensated value of sum k: sum - comp */
-NOINLINE static real sum_value(const tc_fit_t *f, int k)
-{
-    return (real)f->sum[k] - (real)f->comp[k] * comp_unit((real)f->sum[k], 0);
-}
-
-static void rereference(tc_fit_t *f)
-{
-    real h[3], R;
-    int i;
-    fill_gram(f->sum, 0);               /* the sphere fit needs only the phi block */
-    if (!sphere_start(h, &R) || !(dot3(h, h) < 16)) return;
-    for (i = 0; i < TC_FIT_NSUMS; i++) {    /* the compensation goes into the shifted sums */
-        f->sum[i] = (TC_ACC)sum_value(f, i);
-        f->comp[i] = 0;
+    for (b = 0; b < 3; b++) d[b] = trunc6(d[b]);
+    for (b = 0; b < 10; b++) {
+        int o = b == 0 ? 0 : b < 7 ? 25 + 10 * b : 95 + 20 * (b - 7);
+        shift_sums(s + o, g_lo + o, b == 0 ? 35 : b < 7 ? 10 : 20, d);
     }
-    shift_all(f->sum, h);
-    for (i = 0; i < 3; i++) f->ref[i] += f->scale * h[i];
+}
+
+/* the sums into s and their low parts into g_lo */
+static void load_sums(const tc_fit_t *f, TC_ACC *s)
+{
+    int k;
+    for (k = 0; k < TC_FIT_NSUMS; k++) {
+        s[k] = f->sum[k];
+        g_lo[k] = unpack_lo(f->comp[k]);
+    }
 }
 
 int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
 {
-    real mono[35], g[3], gg[6], gn = dot3(mag, mag);
+    real mono[35], mlo[35], g[3], gg[6], gn = dot3(mag, mag);
     int i, j, k, b, nk;
     if (gn - gn != 0) return 0;         /* NaN or infinite */
     if (f->n == 0 && !f->start) {
@@ -682,8 +708,13 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
     }
     if (!(gn * f->inv_scale * f->inv_scale < (real)TC_MAX_NORM2)) return 0;   /* a glitch */
     mono[0] = 1;
+    mlo[0] = 0;
     diff3(mag, f->ref, f->inv_scale, g);
-    for (k = 1; k < 35; k++) mono[k] = mono[mono_parent[k]] * g[mono_axis[k]];
+    for (k = 1; k < 35; k++) {          /* monomial k = parent x axis, with its low part */
+        real a = mono[mono_parent[k]], x = g[mono_axis[k]];
+        mlo[k] = mlo[mono_parent[k]] * x;
+        mono[k] = acc2(0, a, x, mlo + k);
+    }
     f->n++;
     diff3(mag, f->centre, 1, g);
     f->cells_m |= 1u << cell_of(g);
@@ -696,21 +727,20 @@ int tc_fit_add(tc_fit_t *f, const TC_REAL mag[3], const TC_REAL accel[3])
         f->cells_g |= 1u << cell_of(g);
         nk = 10;
     }
-    /* S: monomials, T: g_i g_k x monomials < 10, V: g_i x monomials < 20; Kahan summation
-     * with the compensation kept in 16 bits: units of ulp(sum) / 2^13, |comp| <= 2^12 (the
-     * rounding error of one addition is at most half an ulp; truncation loses < 1 unit) */
+    /* S: monomials, T: g_i g_k x monomials < 10, V: g_i x monomials < 20.  Each sum and its
+     * low part (16 bits in comp) take the exact sum and product errors of the addition and
+     * the monomial's low part; the value is renormalised (|low part| <= half an ulp) */
     for (k = b = 0; b < nk; b++) {      /* block b: S, the 6 T pairs, the 3 V axes */
         real m = b == 0 ? 1 : b < 7 ? gg[b - 1] : g[b - 7];
         for (j = 0; j < (b == 0 ? 35 : b < 7 ? 10 : 20); j++, k++) {
-            real S = (real)f->sum[k], y = mono[j] * m - (real)f->comp[k] * comp_unit(S, 0);
-            real t = S + y;
-            f->comp[k] = (int16_t)(((t - S) - y) * comp_unit(t, 1));
-            f->sum[k] = (TC_ACC)t;
+            real S = (real)f->sum[k], t;
+            real e = mlo[j] * m + unpack_lo(f->comp[k]);
+            t = acc2(S, mono[j], m, &e);
+            S = t + e;
+            f->comp[k] = pack_lo(e - (S - t));
+            f->sum[k] = (TC_ACC)S;
         }
     }
-#if TC_FIT_REREF_A > 0
-    if (!f->start && (f->n == TC_FIT_REREF_A || f->n == TC_FIT_REREF_B)) rereference(f);
-#endif
     return 1;
 }
 
@@ -722,7 +752,7 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
     int status = TC_FIT_OK, iters = 0, i, j;
     unsigned failed = 0;
     uint32_t m;
-    for (i = 0; i < (int)sizeof(*out); i++) ((unsigned char *)out)[i] = 0;
+    memset(out, 0, sizeof(*out));
     out->model = model;
     out->n = f->n;
     out->n_accel = f->n_acc;
@@ -740,12 +770,12 @@ int tc_fit_solve(const tc_fit_t *f, int model, tc_fit_result_t *out)
         return out->status = TC_FIT_NO_ACCEL;
     g_n = (real)f->n;
     g_nacc = (real)f->n_acc;
-    for (i = 0; i < TC_FIT_NSUMS; i++) g_sums[i] = (TC_ACC)sum_value(f, i);
+    load_sums(f, g_sums);
     for (i = 0; i < 3; i++) cen[i] = (real)g_sums[1 + i] / g_n;
     shift_all(g_sums, cen);
-    fill_gram(g_sums, g_nacc);
+    fill_gram();
     for (i = 0; i < 3; i++)
-        for (j = 0; j < 3; j++) M3[3 * i + j] = GG(1 + i, 1 + j) / GG(0, 0);
+        for (j = 0; j < 3; j++) M3[3 * i + j] = GG(1 + i, 1 + j);   /* a ratio: no 1/n */
     out->thickness = eig_ratio(M3);
     m = f->n_acc > 0 ? f->cells_g : f->cells_m;
     for (cov = 0; m; m >>= 1) cov += (real)(m & 1u);

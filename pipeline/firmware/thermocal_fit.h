@@ -78,10 +78,10 @@ typedef struct {
 /* The accumulator state: sums of the normalised reading m' = (m - ref)/scale, in sum[]:
  * [0, 35) S: monomials of degree <= 4, [35, 95) T: g_i g_k phi(m') for the 6 pairs (i, k),
  * [95, 155) V: g_i x monomials of degree <= 3 (g the unit accelerometer vector), plus two
- * direction-cell masks.  Every sum is Kahan-compensated: comp[k] holds the compensation
- * in units of ulp(sum[k]) / 2^15 (16 bits instead of a second float per sum), so each sum
- * carries the rounding of one addition instead of n (do not build with -ffast-math).
- * 982 bytes in single precision. */
+ * direction-cell masks.  Every sum is compensated: comp[k] holds its low part (sum k =
+ * sum[k] + low part) as the upper 16 bits of a binary32, and each addition takes the exact
+ * rounding errors of the sum and of the products into it (do not build with -ffast-math).
+ * 984 bytes in single precision. */
 #define TC_FIT_NSUMS 155
 typedef struct {
     TC_ACC sum[TC_FIT_NSUMS];

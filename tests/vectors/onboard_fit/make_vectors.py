@@ -73,18 +73,20 @@ def main():
     vecs.append(vector("sim_swing_12_start", "12", m, a, start,
                        source=src + "; start = accel_dot fit of run 1"))
     vecs.append(vector("sim_swing_9_start", "9", m, None, start, source=src + "; start"))
-    # real data
-    sap = REAL / "cave_survey_mag_grav" / "SAP6" / "BB.json"
-    if sap.exists():
-        from thermocal.models.magnetic import fit_ellipsoid_dls
+    # real data: every SAP6 run with model 12 (24 shots each: the hardest case for single
+    # precision, few samples with residuals ~1e-3 of the field), BB also classic
+    from thermocal.models.magnetic import fit_ellipsoid_dls
+    for sap in sorted((REAL / "cave_survey_mag_grav" / "SAP6").glob("*.json")):
         d = json.loads(sap.read_text())
         grav = np.asarray(d["grav"], float)
         c, T = fit_ellipsoid_dls(grav)
         acc = -(grav - c) @ T.T * 9.80665
-        vecs.append(vector("sap6_BB_12", "12", d["mag"], acc,
-                           source="real: SAP6 run BB (24 shots), grav ellipsoid-corrected, "
+        vecs.append(vector(f"sap6_{sap.stem}_12", "12", d["mag"], acc,
+                           source=f"real: SAP6 run {sap.stem} (24 shots), grav ellipsoid-corrected, "
                                   "as specific force"))
-        vecs.append(vector("sap6_BB_classic", "classic", d["mag"], None, source="real: SAP6 BB"))
+        if sap.stem == "BB":
+            vecs.append(vector("sap6_BB_classic", "classic", d["mag"], None,
+                               source="real: SAP6 BB"))
     counts = REAL / "mag_counts" / "mag_out.txt"
     if counts.exists():
         mc = np.loadtxt(counts)
