@@ -101,11 +101,12 @@ def proper_permutations() -> list[np.ndarray]:
 
 
 def pow2_near(x: float) -> float:
-    """The power of two within √2 of x, 2^⌊log₂(x√2)⌋ (1 for x ≤ 0 or not finite): the C
-    takes it from the exponent bits of x√2."""
-    if not (x > 0 and math.isfinite(x)):
+    """The power of two within √2 of x, 2^⌊log₂(x√2)⌋: the C takes it from the exponent
+    bits of x√2 in binary32, so 1 unless 2^-126 ≤ x√2 < 2^128 (x ≤ 0 or not finite too)."""
+    y = x * math.sqrt(2.0) if math.isfinite(x) else 0.0
+    if not 2.0 ** -126 <= y < 2.0 ** 128:
         return 1.0
-    return math.ldexp(1.0, math.frexp(x * math.sqrt(2.0))[1] - 1)
+    return math.ldexp(1.0, math.frexp(y)[1] - 1)
 
 
 # ---------------------------------------------------------------- start point

@@ -172,6 +172,7 @@ def test_scale_and_centring_point_are_the_c_bit_operations():
             f = np.array([v * np.sqrt(2)], np.float32).view(np.uint32) & np.uint32(0x7F800000)
             assert p == float(f.view(np.float32)[0])
     assert trunc6(0.0) == 0.0 and pow2_near(0.0) == pow2_near(float("nan")) == 1.0
+    assert pow2_near(1e-40) == pow2_near(1e39) == pow2_near(float("inf")) == 1.0
     assert pow2_near(43.36) == 32.0
 
 

@@ -1,4 +1,4 @@
-/* thermocal on-board magnetometer fit (C99, no heap, libm: sqrt and fabs only).
+/* thermocal on-board magnetometer fit (C99, no heap; libm: sqrt, fabs, and fma in float).
  * Part of thermocal; the Python twin is thermocal.models.linearised (same steps,
  * same iteration counts in double precision).  docs/embedded-fit.md describes it.
  *
