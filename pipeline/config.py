@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 from datetime import datetime, timezone
@@ -93,7 +94,9 @@ DEFAULT_PARAMS: dict[str, Any] = {
 }
 
 
+@functools.lru_cache(maxsize=1)
 def software_version() -> str:
+    """The installed thermocal version (read once per process: ~3 ms a look-up)."""
     try:
         return metadata.version("thermocal")
     except metadata.PackageNotFoundError:  # running from a source tree

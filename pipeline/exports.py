@@ -284,23 +284,53 @@ def _temperature_input(forms: dict) -> str:
         "the unit's temperature reading as recorded"
 
 
-def tables_frame(doc: dict) -> pd.DataFrame:
-    """Long CSV: one row per sensor and grid temperature."""
-    rows = []
+TABLE_COLUMNS = ["sensor", "temp_c", "bias_x", "bias_y", "bias_z", "scale_x", "scale_y",
+                 "scale_z", "bias_unit"]
+
+
+def _table_columns(doc: dict, fmt=None) -> list[list]:
+    """The table CSV's columns (one row per sensor and grid temperature), numbers as
+    ``fmt`` text (:func:`_float_text`) or as floats."""
+    cols: list[list] = [[] for _ in TABLE_COLUMNS]
+    num = (lambda v: _float_text(v, fmt)) if fmt else (lambda v: np.asarray(v, float).tolist())
     for name, t in doc["sensors"].items():
-        b, k = np.asarray(t["bias"]), np.asarray(t["scale"])
-        for i, T in enumerate(t["temp_c"]):
-            rows.append({"sensor": name, "temp_c": T, "bias_x": b[i, 0], "bias_y": b[i, 1],
-                         "bias_z": b[i, 2], "scale_x": k[i, 0], "scale_y": k[i, 1],
-                         "scale_z": k[i, 2], "bias_unit": t["unit"]})
-    return pd.DataFrame(rows, columns=["sensor", "temp_c", "bias_x", "bias_y", "bias_z",
-                                       "scale_x", "scale_y", "scale_z", "bias_unit"])
+        n = len(t["temp_c"])
+        b, k = np.asarray(t["bias"], float), np.asarray(t["scale"], float)
+        cols[0] += [name] * n
+        cols[1] += num(t["temp_c"])
+        for j in range(3):
+            cols[2 + j] += num(b[:, j])
+            cols[5 + j] += num(k[:, j])
+        cols[8] += [t["unit"]] * n
+    return cols
+
+
+def tables_frame(doc: dict) -> pd.DataFrame:
+    """Long table: one row per sensor and grid temperature (the CSV's rows)."""
+    return pd.DataFrame(dict(zip(TABLE_COLUMNS, _table_columns(doc))), columns=TABLE_COLUMNS)
+
+
+def _float_text(values, fmt: str) -> list[str]:
+    """Numbers as ``DataFrame.to_csv(float_format=fmt)`` writes them (NaN: empty)."""
+    return [fmt % v if v == v else "" for v in np.asarray(values, float).ravel().tolist()]
+
+
+def _csv_text(names: list[str], columns: list[list]) -> str:
+    """CSV of text columns with a header line, '\n' line ends and minimal quoting: what
+    ``DataFrame.to_csv(index=False, lineterminator="\n")`` writes (pandas uses the same
+    ``csv`` writer), without building a frame."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    w.writerows(zip(*columns))
+    return buf.getvalue()
 
 
 def tables_csv_text(doc: dict) -> str:
     """The CSV compensation table: '#' comment lines (header), then one row per grid point."""
-    import io
-
     lines = [f"# thermocal compensation table, unit {doc['unit_id']}: {doc['correction']}"]
     for name, t in doc["sensors"].items():
         e = t["interp_error"]
@@ -311,9 +341,7 @@ def tables_csv_text(doc: dict) -> str:
                      f"M = {json.dumps(t['matrix'])}; bias coeffs (dT = T - {t['t_ref_c']}) "
                      f"{json.dumps(t['bias_coeffs'])}; scale coeffs {json.dumps(t['scale_coeffs'])}")
     lines += [f"# {h}" for h in doc.get("header_lines", [])]
-    buf = io.StringIO()
-    tables_frame(doc).to_csv(buf, index=False, float_format="%.10g", lineterminator="\n")
-    return "\n".join(lines) + "\n" + buf.getvalue()
+    return "\n".join(lines) + "\n" + _csv_text(TABLE_COLUMNS, _table_columns(doc, "%.10g"))
 
 
 def read_tables_csv(path) -> pd.DataFrame:
@@ -346,7 +374,8 @@ def _c_num(v: float) -> str:
 
 
 def _c_array(vals) -> str:
-    return "{" + ", ".join(_c_num(v) for v in np.ravel(vals)) + "}"
+    return "{" + ", ".join(repr(v) if math.isfinite(v) else "0.0"
+                           for v in np.asarray(vals, float).ravel().tolist()) + "}"
 
 
 def c_header(doc: dict) -> str:
@@ -407,15 +436,53 @@ def firmware_source_dir() -> Path:
     return Path(str(resources.files("thermocal.pipeline") / "firmware"))
 
 
-def copy_c_sources(dest: Path) -> list[Path]:
+def c_sources() -> dict[str, bytes]:
+    """{file name: contents} of the reference C sources (:data:`C_FILES`)."""
+    return {name: (firmware_source_dir() / name).read_bytes() for name in C_FILES}
+
+
+def copy_c_sources(dest: Path, only_changed: bool = False) -> list[Path]:
+    """The reference C sources into ``dest`` (each written, then renamed); with
+    ``only_changed`` the ones already there with the same bytes are left alone."""
     dest.mkdir(parents=True, exist_ok=True)
     out = []
     for name in C_FILES:
         src = firmware_source_dir() / name
+        if only_changed and (dest / name).is_file() and \
+                (dest / name).read_bytes() == src.read_bytes():
+            continue
         with atomic_output(dest / name) as tmp:
             shutil.copyfile(src, tmp)
         out.append(dest / name)
     return out
+
+
+VECTOR_COLUMNS = ["sensor", "mode", "temp_c", "x", "y", "z", "expected_x", "expected_y",
+                  "expected_z", "clamped"]
+
+
+def _vector_columns(cal, doc: dict, n: int, seed: int, fmt=None) -> list[list]:
+    """The test vectors' columns (:func:`test_vectors`), numbers as ``fmt`` text or floats."""
+    rng = np.random.default_rng(seed)
+    cols: list[list] = [[] for _ in VECTOR_COLUMNS]
+    num = (lambda v: _float_text(v, fmt)) if fmt else (lambda v: np.asarray(v, float).tolist())
+    scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
+    for name, t in doc["sensors"].items():
+        T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
+        T[:3] = [t["t_min_c"], t["t_max_c"], t["t_ref_c"]]
+        x = rng.normal(0.0, scale[name], (n, 3))
+        exact = model_correct(cal, name, x, T)
+        table = apply_table(t, x, T)
+        clamped = ((T < t["t_min_c"]) | (T > t["t_max_c"])).astype(int)
+        for mode, y in (("p", exact), ("t", table)):
+            cols[0] += [name] * n
+            cols[1] += [mode] * n
+            cols[2] += num(T)
+            for j in range(3):
+                cols[3 + j] += num(x[:, j])
+                cols[6 + j] += num(y[:, j])
+            cols[9] += [str(v) for v in clamped.tolist()] if fmt else clamped.tolist()
+    return cols
 
 
 def test_vectors(cal, doc: dict, n: int = 40, seed: int = 0) -> pd.DataFrame:
@@ -425,23 +492,14 @@ def test_vectors(cal, doc: dict, n: int = 40, seed: int = 0) -> pd.DataFrame:
     mode ``t``: expected = table interpolation (:func:`apply_table`).
     Temperatures span the validity range and 5 °C beyond it (clamped).
     """
-    rng = np.random.default_rng(seed)
-    rows = []
-    scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
-    for name, t in doc["sensors"].items():
-        T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
-        T[:3] = [t["t_min_c"], t["t_max_c"], t["t_ref_c"]]
-        x = rng.normal(0.0, scale[name], (n, 3))
-        exact = model_correct(cal, name, x, T)
-        table = apply_table(t, x, T)
-        clamped = (T < t["t_min_c"]) | (T > t["t_max_c"])
-        for mode, y in (("p", exact), ("t", table)):
-            for i in range(n):
-                rows.append({"sensor": name, "mode": mode, "temp_c": T[i], "x": x[i, 0],
-                             "y": x[i, 1], "z": x[i, 2], "expected_x": y[i, 0],
-                             "expected_y": y[i, 1], "expected_z": y[i, 2],
-                             "clamped": int(clamped[i])})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(dict(zip(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed))))
+
+
+def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
+    """:func:`test_vectors` as the ``<unit>_vectors.csv`` text (numbers with 17 digits)."""
+    if not doc["sensors"]:
+        return "\n"
+    return _csv_text(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed, "%.17g"))
 
 
 # ============================================================================ autopilot formats
@@ -465,20 +523,69 @@ def _f32(x):
     return np.asarray(x, dtype=np.float32).astype(float)
 
 
-def _test_points(form: dict, n_dir: int = 2000, n_temp: int = 41, extra_t=()):
-    """Directions (2000 unit vectors, golden spiral: every orientation within ~4.5°) ×
-    temperatures over the form's validity range (41 steps plus ``extra_t``, e.g. the
-    autopilot's own clamp limits), for worst-case errors."""
+@functools.lru_cache(maxsize=4)
+def _directions(n_dir: int = 2000) -> np.ndarray:
+    """(n_dir + 6, 4): unit vectors (golden spiral: every orientation within ~4.5° for 2000,
+    plus ±x, ±y, ±z), each with a 1 appended (the same for every unit: once per process)."""
     k = np.arange(n_dir) + 0.5
     z = 1 - 2 * k / n_dir
     r = np.sqrt(1 - z ** 2)
     phi = k * math.pi * (3 - math.sqrt(5))
     dirs = np.concatenate([np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1),
                            np.eye(3), -np.eye(3)])
+    out = np.concatenate([dirs, np.ones((len(dirs), 1))], axis=1)
+    out.setflags(write=False)
+    return out
+
+
+def _test_temps(form: dict, n_temp: int = 41, extra_t=()) -> np.ndarray:
+    """Temperatures over the form's validity range for worst-case errors: 41 steps plus
+    ``extra_t`` inside the range (e.g. the autopilot's own clamp limits)."""
     lo, hi = form["t_min_c"], form["t_max_c"]
-    T = np.unique(np.concatenate([np.linspace(lo, hi, n_temp),
-                                  [t for t in extra_t if lo <= t <= hi]]))
-    return np.repeat(dirs, len(T), axis=0), np.tile(T, len(dirs))
+    return np.unique(np.concatenate([np.linspace(lo, hi, n_temp),
+                                     [t for t in extra_t if lo <= t <= hi]]))
+
+
+def _affine_at(form: dict, fn, scale: float, T: np.ndarray) -> np.ndarray:
+    """``fn(_raw_from_body(form, y, T), T)`` as an affine map of the body-frame reading y at
+    each temperature of ``T``: (len(T), 4, 3), rows 0–2 the change per unit of y_x, y_y, y_z
+    and row 3 the value at y = 0, so that fn = [y / scale, 1] @ W[t].
+
+    Every autopilot format is affine in the raw reading at a fixed temperature (offsets,
+    a matrix, a scale), and so is the raw reading in y, so four evaluations per
+    temperature (y = 0 and ``scale`` along each axis) give it exactly up to rounding; a
+    fifth (an oblique y) checks that ``fn`` is affine."""
+    nT = len(T)
+    basis = np.concatenate([np.zeros((1, 3)), scale * np.eye(3), scale * _OBLIQUE[None]])
+    Tb = np.repeat(np.asarray(T, float), len(basis))
+    raw = _raw_from_body(form, np.tile(basis, (nT, 1)), Tb)
+    v = np.asarray(fn(raw, Tb), float).reshape(nT, len(basis), 3)
+    W = np.concatenate([v[:, 1:4] - v[:, :1], v[:, :1]], axis=1)
+    size = max(float(np.max(np.abs(v))), float(np.max(np.abs(raw))), scale)
+    if not np.allclose(np.append(_OBLIQUE, 1.0) @ W, v[:, 4], rtol=0, atol=1e-9 * size):
+        raise RuntimeError("export error check: the format's correction is not affine in "
+                           "the raw reading at a fixed temperature")
+    return W
+
+
+_OBLIQUE = np.array([0.6, -0.48, 0.64])      # a unit vector off every axis
+
+
+def _worst_error(form: dict, err_fn, scale: float, *, norm: bool, extra_t=()) -> float:
+    """Worst case of a format's error ``err_fn(x, T)`` (format − full model, affine in the
+    raw x at fixed T) over the test points: readings of magnitude ``scale`` in every
+    direction of :func:`_directions` × every temperature of :func:`_test_temps`, the raw x
+    they come from (:func:`_raw_from_body`).  ``norm``: the largest vector norm, else the
+    largest absolute component.
+
+    The error is affine in the direction at each temperature (:func:`_affine_at`), so the
+    2006 × 41+ points cost one matrix product, not three sensor models per point."""
+    T = _test_temps(form, extra_t=extra_t)
+    W = _affine_at(form, err_fn, scale, T)                     # (nT, 4, 3)
+    E = (_directions() @ W.transpose(1, 0, 2).reshape(4, -1)).reshape(-1, len(T), 3)
+    if norm:
+        return float(np.sqrt(np.max(np.einsum("dti,dti->dt", E, E))))
+    return float(np.max(np.abs(E)))
 
 
 def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -499,27 +606,72 @@ def _attitude_grid():
                                degrees=True).inv()
 
 
-def _heading_error(form_mag: dict, apply_fn, T, dirs_up) -> float:
-    """Max heading error (deg) of ``apply_fn`` against the full model over all attitudes
-    (pitch up to ±80°, any roll and yaw) and the validity range.
+HEADING_SWITCH_PITCH_DEG = 70.0   # tilt_compensated_heading's default
 
-    The field is the one seen during calibration (magnitude and dip)."""
+
+@functools.lru_cache(maxsize=1)
+def _heading_basis() -> np.ndarray:
+    """(2 n, 21) for the n attitudes of :func:`_attitude_grid` (the same for every unit:
+    built once per process): with a field m = cos(dip) w_y − sin(dip) w_z (w = the world
+    axes in the body frame) corrected by m' = m G + m0, rows [0, n) @ [cos·G, −sin·G, m0]
+    give |v| sin(error) and rows [n, 2n) |v| cos(error), v the heading vector of m' and
+    error its tilt-compensated heading minus the true one.
+
+    ``tilt_compensated_heading(g_body, m')`` = atan2(m'·e, m'·u) with u = h − (h·up) up
+    and e = up × h, h the forward axis (the up face beyond 70° of pitch): its east and
+    north vectors are e and u divided by the same |m' × up|, which atan2 ignores.  The
+    true heading (of m, whose vertical part e and u do not see) has the unit vector
+    (c, s) ∝ (w_y·u, w_y·e), so sin and cos of the error are m'·(c e − s u) and
+    m'·(c u + s e) over |v|: linear in G and m0."""
+    from thermocal.models.heading import mounting_axes
+
+    R_inv = _attitude_grid()
+    up = R_inv.apply(np.array([0.0, 0.0, GRAVITY]))
+    up = up / np.linalg.norm(up, axis=1, keepdims=True)
+    _, f, u_dev = mounting_axes(None)
+    sin_p = up @ f
+    h = np.broadcast_to(f, up.shape).copy()
+    sw = np.abs(sin_p) > np.sin(np.deg2rad(HEADING_SWITCH_PITCH_DEG))
+    h[sw] = -np.sign(sin_p[sw])[:, None] * u_dev[None, :]
+    east = np.cross(up, h)
+    north = h - np.sum(h * up, axis=1, keepdims=True) * up
+    wy, wz = R_inv.apply(np.array([0.0, 1.0, 0.0])), R_inv.apply(np.array([0.0, 0.0, 1.0]))
+    c, s = np.sum(wy * north, axis=1), np.sum(wy * east, axis=1)
+    r = np.hypot(c, s)
+    c, s = (c / r)[:, None], (s / r)[:, None]
+    rows = []
+    for X in (c * east - s * north, c * north + s * east):     # sin, cos of the error
+        rows.append(np.concatenate([(wy[:, :, None] * X[:, None, :]).reshape(-1, 9),
+                                    (wz[:, :, None] * X[:, None, :]).reshape(-1, 9), X],
+                                   axis=1))
+    out = np.concatenate(rows)
+    out.setflags(write=False)
+    return out
+
+
+def _heading_error(form_mag: dict, apply_fn) -> float:
+    """Max heading error (deg) of ``apply_fn`` (the autopilot's magnetometer correction,
+    affine in the raw field at fixed T) against the full model over all attitudes (pitch
+    up to ±80°, any roll and yaw) at 9 temperatures over the validity range.
+
+    The field is the one seen during calibration (magnitude and dip): its raw reading in
+    each attitude made through the full model, corrected by ``apply_fn``, and the
+    tilt-compensated heading compared with the true one — computed as one affine map per
+    temperature (:func:`_affine_at`) and one matrix product (:func:`_heading_basis`)."""
     F = form_mag.get("field_ut") or 50.0
     F = F if math.isfinite(F) else 50.0
     dip = math.radians(form_mag.get("dip_deg", 60.0))   # the field the unit saw
-    b_world = F * np.array([0.0, math.cos(dip), -math.sin(dip)])
-    R_inv = _attitude_grid()
-    bb = R_inv.apply(b_world)             # the attitudes do not change with temperature
-    fb = R_inv.apply(np.array([0.0, 0.0, GRAVITY]))
-    h_true = tilt_compensated_heading(fb, bb)
-    worst = 0.0
-    for temp in np.linspace(form_mag["t_min_c"], form_mag["t_max_c"], 9):
-        Tn = np.full(len(bb), temp)
-        raw = _raw_from_body(form_mag, bb, Tn[:1])    # one temperature: b(T), k(T) once
-        h_rep = tilt_compensated_heading(fb, apply_fn(raw, Tn))
-        err = (h_rep - h_true + 180.0) % 360.0 - 180.0
-        worst = max(worst, float(np.max(np.abs(err))))
-    return worst
+    T = np.linspace(form_mag["t_min_c"], form_mag["t_max_c"], 9)
+    W = _affine_at(form_mag, apply_fn, F, T)       # (9, 4, 3): m' = [m / F, 1] @ W[t]
+    G = W[:, :3].reshape(len(T), 9).T              # [(i, j), t]: m_i → m'_j
+    coef = np.concatenate([math.cos(dip) * G, -math.sin(dip) * G, W[:, 3].T])
+    K = _heading_basis()
+    n = len(K) // 2
+    sc = K @ coef
+    sin_e, cos_e = sc[:n], sc[n:]
+    if np.all(cos_e > 0):          # errors under 90°: the largest tangent is the largest error
+        return math.degrees(math.atan(float(np.max(np.abs(sin_e) / cos_e))))
+    return math.degrees(float(np.max(np.arctan2(np.abs(sin_e), cos_e))))
 
 
 def _mag_symmetric(form: dict) -> tuple[np.ndarray, np.ndarray, float]:
@@ -662,9 +814,8 @@ def px4_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[str, di
         def gyro_px4(x, T, c=_f32(c), g=g):
             Tc = np.clip(T, _f32(g["t_min_c"]), _f32(g["t_max_c"]))
             return x - _poly(c, Tc - float(_f32(g["t_ref_c"])))
-        d, T = _test_points(g)
-        x = _raw_from_body(g, 0.5 * d, T)
-        err["gyro_max_rads"] = float(np.max(np.abs(gyro_px4(x, T) - apply_form(g, x, T))))
+        err["gyro_max_rads"] = _worst_error(
+            g, lambda x, T: gyro_px4(x, T) - apply_form(g, x, T), 0.5, norm=False)
     a = forms.get("accel")
     if a:
         add("TC_A_ENABLE", 1, 6)
@@ -686,10 +837,8 @@ def px4_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[str, di
         def accel_px4(x, T, c=_f32(c), a=a, s=_f32(diag)):
             Tc = np.clip(T, _f32(a["t_min_c"]), _f32(a["t_max_c"]))
             return (x - _poly(c, Tc - float(_f32(a["t_ref_c"])))) * s
-        d, T = _test_points(a)
-        x = _raw_from_body(a, GRAVITY * d, T)
-        err["accel_max_ms2"] = float(np.max(np.linalg.norm(accel_px4(x, T) - apply_form(a, x, T),
-                                                           axis=1)))
+        err["accel_max_ms2"] = _worst_error(
+            a, lambda x, T: accel_px4(x, T) - apply_form(a, x, T), GRAVITY, norm=True)
         err["accel_max_mg"] = err["accel_max_ms2"] / GRAVITY * 1000
     m = forms.get("mag")
     if m:
@@ -734,7 +883,7 @@ def px4_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[str, di
             Tc = np.clip(T, _f32(m["t_min_c"]), _f32(m["t_max_c"]))
             g_ = x / 100.0 - _poly(c, Tc - float(_f32(m["t_ref_c"])))
             return ((g_ - h0) @ P.T) * 100.0
-        err["mag_heading_max_deg"] = _heading_error(m, mag_px4, None, None)
+        err["mag_heading_max_deg"] = _heading_error(m, mag_px4)
         err["mag_rotation_dropped_deg"] = ang
     if ids:
         notes.append("device ids " + ", ".join(f"{s} {v} ({_describe_id(v)})"
@@ -834,10 +983,9 @@ def ardupilot_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[s
             add(f"INS_GYR{sfx}OFFS_{n}", off[ax])
         add(f"INS_GYR{n_imu}_CALTEMP", t_cal)
         # over the gyro's own validity range: the common TMIN/TMAX clamps it early
-        dd, T = _test_points(g, extra_t=(tmin, tmax))
-        x = _raw_from_body(g, 0.5 * dd, T)
-        ref = apply_form(g, x, T)
-        err["gyro_max_rads"] = float(np.max(np.abs(tcal_apply(x, T, d, off, np.ones(3)) - ref)))
+        err["gyro_max_rads"] = _worst_error(
+            g, lambda x, T: tcal_apply(x, T, d, off, np.ones(3)) - apply_form(g, x, T), 0.5,
+            norm=False, extra_t=(tmin, tmax))
         notes.append("gyro: INS_GYROFFS_* is re-measured at boot when INS_GYR_CAL = 1 (the "
                      "temperature calibration then corrects relative to the boot temperature, "
                      "as intended)")
@@ -850,11 +998,9 @@ def ardupilot_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[s
         for ax, n in enumerate("XYZ"):
             add(f"INS_ACC{sfx}SCAL_{n}", M[ax, ax])
         add(f"INS_ACC{n_imu}_CALTEMP", t_cal)
-        dd, T = _test_points(a, extra_t=(tmin, tmax))
-        x = _raw_from_body(a, GRAVITY * dd, T)
-        ref = apply_form(a, x, T)
-        e = np.linalg.norm(tcal_apply(x, T, d, off, np.diag(M)) - ref, axis=1)
-        err["accel_max_ms2"] = float(np.max(e))
+        err["accel_max_ms2"] = _worst_error(
+            a, lambda x, T: tcal_apply(x, T, d, off, np.diag(M)) - apply_form(a, x, T),
+            GRAVITY, norm=True, extra_t=(tmin, tmax))
         err["accel_max_mg"] = err["accel_max_ms2"] / GRAVITY * 1000
         notes.append(f"accel: cross-axis terms of C0 (largest "
                      f"{float(np.max(np.abs(M - np.diag(np.diag(M))))):.2e}) and the scale "
@@ -889,7 +1035,7 @@ def ardupilot_params(doc: dict, forms: dict, dev: dict | None = None) -> tuple[s
 
         def mag_ap(x, T, P=_f32(P), o=_f32(-h0 * 10.0)):
             return ((x * 10.0 + o) @ P.T) / 10.0
-        err["mag_heading_max_deg"] = _heading_error(m, mag_ap, None, None)
+        err["mag_heading_max_deg"] = _heading_error(m, mag_ap)
         err["mag_rotation_dropped_deg"] = ang
     notes += _prep_notes(forms, "ArduPilot")
     ids = (dev or {}).get("ids") or {}
@@ -1015,6 +1161,10 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
         raise ExportRefused(f"unit {uid} failed acceptance ({'; '.join(acc['reasons']) or 'QC'})"
                             "; not exported (pass --allow-fail to export it marked FAIL)")
     name = unit_filename(uid)
+    run = dict(run or {})
+    if "run_id" not in run:        # once: the header and the on-board fit's start name it
+        from .fleet import run_id_of
+        run["run_id"] = run_id_of(cal.to_dict())
     header = export_header(cal, acc, run)
     doc = compensation_tables(cal, tol, step)
     head = {k: doc.pop(k) for k in ("format", "version", "unit_id")}
@@ -1023,8 +1173,7 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
     forms = sensor_forms(cal, with_mounting=False)
     px4_text, px4 = px4_params(doc, forms, dev)
     ap_text, ap = ardupilot_params(doc, forms, dev)
-    vectors = test_vectors(cal, doc).to_csv(index=False, float_format="%.17g",
-                                            lineterminator="\n")
+    vectors = test_vectors_csv(cal, doc)
     if not acc["pass"]:   # the vectors CSV has no comment lines unless it must say FAIL
         vectors = "".join(f"# {h}\n" for h in header) + vectors
     summary = {
@@ -1052,9 +1201,8 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
              f"{fw}/{name}_vectors.csv": vectors,
              f"{fw}/export.json": json.dumps(summary, indent=2, allow_nan=False) + "\n"}
     if cal.mag is not None:     # the unit's starting point for its on-board fit
-        from .fleet import run_id_of
         from .onboard import fit_start_files
-        for k, v in fit_start_files(cal, c_identifier(uid), run_id_of(cal.to_dict())).items():
+        for k, v in fit_start_files(cal, c_identifier(uid), run["run_id"]).items():
             files[f"{fw}/{k}"] = _with_header(k, v, header, acc)
     return files, summary
 
@@ -1068,50 +1216,72 @@ def _with_header(name: str, text: str, header: list[str], acc: dict) -> str:
     return "/* " + "\n * ".join(_c_comment(h) for h in header) + " */\n" + text
 
 
-def write_export(files: dict[str, str], out: Path) -> list[Path]:
-    """Write the files of one export under ``out``: all into a temporary folder inside
-    ``out`` first, then each renamed into place, so a failure leaves nothing new."""
+def write_export(files: dict[str, str], out: Path, sources: bool = True) -> list[Path]:
+    """Write the files of one export under ``out``: each into a temporary file beside
+    its destination first, then, once all are written, each renamed into place, so a
+    failure leaves nothing new (the temporary files and the folders made for them are
+    removed).  ``sources``: the reference C sources into ``out/firmware`` too (the
+    export stage writes them once per run instead: :func:`copy_c_sources`)."""
     import os
     import tempfile
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".export-", suffix=".tmp", dir=out))
+    def items():
+        yield from files.items()
+        if sources:
+            yield from ((f"firmware/{n}", data) for n, data in c_sources().items())
+
+    made: list[Path] = []
+    pending: list[tuple[Path, Path]] = []
     try:
-        for rel, text in files.items():
-            t = tmp / rel
-            t.parent.mkdir(parents=True, exist_ok=True)
-            with open(t, "w", encoding="utf-8", newline="") as fh:
-                fh.write(text)
-            os.chmod(t, 0o644)
-        rels = list(files)
-        for p in copy_c_sources(tmp / "firmware"):
-            rels.append(str(p.relative_to(tmp)))
-        done = []
-        for rel in rels:            # everything is written: now rename into place
+        for rel, data in items():
             dest = out / rel
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(tmp / rel, dest)
+            if not dest.parent.is_dir():
+                new = [d for d in (dest.parent, *dest.parent.parents) if not d.exists()]
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                made += reversed(new)
+            fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+            pending.append((Path(tmp), dest))
+            if isinstance(data, bytes):
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
+            else:
+                with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+                    fh.write(data)
+            os.chmod(tmp, 0o644)
+        done = []
+        while pending:              # everything is written: now rename into place
+            tmp, dest = pending[0]
+            os.replace(tmp, dest)
+            pending.pop(0)
             done.append(dest)
         return done
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        for tmp, _ in pending:
+            tmp.unlink(missing_ok=True)
+        for d in reversed(made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+        raise
 
 
 def export_unit(cal, out: Path, params: dict | None = None, device_ids: dict | None = None,
                 require_ids: bool = False, *, acceptance: dict | None = None,
-                run: dict | None = None, allow_fail: bool = False) -> dict:
+                run: dict | None = None, allow_fail: bool = False,
+                sources: bool = True) -> dict:
     """Write tables and firmware exports of one calibration under ``out``.
 
     Files: out/tables/<name>.csv|.json, out/firmware/<name>/<ID>_cal.h,
     <name>.px4.params, <name>.ardupilot.parm, <name>_vectors.csv, export.json
-    (errors and notes), and the reference C sources in out/firmware/.  <name>
-    is the unit id as a safe file name.  Returns the summary.
+    (errors and notes), and (``sources``) the reference C sources in out/firmware/.
+    <name> is the unit id as a safe file name.  Returns the summary.
     """
     files, summary = export_files(cal, params, acceptance=acceptance, run=run,
                                   allow_fail=allow_fail, device_ids=device_ids,
                                   require_ids=require_ids)
-    write_export(files, Path(out))
+    write_export(files, Path(out), sources)
     return summary
 
 

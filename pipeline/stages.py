@@ -488,7 +488,7 @@ def _export_job(job: dict) -> dict:
 
     cal = load_calibration(job["cal"])
     s = export_unit(cal, Path(job["out"]), job["params"], acceptance=job["acceptance"],
-                    run=job["run"], allow_fail=job["allow_fail"])
+                    run=job["run"], allow_fail=job["allow_fail"], sources=False)
     return {"key": job["key"], "summary": s}
 
 def run_info(lay: Layout, run: str) -> dict:
@@ -596,9 +596,9 @@ def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
 
 
 def _finish_export(lay: Layout, params: dict, results: dict, plan: Plan) -> list[str]:
-    if not (lay.firmware / "thermocal_apply.c").exists():
-        from .exports import copy_c_sources
-        copy_c_sources(lay.firmware)
+    from .exports import copy_c_sources
+
+    copy_c_sources(lay.firmware, only_changed=True)   # once per run, not per unit
     return []
 
 

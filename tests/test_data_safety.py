@@ -462,7 +462,7 @@ def test_a_failed_export_leaves_nothing(good_cal, tmp_path, monkeypatch, capsys)
     def fail(*a, **k):
         raise OSError(28, "No space left on device", str(out / "firmware" / "V1" / "x"))
 
-    monkeypatch.setattr(exports, "copy_c_sources", fail)
+    monkeypatch.setattr(exports, "c_sources", fail)     # the last files of the export
     rc = main(["export", str(f), "-o", str(out), "--no-device-id"])
     assert rc == 2 and "No space left" in capsys.readouterr().err
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == ["keep.txt"]

@@ -168,3 +168,65 @@ def test_export_command(cal, tmp_path, capsys):
     assert (tmp_path / "x" / "firmware" / "thermocal_apply.c").exists()
     assert main(["export", str(tmp_path / "missing.json"), "-o", str(tmp_path / "y")]) == 2
     assert "calibration file not found" in capsys.readouterr().err
+
+
+def _brute_worst(form, fn, scale, norm, extra_t=()):
+    """The stated worst error evaluated point by point (every direction × temperature)."""
+    D = exports._directions()[:, :3]
+    T = exports._test_temps(form, extra_t=extra_t)
+    d, TT = np.repeat(D, len(T), axis=0), np.tile(T, len(D))
+    e = fn(exports._raw_from_body(form, scale * d, TT), TT)
+    return float(np.max(np.linalg.norm(e, axis=1)) if norm else np.max(np.abs(e)))
+
+
+def _brute_heading(form, fn):
+    """The stated heading error point by point: every attitude's raw field through the full
+    model, corrected by the format, tilt-compensated heading minus the true one."""
+    from thermocal.models.heading import tilt_compensated_heading
+
+    F, dip = form.get("field_ut") or 50.0, np.radians(form.get("dip_deg", 60.0))
+    R_inv = exports._attitude_grid()
+    bb = R_inv.apply(F * np.array([0.0, np.cos(dip), -np.sin(dip)]))
+    fb = R_inv.apply(np.array([0.0, 0.0, 9.80665]))
+    h_true = tilt_compensated_heading(fb, bb)
+    worst = 0.0
+    for temp in np.linspace(form["t_min_c"], form["t_max_c"], 9):
+        Tn = np.full(len(bb), temp)
+        h = tilt_compensated_heading(fb, fn(exports._raw_from_body(form, bb, Tn), Tn))
+        worst = max(worst, float(np.max(np.abs((h - h_true + 180.0) % 360.0 - 180.0))))
+    return worst
+
+
+def test_stated_errors_equal_the_point_by_point_evaluation(cal, monkeypatch):
+    """The autopilot files' stated errors (one affine map per temperature, one matrix
+    product) are the worst cases over every test point and attitude, evaluated one by one
+    with the autopilots' own corrections."""
+    calls = []
+    worst, heading = exports._worst_error, exports._heading_error
+
+    def rec_worst(form, fn, scale, *, norm, extra_t=()):
+        got = worst(form, fn, scale, norm=norm, extra_t=extra_t)
+        calls.append((got, _brute_worst(form, fn, scale, norm, extra_t)))
+        return got
+
+    def rec_heading(form, fn):
+        got = heading(form, fn)
+        calls.append((got, _brute_heading(form, fn)))
+        return got
+
+    monkeypatch.setattr(exports, "_worst_error", rec_worst)
+    monkeypatch.setattr(exports, "_heading_error", rec_heading)
+    _, summary = exports.export_files(cal, load_params(None))
+    assert len(calls) == 6          # gyro, accel, heading for PX4 and for ArduPilot
+    for got, ref in calls:
+        assert got == pytest.approx(ref, rel=1e-9, abs=1e-14)
+    stated = [v for f in ("px4", "ardupilot") for k, v in summary[f]["errors"].items()
+              if k in ("gyro_max_rads", "accel_max_ms2", "mag_heading_max_deg")]
+    assert sorted(stated) == sorted(got for got, _ in calls)
+    assert summary["px4"]["errors"]["mag_heading_max_deg"] > 1.0      # the dropped rotation
+
+
+def test_error_check_refuses_a_correction_that_is_not_affine(cal):
+    form = exports.sensor_forms(cal, with_mounting=False)["mag"]
+    with pytest.raises(RuntimeError, match="not affine"):
+        exports._heading_error(form, lambda x, T: x * np.abs(x))
