@@ -17,6 +17,8 @@ import logging
 import os
 import sys
 
+from thermocal.pipeline.blas import BLAS_THREAD_VARIABLES, one_blas_thread  # noqa: F401
+
 # Modules providing commands, in the order shown by --help.  They must import nothing
 # heavy (no numpy/pandas/scipy, no command implementation): a command's func imports
 # its implementation when it runs (see ``lazy``).  tests/test_cli_help.py checks it.
@@ -89,16 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# thermocal's array work is many small (n,3) products: a multi-threaded BLAS spins its
-# threads for them and costs CPU (export of one unit 1.28 -> 0.90 s CPU with one thread,
-# docs/performance.md); one thread per process, as the pool's workers have, unless the
-# user set the variable.  Set before numpy is imported (the commands import it lazily).
-BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def single_threaded_blas() -> None:
-    for var in BLAS_THREAD_VARIABLES:
-        os.environ.setdefault(var, "1")
+    """One BLAS thread unless the user set one (thermocal.pipeline.blas); before numpy is
+    imported (the commands import it lazily)."""
+    one_blas_thread(keep_user=True)
 
 
 def main(argv: list[str] | None = None) -> int:

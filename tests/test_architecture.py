@@ -154,7 +154,8 @@ def test_cli_help_imports_nothing_heavy():
             "ALLOWED)\nprint('HEAVY', heavy, impl, file=sys.stderr)\n")
     allowed = ["thermocal", "thermocal.pipeline", "thermocal.pipeline.cli",
                "thermocal.pipeline.parsers", "thermocal.pipeline.sweep_cli",
-               "thermocal.pipeline.acquire", "thermocal.pipeline.report_cli"]
+               "thermocal.pipeline.acquire", "thermocal.pipeline.report_cli",
+               "thermocal.pipeline.blas"]          # the BLAS thread variables (imports os)
     code = f"ALLOWED = {allowed!r}\n" + code
     proc = subprocess.run([sys.executable, "-c", code, *_commands()], capture_output=True,
                           text=True, timeout=120)

@@ -66,3 +66,22 @@ def test_blas_runs_one_thread_unless_the_user_says_otherwise(tmp_path, monkeypat
     import os
     assert os.environ["OPENBLAS_NUM_THREADS"] == "1" and os.environ["OMP_NUM_THREADS"] == "1"
     assert os.environ["MKL_NUM_THREADS"] == "4"
+
+
+def test_pool_workers_set_every_blas_variable_the_cli_sets():
+    """The pool's worker initializer set OPENBLAS/OMP only, the CLI MKL too: one list of
+    variables (thermocal.pipeline.blas) for both; a worker runs one thread whatever the
+    parent's setting (one process per core)."""
+    from thermocal.pipeline.cli import BLAS_THREAD_VARIABLES
+
+    code = ("import os\n"
+            "from thermocal.pipeline.parallel import _worker_init\n"
+            "_worker_init()\n"
+            f"print(','.join(os.environ[v] for v in {BLAS_THREAD_VARIABLES!r}))\n")
+    env = {k: v for k, v in __import__("os").environ.items() if k not in BLAS_THREAD_VARIABLES}
+    env["MKL_NUM_THREADS"] = "4"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == ",".join("1" for _ in BLAS_THREAD_VARIABLES)
+    assert "MKL_NUM_THREADS" in BLAS_THREAD_VARIABLES
