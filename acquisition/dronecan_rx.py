@@ -189,6 +189,7 @@ class NodeState:
     heard_t: float | None = None                   # first frame of this node (log time)
     last_mag: tuple | None = None
     last_temp: tuple | None = None
+    last_accel: tuple | None = None                # (ax, ay, az) m/s² of the last RawIMU
     rows: int = 0
     incomplete: int = 0
     id_source: str | None = None                   # rig file | GetNodeInfo | node id
@@ -356,6 +357,7 @@ class DroneCANDecoder:
             else:
                 g, a = np.array(v[2:5]), np.array(v[8:11])
             st.imu.append((t, *g, *a, tid))
+            st.last_accel = tuple(float(x) for x in a)
         elif dtid == MAG2:
             st.last_mag = (t, v[1] * GAUSS_TO_UT, v[2] * GAUSS_TO_UT, v[3] * GAUSS_TO_UT)
             st.mag.append(st.last_mag)
@@ -602,28 +604,35 @@ class DroneCANDecoder:
         return more if rows is None or not len(rows) else pd.concat([rows, more],
                                                                     ignore_index=True)
 
-    def unit_summaries(self) -> dict[str, dict]:
+    def unit_summaries(self, live: bool = False) -> dict[str, dict]:
         """unit id -> a unit summary in the shape of the DBC units' (node, rows, gaps,
-        lost_frames, temp_c, ...) plus ``dronecan`` {node, id_source, node_info}, for every
-        node that gave rows (a node that changed its id: rows and losses summed)."""
+        lost_frames, temp_c, accel, last_time_s, ...) plus ``dronecan`` {node, id_source,
+        node_info}, for every node that gave rows (``live``: every identified node with
+        sensor data, the recorder's status); a node that changed its id: rows and losses
+        summed, the latest values from the node heard last."""
         out: dict[str, dict] = {}
         for st in self.nodes.values():
-            if st.unit_id is None or not st.rows:
+            if st.unit_id is None or not (st.rows or live and st.first_t is not None):
                 continue
             u = out.get(st.unit_id)
             if u is None:
-                out[st.unit_id] = {
-                    "node": st.node, "unit_id": st.unit_id, "rows": st.rows,
-                    "gaps": st.lost_transfers, "lost_frames": st.lost_transfers,
-                    "temp_c": None if st.last_temp is None else round(st.last_temp[1], 4),
+                u = out[st.unit_id] = {
+                    "node": st.node, "unit_id": st.unit_id, "rows": 0, "gaps": 0,
+                    "lost_frames": 0, "temp_c": None, "accel": None, "last_time_s": None,
                     "silent": False,
                     "dronecan": {"node": st.node, "id_source": st.id_source,
                                  "node_info": st.info}}
             else:
-                u["rows"] += st.rows
-                u["gaps"] += st.lost_transfers
-                u["lost_frames"] += st.lost_transfers
                 u["dronecan"].setdefault("other_nodes", []).append(st.node)
+            u["rows"] += st.rows
+            u["gaps"] += st.lost_transfers
+            u["lost_frames"] += st.lost_transfers
+            if st.last_t is not None and (u["last_time_s"] is None
+                                          or st.last_t >= u["last_time_s"]):
+                u.update(node=st.node, last_time_s=st.last_t,
+                         temp_c=None if st.last_temp is None else round(st.last_temp[1], 4),
+                         accel=None if st.last_accel is None
+                         else [round(a, 4) for a in st.last_accel])
         return out
 
     def summary(self) -> dict:

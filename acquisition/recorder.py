@@ -818,6 +818,7 @@ class Recorder:
         self._on_event = on_event
         self.dronecan = _dronecan_decoder(self.rig)
         self._dronecan_known: set[int] = set()
+        self._dronecan_seen: dict[int, tuple[int, float]] = {}    # node -> (frames, wall)
         self.assembler = SampleAssembler(self.codec, self.rig.units, self.rig.channels,
                                          holdback_s=self.rig.holdback_s)
         for node in self.rig.units:
@@ -986,6 +987,8 @@ class Recorder:
         "last_time_s", "frames", "node", ...}} (what the sweep runner polls)."""
         with self._lock:
             units = {u.unit_id: u.summary() for u in self.assembler.units.values()}
+            if self.dronecan is not None:       # DroneCAN nodes, once their unit id is known
+                units.update(self._dronecan_status())
         if self.error is not None:      # a run stopped on an error: nothing is being recorded
             for d in units.values():
                 d.update(silent=True, error=self.error)
@@ -1162,6 +1165,9 @@ class Recorder:
             except Exception as exc:              # a bus that cannot send: the node falls back
                 self._event("dronecan", message=f"sending GetNodeInfo failed: {exc}")
                 break
+        for st in dc.nodes.values():              # when each node was last heard (wall)
+            if self._dronecan_seen.get(st.node, (None,))[0] != st.frames:
+                self._dronecan_seen[st.node] = (st.frames, batch_time)
         for w in dc.warnings[n_warn:]:
             self._event("dronecan", message=w)
         for st in dc.nodes.values():
@@ -1170,6 +1176,17 @@ class Recorder:
                 self._event("dronecan_node", node=st.node, unit_id=st.unit_id,
                             id_source=st.id_source, node_info=st.info)
         return rows
+
+    def _dronecan_status(self) -> dict[str, dict]:
+        """The DroneCAN units' status (under the lock); silent: no frame from the node for
+        ``silent_after_s`` (not once a finite source has sent everything)."""
+        now, limit = time.monotonic(), self.rig.silent_after_s
+        units = self.dronecan.unit_summaries(live=True)
+        for u in units.values():
+            nodes = [u["dronecan"]["node"], *u["dronecan"].get("other_nodes", [])]
+            seen = max((self._dronecan_seen.get(n, (0, -math.inf))[1] for n in nodes))
+            u["silent"] = not self.source_done and now - seen > limit
+        return units
 
     def _write_chunk(self, rows: pd.DataFrame) -> None:
         self._chunk_no += 1

@@ -159,6 +159,32 @@ def test_recorder_records_dronecan_nodes_beside_dbc_units(tmp_path):
     assert src["dronecan"]["node"] == 13
 
 
+def test_recorder_status_shows_dronecan_nodes_and_their_silence(tmp_path):
+    """Recorder.status() (what the sweep runner and acquire's progress poll) listed the
+    DBC units only: a DroneCAN node's temperature, attitude and silence were not seen
+    until the recording stopped."""
+    frames = node_frames(_unit(seed=5, duration=3.0), 12)
+    ch = _channel()
+    rig = {"interface": "virtual", "channel": ch, "units": {},
+           "dronecan": {"nodes": {12: "GPS-0012"}}}
+    with Recorder(rig, tmp_path / "rec") as rec:
+        nodes = DroneCANNodes(frames, ch).start()
+        assert nodes.wait(60)
+        end = time.monotonic() + 120               # a safety net: ends on the status
+        while time.monotonic() < end and not rec.status().get("GPS-0012", {}).get("silent"):
+            time.sleep(0.05)
+        st = rec.status()["GPS-0012"]              # every frame sent, then quiet > 1 s
+        summary = rec.stop()
+        nodes.stop()
+    assert st["silent"] and st["node"] == 12 and st["dronecan"]["id_source"] == "rig file"
+    # the last 0.5 s of rows wait for the newer frames of their node until the stop
+    assert 0 < st["rows"] <= 300 and st["lost_frames"] == 0 and st["last_time_s"] > 2.9
+    assert st["temp_c"] is not None and len(st["accel"]) == 3
+    assert 8.0 < float(np.linalg.norm(st["accel"])) < 11.6
+    assert summary["units"]["GPS-0012"]["rows"] == 300
+    assert summary["dronecan"]["units"]["GPS-0012"]["rows"] == 300
+
+
 def test_node_that_does_not_answer_getnodeinfo_falls_back_with_a_warning(tmp_path):
     frames = node_frames(_unit(seed=5, duration=3.0), 13)
     summary, nodes, out = _record(tmp_path, frames, {"info_tries": 2, "info_timeout_s": 0.3},
