@@ -987,9 +987,22 @@ def _store_from(args) -> FleetStore:
     return FleetStore(args.store, getattr(args, "partition", "date") or "date")
 
 
+def _stored_run(store: FleetStore, stored: dict, unit_id: str, run_id: str) -> dict | None:
+    """{"name", "recorded_utc"} of a run already in the store (None if it is not)."""
+    if (unit_id, run_id) not in stored:
+        return None
+    df = store.unit_runs(unit_id, columns=[*KEY, "run_name", "recorded_utc"])
+    df = df[df["run_id"].astype(str) == run_id]
+    if df.empty:
+        return {}
+    r = df.iloc[0]
+    return {"name": r.get("run_name") or "", "recorded_utc": r.get("recorded_utc") or ""}
+
+
 def cmd_fleet_add(args) -> int:
     store = _store_from(args)
-    rows = []
+    stored = store.keys() if store.root.exists() else {}
+    rows, kept = [], 0
     for p in args.calibrations:
         p = Path(p)
         try:
@@ -1006,10 +1019,19 @@ def cmd_fleet_add(args) -> int:
             mp = Path(args.metrics) / f"{cal['unit_id']}.json"
             if mp.exists():
                 metrics = json.loads(mp.read_text())
-        rows.append(flatten_calibration(cal, metrics, batch=args.batch or ""))
+        # a run already stored (e.g. by the fleet stage) keeps its verdict, validation
+        # metrics and recording (run name, recorded_utc) unless --metrics gives new ones:
+        # the calibration file alone holds only the fit's QC
+        run = _stored_run(store, stored, str(cal["unit_id"]), run_id_of(cal))
+        if run is not None and metrics is None:
+            kept += 1
+            continue
+        rows.append(flatten_calibration(cal, metrics, batch=args.batch or "", run=run or None))
     n = store.append(rows)
     print(f"{store.root}: {n} new row(s), {store.last_replaced} updated, "
-          f"{len(rows) - n - store.last_replaced} already stored")
+          f"{len(rows) - n - store.last_replaced + kept} already stored"
+          + (f" ({kept} kept as stored: give --metrics to replace their validation)"
+             if kept else ""))
     return 0
 
 

@@ -400,3 +400,15 @@ def test_real_six_position_session_gets_a_fleet_report_with_its_verdict(real_dat
     cal = tmp_path / "out" / "cal" / "session.json"
     rc, out, err = _cli(["report", "fleet", cal, "-o", tmp_path / "f.html"], capsys)
     assert rc == 0 and "1 units" in out, err
+    # adding the run's calibration file to the store the stage filled replaced the
+    # stage's row: the FAIL verdict became the fit's PASS, the run name and recording
+    # time were lost (drift and 'latest' then ordered it by fitting time)
+    from thermocal.pipeline.fleet import FleetStore
+
+    store = FleetStore(tmp_path / "out" / "fleet")
+    before = store.read(exclude=("calibration_json",))
+    rc, out, err = _cli(["fleet", "add", store.root, cal], capsys)
+    assert rc == 0 and "1 already stored" in out and "--metrics" in out, out
+    after = store.read(exclude=("calibration_json",))
+    pd.testing.assert_frame_equal(before, after)
+    assert not after["pass"].iloc[0] and after["run_name"].iloc[0] == "session"
