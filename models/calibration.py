@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import (FitError, qc_passed, qc_result, row_blocks, row_norm, time_memo,
+from . import (ROW_BLOCK, FitError, qc_passed, qc_result, row_blocks, row_norm, time_memo,
                unique_labels)
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
@@ -491,6 +491,28 @@ def apply_calibration_chunks(cal: Calibration, samples: pd.DataFrame,
             yield pd.DataFrame(part, index=samples.index[a:b], columns=cols, copy=False)
 
     return plan["summary"], chunks()
+
+
+def apply_calibration_rows(cal: Calibration, samples: pd.DataFrame, rows,
+                           block: int | None = None):
+    """``(summary, blocks)``: :func:`apply_calibration` of the rows ``rows`` only (sorted
+    row positions), as an iterator of ``(positions, {sensor: calibrated (k, 3)})`` blocks of
+    about ``block`` rows (default ``ROW_BLOCK``), each calibrated when it is asked for.  Each row's values are the
+    ones :func:`apply_calibration` gives it (every step works row by row; the effective
+    temperature, which needs the whole series, is made once); no frame is built."""
+    plan = _apply_plan(cal, samples)
+    rows = np.asarray(rows, np.int64)
+
+    def blocks():
+        for a, b in row_blocks(len(rows), block or ROW_BLOCK):
+            idx = rows[a:b]
+            pick = idx if len(idx) > 1 else np.repeat(idx, 2)   # never a one-row product
+            t_eff = None if plan["t_eff"] is None else np.take(plan["t_eff"], pick)
+            yield idx, {s: _calibrated(cal, s, np.take(raw, pick, axis=0), t_eff,
+                                       plan["rot"])[:len(idx)]
+                        for s, raw in plan["raw"].items()}
+
+    return plan["summary"], blocks()
 
 
 def _apply_plan(cal: Calibration, samples: pd.DataFrame) -> dict:

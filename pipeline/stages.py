@@ -64,7 +64,7 @@ import pandas as pd
 
 from thermocal.acquisition.samples import (NeedsSensorDescription, atomic_output,
                                            write_json_atomic, write_samples)
-from thermocal.models import QC_PASS, jsonable as _json_safe, qc_passed
+from thermocal.models import QC_PASS, jsonable as _json_safe, qc_passed, unique_labels
 
 from thermocal.acquisition.unit_ids import unit_filename
 
@@ -74,7 +74,7 @@ from .config import load_params, setting, software_version
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
                      key_hash, remove_paths, rel_path)
 from .validation import (acceptance, bias_curve, heading_curve, residual_metrics,
-                         static_mask)
+                         static_mask, static_pass)
 from .truth import truth_beside, truth_path
 from .safety import refuse_nested_folders
 
@@ -189,18 +189,9 @@ def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
         raise NeedsSensorDescription(
             f"{e}; calibrate reads samples tables only: convert the file first with "
             "`thermocal ingest FILE --sensor S.yaml -o RECORDINGS/<unit>`") from None
-    ids = df["unit_id"].astype(str).unique()
-    recs = []
-    for name, g in df.groupby("recording", sort=False):
-        t = g["time_s"].to_numpy(float)
-        dt = np.diff(t)
-        med = float(np.median(dt)) if len(dt) else float("nan")
-        recs.append({"name": str(name), "n_samples": int(len(g)),
-                     "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
-                     "rate_hz": 1.0 / med if med > 0 else None,
-                     "dropped_frames": int(np.sum(np.round(dt / med) - 1)) if med > 0 else 0,
-                     "temp_min_c": float(g["temp_c"].min()) if "temp_c" in g else None,
-                     "temp_max_c": float(g["temp_c"].max()) if "temp_c" in g else None})
+    # one unit id in every row (read_recordings refuses more); one file: one recording
+    uid = df["unit_id"].iat[0] if len(df) else ""
+    recs = recording_stats(df, [Path(job["paths"][0]).name] if len(job["paths"]) == 1 else None)
     single = len(job["paths"]) == 1 and Path(job["paths"][0]).suffix.lower() in (".parquet",
                                                                                  ".pq")
     if single:   # already a valid Parquet samples table: read it in place, no copy
@@ -210,12 +201,45 @@ def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
     else:        # CSV or several recordings: one combined Parquet (column 'recording')
         write_samples(df, job["out"])
         samples = str(job["out"])
-    manifest = {"unit_id": str(ids[0]), "folder_unit": job["unit"], "run": job["unit"],
+    manifest = {"unit_id": str(uid), "folder_unit": job["unit"], "run": job["unit"],
                 "recorded_utc": job["recorded_utc"], "key": job["key"],
                 "inputs": job["inputs"], "samples": samples, "n_samples": int(len(df)),
                 "recordings": recs, "columns": list(df.columns)}
     write_json_atomic(job["manifest"], manifest)
     return manifest, df
+
+
+def recording_stats(df: pd.DataFrame, names: list[str] | None = None) -> list[dict]:
+    """Per recording (the ``recording`` column, in order of appearance): samples, duration,
+    rate, dropped frames, temperature range — from the time and temperature columns only
+    (no per-recording copy of the frame).  ``names``: the recordings when the caller
+    knows them (one name: every row is of that recording)."""
+    if not len(df):
+        return []
+    t_all = df["time_s"].to_numpy(float)
+    temp = df["temp_c"].to_numpy(float) if "temp_c" in df.columns else None
+    rec = df["recording"].to_numpy() if names is None or len(names) > 1 else None
+    names = unique_labels(rec) if rec is not None else names
+    recs = []
+    for name in names:
+        rows = None if len(names) == 1 else np.flatnonzero(rec == name)
+        t = t_all if rows is None else t_all[rows]
+        dt = np.diff(t)
+        med = float(np.median(dt)) if len(dt) else float("nan")
+        dropped = 0
+        if med > 0:
+            q = dt / med
+            np.round(q, out=q)
+            dropped = int(np.sum(q) - len(q))       # = sum(round(dt / med) - 1): integers
+        T = None if temp is None else (temp if rows is None else temp[rows])
+        recs.append({"name": str(name), "n_samples": int(len(t)),
+                     "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
+                     "rate_hz": 1.0 / med if med > 0 else None,
+                     "dropped_frames": dropped,
+                     # fmin/fmax skip NaN as pandas' min/max do (NaN only when all are)
+                     "temp_min_c": None if T is None else float(np.fmin.reduce(T)),
+                     "temp_max_c": None if T is None else float(np.fmax.reduce(T))})
+    return recs
 
 
 def _ingest_job(job: dict) -> dict:
@@ -342,27 +366,28 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None, static=None) -> 
     calibrate's one pass: what :func:`static_mask` would find), else it is detected."""
     cal = load_calibration(job["cal"])
     params = job["params"]
-    from thermocal.models.calibration import apply_calibration
-
     if df is None:
         df = read_unit_samples(job["samples"])
     metrics: dict[str, Any] = {"unit_id": cal.unit_id}
     st = static_mask(df, params) if static is None else static
-    applied = apply_calibration(cal, df)
-    metrics["self"] = residual_metrics(cal, df, st, applied)
-    curve = None
     compass = cal.mag is not None and cal.accel is not None
+    # the static rows only, calibrated a block at a time (no calibrated copy of the samples)
+    sp = static_pass(cal, df, st, compass=compass and not job["validation"])
+    metrics["self"] = residual_metrics(cal, sp)
+    curve = None
     if job["validation"]:
         vdf = read_recordings(job["validation"])
-        vst, vapplied = static_mask(vdf, params), apply_calibration(cal, vdf)
-        metrics["validation"] = residual_metrics(cal, vdf, vst, vapplied)
         truth = truth_beside(Path(job["validation"][0])) if len(job["validation"]) == 1 else None
+        vsp = static_pass(cal, vdf, static_mask(vdf, params), compass=compass, truth=truth)
+        vdf = None
+        metrics["validation"] = residual_metrics(cal, vsp)
         if compass:
-            curve, hm = heading_curve(cal, vdf, truth, vst, applied=vapplied)
+            curve, hm = heading_curve(cal, vsp)
             metrics["validation"].update(hm)
+        vsp = None
     elif compass:
-        curve, _ = heading_curve(cal, df, None, st, applied=applied)
-    applied = vdf = vapplied = None       # free the calibrated copies before the report data
+        curve, _ = heading_curve(cal, sp)
+    sp = None
     ok, reasons = acceptance(cal, metrics, params.get("acceptance") or {})
     metrics["pass"], metrics["reasons"] = ok, reasons
     if cal.mag is not None:

@@ -10,6 +10,7 @@ settings).  Pure computation on calibrations and samples tables; the stage in
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,21 +41,126 @@ def hold_means(static: np.ndarray, arr: np.ndarray, min_len: int = 5) -> np.ndar
     return np.array([(c[b] - c[a]) / (b - a) for a, b in segs])
 
 
-def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray, applied=None) -> dict:
+@dataclass
+class StaticPass:
+    """What validation takes from one pass over a recording's static rows, calibrated a
+    block at a time (a calibrated copy of the recording is never made).
+
+    ``summary``: :func:`~thermocal.models.calibration.apply_calibration`'s summary;
+    ``n_static``; ``means``: per calibrated sensor the mean of each static hold of at
+    least ``MIN_HOLD`` samples, (n_holds, 3); ``heading``: per heading point (a static
+    sample with |pitch| < ``MAX_PITCH_DEG``, not moving by the truth when there is one),
+    in row order, ``heading_deg``, ``dip_deg``, ``field_ut`` and, with a reference,
+    ``error_deg`` and ``raw_error_deg`` (None: no compass)."""
+    summary: dict
+    n_static: int
+    means: dict
+    heading: dict | None = None
+
+
+MIN_HOLD = 5            # samples: shorter static holds are not scored
+MAX_PITCH_DEG = 60.0    # heading points: steeper attitudes are left out
+
+
+def _hold_labels(static: np.ndarray, min_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each static row's hold (in row order): its number among the holds of at least
+    ``min_len`` rows, or that count for a shorter hold; and those holds' lengths."""
+    from thermocal.models.segmentation import run_edges
+
+    starts, stops = run_edges(static)
+    lengths = stops - starts
+    scored = lengths >= min_len
+    n = int(np.count_nonzero(scored))
+    label = np.full(len(lengths), n, np.int64)
+    label[scored] = np.arange(n)
+    return np.repeat(label, lengths), lengths[scored]
+
+
+def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=None,
+                min_len: int = MIN_HOLD) -> StaticPass:
+    """Calibrate the static rows of ``df`` block by block and keep what validation uses
+    (:class:`StaticPass`).  ``compass``: collect the heading points; ``truth``: the
+    simulator truth of ``df`` (its true heading the reference, its moving samples left
+    out of the heading points)."""
+    from thermocal.models.calibration import apply_calibration_rows, sensor_array
+    from thermocal.models.heading import pitch_deg, tilt_compensated_heading
+
+    st = np.asarray(static, bool)
+    rows = np.flatnonzero(st)
+    labels, lengths = _hold_labels(st, min_len)
+    nh = len(lengths)
+    summary, blocks = apply_calibration_rows(cal, df, rows)
+    have = list(summary["calibrated"])
+    sums = {s: np.zeros((nh + 1, 3)) for s in have}     # the last row: short holds
+    compass = compass and "accel" in have and "mag" in have
+    ref, still = _heading_reference(truth, len(df)) if compass else (None, None)
+    raw = (sensor_array(df, ACCEL), sensor_array(df, MAG)) if ref is not None else None
+    parts: dict = {}
+    pos = 0
+    for idx, values in blocks:
+        lab = labels[pos:pos + len(idx)]
+        pos += len(idx)
+        for s, v in values.items():          # hold sums (bincount adds row after row)
+            for k in range(3):
+                sums[s][:, k] += np.bincount(lab, weights=v[:, k], minlength=nh + 1)
+        if compass:
+            _heading_points(values["accel"], values["mag"], idx, still, ref, raw, parts,
+                            pitch_deg, tilt_compensated_heading)
+    means = {s: v[:nh] / lengths[:, None] for s, v in sums.items()}
+    heading = None
+    if compass:
+        keys = ["heading_deg", "dip_deg", "field_ut"] + (
+            ["error_deg", "raw_error_deg"] if ref is not None else [])
+        heading = {k: np.concatenate(parts[k]) if parts.get(k) else np.zeros(0) for k in keys}
+    return StaticPass(summary, int(len(rows)), means, heading)
+
+
+def _heading_points(A, B, idx, still, ref, raw, parts: dict, pitch_deg, heading) -> None:
+    """One block's heading points (calibrated accel ``A``, mag ``B`` of rows ``idx``)."""
+    keep = np.abs(pitch_deg(A)) < MAX_PITCH_DEG
+    if still is not None:
+        keep &= still[idx]
+    A, B, at = np.compress(keep, A, axis=0), np.compress(keep, B, axis=0), idx[keep]
+    nb = np.linalg.norm(B, axis=1)
+    c = np.sum(A * B, axis=1) / (np.linalg.norm(A, axis=1) * nb)
+    h = heading(A, B)
+    got = {"heading_deg": h, "dip_deg": np.degrees(np.arcsin(np.clip(-c, -1, 1))),
+           "field_ut": nb}
+    if ref is not None:
+        got["error_deg"] = (h - ref[at] + 180.0) % 360.0 - 180.0
+        raw_h = heading(np.take(raw[0], at, axis=0), np.take(raw[1], at, axis=0))
+        got["raw_error_deg"] = (raw_h - ref[at] + 180.0) % 360.0 - 180.0
+    for k, v in got.items():
+        parts.setdefault(k, []).append(v)
+
+
+def _heading_reference(truth: dict | None, n: int):
+    """(true heading (n,) deg, not-moving mask (n,)) from the simulator truth, or Nones."""
+    if truth is None:
+        return None, None
+    try:
+        from thermocal.models.heading import true_heading_from_rotation
+
+        from .truth import true_state
+
+        state = true_state(truth)
+        if len(state["die_c"]) == n:
+            return (np.asarray(true_heading_from_rotation(state["rot"].as_matrix()), float),
+                    ~np.asarray(state["moving"], bool))
+    except Exception as exc:  # noqa: BLE001 - truth optional
+        log.info("truth not usable: %s", exc)
+    return None, None
+
+
+def residual_metrics(cal, sp: StaticPass) -> dict:
     """Self-consistency after calibration, per static hold (hold means: noise averaged out).
 
     gyro: RMS of |hold-mean rate| (true rate 0), °/s; accel: RMS of |f| − g over
     hold means, mg; mag: spread of |B| over holds, % of the mean; dip: std of the
     angle between field and gravity over holds, °.  No reference needed.
     """
-    from thermocal.models.calibration import apply_calibration
-
-    out, summary = applied if applied is not None else apply_calibration(cal, df)
-    st = np.asarray(static, bool)
-    m: dict[str, Any] = {"n_static": int(st.sum())}
-    cols = SENSORS
-    have = summary["calibrated"]
-    means = {s: hold_means(st, out[cols[s]].to_numpy(float)) for s in have}
+    m: dict[str, Any] = {"n_static": sp.n_static}
+    have, means = sp.summary["calibrated"], sp.means
     if not means or len(next(iter(means.values()))) < 3:
         return m
     m["n_holds"] = int(len(next(iter(means.values()))))
@@ -76,60 +182,41 @@ def residual_metrics(cal, df: pd.DataFrame, static: np.ndarray, applied=None) ->
             dip = np.degrees(np.arcsin(np.clip(-c, -1, 1)))
             m["dip_deg"] = float(np.mean(dip))
             m["dip_std_deg"] = float(np.std(dip))
-    if summary.get("n_extrapolated"):
-        m["n_extrapolated"] = int(summary["n_extrapolated"])
+    if sp.summary.get("n_extrapolated"):
+        m["n_extrapolated"] = int(sp.summary["n_extrapolated"])
     return m
 
 
-def heading_curve(cal, vdf: pd.DataFrame, truth: dict | None, static, n_max: int = 400,
-                   applied=None):
-    """Per static sample (subsampled): heading, error vs truth, dip and field error."""
-    from thermocal.models.calibration import apply_calibration
-    from thermocal.models.heading import pitch_deg, tilt_compensated_heading
-
-    out, _ = applied if applied is not None else apply_calibration(cal, vdf)
-    A = out[ACCEL].to_numpy(float)
-    B = out[MAG].to_numpy(float)
-    st = np.asarray(static, bool) & (np.abs(pitch_deg(A)) < 60.0)
-    ref = None
-    if truth is not None:
-        try:
-            from thermocal.models.heading import true_heading_from_rotation
-
-            from .truth import true_state
-
-            state = true_state(truth)
-            if len(state["die_c"]) == len(vdf):
-                ref = np.asarray(true_heading_from_rotation(state["rot"].as_matrix()), float)
-                st &= ~state["moving"]
-        except Exception as exc:  # noqa: BLE001 - truth optional
-            log.info("truth not usable: %s", exc)
-    idx = np.flatnonzero(st)
-    if len(idx) == 0:
+def heading_curve(cal, sp: StaticPass, n_max: int = 400):
+    """Per heading point (subsampled to ``n_max`` evenly in heading order): heading, error
+    vs the reference (NaN without one), dip and field error; and the heading metrics."""
+    hd = sp.heading
+    if hd is None or len(hd["heading_deg"]) == 0:
         return None, {}
-    h = tilt_compensated_heading(A[idx], B[idx])
-    nb = np.linalg.norm(B[idx], axis=1)
-    c = np.sum(A[idx] * B[idx], axis=1) / (np.linalg.norm(A[idx], axis=1) * nb)
-    dip = np.degrees(np.arcsin(np.clip(-c, -1, 1)))
-    curve = pd.DataFrame({"heading_deg": h, "dip_error_deg": dip - np.mean(dip),
-                          "field_error_ut": nb - float(cal.mag.field_ut)})
+    h, dip = hd["heading_deg"], hd["dip_deg"]
+    order = _sorted_order(h)
+    pick = order if len(h) <= n_max else order[np.linspace(0, len(h) - 1, n_max).astype(int)]
+    curve = pd.DataFrame({"heading_deg": h[pick], "dip_error_deg": dip[pick] - np.mean(dip),
+                          "field_error_ut": hd["field_ut"][pick] - float(cal.mag.field_ut)})
     metrics = {}
-    if ref is not None:
-        err = (h - ref[idx] + 180.0) % 360.0 - 180.0
-        curve["heading_error_deg"] = err
+    if "error_deg" in hd:
+        err = hd["error_deg"]
+        curve["heading_error_deg"] = err[pick]
         metrics = {"heading_rms_deg": float(np.sqrt(np.mean(err ** 2))),
-                   "heading_max_deg": float(np.max(np.abs(err)))}
-        raw_h = tilt_compensated_heading(
-            vdf[ACCEL].to_numpy(float)[idx],
-            vdf[MAG].to_numpy(float)[idx])
-        raw_err = (raw_h - ref[idx] + 180.0) % 360.0 - 180.0
-        metrics["heading_rms_raw_deg"] = float(np.sqrt(np.mean(raw_err ** 2)))
+                   "heading_max_deg": float(np.max(np.abs(err))),
+                   "heading_rms_raw_deg": float(np.sqrt(np.mean(hd["raw_error_deg"] ** 2)))}
     else:
         curve["heading_error_deg"] = np.nan
-    curve = curve.sort_values("heading_deg")
-    if len(curve) > n_max:
-        curve = curve.iloc[np.linspace(0, len(curve) - 1, n_max).astype(int)]
     return curve, metrics
+
+
+def _sorted_order(x: np.ndarray) -> np.ndarray:
+    """The row order ``pd.DataFrame.sort_values`` gives a float column (quicksort, NaN last)."""
+    nan = np.isnan(x)
+    if not nan.any():
+        return x.argsort(kind="quicksort")
+    ok = np.flatnonzero(~nan)
+    return np.concatenate([ok[x[ok].argsort(kind="quicksort")], np.flatnonzero(nan)])
 
 
 def bias_curve(cal) -> pd.DataFrame:

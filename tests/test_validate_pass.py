@@ -39,3 +39,83 @@ def test_static_shots_are_not_handed_over(unit):
     assert cal.static["n_static"] == len(shots)       # every shot a static point
     assert "static" not in detected
     assert static_samples(shots, params.get("segmentation")).mask.sum() < len(shots)
+
+
+def test_calibrated_rows_equal_the_whole_frames_rows(unit):
+    """apply_calibration_rows gives each row the values apply_calibration gives it, in
+    blocks of any size (one-row blocks included)."""
+    from thermocal.models.calibration import apply_calibration, apply_calibration_rows
+    from thermocal.models.constants import SENSORS
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    whole, summary = apply_calibration(cal, df)
+    rows = np.flatnonzero(static_samples(df, params.get("segmentation")).mask)
+    for block in (2, 1000, 1 << 18):
+        s, blocks = apply_calibration_rows(cal, df, rows, block)
+        assert s == summary
+        got = list(blocks)
+        assert np.array_equal(np.concatenate([i for i, _ in got]), rows)
+        for sensor in summary["calibrated"]:
+            v = np.concatenate([b[sensor] for _, b in got])
+            assert np.array_equal(v, whole[SENSORS[sensor]].to_numpy()[rows]), (block, sensor)
+    (idx, one), = apply_calibration_rows(cal, df, rows[:1])[1]
+    assert np.array_equal(one["mag"], whole[SENSORS["mag"]].to_numpy()[rows[:1]])
+
+
+def test_hold_means_are_the_exact_means_of_the_calibrated_holds(unit):
+    """The residual metrics' hold means: each static hold of >= 5 samples, summed row by
+    row (not as differences of a running sum over the whole recording, whose rounding
+    grows with its length)."""
+    import math
+
+    from thermocal.models.calibration import apply_calibration
+    from thermocal.models.constants import SENSORS
+    from thermocal.models.segmentation import runs
+    from thermocal.pipeline.validation import static_pass
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    st = static_samples(df, params.get("segmentation")).mask
+    st[np.flatnonzero(st)[:3]] = False          # a short hold appears at the start
+    whole, _ = apply_calibration(cal, df)
+    sp = static_pass(cal, df, st)
+    holds = [(a, b) for a, b in runs(st) if b - a >= 5]
+    assert sp.n_static == int(st.sum()) and len(holds) >= 3
+    for sensor in ("gyro", "accel", "mag"):
+        v = whole[SENSORS[sensor]].to_numpy()
+        exact = np.array([[math.fsum(v[a:b, k]) / (b - a) for k in range(3)] for a, b in holds])
+        assert np.allclose(sp.means[sensor], exact, rtol=1e-14, atol=1e-15 * np.abs(exact).max())
+
+
+def test_validate_never_calibrates_more_rows_than_the_static_ones(unit, tmp_path, monkeypatch):
+    """Memory (issue 11 item 13): validate calibrates the static rows only, a block at a
+    time, and never builds a calibrated copy of the recording (counted, not timed)."""
+    import json
+
+    import thermocal.models.calibration as mc
+    from thermocal.pipeline import stages
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    (tmp_path / "cal.json").write_text(json.dumps(cal.to_dict()))
+    seen = []
+    real = mc._calibrated
+
+    def counting(c, sensor, raw, *a):
+        seen.append(len(raw))
+        return real(c, sensor, raw, *a)
+
+    monkeypatch.setattr(mc, "_calibrated", counting)
+    monkeypatch.setattr(mc, "ROW_BLOCK", 4096)
+    monkeypatch.setattr(mc, "apply_calibration",
+                        lambda *a, **k: pytest.fail("validate made a calibrated copy"))
+    st = static_samples(df, params.get("segmentation")).mask
+    job = {"cal": str(tmp_path / "cal.json"), "validation": [], "params": params,
+           "out": str(tmp_path / "m.json"), "bias_plot": str(tmp_path),
+           "heading_plot": str(tmp_path / "h.csv"), "report_data": None,
+           "report_mode": "none", "truth": {}, "unit": "V1", "key": "k"}
+    m = stages.validate_samples(job, df, st)["metrics"]
+    assert m["self"]["n_static"] == int(st.sum()) and m["self"]["n_holds"] >= 12
+    assert sum(seen) == 3 * int(st.sum())       # gyro, accel, mag: each static row once
+    assert max(seen) <= 4096 < len(df)
