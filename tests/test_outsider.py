@@ -412,3 +412,14 @@ def test_real_six_position_session_gets_a_fleet_report_with_its_verdict(real_dat
     after = store.read(exclude=("calibration_json",))
     pd.testing.assert_frame_equal(before, after)
     assert not after["pass"].iloc[0] and after["run_name"].iloc[0] == "session"
+
+
+def test_the_instruments_own_cfg_is_named_as_no_shot_file(real_data, tmp_path, capsys):
+    """SAP6/BB.cfg (the instrument's calibration, beside the BB.json shots) given to fit
+    said only "not a {mag, grav} shot file ('mag')"."""
+    cfg = real_data / "cave_survey_mag_grav" / "SAP6" / "BB.cfg"
+    rc, out, err = _cli(["fit", cfg, "-o", tmp_path / "c.json"], capsys)
+    line, = err.strip().splitlines()
+    assert rc == 2 and "BB.cfg" in line and "no top-level 'mag' list" in line
+    assert "units, calib" in line and "shot file" in line
+    assert not (tmp_path / "c.json").exists()

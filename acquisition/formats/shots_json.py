@@ -31,7 +31,11 @@ def read(path: Path):
         d = json.loads(Path(path).read_text(encoding="utf-8"))
         mag = np.asarray(d["mag"], float)
         acc = -np.asarray(d["grav"], float) if "grav" in d else np.asarray(d["accel"], float)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except KeyError as exc:       # e.g. the instrument's own calibration (.cfg): no shots
+        raise SampleError(f"{path}: not a {{mag, grav}} shot file: no top-level {exc} list "
+                          f"(its keys: {', '.join(map(str, list(d)[:8]))}); pass the run's "
+                          "shot file") from None
+    except (json.JSONDecodeError, TypeError, ValueError) as exc:
         raise SampleError(f"{path}: not a {{mag, grav}} shot file ({exc})") from None
     if mag.ndim != 2 or mag.shape[1] != 3 or acc.shape != mag.shape:
         raise SampleError(f"{path}: 'mag' and 'grav' must be lists of [x, y, z] of one length "
