@@ -497,15 +497,19 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
     if bin_c is None:
         bin_c = _default_bin_width(span, T, m, temperature["quantum_c"])
     chunks = _static_chunks(t, m, V) if t is not None else None     # shared by lag and hysteresis
-    Tm, lag_info = _lag_compensated(t, Tm, V, m, lag, temperature, t_ref_c=t_ref_c,
+    seen = {}             # heating/cooling codes of the temperature, while it is not filtered
+    Tl, lag_info = _lag_compensated(t, Tm, V, m, lag, temperature, t_ref_c=t_ref_c,
                                     bin_c=bin_c, order=max(orders), grid_s=lag_grid_s,
-                                    chunks=chunks)
+                                    chunks=chunks, seen=seen)
+    if Tl is not Tm:
+        seen.clear()
+    Tm = Tl
     b, w = _temperature_bins(Tm[m], Vm, bin_c, max(orders), what)
     fits, scores, nbk = _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks,
                                     t_min=float(np.min(Tm[m])), t_max=float(np.max(Tm[m])))
     chosen, sel = _select_order(scores, orders, selection, nbk, skipped, what)
     hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen),
-                             chunks=chunks) if t is not None else {}
+                             chunks=chunks, seen=seen) if t is not None else {}
     hyst["lag"] = lag_info
     bins = {"bin_c": bin_c, "t": b["t"].tolist(), "v": b["v"].tolist(),
             "count": b["count"].astype(int).tolist(), "weight": w.tolist()}
@@ -577,13 +581,14 @@ def _default_bin_width(span, T, m, quantum_c) -> float:
 
 
 def _lag_compensated(t, Tm, V, m, lag, temperature, *, t_ref_c, bin_c, order, grid_s,
-                     chunks):
-    """Step 5: the time constant that makes heating and cooling coincide, applied."""
+                     chunks, seen=None):
+    """Step 5: the time constant that makes heating and cooling coincide, applied
+    (``Tm`` itself when none is).  ``seen``: see :func:`estimate_lag`."""
     lag_info: dict[str, Any] = {"method": "off"}
     if t is not None and lag not in (None, 0, 0.0, "off"):
         if isinstance(lag, str):
             tau, lag_info = estimate_lag(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c,
-                                         order=order, grid_s=grid_s, chunks=chunks)
+                                         order=order, grid_s=grid_s, chunks=chunks, seen=seen)
         else:
             tau = float(lag)
             lag_info = {"method": "fixed", "tau_s": tau}
@@ -785,11 +790,12 @@ def _bin_means(Tc, Vc, bin_c, groups):
 
 
 def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0,
-                      chunks=None) -> dict:
+                      chunks=None, seen=None) -> dict:
     """Heating and cooling branches fitted separately; their difference over the overlap.
 
     Uses chunk medians of the static samples (spike-robust) averaged per
     temperature bin and branch (equal weight per bin).  Values in V's unit.
+    ``seen``: :func:`estimate_lag`'s codes and chunk temperatures of this ``T``, if any.
     """
     if t is None:
         return {}
@@ -797,8 +803,10 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     starts, L, Vc = _static_chunks(t, m, V, chunk_s) if chunks is None else chunks
     if len(starts) < 2 * (order + 3):
         return {"available": False, "reason": "too few static chunks"}
-    br = _branches(t, T)[starts + L // 2]
-    Tc = _chunk_temperature(t, T, starts, L)
+    seen = seen or {}
+    br = (seen["branches"] if "branches" in seen else _branches(t, T))[starts + L // 2]
+    Tc = seen["chunk_temp"].copy() if "chunk_temp" in seen else \
+        _chunk_temperature(t, T, starts, L)
     tb, vb, cnt, gb = _bin_means(Tc, Vc, bin_c, br)
     fits = {}
     for g, name in ((1, "heating"), (2, "cooling")):
@@ -827,18 +835,22 @@ DEFAULT_LAG_GRID = (-240, -180, -120, -90, -60, -45, -30, -20, -10, -5, 0,
 
 def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
                  min_gain: float = 0.1, chunk_s: float = 2.0,
-                 chunks=None) -> tuple[float, dict]:
+                 chunks=None, seen: dict | None = None) -> tuple[float, dict]:
     """Lag time constant (s) that makes heating and cooling branches coincide.
 
     For each candidate tau the temperature is lag-filtered and the samples are
     binned per branch (heating / cooling / steady); the score is the weighted
     RMS misfit of one polynomial through all branch bins.  tau is refined by
     a parabola through the best three; it is used only when it lowers the
-    score by more than ``min_gain`` (relative) against tau = 0.
+    score by more than ``min_gain`` (relative) against tau = 0.  ``seen`` (a dict):
+    filled with the heating/cooling codes of ``T`` and, with ``chunks``, the chunk
+    temperatures, for :func:`branch_difference` of the same ``T`` (computed once).
     """
     t = np.asarray(t, float)
     grid = np.array(DEFAULT_LAG_GRID if grid_s is None else grid_s, float)
     br = _branches(t, T)
+    if seen is not None:      # for branch_difference of the same T (no lag applied)
+        seen["branches"] = br
     if not ((br[m] == 1).any() and (br[m] == 2).any()):
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
@@ -848,6 +860,8 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
     bc = br[starts + L // 2]
     chunk_temp = _ChunkTemperature(t, T, starts, L)
+    if seen is not None and chunks is not None:   # the chunks branch_difference is given
+        seen["chunk_temp"] = chunk_temp(0.0)
 
     def score(tau):
         Te = chunk_temp(tau)

@@ -99,6 +99,8 @@ def single_threaded_blas() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     single_threaded_blas()
+    from .parallel import keep_freed_memory
+    keep_freed_memory()            # the fit's few-MB arrays reused, not page-faulted again
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

@@ -102,3 +102,18 @@ def test_the_comparison_can_fail():
     assert _differences(want, {"a": 1.0 + 1e-8, "b": [True, 2.0], "c": "x"})
     assert _differences(want, {"a": 1.0, "b": [False, 2.0], "c": "x"})
     assert _differences(want, {"a": 1.0, "b": [True, 2.0]})
+
+
+def test_reusing_freed_memory_changes_no_number(tmp_path, monkeypatch):
+    """The CLI and the pool's workers keep freed memory for reuse (glibc's mallopt,
+    pipeline.parallel.keep_freed_memory): the fit gives the same numbers with it; a
+    user's MALLOC_* variable is left to rule."""
+    from thermocal.pipeline.parallel import keep_freed_memory
+
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
+    assert keep_freed_memory() is False
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
+    if not os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc"):
+        pytest.skip("not glibc")
+    assert keep_freed_memory() is True
+    test_simulated_unit_fits_as_before("swing_seed0", tmp_path)
