@@ -85,41 +85,6 @@ def limit_blas_threads(n: int = 1) -> int:
     return done
 
 
-# glibc's malloc: blocks up to this size come from the heap (larger ones are mapped and
-# unmapped on every allocation), and up to this much free memory at the heap's top is kept
-MALLOC_MMAP_THRESHOLD = 6 << 20       # (n, 3) float arrays of up to 262,144 rows
-MALLOC_TRIM_THRESHOLD = 32 << 20
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # mallopt parameters (malloc.h)
-
-
-def keep_freed_memory() -> bool:
-    """Let the process reuse the memory it frees instead of handing it back at once.
-
-    A fit allocates and frees arrays of a few MB hundreds of times; glibc's default
-    (arrays above its adaptive threshold mapped, free memory above 2x that trimmed)
-    returned them to the system and took them back as fresh zeroed pages: 8,500 page
-    faults and 10-30 ms of system CPU per 150,000-sample unit (docs/performance.md).
-    Arrays above ``MALLOC_MMAP_THRESHOLD`` (a column of 1 M rows) are still mapped, so
-    large inputs keep their peak (1 M rows: 0.42 GB either way).  The user's
-    ``MALLOC_*_`` variables win.
-    Returns whether the setting was made (glibc only)."""
-    import ctypes
-
-    try:
-        glibc = os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
-    except (AttributeError, ValueError, OSError):
-        glibc = False
-    if not glibc or any(v in os.environ
-                        for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
-        return False
-    try:
-        libc = ctypes.CDLL(None)
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)
-                    and libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
-    except (OSError, AttributeError):
-        return False
-
-
 def _worker_init() -> None:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is handled by the parent
@@ -128,6 +93,7 @@ def _worker_init() -> None:
     one_blas_thread(keep_user=False)                 # one process per core: one thread each
     os.environ["THERMOCAL_PROGRESS"] = "off"        # the parent draws the units bar
     limit_blas_threads(1)
+    from .cli import keep_freed_memory
     keep_freed_memory()
 
 
