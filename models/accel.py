@@ -194,17 +194,23 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     if mask.sum() < 50:
         raise FitError(f"accel fit: only {int(mask.sum())} static samples; need at least 50 "
                        "(record static holds)")
+    short = n <= ROW_BLOCK         # the static rows' columns kept for |a| (long: made again)
+    cols = np.empty((3, int(np.count_nonzero(mask)))) if short else None
     for k, name in enumerate("xyz"):           # static values, one axis at a time
-        col = np.compress(mask, a[:, k])
+        col = np.compress(mask, a[:, k], out=cols[k] if short else None)
         if np.max(col) == np.min(col):
             raise FitError(f"accel fit: axis {name} is stuck at {col[0]:.6g} m/s² "
                            "(constant output); check the sensor")
     del col
-    norms, pos = np.empty(int(np.count_nonzero(mask))), 0     # |a| of the static rows,
-    for i, j in row_blocks(n):                                 # block by block
-        nb = row_norm(np.compress(mask[i:j], a[i:j], axis=0))
-        norms[pos:pos + len(nb)] = nb
-        pos += len(nb)
+    if short:          # |a| of the static rows: row_norm's sum, on contiguous columns
+        norms = np.sqrt(cols[0] * cols[0] + cols[1] * cols[1] + cols[2] * cols[2])
+        del cols
+    else:
+        norms, pos = np.empty(int(np.count_nonzero(mask))), 0     # |a| of the static rows,
+        for i, j in row_blocks(n):                                 # block by block
+            nb = row_norm(np.compress(mask[i:j], a[i:j], axis=0))
+            norms[pos:pos + len(nb)] = nb
+            pos += len(nb)
     med = _median(norms)
     del norms
     if med < 3.0:

@@ -1304,12 +1304,14 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
     """Pick the signed permutation P making (P u)·up most constant (48 candidates)."""
     un = u / np.linalg.norm(u, axis=1)[:, None]
     cands = signed_permutations() if detect else [np.eye(3)]
-    scores = []
-    for P in cands:
-        c = np.sum((un @ P.T) * up, axis=1)
-        mu = np.average(c, weights=w)
-        sd = math.sqrt(np.average((c - mu) ** 2, weights=w))
-        scores.append((sd, mu, P))
+    # every candidate at once: the same products and sums as one candidate at a time
+    # (np.average: the weighted sum over the points / the weights' sum)
+    Ps = np.stack(cands)
+    c = np.sum((un @ Ps.transpose(0, 2, 1)) * up, axis=2)          # (candidates, points)
+    wsum = np.asarray(w, float).sum()
+    mu = np.multiply(c, w).sum(axis=1) / wsum
+    sd = np.sqrt(np.multiply((c - mu[:, None]) ** 2, w).sum(axis=1) / wsum)
+    scores = [(float(a), float(b), P) for a, b, P in zip(sd, mu, cands)]
     scores.sort(key=lambda t: t[0])
     best_sd = scores[0][0]
     # P and −P give the same spread with opposite dip: resolve by hemisphere or handedness
@@ -1344,9 +1346,10 @@ def _clipped_axes(m: np.ndarray, min_frac: float = 0.03, min_count: int = 5) -> 
         m = m[np.all(np.isfinite(m), axis=1)]
     if len(m) < 10:
         return out
-    for j, ax in enumerate("xyz"):
-        x = m[:, j]                # column by column: numpy's axis-0 reductions of (n, 3)
-        hi, lo = float(np.max(x)), float(np.min(x))                # are ~8x slower
+    cols = np.ascontiguousarray(m.T)   # one copy: reductions of the (n, 3) columns (strided
+    for j, ax in enumerate("xyz"):     # or along axis 0) are several times slower
+        x = cols[j]
+        hi, lo = float(np.max(x)), float(np.min(x))
         for end, v in (("max", hi), ("min", lo)):
             k = int(np.count_nonzero(x == v))
             if k >= max(min_count, min_frac * len(m)) and hi > lo:

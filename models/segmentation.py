@@ -262,7 +262,7 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
         # per axis (the same line filters and sums as on the (n, 3) array, column by
         # column): moving variance E[x²] − E[x]², clipped at 0, summed over the axes
         keep = len(a) <= KEEP_MEANS_MAX   # longer: window means recomputed per axis later
-        m1 = np.empty(a.shape) if keep else None
+        m1 = [] if keep else None         # one contiguous window mean per axis
         total = None
         for j in range(a.shape[1]):
             x = a[:, j]
@@ -273,12 +273,12 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
             np.clip(vj, 0, None, out=vj)
             total = vj if total is None else np.add(total, vj, out=total)
             if keep:
-                m1[:, j] = mj
+                m1.append(mj)
             del mj
         stats["accel"] = total
         arrays["accel"] = a
         if keep:
-            means["accel"] = m1
+            means["accel"] = _Columns(a, m1.__getitem__)
         del m1, total
     if gyro is not None:
         g = np.asarray(gyro, float)
@@ -286,10 +286,9 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
             g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
         blk = max(w, int(round(1.0 / dt)))
         nbw = max(3, int(baseline_s / (blk * dt)))
-        if len(g) <= KEEP_MEANS_MAX:
-            gb = _block_running_median(g, blk, nbw)
-            np.subtract(g, gb, out=gb)             # g − baseline, in the baseline's buffer
-            arrays["gyro"] = gb
+        if len(g) <= KEEP_MEANS_MAX:   # g − baseline, one contiguous array per axis
+            cols = [_minus_baseline(g, j, blk, nbw) for j in range(g.shape[1])]
+            arrays["gyro"] = _Columns(g, cols.__getitem__)
         else:   # long: g − baseline made one axis at a time, whenever it is needed
             arrays["gyro"] = _Columns(g, lambda j, g=g: _minus_baseline(g, j, blk, nbw))
         total = None                               # moving mean of (g − baseline)², axis sum

@@ -529,9 +529,14 @@ def _checked_samples(temp_c, values, mask, axes, unit, min_samples, what):
     if m.sum() < min_samples:
         raise FitError(f"{what}: only {int(m.sum())} static samples with finite values; need at "
                        f"least {min_samples} (record longer static holds)")
-    Vm = np.compress(m, V, axis=0)             # the static rows once (faster than V[m])
-    stuck = [j for j in range(k) if np.max(Vm[:, j]) == np.min(Vm[:, j])]   # per column:
-    if stuck:                                  # numpy's axis-0 reductions of (n, 3) are slow
+    # the static rows once, each column contiguous (an (n, k) view of a (k, n) array: the
+    # per-column reductions here and the per-axis gathers of the binning are fast)
+    Vm = np.empty((k, int(np.count_nonzero(m))))
+    for j in range(k):
+        np.compress(m, V[:, j], out=Vm[j])
+    Vm = Vm.T
+    stuck = [j for j in range(k) if np.max(Vm[:, j]) == np.min(Vm[:, j])]
+    if stuck:
         j = stuck[0]
         raise FitError(f"{what}: axis {axes[j]} is stuck at {Vm[0, j]:.6g} {unit} (constant "
                        "output); check the sensor or its wiring")
