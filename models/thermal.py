@@ -285,19 +285,32 @@ def prepare_temperature(time_s, temp_c, quantum_c: float = 0.0, lag_tau_s: float
 
 
 # ----------------------------------------------------------------------------- binning
+def _stable_order(key: np.ndarray) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` of integer keys; keys spanning fewer than 2¹⁵
+    values are sorted as int16 (numpy's radix sort: the same order, ~5x faster)."""
+    if len(key):
+        lo = key.min()
+        if key.max() - lo < 2 ** 15:
+            return np.argsort((key - lo).astype(np.int16), kind="stable")
+    return np.argsort(key, kind="stable")
+
+
 def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
-                       groups: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                       groups: np.ndarray | None = None, *,
+                       mad: bool = True) -> dict[str, np.ndarray]:
     """Robust bins: median temperature and per-axis median value per bin (and group).
 
-    Returns t (nb,), v (nb, k), count (nb,), mad (nb, k) (scaled MAD of values),
-    group (nb,) (the group label, 0 when not grouped).
+    Returns t (nb,), v (nb, k), count (nb,), mad (nb, k) (scaled MAD of values; NaN
+    with ``mad=False``, which skips computing it), group (nb,) (the group label, 0 when
+    not grouped).
     """
+    want_mad = mad
     T = np.asarray(temp_c, float)
     V = np.asarray(values, float)
     key = np.floor(T / bin_c).astype(np.int64) * 4
     if groups is not None:
         key += np.asarray(groups, np.int64)
-    order = np.argsort(key, kind="stable")
+    order = _stable_order(key)
     ks = key[order]
     del key
     cut = np.flatnonzero(np.diff(ks)) + 1
@@ -310,12 +323,13 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     keep = (stops - starts) >= min_count
     a, b = starts[keep], stops[keep]
     med = np.empty((len(starts), k))
-    mad = np.empty((len(a), k))
+    mad = np.full((len(a), k), np.nan)
     for j in range(k):            # one axis at a time: buffers of n, not k × n (the same values)
         vs = np.take(V[:, j], order)               # this axis in bin order
         med[:, j] = segment_medians(vs, starts, stops)
-        np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
-        mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
+        if want_mad:
+            np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
+            mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
         del vs
     return {"t": segment_medians(T[order], a, b), "v": med[keep].reshape(-1, k),
             "count": (b - a).astype(float),

@@ -50,7 +50,7 @@ import numpy as np
 import pandas as pd
 
 from thermocal.acquisition.samples import write_json_atomic
-from thermocal.models import FitError, qc_passed
+from thermocal.models import FitError, qc_passed, unique_labels
 from thermocal.models.constants import AXES, GRAVITY, MG_PER_MS2, RAD2DEG
 from thermocal.models import heading as mheading
 from thermocal.models import magnetic as mmag
@@ -68,7 +68,7 @@ HEADING_METHODS = (("hard iron", "hard_iron"), ("9-parameter", "iterative9"),
                    ("12-parameter", "accel_dot"))
 FIT_NAMES = {1: "linear", 2: "parabolic", 3: "cubic"}
 MAX_POINTS = 1500        # samples drawn per scatter
-OBSERVED_CHUNK = 65_536  # rows per chunk of the observed-bias solve (memory, not results)
+OBSERVED_CHUNK = 65_536  # rows per chunk of the observed bias (memory, not results)
 SERIES_POINTS = 1200     # points per time series
 
 
@@ -84,12 +84,23 @@ def recording_labels(df: pd.DataFrame) -> np.ndarray:
         return df["recording"].astype(str).to_numpy()
     t = df["time_s"].to_numpy(float)
     k = np.concatenate([[0], np.cumsum(np.diff(t) <= 0)])
-    return np.array([f"recording {i + 1}" for i in k]) if k[-1] else np.full(len(t), "samples")
+    return np.array([f"recording {i + 1}" for i in k]) if k[-1] else \
+        np.full(len(t), "samples", dtype=object)
 
 
-def stitched_time(df: pd.DataFrame) -> np.ndarray:
-    """Time axis running on across concatenated recordings (as the fit sees it)."""
-    return stitch_time(df["time_s"].to_numpy(float), recording_labels(df))
+def stitched_time(df: pd.DataFrame, labels: np.ndarray | None = None) -> np.ndarray:
+    """Time axis running on across concatenated recordings (as the fit sees it);
+    ``labels``: :func:`recording_labels` of ``df`` when the caller has them."""
+    return stitch_time(df["time_s"].to_numpy(float),
+                       recording_labels(df) if labels is None else labels)
+
+
+def _on_rows(n: int, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(n, k) array holding ``values`` at ``rows`` and NaN elsewhere (the per-sample
+    figures of the report use the static samples only: nothing else is computed)."""
+    out = np.full((n, values.shape[1]), np.nan)
+    out[rows] = values
+    return out
 
 
 def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -99,17 +110,24 @@ def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- thermal
-def _binned(T, V, mask, br, bin_c, factor) -> dict:
-    b = mthermal.bin_by_temperature(T[mask], V[mask], bin_c, groups=br[mask])
-    out = {}
+def _binned(T, Vs, mask, br, bin_c, factor) -> list[dict]:
+    """Binned medians per branch of each (n, k) array of ``Vs`` (one binning: the same bins
+    and the same medians as one array at a time)."""
+    V = np.concatenate([np.compress(mask, v, axis=0) for v in Vs], axis=1)
+    b = mthermal.bin_by_temperature(T[mask], V, bin_c, groups=br[mask], mad=False)
+    outs: list[dict] = [{} for _ in Vs]
     for g, name in ((1, "heating"), (2, "cooling"), (0, "steady")):
         sel = b["group"] == g
         if sel.any():
             order = np.argsort(b["t"][sel])
-            out[name] = {"temp_c": _r(b["t"][sel][order]),
-                         "value": [_r(factor * b["v"][sel][order][:, k])
-                                   for k in range(V.shape[1])]}
-    return out
+            temp = _r(b["t"][sel][order])
+            vals = b["v"][sel][order]
+            j = 0
+            for out, v in zip(outs, Vs):
+                out[name] = {"temp_c": temp, "value": [_r(factor * vals[:, j + k])
+                                                       for k in range(v.shape[1])]}
+                j += v.shape[1]
+    return outs
 
 
 def _per_axis(binned: dict, k: int) -> dict:
@@ -124,46 +142,34 @@ def _default_bin(T: np.ndarray) -> float:
     return float(np.clip(np.ptp(T) / 60.0, 0.25, 2.0))
 
 
-def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: float) -> np.ndarray:
+def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: float,
+                   bias: np.ndarray) -> np.ndarray:
     """Per-sample bias seen through a magnitude-constrained correction.
 
-    ``model.correct(x, T)`` is affine in x at fixed T: correct(x) = L (x − b).
-    The observed bias is the raw reading minus L⁻¹ of the corrected reading
-    scaled to the known magnitude (gravity, or the field): b_obs = x − L⁻¹ f̂.
+    ``model.correct(x, T)`` is affine in x at fixed T: f = correct(x) = L (x − b), b =
+    ``bias`` the model's bias at each sample's T.  The observed bias is the raw reading
+    minus L⁻¹ of the corrected reading scaled to the known magnitude (gravity, or the
+    field): b_obs = x − L⁻¹ (|·| f / |f|) = b + (1 − |·| / |f|) (x − b), without L.
     It equals the model bias plus the magnitude misfit along the sensed
     direction (the only component a magnitude constraint can see).
     """
     out = np.empty((len(raw), 3))
-    for a in range(0, len(raw), OBSERVED_CHUNK):   # (n, 3, 3) per chunk, not per recording
-        b = min(len(raw), a + OBSERVED_CHUNK)
-        out[a:b] = _observed_bias_rows(model, raw[a:b], None if T is None else T[a:b],
-                                       magnitude)
+    for a in range(0, len(raw), OBSERVED_CHUNK):       # a few (chunk, 3) temporaries
+        s = slice(a, min(len(raw), a + OBSERVED_CHUNK))
+        f = model.correct(raw[s], None if T is None else T[s])
+        scale = 1.0 - magnitude / np.linalg.norm(f, axis=1, keepdims=True)
+        out[s] = bias[s] + scale * (raw[s] - bias[s])
     return out
-
-
-def _observed_bias_rows(model, raw: np.ndarray, T: np.ndarray | None,
-                        magnitude: float) -> np.ndarray:
-    n = len(raw)
-    zero = model.correct(np.zeros((n, 3)), T)
-    L = np.empty((n, 3, 3))
-    for i in range(3):
-        e = np.zeros((n, 3))
-        e[:, i] = 1.0
-        L[:, :, i] = model.correct(e, T) - zero
-    f = model.correct(raw, T)
-    fhat = magnitude * f / np.linalg.norm(f, axis=1, keepdims=True)
-    return raw - np.linalg.solve(L, fhat[:, :, None])[:, :, 0]
 
 
 def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, model_curve,
                      residual_V, stats: dict, hyst: dict, bin_c: float, note: str,
-                     chosen_label: str | None = None) -> dict:
+                     chosen_label: str | None = None, br=None) -> dict:
     factor, unit = DISPLAY[sensor]
-    br = _branches(t, T)
+    br = _branches(t, T) if br is None else br
     lo, hi = float(np.min(T[mask])), float(np.max(T[mask]))
     grid = np.linspace(lo, hi, 80)
-    binned = _binned(T, V, mask, br, bin_c, factor)
-    res_b = _binned(T, residual_V, mask, br, bin_c, factor)
+    binned, res_b = _binned(T, (V, residual_V), mask, br, bin_c, factor)
     per_axis = {}
     for k, a in enumerate(AXES):
         f = {name: _curve(m, grid, k, factor) for name, m in fits.items()}
@@ -190,7 +196,7 @@ def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, mod
 
 
 def _residual_stats(R: np.ndarray, T: np.ndarray, mask: np.ndarray, bin_c: float) -> dict:
-    b = mthermal.bin_by_temperature(T[mask], R[mask], bin_c)
+    b = mthermal.bin_by_temperature(T[mask], R[mask], bin_c, mad=False)
     return {"residual_rms": np.sqrt(np.mean(b["v"] ** 2, axis=0)).tolist(),
             "residual_max": np.max(np.abs(b["v"]), axis=0).tolist()}
 
@@ -202,9 +208,11 @@ def _hysteresis(t, T, V, mask, t_ref, bin_c, order=2) -> dict:
     return h
 
 
-def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
+def gyro_section(cal: Calibration, t, T, gyro, mask, br=None) -> dict:
+    """``br``: the branches of T (:func:`_branches`) when the caller has them."""
     g = cal.gyro
     Te = g.effective_temperature(t, T) if any(g.temperature.values()) else T
+    br = br if Te is T else None
     bin_c = float(g.bins.get("bin_c") or _default_bin(Te[mask]))
     fits = {FIT_NAMES.get(o, f"order {o}"): m for o, m in sorted(g.fits.items())}
     st = g.model.stats
@@ -216,7 +224,8 @@ def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
     else:
         hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order)) \
             if not hyst.get("reason") else hyst
-    resid = gyro - g.model.evaluate(Te)
+    rows = np.flatnonzero(mask)
+    resid = _on_rows(len(Te), rows, np.take(gyro, rows, axis=0) - g.model.evaluate(Te[rows]))
     lag = g.temperature.get("lag_tau_s") or 0.0
     note = (f"Static samples binned by {bin_c:.2g} °C (median per bin). Fits from the "
             f"calibration file; order {g.model.order} chosen by "
@@ -225,18 +234,22 @@ def gyro_section(cal: Calibration, t, T, gyro, mask) -> dict:
     return _thermal_section("gyro", t, Te, gyro, mask, fits=fits,
                             chosen=FIT_NAMES.get(g.model.order, f"order {g.model.order}"),
                             model_curve=None, residual_V=resid, stats=stats, hyst=hyst,
-                            bin_c=bin_c, note=note)
+                            bin_c=bin_c, note=note, br=br)
 
 
 def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, magnitude,
-                              bias_fn, label: str, short: str) -> dict:
-    obs = _observed_bias(cal_model, raw, T, magnitude)
-    bin_c = _default_bin(T[mask])
+                              bias_fn, label: str, short: str, br=None) -> dict:
+    rows = np.flatnonzero(mask)          # everything below uses the static samples only
+    Ts = T[rows]
+    bias_s = bias_fn(Ts)
+    obs_s = _observed_bias(cal_model, np.take(raw, rows, axis=0), Ts, magnitude, bias_s)
+    obs = _on_rows(len(T), rows, obs_s)
+    bin_c = _default_bin(Ts)
     unit_si = "m/s^2" if sensor == "accel" else "uT"
-    fit = mthermal.fit_bias_vs_temperature(T, obs, mask, t_ref_c=t_ref, unit=unit_si,
+    fit = mthermal.fit_bias_vs_temperature(Ts, obs_s, None, t_ref_c=t_ref, unit=unit_si,
                                            orders=(1, 2), lag=None, bin_c=bin_c)
     fits = {FIT_NAMES[o]: m for o, m in sorted(fit.fits.items())}
-    resid = obs - bias_fn(T)
+    resid = _on_rows(len(T), rows, obs_s - bias_s)
     rs = _residual_stats(resid, T, mask, bin_c)
     eps = 0.5
     tempco = ((bias_fn(np.array([t_ref + eps])) - bias_fn(np.array([t_ref - eps])))[0]
@@ -250,7 +263,7 @@ def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, ma
             f"{label}.")
     return _thermal_section(sensor, t, T, obs, mask, fits=fits, chosen="model",
                             model_curve=bias_fn, residual_V=resid, stats=stats, hyst=hyst,
-                            bin_c=bin_c, note=note, chosen_label=short)
+                            bin_c=bin_c, note=note, chosen_label=short, br=br)
 
 
 # ----------------------------------------------------------------------------- magnetic
@@ -345,7 +358,7 @@ def _truth_rotations(df: pd.DataFrame, truth: dict | None):
     recs = df["recording"].to_numpy() if "recording" in df.columns else None
     if recs is None and isinstance(truth, dict) and "errors" not in truth and len(truth) == 1:
         recs = np.full(len(df), next(iter(truth)))       # one recording, one truth
-    names = list(pd.unique(recs)) if recs is not None else [None]
+    names = list(unique_labels(recs)) if recs is not None else [None]
     R = np.full((len(df), 3, 3), np.nan)
     for name in names:
         tr = truth.get(name) if isinstance(truth, dict) and "errors" not in truth else truth
@@ -551,12 +564,13 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
 
 
 # ----------------------------------------------------------------------------- acquisition
-def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | None) -> dict:
-    recs = recording_labels(df)
+def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | None,
+                        labels: np.ndarray | None = None) -> dict:
+    recs = recording_labels(df) if labels is None else labels
     per, dropped_total, gaps_total, largest = [], 0, 0, 0.0
     starts = []
     rate_t, rate_v = [], []
-    for name in pd.unique(recs):
+    for name in unique_labels(recs):
         sel = recs == name
         t = df["time_s"].to_numpy(float)[sel]
         starts.append(float(t_st[sel][0]))
@@ -595,7 +609,7 @@ def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | N
         series["temp_c"] = _r(T[sub], 5)
         # smoothed rate of change per recording, °C/min
         rate = np.zeros(len(T))
-        for name in pd.unique(recs):
+        for name in unique_labels(recs):
             sel = recs == name
             tt, TT = t_st[sel], T[sel]
             if len(tt) > 3:
@@ -690,7 +704,8 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
     if cal.unit_id not in ids:
         raise ValueError(f"samples are of unit {', '.join(ids[:3])} but the calibration is of "
                          f"{cal.unit_id}; pass the recordings the calibration was fitted on")
-    t = stitched_time(samples)
+    labels = recording_labels(samples)           # once: the time axis, names and acquisition
+    t = stitched_time(samples, labels)
     gyro, accel, mag = (_arr(samples, s) for s in ("gyro", "accel", "mag"))
     T = samples["temp_c"].to_numpy(float) if "temp_c" in samples.columns else None
     mask = None
@@ -699,7 +714,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
             static_samples(samples, params.get("segmentation")).mask
     models, checks = _models_and_checks(cal)
     prov = cal.provenance or {}
-    recs = [str(r) for r in pd.unique(recording_labels(samples))]
+    recs = [str(r) for r in unique_labels(labels)]
     data: dict[str, Any] = {
         "format": UNIT_FORMAT, "version": 1, "unit_id": cal.unit_id,
         "created_utc": _now(), "software_version": software_version(),
@@ -718,15 +733,16 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
         notes.append(f"only {0 if mask is None else int(mask.sum())} static samples: too few to "
                      "show bias versus temperature")
     else:
+        br = _branches(t, T)                      # heating/cooling of T: one split for all
         if cal.gyro is not None and gyro is not None:
-            data["thermal"]["gyro"] = gyro_section(cal, t, T, gyro, mask)
+            data["thermal"]["gyro"] = gyro_section(cal, t, T, gyro, mask, br)
         if cal.accel is not None and accel is not None:
             a = cal.accel
             try:
                 data["thermal"]["accel"] = _magnitude_sensor_section(
                     "accel", a, t, T, accel, mask, cal.t_ref_c, float(a.gravity), a.bias,
                     f"bias(T) ({a.method}, fitted jointly with scale and cross-axis)",
-                    f"bias(T) order {len(a.bias_coeffs[0]) - 1}, joint fit")
+                    f"bias(T) order {len(a.bias_coeffs[0]) - 1}, joint fit", br)
             except FitError as exc:
                 notes.append(f"accelerometer bias versus temperature not shown: {exc}")
         if cal.mag is not None and mag is not None:
@@ -735,7 +751,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
                 data["thermal"]["mag"] = _magnitude_sensor_section(
                     "mag", mc, t, T, mag, mask, cal.t_ref_c, float(mc.field_ut),
                     lambda TT: mc.offsets(TT), "hard-iron offsets(T)",
-                    f"offsets(T) order {len(mc.offset_poly[0]) - 1}")
+                    f"offsets(T) order {len(mc.offset_poly[0]) - 1}", br)
             except FitError as exc:
                 notes.append(f"magnetometer offsets versus temperature not shown: {exc}")
     if cal.mag is not None and mag is not None:
@@ -744,7 +760,7 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
         data["magnetic"] = magnetic_section(cal, samples, t, T, mag, acc_body,
                                             mask if mask is not None else np.ones(len(mag), bool),
                                             params, truth)
-    data["acquisition"] = acquisition_section(samples, t, mask)
+    data["acquisition"] = acquisition_section(samples, t, mask, labels)
     return _clean(data)
 
 

@@ -270,6 +270,28 @@ def test_unit_report_data_holds_what_the_report_shows(unit):
     assert len(a["series"]["temp_c"]) == len(a["series"]["time_s"])
 
 
+def test_observed_bias_is_the_reading_minus_the_inverse_of_the_scaled_correction(unit):
+    """b_obs = b + (1 − |·|/|f|)(x − b) is x − L⁻¹ f̂ with L built from the model's own
+    correct() (its columns: correct(e_i) − correct(0)), solved sample by sample."""
+    from thermocal.pipeline.unit_diagnostics import _observed_bias
+
+    cal, df = unit["cal"], unit["df"]
+    T = df["temp_c"].to_numpy(float)[:4000]
+    for model, cols, size, bias in (
+            (cal.accel, ["accel_x", "accel_y", "accel_z"], float(cal.accel.gravity),
+             cal.accel.bias),
+            (cal.mag, ["mag_x", "mag_y", "mag_z"], float(cal.mag.field_ut), cal.mag.offsets)):
+        x = df[cols].to_numpy(float)[:4000]
+        zero = model.correct(np.zeros_like(x), T)
+        L = np.stack([model.correct(np.eye(3)[[i] * len(x)], T) - zero for i in range(3)],
+                     axis=2)
+        f = model.correct(x, T)
+        fhat = size * f / np.linalg.norm(f, axis=1, keepdims=True)
+        ref = x - np.linalg.solve(L, fhat[:, :, None])[:, :, 0]
+        np.testing.assert_allclose(_observed_bias(model, x, T, size, bias(T)), ref,
+                                   rtol=0, atol=1e-9 * size)
+
+
 @pytest.fixture(scope="module")
 def unit_cli(unit):
     """The unit's recording, truth and calibration as files, and its report made by the CLI."""
