@@ -595,8 +595,12 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
             else:   # det[u, a, u×a] = |u×a|²
                 rc = nw ** 2 - cst
                 gc = 2 * np.cross(a, wv)
-        if spec.unit_constraint:      # chain rule through û = u/|u|
-            gc = (gc - uh * np.einsum("ij,ij->i", uh, gc)[:, None]) / nu[:, None]
+        if spec.unit_constraint:      # chain rule through û = u/|u|, column by column
+            e = np.einsum("ij,ij->i", uh, gc)
+            out = np.empty_like(uh)
+            for j in range(3):
+                np.divide(gc[:, j] - uh[:, j] * e, nu, out=out[:, j])
+            gc = out
         r_list.append(rc * sw * spec.weight_c)
         g_list.append(gc)
     r = np.concatenate(r_list) if len(r_list) > 1 else r_list[0]
@@ -617,11 +621,14 @@ def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
             Jb[:, 3] = G[:, 0] * v[:, 1] + G[:, 1] * v[:, 0]
             Jb[:, 4] = G[:, 0] * v[:, 2] + G[:, 2] * v[:, 0]
             Jb[:, 5] = G[:, 1] * v[:, 2] + G[:, 2] * v[:, 1]
-        else:
-            Jb[:, 0:9] = (G[:, :, None] * v[:, None, :]).reshape(n, 9)
+        else:            # ∂/∂A_ab = G_a v_b, one column at a time (J's columns are contiguous)
+            for a_ in range(3):
+                for b_ in range(3):
+                    np.multiply(G[:, a_], v[:, b_], out=Jb[:, 3 * a_ + b_])
         Atg = -(G @ A)                                  # −q w (Aᵀ g) per row
         for k in range(no):
-            Jb[:, km + 3 * k:km + 3 * k + 3] = Atg * powers[:, k:k + 1]
+            for c_ in range(3):
+                np.multiply(Atg[:, c_], powers[:, k], out=Jb[:, km + 3 * k + c_])
         i = km + 3 * no
         if spec.sens:
             Jb[:, i] = -dT * np.einsum("ij,ij->i", G, u)
