@@ -479,15 +479,22 @@ def quasi_static_mask(time_s, accel, gyro=None, *, gravity: float | None = None,
     a = np.asarray(accel, float)
     t = np.asarray(time_s, float)
     n = len(a)
-    nrm = np.linalg.norm(a, axis=1)
+    nrm = row_norm(a)                 # np.linalg.norm(a, axis=1), the same sums
     ok = np.isfinite(nrm) & (nrm > 0)
-    g = float(np.median(nrm[ok])) if gravity is None and ok.any() else float(gravity or GRAVITY)
+    g = _median(np.compress(ok, nrm)) if gravity is None and ok.any() else \
+        float(gravity or GRAVITY)           # (models.median: np.median's value, faster)
     keep = ok & (np.abs(nrm - g) <= norm_tol_frac * g)
-    u = np.where(ok[:, None], a / np.where(ok, nrm, 1.0)[:, None], np.nan)
+    # unit vectors and the neighbours' cosines column by column (numpy's loops over rows
+    # of 3 are slow): the same divisions, products and sums in the same order
+    den = np.where(ok, nrm, 1.0)
+    u = [np.where(ok, a[:, j] / den, np.nan) for j in range(3)]
     turn = np.full(n, np.inf)
     if n > 1:
         dt = np.maximum(np.diff(t), 1e-9)
-        ang = np.arccos(np.clip(np.sum(u[1:] * u[:-1], axis=1), -1, 1)) / dt
+        cos = u[0][1:] * u[0][:-1]
+        cos += u[1][1:] * u[1][:-1]
+        cos += u[2][1:] * u[2][:-1]
+        ang = np.arccos(np.clip(cos, -1, 1)) / dt
         ang = np.where(np.isfinite(ang), ang, np.inf)
         turn[:-1] = ang
         turn[1:] = np.minimum(turn[1:], ang) if n > 2 else ang
@@ -495,7 +502,7 @@ def quasi_static_mask(time_s, accel, gyro=None, *, gravity: float | None = None,
     keep &= turn <= max_turn_rad_s
     crit = {"gravity": g, "norm_tol_frac": norm_tol_frac, "max_turn_rad_s": max_turn_rad_s}
     if gyro is not None:
-        w = np.linalg.norm(np.asarray(gyro, float), axis=1)
+        w = row_norm(np.asarray(gyro, float))
         keep &= np.isfinite(w) & (w <= max_gyro_rad_s)
         crit["max_gyro_rad_s"] = max_gyro_rad_s
     return {"mask": keep, "n_kept": int(keep.sum()), "n_samples": int(n), "criteria": crit}
@@ -504,10 +511,17 @@ def quasi_static_mask(time_s, accel, gyro=None, *, gravity: float | None = None,
 def gravity_spread_deg(accel) -> float:
     """Largest angle (°) of the accelerometer directions from their mean direction."""
     a = np.asarray(accel, float)
-    a = a[np.all(np.isfinite(a), axis=1)]
+    ok = finite_rows(a)
+    if not ok.all():
+        a = np.compress(ok, a, axis=0)
     if not len(a):
         return 0.0
-    u = a / np.maximum(np.linalg.norm(a, axis=1), 1e-300)[:, None]
+    # unit vectors column by column (the same divisions; numpy's broadcast over rows of 3
+    # is slow), into an (n, 3) array as before for the mean and the product below
+    den = np.maximum(row_norm(a), 1e-300)     # row_norm: np.linalg.norm's sums
+    u = np.empty((len(a), 3))
+    for j in range(3):
+        np.divide(a[:, j], den, out=u[:, j])
     mean = u.mean(axis=0)
     mean = mean / max(float(np.linalg.norm(mean)), 1e-12)
     return float(np.degrees(np.arccos(np.clip(u @ mean, -1, 1))).max())

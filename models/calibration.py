@@ -258,7 +258,8 @@ def _holds_and_quasi_static(time_s, gyro, accel, sensor: dict, p: dict,
         and not sensor.get("shots")
     qs = quasi_static_mask(time_s, accel, gyro) if few_holds else None
     if qs is not None and (qs["n_kept"] < MIN_ACCEL_STATIC
-                           or gravity_spread_deg(accel[qs["mask"]]) < HAND_MIN_SPREAD_DEG):
+                           or gravity_spread_deg(np.compress(qs["mask"], accel, axis=0))
+                           < HAND_MIN_SPREAD_DEG):
         qs = None                     # not turned about: a still unit, or too short
     return static, qs
 
