@@ -516,13 +516,14 @@ def _export_job(job: dict) -> dict:
                     run=job["run"], allow_fail=job["allow_fail"], sources=False)
     return {"key": job["key"], "summary": s}
 
-def run_info(lay: Layout, run: str) -> dict:
-    """One run of a unit: its name, unit id, times, pass/fail (validate stage, else fit QC)."""
+def run_info(lay: Layout, run: str, doc: dict | None = None) -> dict:
+    """One run of a unit: its name, unit id, times, pass/fail (validate stage, else fit QC).
+    ``doc``: its calibration file's contents when the caller has read them."""
     from .fleet import run_id_of
 
     path = lay.cal / f"{run}.json"
     try:
-        cal = json.loads(path.read_text(encoding="utf-8"))
+        cal = json.loads(path.read_text(encoding="utf-8")) if doc is None else doc
         uid = str(cal["unit_id"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: unreadable calibration ({type(exc).__name__}: {exc}); "
@@ -549,8 +550,10 @@ def run_info(lay: Layout, run: str) -> dict:
             "fitted_utc": prov.get("created_utc") or "", "pass": ok, "reasons": reasons,
             "cal": str(path)}
 
-def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], dict]:
-    """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations.
+def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None
+                 ) -> tuple[dict[str, list[dict]], dict]:
+    """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations;
+    ``docs``: {run: calibration file contents} already read.
 
     Oldest by recording time, then by run name: never by fitting time (runs are fitted in
     parallel, in any order)."""
@@ -558,7 +561,7 @@ def runs_by_unit(lay: Layout, runs: list[str]) -> tuple[dict[str, list[dict]], d
     bad = {}
     for run in runs:
         try:
-            info = run_info(lay, run)
+            info = run_info(lay, run, (docs or {}).get(run))
         except ValueError as exc:
             bad[run] = str(exc)
             continue
@@ -769,9 +772,9 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
     store = FleetStore(Path(fp.get("store") or lay.fleet), setting(params, "fleet", "partition"))
     cals = sorted(p for p in lay.cal.glob("*.json") if not p.name.startswith(".")) \
         if lay.cal.exists() else []
-    rows = []
+    rows, docs = [], {}
     for p in cals:
-        cal = json.loads(p.read_text())
+        cal = docs[p.stem] = json.loads(p.read_text())
         vp = lay.validate / p.name
         metrics = json.loads(vp.read_text()) if vp.exists() else None
         flat = None
@@ -800,14 +803,15 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
     summary["rows_added"] = added
     summary["rows_updated"] = store.last_replaced
     write_json_atomic(lay.out / "fleet_summary.json", _json_safe(summary))
-    _fleet_report(lay, params, cals)
+    _fleet_report(lay, params, cals, docs)
     print(f"fleet: {added} new row(s), {store.last_replaced} updated in {store.root} "
           f"({n} rows in {lay.out / 'fleet.csv'}); "
           f"{summary['n_pass']}/{summary['n_units']} units pass")
     return {"computed": [], "skipped": [], "failed": failed, "summary": summary}
 
-def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
-    """out/fleet_report.html (thermocal.reports.fleet_report); a short placeholder when disabled."""
+def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None = None) -> None:
+    """out/fleet_report.html (thermocal.reports.fleet_report); a short placeholder when disabled.
+    ``docs``: {run: calibration file contents} the fleet stage has read (not read again)."""
     from thermocal.acquisition.samples import write_text_atomic
 
     path = lay.out / "fleet_report.html"
@@ -827,11 +831,14 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path]) -> None:
         return placeholder("Fleet report renderer not installed.")
     from thermocal.models.calibration import Calibration
 
-    units, _ = runs_by_unit(lay, [p.stem for p in cals])   # unreadable ones: said by export
+    docs = docs or {}
+    units, _ = runs_by_unit(lay, [p.stem for p in cals], docs)   # unreadable: said by export
     judged = [chosen_run(runs) or runs[-1] for runs in units.values()]
     items = []
     for r in judged:
-        cal = Calibration.from_dict(json.loads(Path(r["cal"]).read_text()))
+        doc = docs.get(r["name"])
+        cal = Calibration.from_dict(doc if doc is not None else
+                                    json.loads(Path(r["cal"]).read_text()))
         # the run's verdict (the validate stage's acceptance, as the summary and exports),
         # not the fit's own QC alone
         cal.qc = {**(cal.qc or {}), QC_PASS: r["pass"], "reasons": list(r["reasons"])}
