@@ -32,11 +32,14 @@ SYSTEMATIC = {"gyro_slope_dps_c": [0.004, 0.012], "gyro_curv_dps_c2": [1e-4, 3e-
 
 
 def _fit_unit(df: pd.DataFrame, t_ref_c: float):
+    if "temp_c" not in df.columns:
+        raise FitError("study: samples have no temp_c column; the study needs swept units")
+    if not all(c in df for c in SENSORS["gyro"]):     # e.g. accelerometer + compass shots
+        raise FitError("study: samples have no gyro columns (gyro_x/y/z); the study "
+                       "compares gyro bias calibrations")
     t = df["time_s"].to_numpy(float)
     g = df[SENSORS["gyro"]].to_numpy(float)
     a = df[SENSORS["accel"]].to_numpy(float) if all(c in df for c in SENSORS["accel"]) else None
-    if "temp_c" not in df.columns:
-        raise FitError("study: samples have no temp_c column; the study needs swept units")
     seg = detect_static(t, g, a)
     return fit_bias_vs_temperature(df["temp_c"].to_numpy(float), g, mask=seg.mask, time_s=t,
                                    t_ref_c=t_ref_c, unit="rad/s")

@@ -423,3 +423,22 @@ def test_the_instruments_own_cfg_is_named_as_no_shot_file(real_data, tmp_path, c
     assert rc == 2 and "BB.cfg" in line and "no top-level 'mag' list" in line
     assert "units, calib" in line and "shot file" in line
     assert not (tmp_path / "c.json").exists()
+
+
+def test_study_of_recordings_without_gyro_is_a_clean_error(real_data, sweep, tmp_path, capsys,
+                                                           caplog):
+    """`study --samples` of the real SAP6 shots (accel + mag, no temperature) or of a swept
+    accel + mag recording was an internal KeyError (exit 3) naming pandas' index."""
+    from thermocal.acquisition.samples import write_samples
+
+    bb = real_data / "cave_survey_mag_grav" / "SAP6" / "BB.json"
+    assert _cli(["ingest", bb, "-o", tmp_path / "raw"], capsys)[0] == 0
+    rc, out, err = _cli(["study", "--samples", tmp_path / "raw" / "BB" / "BB.parquet"], capsys)
+    assert rc == 2 and "internal error" not in err and "0 swept units" in err, err
+    assert "unit BB skipped" in caplog.text and "no temp_c column" in caplog.text
+    caplog.clear()
+    no_gyro = sweep.drop(columns=["gyro_x", "gyro_y", "gyro_z"])
+    f = write_samples(no_gyro, tmp_path / "nogyro.parquet")
+    rc, out, err = _cli(["study", "--samples", f], capsys)
+    assert rc == 2 and "internal error" not in err and "0 swept units" in err, err
+    assert "no gyro columns (gyro_x/y/z)" in caplog.text
