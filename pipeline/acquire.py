@@ -273,6 +273,9 @@ def run_flight_ingest(paths, args) -> int:
     from thermocal.acquisition.logs import ingest_flight_log, parse_instances
 
     sets = [parse_instances(t) for t in args.instance] if args.instance else None
+    if args.unit_id is not None and not args.unit_id.strip():   # was: the board id, silently
+        raise ValueError("--unit-id '': empty; give the unit's serial, or leave --unit-id out "
+                         "to use the board id in the log")
     bad = 0
     for p in paths:
         r = ingest_flight_log(p, args.out, sets, args.temp_from, args.unit_id, args.time_base,

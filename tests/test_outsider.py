@@ -442,3 +442,12 @@ def test_study_of_recordings_without_gyro_is_a_clean_error(real_data, sweep, tmp
     rc, out, err = _cli(["study", "--samples", f], capsys)
     assert rc == 2 and "internal error" not in err and "0 swept units" in err, err
     assert "no gyro columns (gyro_x/y/z)" in caplog.text
+
+
+def test_an_empty_unit_id_for_a_real_px4_log_is_refused(real_data, tmp_path, capsys):
+    """`ingest flight.ulg --unit-id ''` (an empty shell variable) silently took the board id."""
+    ulg = real_data / "px4_ulog" / "sample_log_small.ulg"
+    rc, out, err = _cli(["ingest", ulg, "-o", tmp_path / "o", "--unit-id", ""], capsys)
+    line, = err.strip().splitlines()
+    assert rc == 2 and line.startswith("error: --unit-id '': empty") and "board id" in line
+    assert not (tmp_path / "o").exists()
