@@ -582,10 +582,11 @@ def _worst_error(form: dict, err_fn, scale: float, *, norm: bool, extra_t=()) ->
     2006 × 41+ points cost one matrix product, not three sensor models per point."""
     T = _test_temps(form, extra_t=extra_t)
     W = _affine_at(form, err_fn, scale, T)                     # (nT, 4, 3)
-    E = (_directions() @ W.transpose(1, 0, 2).reshape(4, -1)).reshape(-1, len(T), 3)
+    D = _directions()
+    E = [D @ W[:, :, j].T for j in range(3)]                   # (directions, nT) per axis
     if norm:
-        return float(np.sqrt(np.max(np.einsum("dti,dti->dt", E, E))))
-    return float(np.max(np.abs(E)))
+        return float(np.sqrt(np.max(E[0] * E[0] + E[1] * E[1] + E[2] * E[2])))
+    return max(float(np.max(np.abs(e))) for e in E)
 
 
 def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
