@@ -103,6 +103,12 @@ def _cols(t: dict) -> str:
     return " ".join(f"{t[s]:>8.1f}" for s in _per_unit() + SPLIT)
 
 
+def _per_unit_ms(t: dict, n: int) -> str:
+    """The per-unit steps' CPU per unit (ms), the fleet stage's wall per unit (ms)."""
+    return ("per unit: " + ", ".join(f"{s} {1000 * t[s] / n:.0f}" for s in _per_unit())
+            + f" ms CPU; fleet stage {1000 * t['fleet'] / n:.1f} ms wall")
+
+
 def _cpu() -> float:
     """CPU seconds of this process and its finished children (the worker processes)."""
     t = os.times()
@@ -169,6 +175,7 @@ def main() -> int:
             print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} {n / t['total'] * 60:>10.1f} "
                   f"{t['cpu'] / n:>10.2f} {load:>5.1f} "
                   + _cols(t))
+            print(f"{'':>6} {_per_unit_ms(t, n)}")
             # re-run: nothing changed, every unit up to date
             if n == args.units[0]:
                 t2 = run_pipeline(d / "raw", d / "out", 2, params, STAGES)

@@ -373,7 +373,8 @@ class FleetStore:
     adding a unit or reading one unit's runs touches one shard and that unit's
     partitions, not the whole store.  The index is derived data: it is rebuilt
     from the part files when missing or out of date (``_index/meta.json`` records
-    the part files it was built from).  A partition with more than
+    the part files it was built from and the shards that hold keys; an empty shard
+    has no file).  A partition with more than
     ``COMPACT_FILES`` part files has its small ones merged into one (written,
     then the merged files removed), so the file count stays bounded when units
     are added one at a time.
@@ -485,7 +486,8 @@ class FleetStore:
         if m.get("files") != files or m.get("n_buckets") != N_BUCKETS:
             return False
         have = set(os.listdir(self._index_dir))       # one call, not N_BUCKETS stats
-        return all(self._index_path(b).name in have for b in range(N_BUCKETS))
+        # the shards holding keys (an index written before that list: all of them)
+        return all(self._index_path(b).name in have for b in m.get("buckets", range(N_BUCKETS)))
 
     def _ensure_index(self) -> None:
         """Rebuild the key index when it is missing or not made from the current files."""
@@ -500,10 +502,15 @@ class FleetStore:
         df = (pd.concat(rows, ignore_index=True) if rows else
               pd.DataFrame({c: pd.Series(dtype=str) for c in INDEX_COLS}))
         df = df.astype(str).drop_duplicates(subset=list(KEY), keep="first")
-        b = df["unit_id"].map(_bucket) if len(df) else pd.Series(dtype=int)
         self._index_dir.mkdir(parents=True, exist_ok=True)
-        for k in range(N_BUCKETS):
-            self._write_bucket(k, df[b == k] if len(df) else df)
+        full = set()
+        if len(df):
+            for k, grp in df.groupby(df["unit_id"].map(_bucket), sort=True):
+                self._write_bucket(int(k), grp)
+                full.add(int(k))
+        for k in range(N_BUCKETS):           # an empty shard is no file (a new store: none)
+            if k not in full:
+                self._index_path(k).unlink(missing_ok=True)
         self._write_meta(files)
 
     def _write_bucket(self, b: int, df: pd.DataFrame) -> None:
@@ -516,8 +523,11 @@ class FleetStore:
             pq.write_table(t, tmp, compression="zstd")
 
     def _write_meta(self, files: list[list]) -> None:
+        have = set(os.listdir(self._index_dir))
         write_json_atomic(self._index_dir / "meta.json",
-                          {"n_buckets": N_BUCKETS, "files": files})
+                          {"n_buckets": N_BUCKETS, "files": files,
+                           "buckets": [b for b in range(N_BUCKETS)
+                                       if self._index_path(b).name in have]})
 
     # ---------------------------------------------------------------- writing
     @contextlib.contextmanager

@@ -207,6 +207,22 @@ def _rows(n, prefix="U", date="2026-05-01", start=0):
     return rows
 
 
+def test_key_index_has_files_only_for_shards_holding_keys(tmp_path):
+    """A new store writes the index shards its units fall in, not all 256 (each a Parquet
+    file: 1.5 s for a new store); a lost shard file makes the index rebuild."""
+    from thermocal.pipeline.fleet import _bucket
+
+    store = FleetStore(tmp_path / "fleet")
+    rows = _rows(5)
+    assert store.append(rows) == 5
+    shards = sorted(p.name for p in (store.root / "_index").glob("*.keys"))
+    assert shards == sorted({f"b{_bucket(r['unit_id']):03d}.keys" for r in rows})
+    assert store.append(_rows(3, start=5)) == 3 and store.n_units() == 8
+    (store.root / "_index" / shards[0]).unlink()
+    assert FleetStore(store.root).append(rows) == 0          # known from the part files
+    assert len(store.read(columns=["unit_id"])) == 8
+
+
 def _append_many(root, prefix, n, batch):
     store = FleetStore(root)
     for k in range(0, n, batch):
