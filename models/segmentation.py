@@ -385,6 +385,10 @@ def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
     bounds = [_hold_chunks(m, chunk) for m in masks]
     out = [{"n_holds": int(len(b[0]))} for b in bounds]
     live = [j for j, b in enumerate(bounds) if len(b[0])]
+    n_all = next(iter(arrays.values())).shape[0]
+    buf = np.zeros(n_all + 1)                   # the running sums (buf[0] stays 0) and a
+    tmp = np.empty(n_all)                       # product, reused for every axis and sum
+    ramp = np.arange(n_all, dtype=float) if n_all <= ROW_BLOCK else None   # i (short only)
     for name, x in arrays.items():
         m_all = (means or {}).get(name)
         lim = 5.0 * np.sqrt(quiet[name] / x.shape[1])
@@ -400,13 +404,14 @@ def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
             np.clip(xw, -lim, lim, out=xw)
             xw += m
             del m
-            buf = np.zeros(n + 1)
-            tmp = np.empty(n)
             for q in ("S1", "S2", "SI"):
                 if q == "S1":
                     np.cumsum(xw, out=buf[1:])
                 elif q == "S2":
                     np.multiply(xw, xw, out=tmp)
+                    np.cumsum(tmp, out=buf[1:])
+                elif ramp is not None:          # i · x
+                    np.multiply(ramp, xw, out=tmp)
                     np.cumsum(tmp, out=buf[1:])
                 else:                           # i · x, block by block (no ramp array)
                     for i, j in row_blocks(n):
@@ -417,7 +422,7 @@ def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
                     sums.setdefault((j, q), []).append(buf[c1] - buf[c0])
                     if q == "S1" and name == "accel":
                         pts_rows[j].append((buf[b_s] - buf[a_s]) / (b_s - a_s))
-            del xw, buf, tmp
+            del xw
         edge = {key: np.stack(rows, axis=1) for key, rows in sums.items()}
         if name == "accel":
             for j in live:
