@@ -403,7 +403,9 @@ def orientation_problem(accel_body: np.ndarray | None, mask: np.ndarray,
         if sel is None:
             return accel_body[a:b] / row_norm(accel_body[a:b])[:, None]
         u = np.compress(sel[a:b], accel_body[a:b], axis=0)
-        u /= row_norm(u)[:, None]              # in place: the copy is ours
+        nrm = row_norm(u)
+        for j in range(u.shape[1]):            # in place (the copy is ours), column by
+            u[:, j] /= nrm                     # column: the same divisions, faster
         return u
 
     # u.mean(axis=0) block by block: numpy sums the rows in order, so the running sum
