@@ -517,8 +517,7 @@ class FleetStore:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        t = pa.Table.from_pandas(df[list(INDEX_COLS)].astype(str).reset_index(drop=True),
-                                 preserve_index=False)
+        t = pa.table({c: pa.array(df[c].astype(str).tolist(), pa.string()) for c in INDEX_COLS})
         with atomic_output(self._index_path(b)) as tmp:
             pq.write_table(t, tmp, compression="zstd")
 
@@ -599,8 +598,8 @@ class FleetStore:
                                     "run_id": grp["run_id"].astype(str),
                                     "content_sha256": grp["content_sha256"].astype(str),
                                     "part": grp["_part"]})
-                merged = pd.concat([add, old], ignore_index=True).drop_duplicates(
-                    subset=list(KEY), keep="first")
+                merged = add if old.empty else pd.concat([add, old], ignore_index=True) \
+                    .drop_duplicates(subset=list(KEY), keep="first")   # new keys are unique
                 self._write_bucket(int(b), merged)
             for pdir in written:
                 self._compact(self.root / pdir)
