@@ -69,6 +69,11 @@ def cmd_unit(args) -> int:
     df = read_recordings(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
                          fmt=args.format)
     check_read_like_fit(cal, df, ", ".join(map(str, args.samples)), args.calibration)
+    ids = sorted(df["unit_id"].astype(str).unique())
+    if cal.unit_id not in ids:              # name the files (the report data cannot)
+        raise ValueError(f"{', '.join(map(str, args.samples))}: recordings of unit "
+                         f"{', '.join(ids[:3])}, but {args.calibration} is the calibration of "
+                         f"{cal.unit_id}; pass the recordings it was fitted on")
     data = unit_report_data(cal, df, params, truth=_truth_for(args.samples, args.truth),
                             calibration_file=str(args.calibration))
     _write_json(args, data)

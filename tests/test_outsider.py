@@ -451,3 +451,16 @@ def test_an_empty_unit_id_for_a_real_px4_log_is_refused(real_data, tmp_path, cap
     line, = err.strip().splitlines()
     assert rc == 2 and line.startswith("error: --unit-id '': empty") and "board id" in line
     assert not (tmp_path / "o").exists()
+
+
+def test_report_unit_of_another_units_shots_names_the_files(real_data, tmp_path, capsys):
+    """`report unit BB-cal CF.json` said 'samples are of unit CF but the calibration is of
+    BB' without naming either file."""
+    sap = real_data / "cave_survey_mag_grav" / "SAP6"
+    cal = tmp_path / "BB.json"
+    assert _cli(["fit", sap / "BB.json", "-o", cal], capsys)[0] == 0
+    rc, out, err = _cli(["report", "unit", cal, sap / "CF.json", "-o", tmp_path / "r.html"],
+                        capsys)
+    line = [x for x in err.splitlines() if x.startswith("error:")]
+    assert rc == 2 and len(line) == 1 and "CF.json: recordings of unit CF" in line[0]
+    assert f"{cal} is the calibration of BB" in line[0] and not (tmp_path / "r.html").exists()
