@@ -51,7 +51,8 @@ import numpy as np
 import pandas as pd
 
 from thermocal.acquisition.samples import write_text_atomic
-from thermocal.models import FitError, qc_passed, unique_labels
+from thermocal.models import (ROW_BLOCK, FitError, gradient, qc_passed, row_blocks,
+                              unique_labels)
 from thermocal.models.constants import AXES, GRAVITY, MG_PER_MS2, RAD2DEG
 from thermocal.models import heading as mheading
 from thermocal.models import magnetic as mmag
@@ -69,6 +70,7 @@ HEADING_METHODS = (("hard iron", "hard_iron"), ("9-parameter", "iterative9"),
                    ("12-parameter", "accel_dot"))
 FIT_NAMES = {1: "linear", 2: "parabolic", 3: "cubic"}
 MAX_POINTS = 1500        # samples drawn per scatter
+REPORT_BLOCK = ROW_BLOCK  # rows calibrated at a time for the field-direction coverage
 OBSERVED_CHUNK = 65_536  # rows per chunk of the observed bias (memory, not results)
 SERIES_POINTS = 1200     # points per time series
 
@@ -111,11 +113,12 @@ def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- thermal
-def _binned(T, Vs, mask, br, bin_c, factor) -> list[dict]:
-    """Binned medians per branch of each (n, k) array of ``Vs`` (one binning: the same bins
-    and the same medians as one array at a time)."""
-    V = np.concatenate([np.compress(mask, v, axis=0) for v in Vs], axis=1)
-    b = mthermal.bin_by_temperature(T[mask], V, bin_c, groups=br[mask], mad=False)
+def _binned(Ts, Vs, brs, bin_c, factor) -> list[dict]:
+    """Binned medians per branch of each (k, m) array of ``Vs`` (one binning: the same bins
+    and the same medians as one array at a time); ``Ts``, ``Vs``, ``brs``: the static
+    samples only."""
+    V = np.concatenate(Vs, axis=1)
+    b = mthermal.bin_by_temperature(Ts, V, bin_c, groups=brs, mad=False)
     outs: list[dict] = [{} for _ in Vs]
     for g, name in ((1, "heating"), (2, "cooling"), (0, "steady")):
         sel = b["group"] == g
@@ -163,14 +166,17 @@ def _observed_bias(model, raw: np.ndarray, T: np.ndarray | None, magnitude: floa
     return out
 
 
-def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, model_curve,
-                     residual_V, stats: dict, hyst: dict, bin_c: float, note: str,
-                     chosen_label: str | None = None, br=None) -> dict:
+def _thermal_section(sensor: str, t, T, V_static, mask, *, fits: dict, chosen: str,
+                     model_curve, residual_static, stats: dict, hyst: dict, bin_c: float,
+                     note: str, chosen_label: str | None = None, br=None) -> dict:
+    """``V_static``, ``residual_static``: the values and the model residual of the static
+    samples (``mask``) only (no (n, 3) arrays of the whole recording)."""
     factor, unit = DISPLAY[sensor]
     br = _branches(t, T) if br is None else br
-    lo, hi = float(np.min(T[mask])), float(np.max(T[mask]))
+    Ts = T[mask]
+    lo, hi = float(np.min(Ts)), float(np.max(Ts))
     grid = np.linspace(lo, hi, 80)
-    binned, res_b = _binned(T, (V, residual_V), mask, br, bin_c, factor)
+    binned, res_b = _binned(Ts, (V_static, residual_static), br[mask], bin_c, factor)
     per_axis = {}
     for k, a in enumerate(AXES):
         f = {name: _curve(m, grid, k, factor) for name, m in fits.items()}
@@ -196,8 +202,9 @@ def _thermal_section(sensor: str, t, T, V, mask, *, fits: dict, chosen: str, mod
             "bin_c": bin_c}
 
 
-def _residual_stats(R: np.ndarray, T: np.ndarray, mask: np.ndarray, bin_c: float) -> dict:
-    b = mthermal.bin_by_temperature(T[mask], R[mask], bin_c, mad=False)
+def _residual_stats(Rs: np.ndarray, Ts: np.ndarray, bin_c: float) -> dict:
+    """RMS and max of the binned residual ``Rs`` (the static samples only, at ``Ts``)."""
+    b = mthermal.bin_by_temperature(Ts, Rs, bin_c, mad=False)
     return {"residual_rms": np.sqrt(np.mean(b["v"] ** 2, axis=0)).tolist(),
             "residual_max": np.max(np.abs(b["v"]), axis=0).tolist()}
 
@@ -226,15 +233,16 @@ def gyro_section(cal: Calibration, t, T, gyro, mask, br=None) -> dict:
         hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order)) \
             if not hyst.get("reason") else hyst
     rows = np.flatnonzero(mask)
-    resid = _on_rows(len(Te), rows, np.take(gyro, rows, axis=0) - g.model.evaluate(Te[rows]))
+    gyro_s = np.take(gyro, rows, axis=0)
+    resid = gyro_s - g.model.evaluate(Te[rows])        # the static samples only
     lag = g.temperature.get("lag_tau_s") or 0.0
     note = (f"Static samples binned by {bin_c:.2g} °C (median per bin). Fits from the "
             f"calibration file; order {g.model.order} chosen by "
             f"{g.selection.get('method', '?')} ({g.selection.get('rule', '')})."
             + (f" Temperature lag-compensated with tau = {lag:.0f} s." if lag else ""))
-    return _thermal_section("gyro", t, Te, gyro, mask, fits=fits,
+    return _thermal_section("gyro", t, Te, gyro_s, mask, fits=fits,
                             chosen=FIT_NAMES.get(g.model.order, f"order {g.model.order}"),
-                            model_curve=None, residual_V=resid, stats=stats, hyst=hyst,
+                            model_curve=None, residual_static=resid, stats=stats, hyst=hyst,
                             bin_c=bin_c, note=note, br=br)
 
 
@@ -244,26 +252,25 @@ def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, ma
     Ts = T[rows]
     bias_s = bias_fn(Ts)
     obs_s = _observed_bias(cal_model, np.take(raw, rows, axis=0), Ts, magnitude, bias_s)
-    obs = _on_rows(len(T), rows, obs_s)
     bin_c = _default_bin(Ts)
     unit_si = "m/s^2" if sensor == "accel" else "uT"
     fit = mthermal.fit_bias_vs_temperature(Ts, obs_s, None, t_ref_c=t_ref, unit=unit_si,
                                            orders=(1, 2), lag=None, bin_c=bin_c)
     fits = {FIT_NAMES[o]: m for o, m in sorted(fit.fits.items())}
-    resid = _on_rows(len(T), rows, obs_s - bias_s)
-    rs = _residual_stats(resid, T, mask, bin_c)
+    resid = obs_s - bias_s
+    rs = _residual_stats(resid, Ts, bin_c)
     eps = 0.5
     tempco = ((bias_fn(np.array([t_ref + eps])) - bias_fn(np.array([t_ref - eps])))[0]
               / (2 * eps)).tolist()
     stats = {**rs, "tempco": tempco}
-    hyst = _hysteresis(t, T, obs, mask, t_ref, bin_c, 2)
+    hyst = _hysteresis(t, T, _on_rows(len(T), rows, obs_s), mask, t_ref, bin_c, 2)
     note = (f"Observed bias = raw − (correction)⁻¹ of the corrected reading scaled to "
             f"|{'g' if sensor == 'accel' else 'B'}| = {magnitude:.4g} "
             f"{'m/s²' if sensor == 'accel' else 'µT'} (static samples, {bin_c:.2g} °C bins); "
             f"linear and parabolic fits of it for comparison; 'model' is the calibration's "
             f"{label}.")
-    return _thermal_section(sensor, t, T, obs, mask, fits=fits, chosen="model",
-                            model_curve=bias_fn, residual_V=resid, stats=stats, hyst=hyst,
+    return _thermal_section(sensor, t, T, obs_s, mask, fits=fits, chosen="model",
+                            model_curve=bias_fn, residual_static=resid, stats=stats, hyst=hyst,
                             bin_c=bin_c, note=note, chosen_label=short, br=br)
 
 
@@ -283,12 +290,18 @@ def _outline(center: np.ndarray, M: np.ndarray, i: int, j: int, npts: int = 120)
     return [_r(pts[0], 5), _r(pts[1], 5)]
 
 
-def _coverage(mag_body: np.ndarray, n_bands: int = 8) -> dict:
-    u = mag_body / np.linalg.norm(mag_body, axis=1, keepdims=True)
+def _coverage(mc, mag: np.ndarray, T, n_bands: int = 8) -> dict:
+    """Field directions of the calibrated samples (``mc.correct(mag, T)``), calibrated a
+    block of ``REPORT_BLOCK`` rows at a time (counts added: the same histogram)."""
     na = 2 * n_bands
-    az = np.degrees(np.arctan2(u[:, 1], u[:, 0]))
-    counts, ae, ze = np.histogram2d(az, u[:, 2], bins=[na, n_bands],
-                                    range=[[-180, 180], [-1, 1]])
+    counts = None
+    for a, b in row_blocks(len(mag), REPORT_BLOCK) or [(0, len(mag))]:
+        body = mc.correct(mag[a:b], None if T is None else T[a:b])
+        u = body / np.linalg.norm(body, axis=1, keepdims=True)
+        az = np.degrees(np.arctan2(u[:, 1], u[:, 0]))
+        c, ae, ze = np.histogram2d(az, u[:, 2], bins=[na, n_bands],
+                                   range=[[-180, 180], [-1, 1]])
+        counts = c if counts is None else counts + c
     return {"az_edges_deg": _r(ae), "sin_el_edges": _r(ze), "counts": counts.tolist(),
             "fraction": float(np.count_nonzero(counts) / counts.size),
             "what": "calibrated samples"}
@@ -531,7 +544,7 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
     n = len(mag)
     sub = _subsample(n, MAX_POINTS)
     Tm = float(np.median(T)) if T is not None else cal.t_ref_c
-    body = mc.correct(mag, T)
+    body = mc.correct(mag[sub], None if T is None else T[sub])    # the samples shown
     F = float(mc.field_ut)
     # ellipsoid of the raw readings at the median temperature: raw = h + M u, |u| = 1
     z = mc.raw_from_body(np.zeros((1, 3)), np.array([Tm]))[0]
@@ -540,7 +553,7 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
     planes = (("xy", 0, 1), ("xz", 0, 2), ("yz", 1, 2))
     ell = {"raw": {p: _outline(z, M, i, j) for p, i, j in planes},
            "calibrated": {p: _outline(np.zeros(3), F * np.eye(3), i, j) for p, i, j in planes}}
-    cov = _coverage(body)
+    cov = _coverage(mc, mag, T)
     mcov = mc.coverage or {}
     cov["note"] = ("Field direction in the body frame, equal-area cells (8 bands of "
                    "sin(elevation) × 16 azimuth sectors). The acceptance check uses the "
@@ -553,7 +566,7 @@ def magnetic_section(cal: Calibration, df, t, T, mag, acc_body, mask, params, tr
            "axis_map": mc.axis_map, "residual_rms_ut": mc.residual_rms_ut,
            "n_samples": int(n), "n_shown": int(len(sub)),
            "samples": {"raw": np.round(mag[sub], 3).tolist(),
-                       "calibrated": np.round(body[sub], 3).tolist()},
+                       "calibrated": np.round(body, 3).tolist()},
            "ellipse": ell, "ellipse_temp_c": Tm, "coverage": cov,
            "field": field_calibration_notes(cal)}
     if acc_body is not None:
@@ -571,8 +584,9 @@ def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | N
     per, dropped_total, gaps_total, largest = [], 0, 0, 0.0
     starts = []
     rate_t, rate_v = [], []
-    for name in unique_labels(recs):
-        sel = recs == name
+    names = unique_labels(recs)
+    for name in names:
+        sel = slice(None) if len(names) == 1 else recs == name    # one recording: all rows
         t = df["time_s"].to_numpy(float)[sel]
         starts.append(float(t_st[sel][0]))
         dt = np.diff(t)
@@ -583,7 +597,7 @@ def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | N
         gaps_total += int(gap.sum())
         largest = max(largest, float(dt.max()) if len(dt) else 0.0)
         Tn = df["temp_c"].to_numpy(float)[sel] if "temp_c" in df.columns else None
-        per.append({"name": str(name), "n_samples": int(sel.sum()),
+        per.append({"name": str(name), "n_samples": int(len(t)),
                     "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
                     "rate_hz": 1.0 / med if med > 0 else None, "dropped_frames": dropped,
                     "temp_min_c": float(np.nanmin(Tn)) if Tn is not None else None,
@@ -609,17 +623,25 @@ def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | N
         T = df["temp_c"].to_numpy(float)
         series["temp_c"] = _r(T[sub], 5)
         # smoothed rate of change per recording, °C/min
-        rate = np.zeros(len(T))
-        for name in unique_labels(recs):
-            sel = recs == name
+        rate = np.zeros(len(sub))                      # at the samples shown only
+        names = unique_labels(recs)
+        for name in names:
+            sel = slice(None) if len(names) == 1 else recs == name
             tt, TT = t_st[sel], T[sel]
             if len(tt) > 3:
                 dt = float(np.median(np.diff(tt)))
                 w = max(3, int(round(30.0 / dt)) | 1)
                 from scipy.ndimage import uniform_filter1d
 
-                rate[sel] = np.gradient(uniform_filter1d(TT, w, mode="nearest"), tt) * 60.0
-        series["temp_rate_c_per_min"] = _r(rate[sub], 4)
+                g = gradient(uniform_filter1d(TT, w, mode="nearest"), tt)  # np.gradient's
+                g *= 60.0
+                if isinstance(sel, slice):
+                    rate = g[sub]
+                else:       # the shown samples of this recording, at their place in it
+                    here = sel[sub]
+                    rate[here] = g[np.cumsum(sel)[sub[here]] - 1]
+                del g
+        series["temp_rate_c_per_min"] = _r(rate, 4)
         out["temp_span_c"] = [float(np.nanmin(T)), float(np.nanmax(T))]
     if "chamber_c" in df.columns:
         series["chamber_c"] = _r(df["chamber_c"].to_numpy(float)[sub], 5)

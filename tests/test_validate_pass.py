@@ -119,3 +119,25 @@ def test_validate_never_calibrates_more_rows_than_the_static_ones(unit, tmp_path
     assert m["self"]["n_static"] == int(st.sum()) and m["self"]["n_holds"] >= 12
     assert sum(seen) == 3 * int(st.sum())       # gyro, accel, mag: each static row once
     assert max(seen) <= 4096 < len(df)
+
+
+def test_report_data_is_the_same_calibrated_a_block_at_a_time(unit, monkeypatch):
+    """The report data's field-direction coverage is counted a block at a time (the
+    calibrated magnetometer of the whole recording is never made): any block size gives
+    the same report data."""
+    import thermocal.pipeline.unit_diagnostics as ud
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    st = static_samples(df, params.get("segmentation")).mask
+
+    def data():
+        d = ud.unit_report_data(cal, df, params, None, static=st)
+        d.pop("created_utc")
+        return d
+
+    whole = data()
+    monkeypatch.setattr(ud, "REPORT_BLOCK", 1000)
+    assert data() == whole
+    assert sum(map(sum, whole["magnetic"]["coverage"]["counts"])) == len(df)
+
