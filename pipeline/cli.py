@@ -132,6 +132,27 @@ def keep_freed_memory() -> bool:
         return False
 
 
+LONG_RECORDING_ROWS = 1 << 20   # calibrate: freed memory goes back after each step on more
+
+
+def release_freed_memory() -> None:
+    """Give the memory freed so far back to the system (glibc's ``malloc_trim``, Arrow's
+    pool): after a step on a long recording, whose blocks of a few MB :func:`keep_freed_memory`
+    keeps in the heap (5 M rows: 0.45 GB still resident when the next step starts)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    try:
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
+    except ImportError:
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     single_threaded_blas()
     keep_freed_memory()            # the fit's few-MB arrays reused, not page-faulted again

@@ -30,6 +30,7 @@ import traceback
 from thermocal.acquisition.unit_ids import unit_filename
 from thermocal.models import qc_passed
 
+from .cli import LONG_RECORDING_ROWS, release_freed_memory
 from .config import file_sha256, load_params, setting
 from .engine import Done, Layout, State
 from .parallel import UnitPool, _reason
@@ -57,6 +58,7 @@ class _Steps:
 
     def __init__(self, out: dict):
         self.out = out
+        self.long = False       # the run's samples are long (> LONG_RECORDING_ROWS rows)
 
     def __call__(self, stage: str, func, *a):
         w0, c0 = time.perf_counter(), time.process_time()
@@ -69,6 +71,8 @@ class _Steps:
             t = self.out["times"].setdefault(stage, [0.0, 0.0])
             t[0] += time.perf_counter() - w0
             t[1] += time.process_time() - c0
+            if self.long:               # a long recording: its freed blocks go back now
+                release_freed_memory()
 
 
 def _stale(job: dict, stage: str, w) -> bool:
@@ -112,6 +116,7 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
         nonlocal df
         if df is None:
             df = read_unit_samples(man.get("samples") or lay.samples / f"{run}.parquet")
+        steps.long = len(df) > LONG_RECORDING_ROWS
         return df
 
     w = fit_work(lay, params, run, man)

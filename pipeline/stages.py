@@ -70,6 +70,7 @@ from thermocal.acquisition.unit_ids import unit_filename
 
 from . import engine
 from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
+from .cli import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
                      key_hash, remove_paths, rel_path)
@@ -397,6 +398,8 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None, static=None) -> 
     if cal.temp_range_c:
         metrics["temp_span_c"] = float(cal.temp_range_c[1] - cal.temp_range_c[0])
     if job.get("report_data") and report_wanted(job["report_mode"], qc_passed(cal.qc), ok):
+        if len(df) > LONG_RECORDING_ROWS:     # the static pass's blocks go back first
+            release_freed_memory()
         _save_report_data(job, cal, df, metrics, st)
     bias = bias_curve(cal)
     for a in "xyz":   # one file per axis: dvc plots draws one series per file

@@ -70,7 +70,7 @@ HEADING_METHODS = (("hard iron", "hard_iron"), ("9-parameter", "iterative9"),
                    ("12-parameter", "accel_dot"))
 FIT_NAMES = {1: "linear", 2: "parabolic", 3: "cubic"}
 MAX_POINTS = 1500        # samples drawn per scatter
-REPORT_BLOCK = ROW_BLOCK  # rows calibrated at a time for the field-direction coverage
+REPORT_BLOCK = ROW_BLOCK  # rows calibrated at a time for the coverage; longer binned singly
 OBSERVED_CHUNK = 65_536  # rows per chunk of the observed bias (memory, not results)
 SERIES_POINTS = 1200     # points per time series
 
@@ -84,11 +84,17 @@ def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
 def recording_labels(df: pd.DataFrame) -> np.ndarray:
     """Recording of each row: the ``recording`` column, else one per time reset."""
     if "recording" in df.columns:
+        rec = df["recording"].to_numpy()
+        if len(rec) and isinstance(rec[0], str) and len(unique_labels(rec)) == 1:
+            return rec                      # text already, one recording: no string per row
         return df["recording"].astype(str).to_numpy()
     t = df["time_s"].to_numpy(float)
     k = np.concatenate([[0], np.cumsum(np.diff(t) <= 0)])
-    return np.array([f"recording {i + 1}" for i in k]) if k[-1] else \
-        np.full(len(t), "samples", dtype=object)
+    if k[-1]:          # one shared string per recording (not one per row)
+        return np.array([f"recording {i + 1}" for i in range(int(k[-1]) + 1)], object)[k]
+    out = np.empty(len(t), dtype=object)
+    out.fill("samples")    # the same object in every row: np.full made 5 M strings (0.36 GB)
+    return out
 
 
 def stitched_time(df: pd.DataFrame, labels: np.ndarray | None = None) -> np.ndarray:
@@ -98,18 +104,19 @@ def stitched_time(df: pd.DataFrame, labels: np.ndarray | None = None) -> np.ndar
                        recording_labels(df) if labels is None else labels)
 
 
-def _on_rows(n: int, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(n, k) array holding ``values`` at ``rows`` and NaN elsewhere (the per-sample
-    figures of the report use the static samples only: nothing else is computed)."""
-    out = np.full((n, values.shape[1]), np.nan)
-    out[rows] = values
+def _on_rows(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(n, k) array holding ``values`` at the rows of ``mask`` and NaN elsewhere (the
+    per-sample figures of the report use the static samples only: nothing else is
+    computed)."""
+    out = np.full((len(mask), values.shape[1]), np.nan)
+    out[mask] = values
     return out
 
 
 def _branches(t: np.ndarray, T: np.ndarray) -> np.ndarray:
     """0 steady, 1 heating, 2 cooling: the thermal model's own branch split."""
     fn = getattr(mthermal, "branches", None) or getattr(mthermal, "_branches")
-    return np.asarray(fn(t, T), int)
+    return np.asarray(fn(t, T), np.int8)      # 0, 1, 2: a byte a sample (held all along)
 
 
 # ----------------------------------------------------------------------------- thermal
@@ -117,8 +124,14 @@ def _binned(Ts, Vs, brs, bin_c, factor) -> list[dict]:
     """Binned medians per branch of each (k, m) array of ``Vs`` (one binning: the same bins
     and the same medians as one array at a time); ``Ts``, ``Vs``, ``brs``: the static
     samples only."""
-    V = np.concatenate(Vs, axis=1)
-    b = mthermal.bin_by_temperature(Ts, V, bin_c, groups=brs, mad=False)
+    if len(Ts) > REPORT_BLOCK:     # long: one array at a time, no (n, 6) copy (same bins)
+        bs = [mthermal.bin_by_temperature(Ts, v, bin_c, groups=brs, mad=False) for v in Vs]
+        b = {"t": bs[0]["t"], "group": bs[0]["group"],
+             "v": np.concatenate([x["v"] for x in bs], axis=1)}
+        del bs
+    else:
+        b = mthermal.bin_by_temperature(Ts, np.concatenate(Vs, axis=1), bin_c, groups=brs,
+                                        mad=False)
     outs: list[dict] = [{} for _ in Vs]
     for g, name in ((1, "heating"), (2, "cooling"), (0, "steady")):
         sel = b["group"] == g
@@ -209,8 +222,10 @@ def _residual_stats(Rs: np.ndarray, Ts: np.ndarray, bin_c: float) -> dict:
             "residual_max": np.max(np.abs(b["v"]), axis=0).tolist()}
 
 
-def _hysteresis(t, T, V, mask, t_ref, bin_c, order=2) -> dict:
-    h = mthermal.branch_difference(t, T, V, mask, t_ref_c=t_ref, bin_c=bin_c, order=order)
+def _hysteresis(t, T, V, mask, t_ref, bin_c, order=2, br=None) -> dict:
+    """``br``: the branches of ``T`` (:func:`_branches`) when the caller has them."""
+    h = mthermal.branch_difference(t, T, V, mask, t_ref_c=t_ref, bin_c=bin_c, order=order,
+                                   seen=None if br is None else {"branches": br})
     if h.get("available"):
         h["t_ref_c"] = t_ref
     return h
@@ -232,9 +247,8 @@ def gyro_section(cal: Calibration, t, T, gyro, mask, br=None) -> dict:
     else:
         hyst = _hysteresis(t, Te, gyro, mask, cal.t_ref_c, bin_c, min(2, g.model.order)) \
             if not hyst.get("reason") else hyst
-    rows = np.flatnonzero(mask)
-    gyro_s = np.take(gyro, rows, axis=0)
-    resid = gyro_s - g.model.evaluate(Te[rows])        # the static samples only
+    gyro_s = np.compress(mask, gyro, axis=0)
+    resid = gyro_s - g.model.evaluate(Te[mask])        # the static samples only
     lag = g.temperature.get("lag_tau_s") or 0.0
     note = (f"Static samples binned by {bin_c:.2g} °C (median per bin). Fits from the "
             f"calibration file; order {g.model.order} chosen by "
@@ -248,22 +262,28 @@ def gyro_section(cal: Calibration, t, T, gyro, mask, br=None) -> dict:
 
 def _magnitude_sensor_section(sensor: str, cal_model, t, T, raw, mask, t_ref, magnitude,
                               bias_fn, label: str, short: str, br=None) -> dict:
-    rows = np.flatnonzero(mask)          # everything below uses the static samples only
-    Ts = T[rows]
+    # everything below uses the static samples only
+    Ts = T[mask]
     bias_s = bias_fn(Ts)
-    obs_s = _observed_bias(cal_model, np.take(raw, rows, axis=0), Ts, magnitude, bias_s)
+    obs_s = _observed_bias(cal_model, np.compress(mask, raw, axis=0), Ts, magnitude, bias_s)
+    long = len(Ts) > REPORT_BLOCK
+    if long:                      # made again below: one (n, 3) array less during the fits
+        del bias_s
     bin_c = _default_bin(Ts)
     unit_si = "m/s^2" if sensor == "accel" else "uT"
     fit = mthermal.fit_bias_vs_temperature(Ts, obs_s, None, t_ref_c=t_ref, unit=unit_si,
                                            orders=(1, 2), lag=None, bin_c=bin_c)
     fits = {FIT_NAMES[o]: m for o, m in sorted(fit.fits.items())}
-    resid = obs_s - bias_s
+    hyst = _hysteresis(t, T, _on_rows(mask, obs_s), mask, t_ref, bin_c, 2, br)
+    if long:
+        bias_s = bias_fn(Ts)
+    resid = np.subtract(obs_s, bias_s, out=bias_s)     # bias_s not needed any more
+    del bias_s
     rs = _residual_stats(resid, Ts, bin_c)
     eps = 0.5
     tempco = ((bias_fn(np.array([t_ref + eps])) - bias_fn(np.array([t_ref - eps])))[0]
               / (2 * eps)).tolist()
     stats = {**rs, "tempco": tempco}
-    hyst = _hysteresis(t, T, _on_rows(len(T), rows, obs_s), mask, t_ref, bin_c, 2)
     note = (f"Observed bias = raw − (correction)⁻¹ of the corrected reading scaled to "
             f"|{'g' if sensor == 'accel' else 'B'}| = {magnitude:.4g} "
             f"{'m/s²' if sensor == 'accel' else 'µT'} (static samples, {bin_c:.2g} °C bins); "
@@ -723,7 +743,8 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
     (``static_samples(samples, params['segmentation']).mask``), else detected here.
     """
     params = params or {}
-    ids = samples["unit_id"].astype(str).unique()
+    # the distinct ids (not a new string per row: 5 M of them stayed resident, ~0.45 GB)
+    ids = [str(i) for i in unique_labels(samples["unit_id"].to_numpy())]
     if cal.unit_id not in ids:
         raise ValueError(f"samples are of unit {', '.join(ids[:3])} but the calibration is of "
                          f"{cal.unit_id}; pass the recordings the calibration was fitted on")
@@ -738,6 +759,9 @@ def unit_report_data(cal: Calibration, samples: pd.DataFrame, params: dict | Non
     models, checks = _models_and_checks(cal)
     prov = cal.provenance or {}
     recs = [str(r) for r in unique_labels(labels)]
+    long = len(samples) > REPORT_BLOCK
+    if long:              # made again for the acquisition section: not held meanwhile
+        labels = None
     data: dict[str, Any] = {
         "format": UNIT_FORMAT, "version": 1, "unit_id": cal.unit_id,
         "created_utc": _now(), "software_version": software_version(),
