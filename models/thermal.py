@@ -391,6 +391,59 @@ def _wls_batched(X, y, w, order, huber, iters, want_cov=True):
     return c, covs, s2s
 
 
+def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
+    """:func:`_wls` (``cov=False``) of many small problems at once: ``problems`` a list
+    of (dT (n_i,), y (n_i, k), w (n_i, k)); returns a list of coeffs (k, p).
+
+    The designs are padded with zero-weight rows to one (B·k, n_max, p) stack and solved
+    by one batched QR per Huber pass (the same operations as :func:`_wls_batched`; a
+    zero row changes the QR only by rounding); the residual median of each problem is
+    taken over its own rows.  A problem whose design is rank-deficient is solved by
+    :func:`_wls` on its own (its least-squares fallback).
+    """
+    B = len(problems)
+    if B == 0:
+        return []
+    k = problems[0][1].shape[1]
+    p = order + 1
+    n = np.array([len(d) for d, _, _ in problems])
+    nmax = int(n.max())
+    X = np.zeros((B, nmax, p))
+    Y = np.zeros((B, k, nmax))
+    W = np.zeros((B, k, nmax))
+    for i, (d, y, w) in enumerate(problems):
+        X[i, :n[i]] = _design(d, order)
+        Y[i, :, :n[i]] = np.asarray(y, float).T
+        W[i, :, :n[i]] = np.asarray(w, float).T
+    valid = np.arange(nmax)[None, None, :] < n[:, None, None]           # (B, 1, nmax)
+    Xk = np.broadcast_to(X[:, None], (B, k, nmax, p))
+    lo, hi = (n - 1) // 2, n // 2                                       # median positions
+    rw = np.ones_like(W)
+    bad = np.zeros(B, bool)
+    for _ in range(iters):
+        sw = np.sqrt(W * rw)
+        Q, R = np.linalg.qr(Xk * sw[..., None])                       # (B, k, nmax, p), (B, k, p, p)
+        diag = np.abs(np.diagonal(R, axis1=2, axis2=3))
+        bad |= np.any(diag <= 1e-12 * np.abs(R).max(axis=(2, 3))[..., None], axis=(1, 2))
+        R[bad] = np.eye(p)                                              # solved separately below
+        c = np.linalg.solve(R, np.einsum("bknp,bkn->bkp", Q, Y * sw)[..., None])[..., 0]
+        r = Y - np.einsum("bkp,bnp->bkn", c, X)                         # (B, k, nmax)
+        ar = np.where(valid, np.abs(r), np.inf)
+        srt = np.sort(ar, axis=2)
+        med = (np.take_along_axis(srt, lo[:, None, None], 2) +
+               np.take_along_axis(srt, hi[:, None, None], 2)) / 2.0     # (B, k, 1)
+        if not np.all(np.isfinite(med)):
+            raise FloatingPointError("non-finite residuals")
+        s = 1.4826 * med + 1e-300
+        u = np.where(valid, np.abs(r), 0.0) / (huber * s)
+        rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+    out = list(c)
+    for i in np.flatnonzero(bad):
+        d, y, w = problems[i]
+        out[i] = _wls(d, y, w, order, huber=huber, iters=iters, cov=False)[0]
+    return out
+
+
 def _wls_loop(X, y, w, order, huber, iters):
     k = y.shape[1]
     coeffs = np.zeros((k, order + 1))
@@ -427,15 +480,20 @@ def _cv_blocks(t: np.ndarray, n_blocks: int) -> np.ndarray:
 
 
 def _cv_score(dT, y, w, order, blocks):
-    """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean)."""
+    """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean).
+    The folds' fits are solved together (:func:`_wls_many`)."""
+    labels = np.unique(blocks)
+    trains = [blocks != b for b in labels]
+    if any(tr.sum() < order + 2 for tr in trains):
+        return np.full(y.shape[1], np.inf), np.full(len(labels), np.inf)
+    try:
+        cs = _wls_many([(dT[tr], y[tr], w[tr]) for tr in trains], order, iters=2)
+    except FloatingPointError:
+        cs = [_wls(dT[tr], y[tr], w[tr], order, iters=2, cov=False)[0] for tr in trains]
     err = np.zeros(y.shape[1])
     wsum = np.zeros(y.shape[1])
     per_block = []
-    for b in np.unique(blocks):
-        tr = blocks != b
-        if tr.sum() < order + 2:
-            return np.full(y.shape[1], np.inf), np.full(len(np.unique(blocks)), np.inf)
-        c, _, _ = _wls(dT[tr], y[tr], w[tr], order, iters=2, cov=False)
+    for tr, c in zip(trains, cs):
         r = y[~tr] - polyval(c, dT[~tr])
         e = np.sum(w[~tr] * r ** 2, axis=0)
         ws = np.sum(w[~tr], axis=0)
@@ -882,18 +940,29 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
     if seen is not None and chunks is not None:   # the chunks branch_difference is given
         seen["chunk_temp"] = chunk_temp(0.0)
 
-    def score(tau):
-        Te = chunk_temp(tau)
-        tb, vb, cnt, _ = _bin_means(Te, Vc, bin_c, bc)
-        ok = cnt >= 2
-        if ok.sum() < order + 3:
-            return np.inf
-        w = np.ones((ok.sum(), Vc.shape[1]))
-        c, _, _ = _wls(tb[ok] - t_ref_c, vb[ok], w, order, iters=2, cov=False)
-        r = vb[ok] - polyval(c, tb[ok] - t_ref_c)
-        return float(np.sqrt(np.mean(r ** 2)))
+    def scores(taus):
+        """The branch misfit of each tau (the candidates' fits solved together)."""
+        out = np.full(len(taus), np.inf)
+        probs, where = [], []
+        for i, tau in enumerate(taus):
+            tb, vb, cnt, _ = _bin_means(chunk_temp(tau), Vc, bin_c, bc)
+            ok = cnt >= 2
+            if ok.sum() >= order + 3:
+                probs.append((tb[ok] - t_ref_c, vb[ok], np.ones((ok.sum(), Vc.shape[1]))))
+                where.append(i)
+        try:
+            cs = _wls_many(probs, order, iters=2)
+        except FloatingPointError:
+            cs = [_wls(d, v, w, order, iters=2, cov=False)[0] for d, v, w in probs]
+        for i, (d, v, _), c in zip(where, probs, cs):
+            r = v - polyval(c, d)
+            out[i] = float(np.sqrt(np.mean(r ** 2)))
+        return out
 
-    sc = np.array([score(x) for x in grid])
+    def score(tau):
+        return float(scores([tau])[0])
+
+    sc = scores(grid)
     i = int(np.argmin(sc))
     tau = float(grid[i])
     if 0 < i < len(grid) - 1 and np.all(np.isfinite(sc[i - 1:i + 2])):
