@@ -395,10 +395,11 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
     """:func:`_wls` (``cov=False``) of many small problems at once: ``problems`` a list
     of (dT (n_i,), y (n_i, k), w (n_i, k)); returns a list of coeffs (k, p).
 
-    The designs are padded with zero-weight rows to one (B·k, n_max, p) stack and solved
-    by one batched QR per Huber pass (the same operations as :func:`_wls_batched`; a
-    zero row changes the QR only by rounding); the residual median of each problem is
-    taken over its own rows.  A problem whose design is rank-deficient is solved by
+    The problems are padded with zero-weight rows to one stack and each Huber pass
+    solves the normal equations of all of them at once (the design scaled to
+    |dT| <= 1, so they stay well conditioned: the coefficients agree with
+    :func:`_wls_batched`'s QR to rounding, ~1e-13 relative); the residual median of
+    each problem is taken over its own rows.  A problem whose design is rank-deficient is solved by
     :func:`_wls` on its own (its least-squares fallback).
     """
     B = len(problems)
@@ -408,26 +409,44 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
     p = order + 1
     n = np.array([len(d) for d, _, _ in problems])
     nmax = int(n.max())
-    X = np.zeros((B, nmax, p))
+    D = np.zeros((B, nmax))
     Y = np.zeros((B, k, nmax))
     W = np.zeros((B, k, nmax))
     for i, (d, y, w) in enumerate(problems):
-        X[i, :n[i]] = _design(d, order)
+        D[i, :n[i]] = d
         Y[i, :, :n[i]] = np.asarray(y, float).T
         W[i, :, :n[i]] = np.asarray(w, float).T
+    X = np.empty((B, nmax, p))                      # :func:`_design` of every problem
+    X[..., 0] = 1.0
+    for j in range(1, p):
+        np.multiply(X[..., j - 1], D, out=X[..., j])
     valid = np.arange(nmax)[None, None, :] < n[:, None, None]           # (B, 1, nmax)
-    Xk = np.broadcast_to(X[:, None], (B, k, nmax, p))
+    # normal equations of the design scaled to |dT| <= 1 (condition number squared stays
+    # small: the coefficients agree with the QR solution to rounding)
+    scale = np.maximum(np.abs(X[:, :, 1]).max(axis=1), 1e-300)           # (B,)
+    pw = scale[:, None] ** np.arange(p)[None, :]                        # (B, p)
+    Xs = X / pw[:, None, :]
+    XsT = Xs.transpose(0, 2, 1)                                        # (B, p, nmax)
+    XT = X.transpose(0, 2, 1)
     lo, hi = (n - 1) // 2, n // 2                                       # median positions
     rw = np.ones_like(W)
     bad = np.zeros(B, bool)
+    eye = np.eye(p)
     for _ in range(iters):
-        sw = np.sqrt(W * rw)
-        Q, R = np.linalg.qr(Xk * sw[..., None])                       # (B, k, nmax, p), (B, k, p, p)
-        diag = np.abs(np.diagonal(R, axis1=2, axis2=3))
-        bad |= np.any(diag <= 1e-12 * np.abs(R).max(axis=(2, 3))[..., None], axis=(1, 2))
-        R[bad] = np.eye(p)                                              # solved separately below
-        c = np.linalg.solve(R, np.einsum("bknp,bkn->bkp", Q, Y * sw)[..., None])[..., 0]
-        r = Y - np.einsum("bkp,bnp->bkn", c, X)                         # (B, k, nmax)
+        ww = W * rw
+        G = XsT[:, None] @ (Xs[:, None] * ww[..., None])                # (B, k, p, p)
+        d = np.sqrt(np.abs(np.diagonal(G, axis1=2, axis2=3)))
+        try:
+            L = np.linalg.cholesky(G + (bad[:, None, None, None] * eye))
+            ld = np.abs(np.diagonal(L, axis1=2, axis2=3))
+            bad |= np.any(ld <= 1e-12 * d.max(axis=2, keepdims=True), axis=(1, 2))
+        except np.linalg.LinAlgError:
+            ev = np.linalg.eigvalsh(G)
+            bad |= np.any(ev[..., 0] <= 1e-24 * ev[..., -1], axis=1)
+        G[bad] = eye                                                    # solved separately below
+        rhs = (ww * Y) @ Xs                                             # (B, k, p)
+        c = np.linalg.solve(G, rhs[..., None])[..., 0] / pw[:, None, :]   # (B, k, p)
+        r = Y - c @ XT                                                  # (B, k, nmax)
         ar = np.where(valid, np.abs(r), np.inf)
         srt = np.sort(ar, axis=2)
         med = (np.take_along_axis(srt, lo[:, None, None], 2) +
@@ -977,7 +996,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
             if s_c < sc[i]:
                 tau = cand
     s0 = float(sc[grid == 0][0]) if (grid == 0).any() else score(0.0)
-    s_best = min(float(sc[i]), score(tau))
+    s_best = min(float(sc[i]), s_c if tau != float(grid[i]) else float(sc[i]))
     use = bool(s_best < (1 - min_gain) * s0)
     info = {"method": "auto", "grid_s": grid.tolist(), "scores": sc.tolist(),
             "tau_best_s": tau, "score_at_0": s0, "score_best": s_best, "used": use,
