@@ -332,3 +332,28 @@ def test_order_selection_by_blocked_cv(true, order):
     assert fit.model.order == order
     assert set(fit.selection["scores"]) == {"1", "2", "3"}
     assert fit.selection["scores"]["3"]["bic"]
+
+
+def test_wls_many_agrees_with_one_fit_per_problem():
+    """The stacked Huber fits of the lag search and the CV folds (``_wls_many``, normal
+    equations of a scaled design) give each problem's ``_wls`` coefficients to rounding,
+    problems of different lengths padded; a rank-deficient problem falls back to ``_wls``."""
+    from thermocal.models.thermal import _wls, _wls_many
+
+    rng = np.random.default_rng(7)
+    probs = []
+    for n in (12, 40, 73, 9):
+        dT = np.sort(rng.uniform(-35.0, 40.0, n))
+        y = np.stack([1e-3 + 2e-5 * dT - 3e-7 * dT ** 2 + 4e-9 * dT ** 3 + 1e-6 * j
+                      for j in range(3)], 1) + 1e-6 * rng.standard_normal((n, 3))
+        y[n // 2, 1] += 1e-3                                # an outlier for Huber
+        probs.append((dT, y, rng.uniform(0.5, 1.0, (n, 3))))
+    flat = np.full(6, 5.0)                                  # one temperature: rank 1
+    probs.append((flat, np.ones((6, 3)), np.ones((6, 3))))
+    got = _wls_many(probs, 3, iters=2)
+    assert len(got) == len(probs)
+    for (dT, y, w), c in zip(probs, got):
+        want = _wls(dT, y, w, 3, iters=2, cov=False)[0]
+        assert c.shape == want.shape
+        np.testing.assert_allclose(c, want, rtol=1e-8, atol=1e-12 * np.abs(want).max())
+    assert _wls_many([], 3) == []
