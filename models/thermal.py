@@ -31,7 +31,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from . import (FitError, gradient, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
-               quantile as _quantile, row_blocks, time_memo)
+               quantile as _quantile, row_blocks, time_memo, ROW_BLOCK)
 from .constants import AXES, MG_PER_MS2, RAD2DEG
 from .segmentation import row_medians, segment_medians
 
@@ -152,7 +152,11 @@ def _find_pieces(t: np.ndarray, gap_factor: float = 5.0) -> tuple[tuple[int, int
     if len(t) < 3:
         return ((0, len(t)),)
     d = np.diff(t)
-    dt = float(np.median(d[d > 0])) if np.any(d > 0) else 1.0
+    pos = d > 0
+    if pos.all():         # np.median(d): the memoised median_dt of this array (the same value)
+        dt = median_dt(t)
+    else:
+        dt = float(np.median(d[pos])) if pos.any() else 1.0
     cut = np.flatnonzero((d <= 0) | (d > gap_factor * dt)) + 1
     edges = [0] + cut.tolist() + [len(t)]
     return tuple(zip(edges[:-1], edges[1:]))
@@ -324,13 +328,25 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     a, b = starts[keep], stops[keep]
     med = np.empty((len(starts), k))
     mad = np.full((len(a), k), np.nan)
-    for j in range(k):            # one axis at a time: buffers of n, not k × n (the same values)
-        vs = np.take(V[:, j], order)               # this axis in bin order
-        med[:, j] = segment_medians(vs, starts, stops)
+    if len(ks) <= ROW_BLOCK:      # all axes in one (k, n) buffer: one partition per bin
+        vs = np.empty((k, len(ks)))
+        for j in range(k):
+            np.take(V[:, j], order, out=vs[j])     # each axis in bin order
+        med[:] = segment_medians(vs.T, starts, stops)
         if want_mad:
-            np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
-            mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
+            for j in range(k):
+                np.subtract(vs[j], np.repeat(med[:, j], stops - starts), out=vs[j])
+                np.abs(vs[j], out=vs[j])            # |v − bin median|
+            mad[:] = segment_medians(vs.T, a, b)
         del vs
+    else:                         # one axis at a time: buffers of n, not k × n (the same values)
+        for j in range(k):
+            vs = np.take(V[:, j], order)               # this axis in bin order
+            med[:, j] = segment_medians(vs, starts, stops)
+            if want_mad:
+                np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
+                mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
+            del vs
     return {"t": segment_medians(T[order], a, b), "v": med[keep].reshape(-1, k),
             "count": (b - a).astype(float),
             "mad": (1.4826 * mad).reshape(-1, k),
