@@ -562,3 +562,21 @@ def test_ulog_walk_gives_what_pyulog_gives(log):
             parts = ulog.VECTORS.get(name)
             want = np.stack([ref[key][c] for c in parts], 1) if parts else ref[key][name]
             np.testing.assert_array_equal(v, want, err_msg=f"{key} {name}")
+
+
+def test_two_ingests_of_one_board_with_other_instances_are_two_units(tmp_path, capsys):
+    """Ingesting the same log with instance 0 and then with mag instance 1 (the external
+    compass) into one folder keeps both tables, under different unit ids: the board id,
+    and the board id with the instances (the second no longer replaces the first)."""
+    out = tmp_path / "out"
+    assert main(["ingest", str(SMALL), "-o", str(out)]) == 0
+    assert main(["ingest", str(SMALL), "-o", str(out), "--instance", "mag=1"]) == 0
+    capsys.readouterr()
+    files = sorted((out / "sample_log_small").glob("*.parquet"))
+    ids = sorted(str(read_samples(f)["unit_id"].iloc[0]) for f in files)
+    assert len(files) == 2 and len(set(ids)) == 2, ids
+    board = min(ids, key=len)
+    assert max(ids, key=len).startswith(board + "-") and ids[1].endswith("m1"), ids
+    mags = {str(read_samples(f)["unit_id"].iloc[0]): read_source(f)["device_ids"]["mag"]
+            for f in files}
+    assert mags[board] != mags[max(ids, key=len)]

@@ -707,9 +707,18 @@ def recordings_source(paths, allow_corrected: bool = False) -> dict | None:
 
 
 def default_unit_id(log: FlightLog, chosen: dict[str, SensorStream]) -> str:
-    """The board's id (PX4 sys_uuid / ArduPilot board id) or the log's name."""
-    base = log.board or Path(log.path).stem
-    return re.sub(r"[^0-9A-Za-z_.-]", "_", str(base))[:64]
+    """The board's id (PX4 sys_uuid / ArduPilot board id) or the log's name; when any
+    sensor is not instance 0, the instances follow (``<board>-g0a0m1``), so the sensor
+    sets of one board never share a unit id."""
+    base = re.sub(r"[^0-9A-Za-z_.-]", "_", str(log.board or Path(log.path).stem))[:64]
+    if any(c.instance for c in chosen.values()):
+        return f"{base}-{instance_suffix({s: c.instance for s, c in chosen.items()})}"
+    return base
+
+
+def instance_suffix(instances: dict[str, int]) -> str:
+    """``g0a0m1``: each sensor's initial and instance, in the order chosen."""
+    return "".join(f"{s[0]}{i}" for s, i in instances.items())
 
 
 def ingest_flight_log(path: str | os.PathLike, out_dir: str | os.PathLike,
@@ -732,7 +741,7 @@ def ingest_flight_log(path: str | os.PathLike, out_dir: str | os.PathLike,
         plan = plan_samples(log, inst, temp_from, uid, time_base)
         if len(sets) > 1:
             plan.unit_id = (f"{unit_id or default_unit_id(log, {})}-"
-                            + "".join(f"{s[0]}{i}" for s, i in plan.meta["instances"].items()))
+                            + instance_suffix(plan.meta["instances"]))
             plan.meta["unit_id"] = plan.unit_id
         plans.append(plan)
     ids = [p.unit_id for p in plans]
