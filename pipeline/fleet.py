@@ -433,9 +433,11 @@ class FleetStore:
                 self._ensure_index()
         idx = self._index_bucket(_bucket(unit_id))
         parts = sorted(set(idx.loc[idx["unit_id"] == str(unit_id), "part"]))
-        return _retrying(lambda: self._frames(
-            [f for part in parts for f in _part_files(self.root / part)], columns,
+        wanted = list(dict.fromkeys([*KEY, "time_utc", *columns])) if columns else None
+        df = _retrying(lambda: self._frames(
+            [f for part in parts for f in _part_files(self.root / part)], wanted,
             unit=str(unit_id), exclude=tuple(exclude)))
+        return df[[c for c in columns if c in df.columns]] if columns else df
 
     def n_units(self) -> int:
         """Distinct unit ids stored (from the key index)."""

@@ -257,6 +257,9 @@ def test_unit_runs_index_rebuilds_and_show_one_unit(runs, tmp_path, capsys):
     store.append([flatten_calibration(c.to_dict()) for c in cals.values()])
     store.append(_rows(50))
     assert list(store.unit_runs("D1")["unit_id"]) == ["D1"] * 3
+    # only the columns asked for, even without the key columns
+    assert list(store.unit_runs("D1", columns=["pass"]).columns) == ["pass"]
+    assert len(store.unit_runs("D1", columns=["pass"])) == 3
     # the index is derived data: deleted or stale, it is rebuilt from the part files
     import shutil
     shutil.rmtree(store.root / "_index")
