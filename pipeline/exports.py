@@ -43,6 +43,7 @@ import json
 import math
 import re
 import shutil
+import sys
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,10 @@ DEFAULT_TOLERANCE = DEFAULT_PARAMS["tables"]["interp_tolerance"]
 STEPS_C = (5.0, 4.0, 2.5, 2.0, 1.0, 0.5, 0.25, 0.2, 0.1, 0.05, 0.02)
 AP_TEMP_REFERENCE = 35.0   # ArduPilot INS_TCAL fixed reference temperature, °C
 AP_SCALE = 1.0e6           # ArduPilot stores INS_TCAL coefficients × 1e6
+# an autopilot file whose own correction leaves more heading error than this (°) is said
+# on the console, not only in its header (the few degrees the formats cost every unit —
+# no compass temperature model, small rotations dropped — stay in the header)
+AUTOPILOT_HEADING_WARN_DEG = 30.0
 
 
 # ============================================================================ the common form
@@ -1299,6 +1304,23 @@ def export_paths(cal, out: Path) -> list[Path]:
 
 
 # ============================================================================ CLI
+def autopilot_warnings(summary: dict) -> list[str]:
+    """One line per autopilot file whose correction leaves a large heading error."""
+    lines = []
+    for key, who in (("px4", "PX4"), ("ardupilot", "ArduPilot")):
+        errors = (summary.get(key) or {}).get("errors") or {}
+        worst = errors.get("mag_heading_max_deg")
+        if worst is not None and worst > AUTOPILOT_HEADING_WARN_DEG:
+            turn = errors.get("mag_rotation_dropped_deg") or 0.0
+            why = (f"the magnetometer's {turn:.1f}° rotation into the accelerometer frame "
+                   "cannot be represented there" if turn > AUTOPILOT_HEADING_WARN_DEG
+                   else "the file's header says why")
+            lines.append(f"warning: {summary['unit_id']}: with the {who} parameter file the "
+                         f"heading error can reach {worst:.1f}° ({why}); the tables and the "
+                         "C header carry the full calibration")
+    return lines
+
+
 def cmd_export(args) -> int:
     from .commands import load_calibration
     from .config import load_params
@@ -1329,4 +1351,6 @@ def cmd_export(args) -> int:
         state = "" if s["acceptance"]["pass"] else "; marked FAIL (--allow-fail)"
         print(f"{cal.unit_id}: tables {out / 'tables'}, firmware "
               f"{out / 'firmware' / s['file_name']}; interpolation error {errs}{state}")
+        for line in autopilot_warnings(s):
+            print(line, file=sys.stderr)
     return 0

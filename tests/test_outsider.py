@@ -4,6 +4,8 @@ temperature counts, and wrong settings in params.yaml.  Each case failed (a misl
 message or a message blaming the wrong file) before its fix."""
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -464,3 +466,20 @@ def test_report_unit_of_another_units_shots_names_the_files(real_data, tmp_path,
     line = [x for x in err.splitlines() if x.startswith("error:")]
     assert rc == 2 and len(line) == 1 and "CF.json: recordings of unit CF" in line[0]
     assert f"{cal} is the calibration of BB" in line[0] and not (tmp_path / "r.html").exists()
+
+
+def test_export_says_when_an_autopilot_file_leaves_a_large_heading_error(real_data, tmp_path,
+                                                                         capsys):
+    """SAP6's magnetometer sits rotated against its accelerometer; PX4's CAL_MAG* cannot
+    hold the rotation, so the PX4 file's stated heading error reaches far beyond any use.
+    That was only in the file's header; export now says it on the console, once per file."""
+    sap = real_data / "cave_survey_mag_grav" / "SAP6"
+    cal = tmp_path / "BB.json"
+    assert _cli(["fit", sap / "BB.json", "-o", cal], capsys)[0] == 0
+    rc, out, err = _cli(["export", cal, "-o", tmp_path / "x", "--no-device-id"], capsys)
+    assert rc == 0
+    summary = json.loads(next((tmp_path / "x" / "firmware").rglob("export.json")).read_text())
+    worst = summary["px4"]["errors"]["mag_heading_max_deg"]
+    warned = [x for x in err.splitlines() if "PX4 parameter file" in x]
+    assert worst > 30.0 and len(warned) == 1 and f"{worst:.1f}°" in warned[0], err
+    assert "rotation into the accelerometer frame" in warned[0]
