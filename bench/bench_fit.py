@@ -7,7 +7,7 @@ decode and the samples contract's checks) and ``fit_unit`` with the project's
 ``params.yaml``, ``--repeat`` times each (median per unit).  The time is CPU time of
 the measuring process (``time.process_time``: user + system, so page faults count),
 BLAS/OpenMP on one thread and freed memory kept for reuse as the CLI and the pool's
-workers run (``pipeline.cli.keep_freed_memory``); wall time is printed beside it
+workers run (``pipeline.process.keep_freed_memory``); wall time is printed beside it
 only for reference (the machine is shared).  A still unit's magnetometer cannot be
 calibrated (no rotation): its fit fails QC or is refused (``FitError``, the time up to
 the refusal counted and the unit marked).
@@ -92,7 +92,7 @@ def _install_timers(acc: dict) -> None:
 def measure(args) -> dict:
     """This process's measurement: per motion the samples, per-unit medians, outcomes."""
     try:   # the process setup of the CLI and the pool's workers (absent in old code)
-        from thermocal.pipeline.cli import keep_freed_memory
+        from thermocal.pipeline.process import keep_freed_memory
         keep_freed_memory()
     except ImportError:
         pass

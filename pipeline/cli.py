@@ -17,7 +17,7 @@ import logging
 import os
 import sys
 
-from thermocal.pipeline.blas import BLAS_THREAD_VARIABLES, one_blas_thread  # noqa: F401
+from thermocal.pipeline.process import keep_freed_memory, one_blas_thread
 
 # Modules providing commands, in the order shown by --help.  They must import nothing
 # heavy (no numpy/pandas/scipy, no command implementation): a command's func imports
@@ -91,70 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def single_threaded_blas() -> None:
-    """One BLAS thread unless the user set one (thermocal.pipeline.blas); before numpy is
-    imported (the commands import it lazily)."""
-    one_blas_thread(keep_user=True)
-
-
-# glibc's malloc: blocks up to this size come from the heap (larger ones are mapped and
-# unmapped on every allocation), and up to this much free memory at the heap's top is kept
-MALLOC_MMAP_THRESHOLD = 6 << 20       # (n, 3) float arrays of up to 262,144 rows
-MALLOC_TRIM_THRESHOLD = 32 << 20
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3      # mallopt parameters (malloc.h)
-
-
-def keep_freed_memory() -> bool:
-    """Let the process reuse the memory it frees instead of handing it back at once.
-
-    A fit allocates and frees arrays of a few MB hundreds of times; glibc's default
-    (arrays above its adaptive threshold mapped, free memory above 2x that trimmed)
-    returned them to the system and took them back as fresh zeroed pages: 8,500 page
-    faults and 10-30 ms of system CPU per 150,000-sample unit (docs/performance.md).
-    Arrays above ``MALLOC_MMAP_THRESHOLD`` (a column of 1 M rows) are still mapped, so
-    large inputs keep their peak (1 M rows: 0.42 GB either way).  The user's
-    ``MALLOC_*_`` variables win.
-    Returns whether the setting was made (glibc only)."""
-    import ctypes
-
-    try:
-        glibc = os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
-    except (AttributeError, ValueError, OSError):
-        glibc = False
-    if not glibc or any(v in os.environ
-                        for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
-        return False
-    try:
-        libc = ctypes.CDLL(None)
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)
-                    and libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
-    except (OSError, AttributeError):
-        return False
-
-
-LONG_RECORDING_ROWS = 1 << 20   # calibrate: freed memory goes back after each step on more
-
-
-def release_freed_memory() -> None:
-    """Give the memory freed so far back to the system (glibc's ``malloc_trim``, Arrow's
-    pool): after a step on a long recording, whose blocks of a few MB :func:`keep_freed_memory`
-    keeps in the heap (5 M rows: 0.45 GB still resident when the next step starts)."""
-    import ctypes
-
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-    try:
-        import pyarrow as pa
-
-        pa.default_memory_pool().release_unused()
-    except ImportError:
-        pass
-
-
 def main(argv: list[str] | None = None) -> int:
-    single_threaded_blas()
+    one_blas_thread(keep_user=True)    # before numpy is imported (commands import it lazily)
     keep_freed_memory()            # the fit's few-MB arrays reused, not page-faulted again
     parser = build_parser()
     args = parser.parse_args(argv)

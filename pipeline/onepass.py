@@ -30,7 +30,7 @@ import traceback
 from thermocal.acquisition.unit_ids import unit_filename
 from thermocal.models import qc_passed
 
-from .cli import LONG_RECORDING_ROWS, release_freed_memory
+from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import file_sha256, load_params, setting
 from .engine import Done, Layout, State
 from .parallel import UnitPool, _reason

@@ -88,12 +88,11 @@ def limit_blas_threads(n: int = 1) -> int:
 def _worker_init() -> None:
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is handled by the parent
-    from .blas import one_blas_thread
+    from .process import keep_freed_memory, one_blas_thread
 
     one_blas_thread(keep_user=False)                 # one process per core: one thread each
     os.environ["THERMOCAL_PROGRESS"] = "off"        # the parent draws the units bar
     limit_blas_threads(1)
-    from .cli import keep_freed_memory
     keep_freed_memory()
 
 

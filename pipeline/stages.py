@@ -70,7 +70,7 @@ from thermocal.acquisition.unit_ids import unit_filename
 
 from . import engine
 from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
-from .cli import LONG_RECORDING_ROWS, release_freed_memory
+from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
                      key_hash, remove_paths, rel_path)

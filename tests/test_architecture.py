@@ -155,7 +155,7 @@ def test_cli_help_imports_nothing_heavy():
     allowed = ["thermocal", "thermocal.pipeline", "thermocal.pipeline.cli",
                "thermocal.pipeline.parsers", "thermocal.pipeline.sweep_cli",
                "thermocal.pipeline.acquire", "thermocal.pipeline.report_cli",
-               "thermocal.pipeline.blas"]          # the BLAS thread variables (imports os)
+               "thermocal.pipeline.process"]       # BLAS threads, allocator (imports os)
     code = f"ALLOWED = {allowed!r}\n" + code
     proc = subprocess.run([sys.executable, "-c", code, *_commands()], capture_output=True,
                           text=True, timeout=120)

@@ -57,7 +57,7 @@ def test_fit_checks_the_output_before_fitting(tmp_path, monkeypatch, capsys):
 def test_blas_runs_one_thread_unless_the_user_says_otherwise(tmp_path, monkeypatch, capsys):
     """A multi-threaded BLAS spun its threads on the many small (n,3) products (export of
     one unit 1.28 s CPU, 0.90 s with one thread); a user's own setting is kept."""
-    from thermocal.pipeline.cli import BLAS_THREAD_VARIABLES
+    from thermocal.pipeline.process import BLAS_THREAD_VARIABLES
 
     for var in BLAS_THREAD_VARIABLES:
         monkeypatch.delenv(var, raising=False)
@@ -70,9 +70,9 @@ def test_blas_runs_one_thread_unless_the_user_says_otherwise(tmp_path, monkeypat
 
 def test_pool_workers_set_every_blas_variable_the_cli_sets():
     """The pool's worker initializer set OPENBLAS/OMP only, the CLI MKL too: one list of
-    variables (thermocal.pipeline.blas) for both; a worker runs one thread whatever the
+    variables (thermocal.pipeline.process) for both; a worker runs one thread whatever the
     parent's setting (one process per core)."""
-    from thermocal.pipeline.cli import BLAS_THREAD_VARIABLES
+    from thermocal.pipeline.process import BLAS_THREAD_VARIABLES
 
     code = ("import os\n"
             "from thermocal.pipeline.parallel import _worker_init\n"

@@ -106,9 +106,9 @@ def test_the_comparison_can_fail():
 
 def test_reusing_freed_memory_changes_no_number(tmp_path, monkeypatch):
     """The CLI and the pool's workers keep freed memory for reuse (glibc's mallopt,
-    pipeline.cli.keep_freed_memory): the fit gives the same numbers with it; a
+    pipeline.process.keep_freed_memory): the fit gives the same numbers with it; a
     user's MALLOC_* variable is left to rule."""
-    from thermocal.pipeline.cli import keep_freed_memory
+    from thermocal.pipeline.process import keep_freed_memory
 
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
     assert keep_freed_memory() is False
