@@ -421,7 +421,7 @@ class FleetStore:
         if exclude and columns is None:
             return _retrying(lambda: self._frames(self.files(), exclude=tuple(exclude)))
         if columns is not None:
-            columns = list(dict.fromkeys([*KEY, "time_utc", *columns]))
+            columns = _with_key(columns)
         return _retrying(lambda: self._frames(self.files(), columns))
 
     def unit_runs(self, unit_id: str, columns: list[str] | None = None, *,
@@ -433,9 +433,9 @@ class FleetStore:
                 self._ensure_index()
         idx = self._index_bucket(_bucket(unit_id))
         parts = sorted(set(idx.loc[idx["unit_id"] == str(unit_id), "part"]))
-        wanted = list(dict.fromkeys([*KEY, "time_utc", *columns])) if columns else None
         df = _retrying(lambda: self._frames(
-            [f for part in parts for f in _part_files(self.root / part)], wanted,
+            [f for part in parts for f in _part_files(self.root / part)],
+            _with_key(columns) if columns else None,
             unit=str(unit_id), exclude=tuple(exclude)))
         return df[[c for c in columns if c in df.columns]] if columns else df
 
@@ -728,6 +728,11 @@ def in_run_order(df: pd.DataFrame) -> pd.DataFrame:
         t = rec.where(df["recorded_utc"].notna() & (rec != "") & (rec != "nan"), t)
     keys = ["_order"] + [c for c in ("run_name", "time_utc", "run_id") if c in df.columns]
     return df.assign(_order=t).sort_values(keys, kind="stable").drop(columns="_order")
+
+
+def _with_key(columns: list[str]) -> list[str]:
+    """``columns`` with the key and time in front (what ordering and filters need)."""
+    return list(dict.fromkeys([*KEY, "time_utc", *columns]))
 
 
 def _safe(v: str) -> str:
