@@ -205,7 +205,9 @@ def run_ingest(args) -> int:
 
     args.logs = [str(p) for p in expand_inputs(args.logs)]   # all found before any is read
     _refuse_ingest_over_input(args)
-    sensor = _load_sensor_arg(args)
+    from .commands import sensor_arg
+
+    sensor = sensor_arg(args)
     field = [p for p in args.logs if is_field_recording(p, sensor)]
     if field:
         run_field_ingest(field, args, sensor)
@@ -247,12 +249,6 @@ def _refuse_ingest_over_input(args) -> None:
              for p in args.logs}
     refuse_output_over_input([out, *(out / s for s in sorted(stems))],
                              [*args.logs, args.rig, args.dbc, getattr(args, "sensor", None)])
-
-
-def _load_sensor_arg(args):
-    from thermocal.acquisition.sensor import load_sensor
-
-    return load_sensor(args.sensor) if getattr(args, "sensor", None) else None
 
 
 def run_field_ingest(paths, args, sensor=None) -> None:

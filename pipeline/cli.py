@@ -93,9 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     one_blas_thread(keep_user=True)    # before numpy is imported (commands import it lazily)
-    keep_freed_memory()            # the fit's few-MB arrays reused, not page-faulted again
     parser = build_parser()
     args = parser.parse_args(argv)
+    keep_freed_memory()            # the fit's few-MB arrays reused, not page-faulted again
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s: %(message)s")
     if not getattr(args, "func", None):

@@ -138,7 +138,8 @@ def fit_files(paths: list[str | Path], params: dict, *, sensor=None, fmt: str | 
     return cal
 
 
-def _sensor_arg(args):
+def sensor_arg(args):
+    """The ``--sensor`` description (a sensor YAML), or None."""
     from thermocal.acquisition.sensor import load_sensor
     return load_sensor(args.sensor) if getattr(args, "sensor", None) else None
 
@@ -223,7 +224,7 @@ def cmd_fit(args) -> int:
                          f"{Path(args.output).suffix}; name the output "
                          f"{Path(args.output).with_suffix('.json')} (calibrated samples come "
                          "from 'thermocal apply')")
-    sensor = _sensor_arg(args)
+    sensor = sensor_arg(args)
     expected = expected_field_from_args(args, args.samples)
     check_writable(args.output)          # before the fit, not after it
     cal = fit_files(args.samples, params, sensor=sensor, fmt=args.format, expected=expected)
@@ -257,7 +258,7 @@ def cmd_apply(args) -> int:
         raise ValueError("--save-calibration: only with --onboard (the factory calibration is "
                          f"already {args.calibration})")
     with step(f"read {args.samples}"):
-        df = read_samples(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
+        df = read_samples(args.samples, drop_nan=args.drop_nan, sensor=sensor_arg(args),
                           fmt=args.format)
     _print_read_notes(df, args.samples)
     check_read_like_fit(cal, df, args.samples, args.calibration)

@@ -214,7 +214,6 @@ class Plan:
     failed: dict = field(default_factory=dict)    # units that failed while planning
     removed: list = field(default_factory=list)   # outputs withdrawn while planning
     notes: list = field(default_factory=list)
-    info: dict = field(default_factory=dict)      # for the stage's finish step
 
 
 @dataclass

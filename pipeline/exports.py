@@ -54,7 +54,6 @@ from scipy.linalg import polar
 
 from thermocal.acquisition.samples import atomic_output
 from thermocal.models.constants import GRAVITY, SENSOR_GROUPS as SENSORS, SENSOR_UNITS
-from thermocal.models.heading import tilt_compensated_heading
 from thermocal.models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 from .config import DEFAULT_PARAMS
@@ -293,11 +292,13 @@ TABLE_COLUMNS = ["sensor", "temp_c", "bias_x", "bias_y", "bias_z", "scale_x", "s
                  "scale_z", "bias_unit"]
 
 
-def _table_columns(doc: dict, fmt=None) -> list[list]:
+def _table_columns(doc: dict, fmt: str) -> list[list]:
     """The table CSV's columns (one row per sensor and grid temperature), numbers as
-    ``fmt`` text (:func:`_float_text`) or as floats."""
+    ``fmt`` text (:func:`_float_text`)."""
     cols: list[list] = [[] for _ in TABLE_COLUMNS]
-    num = (lambda v: _float_text(v, fmt)) if fmt else (lambda v: np.asarray(v, float).tolist())
+
+    def num(v):
+        return _float_text(v, fmt)
     for name, t in doc["sensors"].items():
         n = len(t["temp_c"])
         b, k = np.asarray(t["bias"], float), np.asarray(t["scale"], float)
@@ -308,11 +309,6 @@ def _table_columns(doc: dict, fmt=None) -> list[list]:
             cols[5 + j] += num(k[:, j])
         cols[8] += [t["unit"]] * n
     return cols
-
-
-def tables_frame(doc: dict) -> pd.DataFrame:
-    """Long table: one row per sensor and grid temperature (the CSV's rows)."""
-    return pd.DataFrame(dict(zip(TABLE_COLUMNS, _table_columns(doc))), columns=TABLE_COLUMNS)
 
 
 def _float_text(values, fmt: str) -> list[str]:
@@ -466,11 +462,13 @@ VECTOR_COLUMNS = ["sensor", "mode", "temp_c", "x", "y", "z", "expected_x", "expe
                   "expected_z", "clamped"]
 
 
-def _vector_columns(cal, doc: dict, n: int, seed: int, fmt=None) -> list[list]:
-    """The test vectors' columns (:func:`test_vectors`), numbers as ``fmt`` text or floats."""
+def _vector_columns(cal, doc: dict, n: int, seed: int, fmt: str) -> list[list]:
+    """The test vectors' columns (:func:`test_vectors_csv`), numbers as ``fmt`` text."""
     rng = np.random.default_rng(seed)
     cols: list[list] = [[] for _ in VECTOR_COLUMNS]
-    num = (lambda v: _float_text(v, fmt)) if fmt else (lambda v: np.asarray(v, float).tolist())
+
+    def num(v):
+        return _float_text(v, fmt)
     scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
     for name, t in doc["sensors"].items():
         T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
@@ -486,22 +484,18 @@ def _vector_columns(cal, doc: dict, n: int, seed: int, fmt=None) -> list[list]:
             for j in range(3):
                 cols[3 + j] += num(x[:, j])
                 cols[6 + j] += num(y[:, j])
-            cols[9] += [str(v) for v in clamped.tolist()] if fmt else clamped.tolist()
+            cols[9] += [str(v) for v in clamped.tolist()]
     return cols
 
 
-def test_vectors(cal, doc: dict, n: int = 40, seed: int = 0) -> pd.DataFrame:
-    """Raw inputs → expected outputs for the C implementation (and any other port).
+def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
+    """Raw inputs → expected outputs for the C implementation (and any other port), as
+    the ``<unit>_vectors.csv`` text (numbers with 17 digits).
 
     mode ``p``: expected = the model's own ``correct`` (gyro: raw − bias model);
     mode ``t``: expected = table interpolation (:func:`apply_table`).
     Temperatures span the validity range and 5 °C beyond it (clamped).
     """
-    return pd.DataFrame(dict(zip(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed))))
-
-
-def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
-    """:func:`test_vectors` as the ``<unit>_vectors.csv`` text (numbers with 17 digits)."""
     if not doc["sensors"]:
         return "\n"
     return _csv_text(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed, "%.17g"))

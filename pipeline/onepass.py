@@ -44,7 +44,7 @@ from .truth import truth_path
 log = logging.getLogger("thermocal")
 
 PER_UNIT = ("ingest", "fit", "validate", "export", "report")
-STAGES = PER_UNIT + ("fleet",)
+STAGES = PER_UNIT + ("fleet",)          # parsers.STAGES too (the CLI's light twin)
 
 
 class _Failed(Exception):

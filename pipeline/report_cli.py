@@ -59,14 +59,14 @@ def _write_json(args, data: dict) -> None:
 def cmd_unit(args) -> int:
     from thermocal.reports.unit_report import write_unit_report
 
-    from .commands import check_read_like_fit, _sensor_arg, load_calibration, read_recordings
+    from .commands import check_read_like_fit, sensor_arg, load_calibration, read_recordings
     from .unit_diagnostics import unit_report_data
 
     refuse_output_over_input([args.output, args.pdf, args.json],
                              [args.calibration, *args.samples, args.sensor])
     params = _params(args)
     cal = load_calibration(args.calibration)
-    df = read_recordings(args.samples, drop_nan=args.drop_nan, sensor=_sensor_arg(args),
+    df = read_recordings(args.samples, drop_nan=args.drop_nan, sensor=sensor_arg(args),
                          fmt=args.format)
     check_read_like_fit(cal, df, ", ".join(map(str, args.samples)), args.calibration)
     ids = sorted(df["unit_id"].astype(str).unique())

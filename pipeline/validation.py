@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from thermocal.models import qc_passed
-from thermocal.models.constants import ACCEL, GRAVITY, MAG, RAD2DEG, SENSORS
+from thermocal.models.constants import ACCEL, GRAVITY, MAG, RAD2DEG
 
 from .config import DEFAULT_PARAMS
 
@@ -28,17 +28,6 @@ def static_mask(df: pd.DataFrame, params: dict) -> np.ndarray:
     from thermocal.models.calibration import static_samples
 
     return static_samples(df, params.get("segmentation")).mask
-
-
-def hold_means(static: np.ndarray, arr: np.ndarray, min_len: int = 5) -> np.ndarray:
-    """Mean of ``arr`` over each static hold (runs of True), (n_holds, 3)."""
-    from thermocal.models.segmentation import runs
-
-    segs = [(a, b) for a, b in runs(np.asarray(static, bool)) if b - a >= min_len]
-    if not segs:
-        return np.zeros((0, arr.shape[1]))
-    c = np.concatenate([np.zeros((1, arr.shape[1])), np.cumsum(arr, axis=0)])
-    return np.array([(c[b] - c[a]) / (b - a) for a, b in segs])
 
 
 @dataclass
