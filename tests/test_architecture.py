@@ -184,3 +184,18 @@ def test_lazy_commands_name_real_functions():
     for t in targets:
         module, _, name = t.partition(":")
         assert callable(getattr(importlib.import_module(module), name)), t
+
+
+def test_reading_commands_do_not_load_the_loop_compiler():
+    """numba (models/compiled.py) is loaded by the fitting modules only: the fleet store,
+    the reports and the models' package itself start without it (fleet show ≤ 0.5 s)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport thermocal.models, thermocal.pipeline.fleet, "
+            "thermocal.pipeline.cli, thermocal.reports\n"
+            "print('numba' in sys.modules, 'thermocal.models.compiled' in sys.modules)\n"
+            "import thermocal.models.compiled\nprint('numba' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.stdout.split() == ["False", "False", "True"], proc.stderr
