@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from . import FitError, finite_rows, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
+from .compiled import fma, jit, pairwise_sum
 from .heading import tilt_compensated_heading, wrap180
 from .segmentation import run_edges, split_runs
 
@@ -223,97 +224,96 @@ class _Data:
     n_spikes: int = 0        # samples dropped inside static runs before averaging
 
 
-def _static_means(m, T, acc, mask, *, max_run: int, trim: int, batch: int = 1 << 18):
-    """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks).
+def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
+    """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks),
+    the mag noise (per-sample scatter within runs) and the number of spike samples left out.
 
-    The runs are handled in batches of about ``batch`` samples (each run's sums are its
-    own, so the values do not depend on the batching): memory stays a few batch-sized
-    buffers, not copies of every static sample."""
+    Samples far from their run's mean (6 robust σ over all runs) are spikes: the runs are
+    averaged again without them.  The sums are numpy's (``np.add.reduceat`` order), read in
+    place by :func:`_run_means` and :func:`_run_deviations` (no copies of the samples).
+    The runs lie inside ``mask``, so every sample in them is used."""
     s, e = run_edges(mask)
     cut = e - s > 2 * trim + 2                          # trimmed runs
     s, e = np.where(cut, s + trim, s), np.where(cut, e - trim, e)
     s, e = s[e - s >= 2], e[e - s >= 2]
     lo, hi = split_runs(s, e, max_run)                  # runs of <= max_run samples
-    lo, hi = lo.round().astype(int), hi.round().astype(int)
+    lo, hi = lo.round().astype(np.int64), hi.round().astype(np.int64)
     starts, stops = lo[hi - lo >= 2], hi[hi - lo >= 2]
     if not len(starts):
         return None
     lens = stops - starts
-    ends = np.cumsum(lens)
-    # batches of whole runs: run g0 … g1 − 1, about ``batch`` samples each
-    cuts = np.unique(np.searchsorted(ends, np.arange(batch, int(ends[-1]), batch), "right"))
-    groups = list(zip(np.concatenate([[0], cuts]).tolist(),
-                      np.concatenate([cuts, [len(starts)]]).tolist()))
-    groups = [(g0, g1) for g0, g1 in groups if g1 > g0]
-    mask = np.asarray(mask, bool)
-
-    def gather(g0, g1):
-        """The samples inside runs g0 … g1 − 1, packed run after run, and run offsets."""
-        ln = lens[g0:g1]
-        offs = np.concatenate([[0], np.cumsum(ln)[:-1]])
-        sel = np.repeat(starts[g0:g1] - offs, ln) + np.arange(int(ln.sum()))
-        good = mask[sel]
-        every = bool(good.all())          # the usual case: no NaN row inside the runs
-        # (np.take: ~4x faster than fancy indexing rows of an (n, 3) array)
-        mb = np.take(m, sel, axis=0)
-        if not every:
-            mb[~good] = 0.0                               # keep NaN out of the sums
-        Tb = None if T is None else np.where(good, T[sel], 0.0) if not every else T[sel]
-        ab = None
-        if acc is not None:
-            ab = np.take(acc, sel, axis=0)
-            if not every:
-                ab[~good] = 0.0
-        return mb, Tb, ab, good, every, offs, ln
-
-    def seg_mean(x, wt, offs, ln):
-        if wt is None:                # every weight 1: x · 1 and the count are exact
-            s_ = np.add.reduceat(x, offs, axis=0)
-            return s_ / (ln if x.ndim == 1 else ln[:, None])
-        cnt = np.maximum(np.add.reduceat(wt, offs, axis=0), 1e-300)
-        xw = x * (wt if x.ndim == 1 else wt[:, None])
-        return np.add.reduceat(xw, offs, axis=0) / (cnt if x.ndim == 1 else cnt[:, None])
-
-    def means(b, wt):
-        mb, Tb, ab, good, every, offs, ln = b
-        mm = seg_mean(mb, wt, offs, ln)
-        var = seg_mean(mb * mb, wt, offs, ln) - mm * mm
-        Tm = seg_mean(Tb, wt, offs, ln) if Tb is not None else None
-        am = seg_mean(ab, wt, offs, ln) if ab is not None else None
-        return mm, var, Tm, am
-
-    # pass 1: run means and every sample's distance from its run mean
-    dev = np.empty(int(ends[-1]))
-    parts, pos = [], 0
-    for g0, g1 in groups:
-        b = gather(g0, g1)
-        mb, _, _, good, every, offs, ln = b
-        wt = None if every else good.astype(float)
-        mm, var, Tm, am = means(b, wt)
-        d = mb - np.repeat(mm, ln, axis=0)
-        dev[pos:pos + len(d)] = np.sqrt(np.einsum("ij,ij->i", d, d))
-        pos += len(d)
-        del d, b
-        parts.append((mm, var, Tm, am))
-    # spikes: drop samples far from their run mean (robust scale over all runs), re-average
-    scale = 1.4826 * _median(dev) + 1e-12
-    spikes = dev > 6.0 * scale
-    n_spikes = int(spikes.sum())
-    if n_spikes:
-        parts, pos = [], 0
-        for g0, g1 in groups:
-            b = gather(g0, g1)
-            n_b = len(b[0])
-            wt = b[3].astype(float) * ~spikes[pos:pos + n_b]
-            pos += n_b
-            parts.append(means(b, wt))
-            del b
-    mm = np.concatenate([p[0] for p in parts])
-    var = np.concatenate([p[1] for p in parts])
+    m = np.ascontiguousarray(m, float)
+    no_weights = np.zeros(0)
+    mm, msq = _run_means(m, no_weights, starts, lens)
+    dev = _run_deviations(m, mm, starts, lens)          # run after run, each sample's |m − mean|
+    spikes = dev > 6.0 * (1.4826 * _median(dev) + 1e-12)
+    n_spikes = int(np.count_nonzero(spikes))
+    wt = no_weights
+    if n_spikes:                 # weight 0 on the spikes (their sample positions), 1 elsewhere
+        pos = np.flatnonzero(spikes)
+        run = np.searchsorted(np.cumsum(lens), pos, "right")
+        wt = np.ones(len(m))
+        wt[starts[run] + pos - (np.cumsum(lens) - lens)[run]] = 0.0
+        mm, msq = _run_means(m, wt, starts, lens)
+    var = msq - mm * mm
     noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
-    Tm = np.concatenate([p[2] for p in parts]) if T is not None else None
-    am = np.concatenate([p[3] for p in parts]) if acc is not None else None
+    Tm = None if T is None else _run_means(
+        np.ascontiguousarray(T, float).reshape(-1, 1), wt, starts, lens)[0][:, 0]
+    am = None if acc is None else _run_means(np.ascontiguousarray(acc, float), wt, starts,
+                                             lens)[0]
     return mm, Tm, am, noise, n_spikes
+
+
+@jit
+def _run_means(x, wt, starts, lens):
+    """Weighted means of the columns of ``x`` (n, c) and of their squares over each run
+    [starts[g], starts[g] + lens[g]): Σ x·w / max(Σ w, 1e-300) (``wt`` empty: every
+    weight 1), summed as ``np.add.reduceat`` sums a segment (its first value, then the
+    rest in numpy's pairwise order)."""
+    g_n, c_n = len(starts), x.shape[1]
+    mean, meansq = np.empty((g_n, c_n)), np.empty((g_n, c_n))
+    weighted = len(wt) > 0
+    buf, bsq, bw = np.empty(0), np.empty(0), np.empty(0)
+    for g in range(g_n):
+        s, ln = starts[g], lens[g]
+        if len(buf) < ln:
+            buf, bsq, bw = np.empty(ln), np.empty(ln), np.empty(ln)
+        cnt = float(ln)
+        if weighted:
+            for i in range(ln):
+                bw[i] = wt[s + i]
+            cnt = max(bw[0] + pairwise_sum(bw, 1, ln - 1), 1e-300)
+        for j in range(c_n):
+            for i in range(ln):
+                v = x[s + i, j]
+                if weighted:
+                    buf[i] = v * bw[i]
+                    bsq[i] = (v * v) * bw[i]
+                else:
+                    buf[i] = v
+                    bsq[i] = v * v
+            mean[g, j] = (buf[0] + pairwise_sum(buf, 1, ln - 1)) / cnt
+            meansq[g, j] = (bsq[0] + pairwise_sum(bsq, 1, ln - 1)) / cnt
+    return mean, meansq
+
+
+@jit
+def _run_deviations(m, mean, starts, lens):
+    """|m − its run's mean| of every sample of every run, run after run (the row norm's
+    sum in numpy's einsum order: x² + z², then + y²)."""
+    total = 0
+    for g in range(len(starts)):
+        total += lens[g]
+    dev = np.empty(total)
+    k = 0
+    for g in range(len(starts)):
+        for i in range(starts[g], starts[g] + lens[g]):
+            d0 = m[i, 0] - mean[g, 0]
+            d1 = m[i, 1] - mean[g, 1]
+            d2 = m[i, 2] - mean[g, 2]
+            dev[k] = np.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
+            k += 1
+    return dev
 
 
 def _sphere_cells(u: np.ndarray, n_bands: int = 8) -> tuple[np.ndarray, int]:
@@ -564,78 +564,129 @@ def _unpack(spec: _Spec, p):
     return A, H, s, c
 
 
+_MATRIX_CODE = {"scalar": 0, "sym": 1, "full": 2}
+_CONSTRAINT_CODE = {None: 0, "dot": 1, "cross": 2, "det": 3}
+
+
 def _residuals(spec: _Spec, p, d: _Data, want_jac: bool):
+    """Residuals (magnitude, then constraint) and, with ``want_jac``, their Jacobian
+    (column-major: each parameter's column contiguous); see :func:`_residual_kernel`."""
     A, H, s, cst = _unpack(spec, p)
-    dT = d.dT
-    no = spec.offset_order + 1
-    powers = np.empty((len(dT), no))                                      # (n, o+1)
-    powers[:, 0] = 1.0
-    for k in range(1, no):
-        powers[:, k] = powers[:, k - 1] * dT
-    v = d.m - powers @ H.T
-    q = 1.0 / (1.0 + s * dT)
-    u = q[:, None] * (v @ A.T)
-    nu = np.sqrt(np.einsum("ij,ij->i", u, u))
-    sw = np.sqrt(d.w)
-    uh = u / nu[:, None]
-    r_list = [(nu - 1.0) * sw]
-    g_list = [uh]
-    if spec.constraint:
-        a = d.a
-        uu = uh if spec.unit_constraint else u
-        if spec.constraint == "dot":
-            rc = np.einsum("ij,ij->i", uu, a) - cst
-            gc = a
-        else:
-            wv = np.cross(uu, a)
-            nw = np.sqrt(np.einsum("ij,ij->i", wv, wv))
-            if spec.constraint == "cross":
-                rc = nw - cst
-                gc = np.cross(a, wv / np.maximum(nw, 1e-12)[:, None])
-            else:   # det[u, a, u×a] = |u×a|²
-                rc = nw ** 2 - cst
-                gc = 2 * np.cross(a, wv)
-        if spec.unit_constraint:      # chain rule through û = u/|u|, column by column
-            e = np.einsum("ij,ij->i", uh, gc)
-            out = np.empty_like(uh)
-            for j in range(3):
-                np.divide(gc[:, j] - uh[:, j] * e, nu, out=out[:, j])
-            gc = out
-        r_list.append(rc * sw * spec.weight_c)
-        g_list.append(gc)
-    r = np.concatenate(r_list) if len(r_list) > 1 else r_list[0]
-    if not want_jac:
-        return r, None
-    n = len(q)
-    km = _n_matrix(spec.matrix)
-    npar = km + 3 * no + int(spec.sens) + int(bool(spec.constraint))
-    J = np.empty((npar, n * len(g_list))).T                 # column-major: columns contiguous
-    for bi, g in enumerate(g_list):
-        Jb = J[bi * n:(bi + 1) * n]
-        wq = q * sw * (spec.weight_c if bi == 1 else 1.0)             # (n,)
-        G = g * wq[:, None]
-        if spec.matrix == "scalar":
-            Jb[:, 0] = np.einsum("ij,ij->i", G, v)
-        elif spec.matrix == "sym":
-            Jb[:, 0:3] = G * v
-            Jb[:, 3] = G[:, 0] * v[:, 1] + G[:, 1] * v[:, 0]
-            Jb[:, 4] = G[:, 0] * v[:, 2] + G[:, 2] * v[:, 0]
-            Jb[:, 5] = G[:, 1] * v[:, 2] + G[:, 2] * v[:, 1]
-        else:            # ∂/∂A_ab = G_a v_b, one column at a time (J's columns are contiguous)
-            for a_ in range(3):
-                for b_ in range(3):
-                    np.multiply(G[:, a_], v[:, b_], out=Jb[:, 3 * a_ + b_])
-        Atg = -(G @ A)                                  # −q w (Aᵀ g) per row
-        for k in range(no):
-            for c_ in range(3):
-                np.multiply(Atg[:, c_], powers[:, k], out=Jb[:, km + 3 * k + c_])
-        i = km + 3 * no
-        if spec.sens:
-            Jb[:, i] = -dT * np.einsum("ij,ij->i", G, u)
-            i += 1
-        if spec.constraint:
-            Jb[:, i] = 0.0 if bi == 0 else -sw * spec.weight_c
-    return r, J
+    a = d.a if spec.constraint else None
+    r, jt = _residual_kernel(
+        np.ascontiguousarray(d.m, float), np.ascontiguousarray(d.dT, float),
+        np.zeros((0, 3)) if a is None else np.ascontiguousarray(a, float),
+        np.ascontiguousarray(d.w, float), np.ascontiguousarray(A, float),
+        np.ascontiguousarray(H, float), float(s), float(cst), _MATRIX_CODE[spec.matrix],
+        _CONSTRAINT_CODE[spec.constraint], bool(spec.sens), bool(spec.unit_constraint),
+        float(spec.weight_c), bool(want_jac))
+    return r, (jt.T if want_jac else None)
+
+
+@jit
+def _residual_kernel(m, dT, a, w, A, H, s, cst, matrix, constraint, sens, unit, weight_c,
+                     want_jac):
+    """The LM's residuals and Jacobian, point by point, in numpy's float order.
+
+    Magnitude residual (|u| − 1)·√w, u = A (m − h(ΔT)) / (1 + s ΔT) (the offset polynomial
+    and the matrix products summed as numpy's matmul sums them: fused multiply-adds from
+    zero); constraint residual (dot: û·a, cross: |û × a|, det: |û × a|²; u instead of û
+    when not ``unit``) minus the constant, · √w · ``weight_c``.  Sums of three products
+    in numpy's einsum order ((x + z) + y).  ``matrix`` 0 scalar, 1 symmetric, 2 full;
+    ``constraint`` 0 none, 1 dot, 2 cross, 3 det.  Returns r and the Jacobian transposed
+    (parameters × residuals; (0, 0) without ``want_jac``)."""
+    n = len(m)
+    no = H.shape[1]
+    km = 1 if matrix == 0 else (6 if matrix == 1 else 9)
+    nb = 2 if constraint else 1
+    npar = km + 3 * no + (1 if sens else 0) + (1 if constraint else 0)
+    r = np.empty(n * nb)
+    jt = np.empty((npar, n * nb)) if want_jac else np.empty((0, 0))
+    pw = np.empty(no)
+    v, u, uh, g, G = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    wv, y = np.empty(3), np.empty(3)
+    for i in range(n):
+        pw[0] = 1.0
+        for k in range(1, no):
+            pw[k] = pw[k - 1] * dT[i]
+        for c in range(3):                       # v = m − powers @ Hᵀ
+            acc = 0.0
+            for k in range(no):
+                acc = fma(pw[k], H[c, k], acc)
+            v[c] = m[i, c] - acc
+        q = 1.0 / (1.0 + s * dT[i])
+        for c in range(3):                       # u = q (v @ Aᵀ)
+            acc = 0.0
+            for k in range(3):
+                acc = fma(v[k], A[c, k], acc)
+            u[c] = q * acc
+        nu = np.sqrt((u[0] * u[0] + u[2] * u[2]) + u[1] * u[1])
+        for c in range(3):
+            uh[c] = u[c] / nu
+        sw = np.sqrt(w[i])
+        r[i] = (nu - 1.0) * sw
+        if constraint:
+            for c in range(3):
+                y[c] = uh[c] if unit else u[c]    # the constrained vector
+            if constraint == 1:
+                rc = ((y[0] * a[i, 0] + y[2] * a[i, 2]) + y[1] * a[i, 1]) - cst
+                for c in range(3):
+                    g[c] = a[i, c]
+            else:
+                wv[0] = y[1] * a[i, 2] - y[2] * a[i, 1]
+                wv[1] = y[2] * a[i, 0] - y[0] * a[i, 2]
+                wv[2] = y[0] * a[i, 1] - y[1] * a[i, 0]
+                nw = np.sqrt((wv[0] * wv[0] + wv[2] * wv[2]) + wv[1] * wv[1])
+                if constraint == 2:
+                    rc = nw - cst
+                    den = max(nw, 1e-12)
+                    for c in range(3):
+                        y[c] = wv[c] / den
+                    g[0] = a[i, 1] * y[2] - a[i, 2] * y[1]
+                    g[1] = a[i, 2] * y[0] - a[i, 0] * y[2]
+                    g[2] = a[i, 0] * y[1] - a[i, 1] * y[0]
+                else:
+                    rc = nw * nw - cst
+                    g[0] = 2 * (a[i, 1] * wv[2] - a[i, 2] * wv[1])
+                    g[1] = 2 * (a[i, 2] * wv[0] - a[i, 0] * wv[2])
+                    g[2] = 2 * (a[i, 0] * wv[1] - a[i, 1] * wv[0])
+            if unit:                             # chain rule through û = u / |u|
+                e = (uh[0] * g[0] + uh[2] * g[2]) + uh[1] * g[1]
+                for c in range(3):
+                    g[c] = (g[c] - uh[c] * e) / nu
+            r[n + i] = (rc * sw) * weight_c
+        if not want_jac:
+            continue
+        for bi in range(nb):
+            row = bi * n + i
+            wq = (q * sw) * (weight_c if bi == 1 else 1.0)
+            for c in range(3):
+                G[c] = (uh[c] if bi == 0 else g[c]) * wq
+            if matrix == 0:
+                jt[0, row] = (G[0] * v[0] + G[2] * v[2]) + G[1] * v[1]
+            elif matrix == 1:
+                for c in range(3):
+                    jt[c, row] = G[c] * v[c]
+                jt[3, row] = G[0] * v[1] + G[1] * v[0]
+                jt[4, row] = G[0] * v[2] + G[2] * v[0]
+                jt[5, row] = G[1] * v[2] + G[2] * v[1]
+            else:
+                for a_ in range(3):
+                    for b_ in range(3):
+                        jt[3 * a_ + b_, row] = G[a_] * v[b_]
+            for c in range(3):                   # −(G @ A) times each power of ΔT
+                acc = 0.0
+                for k in range(3):
+                    acc = fma(G[k], A[k, c], acc)
+                for k in range(no):
+                    jt[km + 3 * k + c, row] = -acc * pw[k]
+            j = km + 3 * no
+            if sens:
+                jt[j, row] = -dT[i] * ((G[0] * u[0] + G[2] * u[2]) + G[1] * u[1])
+                j += 1
+            if constraint:
+                jt[j, row] = 0.0 if bi == 0 else -sw * weight_c
+    return r, jt
 
 
 def _lm(spec: _Spec, p0, d: _Data, *, max_iter=100, ftol=1e-12, xtol=1e-10, gtol=1e-12):
@@ -1311,13 +1362,11 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
     """Pick the signed permutation P making (P u)·up most constant (48 candidates)."""
     un = u / np.linalg.norm(u, axis=1)[:, None]
     cands = signed_permutations() if detect else [np.eye(3)]
-    # every candidate at once: the same products and sums as one candidate at a time
-    # (np.average: the weighted sum over the points / the weights' sum)
     Ps = np.stack(cands)
-    c = np.sum((un @ Ps.transpose(0, 2, 1)) * up, axis=2)          # (candidates, points)
-    wsum = np.asarray(w, float).sum()
-    mu = np.multiply(c, w).sum(axis=1) / wsum
-    sd = np.sqrt(np.multiply((c - mu[:, None]) ** 2, w).sum(axis=1) / wsum)
+    perm = np.argmax(np.abs(Ps), axis=2)                 # body axis i ← raw axis perm[i]
+    sign = np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0]
+    sd, mu = _axis_scores(np.ascontiguousarray(un), np.ascontiguousarray(up, float),
+                          np.ascontiguousarray(w, float), perm, np.ascontiguousarray(sign))
     scores = [(float(a), float(b), P) for a, b, P in zip(sd, mu, cands)]
     scores.sort(key=lambda t: t[0])
     best_sd = scores[0][0]
@@ -1334,7 +1383,7 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
                         "(southern hemisphere?); set dip_sign to confirm")
     else:
         pick = scores[0]
-    nxt = [t for t in scores if not np.allclose(np.abs(t[2]), np.abs(pick[2]))]
+    nxt = [t for t in scores if not np.array_equal(np.abs(t[2]), np.abs(pick[2]))]
     sep = nxt[0][0] / max(pick[0], 1e-12) if nxt else float("inf")
     rep = {"axis_map": axis_map_name(pick[2]), "spread": float(pick[0]),
            "next_spread": float(nxt[0][0]) if nxt else None, "separation": float(sep),
@@ -1346,22 +1395,71 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
     return pick[2], rep
 
 
+@jit
+def _axis_scores(un, up, w, perm, sign):
+    """Spread and weighted mean of (P û)·up over the points for each signed permutation P
+    (row p: body axis i = sign[p, i] × raw axis perm[p, i]), as np.average gives them: the
+    weighted sums over the points in numpy's pairwise order, over the weights' sum."""
+    k, n_p = len(un), len(perm)
+    wsum = pairwise_sum(w, 0, k)
+    c, buf = np.empty(k), np.empty(k)
+    sd, mu = np.empty(n_p), np.empty(n_p)
+    for p in range(n_p):
+        for i in range(k):
+            acc = 0.0
+            for j in range(3):
+                acc += (sign[p, j] * un[i, perm[p, j]]) * up[i, j]
+            c[i] = acc
+            buf[i] = acc * w[i]
+        mu[p] = pairwise_sum(buf, 0, k) / wsum
+        for i in range(k):
+            d = c[i] - mu[p]
+            buf[i] = (d * d) * w[i]
+        sd[p] = np.sqrt(pairwise_sum(buf, 0, k) / wsum)
+    return sd, mu
+
+
 def _clipped_axes(m: np.ndarray, min_frac: float = 0.03, min_count: int = 5) -> list[dict]:
-    """Axes whose readings pile up at their extreme value (stuck at the part's full scale)."""
+    """Axes whose readings pile up at their extreme value (stuck at the part's full scale),
+    over the rows with every value finite."""
     out = []
-    if not np.isfinite(m).all():
-        m = m[np.all(np.isfinite(m), axis=1)]
-    if len(m) < 10:
+    n, hi, lo, n_hi, n_lo = _column_extremes(np.ascontiguousarray(m, float))
+    if n < 10:
         return out
-    cols = np.ascontiguousarray(m.T)   # one copy: reductions of the (n, 3) columns (strided
-    for j, ax in enumerate("xyz"):     # or along axis 0) are several times slower
-        x = cols[j]
-        hi, lo = float(np.max(x)), float(np.min(x))
-        for end, v in (("max", hi), ("min", lo)):
-            k = int(np.count_nonzero(x == v))
-            if k >= max(min_count, min_frac * len(m)) and hi > lo:
-                out.append({"axis": ax, "end": end, "value": v, "count": k})
+    for j, ax in enumerate("xyz"):
+        for end, v, k in (("max", hi[j], n_hi[j]), ("min", lo[j], n_lo[j])):
+            if k >= max(min_count, min_frac * n) and hi[j] > lo[j]:
+                out.append({"axis": ax, "end": end, "value": float(v), "count": int(k)})
     return out
+
+
+@jit
+def _column_extremes(m):
+    """Over the rows of ``m`` (n, c) with every value finite: their number, each column's
+    largest and smallest value and how many rows hold each."""
+    n, c = m.shape
+    hi, lo = np.full(c, -np.inf), np.full(c, np.inf)
+    n_hi, n_lo = np.zeros(c, np.int64), np.zeros(c, np.int64)
+    rows = 0
+    for i in range(n):
+        ok = True
+        for j in range(c):
+            if not np.isfinite(m[i, j]):
+                ok = False
+        if not ok:
+            continue
+        rows += 1
+        for j in range(c):
+            v = m[i, j]
+            if v > hi[j]:
+                hi[j], n_hi[j] = v, 1
+            elif v == hi[j]:
+                n_hi[j] += 1
+            if v < lo[j]:
+                lo[j], n_lo[j] = v, 1
+            elif v == lo[j]:
+                n_lo[j] += 1
+    return rows, hi, lo, n_hi, n_lo
 
 
 def _acceptance(cal: MagCalibration, lim: dict, warnings: list[str], info: dict,

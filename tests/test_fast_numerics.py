@@ -137,7 +137,7 @@ def _ref_static_means(m, T, acc, mask, max_run, trim):
 
 
 @pytest.mark.parametrize("case", ["clean", "spikes", "nan rows"])
-def test_mag_static_means_batched_equal_the_packed_copy(case):
+def test_mag_static_means_equal_the_packed_copy(case):
     from thermocal.models.magnetic import _static_means
 
     rng = np.random.default_rng(3)
@@ -153,10 +153,9 @@ def test_mag_static_means_batched_equal_the_packed_copy(case):
         m[bad, 0] = np.nan
         mask = mask & np.isfinite(m).all(axis=1)   # as _prepare hands it over
     want = _ref_static_means(m, T, acc, mask, 100, 1)
-    for batch in (1 << 18, 1000, 7):               # one batch, several, one run each
-        got = _static_means(m, T, acc, mask, max_run=100, trim=1, batch=batch)
-        for g, w in zip(got, want):
-            assert np.array_equal(g, w)
+    got = _static_means(m, T, acc, mask, max_run=100, trim=1)
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
     if case == "spikes":
         assert want[4] > 0
 

@@ -1,0 +1,221 @@
+"""The compiled kernels give numpy's numbers bit for bit (issue 14: the same numbers).
+
+Each kernel is checked against the numpy code it replaced (kept here as the reference),
+on random inputs of several sizes and every variant the fit can ask for."""
+import itertools
+
+import numpy as np
+import pytest
+
+from thermocal.models.compiled import fma, pairwise_sum
+
+SIZES = [1, 2, 7, 8, 9, 24, 127, 128, 129, 347, 1293, 5000]
+
+
+@pytest.mark.parametrize("n", SIZES + [70000])
+def test_pairwise_sum_is_numpys_sum_and_reduceat(n):
+    x = np.random.default_rng(n).normal(size=n + 5)
+    assert pairwise_sum(x, 0, n) == np.add.reduce(x[:n]) == x[:n].sum()
+    assert pairwise_sum(x, 3, n) == np.add.reduce(x[3:3 + n])
+    if n > 1:
+        seg = np.add.reduceat(x, [2, 2 + n])[0]
+        assert seg == x[2] + pairwise_sum(x, 3, n - 1)
+        X = np.random.default_rng(n).normal(size=(n + 5, 3))
+        col = np.ascontiguousarray(X[:, 1])
+        assert np.add.reduceat(X, [2, 2 + n], axis=0)[0, 1] == col[2] + pairwise_sum(col, 3, n - 1)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_fma_chain_is_numpys_matrix_product(k):
+    rng = np.random.default_rng(k)
+    a, b = rng.normal(size=(500, k)), rng.normal(size=(3, k))
+    want = a @ b.T
+    got = np.empty_like(want)
+    for i, j in itertools.product(range(500), range(3)):
+        acc = 0.0
+        for l_ in range(k):
+            acc = fma(a[i, l_], b[j, l_], acc)
+        got[i, j] = acc
+    assert np.array_equal(got, want)
+
+
+# ------------------------------------------------------------------ magnetometer
+def _ref_mag_residuals(spec, p, d, want_jac):
+    """models.magnetic._residuals as numpy code (before the kernel)."""
+    from thermocal.models.magnetic import _n_matrix, _unpack
+
+    A, H, s, cst = _unpack(spec, p)
+    dT = d.dT
+    no = spec.offset_order + 1
+    powers = np.empty((len(dT), no))
+    powers[:, 0] = 1.0
+    for k in range(1, no):
+        powers[:, k] = powers[:, k - 1] * dT
+    v = d.m - powers @ H.T
+    q = 1.0 / (1.0 + s * dT)
+    u = q[:, None] * (v @ A.T)
+    nu = np.sqrt(np.einsum("ij,ij->i", u, u))
+    sw = np.sqrt(d.w)
+    uh = u / nu[:, None]
+    r_list = [(nu - 1.0) * sw]
+    g_list = [uh]
+    if spec.constraint:
+        a = d.a
+        uu = uh if spec.unit_constraint else u
+        if spec.constraint == "dot":
+            rc = np.einsum("ij,ij->i", uu, a) - cst
+            gc = a
+        else:
+            wv = np.cross(uu, a)
+            nw = np.sqrt(np.einsum("ij,ij->i", wv, wv))
+            if spec.constraint == "cross":
+                rc = nw - cst
+                gc = np.cross(a, wv / np.maximum(nw, 1e-12)[:, None])
+            else:
+                rc = nw ** 2 - cst
+                gc = 2 * np.cross(a, wv)
+        if spec.unit_constraint:
+            e = np.einsum("ij,ij->i", uh, gc)
+            out = np.empty_like(uh)
+            for j in range(3):
+                np.divide(gc[:, j] - uh[:, j] * e, nu, out=out[:, j])
+            gc = out
+        r_list.append(rc * sw * spec.weight_c)
+        g_list.append(gc)
+    r = np.concatenate(r_list) if len(r_list) > 1 else r_list[0]
+    if not want_jac:
+        return r, None
+    n = len(q)
+    km = _n_matrix(spec.matrix)
+    npar = km + 3 * no + int(spec.sens) + int(bool(spec.constraint))
+    J = np.empty((npar, n * len(g_list))).T
+    for bi, g in enumerate(g_list):
+        Jb = J[bi * n:(bi + 1) * n]
+        wq = q * sw * (spec.weight_c if bi == 1 else 1.0)
+        G = g * wq[:, None]
+        if spec.matrix == "scalar":
+            Jb[:, 0] = np.einsum("ij,ij->i", G, v)
+        elif spec.matrix == "sym":
+            Jb[:, 0:3] = G * v
+            Jb[:, 3] = G[:, 0] * v[:, 1] + G[:, 1] * v[:, 0]
+            Jb[:, 4] = G[:, 0] * v[:, 2] + G[:, 2] * v[:, 0]
+            Jb[:, 5] = G[:, 1] * v[:, 2] + G[:, 2] * v[:, 1]
+        else:
+            for a_ in range(3):
+                for b_ in range(3):
+                    np.multiply(G[:, a_], v[:, b_], out=Jb[:, 3 * a_ + b_])
+        Atg = -(G @ A)
+        for k in range(no):
+            for c_ in range(3):
+                np.multiply(Atg[:, c_], powers[:, k], out=Jb[:, km + 3 * k + c_])
+        i = km + 3 * no
+        if spec.sens:
+            Jb[:, i] = -dT * np.einsum("ij,ij->i", G, u)
+            i += 1
+        if spec.constraint:
+            Jb[:, i] = 0.0 if bi == 0 else -sw * spec.weight_c
+    return r, J
+
+
+def _mag_points(n, seed):
+    from thermocal.models.magnetic import _Data
+
+    rng = np.random.default_rng(seed)
+    b = rng.normal(size=(n, 3))
+    b /= np.linalg.norm(b, axis=1)[:, None]
+    m = 48.0 * b @ np.array([[1.1, 0.05, 0.0], [0.02, 0.95, 0.03], [0.0, 0.01, 1.02]]).T
+    m += np.array([12.0, -7.0, 30.0]) + rng.normal(scale=0.2, size=(n, 3))
+    up = rng.normal(size=(n, 3))
+    up /= np.linalg.norm(up, axis=1)[:, None]
+    return _Data(m=m, dT=rng.uniform(-20, 30, n), a=up, w=rng.uniform(0.2, 3.0, n), n_in=n,
+                 kind="static_means", noise_ut=None)
+
+
+@pytest.mark.parametrize("n", [10, 24, 347, 1293])
+@pytest.mark.parametrize("matrix", ["scalar", "sym", "full"])
+@pytest.mark.parametrize("constraint", [None, "dot", "cross", "det"])
+def test_mag_residual_kernel_equals_the_numpy_residuals(n, matrix, constraint):
+    from thermocal.models.magnetic import _Spec, _n_matrix, _residuals
+
+    d = _mag_points(n, n)
+    rng = np.random.default_rng(7)
+    for order, sens, unit in itertools.product((0, 1, 2), (False, True), (True, False)):
+        if unit is False and not constraint:
+            continue
+        spec = _Spec(matrix=matrix, offset_order=order, sens=sens, constraint=constraint,
+                     weight_c=1.7, unit_constraint=unit)
+        npar = _n_matrix(matrix) + 3 * (order + 1) + int(sens) + int(bool(constraint))
+        p = rng.normal(scale=0.01, size=npar)
+        p[:_n_matrix(matrix)] += {"scalar": [0.02], "sym": [0.02] * 3 + [0] * 3,
+                                  "full": [0.02, 0, 0, 0, 0.02, 0, 0, 0, 0.02]}[matrix]
+        p[_n_matrix(matrix):_n_matrix(matrix) + 3] += [12.0, -7.0, 30.0]
+        for want_jac in (False, True):
+            r, J = _residuals(spec, p, d, want_jac)
+            r0, J0 = _ref_mag_residuals(spec, p, d, want_jac)
+            assert np.array_equal(r, r0)
+            if want_jac:
+                assert np.array_equal(J, J0) and J.flags.f_contiguous == J0.flags.f_contiguous
+
+
+def _ref_axis_scores(u, up, w):
+    from thermocal.models.magnetic import signed_permutations
+
+    un = u / np.linalg.norm(u, axis=1)[:, None]
+    Ps = np.stack(signed_permutations())
+    c = np.sum((un @ Ps.transpose(0, 2, 1)) * up, axis=2)
+    wsum = np.asarray(w, float).sum()
+    mu = np.multiply(c, w).sum(axis=1) / wsum
+    sd = np.sqrt(np.multiply((c - mu[:, None]) ** 2, w).sum(axis=1) / wsum)
+    return sd, mu
+
+
+@pytest.mark.parametrize("n", [10, 24, 347, 1293])
+def test_mag_axis_scores_equal_numpy(n):
+    from thermocal.models.magnetic import _axis_scores, signed_permutations
+
+    d = _mag_points(n, n + 1)
+    u = d.m - 10.0
+    un = u / np.linalg.norm(u, axis=1)[:, None]
+    Ps = np.stack(signed_permutations())
+    perm = np.argmax(np.abs(Ps), axis=2)
+    sign = np.ascontiguousarray(np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0])
+    sd, mu = _axis_scores(un, d.a, d.w, perm, sign)
+    sd0, mu0 = _ref_axis_scores(u, d.a, d.w)
+    assert np.array_equal(sd, sd0) and np.array_equal(mu, mu0)
+
+
+def _ref_clipped_axes(m, min_frac=0.03, min_count=5):
+    out = []
+    if not np.isfinite(m).all():
+        m = m[np.all(np.isfinite(m), axis=1)]
+    if len(m) < 10:
+        return out
+    for j, ax in enumerate("xyz"):
+        x = m[:, j]
+        hi, lo = float(np.max(x)), float(np.min(x))
+        for end, v in (("max", hi), ("min", lo)):
+            k = int(np.count_nonzero(x == v))
+            if k >= max(min_count, min_frac * len(m)) and hi > lo:
+                out.append({"axis": ax, "end": end, "value": v, "count": k})
+    return out
+
+
+@pytest.mark.parametrize("case", ["clean", "clipped", "nan", "few", "constant"])
+def test_mag_clipped_axes_equal_numpy(case):
+    from thermocal.models.magnetic import _clipped_axes
+
+    rng = np.random.default_rng(11)
+    m = np.round(rng.normal(scale=40, size=(3000, 3)))
+    if case == "clipped":
+        m[:, 1] = np.minimum(m[:, 1], 20.0)
+        m[:, 2] = np.maximum(m[:, 2], -30.0)
+    if case == "nan":
+        m[rng.integers(0, 3000, 50), rng.integers(0, 3, 50)] = np.nan
+        m[:, 0] = np.minimum(m[:, 0], 25.0)
+    if case == "few":
+        m = m[:9]
+    if case == "constant":
+        m[:, 0] = 3.0
+    assert _clipped_axes(m) == _ref_clipped_axes(m)
+    if case in ("clipped", "nan"):
+        assert _clipped_axes(m)
