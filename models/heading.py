@@ -24,6 +24,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from .compiled import jit
+
 FACES: dict[str, np.ndarray] = {
     "+x": np.array([1.0, 0, 0]), "-x": np.array([-1.0, 0, 0]),
     "+y": np.array([0, 1.0, 0]), "-y": np.array([0, -1.0, 0]),
@@ -101,24 +103,10 @@ def _unit(v: np.ndarray) -> np.ndarray:
         return v / n
 
 
-def heading_frame(accel_body: np.ndarray, mag_body: np.ndarray):
-    """East, north and up unit vectors (each (n,3), body coordinates)."""
-    a = np.atleast_2d(np.asarray(accel_body, float))
-    m = np.atleast_2d(np.asarray(mag_body, float))
-    if a.shape != m.shape or a.shape[-1] != 3:
-        raise ValueError(f"heading: accel_body {a.shape} and mag_body {m.shape} must both "
-                         "be (n, 3)")
-    up = _unit(a)
-    east = _unit(np.cross(m, up))
-    north = np.cross(up, east)
-    return east, north, up
-
-
 def pitch_deg(accel_body: np.ndarray, mounting=None) -> np.ndarray:
     """Pitch of the forward axis above the horizontal (deg, nose up positive)."""
     _, f, _ = mounting_axes(mounting)
-    up = _unit(np.atleast_2d(np.asarray(accel_body, float)))
-    return np.rad2deg(np.arcsin(np.clip(up @ f, -1, 1)))
+    return _asin_deg(_unit(np.atleast_2d(np.asarray(accel_body, float))) @ f)
 
 
 def tilt_compensated_heading(accel_body: np.ndarray, mag_body: np.ndarray,
@@ -144,18 +132,98 @@ def heading_of_axis(accel_body: np.ndarray, mag_body: np.ndarray, forward: np.nd
     ``up_face`` (3,), perpendicular to ``forward``, is used beyond
     ``switch_pitch_deg`` (see :func:`tilt_compensated_heading`).
     """
-    east, north, up = heading_frame(accel_body, mag_body)
+    k = _compass_terms(accel_body, mag_body, forward, up_face, switch_pitch_deg)
+    hd = _heading_deg(k[1], k[2])
+    return (hd, k[3]) if return_switched else hd
+
+
+def compass_points(accel_body: np.ndarray, mag_body: np.ndarray, mounting=None, *,
+                   switch_pitch_deg: float = 70.0) -> dict[str, np.ndarray]:
+    """Per sample (n,) what a compass check scores: ``pitch_deg`` (:func:`pitch_deg`),
+    ``heading_deg`` (:func:`tilt_compensated_heading`), ``dip_deg`` (the field's angle
+    below the horizontal: arcsin of −f·B / (|f| |B|)) and ``field`` (|B|, the unit of
+    ``mag_body``), all from one pass over the samples."""
+    _, f, u_dev = mounting_axes(mounting)
+    sin_p, y, x, _, cos_fb, field = _compass_terms(accel_body, mag_body, f, u_dev,
+                                                   switch_pitch_deg)
+    return {"pitch_deg": _asin_deg(sin_p), "heading_deg": _heading_deg(y, x),
+            "dip_deg": _asin_deg(-cos_fb), "field": field}
+
+
+def _asin_deg(s: np.ndarray) -> np.ndarray:
+    return np.rad2deg(np.arcsin(np.clip(s, -1, 1)))
+
+
+def _heading_deg(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """atan2(y, x) in degrees, [0, 360)."""
+    hd = np.rad2deg(np.arctan2(y, x)) % 360.0
+    return np.where(hd >= 360.0, 0.0, hd)
+
+
+def _compass_terms(accel_body, mag_body, forward, up_face, switch_pitch_deg: float):
+    """(sin pitch, east and north components of the heading axis, switched, cos of the
+    angle between accel and field, |field|), each (n,): :func:`_compass_kernel` on
+    checked C-contiguous float arrays."""
+    a = np.atleast_2d(np.asarray(accel_body, float))
+    m = np.atleast_2d(np.asarray(mag_body, float))
+    if a.shape != m.shape or a.ndim != 2 or a.shape[-1] != 3:
+        raise ValueError(f"heading: accel_body {a.shape} and mag_body {m.shape} must both "
+                         "be (n, 3)")
     f = np.asarray(forward, float)
     f = f / np.linalg.norm(f)
     u_dev = f if up_face is None else np.asarray(up_face, float)
-    sin_p = up @ f
-    switched = np.abs(sin_p) > np.sin(np.deg2rad(min(float(switch_pitch_deg), 90.0)))
-    h = np.broadcast_to(f, east.shape).copy()
-    if switched.any():
-        h[switched] = -np.sign(sin_p[switched])[:, None] * u_dev[None, :]
-    hd = np.rad2deg(np.arctan2(np.sum(h * east, axis=1), np.sum(h * north, axis=1))) % 360.0
-    hd = np.where(hd >= 360.0, 0.0, hd)
-    return (hd, switched) if return_switched else hd
+    sin_switch = float(np.sin(np.deg2rad(min(float(switch_pitch_deg), 90.0))))
+    return _compass_kernel(np.ascontiguousarray(a), np.ascontiguousarray(m),
+                           np.ascontiguousarray(f), np.ascontiguousarray(u_dev, float),
+                           sin_switch)
+
+
+@jit
+def _div(x, y):
+    """x / y as numpy divides (IEEE: ±inf or NaN for y = 0, no exception)."""
+    if y != 0.0:
+        return x / y
+    if x != x or x == 0.0:
+        return np.nan
+    return np.inf if (x > 0.0) == (np.copysign(1.0, y) > 0.0) else -np.inf
+
+
+@jit
+def _compass_kernel(a, m, f, u_dev, sin_switch):
+    """Per sample, the operations the numpy version did in the same order (unit up
+    vector, east = unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond
+    the switch, then h·east and h·north; f·m / (|f| |m|) and |m|), in one pass."""
+    n = a.shape[0]
+    sin_p = np.empty(n)
+    y = np.empty(n)
+    x = np.empty(n)
+    switched = np.empty(n, np.bool_)
+    cos_am = np.empty(n)
+    field = np.empty(n)
+    for i in range(n):
+        a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
+        m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
+        na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        u0, u1, u2 = _div(a0, na), _div(a1, na), _div(a2, na)
+        c0, c1, c2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0
+        nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        e0, e1, e2 = _div(c0, nc), _div(c1, nc), _div(c2, nc)
+        n0, n1, n2 = u1 * e2 - u2 * e1, u2 * e0 - u0 * e2, u0 * e1 - u1 * e0
+        s = u0 * f[0] + u1 * f[1] + u2 * f[2]
+        sw = np.abs(s) > sin_switch
+        if sw:
+            g = -np.sign(s)
+            h0, h1, h2 = g * u_dev[0], g * u_dev[1], g * u_dev[2]
+        else:
+            h0, h1, h2 = f[0], f[1], f[2]
+        sin_p[i] = s
+        y[i] = h0 * e0 + h1 * e1 + h2 * e2
+        x[i] = h0 * n0 + h1 * n1 + h2 * n2
+        switched[i] = sw
+        nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        cos_am[i] = _div(a0 * m0 + a1 * m1 + a2 * m2, na * nm)
+        field[i] = nm
+    return sin_p, y, x, switched, cos_am, field
 
 
 def wrap180(deg: np.ndarray) -> np.ndarray:
@@ -209,7 +277,7 @@ def inclination_of_axis(accel_body: np.ndarray, axis: np.ndarray) -> np.ndarray:
     """Elevation (deg) of a body-frame direction above the horizontal (up positive)."""
     up = _unit(np.atleast_2d(np.asarray(accel_body, float)))
     a = np.asarray(axis, float)
-    return np.rad2deg(np.arcsin(np.clip(up @ (a / np.linalg.norm(a)), -1, 1)))
+    return _asin_deg(up @ (a / np.linalg.norm(a)))
 
 
 def fit_pointing_axis(groups: Sequence, hint=None) -> dict:

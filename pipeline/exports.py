@@ -57,6 +57,7 @@ from thermocal.models.constants import GRAVITY, SENSOR_GROUPS as SENSORS, SENSOR
 from thermocal.models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 from .config import DEFAULT_PARAMS
+from .csvtext import csv_text, float_text
 
 UNITS = SENSOR_UNITS
 TABLE_FORMAT = "thermocal.compensation-table"
@@ -294,11 +295,11 @@ TABLE_COLUMNS = ["sensor", "temp_c", "bias_x", "bias_y", "bias_z", "scale_x", "s
 
 def _table_columns(doc: dict, fmt: str) -> list[list]:
     """The table CSV's columns (one row per sensor and grid temperature), numbers as
-    ``fmt`` text (:func:`_float_text`)."""
+    ``fmt`` text (:func:`~thermocal.pipeline.csvtext.float_text`)."""
     cols: list[list] = [[] for _ in TABLE_COLUMNS]
 
     def num(v):
-        return _float_text(v, fmt)
+        return float_text(v, fmt)
     for name, t in doc["sensors"].items():
         n = len(t["temp_c"])
         b, k = np.asarray(t["bias"], float), np.asarray(t["scale"], float)
@@ -311,26 +312,7 @@ def _table_columns(doc: dict, fmt: str) -> list[list]:
     return cols
 
 
-def _float_text(values, fmt: str) -> list[str]:
-    """Numbers as ``DataFrame.to_csv(float_format=fmt)`` writes them (NaN: empty)."""
-    return [fmt % v if v == v else "" for v in np.asarray(values, float).ravel().tolist()]
-
-
-def _csv_text(names: list[str], columns: list[list]) -> str:
-    """CSV of text columns with a header line, '\n' line ends and minimal quoting: what
-    ``DataFrame.to_csv(index=False, lineterminator="\n")`` writes (pandas uses the same
-    ``csv`` writer), without building a frame."""
-    import csv
-    import io
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    w.writerows(zip(*columns))
-    return buf.getvalue()
-
-
-def tables_csv_text(doc: dict) -> str:
+def tablescsv_text(doc: dict) -> str:
     """The CSV compensation table: '#' comment lines (header), then one row per grid point."""
     lines = [f"# thermocal compensation table, unit {doc['unit_id']}: {doc['correction']}"]
     for name, t in doc["sensors"].items():
@@ -342,7 +324,7 @@ def tables_csv_text(doc: dict) -> str:
                      f"M = {json.dumps(t['matrix'])}; bias coeffs (dT = T - {t['t_ref_c']}) "
                      f"{json.dumps(t['bias_coeffs'])}; scale coeffs {json.dumps(t['scale_coeffs'])}")
     lines += [f"# {h}" for h in doc.get("header_lines", [])]
-    return "\n".join(lines) + "\n" + _csv_text(TABLE_COLUMNS, _table_columns(doc, "%.10g"))
+    return "\n".join(lines) + "\n" + csv_text(TABLE_COLUMNS, _table_columns(doc, "%.10g"))
 
 
 def read_tables_csv(path) -> pd.DataFrame:
@@ -468,7 +450,7 @@ def _vector_columns(cal, doc: dict, n: int, seed: int, fmt: str) -> list[list]:
     cols: list[list] = [[] for _ in VECTOR_COLUMNS]
 
     def num(v):
-        return _float_text(v, fmt)
+        return float_text(v, fmt)
     scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
     for name, t in doc["sensors"].items():
         T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
@@ -498,7 +480,7 @@ def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
     """
     if not doc["sensors"]:
         return "\n"
-    return _csv_text(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed, "%.17g"))
+    return csv_text(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed, "%.17g"))
 
 
 # ============================================================================ autopilot formats
@@ -1193,7 +1175,7 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
         "form_check_rel": doc["form_check_rel"],
     }
     fw = f"firmware/{name}"
-    files = {f"tables/{name}.csv": tables_csv_text(doc),
+    files = {f"tables/{name}.csv": tablescsv_text(doc),
              f"tables/{name}.json": json.dumps(doc, indent=2, allow_nan=False) + "\n",
              f"{fw}/{c_identifier(uid)}_cal.h": c_header(doc),
              f"{fw}/{name}.px4.params": _comment_in(px4_text, header),

@@ -62,8 +62,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from thermocal.acquisition.samples import (NeedsSensorDescription, atomic_output,
-                                           write_json_atomic, write_samples)
+from thermocal.acquisition.samples import (NeedsSensorDescription, write_json_atomic,
+                                           write_samples, write_text_atomic)
 from thermocal.models import QC_PASS, jsonable as _json_safe, qc_passed, unique_labels
 
 from thermocal.acquisition.unit_ids import unit_filename
@@ -74,8 +74,8 @@ from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
                      key_hash, remove_paths, rel_path)
-from .validation import (acceptance, bias_curve, heading_curve, residual_metrics,
-                         static_mask, static_pass)
+from .validation import (acceptance, bias_curve, bias_plot_csv, heading_curve, heading_plot_csv,
+                         residual_metrics, static_mask, static_pass)
 from .truth import truth_beside, truth_path
 from .safety import refuse_nested_folders
 
@@ -402,15 +402,11 @@ def validate_samples(job: dict, df: pd.DataFrame | None = None, static=None) -> 
             release_freed_memory()
         _save_report_data(job, cal, df, metrics, st)
     bias = bias_curve(cal)
-    for a in "xyz":   # one file per axis: dvc plots draws one series per file
-        cols = {"temp_c": "temp_c", f"gyro_{a}_dps": "gyro_bias_dps",
-                f"accel_{a}_mg": "accel_bias_mg", f"mag_{a}_ut": "mag_offset_ut"}
-        part = bias[[c for c in cols if c in bias.columns]].rename(columns=cols)
-        with atomic_output(Path(job["bias_plot"]) / f"{job['unit']}_{a}.csv") as tmp:
-            part.to_csv(tmp, index=False, float_format="%.6g")
+    for a in "xyz":
+        write_text_atomic(Path(job["bias_plot"]) / f"{job['unit']}_{a}.csv",
+                          bias_plot_csv(bias, a))
     if curve is not None:
-        with atomic_output(job["heading_plot"]) as tmp:
-            curve.to_csv(tmp, index=False, float_format="%.6g")
+        write_text_atomic(job["heading_plot"], heading_plot_csv(curve))
     write_json_atomic(job["out"], _json_safe(metrics))
     return {"key": job["key"], "metrics": metrics}
 

@@ -20,6 +20,7 @@ from thermocal.models import qc_passed
 from thermocal.models.constants import ACCEL, GRAVITY, MAG, RAD2DEG
 
 from .config import DEFAULT_PARAMS
+from .csvtext import float_csv
 
 log = logging.getLogger("thermocal")
 
@@ -51,20 +52,6 @@ MIN_HOLD = 5            # samples: shorter static holds are not scored
 MAX_PITCH_DEG = 60.0    # heading points: steeper attitudes are left out
 
 
-def _hold_labels(static: np.ndarray, min_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each static row's hold (in row order): its number among the holds of at least
-    ``min_len`` rows, or that count for a shorter hold; and those holds' lengths."""
-    from thermocal.models.segmentation import run_edges
-
-    starts, stops = run_edges(static)
-    lengths = stops - starts
-    scored = lengths >= min_len
-    n = int(np.count_nonzero(scored))
-    label = np.full(len(lengths), n, np.int64)
-    label[scored] = np.arange(n)
-    return np.repeat(label, lengths), lengths[scored]
-
-
 def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=None,
                 min_len: int = MIN_HOLD) -> StaticPass:
     """Calibrate the static rows of ``df`` block by block and keep what validation uses
@@ -72,11 +59,12 @@ def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=N
     simulator truth of ``df`` (its true heading the reference, its moving samples left
     out of the heading points)."""
     from thermocal.models.calibration import apply_calibration_rows, sensor_array
-    from thermocal.models.heading import pitch_deg, tilt_compensated_heading
+    from thermocal.models.heading import compass_points
+    from thermocal.models.holds import add_hold_sums, hold_labels
 
     st = np.asarray(static, bool)
     rows = np.flatnonzero(st)
-    labels, lengths = _hold_labels(st, min_len)
+    labels, lengths = hold_labels(st, min_len)
     nh = len(lengths)
     summary, blocks = apply_calibration_rows(cal, df, rows)
     have = list(summary["calibrated"])
@@ -89,12 +77,11 @@ def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=N
     for idx, values in blocks:
         lab = labels[pos:pos + len(idx)]
         pos += len(idx)
-        for s, v in values.items():          # hold sums (bincount adds row after row)
-            for k in range(3):
-                sums[s][:, k] += np.bincount(lab, weights=v[:, k], minlength=nh + 1)
+        for s, v in values.items():
+            add_hold_sums(sums[s], lab, v)
         if compass:
             _heading_points(values["accel"], values["mag"], idx, still, ref, raw, parts,
-                            pitch_deg, tilt_compensated_heading)
+                            compass_points)
     means = {s: v[:nh] / lengths[:, None] for s, v in sums.items()}
     heading = None
     if compass:
@@ -104,20 +91,18 @@ def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=N
     return StaticPass(summary, int(len(rows)), means, heading)
 
 
-def _heading_points(A, B, idx, still, ref, raw, parts: dict, pitch_deg, heading) -> None:
+def _heading_points(A, B, idx, still, ref, raw, parts: dict, points) -> None:
     """One block's heading points (calibrated accel ``A``, mag ``B`` of rows ``idx``)."""
-    keep = np.abs(pitch_deg(A)) < MAX_PITCH_DEG
+    pts = points(A, B)
+    keep = np.abs(pts["pitch_deg"]) < MAX_PITCH_DEG
     if still is not None:
         keep &= still[idx]
-    A, B, at = np.compress(keep, A, axis=0), np.compress(keep, B, axis=0), idx[keep]
-    nb = np.linalg.norm(B, axis=1)
-    c = np.sum(A * B, axis=1) / (np.linalg.norm(A, axis=1) * nb)
-    h = heading(A, B)
-    got = {"heading_deg": h, "dip_deg": np.degrees(np.arcsin(np.clip(-c, -1, 1))),
-           "field_ut": nb}
+    at = idx[keep]
+    h = pts["heading_deg"][keep]
+    got = {"heading_deg": h, "dip_deg": pts["dip_deg"][keep], "field_ut": pts["field"][keep]}
     if ref is not None:
         got["error_deg"] = (h - ref[at] + 180.0) % 360.0 - 180.0
-        raw_h = heading(np.take(raw[0], at, axis=0), np.take(raw[1], at, axis=0))
+        raw_h = points(np.take(raw[0], at, axis=0), np.take(raw[1], at, axis=0))["heading_deg"]
         got["raw_error_deg"] = (raw_h - ref[at] + 180.0) % 360.0 - 180.0
     for k, v in got.items():
         parts.setdefault(k, []).append(v)
@@ -178,15 +163,16 @@ def residual_metrics(cal, sp: StaticPass) -> dict:
 
 def heading_curve(cal, sp: StaticPass, n_max: int = 400):
     """Per heading point (subsampled to ``n_max`` evenly in heading order): heading, error
-    vs the reference (NaN without one), dip and field error; and the heading metrics."""
+    vs the reference (NaN without one), dip and field error ({column: (k,)}); and the
+    heading metrics."""
     hd = sp.heading
     if hd is None or len(hd["heading_deg"]) == 0:
         return None, {}
     h, dip = hd["heading_deg"], hd["dip_deg"]
     order = _sorted_order(h)
     pick = order if len(h) <= n_max else order[np.linspace(0, len(h) - 1, n_max).astype(int)]
-    curve = pd.DataFrame({"heading_deg": h[pick], "dip_error_deg": dip[pick] - np.mean(dip),
-                          "field_error_ut": hd["field_ut"][pick] - float(cal.mag.field_ut)})
+    curve = {"heading_deg": h[pick], "dip_error_deg": dip[pick] - np.mean(dip),
+             "field_error_ut": hd["field_ut"][pick] - float(cal.mag.field_ut)}
     metrics = {}
     if "error_deg" in hd:
         err = hd["error_deg"]
@@ -195,7 +181,7 @@ def heading_curve(cal, sp: StaticPass, n_max: int = 400):
                    "heading_max_deg": float(np.max(np.abs(err))),
                    "heading_rms_raw_deg": float(np.sqrt(np.mean(hd["raw_error_deg"] ** 2)))}
     else:
-        curve["heading_error_deg"] = np.nan
+        curve["heading_error_deg"] = np.full(len(pick), np.nan)
     return curve, metrics
 
 
@@ -208,24 +194,40 @@ def _sorted_order(x: np.ndarray) -> np.ndarray:
     return np.concatenate([ok[x[ok].argsort(kind="quicksort")], np.flatnonzero(nan)])
 
 
-def bias_curve(cal) -> pd.DataFrame:
-    """Bias versus temperature of each sensor (display units) on a 1 °C grid."""
+def bias_curve(cal) -> dict[str, np.ndarray]:
+    """Bias versus temperature of each sensor (display units) on a 1 °C grid:
+    {"temp_c": (k,), "<sensor>_<axis>_<unit>": (k,) ...}."""
     lo, hi = cal.temp_range_c or [cal.t_ref_c - 1, cal.t_ref_c + 1]
     T = np.arange(np.floor(lo), np.ceil(hi) + 0.5, 1.0)
-    df = pd.DataFrame({"temp_c": T})
-    if cal.gyro is not None:
-        b = cal.gyro.model.evaluate(T, clamp=True) * RAD2DEG
-        for k, a in enumerate("xyz"):
-            df[f"gyro_{a}_dps"] = b[:, k]
-    if cal.accel is not None:
-        b = cal.accel.bias(T) * 1000.0 / GRAVITY
-        for k, a in enumerate("xyz"):
-            df[f"accel_{a}_mg"] = b[:, k]
-    if cal.mag is not None:
-        b = cal.mag.offsets(T)
-        for k, a in enumerate("xyz"):
-            df[f"mag_{a}_ut"] = b[:, k]
-    return df
+    curve = {"temp_c": T}
+    for sensor, unit, bias in (
+            ("gyro", "dps", lambda: cal.gyro.model.evaluate(T, clamp=True) * RAD2DEG),
+            ("accel", "mg", lambda: cal.accel.bias(T) * 1000.0 / GRAVITY),
+            ("mag", "ut", lambda: cal.mag.offsets(T))):
+        if getattr(cal, sensor) is not None:
+            b = bias()
+            curve.update({f"{sensor}_{a}_{unit}": b[:, k] for k, a in enumerate("xyz")})
+    return curve
+
+
+BIAS_PLOT_COLUMNS = {"gyro": "gyro_bias_dps", "accel": "accel_bias_mg", "mag": "mag_offset_ut"}
+PLOT_FLOAT_FORMAT = "%.6g"
+
+
+def bias_plot_csv(bias: dict, axis: str) -> str:
+    """One axis of :func:`bias_curve` as its ``dvc plots`` file (``dvc plots`` draws one
+    series per file): temp_c and each sensor's bias on that axis."""
+    cols = {"temp_c": bias["temp_c"]}
+    for sensor, name in BIAS_PLOT_COLUMNS.items():
+        for key in bias:
+            if key.startswith(f"{sensor}_{axis}_"):
+                cols[name] = bias[key]
+    return float_csv(cols, PLOT_FLOAT_FORMAT)
+
+
+def heading_plot_csv(curve: dict) -> str:
+    """:func:`heading_curve`'s points as their ``dvc plots`` file."""
+    return float_csv(curve, PLOT_FLOAT_FORMAT)
 
 
 def acceptance(cal, metrics: dict, limits: dict) -> tuple[bool, list[str]]:
