@@ -22,14 +22,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import median_filter, uniform_filter1d
+from scipy.ndimage import median_filter
 
-from . import ROW_BLOCK, FitError, median as _median, median_dt, quantile as _quantile, row_blocks
+from . import ROW_BLOCK, FitError, median as _median, median_dt, quantile as _quantile
+from .compiled import jit
 from .constants import GRAVITY
 from . import jsonable as _jsonable
 
 DEFAULT_MULTIPLES = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
-KEEP_MEANS_MAX = 1 << 19    # longer recordings: window means recomputed, not kept (memory)
+KEEP_COLUMNS_MAX = 1 << 18   # longer recordings: each column's window pass made again for its
+                             # hold sums, not kept (memory)
 
 
 @dataclass
@@ -169,44 +171,194 @@ def row_medians(v: np.ndarray, overwrite: bool = False) -> np.ndarray:
     return (v[..., :h].max(axis=-1) + v[..., h]) / 2.0
 
 
-def _block_running_median(x: np.ndarray, block: int, n_blocks_window: int) -> np.ndarray:
-    """Fast long running median: medians of blocks, running median of those, interpolated."""
-    n = len(x)
-    nb = max(1, n // block)
+# ------------------------------------------------------------------ compiled per-sample passes
+# Each kernel does in one pass what numpy did in several, with the same float operations in
+# the same order, so the numbers are the ones numpy and scipy gave (bit for bit):
+# scipy 1.17's uniform_filter1d (mode "nearest": a running sum that adds the entering and
+# drops the leaving sample, ``sum += new − old``, each output ``sum / size``), np.interp
+# (numpy's slopes), np.clip / np.maximum, np.cumsum (sequential additions).
+
+@jit
+def _window_pass(x, j, centres, levels, slopes, w, centred, ext, mean, stat):
+    """One column's window statistics.
+
+    ext = column j of x minus its baseline, the ends held as scipy's mode "nearest"
+    extends them (w // 2 values before, the rest after); mean = its moving mean over w
+    samples; stat (+)= the moving mean of its square (``centred``: minus the squared
+    moving mean, negative values set to 0: the moving variance), added to what stat
+    holds unless j == 0; an empty stat is left out.  The baseline is np.interp(i,
+    centres, levels[j]) at sample i (numpy's formula: the level at a centre hit
+    exactly, else slope · (i − centre) + level); no centres: none."""
+    n = x.shape[0]
+    nb = len(centres)
+    half = w // 2
+    i = 0
+    if nb == 0:
+        for i in range(n):
+            ext[half + i] = x[i, j]
+    else:
+        while i < n and float(i) < centres[0]:
+            ext[half + i] = x[i, j] - levels[j, 0]
+            i += 1
+        for p in range(nb - 1):             # centres[p] <= i < centres[p + 1]
+            c, level, slope = centres[p], levels[j, p], slopes[j, p]
+            if i < n and float(i) == c:
+                ext[half + i] = x[i, j] - level
+                i += 1
+            while i < n and float(i) < centres[p + 1]:
+                ext[half + i] = x[i, j] - (slope * (float(i) - c) + level)
+                i += 1
+        while i < n:
+            ext[half + i] = x[i, j] - levels[j, nb - 1]
+            i += 1
+    for i in range(half):
+        ext[i] = ext[half]
+    for i in range(half + n, len(ext)):
+        ext[i] = ext[half + n - 1]
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(w):
+        v = ext[i]
+        s1 += v
+        s2 += v * v
+    keep = len(stat) > 0
+    for i in range(n):
+        if i:
+            new = ext[i + w - 1]
+            old = ext[i - 1]
+            s1 += new - old
+            s2 += new * new - old * old
+        m = s1 / w
+        mean[i] = m
+        if keep:
+            v = s2 / w
+            if centred:
+                v = v - m * m
+                if v < 0.0:
+                    v = 0.0
+            stat[i] = v if j == 0 else stat[i] + v
+
+
+@jit
+def _hold_sums(ext, mean, w, lim, flag, j, out, rank):
+    """Running sums of y, y² and i·y, read at the sample positions i where flag[i]:
+    out[0|1|2, e, j] = the sum over the samples before i (np.cumsum's sequential
+    additions), e = rank[i] (0, 1, … in order of i).  y = mean + clip(c − mean, ±lim):
+    the column c (ext without its ends, as :func:`_window_pass` left it) winsorised
+    about its moving mean."""
+    half = w // 2
+    e = 0
+    if flag[0]:
+        out[0, 0, j] = 0.0
+        out[1, 0, j] = 0.0
+        out[2, 0, j] = 0.0
+        rank[0] = 0
+        e = 1
+    sy = -0.0                                   # −0.0 + y is y: the first sum is y[0]
+    syy = -0.0
+    siy = -0.0
+    for i in range(len(mean)):
+        m = mean[i]
+        d = ext[half + i] - m
+        if d < -lim:
+            d = -lim
+        if d > lim:
+            d = lim
+        y = d + m
+        sy += y
+        syy += y * y
+        siy += float(i) * y
+        if flag[i + 1]:
+            out[0, e, j] = sy
+            out[1, e, j] = syy
+            out[2, e, j] = siy
+            rank[i + 1] = e
+            e += 1
+
+
+@jit
+def _candidate_runs(stats, quiet, multiples, min_hold, starts, stops, counts, below):
+    """The ratio r = max over the sensors of stats[s] / quiet[s] (np.maximum: NaN wins),
+    and for each multiple c the runs of ``r < c`` at least ``min_hold`` samples long as
+    starts[c, :counts[c]], stops[c, :counts[c]] (stop exclusive).  below[s, :counts[-1]
+    + 1 …]: stats[s] of the samples with r below the last multiple, in order; returns
+    how many."""
+    ns, n = stats.shape
+    nc = len(multiples)
+    begin = np.full(nc, -1, np.int64)
+    nbelow = 0
+    for i in range(n + 1):
+        if i < n:
+            r = stats[0, i] / quiet[0]
+            for s in range(1, ns):
+                r2 = stats[s, i] / quiet[s]
+                if not (r >= r2 or np.isnan(r)):
+                    r = r2
+            if r < multiples[nc - 1]:
+                for s in range(ns):
+                    below[s, nbelow] = stats[s, i]
+                nbelow += 1
+        else:
+            r = np.nan                          # the end closes every open run
+        for c in range(nc):
+            if r < multiples[c]:
+                if begin[c] < 0:
+                    begin[c] = i
+            elif begin[c] >= 0:
+                if i - begin[c] >= min_hold:
+                    starts[c, counts[c]] = begin[c]
+                    stops[c, counts[c]] = i
+                    counts[c] += 1
+                begin[c] = -1
+    return nbelow
+
+
+def _readonly(x: np.ndarray) -> np.ndarray:
+    """A read-only C-contiguous float view of x (a copy only when x is not such an
+    array): the kernels read their inputs through one array type, so they compile once
+    whether the caller's array is writeable or not."""
+    v = np.ascontiguousarray(x, dtype=float).view()
+    v.flags.writeable = False
+    return v
+
+
+@dataclass
+class _Sensor:
+    """One sensor's samples as the passes read them: x (n, k) read-only, minus the
+    baseline np.interp(i, centres, levels[j]) per column (no centres: none); slopes:
+    numpy's interpolation slopes between the centres."""
+    x: np.ndarray
+    centres: np.ndarray
+    levels: np.ndarray
+
+    def __post_init__(self):
+        self.slopes = (np.diff(self.levels, axis=1) / np.diff(self.centres)
+                       if self.levels.shape[1] > 1 else np.zeros((len(self.levels), 0)))
+
+    @classmethod
+    def raw(cls, x: np.ndarray) -> "_Sensor":
+        return cls(x, np.zeros(0), np.zeros((x.shape[1], 0)))
+
+    def window(self, j: int, w: int, centred: bool, ext, mean, stat) -> None:
+        _window_pass(self.x, j, self.centres, self.levels, self.slopes, w, centred, ext,
+                     mean, stat)
+
+
+def _running_median_baseline(x: np.ndarray, block: int, n_blocks_window: int) -> _Sensor:
+    """x minus a long running median: medians of blocks of ``block`` samples, a running
+    median over ``n_blocks_window`` of those (odd: an order statistic; edges held), read
+    at sample i by linear interpolation between the block centres."""
+    nb = len(x) // block
     if nb < 3:
-        return np.broadcast_to(np.median(x, axis=0), x.shape).copy()
-    xb = row_medians(x[: nb * block].T.reshape(x.shape[1], nb, block)).T
+        level = np.ascontiguousarray(np.median(x, axis=0).reshape(-1, 1))
+        return _Sensor(x, np.zeros(1), level)
+    xb = np.array(x[: nb * block].T, order="C").reshape(x.shape[1], nb, block)
+    xb = row_medians(xb, overwrite=True)
     half = max(1, n_blocks_window // 2)
-    # running median over 2h+1 blocks, edges held (odd window: an order statistic)
-    med = np.stack([median_filter(xb[:, k], size=2 * half + 1, mode="nearest")
-                    for k in range(xb.shape[1])], axis=1)     # 1-D filters: scipy's fast path
-    centres = (np.arange(nb) + 0.5) * block
-    out = np.empty_like(x, dtype=float)
-    grid = np.arange(n, dtype=float)
-    for k in range(x.shape[1]):
-        out[:, k] = np.interp(grid, centres, med[:, k])
-    return out
-
-
-class _Columns:
-    """An (n, k) array handed out column by column, each made when it is asked for
-    (``cols[:, j]``), so the whole array is never in memory."""
-
-    def __init__(self, like: np.ndarray, column):
-        self.shape = like.shape
-        self._column = column
-
-    def __getitem__(self, key):
-        rows, j = key
-        if rows != slice(None) or not isinstance(j, (int, np.integer)):
-            raise IndexError("_Columns gives whole columns only: [:, j]")
-        return self._column(int(j))
-
-
-def _minus_baseline(g: np.ndarray, j: int, block: int, n_blocks_window: int) -> np.ndarray:
-    """Column j of g − _block_running_median(g) (the same values: every step is per axis)."""
-    c = _block_running_median(g[:, j:j + 1], block, n_blocks_window)[:, 0]
-    return np.subtract(g[:, j], c, out=c)
+    levels = np.empty_like(xb)
+    for j in range(len(xb)):                    # 1-D filters: scipy's fast path
+        levels[j] = median_filter(xb[j], size=2 * half + 1, mode="nearest")
+    return _Sensor(x, (np.arange(nb) + 0.5) * block, levels)
 
 
 def _axis_ellipsoid_residual(points: np.ndarray) -> float:
@@ -251,78 +403,41 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
         w += 1
     min_hold = max(w, int(round((2 * window_s if min_hold_s is None else min_hold_s) / dt)))
 
-    stats: dict[str, np.ndarray] = {}
-    quiet: dict[str, float] = {}
-    arrays: dict[str, np.ndarray] = {}
-    means: dict[str, np.ndarray] = {}        # window means of arrays (reused by the scoring)
+    sensors: dict[str, _Sensor] = {}
     if accel is not None:
-        a = np.asarray(accel, float)
-        if not np.isfinite(a).all():
-            a = np.where(np.isfinite(a), a, np.nanmedian(a, axis=0))
-        # per axis (the same line filters and sums as on the (n, 3) array, column by
-        # column): moving variance E[x²] − E[x]², clipped at 0, summed over the axes
-        keep = len(a) <= KEEP_MEANS_MAX   # longer: window means recomputed per axis later
-        m1 = [] if keep else None         # one contiguous window mean per axis
-        total = None
-        for j in range(a.shape[1]):
-            x = a[:, j]
-            mj = uniform_filter1d(x, w, mode="nearest")
-            vj = np.multiply(x, x)
-            vj = uniform_filter1d(vj, w, mode="nearest", output=vj)
-            vj -= mj * mj
-            np.clip(vj, 0, None, out=vj)
-            total = vj if total is None else np.add(total, vj, out=total)
-            if keep:
-                m1.append(mj)
-            del mj
-        stats["accel"] = total
-        arrays["accel"] = a
-        if keep:
-            means["accel"] = _Columns(a, m1.__getitem__)
-        del m1, total
-    if gyro is not None:
-        g = np.asarray(gyro, float)
-        if not np.isfinite(g).all():
-            g = np.where(np.isfinite(g), g, np.nanmedian(g, axis=0))
+        sensors["accel"] = _Sensor.raw(_readonly(_finite_or_median(accel)))
+    if gyro is not None:        # minus the slowly drifting bias
         blk = max(w, int(round(1.0 / dt)))
-        nbw = max(3, int(baseline_s / (blk * dt)))
-        if len(g) <= KEEP_MEANS_MAX:   # g − baseline, one contiguous array per axis
-            cols = [_minus_baseline(g, j, blk, nbw) for j in range(g.shape[1])]
-            arrays["gyro"] = _Columns(g, cols.__getitem__)
-        else:   # long: g − baseline made one axis at a time, whenever it is needed
-            arrays["gyro"] = _Columns(g, lambda j, g=g: _minus_baseline(g, j, blk, nbw))
-        total = None                               # moving mean of (g − baseline)², axis sum
-        for j in range(g.shape[1]):
-            d = arrays["gyro"][:, j]
-            sq = np.multiply(d, d)
-            del d
-            sq = uniform_filter1d(sq, w, mode="nearest", output=sq)
-            total = sq if total is None else np.add(total, sq, out=total)
-        stats["gyro"] = total
-        del sq, total
-    for k, s in stats.items():
-        q = _quantile(s, quiet_quantile)
+        sensors["gyro"] = _running_median_baseline(
+            _readonly(_finite_or_median(gyro)), blk, max(3, int(baseline_s / (blk * dt))))
+    # accel: the summed per-axis moving variance; gyro: the summed moving mean of
+    # (g − baseline)², so a steady rotation counts as motion
+    stats = np.empty((len(sensors), n))
+    for row, (k, s) in zip(stats, sensors.items()):
+        s.columns = _Columns(s.x.shape[1], n, w)
+        for j in range(s.x.shape[1]):
+            ext, mean = s.columns.row(j)
+            s.window(j, w, k == "accel", ext, mean, row)
+    quiet: dict[str, float] = {}
+    for k, row in zip(sensors, stats):
+        q = _quantile(row, quiet_quantile)
         if q <= 0:
-            q = float(np.max(s)) * 1e-12 + 1e-30
+            q = float(np.max(row)) * 1e-12 + 1e-30
         quiet[k] = q
-    ratio = None                           # the larger of the two ratios, sample by sample
-    for k in stats:
-        r = stats[k] / quiet[k]
-        ratio = r if ratio is None else np.maximum(ratio, r, out=ratio)
 
     cands = [float(threshold)] if threshold is not None else sorted(float(m) for m in multiples)
     chunk = max(4 * w, int(round(10.0 / dt)))
-    masks, same = [], []
-    for k in cands:
-        mask = _clean(ratio < k, min_hold)
-        same.append(bool(masks) and np.array_equal(mask, masks[-1]))
-        masks.append(masks[-1] if same[-1] else mask)  # same holds as the previous multiple
-    # the quiet samples' typical level (for the slack below), then the statistics are freed
-    below = ratio < cands[-1]
-    typical = {k: _median(stats[k][below]) / quiet[k] for k in stats}
-    del below, ratio, stats
+    holds, below = _candidate_holds(stats, np.array(list(quiet.values())), cands, min_hold)
+    del stats
+    same = [i > 0 and _same_runs(holds[i], holds[i - 1]) for i in range(len(holds))]
+    for i in range(1, len(holds)):
+        if same[i]:
+            holds[i] = holds[i - 1]            # same holds as the previous multiple
+    # the quiet samples' typical level (for the slack below)
+    typical = {k: _median(row) / quiet[k] for k, row in zip(sensors, below)}
+    del below
     distinct = [i for i, s in enumerate(same) if not s]
-    found = _residuals([masks[i] for i in distinct], arrays, quiet, w, means, chunk)
+    found = _residuals([holds[i] for i in distinct], sensors, quiet, w, chunk)
     scores = []
     for i, s in enumerate(same):
         scores.append(dict(scores[-1]) if s else found[distinct.index(i)])
@@ -339,104 +454,138 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     ok = [i for i in finite if all(scores[i][c] <= max(best[c], floor[c]) * (1 + tolerance)
                                    for c in comps)]
     pick = max(ok) if ok else finite[0]
-    mask = masks[pick]
+    starts, stops = holds[pick]
     evidence = {
         "method": "multiple of quiet level, loosest within tolerance of least residual",
         "window_s": w * dt, "min_hold_s": min_hold * dt, "rate_hz": 1.0 / dt,
         "quiet_level": quiet, "multiple": cands[pick], "tolerance": tolerance,
-        "candidates": [{"multiple": c, "static_fraction": float(m.mean()), **s}
-                       for c, m, s in zip(cands, masks, scores)],
+        "candidates": [{"multiple": c, "static_fraction": float(np.sum(e - s)) / n, **sc}
+                       for c, (s, e), sc in zip(cands, holds, scores)],
     }
     for k in quiet:
         evidence[f"{k}_threshold"] = quiet[k] * cands[pick]
-    return StaticSegments(mask=mask, segments=runs(mask), threshold=_jsonable(evidence))
+    return StaticSegments(mask=runs_mask(starts, stops, n),
+                          segments=list(zip(starts.tolist(), stops.tolist())),
+                          threshold=_jsonable(evidence))
 
 
-def _clean(mask: np.ndarray, min_hold: int) -> np.ndarray:
-    """``mask`` with its True runs shorter than ``min_hold`` samples removed."""
-    m = np.asarray(mask, bool)
-    starts, stops = run_edges(m)
-    long = stops - starts >= min_hold
-    return runs_mask(starts[long], stops[long], len(m))
+class _Columns:
+    """Each column's baseline-free samples with their ends (ext) and moving mean, as
+    :func:`_window_pass` leaves them for :func:`_hold_sums`: kept for every column of
+    recordings up to KEEP_COLUMNS_MAX samples, longer ones one column at a time (made
+    again when it is asked for; memory)."""
+
+    def __init__(self, k: int, n: int, w: int):
+        self.kept = n <= KEEP_COLUMNS_MAX
+        rows = k if self.kept else 1
+        self.ext, self.mean = np.empty((rows, n + w - 1)), np.empty((rows, n))
+        self.made = -1
+
+    def row(self, j: int):
+        """(ext, mean) buffers of column j."""
+        r = j if self.kept else 0
+        self.made = j
+        return self.ext[r], self.mean[r]
 
 
-def _hold_chunks(mask: np.ndarray, chunk: int):
-    """Holds (starts, stops) of a mask and their chunks of <= ``chunk`` samples (>= 3)."""
-    a_s, b_s = run_edges(mask)
+def _column(s: _Sensor, j: int, w: int):
+    """(ext, mean) of column j of sensor s, made again if they were not kept."""
+    if s.columns.kept or s.columns.made == j:
+        return s.columns.row(j)
+    ext, mean = s.columns.row(j)
+    s.window(j, w, False, ext, mean, np.empty(0))
+    return ext, mean
+
+
+def _finite_or_median(x) -> np.ndarray:
+    """x as floats, a non-finite value replaced by its column's median (np.nanmedian)."""
+    x = np.asarray(x, float)
+    if not np.isfinite(np.sum(x)):           # a sum is finite only if every value is
+        x = np.where(np.isfinite(x), x, np.nanmedian(x, axis=0))
+    return x
+
+
+def _candidate_holds(stats: np.ndarray, quiet: np.ndarray, multiples, min_hold: int):
+    """For each multiple c, the holds (starts, stops) int64: the runs of ``ratio < c`` at
+    least ``min_hold`` samples long (ratio: the larger of the sensors' stats / quiet, sample
+    by sample); and the stats of the samples with ratio below the last multiple."""
+    m = np.asarray(multiples, float)
+    n = stats.shape[1]
+    cap = n // min_hold + 1
+    starts = np.empty((len(m), cap), np.int64)
+    stops = np.empty((len(m), cap), np.int64)
+    counts = np.zeros(len(m), np.int64)
+    below = np.empty_like(stats)
+    nbelow = _candidate_runs(stats, quiet, m, min_hold, starts, stops, counts, below)
+    holds = [(starts[c, :counts[c]].copy(), stops[c, :counts[c]].copy()) for c in range(len(m))]
+    return holds, below[:, :nbelow]
+
+
+def _same_runs(a: tuple, b: tuple) -> bool:
+    return np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def _hold_chunks(a_s: np.ndarray, b_s: np.ndarray, chunk: int):
+    """Chunks (starts, stops) of <= ``chunk`` samples (>= 3) of the holds [a_s, b_s), in
+    order, and for each chunk the index of its hold."""
     nch = (b_s - a_s + chunk - 1) // chunk
     first = np.repeat(np.cumsum(nch) - nch, nch)
+    hold = np.repeat(np.arange(len(a_s)), nch)
     starts = np.repeat(a_s, nch) + (np.arange(int(nch.sum())) - first) * chunk
     stops = np.minimum(starts + chunk, np.repeat(b_s, nch))
     keep = stops - starts >= 3
-    return a_s, b_s, starts[keep], stops[keep]
+    return starts[keep], stops[keep], hold[keep]
 
 
-def _residuals(masks, arrays, quiet, w, means, chunk) -> list[dict]:
-    """Evidence for each candidate mask: drift-free within-hold scatter and gravity misfit.
+def _residuals(holds, sensors: dict, quiet, w, chunk) -> list[dict]:
+    """Evidence for each candidate's holds: drift-free within-hold scatter and gravity misfit.
 
     scatter: residual variance about a straight line over chunks of <= ``chunk``
     samples of each hold, relative to the quiet level (about 1.3 when quiet);
     gravity_residual_ms2: RMS misfit of an axis-aligned ellipsoid through the hold means.
-    The samples are winsorised about the window mean (±5 σ); the chunk sums come
-    from running sums of x, x² and i·x, made one at a time (one buffer of
-    (n + 1), one axis at a time) and read at every candidate's chunk edges, so memory
-    stays a few columns whatever the number of candidates.
+    The samples are winsorised about the window mean (±5 σ); the chunk sums are
+    differences of running sums of x, x² and i·x (one pass per column, read at every
+    candidate's hold and chunk edges).  All candidates' holds and chunks are worked on
+    together, each candidate's rows a contiguous block.
     """
-    bounds = [_hold_chunks(m, chunk) for m in masks]
-    out = [{"n_holds": int(len(b[0]))} for b in bounds]
-    live = [j for j, b in enumerate(bounds) if len(b[0])]
-    n_all = next(iter(arrays.values())).shape[0]
-    buf = np.zeros(n_all + 1)                   # the running sums (buf[0] stays 0) and a
-    tmp = np.empty(n_all)                       # product, reused for every axis and sum
-    ramp = np.arange(n_all, dtype=float) if n_all <= ROW_BLOCK else None   # i (short only)
-    for name, x in arrays.items():
-        m_all = (means or {}).get(name)
-        lim = 5.0 * np.sqrt(quiet[name] / x.shape[1])
-        k, n = x.shape[1], x.shape[0]
-        sums = {}                               # per candidate and sum: rows of (k, m)
-        pts_rows = {j: [] for j in live}        # accel hold means, one axis at a time
-        for r in range(k):                      # one axis at a time: buffers of n, not k × n
-            # the window mean of one column is the same line filter as on all columns
-            col = x[:, r]
-            m = m_all[:, r] if m_all is not None else uniform_filter1d(col, w, mode="nearest")
-            xw = np.subtract(col, m)            # m + clip(x − m, ±lim), in place
-            del col
-            np.clip(xw, -lim, lim, out=xw)
-            xw += m
-            del m
-            for q in ("S1", "S2", "SI"):
-                if q == "S1":
-                    np.cumsum(xw, out=buf[1:])
-                elif q == "S2":
-                    np.multiply(xw, xw, out=tmp)
-                    np.cumsum(tmp, out=buf[1:])
-                elif ramp is not None:          # i · x
-                    np.multiply(ramp, xw, out=tmp)
-                    np.cumsum(tmp, out=buf[1:])
-                else:                           # i · x, block by block (no ramp array)
-                    for i, j in row_blocks(n):
-                        np.multiply(np.arange(i, j, dtype=float), xw[i:j], out=tmp[i:j])
-                    np.cumsum(tmp, out=buf[1:])
-                for j in live:
-                    a_s, b_s, c0, c1 = bounds[j]
-                    sums.setdefault((j, q), []).append(buf[c1] - buf[c0])
-                    if q == "S1" and name == "accel":
-                        pts_rows[j].append((buf[b_s] - buf[a_s]) / (b_s - a_s))
-            del xw
-        edge = {key: np.stack(rows, axis=1) for key, rows in sums.items()}
+    out = [{"n_holds": int(len(s))} for s, _ in holds]
+    live = [j for j, (s, _) in enumerate(holds) if len(s)]
+    if live:
+        a_s = np.concatenate([holds[j][0] for j in live])
+        b_s = np.concatenate([holds[j][1] for j in live])
+        c0, c1, of_hold = _hold_chunks(a_s, b_s, chunk)
+        hold_end = np.cumsum([len(holds[j][0]) for j in live])
+        chunk_end = np.searchsorted(of_hold, hold_end)   # each candidate's chunks end
+        n = next(iter(sensors.values())).x.shape[0]
+        flag = np.zeros(n + 1, bool)           # every edge, once
+        for v in (a_s, b_s, c0, c1):
+            flag[v] = True
+        rank = np.empty(n + 1, np.int64)
+        nn = (c1 - c0).astype(float)[:, None]
+        ctr = (c0 + c1 - 1)[:, None] / 2.0
+        suu = nn * (nn * nn - 1) / 12.0
+        dof = nn - 2
+        length = (b_s - a_s)[:, None]
+    for name, s in (sensors.items() if live else ()):
+        k = s.x.shape[1]
+        lim = float(5.0 * np.sqrt(quiet[name] / k))
+        sums = np.empty((3, int(np.count_nonzero(flag)), k))   # S1, S2, SI at the edges
+        for j in range(k):
+            ext, mean = _column(s, j, w)
+            _hold_sums(ext, mean, w, lim, flag, j, sums, rank)
+        S1, S2, SI = sums
+        i0, i1 = np.take(rank, c0), np.take(rank, c1)
+        sy, syy = S1[i1] - S1[i0], S2[i1] - S2[i0]
+        suy = (SI[i1] - SI[i0]) - ctr * sy
+        rss = syy - sy * sy / nn - suy * suy / np.maximum(suu, 1e-12)
         if name == "accel":
-            for j in live:
-                out[j]["gravity_residual_ms2"] = _axis_ellipsoid_residual(
-                    np.stack(pts_rows[j], axis=1))
-        for j in live:
-            _, _, c0, c1 = bounds[j]
-            nn = (c1 - c0).astype(float)[:, None]
-            sy, syy = edge[j, "S1"], edge[j, "S2"]
-            ctr = (c0 + c1 - 1)[:, None] / 2.0
-            suy = edge[j, "SI"] - ctr * sy
-            suu = nn * (nn * nn - 1) / 12.0
-            rss = syy - sy * sy / nn - suy * suy / np.maximum(suu, 1e-12)
-            out[j][f"{name}_scatter"] = float(np.sum(rss) / np.sum(nn - 2) / quiet[name])
+            pts = (S1[np.take(rank, b_s)] - S1[np.take(rank, a_s)]) / length
+        for j, h0, h1, r0, r1 in zip(live, np.r_[0, hold_end[:-1]], hold_end,
+                                     np.r_[0, chunk_end[:-1]], chunk_end):
+            if name == "accel":
+                out[j]["gravity_residual_ms2"] = _axis_ellipsoid_residual(pts[h0:h1])
+            out[j][f"{name}_scatter"] = float(np.sum(rss[r0:r1]) / np.sum(dof[r0:r1])
+                                              / quiet[name])
     # key order as before: n_holds, <sensor>_scatter..., gravity_residual_ms2
-    order = [f"{nm}_scatter" for nm in arrays] + ["gravity_residual_ms2"]
+    order = [f"{nm}_scatter" for nm in sensors] + ["gravity_residual_ms2"]
     return [{"n_holds": o["n_holds"], **{c: o[c] for c in order if c in o}} for o in out]
