@@ -312,7 +312,7 @@ def _table_columns(doc: dict, fmt: str) -> list[list]:
     return cols
 
 
-def tablescsv_text(doc: dict) -> str:
+def tables_csv_text(doc: dict) -> str:
     """The CSV compensation table: '#' comment lines (header), then one row per grid point."""
     lines = [f"# thermocal compensation table, unit {doc['unit_id']}: {doc['correction']}"]
     for name, t in doc["sensors"].items():
@@ -1175,7 +1175,7 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
         "form_check_rel": doc["form_check_rel"],
     }
     fw = f"firmware/{name}"
-    files = {f"tables/{name}.csv": tablescsv_text(doc),
+    files = {f"tables/{name}.csv": tables_csv_text(doc),
              f"tables/{name}.json": json.dumps(doc, indent=2, allow_nan=False) + "\n",
              f"{fw}/{c_identifier(uid)}_cal.h": c_header(doc),
              f"{fw}/{name}.px4.params": _comment_in(px4_text, header),
