@@ -40,7 +40,8 @@ Python API (used by the chamber sweep runner)::
         ...
         st = rec.status()   # {unit_id: {"temp_c", "accel", "rows", "gaps", "lost_frames",
                             #            "silent", "last_time_s", "frames", "node", ...}}
-        rec.summary()       # {"running", "error", "time_s", "frames", "error_frames",
+        rec.summary()       # {"running", "error", "time_s", "received_frames",
+                            #  "received_time_s", "frames", "error_frames",
                             #  "bus_errors", "bus_reopens", "units": rec.status()}
         rec.mark("setpoint", chamber_c=40.0)   # an event in events.jsonl at the current time_s
     summary = rec.stop()    # idempotent; the final summary() plus output paths
@@ -842,6 +843,8 @@ class Recorder:
         self._t_start_wall = 0.0
         self.cpu_s = {"reader": 0.0, "writer": 0.0}
         self._last_rx: list[float | None] = [None] * MAX_NODES
+        self._rx_frames = 0                  # frames taken off the bus (flushed or not)
+        self._rx_newest = -math.inf          # time stamp of the newest of them
 
     # -- lifecycle ----------------------------------------------------------
     def __enter__(self) -> "Recorder":
@@ -997,8 +1000,13 @@ class Recorder:
     def summary(self) -> dict:
         """Recorder-level status: running, error, time_s, frame counts, bus errors, units."""
         units = self.status()
+        t0, newest = self.assembler.t0, self._rx_newest
         return {"running": self.running, "error": self.error,
                 "time_s": max([u["last_time_s"] or 0.0 for u in units.values()] or [0.0]),
+                # what a kill now would lose: received_time_s - a unit's last_time_s
+                "received_frames": self._rx_frames,
+                "received_time_s": (None if t0 is None or newest == -math.inf
+                                    else round(newest - t0, 6)),
                 "frames": self.assembler.frames, "error_frames": self.assembler.error_frames,
                 "foreign_frames": self.assembler.foreign_frames,
                 "bus_errors": self.bus_errors, "bus_reopens": self.bus_reopens,
@@ -1058,9 +1066,14 @@ class Recorder:
                             break
                         batch.append(m)
                     now = time.monotonic()
+                    newest = self._rx_newest
                     for m in batch:
                         if m.arbitration_id & ~NODE_MASK in ours:
                             last_rx[m.arbitration_id & NODE_MASK] = now
+                        if m.timestamp > newest:
+                            newest = m.timestamp
+                    self._rx_newest = newest
+                    self._rx_frames += len(batch)
                     with self._lock:
                         self._pending.extend(batch)
                     backoff = 0.1

@@ -430,27 +430,37 @@ def test_chunks_compacted_during_run_and_crash_leftovers_not_doubled(tmp_path):
 
 
 def test_kill_9_loses_at_most_the_last_second(tmp_path, run_until_killed):
+    """What a kill loses is measured against what the recorder had taken off the bus
+    (status.json's received_time_s), not against the wall clock: a simulated sender
+    starved of CPU falls behind the wall clock without any loss."""
     rig = tmp_path / "rig.yaml"
     rig.write_text(f"interface: virtual\nchannel: kill-{os.getpid()}\nraw_log: blf\n"
                    "units: [K01, K02]\nsimulate: {units: 2, speed: 1.0, duration_s: 60}\n")
     out = tmp_path / "rec"
+    seen = []                                       # every status.json the test read
 
     def recorded():
         try:
             st = json.loads((out / "status.json").read_text())
         except (OSError, ValueError):
             return False
-        return st["time_s"] > 3.0 and st["chunks_written"] >= 4
-    killed_at = run_until_killed(["acquire", "--rig", str(rig), "-o", str(out)], recorded,
-                                 timeout=40)
-    t0 = json.loads((out / "status.json").read_text())["t0_epoch"]
+        if not seen or st != seen[-1]:
+            seen.append(st)
+        return (st["received_time_s"] or 0.0) > 4.0 and st["time_s"] > 0.0
+    run_until_killed(["acquire", "--rig", str(rig), "-o", str(out)], recorded, timeout=120)
+    last = json.loads((out / "status.json").read_text())     # the newest before the kill
     assert not (out / "recording.json").exists()
     data = read_recording(out)                       # every flushed chunk is readable
     assert sorted(data) == ["K01", "K02"]
     for uid, df in data.items():
         assert (np.diff(df.seq) % 256 == 1).all()    # nothing missing before the kill
-        lost = killed_at - (t0 + df.time_s.iloc[-1])
-        assert lost <= 1.0, f"{uid}: lost {lost:.2f} s"
+        lost = last["received_time_s"] - df.time_s.iloc[-1]
+        assert lost <= 1.0, f"{uid}: lost {lost:.2f} s of what the recorder had received"
+    for st in seen:        # at no time did the written samples lag the received frames by > 1 s
+        for uid, u in st["units"].items():
+            if u["last_time_s"] is not None:
+                lag = st["received_time_s"] - u["last_time_s"]
+                assert lag <= 1.0, f"{uid}: {lag:.2f} s received but not written ({st})"
     from thermocal.pipeline import acquire                     # recover the crashed run
     import argparse
     assert acquire.run_acquire(argparse.Namespace(recover=True, out=str(out))) == 0
