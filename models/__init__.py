@@ -212,16 +212,19 @@ def time_memo():
             _MEMO.d = None
 
 
-def memoised(kind: str, arr, fn):
-    """``fn(arr)``, remembered for this array object inside :func:`time_memo`."""
+def memoised(kind, arr, fn):
+    """``fn(arr)``, remembered for this array object inside :func:`time_memo`; ``arr`` may
+    be a tuple of arrays (remembered for those very objects together)."""
     d = getattr(_MEMO, "d", None)
-    if d is None or not isinstance(arr, np.ndarray):
+    arrs = arr if isinstance(arr, tuple) else (arr,)
+    if d is None or not all(isinstance(a, np.ndarray) for a in arrs):
         return fn(arr)
-    hit = d.get((kind, id(arr)))
-    if hit is not None and hit[0] is arr:      # the very object (a reference is kept)
+    key = (kind, tuple(id(a) for a in arrs))
+    hit = d.get(key)
+    if hit is not None and all(h is a for h, a in zip(hit[0], arrs)):   # the very objects
         return hit[1]
     value = fn(arr)
-    d[(kind, id(arr))] = (arr, value)
+    d[key] = (arrs, value)                     # references kept: no id is reused meanwhile
     return value
 
 

@@ -31,13 +31,293 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from . import (FitError, gradient, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
-               quantile as _quantile, row_blocks, time_memo, ROW_BLOCK)
+               quantile as _quantile, time_memo, ROW_BLOCK)
+from .compiled import jit
 from .constants import AXES, MG_PER_MS2, RAD2DEG
-from .segmentation import row_medians, segment_medians
+from .segmentation import row_medians
 
 # display conversion for tempco reports: unit -> (factor, label)
 DISPLAY = {"rad/s": (RAD2DEG, "deg/s"), "m/s^2": (MG_PER_MS2, "mg"),
            "m/s²": (MG_PER_MS2, "mg"), "uT": (1.0, "uT"), "µT": (1.0, "uT")}
+
+
+# ----------------------------------------------------------------------------- compiled loops
+# One pass each where numpy needed several; every value comes from the same float
+# operations in the same order as the numpy code it replaced (sums in the order
+# np.bincount adds).  Medians and quantiles stay numpy's partition (its vectorised
+# selection is 2-4x faster than a compiled quickselect); the kernels lay the values
+# out so that one partition call covers many of them.
+@jit
+def _count_labels(key, max_span):
+    """np.unique(key, return_inverse=True, return_counts=True) of int64 keys by counting,
+    when max − min < ``max_span`` (else ``ok`` False and empty arrays)."""
+    n = len(key)
+    if n == 0:
+        return False, key[:0].copy(), key[:0].copy(), key[:0].copy()
+    lo, hi = key[0], key[0]
+    for x in key:
+        if x < lo:
+            lo = x
+        elif x > hi:
+            hi = x
+    if float(hi) - float(lo) >= max_span:        # (as floats: no int64 overflow)
+        return False, key[:0].copy(), key[:0].copy(), key[:0].copy()
+    full = np.zeros(hi - lo + 1, np.int64)
+    for x in key:
+        full[x - lo] += 1
+    label = np.empty(len(full), np.int64)
+    nb = 0
+    for i in range(len(full)):
+        label[i] = nb
+        if full[i]:
+            nb += 1
+    uk = np.empty(nb, np.int64)
+    cnt = np.empty(nb, np.int64)
+    for i in range(len(full)):
+        if full[i]:
+            uk[label[i]] = i + lo
+            cnt[label[i]] = full[i]
+    inv = np.empty(n, np.int64)
+    for i in range(n):
+        inv[i] = label[key[i] - lo]
+    return True, uk, inv, cnt
+
+
+@jit
+def _label_means(inv, cnt, x, V):
+    """Per label the mean of ``x`` (n,) and of each column of ``V`` (n, k):
+    np.bincount(inv, weights) / cnt, the sums in the same order."""
+    nb, k = len(cnt), V.shape[1]
+    sx = np.zeros(nb)
+    sv = np.zeros((nb, k))
+    for i in range(len(inv)):
+        b = inv[i]
+        sx[b] += x[i]
+        for j in range(k):
+            sv[b, j] += V[i, j]
+    for b in range(nb):
+        sx[b] /= cnt[b]
+        for j in range(k):
+            sv[b, j] /= cnt[b]
+    return sx, sv
+
+
+@jit
+def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1):
+    """The samples bin by bin (a counting sort by label): bin b's values of columns
+    j0 … j1 − 1 (column k = X's column count means T) as one C-ordered (j1 − j0, cnt[b])
+    block of the returned flat buffer, at offset (j1 − j0) · start[b]; start (nb + 1,);
+    and (nb, j1 − j0) whether a block row holds a NaN (np.median's rule: its median is
+    NaN).  X holds the values as (k, n) when ``axes_rows`` else (n, k)."""
+    nb, n = len(cnt), len(inv)
+    k = X.shape[0] if axes_rows else X.shape[1]
+    start = np.empty(nb + 1, np.int64)
+    start[0] = 0
+    for b in range(nb):
+        start[b + 1] = start[b] + cnt[b]
+    pos = start[:nb].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[pos[inv[i]]] = i
+        pos[inv[i]] += 1
+    r = j1 - j0
+    out = np.empty(r * n)
+    nan = np.zeros((nb, r), np.bool_)
+    for b in range(nb):
+        a0, c = start[b], cnt[b]
+        for jj in range(r):
+            j = j0 + jj
+            o = r * a0 + jj * c
+            for q in range(c):
+                i = order[a0 + q]
+                if j == k:
+                    out[o + q] = T[i]
+                elif axes_rows:
+                    out[o + q] = X[j, i]
+                else:
+                    out[o + q] = X[i, j]
+            for q in range(c):
+                if np.isnan(out[o + q]):
+                    nan[b, jj] = True
+                    break
+    return out, start, nan
+
+
+@jit
+def _abs_deviations(buf, start, r, med):
+    """In place, bin by bin, each of the first ``r`` rows of a (rows, cnt) block of
+    :func:`_bin_blocks` → |value − that bin's median| (med (nb, ≥ r))."""
+    rows = len(buf) // start[-1] if start[-1] else 0
+    for b in range(len(start) - 1):
+        a0, c = start[b], start[b + 1] - start[b]
+        for j in range(r):
+            o = rows * a0 + j * c
+            mj = med[b, j]
+            for q in range(c):
+                buf[o + q] = np.abs(buf[o + q] - mj)
+
+
+@jit
+def _chunk_blocks(V, starts, L):
+    """(k, m, L): V[s:s + L, j] for each chunk start s (V (n, k)), one row per chunk."""
+    k = V.shape[1]
+    out = np.empty((k, len(starts), L))
+    for i in range(len(starts)):
+        s = starts[i]
+        for q in range(L):
+            for j in range(k):
+                out[j, i, q] = V[s + q, j]
+    return out
+
+
+@jit
+def _smoothed_slope(t, T, w):
+    """dT/dt of one contiguous recording and |dT/dt|: T smoothed by scipy's
+    uniform_filter1d(T, w, mode="nearest") (its running sum: the same additions), the
+    derivative by np.gradient's formulas (numpy's, first-order edges)."""
+    n = len(T)
+    s1 = w // 2
+    ext = np.empty(n + w - 1)                  # the line with its "nearest" padding
+    for i in range(s1):
+        ext[i] = T[0]
+    for i in range(n):
+        ext[s1 + i] = T[i]
+    for i in range(s1 + n, n + w - 1):
+        ext[i] = T[n - 1]
+    Ts = np.empty(n)
+    tmp = 0.0
+    for i in range(w):
+        tmp += ext[i]
+    Ts[0] = tmp / w
+    for i in range(1, n):
+        tmp += ext[i + w - 1] - ext[i - 1]
+        Ts[i] = tmp / w
+    d = np.empty(n)
+    dx0 = t[1] - t[0]
+    dxn = t[n - 1] - t[n - 2]
+    uniform = True
+    for i in range(1, n - 1):
+        if t[i + 1] - t[i] != dx0:
+            uniform = False
+            break
+    if uniform:
+        dxn = dx0
+        for i in range(1, n - 1):
+            d[i] = (Ts[i + 1] - Ts[i - 1]) / (2. * dx0)
+    else:
+        for i in range(1, n - 1):
+            dx1 = t[i] - t[i - 1]
+            dx2 = t[i + 1] - t[i]
+            a = -(dx2) / (dx1 * (dx1 + dx2))
+            b = (dx2 - dx1) / (dx1 * dx2)
+            c = dx1 / (dx2 * (dx1 + dx2))
+            d[i] = a * Ts[i - 1] + b * Ts[i] + c * Ts[i + 1]
+    d[0] = (Ts[1] - Ts[0]) / dx0
+    d[n - 1] = (Ts[n - 1] - Ts[n - 2]) / dxn
+    ad = np.empty(n)
+    for i in range(n):
+        ad[i] = np.abs(d[i])
+    return d, ad
+
+
+@jit
+def _sign_codes(d, thr):
+    """1.0 where d > thr, 2.0 where d < −thr, else 0.0."""
+    out = np.zeros(len(d))
+    for i in range(len(d)):
+        if d[i] > thr:
+            out[i] = 1.0
+        elif d[i] < -thr:
+            out[i] = 2.0
+    return out
+
+
+@jit
+def _usable_rows(T, V, m):
+    """``m &= isfinite(T) & all(isfinite(V), axis=1)`` in place; returns the number of
+    finite temperatures and of rows left in ``m``."""
+    n_t = 0
+    n_used = 0
+    for i in range(len(T)):
+        ok = np.isfinite(T[i])
+        if ok:
+            n_t += 1
+            for j in range(V.shape[1]):
+                if not np.isfinite(V[i, j]):
+                    ok = False
+                    break
+        if not ok:
+            m[i] = False
+        elif m[i]:
+            n_used += 1
+    return n_t, n_used
+
+
+@jit
+def _static_columns(V, m, n_used):
+    """(k, n_used) the rows of V (n, k) where m, column by column; and per column whether
+    all those values are equal (a stuck axis)."""
+    k = V.shape[1]
+    out = np.empty((k, n_used))
+    j = 0
+    for i in range(len(m)):
+        if m[i]:
+            for c in range(k):
+                out[c, j] = V[i, c]
+            j += 1
+    stuck = np.zeros(k, np.bool_)
+    for c in range(k):
+        if n_used:
+            lo = out[c, 0]
+            hi = lo
+            for i in range(1, n_used):
+                x = out[c, i]
+                if x < lo:
+                    lo = x
+                elif x > hi:
+                    hi = x
+            stuck[c] = lo == hi
+    return out, stuck
+
+
+@jit
+def _grid_levels(T, use, min_quantum_c):
+    """detect_quantum's passes over the finite readings where ``use``: the smallest step
+    above 1e-9 (q; 0 when under ``min_quantum_c`` or none), whether every reading lies
+    within 1 % of q of the grid k·q, and the levels k as int64 (empty when |k| ≥ 2⁵²:
+    then np.unique of the rounded readings counts them)."""
+    n = 0
+    q = np.inf
+    prev = 0.0
+    for i in range(len(T)):
+        if use[i] and np.isfinite(T[i]):
+            if n:
+                s = np.abs(T[i] - prev)
+                if s > 1e-9 and s < q:
+                    q = s
+            prev = T[i]
+            n += 1
+    empty = np.zeros(0, np.int64)
+    if n < 10 or q == np.inf or q < min_quantum_c:
+        return n, 0.0, False, empty
+    lo, hi = np.inf, -np.inf
+    for i in range(len(T)):
+        if use[i] and np.isfinite(T[i]):
+            r = T[i] / q
+            k = np.rint(r)
+            if np.abs(r - k) > 0.01:
+                return n, q, False, empty
+            lo = min(lo, k)
+            hi = max(hi, k)
+    if max(abs(lo), abs(hi)) >= 2.0 ** 52:
+        return n, q, True, empty
+    levels = np.empty(n, np.int64)
+    j = 0
+    for i in range(len(T)):
+        if use[i] and np.isfinite(T[i]):
+            levels[j] = np.int64(np.rint(T[i] / q))
+            j += 1
+    return n, q, True, levels
 
 
 # ----------------------------------------------------------------------------- model
@@ -179,45 +459,36 @@ def _piecewise(fn):
     return wrapper
 
 
-def detect_quantum(temp_c, min_quantum_c: float = 0.05) -> float:
+def detect_quantum(temp_c, min_quantum_c: float = 0.05, mask=None) -> float:
     """Reading resolution (°C) when the readings sit on a coarse grid, else 0.
 
-    The readings are looked at block by block (a few block-sized buffers, not copies of
-    the series)."""
-    T = np.asarray(temp_c, float)
-    if not np.isfinite(T).all():
-        T = T[np.isfinite(T)]
-    if T.size < 10:
+    The finite readings (those where ``mask``, when given: ``detect_quantum(T[mask])``
+    without the copy) are looked at in compiled passes (:func:`_grid_levels`): the
+    smallest step above 1e-9, whether every reading is within 1 % of that step of the
+    grid, and how many levels are used (no more than a fifth of the readings)."""
+    T = np.ascontiguousarray(temp_c, float).reshape(-1)
+    use = np.ones(len(T), bool) if mask is None else np.ascontiguousarray(mask, bool)
+    n, q, on_grid, levels = _grid_levels(T, use, float(min_quantum_c))
+    if not on_grid:
         return 0.0
-    steps = np.diff(T)
-    np.abs(steps, out=steps)
-    big = steps > 1e-9
-    if not big.any():
-        return 0.0
-    q = float(np.min(steps, where=big, initial=np.inf))     # the smallest step > 1e-9
-    del steps, big
-    if q < min_quantum_c:
-        return 0.0
-    # all readings on the grid k*q (within 1 % of q)?  And how many levels k are used
-    # (np.unique of the rounded readings, counted on a table of the levels' range)
-    lo, hi, ks = np.inf, -np.inf, []
-    for a, b in row_blocks(T.size):
-        r = T[a:b] / q
-        k = np.round(r)
-        if np.max(np.abs(r - k)) > 0.01:
-            return 0.0
-        lo, hi = min(lo, float(k.min())), max(hi, float(k.max()))
-        ks.append(k)
-    if hi - lo < 4 * T.size + 1024 and max(abs(lo), abs(hi)) < 2.0 ** 52:
-        seen = np.zeros(int(hi - lo) + 1, bool)
-        for k in ks:
-            seen[(k - lo).astype(np.int64)] = True
-        n_levels = int(np.count_nonzero(seen))
-    else:
-        n_levels = np.unique(np.concatenate(ks)).size
-    if n_levels > T.size / 5:
+    if len(levels) == n:
+        n_levels = len(_unique_counts(levels)[0])
+    else:                                     # levels beyond 2⁵²: np.unique of the floats
+        n_levels = np.unique(np.rint(T[use & np.isfinite(T)] / q)).size
+    if n_levels > n / 5:
         return 0.0
     return round(q, 6)
+
+
+def _unique_counts(key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(key, return_inverse=True, return_counts=True)`` of int64 keys (the same
+    sorted keys, labels and counts), by counting (:func:`_count_labels`) when they span
+    fewer than 4 n + 1024 values (temperature bins, levels)."""
+    key = np.ascontiguousarray(key, np.int64).reshape(-1)
+    ok, uk, inv, cnt = _count_labels(key, 4 * len(key) + 1024)
+    if ok:
+        return uk, inv, cnt
+    return np.unique(key, return_inverse=True, return_counts=True)
 
 
 @_piecewise
@@ -289,16 +560,6 @@ def prepare_temperature(time_s, temp_c, quantum_c: float = 0.0, lag_tau_s: float
 
 
 # ----------------------------------------------------------------------------- binning
-def _stable_order(key: np.ndarray) -> np.ndarray:
-    """``np.argsort(key, kind="stable")`` of integer keys; keys spanning fewer than 2¹⁵
-    values are sorted as int16 (numpy's radix sort: the same order, ~5x faster)."""
-    if len(key):
-        lo = key.min()
-        if key.max() - lo < 2 ** 15:
-            return np.argsort((key - lo).astype(np.int16), kind="stable")
-    return np.argsort(key, kind="stable")
-
-
 def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
                        groups: np.ndarray | None = None, *,
                        mad: bool = True) -> dict[str, np.ndarray]:
@@ -306,51 +567,45 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
 
     Returns t (nb,), v (nb, k), count (nb,), mad (nb, k) (scaled MAD of values; NaN
     with ``mad=False``, which skips computing it), group (nb,) (the group label, 0 when
-    not grouped).
+    not grouped).  Bins of fewer than ``min_count`` samples are left out.  The samples
+    are laid out bin by bin (:func:`_bin_blocks`, a counting sort), so each bin's medians
+    of all columns are one partition.
     """
-    want_mad = mad
-    T = np.asarray(temp_c, float)
+    T = np.ascontiguousarray(temp_c, float).reshape(-1)
     V = np.asarray(values, float)
+    k = V.shape[1]
+    if len(T) == 0:
+        return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
+                "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
     key = np.floor(T / bin_c).astype(np.int64) * 4
     if groups is not None:
         key += np.asarray(groups, np.int64)
-    order = _stable_order(key)
-    ks = key[order]
+    uk, inv, cnt = _unique_counts(key)
     del key
-    cut = np.flatnonzero(np.diff(ks)) + 1
-    starts = np.concatenate([[0], cut])
-    stops = np.concatenate([cut, [len(ks)]])
-    k = V.shape[1]
-    if len(ks) == 0:
-        return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
-                "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
-    keep = (stops - starts) >= min_count
-    a, b = starts[keep], stops[keep]
-    med = np.empty((len(starts), k))
-    mad = np.full((len(a), k), np.nan)
-    if len(ks) <= ROW_BLOCK:      # all axes in one (k, n) buffer: one partition per bin
-        vs = np.empty((k, len(ks)))
-        for j in range(k):
-            np.take(V[:, j], order, out=vs[j])     # each axis in bin order
-        med[:] = segment_medians(vs.T, starts, stops)
-        if want_mad:
-            for j in range(k):
-                np.subtract(vs[j], np.repeat(med[:, j], stops - starts), out=vs[j])
-                np.abs(vs[j], out=vs[j])            # |v − bin median|
-            mad[:] = segment_medians(vs.T, a, b)
-        del vs
-    else:                         # one axis at a time: buffers of n, not k × n (the same values)
-        for j in range(k):
-            vs = np.take(V[:, j], order)               # this axis in bin order
-            med[:, j] = segment_medians(vs, starts, stops)
-            if want_mad:
-                np.subtract(vs, np.repeat(med[:, j], stops - starts), out=vs)
-                mad[:, j] = segment_medians(np.abs(vs, out=vs), a, b)     # |v − bin median|
-            del vs
-    return {"t": segment_medians(T[order], a, b), "v": med[keep].reshape(-1, k),
-            "count": (b - a).astype(float),
-            "mad": (1.4826 * mad).reshape(-1, k),
-            "group": (ks[a] % 4).astype(int)}
+    rows = V.T.flags.c_contiguous             # a (k, n) array seen as (n, k): read as it is
+    X = V.T if rows else np.ascontiguousarray(V)
+    keep = cnt >= min_count
+    nb = len(cnt)
+    med = np.empty((nb, k + 1))                # the values' medians, then the temperature's
+    mads = np.full((nb, k), np.nan)
+    # all k + 1 columns in one buffer (one partition per bin); long inputs one column at
+    # a time (buffers of n, not (k + 1) × n: the same values)
+    for j0, j1 in ([(0, k + 1)] if len(T) <= ROW_BLOCK else [(j, j + 1) for j in range(k + 1)]):
+        buf, start, nan = _bin_blocks(inv, cnt, X, rows, T, j0, j1)
+        r = j1 - j0
+        for i in range(nb):
+            med[i, j0:j1] = row_medians(buf[r * start[i]:r * start[i + 1]].reshape(r, -1),
+                                        overwrite=True)
+        med[:, j0:j1][nan] = np.nan
+        if mad and j0 < k:                     # |v − bin median| (the partitioned rows)
+            rv = min(j1, k) - j0
+            _abs_deviations(buf, start, rv, np.ascontiguousarray(med[:, j0:j0 + rv]))
+            for i in np.flatnonzero(keep):
+                blk = buf[r * start[i]:r * start[i + 1]].reshape(r, -1)[:rv]
+                mads[i, j0:j0 + rv] = row_medians(blk, overwrite=True)
+        del buf
+    return {"t": med[keep, k], "v": med[keep, :k], "count": cnt[keep].astype(float),
+            "mad": 1.4826 * mads[keep], "group": (uk[keep] % 4).astype(int)}
 
 
 def _bin_weights(count: np.ndarray, mad: np.ndarray) -> np.ndarray:
@@ -416,7 +671,8 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
     |dT| <= 1, so they stay well conditioned: the coefficients agree with
     :func:`_wls_batched`'s QR to rounding, ~1e-13 relative); the residual median of
     each problem is taken over its own rows.  A problem whose design is rank-deficient is solved by
-    :func:`_wls` on its own (its least-squares fallback).
+    :func:`_wls` on its own (its least-squares fallback); when a residual is not finite,
+    every problem is.
     """
     B = len(problems)
     if B == 0:
@@ -467,8 +723,9 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
         srt = np.sort(ar, axis=2)
         med = (np.take_along_axis(srt, lo[:, None, None], 2) +
                np.take_along_axis(srt, hi[:, None, None], 2)) / 2.0     # (B, k, 1)
-        if not np.all(np.isfinite(med)):
-            raise FloatingPointError("non-finite residuals")
+        if not np.all(np.isfinite(med)):      # non-finite residuals: one fit at a time
+            return [_wls(d, y, w, order, huber=huber, iters=iters, cov=False)[0]
+                    for d, y, w in problems]
         s = 1.4826 * med + 1e-300
         u = np.where(valid, np.abs(r), 0.0) / (huber * s)
         rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
@@ -521,10 +778,7 @@ def _cv_score(dT, y, w, order, blocks):
     trains = [blocks != b for b in labels]
     if any(tr.sum() < order + 2 for tr in trains):
         return np.full(y.shape[1], np.inf), np.full(len(labels), np.inf)
-    try:
-        cs = _wls_many([(dT[tr], y[tr], w[tr]) for tr in trains], order, iters=2)
-    except FloatingPointError:
-        cs = [_wls(dT[tr], y[tr], w[tr], order, iters=2, cov=False)[0] for tr in trains]
+    cs = _wls_many([(dT[tr], y[tr], w[tr]) for tr in trains], order, iters=2)
     err = np.zeros(y.shape[1])
     wsum = np.zeros(y.shape[1])
     per_block = []
@@ -540,25 +794,25 @@ def _cv_score(dT, y, w, order, blocks):
 
 # ----------------------------------------------------------------------------- main fit
 def _check_inputs(temp_c, values, mask, what: str):
+    """(T, V (n, k) C-ordered, mask of the rows with a finite temperature and finite values
+    where ``mask``, the number of those rows); one compiled pass (:func:`_usable_rows`)."""
     if temp_c is None:
         raise FitError(f"{what}: temperature missing; the samples need a temp_c column (°C)")
-    T = np.asarray(temp_c, float).ravel()
+    T = np.ascontiguousarray(temp_c, float).reshape(-1)
     V = np.asarray(values, float)
     if V.ndim == 1:
         V = V[:, None]
     if len(T) != len(V):
         raise FitError(f"{what}: temp_c has {len(T)} samples but values have {len(V)}")
-    m = np.ones(len(T), bool) if mask is None else np.asarray(mask, bool).copy()
+    m = np.ones(len(T), bool) if mask is None else np.array(mask, bool, order="C")
     if m.shape != T.shape:
         raise FitError(f"{what}: mask has {m.size} samples, expected {T.size}")
-    if not np.isfinite(T).any():
+    V = np.ascontiguousarray(V)
+    n_finite_t, n_used = _usable_rows(T, V, m)
+    if n_finite_t == 0:
         raise FitError(f"{what}: temperature missing (temp_c is all NaN); record the unit's "
                        "temperature sensor")
-    if not np.isfinite(T).all():
-        m &= np.isfinite(T)
-    if not np.isfinite(V).all():
-        m &= np.all(np.isfinite(V), axis=1)
-    return T, V, m
+    return T, V, m, n_used
 
 
 def required_span_c(order: int, span_per_order_c: float = 5.0) -> float:
@@ -599,24 +853,23 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
     T, V, m, axes, Vm = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
     t = None if time_s is None else np.asarray(time_s, float)
     Tm, temperature = _dequantised(t, T, quantum_c)
-    span = float(np.ptp(Tm[m]))
-    orders, skipped = _usable_orders(span, orders, span_per_order_c, Tm, m, what)
+    Tu = Tm[m]
+    span = float(np.ptp(Tu))
+    orders, skipped = _usable_orders(span, orders, span_per_order_c, Tu, what)
     if bin_c is None:
         bin_c = _default_bin_width(span, T, m, temperature["quantum_c"])
     chunks = _static_chunks(t, m, V) if t is not None else None     # shared by lag and hysteresis
-    seen = {}             # heating/cooling codes of the temperature, while it is not filtered
     Tl, lag_info = _lag_compensated(t, Tm, V, m, lag, temperature, t_ref_c=t_ref_c,
                                     bin_c=bin_c, order=max(orders), grid_s=lag_grid_s,
-                                    chunks=chunks, seen=seen)
+                                    chunks=chunks)
     if Tl is not Tm:
-        seen.clear()
-    Tm = Tl
-    b, w = _temperature_bins(Tm[m], Vm, bin_c, max(orders), what)
+        Tm, Tu = Tl, Tl[m]
+    b, w = _temperature_bins(Tu, Vm, bin_c, max(orders), what)
     fits, scores, nbk = _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks,
-                                    t_min=float(np.min(Tm[m])), t_max=float(np.max(Tm[m])))
+                                    t_min=float(np.min(Tu)), t_max=float(np.max(Tu)))
     chosen, sel = _select_order(scores, orders, selection, nbk, skipped, what)
     hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen),
-                             chunks=chunks, seen=seen) if t is not None else {}
+                             chunks=chunks) if t is not None else {}
     hyst["lag"] = lag_info
     bins = {"bin_c": bin_c, "t": b["t"].tolist(), "v": b["v"].tolist(),
             "count": b["count"].astype(int).tolist(), "weight": w.tolist()}
@@ -629,25 +882,21 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
 def _checked_samples(temp_c, values, mask, axes, unit, min_samples, what):
     """Step 1: finite inputs, enough static samples, no stuck axis → (T, V, mask, axes,
     V's static rows)."""
-    T, V, m = _check_inputs(temp_c, values, mask, what)
+    T, V, m, n_used = _check_inputs(temp_c, values, mask, what)
     k = V.shape[1]
     axes = list(axes) if axes is not None else (list(AXES[:k]) if k <= 3 else
                                                 [str(i) for i in range(k)])
-    if m.sum() < min_samples:
-        raise FitError(f"{what}: only {int(m.sum())} static samples with finite values; need at "
+    if n_used < min_samples:
+        raise FitError(f"{what}: only {n_used} static samples with finite values; need at "
                        f"least {min_samples} (record longer static holds)")
     # the static rows once, each column contiguous (an (n, k) view of a (k, n) array: the
-    # per-column reductions here and the per-axis gathers of the binning are fast)
-    Vm = np.empty((k, int(np.count_nonzero(m))))
-    for j in range(k):
-        np.compress(m, V[:, j], out=Vm[j])
-    Vm = Vm.T
-    stuck = [j for j in range(k) if np.max(Vm[:, j]) == np.min(Vm[:, j])]
-    if stuck:
-        j = stuck[0]
-        raise FitError(f"{what}: axis {axes[j]} is stuck at {Vm[0, j]:.6g} {unit} (constant "
+    # binning reads it as it is)
+    Vm, stuck = _static_columns(V, m, n_used)
+    if stuck.any():
+        j = int(np.flatnonzero(stuck)[0])
+        raise FitError(f"{what}: axis {axes[j]} is stuck at {Vm[j, 0]:.6g} {unit} (constant "
                        "output); check the sensor or its wiring")
-    return T, V, m, axes, Vm
+    return T, V, m, axes, Vm.T
 
 
 def _dequantised(t, T, quantum_c):
@@ -663,10 +912,11 @@ def _dequantised(t, T, quantum_c):
     return Tm, temperature
 
 
-def _usable_orders(span, orders, span_per_order_c, Tm, m, what):
-    """Step 3: the orders the temperature span supports (1 and 2 required) and the skipped."""
+def _usable_orders(span, orders, span_per_order_c, Tu, what):
+    """Step 3: the orders the temperature span (of the static temperatures ``Tu``)
+    supports (1 and 2 required) and the skipped."""
     if span < 1e-6:
-        raise FitError(f"{what}: temperature is constant ({np.median(Tm[m]):.2f} °C); sweep the "
+        raise FitError(f"{what}: temperature is constant ({np.median(Tu):.2f} °C); sweep the "
                        "temperature (at least "
                        f"{required_span_c(2, span_per_order_c):.0f} °C for a parabolic fit)")
     for o in (1, 2):
@@ -688,19 +938,19 @@ def _default_bin_width(span, T, m, quantum_c) -> float:
     """Step 4: bin width span/60 clipped to [0.25, 2] °C, at least the reading resolution."""
     bin_c = float(np.clip(span / 60.0, 0.25, 2.0))
     if quantum_c == 0.0:
-        bin_c = max(bin_c, detect_quantum(T[m]))
+        bin_c = max(bin_c, detect_quantum(T, mask=m))
     return bin_c
 
 
 def _lag_compensated(t, Tm, V, m, lag, temperature, *, t_ref_c, bin_c, order, grid_s,
-                     chunks, seen=None):
+                     chunks):
     """Step 5: the time constant that makes heating and cooling coincide, applied
-    (``Tm`` itself when none is).  ``seen``: see :func:`estimate_lag`."""
+    (``Tm`` itself when none is)."""
     lag_info: dict[str, Any] = {"method": "off"}
     if t is not None and lag not in (None, 0, 0.0, "off"):
         if isinstance(lag, str):
             tau, lag_info = estimate_lag(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c,
-                                         order=order, grid_s=grid_s, chunks=chunks, seen=seen)
+                                         order=order, grid_s=grid_s, chunks=chunks)
         else:
             tau = float(lag)
             lag_info = {"method": "fixed", "tau_s": tau}
@@ -807,22 +1057,23 @@ def _model_stats(pm: PolyModel, b, w, r, cov, unit) -> dict:
 
 # ----------------------------------------------------------------------------- hysteresis / lag
 def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
-    """0 = steady, 1 = heating, 2 = cooling (sign of the smoothed dT/dt)."""
-    return _branch_codes(t, T, smooth_s).astype(int)
+    """0 = steady, 1 = heating, 2 = cooling (sign of the smoothed dT/dt); inside
+    ``models.time_memo`` found once per (time, temperature) pair of arrays (the lag
+    search and the hysteresis of the same temperature share them: read only)."""
+    if smooth_s != 30.0:
+        return _branch_codes(t, T, smooth_s).astype(int)
+    return memoised("branches", (t, T), lambda tT: _branch_codes(*tT).astype(int))
 
 
 @_piecewise
 def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     dt = median_dt(t)
     w = max(3, int(round(smooth_s / dt)) | 1)
-    Ts = uniform_filter1d(T, w, mode="nearest")
-    d = gradient(Ts, t)
-    del Ts
-    thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9, overwrite=True))
-    out = np.zeros(len(d))
-    out[d > thr] = 1.0
-    out[d < -thr] = 2.0
-    return out
+    if len(T) < 2:
+        return np.zeros(len(T))
+    d, ad = _smoothed_slope(np.ascontiguousarray(t), np.ascontiguousarray(T), w)
+    thr = max(1e-4, 0.05 * _quantile(ad, 0.9, overwrite=True))
+    return _sign_codes(d, thr)
 
 
 def _static_chunks(t, m, V, chunk_s: float = 2.0):
@@ -833,21 +1084,24 @@ def _static_chunks(t, m, V, chunk_s: float = 2.0):
     a, b = run_edges(m)
     k = (b - a) // L                           # whole chunks per run: arange(a, b - L + 1, L)
     first = np.repeat(np.cumsum(k) - k, k)
-    starts = (np.repeat(a, k) + L * (np.arange(int(k.sum())) - first)).astype(int)
+    starts = (np.repeat(a, k) + L * (np.arange(int(k.sum())) - first)).astype(np.int64)
     if len(starts) == 0:
         return starts, L, np.zeros((0, V.shape[1]))
-    idx = starts[:, None] + np.arange(L)[None, :]
-    V = np.asarray(V, float)
-    med = np.empty((len(starts), V.shape[1]))
-    for j in range(V.shape[1]):               # one axis at a time (the same row medians)
-        med[:, j] = row_medians(np.take(V[:, j], idx), overwrite=True)
-    return starts, L, med
+    blocks = _chunk_blocks(np.ascontiguousarray(V, float), starts, L)       # (k, m, L)
+    return starts, L, row_medians(blocks, overwrite=True).T.copy()
 
 
 def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):
     """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series,
     each contiguous recording separately."""
     return _ChunkTemperature(t, T, starts, L, decimate_s)(tau)
+
+
+def _chunk_temperatures(t, T, starts, L) -> "_ChunkTemperature":
+    """:class:`_ChunkTemperature` of these chunks of ``T``, inside ``models.time_memo``
+    made once (the lag search and the hysteresis of the same temperature share it)."""
+    return memoised(("chunk temperature", L), (t, T, starts),
+                    lambda a: _ChunkTemperature(t, T, starts, L))
 
 
 class _ChunkTemperature:
@@ -885,29 +1139,22 @@ class _ChunkTemperature:
 
 
 def _bin_means(Tc, Vc, bin_c, groups):
+    """Mean chunk temperature and values per (temperature bin, branch): (t, v, count,
+    branch) in the order of the bin keys (np.bincount's sums, :func:`_label_means`)."""
     key = np.floor(Tc / bin_c).astype(np.int64) * 4 + groups
-    lo = int(key.min()) if len(key) else 0
-    if len(key) and int(key.max()) - lo < 4 * len(key) + 1024:
-        # np.unique(key, return_inverse=True, return_counts=True) by counting (no sort):
-        # the same sorted keys, labels and counts
-        full = np.bincount(key - lo)
-        present = np.flatnonzero(full)
-        uk, cnt = present + lo, full[present]
-        inv = (np.cumsum(full > 0) - 1)[key - lo]
-    else:
-        uk, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    tb = np.bincount(inv, Tc) / cnt
-    vb = np.stack([np.bincount(inv, Vc[:, j]) / cnt for j in range(Vc.shape[1])], 1)
+    uk, inv, cnt = _unique_counts(key)
+    tb, vb = _label_means(inv, cnt, np.ascontiguousarray(Tc, float),
+                          np.ascontiguousarray(Vc, float))
     return tb, vb, cnt, (uk % 4).astype(int)
 
 
 def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0,
-                      chunks=None, seen=None) -> dict:
+                      chunks=None) -> dict:
     """Heating and cooling branches fitted separately; their difference over the overlap.
 
     Uses chunk medians of the static samples (spike-robust) averaged per
     temperature bin and branch (equal weight per bin).  Values in V's unit.
-    ``seen``: :func:`estimate_lag`'s codes and chunk temperatures of this ``T``, if any.
+    ``chunks``: :func:`_static_chunks` of (t, m, V), when the caller has them.
     """
     if t is None:
         return {}
@@ -915,10 +1162,8 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     starts, L, Vc = _static_chunks(t, m, V, chunk_s) if chunks is None else chunks
     if len(starts) < 2 * (order + 3):
         return {"available": False, "reason": "too few static chunks"}
-    seen = seen or {}
-    br = (seen["branches"] if "branches" in seen else _branches(t, T))[starts + L // 2]
-    Tc = seen["chunk_temp"].copy() if "chunk_temp" in seen else \
-        _chunk_temperature(t, T, starts, L)
+    br = _branches(t, T)[starts + L // 2]
+    Tc = _chunk_temperatures(t, T, starts, L)(0.0)
     tb, vb, cnt, gb = _bin_means(Tc, Vc, bin_c, br)
     fits = {}
     for g, name in ((1, "heating"), (2, "cooling")):
@@ -947,22 +1192,19 @@ DEFAULT_LAG_GRID = (-240, -180, -120, -90, -60, -45, -30, -20, -10, -5, 0,
 
 def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
                  min_gain: float = 0.1, chunk_s: float = 2.0,
-                 chunks=None, seen: dict | None = None) -> tuple[float, dict]:
+                 chunks=None) -> tuple[float, dict]:
     """Lag time constant (s) that makes heating and cooling branches coincide.
 
     For each candidate tau the temperature is lag-filtered and the samples are
     binned per branch (heating / cooling / steady); the score is the weighted
     RMS misfit of one polynomial through all branch bins.  tau is refined by
     a parabola through the best three; it is used only when it lowers the
-    score by more than ``min_gain`` (relative) against tau = 0.  ``seen`` (a dict):
-    filled with the heating/cooling codes of ``T`` and, with ``chunks``, the chunk
-    temperatures, for :func:`branch_difference` of the same ``T`` (computed once).
+    score by more than ``min_gain`` (relative) against tau = 0.  ``chunks``:
+    :func:`_static_chunks` of (t, m, V), when the caller has them.
     """
     t = np.asarray(t, float)
     grid = np.array(DEFAULT_LAG_GRID if grid_s is None else grid_s, float)
     br = _branches(t, T)
-    if seen is not None:      # for branch_difference of the same T (no lag applied)
-        seen["branches"] = br
     if not ((br[m] == 1).any() and (br[m] == 2).any()):
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
@@ -971,9 +1213,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
     if len(starts) < 4 * (order + 3):
         return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
     bc = br[starts + L // 2]
-    chunk_temp = _ChunkTemperature(t, T, starts, L)
-    if seen is not None and chunks is not None:   # the chunks branch_difference is given
-        seen["chunk_temp"] = chunk_temp(0.0)
+    chunk_temp = _chunk_temperatures(t, T, starts, L)
 
     def scores(taus):
         """The branch misfit of each tau (the candidates' fits solved together)."""
@@ -985,10 +1225,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
             if ok.sum() >= order + 3:
                 probs.append((tb[ok] - t_ref_c, vb[ok], np.ones((ok.sum(), Vc.shape[1]))))
                 where.append(i)
-        try:
-            cs = _wls_many(probs, order, iters=2)
-        except FloatingPointError:
-            cs = [_wls(d, v, w, order, iters=2, cov=False)[0] for d, v, w in probs]
+        cs = _wls_many(probs, order, iters=2)
         for i, (d, v, _), c in zip(where, probs, cs):
             r = v - polyval(c, d)
             out[i] = float(np.sqrt(np.mean(r ** 2)))
@@ -1199,7 +1436,7 @@ def soak_points(temp_c, values, mask=None, soaks_c: Sequence[float] = (0.0, 25.0
     Returns (T (k,), V (k, n_axes), se (k, n_axes)); soaks without ``min_count``
     samples are dropped.
     """
-    T, V, m = _check_inputs(temp_c, values, mask, "soak points")
+    T, V, m, _ = _check_inputs(temp_c, values, mask, "soak points")
     out_t, out_v, out_se = [], [], []
     for s in soaks_c:
         sel = m & (np.abs(T - s) <= width_c)

@@ -357,3 +357,100 @@ def test_wls_many_agrees_with_one_fit_per_problem():
         assert c.shape == want.shape
         np.testing.assert_allclose(c, want, rtol=1e-8, atol=1e-12 * np.abs(want).max())
     assert _wls_many([], 3) == []
+
+
+# ----------------------------------------------------------------------------- compiled loops
+# Each compiled step of the gyro fit against the numpy code it replaced: the same values
+# exactly (the calibration files' numbers are checked in tests/test_fit_reference.py).
+def _ref_bins(T, V, bin_c, min_count=5, groups=None):
+    key = np.floor(T / bin_c).astype(np.int64) * 4
+    if groups is not None:
+        key += np.asarray(groups, np.int64)
+    uk, inv = np.unique(key, return_inverse=True)
+    rows = [(np.flatnonzero(inv == i), u) for i, u in enumerate(uk)]
+    rows = [(r, u) for r, u in rows if len(r) >= min_count]
+    v = np.array([np.median(V[r], axis=0) for r, _ in rows]).reshape(-1, V.shape[1])
+    return {"t": np.array([np.median(T[r]) for r, _ in rows]), "v": v,
+            "count": np.array([len(r) for r, _ in rows], float),
+            "mad": np.array([1.4826 * np.median(np.abs(V[r] - m), axis=0)
+                             for (r, _), m in zip(rows, v)]).reshape(-1, V.shape[1]),
+            "group": np.array([u % 4 for _, u in rows], int)}
+
+
+@pytest.mark.parametrize("case", ["plain", "groups", "nan value", "columns", "long"])
+def test_bin_by_temperature_equals_one_median_per_bin(case):
+    from thermocal.models.thermal import bin_by_temperature
+
+    rng = np.random.default_rng(11)
+    n = 300_000 if case == "long" else 20_000
+    T = np.cumsum(rng.normal(0, 0.01, n)) + 20 + rng.normal(0, 0.05, n)
+    V = np.round(rng.normal(0, 1e-3, (n, 3)), 5)              # repeated values, like LSBs
+    groups = rng.integers(0, 3, n) if case in ("groups", "long") else None
+    if case == "nan value":
+        V[123, 1] = np.nan
+    if case == "columns":                   # an (n, k) view of a (k, n) array, as the fit has
+        V = np.ascontiguousarray(V.T).T
+    got = bin_by_temperature(T, V, 0.25, groups=groups)
+    want = _ref_bins(T, V, 0.25, groups=groups)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    no_mad = bin_by_temperature(T, V, 0.25, groups=groups, mad=False)
+    assert np.isnan(no_mad["mad"]).all()
+    np.testing.assert_array_equal(no_mad["v"], want["v"])
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_branch_codes_equal_the_numpy_steps(uniform):
+    from scipy.ndimage import uniform_filter1d
+
+    from thermocal.models.thermal import _branches
+
+    rng = np.random.default_rng(3)
+    n = 40_000
+    t = np.arange(n) * 0.02 if uniform else np.cumsum(rng.uniform(0.015, 0.025, n))
+    T = 20 + 10 * np.sin(t / 150) + rng.normal(0, 0.02, n)
+    w = max(3, int(round(30.0 / np.median(np.diff(t)))) | 1)
+    d = np.gradient(uniform_filter1d(T, w, mode="nearest"), t)
+    thr = max(1e-4, 0.05 * np.quantile(np.abs(d), 0.9))
+    want = np.where(d > thr, 1, np.where(d < -thr, 2, 0))
+    assert np.array_equal(_branches(t, T), want)
+    assert (want == 1).any() and (want == 2).any()
+
+
+def test_static_chunks_and_bin_means_equal_numpy():
+    from thermocal.models.thermal import _bin_means, _static_chunks
+
+    rng = np.random.default_rng(4)
+    n = 30_000
+    t = np.arange(n) * 0.02
+    V = np.round(rng.normal(0, 1e-3, (n, 3)), 5)
+    m = np.repeat(rng.random(60) < 0.7, n // 60)
+    starts, L, med = _static_chunks(t, m, V)
+    assert L == 100 and len(starts) > 50
+    want = np.array([np.median(V[s:s + L], axis=0) for s in starts])
+    assert np.array_equal(med, want) and m[starts].all() and m[starts + L - 1].all()
+    Tc = rng.uniform(-10, 40, len(starts))
+    br = rng.integers(0, 3, len(starts))
+    tb, vb, cnt, gb = _bin_means(Tc, med, 1.0, br)
+    key = np.floor(Tc / 1.0).astype(np.int64) * 4 + br
+    uk, inv, c = np.unique(key, return_inverse=True, return_counts=True)
+    assert np.array_equal(cnt, c) and np.array_equal(gb, uk % 4)
+    assert np.array_equal(tb, np.bincount(inv, Tc) / c)
+    assert np.array_equal(vb, np.stack([np.bincount(inv, med[:, j]) / c for j in range(3)], 1))
+
+
+def test_static_rows_checked_in_one_pass():
+    from thermocal.models.thermal import _checked_samples
+
+    rng = np.random.default_rng(6)
+    T = rng.uniform(0, 40, 1000)
+    V = rng.normal(size=(1000, 3))
+    T[5], V[7, 2], V[9, 0] = np.nan, np.inf, np.nan
+    mask = rng.random(1000) < 0.8
+    _, _, m, axes, Vm = _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
+    want = mask & np.isfinite(T) & np.isfinite(V).all(axis=1)
+    assert np.array_equal(m, want) and axes == ["x", "y", "z"]
+    assert np.array_equal(Vm, V[want]) and not m[5] and not m[7] and not m[9]
+    V[:, 1] = 0.25
+    with pytest.raises(FitError, match="axis y is stuck at 0.25"):
+        _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
