@@ -1149,12 +1149,13 @@ def _bin_means(Tc, Vc, bin_c, groups):
 
 
 def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2.0,
-                      chunks=None) -> dict:
+                      chunks=None, branches=None) -> dict:
     """Heating and cooling branches fitted separately; their difference over the overlap.
 
     Uses chunk medians of the static samples (spike-robust) averaged per
     temperature bin and branch (equal weight per bin).  Values in V's unit.
-    ``chunks``: :func:`_static_chunks` of (t, m, V), when the caller has them.
+    ``chunks``: :func:`_static_chunks` of (t, m, V), ``branches``: the heating/cooling codes
+    of T (:func:`_branches`), when the caller has them.
     """
     if t is None:
         return {}
@@ -1162,7 +1163,7 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     starts, L, Vc = _static_chunks(t, m, V, chunk_s) if chunks is None else chunks
     if len(starts) < 2 * (order + 3):
         return {"available": False, "reason": "too few static chunks"}
-    br = _branches(t, T)[starts + L // 2]
+    br = (_branches(t, T) if branches is None else branches)[starts + L // 2]
     Tc = _chunk_temperatures(t, T, starts, L)(0.0)
     tb, vb, cnt, gb = _bin_means(Tc, Vc, bin_c, br)
     fits = {}

@@ -225,7 +225,7 @@ def _residual_stats(Rs: np.ndarray, Ts: np.ndarray, bin_c: float) -> dict:
 def _hysteresis(t, T, V, mask, t_ref, bin_c, order=2, br=None) -> dict:
     """``br``: the branches of ``T`` (:func:`_branches`) when the caller has them."""
     h = mthermal.branch_difference(t, T, V, mask, t_ref_c=t_ref, bin_c=bin_c, order=order,
-                                   seen=None if br is None else {"branches": br})
+                                   branches=br)
     if h.get("available"):
         h["t_ref_c"] = t_ref
     return h
