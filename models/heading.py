@@ -155,9 +155,27 @@ def _asin_deg(s: np.ndarray) -> np.ndarray:
 
 
 def _heading_deg(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """atan2(y, x) in degrees, [0, 360)."""
-    hd = np.rad2deg(np.arctan2(y, x)) % 360.0
-    return np.where(hd >= 360.0, 0.0, hd)
+    """atan2(y, x) in degrees, [0, 360) (numpy's arctan2: its SIMD version differs from
+    libm's in the last bit, so it stays outside the kernels)."""
+    return _degrees_0_360(np.arctan2(y, x))
+
+
+@jit
+def _degrees_0_360(rad):
+    """In place: radians → degrees (numpy's rad2deg: × 180/π) wrapped into [0, 360) as
+    ``np.remainder(d, 360)`` does (fmod, then + 360 for a negative remainder, −0 → +0;
+    for |d| < 360, fmod(d, 360) is d itself), then 360 → 0."""
+    k = 180.0 / np.pi
+    for i in range(rad.shape[0]):
+        d = rad[i] * k
+        if d > 0.0:
+            d = d if d < 360.0 else d % 360.0
+        elif d < 0.0:
+            d = d + 360.0 if d > -360.0 else d % 360.0
+        elif d == 0.0:
+            d = 0.0
+        rad[i] = 0.0 if d >= 360.0 else d
+    return rad
 
 
 def _compass_terms(accel_body, mag_body, forward, up_face, switch_pitch_deg: float):
@@ -179,20 +197,12 @@ def _compass_terms(accel_body, mag_body, forward, up_face, switch_pitch_deg: flo
 
 
 @jit
-def _div(x, y):
-    """x / y as numpy divides (IEEE: ±inf or NaN for y = 0, no exception)."""
-    if y != 0.0:
-        return x / y
-    if x != x or x == 0.0:
-        return np.nan
-    return np.inf if (x > 0.0) == (np.copysign(1.0, y) > 0.0) else -np.inf
-
-
-@jit
 def _compass_kernel(a, m, f, u_dev, sin_switch):
     """Per sample, the operations the numpy version did in the same order (unit up
     vector, east = unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond
-    the switch, then h·east and h·north; f·m / (|f| |m|) and |m|), in one pass."""
+    the switch, then h·east and h·north; f·m / (|f| |m|) and |m|), in one pass.
+    ``np.divide``: IEEE division (±inf, NaN for a zero vector, as numpy gives), no
+    ZeroDivisionError."""
     n = a.shape[0]
     sin_p = np.empty(n)
     y = np.empty(n)
@@ -204,10 +214,10 @@ def _compass_kernel(a, m, f, u_dev, sin_switch):
         a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
         m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
         na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        u0, u1, u2 = _div(a0, na), _div(a1, na), _div(a2, na)
+        u0, u1, u2 = np.divide(a0, na), np.divide(a1, na), np.divide(a2, na)
         c0, c1, c2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0
         nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        e0, e1, e2 = _div(c0, nc), _div(c1, nc), _div(c2, nc)
+        e0, e1, e2 = np.divide(c0, nc), np.divide(c1, nc), np.divide(c2, nc)
         n0, n1, n2 = u1 * e2 - u2 * e1, u2 * e0 - u0 * e2, u0 * e1 - u1 * e0
         s = u0 * f[0] + u1 * f[1] + u2 * f[2]
         sw = np.abs(s) > sin_switch
@@ -221,7 +231,7 @@ def _compass_kernel(a, m, f, u_dev, sin_switch):
         x[i] = h0 * n0 + h1 * n1 + h2 * n2
         switched[i] = sw
         nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-        cos_am[i] = _div(a0 * m0 + a1 * m1 + a2 * m2, na * nm)
+        cos_am[i] = np.divide(a0 * m0 + a1 * m1 + a2 * m2, na * nm)
         field[i] = nm
     return sin_p, y, x, switched, cos_am, field
 

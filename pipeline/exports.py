@@ -57,7 +57,7 @@ from thermocal.models.constants import GRAVITY, SENSOR_GROUPS as SENSORS, SENSOR
 from thermocal.models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 from .config import DEFAULT_PARAMS
-from .csvtext import csv_text, float_text
+from .filetext import csv_text, float_text, json_text
 
 UNITS = SENSOR_UNITS
 TABLE_FORMAT = "thermocal.compensation-table"
@@ -295,7 +295,7 @@ TABLE_COLUMNS = ["sensor", "temp_c", "bias_x", "bias_y", "bias_z", "scale_x", "s
 
 def _table_columns(doc: dict, fmt: str) -> list[list]:
     """The table CSV's columns (one row per sensor and grid temperature), numbers as
-    ``fmt`` text (:func:`~thermocal.pipeline.csvtext.float_text`)."""
+    ``fmt`` text (:func:`~thermocal.pipeline.filetext.float_text`)."""
     cols: list[list] = [[] for _ in TABLE_COLUMNS]
 
     def num(v):
@@ -357,8 +357,20 @@ def _c_num(v: float) -> str:
 
 
 def _c_array(vals) -> str:
-    return "{" + ", ".join(repr(v) if math.isfinite(v) else "0.0"
-                           for v in np.asarray(vals, float).ravel().tolist()) + "}"
+    return "{" + _c_numbers(np.asarray(vals, float).ravel().tolist()) + "}"
+
+
+def _c_numbers(values: list) -> str:
+    """Floats as C literals, comma-separated (NaN and ±inf as 0.0)."""
+    text = ", ".join(map(float.__repr__, values))
+    if "n" in text:             # only 'nan' and 'inf' have an n
+        text = ", ".join(repr(v) if math.isfinite(v) else "0.0" for v in values)
+    return text
+
+
+def _c_rows(rows) -> str:
+    """The rows of a (n, 3) table as C initialisers, one a line."""
+    return ",\n".join("    {" + _c_numbers(r) + "}" for r in np.asarray(rows, float).tolist())
 
 
 def c_header(doc: dict) -> str:
@@ -393,9 +405,9 @@ def c_header(doc: dict) -> str:
                 f" * interpolation error <= {max(e['bias_max']):.3g} {t['unit']} bias, "
                 f"{max(e['scale_rel_max']):.3g} relative scale */",
                 f"static const double TC_{up}_BIAS_TABLE[{g['n']}][3] = {{",
-                ",\n".join("    " + _c_array(r) for r in t["bias"]), "};",
+                _c_rows(t["bias"]), "};",
                 f"static const double TC_{up}_SCALE_TABLE[{g['n']}][3] = {{",
-                ",\n".join("    " + _c_array(r) for r in t["scale"]), "};",
+                _c_rows(t["scale"]), "};",
                 f"static const tc_sensor_t TC_{up} = {{",
                 f"    {_c_num(t['t_ref_c'])}, {_c_num(t['t_min_c'])}, {_c_num(t['t_max_c'])},",
                 f"    {_c_array(t['matrix'])},",
@@ -1176,12 +1188,12 @@ def export_files(cal, params: dict | None = None, *, acceptance: dict | None = N
     }
     fw = f"firmware/{name}"
     files = {f"tables/{name}.csv": tables_csv_text(doc),
-             f"tables/{name}.json": json.dumps(doc, indent=2, allow_nan=False) + "\n",
+             f"tables/{name}.json": json_text(doc) + "\n",
              f"{fw}/{c_identifier(uid)}_cal.h": c_header(doc),
              f"{fw}/{name}.px4.params": _comment_in(px4_text, header),
              f"{fw}/{name}.ardupilot.parm": _comment_in(ap_text, header),
              f"{fw}/{name}_vectors.csv": vectors,
-             f"{fw}/export.json": json.dumps(summary, indent=2, allow_nan=False) + "\n"}
+             f"{fw}/export.json": json_text(summary) + "\n"}
     if cal.mag is not None:     # the unit's starting point for its on-board fit
         from .onboard import fit_start_files
         for k, v in fit_start_files(cal, c_identifier(uid), run["run_id"]).items():
@@ -1194,7 +1206,7 @@ def _with_header(name: str, text: str, header: list[str], acc: dict) -> str:
     if name.endswith(".json"):
         doc = json.loads(text)
         doc = {"acceptance": acc, "header_lines": header, **doc}
-        return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+        return json_text(doc) + "\n"
     return "/* " + "\n * ".join(_c_comment(h) for h in header) + " */\n" + text
 
 

@@ -20,7 +20,7 @@ from thermocal.models import qc_passed
 from thermocal.models.constants import ACCEL, GRAVITY, MAG, RAD2DEG
 
 from .config import DEFAULT_PARAMS
-from .csvtext import float_csv
+from .filetext import float_csv
 
 log = logging.getLogger("thermocal")
 

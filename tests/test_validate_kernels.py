@@ -120,3 +120,18 @@ def test_plot_files_are_what_pandas_wrote():
     part = pd.DataFrame({"temp_c": T, "gyro_bias_dps": bias["gyro_y_dps"],
                          "mag_offset_ut": bias["mag_y_ut"]})
     assert bias_plot_csv(bias, "y") == part.to_csv(index=False, float_format="%.6g")
+
+
+def test_degrees_wrap_is_numpys_rad2deg_and_remainder():
+    from thermocal.models.heading import _degrees_0_360
+
+    rng = np.random.default_rng(8)
+    x = np.concatenate([rng.uniform(-np.pi, np.pi, 20000), rng.normal(size=200) * 100,
+                        [0.0, -0.0, np.pi, -np.pi, -1e-300, 1e-300, np.nan, np.inf, -np.inf,
+                         -1e-15, 2 * np.pi, -2 * np.pi]])
+    with np.errstate(invalid="ignore"):
+        want = np.rad2deg(x) % 360.0
+        want = np.where(want >= 360.0, 0.0, want)
+    got = _degrees_0_360(x.copy())
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.array_equal(np.signbit(got), np.signbit(want))

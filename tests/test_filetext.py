@@ -1,0 +1,48 @@
+"""pipeline.filetext writes what json.dumps(indent=2) and DataFrame.to_csv wrote."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from thermocal.pipeline.filetext import csv_text, float_csv, float_text, json_text
+
+
+def test_json_text_is_json_dumps_with_indent_2():
+    rng = np.random.default_rng(4)
+    doc = {"format": "x", "n": 3, "ok": True, "no": False, "none": None, "empty": [],
+           "nothing": {}, "text": "é \" \\ \n\t€", "rows": rng.normal(size=(40, 3)).tolist(),
+           "column": (rng.normal(size=7) * 1e-300).tolist(), "mixed": [1, 2.5, "a", None, [],
+                                                                      {"k": [1.0, -0.0]}],
+           "tuple": (1.0, 2.0), "ragged": [[1.0, 2.0], [3.0]], "nested": [[[1.0]]],
+           "big": 10 ** 30, "np": np.float64(0.1), "keys": {1: 2, 2.5: 3, None: 4, True: 5},
+           "tiny": [5e-324, 1e308, -1e-7]}
+    assert json_text(doc) == json.dumps(doc, indent=2, allow_nan=False)
+    for v in ([], {}, 1.5, "s", [[]], [{}], [[1.0], []]):
+        assert json_text(v) == json.dumps(v, indent=2, allow_nan=False)
+
+
+@pytest.mark.parametrize("bad", [math.nan, [1.0, math.inf], [[1.0, -math.inf]], {"a": math.nan},
+                                 [[1.0, 2.0], [math.nan, 1.0]]])
+def test_json_text_refuses_what_json_dumps_refuses(bad):
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        json.dumps(bad, allow_nan=False)
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        json_text(bad)
+    with pytest.raises(TypeError):
+        json_text({"a": object()})
+
+
+def test_csv_text_is_what_pandas_writes():
+    rng = np.random.default_rng(1)
+    cols = {"a": rng.normal(size=50), "b": np.full(50, np.nan), "c": rng.normal(size=50) * 1e9}
+    cols["a"][:4] = [np.inf, -np.inf, 0.0, -0.0]
+    for fmt in ("%.6g", "%.10g", "%.17g"):
+        assert float_csv(cols, fmt) == pd.DataFrame(cols).to_csv(index=False, float_format=fmt,
+                                                                 lineterminator="\n")
+    text = csv_text(["s", "x"], [["a,b", 'q"', ""], float_text([1.0, np.nan, 2.0], "%.3g")])
+    assert text == pd.DataFrame({"s": ["a,b", 'q"', ""], "x": [1.0, np.nan, 2.0]}).to_csv(
+        index=False, float_format="%.3g", lineterminator="\n")
