@@ -30,8 +30,6 @@ from .constants import GRAVITY
 from . import jsonable as _jsonable
 
 DEFAULT_MULTIPLES = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
-KEEP_COLUMNS_MAX = 1 << 18   # longer recordings: each column's window pass made again for its
-                             # hold sums, not kept (memory)
 
 
 @dataclass
@@ -179,99 +177,111 @@ def row_medians(v: np.ndarray, overwrite: bool = False) -> np.ndarray:
 # (numpy's slopes), np.clip / np.maximum, np.cumsum (sequential additions).
 
 @jit
-def _window_pass(x, j, centres, levels, slopes, w, centred, ext, mean, stat):
-    """One column's window statistics.
+def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, out, rank):
+    """One pass over a sensor's samples, c = each column minus its baseline
+    (np.interp(i, centres, levels[j]) at sample i, numpy's formula: the level at a
+    centre hit exactly, else slope · (i − centre) + level; no centres: none), with the
+    moving mean m over w samples as scipy's uniform_filter1d(mode="nearest") makes it (a
+    running sum that adds the entering and drops the leaving sample, ``sum += new − old``,
+    each output ``sum / w``; the ends held).  The last w + 1 rows of c are kept in a
+    ring, so memory does not grow with the recording.
 
-    ext = column j of x minus its baseline, the ends held as scipy's mode "nearest"
-    extends them (w // 2 values before, the rest after); mean = its moving mean over w
-    samples; stat (+)= the moving mean of its square (``centred``: minus the squared
-    moving mean, negative values set to 0: the moving variance), added to what stat
-    holds unless j == 0; an empty stat is left out.  The baseline is np.interp(i,
-    centres, levels[j]) at sample i (numpy's formula: the level at a centre hit
-    exactly, else slope · (i − centre) + level); no centres: none."""
-    n = x.shape[0]
-    nb = len(centres)
-    half = w // 2
-    i = 0
-    if nb == 0:
-        for i in range(n):
-            ext[half + i] = x[i, j]
-    else:
-        while i < n and float(i) < centres[0]:
-            ext[half + i] = x[i, j] - levels[j, 0]
-            i += 1
-        for p in range(nb - 1):             # centres[p] <= i < centres[p + 1]
-            c, level, slope = centres[p], levels[j, p], slopes[j, p]
-            if i < n and float(i) == c:
-                ext[half + i] = x[i, j] - level
-                i += 1
-            while i < n and float(i) < centres[p + 1]:
-                ext[half + i] = x[i, j] - (slope * (float(i) - c) + level)
-                i += 1
-        while i < n:
-            ext[half + i] = x[i, j] - levels[j, nb - 1]
-            i += 1
-    for i in range(half):
-        ext[i] = ext[half]
-    for i in range(half + n, len(ext)):
-        ext[i] = ext[half + n - 1]
-    s1 = 0.0
-    s2 = 0.0
-    for i in range(w):
-        v = ext[i]
-        s1 += v
-        s2 += v * v
-    keep = len(stat) > 0
-    for i in range(n):
-        if i:
-            new = ext[i + w - 1]
-            old = ext[i - 1]
-            s1 += new - old
-            s2 += new * new - old * old
-        m = s1 / w
-        mean[i] = m
-        if keep:
-            v = s2 / w
-            if centred:
-                v = v - m * m
-                if v < 0.0:
-                    v = 0.0
-            stat[i] = v if j == 0 else stat[i] + v
-
-
-@jit
-def _hold_sums(ext, mean, w, lim, flag, j, out, rank):
-    """Running sums of y, y² and i·y, read at the sample positions i where flag[i]:
+    ``hold`` False: stat = Σ over the columns, in order, of the moving mean of c²
+    (``centred``: minus m², negative values set to 0: the moving variance).
+    ``hold`` True: the running sums of y, y² and i·y per column, y = m + clip(c − m,
+    ±lim) (c winsorised about m), read at the sample positions i where flag[i]:
     out[0|1|2, e, j] = the sum over the samples before i (np.cumsum's sequential
-    additions), e = rank[i] (0, 1, … in order of i).  y = mean + clip(c − mean, ±lim):
-    the column c (ext without its ends, as :func:`_window_pass` left it) winsorised
-    about its moving mean."""
+    additions), e = rank[i] = 0, 1, … in order of i."""
+    n, k = x.shape
     half = w // 2
+    nb = len(centres)
+    size = 1
+    while size <= w + 1:
+        size *= 2
+    mask = size - 1
+    ring = np.empty((size, k))
+    s1 = np.zeros(k)
+    s2 = np.zeros(k)
+    sy = np.full(k, -0.0)                       # −0.0 + y is y: the first sum is y[0]
+    syy = np.full(k, -0.0)
+    siy = np.full(k, -0.0)
     e = 0
-    if flag[0]:
-        out[0, 0, j] = 0.0
-        out[1, 0, j] = 0.0
-        out[2, 0, j] = 0.0
+    if hold and flag[0]:
+        out[:, 0, :] = 0.0
         rank[0] = 0
         e = 1
-    sy = -0.0                                   # −0.0 + y is y: the first sum is y[0]
-    syy = -0.0
-    siy = -0.0
-    for i in range(len(mean)):
-        m = mean[i]
-        d = ext[half + i] - m
-        if d < -lim:
-            d = -lim
-        if d > lim:
-            d = lim
-        y = d + m
-        sy += y
-        syy += y * y
-        siy += float(i) * y
+    p = 0
+    for q in range(n + half):                   # q: the sample entering the window
+        if q < n:                               # c(q) into the ring
+            r = q & mask
+            xq = float(q)
+            if nb == 0:
+                for j in range(k):
+                    ring[r, j] = x[q, j]
+            elif xq < centres[0]:
+                for j in range(k):
+                    ring[r, j] = x[q, j] - levels[j, 0]
+            elif xq >= centres[nb - 1]:
+                for j in range(k):
+                    ring[r, j] = x[q, j] - levels[j, nb - 1]
+            else:
+                while centres[p + 1] <= xq:
+                    p += 1
+                if centres[p] == xq:
+                    for j in range(k):
+                        ring[r, j] = x[q, j] - levels[j, p]
+                else:
+                    d = xq - centres[p]
+                    for j in range(k):
+                        ring[r, j] = x[q, j] - (slopes[j, p] * d + levels[j, p])
+        i = q - half                            # the sample whose window is complete
+        if i < 0:
+            continue
+        if i == 0:                              # the first window: c(0) held before
+            for t in range(w):
+                a = min(max(t - half, 0), n - 1) & mask
+                for j in range(k):
+                    v = ring[a, j]
+                    s1[j] += v
+                    s2[j] += v * v
+        else:
+            new = min(q, n - 1) & mask
+            old = max(i - 1 - half, 0) & mask
+            for j in range(k):
+                a = ring[new, j]
+                b = ring[old, j]
+                s1[j] += a - b
+                s2[j] += a * a - b * b
+        if not hold:
+            tot = 0.0
+            for j in range(k):
+                v = s2[j] / w
+                if centred:
+                    m = s1[j] / w
+                    v = v - m * m
+                    if v < 0.0:
+                        v = 0.0
+                tot = v if j == 0 else tot + v
+            stat[i] = tot
+            continue
+        now = i & mask
+        fi = float(i)
+        for j in range(k):
+            m = s1[j] / w
+            d = ring[now, j] - m
+            if d < -lim:
+                d = -lim
+            if d > lim:
+                d = lim
+            y = d + m
+            sy[j] += y
+            syy[j] += y * y
+            siy[j] += fi * y
         if flag[i + 1]:
-            out[0, e, j] = sy
-            out[1, e, j] = syy
-            out[2, e, j] = siy
+            for j in range(k):
+                out[0, e, j] = sy[j]
+                out[1, e, j] = syy[j]
+                out[2, e, j] = siy[j]
             rank[i + 1] = e
             e += 1
 
@@ -279,14 +289,18 @@ def _hold_sums(ext, mean, w, lim, flag, j, out, rank):
 @jit
 def _candidate_runs(stats, quiet, multiples, min_hold, starts, stops, counts, below):
     """The ratio r = max over the sensors of stats[s] / quiet[s] (np.maximum: NaN wins),
-    and for each multiple c the runs of ``r < c`` at least ``min_hold`` samples long as
-    starts[c, :counts[c]], stops[c, :counts[c]] (stop exclusive).  below[s, :counts[-1]
-    + 1 …]: stats[s] of the samples with r below the last multiple, in order; returns
-    how many."""
+    and for each multiple c (ascending) the runs of ``r < c`` at least ``min_hold``
+    samples long as starts[c, :counts[c]], stops[c, :counts[c]] (stop exclusive).
+    below[:, :returned count] = the stats of the samples with r below the last multiple,
+    in order.
+
+    A sample's level is the first multiple r is below (len(multiples) if none, NaN
+    included); runs open and close only where the level changes."""
     ns, n = stats.shape
     nc = len(multiples)
     begin = np.full(nc, -1, np.int64)
     nbelow = 0
+    level = nc                                  # before the first sample: no run open
     for i in range(n + 1):
         if i < n:
             r = stats[0, i] / quiet[0]
@@ -294,23 +308,34 @@ def _candidate_runs(stats, quiet, multiples, min_hold, starts, stops, counts, be
                 r2 = stats[s, i] / quiet[s]
                 if not (r >= r2 or np.isnan(r)):
                     r = r2
-            if r < multiples[nc - 1]:
+            now = level
+            if not ((now == nc or r < multiples[now])
+                    and (now == 0 or not r < multiples[now - 1])):
+                now = 0                         # the level moved: find it
+                while now < nc and not r < multiples[now]:
+                    now += 1
+            if now < nc:
                 for s in range(ns):
                     below[s, nbelow] = stats[s, i]
                 nbelow += 1
         else:
-            r = np.nan                          # the end closes every open run
-        for c in range(nc):
-            if r < multiples[c]:
-                if begin[c] < 0:
+            now = nc                            # the end closes every open run
+        if now != level:
+            for c in range(min(now, level), max(now, level)):
+                if c >= now:                    # r < multiples[c] from here on: opens
                     begin[c] = i
-            elif begin[c] >= 0:
-                if i - begin[c] >= min_hold:
-                    starts[c, counts[c]] = begin[c]
-                    stops[c, counts[c]] = i
-                    counts[c] += 1
-                begin[c] = -1
+                else:                           # no longer below multiples[c]: closes
+                    if i - begin[c] >= min_hold:
+                        starts[c, counts[c]] = begin[c]
+                        stops[c, counts[c]] = i
+                        counts[c] += 1
+                    begin[c] = -1
+            level = now
     return nbelow
+
+
+_NO_FLAGS, _NO_STAT = np.zeros(0, bool), np.zeros(0)       # the arguments a pass does
+_NO_SUMS, _NO_RANKS = np.zeros((3, 0, 0)), np.zeros(0, np.int64)   # not use
 
 
 def _readonly(x: np.ndarray) -> np.ndarray:
@@ -339,9 +364,15 @@ class _Sensor:
     def raw(cls, x: np.ndarray) -> "_Sensor":
         return cls(x, np.zeros(0), np.zeros((x.shape[1], 0)))
 
-    def window(self, j: int, w: int, centred: bool, ext, mean, stat) -> None:
-        _window_pass(self.x, j, self.centres, self.levels, self.slopes, w, centred, ext,
-                     mean, stat)
+    def window_statistic(self, w: int, centred: bool, stat) -> None:
+        """stat = the summed moving (centred: variance) mean square (:func:`_sensor_pass`)."""
+        _sensor_pass(self.x, self.centres, self.levels, self.slopes, w, False, centred, 0.0,
+                     _NO_FLAGS, stat, _NO_SUMS, _NO_RANKS)
+
+    def hold_sums(self, w: int, lim: float, flag, out, rank) -> None:
+        """out, rank = the winsorised running sums at the flagged edges (:func:`_sensor_pass`)."""
+        _sensor_pass(self.x, self.centres, self.levels, self.slopes, w, True, False, lim,
+                     flag, _NO_STAT, out, rank)
 
 
 def _running_median_baseline(x: np.ndarray, block: int, n_blocks_window: int) -> _Sensor:
@@ -414,10 +445,7 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     # (g − baseline)², so a steady rotation counts as motion
     stats = np.empty((len(sensors), n))
     for row, (k, s) in zip(stats, sensors.items()):
-        s.columns = _Columns(s.x.shape[1], n, w)
-        for j in range(s.x.shape[1]):
-            ext, mean = s.columns.row(j)
-            s.window(j, w, k == "accel", ext, mean, row)
+        s.window_statistic(w, k == "accel", row)
     quiet: dict[str, float] = {}
     for k, row in zip(sensors, stats):
         q = _quantile(row, quiet_quantile)
@@ -467,34 +495,6 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     return StaticSegments(mask=runs_mask(starts, stops, n),
                           segments=list(zip(starts.tolist(), stops.tolist())),
                           threshold=_jsonable(evidence))
-
-
-class _Columns:
-    """Each column's baseline-free samples with their ends (ext) and moving mean, as
-    :func:`_window_pass` leaves them for :func:`_hold_sums`: kept for every column of
-    recordings up to KEEP_COLUMNS_MAX samples, longer ones one column at a time (made
-    again when it is asked for; memory)."""
-
-    def __init__(self, k: int, n: int, w: int):
-        self.kept = n <= KEEP_COLUMNS_MAX
-        rows = k if self.kept else 1
-        self.ext, self.mean = np.empty((rows, n + w - 1)), np.empty((rows, n))
-        self.made = -1
-
-    def row(self, j: int):
-        """(ext, mean) buffers of column j."""
-        r = j if self.kept else 0
-        self.made = j
-        return self.ext[r], self.mean[r]
-
-
-def _column(s: _Sensor, j: int, w: int):
-    """(ext, mean) of column j of sensor s, made again if they were not kept."""
-    if s.columns.kept or s.columns.made == j:
-        return s.columns.row(j)
-    ext, mean = s.columns.row(j)
-    s.window(j, w, False, ext, mean, np.empty(0))
-    return ext, mean
 
 
 def _finite_or_median(x) -> np.ndarray:
@@ -570,9 +570,7 @@ def _residuals(holds, sensors: dict, quiet, w, chunk) -> list[dict]:
         k = s.x.shape[1]
         lim = float(5.0 * np.sqrt(quiet[name] / k))
         sums = np.empty((3, int(np.count_nonzero(flag)), k))   # S1, S2, SI at the edges
-        for j in range(k):
-            ext, mean = _column(s, j, w)
-            _hold_sums(ext, mean, w, lim, flag, j, sums, rank)
+        s.hold_sums(w, lim, flag, sums, rank)
         S1, S2, SI = sums
         i0, i1 = np.take(rank, c0), np.take(rank, c1)
         sy, syy = S1[i1] - S1[i0], S2[i1] - S2[i0]

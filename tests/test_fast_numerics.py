@@ -42,79 +42,87 @@ def test_segment_medians_equal_per_segment_median():
     assert np.isnan(got[0, 1]) and np.isfinite(got[1:, 1]).all()
 
 
-def _numpy_window_stats(c, w, centred):
-    """The numpy/scipy code the window pass replaced: moving mean, and the moving mean of
-    c² (centred: minus the squared mean, clipped at 0)."""
-    from scipy.ndimage import uniform_filter1d
-
-    m = uniform_filter1d(c, w, mode="nearest")
-    v = uniform_filter1d(c * c, w, mode="nearest")
-    if centred:
-        v -= m * m
-        np.clip(v, 0, None, out=v)
-    return m, v
-
-
-@pytest.mark.parametrize("n,w", [(20, 9), (7, 25), (5000, 25), (5001, 51), (30000, 9)])
-def test_window_pass_gives_scipys_moving_means(n, w):
-    """The compiled window pass: the same bits as scipy's uniform_filter1d (mode nearest),
-    the variance clipped at 0 and summed over the axes as numpy did; the gyro's baseline
-    as np.interp of the median-filtered block medians."""
+def _numpy_baseline_free(x, block):
+    """x minus the gyro baseline as the numpy code made it (None: x itself)."""
     from scipy.ndimage import median_filter
+
+    n = len(x)
+    if block is None:
+        return x.copy()
+    nb = n // block
+    if nb < 3:
+        return x - np.median(x, axis=0)
+    xb = np.median(x[:nb * block].T.reshape(3, nb, block), axis=-1)
+    centres = (np.arange(nb) + 0.5) * block
+    out = x.copy()
+    for j in range(3):
+        out[:, j] -= np.interp(np.arange(n, dtype=float), centres,
+                               median_filter(xb[j], size=7, mode="nearest"))
+    return out
+
+
+CASES = [(20, 9, None), (20, 9, 10), (7, 25, None), (7, 25, 10), (5000, 25, None),
+         (5000, 25, 50), (5001, 51, 10), (30000, 9, 50)]
+
+
+@pytest.mark.parametrize("n,w,block", CASES)
+def test_sensor_pass_gives_scipys_moving_means(n, w, block):
+    """The compiled window statistic: the same bits as scipy's uniform_filter1d (mode
+    nearest) of the baseline-free columns, the variance clipped at 0 and summed over the
+    axes as numpy did; the gyro's baseline np.interp of the median-filtered block medians."""
+    from scipy.ndimage import uniform_filter1d
 
     rng = np.random.default_rng(n + w)
     x = seg._readonly(rng.normal(size=(n, 3)) * [1.0, 0.01, 3.0] + [0.0, 9.8, -2.0])
-    raw = seg._Sensor.raw(x)
-    for block in ((None, 10, 50) if n >= 30 else (None, 10)):
-        s = raw if block is None else seg._running_median_baseline(x, block, 7)
-        want_c = x.copy()
-        nb = n // block if block else 0
-        if block and nb >= 3:
-            xb = np.median(x[:nb * block].T.reshape(3, nb, block), axis=-1)
-            centres = (np.arange(nb) + 0.5) * block
-            for j in range(3):
-                want_c[:, j] -= np.interp(np.arange(n, dtype=float), centres,
-                                          median_filter(xb[j], size=7, mode="nearest"))
-        elif block:
-            want_c -= np.median(x, axis=0)
-        for centred in (True, False):
-            ext, mean, stat = np.empty(n + w - 1), np.empty(n), np.empty(n)
-            total = None
-            for j in range(3):
-                s.window(j, w, centred, ext, mean, stat)
-                m, v = _numpy_window_stats(want_c[:, j].copy(), w, centred)
-                total = v if total is None else total + v
-                assert np.array_equal(ext[w // 2:w // 2 + n], want_c[:, j])
-                assert np.array_equal(mean, m)
-            assert np.array_equal(stat, total)
+    s = seg._Sensor.raw(x) if block is None else seg._running_median_baseline(x, block, 7)
+    c = _numpy_baseline_free(x, block)
+    for centred in (True, False):
+        total = None
+        for j in range(3):
+            m = uniform_filter1d(c[:, j], w, mode="nearest")
+            v = uniform_filter1d(c[:, j] * c[:, j], w, mode="nearest")
+            if centred:
+                v -= m * m
+                np.clip(v, 0, None, out=v)
+            total = v if total is None else total + v
+        stat = np.empty(n)
+        s.window_statistic(w, centred, stat)
+        assert np.array_equal(stat, total)
 
 
-def test_hold_sums_are_cumulative_sums_at_the_edges():
-    """The compiled hold sums: np.cumsum of the winsorised samples, their squares and i·y,
-    read at the flagged positions (the first sum exactly 0)."""
-    rng = np.random.default_rng(3)
-    n, w, lim = 4000, 25, 1.5
-    x = seg._readonly(rng.standard_t(3, size=(n, 1)))
-    ext, mean = np.empty(n + w - 1), np.empty(n)
-    seg._Sensor.raw(x).window(0, w, True, ext, mean, np.empty(0))
+@pytest.mark.parametrize("n,w,block", CASES)
+def test_sensor_pass_hold_sums_are_cumulative_sums_at_the_edges(n, w, block):
+    """The compiled hold sums: np.cumsum of the samples winsorised about their window
+    mean, their squares and i·y, read at the flagged positions (the first sum 0)."""
+    from scipy.ndimage import uniform_filter1d
+
+    rng = np.random.default_rng(n)
+    x = seg._readonly(rng.standard_t(3, size=(n, 3)))
+    s = seg._Sensor.raw(x) if block is None else seg._running_median_baseline(x, block, 7)
+    c = _numpy_baseline_free(x, block)
+    lim = 1.5
     flag = np.zeros(n + 1, bool)
-    flag[[0, 1, 17, 500, 3999, 4000]] = True
-    out, rank = np.empty((3, 6, 1)), np.empty(n + 1, np.int64)
-    seg._hold_sums(ext, mean, w, lim, flag, 0, out, rank)
-    y = np.clip(x[:, 0] - mean, -lim, lim) + mean
-    for q, v in enumerate((y, y * y, np.arange(n, dtype=float) * y)):
-        buf = np.zeros(n + 1)
-        np.cumsum(v, out=buf[1:])
-        assert np.array_equal(out[q, :, 0], buf[flag])
-    assert list(rank[flag]) == list(range(6))
+    flag[np.unique(rng.integers(0, n + 1, 6))] = True
+    flag[[0, n]] = True
+    out, rank = np.empty((3, int(flag.sum()), 3)), np.empty(n + 1, np.int64)
+    s.hold_sums(w, lim, flag, out, rank)
+    for j in range(3):
+        m = uniform_filter1d(c[:, j], w, mode="nearest")
+        y = np.clip(c[:, j] - m, -lim, lim) + m
+        for q, v in enumerate((y, y * y, np.arange(n, dtype=float) * y)):
+            buf = np.zeros(n + 1)
+            np.cumsum(v, out=buf[1:])
+            assert np.array_equal(out[q, :, j], buf[flag])
+    assert list(rank[flag]) == list(range(int(flag.sum())))
 
 
 def test_candidate_holds_keep_long_runs_below_each_multiple():
     rng = np.random.default_rng(2)
     stats = rng.gamma(1.0, size=(2, 3000)) * [[1.0], [3.0]]
+    stats[1, 100:103] = np.nan                 # not below any multiple (np.maximum: NaN)
     quiet = np.array([0.5, 1.2])
     ratio = np.maximum(stats[0] / quiet[0], stats[1] / quiet[1])
-    multiples = [1.5, 2.0, 4.0]
+    multiples = [0.5, 1.5, 2.0, 2.0, 4.0, 8.0]
     holds, below = seg._candidate_holds(stats, quiet, multiples, 4)
     for (starts, stops), c in zip(holds, multiples):
         want = [(a, b) for a, b in runs(ratio < c) if b - a >= 4]
