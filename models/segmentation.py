@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import median_filter
 
 from . import ROW_BLOCK, FitError, median as _median, median_dt, quantile as _quantile
 from .compiled import jit
@@ -375,6 +374,42 @@ class _Sensor:
                      flag, _NO_STAT, out, rank)
 
 
+@jit
+def _column_blocks(x, out):
+    """out[j] = x[:out.shape[1], j] (the columns' first samples, each contiguous)."""
+    for i in range(out.shape[1]):
+        for j in range(x.shape[1]):
+            out[j, i] = x[i, j]
+
+
+@jit
+def _running_median(x, half, out):
+    """out[i] = median of x[i − half : i + half + 1], the ends held (scipy's
+    median_filter(x, 2·half + 1, mode="nearest"): the middle order statistic), from a
+    sorted copy of the window updated one value out, one value in."""
+    n = len(x)
+    size = 2 * half + 1
+    win = np.empty(size)
+    for t in range(size):
+        win[t] = x[min(max(t - half, 0), n - 1)]
+    win.sort()
+    for i in range(n):
+        if i:
+            old = x[max(i - half - 1, 0)]
+            new = x[min(i + half, n - 1)]
+            at = np.searchsorted(win, old)      # remove old, insert new: shift between
+            if new >= old:
+                while at + 1 < size and win[at + 1] < new:
+                    win[at] = win[at + 1]
+                    at += 1
+            else:
+                while at > 0 and win[at - 1] > new:
+                    win[at] = win[at - 1]
+                    at -= 1
+            win[at] = new
+        out[i] = win[half]
+
+
 def _running_median_baseline(x: np.ndarray, block: int, n_blocks_window: int) -> _Sensor:
     """x minus a long running median: medians of blocks of ``block`` samples, a running
     median over ``n_blocks_window`` of those (odd: an order statistic; edges held), read
@@ -383,12 +418,13 @@ def _running_median_baseline(x: np.ndarray, block: int, n_blocks_window: int) ->
     if nb < 3:
         level = np.ascontiguousarray(np.median(x, axis=0).reshape(-1, 1))
         return _Sensor(x, np.zeros(1), level)
-    xb = np.array(x[: nb * block].T, order="C").reshape(x.shape[1], nb, block)
-    xb = row_medians(xb, overwrite=True)
+    xb = np.empty((x.shape[1], nb * block))
+    _column_blocks(x, xb)
+    xb = row_medians(xb.reshape(x.shape[1], nb, block), overwrite=True)
     half = max(1, n_blocks_window // 2)
     levels = np.empty_like(xb)
-    for j in range(len(xb)):                    # 1-D filters: scipy's fast path
-        levels[j] = median_filter(xb[j], size=2 * half + 1, mode="nearest")
+    for j in range(len(xb)):
+        _running_median(xb[j], half, levels[j])
     return _Sensor(x, (np.arange(nb) + 0.5) * block, levels)
 
 

@@ -116,6 +116,17 @@ def test_sensor_pass_hold_sums_are_cumulative_sums_at_the_edges(n, w, block):
     assert list(rank[flag]) == list(range(int(flag.sum())))
 
 
+@pytest.mark.parametrize("n,half", [(1, 1), (5, 3), (200, 1), (3000, 30), (3001, 7)])
+def test_running_median_is_scipys_median_filter(n, half):
+    from scipy.ndimage import median_filter
+
+    rng = np.random.default_rng(n * half)
+    for x in (rng.normal(size=n), np.round(rng.normal(size=n) * 2) / 2):   # ties too
+        out = np.empty(n)
+        seg._running_median(x, half, out)
+        assert np.array_equal(out, median_filter(x, size=2 * half + 1, mode="nearest"))
+
+
 def test_candidate_holds_keep_long_runs_below_each_multiple():
     rng = np.random.default_rng(2)
     stats = rng.gamma(1.0, size=(2, 3000)) * [[1.0], [3.0]]
