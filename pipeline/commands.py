@@ -26,19 +26,23 @@ RECORDING_SUFFIXES = (".parquet", ".pq", ".csv")
 
 # ----------------------------------------------------------------------------- helpers
 def read_recordings(paths: list[str | Path], *, drop_nan: bool = False, sensor=None,
-                    fmt: str | None = None, compact: bool = False) -> pd.DataFrame:
+                    fmt: str | None = None, compact: bool = False, label: bool = True
+                    ) -> pd.DataFrame:
     """Read one unit's recordings and concatenate them (adds a ``recording`` column).
 
     ``sensor``/``fmt``: see :func:`thermocal.acquisition.samples.read_samples`; what
     the sensor description did is kept in ``attrs["thermocal.sensor"]``.  ``compact``:
     the ``recording`` column of a single recording is categorical (one byte a row, not
-    a pointer to a string)."""
+    a pointer to a string); ``label=False``: a single recording's frame as read, no
+    ``recording`` column added."""
     frames = []
     attrs = {}
     for p in paths:
         df = read_samples(p, drop_nan=drop_nan, sensor=sensor, fmt=fmt)
         attrs = attrs or dict(df.attrs)
-        if compact and len(paths) == 1:
+        if not label and len(paths) == 1:
+            pass
+        elif compact and len(paths) == 1:
             df["recording"] = pd.Categorical.from_codes(np.zeros(len(df), np.int8),
                                                         [Path(p).name])
         else:

@@ -57,6 +57,13 @@ class Layout:
         raise AttributeError(name)
 
 
+def sha_entry(path: Path) -> list:
+    """A file's entry in a state's SHA-256 cache: ``[size, mtime_ns, sha256]`` (stat, then
+    hash: a file changed meanwhile is hashed again next time)."""
+    st = Path(path).stat()
+    return [st.st_size, st.st_mtime_ns, file_sha256(path)]
+
+
 def key_hash(*parts) -> str:
     """The key of a unit's outputs: SHA-256 of what they depend on (JSON, sorted keys)."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
@@ -91,14 +98,19 @@ class State:
 
     def file_sha(self, path: Path) -> str:
         """SHA-256 of a file, cached on (size, mtime)."""
-        st = path.stat()
-        k = str(path)
-        c = self.data["files"].get(k)
-        if c and c[0] == st.st_size and c[1] == st.st_mtime_ns:
-            return c[2]
-        sha = file_sha256(path)
-        self.data["files"][k] = [st.st_size, st.st_mtime_ns, sha]
+        sha = self.cached_sha(path)
+        if sha is None:
+            entry = sha_entry(path)
+            self.data["files"][str(path)] = entry
+            sha = entry[2]
         return sha
+
+    def cached_sha(self, path: Path) -> str | None:
+        """The cached SHA-256 of a file when its size and mtime are those cached, else None
+        (the file is not read)."""
+        st = path.stat()
+        c = self.data["files"].get(str(path))
+        return c[2] if c and c[0] == st.st_size and c[1] == st.st_mtime_ns else None
 
     def save(self, computed, skipped, failed: dict, removed=()) -> None:
         self.data["last_run"] = {"computed": sorted(computed), "skipped": sorted(skipped),

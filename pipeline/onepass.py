@@ -26,19 +26,21 @@ import json
 import logging
 import time
 import traceback
+from pathlib import Path
 
 from thermocal.acquisition.unit_ids import unit_filename
 from thermocal.models import qc_passed
 
 from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import file_sha256, load_params, setting
-from .engine import Done, Layout, State
+from .engine import Done, Layout, Options, State, Work, sha_entry
 from .parallel import UnitPool, _reason
 from .progress import step
-from .stages import (_cal_units, _exec, _export_job, _report, _report_job, check_layout, export_work, fit_samples, fit_work,
-                     ingest_unit, ingest_work, read_unit_samples, recordings_by_unit,
-                     report_mode, report_wanted, report_work, run_info, run_stage,
-                     validate_samples, validate_work, validation_recordings)
+from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _samples_of,
+                     check_layout, export_work, fit_samples, fit_work, ingest_inputs_hashed,
+                     ingest_unit, ingest_work, read_manifest, read_unit_samples,
+                     recordings_by_unit, report_mode, report_wanted, report_work, run_info,
+                     run_stage, validate_samples, validate_work, validation_recordings)
 from .truth import truth_path
 
 log = logging.getLogger("thermocal")
@@ -75,9 +77,11 @@ class _Steps:
                 release_freed_memory()
 
 
-def _stale(job: dict, stage: str, w) -> bool:
+def _stale(job: dict, stage: str, w: Work) -> bool:
+    """Whether a step's outputs must be computed: the worker's :meth:`Options.stale`, by the
+    key the planner found recorded (``job["prior"]``)."""
     return (job["force"] or job["prior"].get(stage) != w.key
-            or not all(p.exists() for p in w.outputs))
+            or not all(p.exists() for p in w.outputs) or (w.check is not None and not w.check()))
 
 
 def unit_pass(job: dict) -> dict:
@@ -99,17 +103,22 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
     lay = Layout(*job["layout"])
     params, run = job["params"], job["unit"]
     shas = job["shas"]
+    files = out["files"] = {"ingest": {}, "fit": {}}     # new SHA-256 cache entries
 
     def sha(p):
         return shas.get(str(p)) or file_sha256(p)
 
-    df = None
-    if job["ingest"] is not None:
-        man, df = steps("ingest", ingest_unit, job["ingest"])
+    df, man, ingest = None, job["manifest"], job["ingest"]
+    if ingest is not None and ingest["key"] is None:     # recordings new or changed: hashed
+        ingest, files["ingest"] = steps("ingest", ingest_inputs_hashed, ingest, params)
+        if not _stale(job, "ingest", Work(run, ingest["key"], [Path(ingest["manifest"])], {},
+                                          check=lambda: _samples_of(Path(ingest["manifest"]),
+                                                                    man).exists())):
+            ingest = None                                 # the same bytes as last ingested
+    if ingest is not None:
+        man, df = steps("ingest", ingest_unit, ingest)
         out["ingest"] = man
-        if man["samples"] != job["ingest"]["out"]:
-            df = _as_stored(df, man["samples"], job["ingest"]["drop_nan"])
-    else:
+    elif man is None:        # up to date but its manifest unreadable: said as ingest's error
         man = steps("ingest", lambda: json.loads((lay.samples / f"{run}.json").read_text()))
 
     def samples():
@@ -125,9 +134,11 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
         out["fit"] = steps("fit", lambda: fit_samples({**w.job, "unit": run, "key": w.key},
                                                       samples(), fitted))
     cal_p = lay.cal / f"{run}.json"
-    cal_sha = file_sha256(cal_p)
+    files["fit"][str(cal_p)] = entry = sha_entry(cal_p)
+    cal_sha = entry[2]
     if "validate" in job["stages"]:
-        w = validate_work(lay, params, run, cal_sha, job["mode"], job["figures"], sha)
+        w = validate_work(lay, params, run, cal_sha, job["mode"], job["figures"], sha, man,
+                          [Path(v) for v in job["validation"]])
         if _stale(job, "validate", w):
             static = fitted["static"].mask if "static" in fitted else None
             out["validate"] = steps("validate", lambda: validate_samples(
@@ -139,19 +150,6 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
         _report_one(job, lay, params, run, cal_sha, out, steps)
 
 
-def _as_stored(df, path: str, drop_nan: bool):
-    """The samples as the stages read a recording used in place (None: read it again).
-
-    Ingest adds a ``recording`` column and may drop rows with NaN (``fit.drop_nan``);
-    the fit and validate stages read the Parquet file as stored."""
-    import pyarrow.parquet as pq
-
-    if drop_nan or "recording" in pq.read_schema(path).names:
-        return None
-    del df["recording"]
-    return df
-
-
 def _export_solo(job, lay, params, run, cal_sha, out, steps) -> None:
     """Export the run when it is its unit's only run (else the export stage chooses)."""
     info = steps("export", run_info, lay, run)
@@ -159,17 +157,25 @@ def _export_solo(job, lay, params, run, cal_sha, out, steps) -> None:
         return      # another unit id than expected, or a withdrawal: the export stage decides
     name = unit_filename(info["unit_id"])
     w = export_work(lay, params, name, info, [info], cal_sha)
-    if job["force"] or job["prior_export"] != w.key or not all(p.exists() for p in w.outputs):
+    if _stale(job, "export", w):
         out["export"] = (name, steps("export", _export_job, {**w.job, "unit": name,
                                                              "key": w.key}))
 
 
 def _report_one(job, lay, params, run, cal_sha, out, steps) -> None:
     def wanted():
-        cal = json.loads((lay.cal / f"{run}.json").read_text())
-        vp = lay.validate / f"{run}.json"
-        val = json.loads(vp.read_text()) if vp.exists() else {}
-        return report_wanted(job["mode"], qc_passed(cal.get("qc")), val.get("pass"))
+        if job["mode"] in ("all", "none"):       # the verdicts do not matter
+            return report_wanted(job["mode"], True, None)
+        if "fit" in out:                          # computed in this task: not read back
+            qc_pass = out["fit"]["pass"]
+        else:
+            qc_pass = qc_passed(json.loads((lay.cal / f"{run}.json").read_text()).get("qc"))
+        if "validate" in out:
+            val_pass = out["validate"]["metrics"]["pass"]
+        else:
+            vp = lay.validate / f"{run}.json"
+            val_pass = (json.loads(vp.read_text()) if vp.exists() else {}).get("pass")
+        return report_wanted(job["mode"], qc_pass, val_pass)
 
     if not steps("report", wanted):
         return
@@ -193,9 +199,12 @@ def _unit_ids_of_other_runs(lay: Layout, runs: set) -> set:
     return ids
 
 
-def plan_pass(lay: Layout, params: dict, stages, force: bool) -> tuple[list[dict], dict]:
-    """The per-run task of every run under RAW; (tasks, {stage: SHA-256 cache entries})."""
-    units = recordings_by_unit(lay.raw)
+def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None = None
+              ) -> tuple[list[dict], dict]:
+    """The per-run task of every run under RAW (``units``: its recordings, when the caller
+    has listed them); (tasks, {stage: SHA-256 cache entries}).  Recordings whose SHA-256
+    is not cached are hashed by the run's task (in the workers), not here."""
+    units = recordings_by_unit(lay.raw) if units is None else units
     lay.validation.mkdir(parents=True, exist_ok=True)
     states = {"ingest": State(lay.samples, "ingest"), "fit": State(lay.cal, "fit"),
               "validate": State(lay.validate, "validate"), "export": State(lay.tables, "export"),
@@ -204,20 +213,23 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool) -> tuple[list[dict
     mode, _ = report_mode(setting(params, "report", "units"), n_cals)
     figures = bool(setting(params, "report", "figures"))
     others = _unit_ids_of_other_runs(lay, set(units))
+    mans = {run: read_manifest(lay.samples / f"{run}.json") for run in units}
     guess = {}
-    for run in units:                        # the unit id: as last ingested, else the name
+    for run, man in mans.items():            # the unit id: as last ingested, else the name
         try:
-            guess[run] = str(json.loads((lay.samples / f"{run}.json").read_text())["unit_id"])
-        except (OSError, ValueError, KeyError, TypeError):
+            guess[run] = str(man["unit_id"])
+        except (KeyError, TypeError):
             guess[run] = run
     counts: dict = {}
     for uid in guess.values():
         counts[uid] = counts.get(uid, 0) + 1
     fsha = states["fit"].file_sha
     tasks = []
+    opt = Options(force)
     for run, paths in units.items():
-        iw = ingest_work(lay, params, states["ingest"], run, paths)
-        fresh = states["ingest"].fresh(run, iw.key, iw.outputs, force) and iw.check()
+        iw = ingest_work(lay, params, states["ingest"], run, paths, hashed=False,
+                         manifest=mans[run])
+        fresh = iw.key is not None and not opt.stale(states["ingest"], iw)
         val = validation_recordings(lay, run)
         files = val + [t for t in map(truth_path, val) if t.exists()]
         if figures and mode != "none":
@@ -228,27 +240,30 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool) -> tuple[list[dict
             "unit": run, "layout": (str(lay.raw), str(lay.validation), str(lay.out)),
             "params": params, "stages": tuple(stages), "force": force, "mode": mode,
             "figures": figures, "shas": {str(f): fsha(f) for f in files},
+            "validation": [str(v) for v in val], "manifest": mans[run],
             "ingest": None if fresh else {**iw.job, "unit": run, "key": iw.key},
-            "prior": {s: states[s].key(run) for s in ("fit", "validate", "report")},
+            "prior": {**{s: states[s].key(run) for s in ("ingest", "fit", "validate", "report")},
+                      "export": states["export"].key(unit_filename(uid))},
             "solo_uid": uid if solo else None,
-            "prior_export": states["export"].key(unit_filename(uid)),
             "allow_fail": bool(setting(params, "tables", "allow_fail"))})
     return tasks, {"ingest": states["ingest"].data["files"],
                    "validate": states["fit"].data["files"]}
 
 
-def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool = False
-             ) -> tuple[dict[str, Done], dict]:
+def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool = False,
+             units: dict | None = None) -> tuple[dict[str, Done], dict]:
     """Run every run's task on the run's pool; ({stage: Done}, {stage: [wall, CPU] summed})."""
-    tasks, files = plan_pass(lay, params, stages, force)
+    tasks, files = plan_pass(lay, params, stages, force, units)
     done = {s: Done() for s in PER_UNIT}
-    done["ingest"].files = files["ingest"]
-    for s in ("validate", "export", "report"):
-        done[s].files = files["validate"]
+    # SHA-256 cache entries: the recordings' in the ingest state, the calibration and
+    # validation files' in the fit state (the one the later stages' planners read)
+    done["ingest"].files, done["fit"].files = files["ingest"], files["validate"]
     results, lost = ex["pool"].run(unit_pass, tasks, key=lambda t: t["unit"])
     solo = {t["unit"]: t["solo_uid"] for t in tasks}
     times: dict = {}
     for run, r in results.items():
+        for s, entries in r.get("files", {}).items():
+            done[s].files.update(entries)
         for s in ("ingest", "fit", "validate", "report"):
             if s in r:
                 done[s].results[run] = r[s]
@@ -268,15 +283,17 @@ def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool =
 
 
 def calibrate_project(lay: Layout, params: dict, ex: dict, force: bool = False,
-                      prune: bool = False, stages=STAGES, report=_report) -> dict:
-    """All ``stages`` over the project on one pool; {stage: its result, 'times': …}."""
+                      prune: bool = False, stages=STAGES, report=_report,
+                      units: dict | None = None) -> dict:
+    """All ``stages`` over the project on one pool; {stage: its result, 'times': …}.
+    ``units``: the recordings under RAW (``recordings_by_unit``) when the caller has them."""
     out: dict = {}
     with UnitPool(ex["workers"], ex["scheduler"]) as pool:
         ex = {**ex, "pool": pool}
         per_unit = [s for s in stages if s in PER_UNIT]
         t0 = time.perf_counter()
         with step(f"one pass over the units ({', '.join(per_unit)})"):
-            done, times = one_pass(lay, params, ex, per_unit, force)
+            done, times = one_pass(lay, params, ex, per_unit, force, units)
         if times:
             log.info("per-unit steps (wall / CPU in the workers, summed over units): " +
                      ", ".join(f"{s} {w:.1f} / {c:.1f} s" for s, (w, c) in times.items()))
@@ -296,8 +313,9 @@ def calibrate(args) -> int:
     params = load_params(args.params)
     lay = Layout(args.raw, args.validation, args.out)
     check_layout(lay)
-    recordings_by_unit(lay.raw)        # an empty or missing folder: an error, nothing touched
-    res = calibrate_project(lay, params, _exec(params, args), args.force, args.prune)
+    units = recordings_by_unit(lay.raw)   # an empty or missing folder: an error, nothing touched
+    res = calibrate_project(lay, params, _exec(params, args), args.force, args.prune,
+                            units=units)
     failed: dict[str, str] = {}
     for name in STAGES:
         for u, why in res[name]["failed"].items():

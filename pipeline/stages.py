@@ -73,7 +73,7 @@ from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
 from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
-                     key_hash, remove_paths, rel_path)
+                     key_hash, remove_paths, rel_path, sha_entry)
 from .validation import (acceptance, bias_curve, bias_plot_csv, heading_curve, heading_plot_csv,
                          residual_metrics, static_mask, static_pass)
 from .truth import truth_beside, truth_path
@@ -86,6 +86,7 @@ __all__ = ["Layout", "State", "STAGES_BY_NAME", "run_stage", "report_units", "re
 
 FIT_SECTIONS = ("fit", "segmentation", "thermal", "accel", "mag")
 INGEST_SUFFIXES = (".parquet", ".json")
+READ = object()          # an argument not given: the function reads the file itself
 
 
 # ============================================================================ keys
@@ -181,31 +182,41 @@ def _recorded_utc(raw_dir: Path, run: str, paths: list[Path]) -> str:
     newest = max(p.stat().st_mtime for p in paths)     # sub-second: orders a unit's runs
     return datetime.fromtimestamp(newest, timezone.utc).isoformat(timespec="microseconds")
 
-def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame]:
+def ingest_unit(job: dict) -> tuple[dict, pd.DataFrame | None]:
     """Read and check one run's recordings, write its manifest (and combined samples);
-    (the manifest, the samples read)."""
+    (the manifest, the samples as the fit and validate stages read them from the samples
+    table the manifest names — None when they must read that file themselves)."""
+    paths = [Path(p) for p in job["paths"]]
+    # already a valid Parquet samples table: read in place, no copy (and no 'recording'
+    # column added to the frame: the manifest lists it, the stored table has none)
+    single = len(paths) == 1 and paths[0].suffix.lower() in (".parquet", ".pq")
     try:
-        df = read_recordings(job["paths"], drop_nan=job["drop_nan"])
+        df = read_recordings(paths, drop_nan=job["drop_nan"], label=not single)
     except NeedsSensorDescription as e:   # calibrate/stage take no --sensor: ingest first
         raise NeedsSensorDescription(
             f"{e}; calibrate reads samples tables only: convert the file first with "
             "`thermocal ingest FILE --sensor S.yaml -o RECORDINGS/<unit>`") from None
     # one unit id in every row (read_recordings refuses more); one file: one recording
     uid = df["unit_id"].iat[0] if len(df) else ""
-    recs = recording_stats(df, [Path(job["paths"][0]).name] if len(job["paths"]) == 1 else None)
-    single = len(job["paths"]) == 1 and Path(job["paths"][0]).suffix.lower() in (".parquet",
-                                                                                 ".pq")
-    if single:   # already a valid Parquet samples table: read it in place, no copy
-        samples = str(job["paths"][0])
+    recs = recording_stats(df, [paths[0].name] if len(paths) == 1 else None)
+    columns, n = list(df.columns), int(len(df))
+    if single:
+        samples = str(paths[0])
         if Path(job["out"]).exists():
             Path(job["out"]).unlink()
+        stored = "recording" in columns      # the table's own column: the stages read it
+        if not stored:
+            columns.append("recording")
+        if stored or job["drop_nan"]:        # rows dropped: not the table as stored
+            df = None
     else:        # CSV or several recordings: one combined Parquet (column 'recording')
         write_samples(df, job["out"])
         samples = str(job["out"])
     manifest = {"unit_id": str(uid), "folder_unit": job["unit"], "run": job["unit"],
-                "recorded_utc": job["recorded_utc"], "key": job["key"],
-                "inputs": job["inputs"], "samples": samples, "n_samples": int(len(df)),
-                "recordings": recs, "columns": list(df.columns)}
+                "recorded_utc": _recorded_utc(Path(job["raw"]), job["unit"], paths),
+                "key": job["key"], "inputs": job["inputs"], "samples": samples,
+                "n_samples": n,
+                "recordings": recs, "columns": columns}
     write_json_atomic(job["manifest"], manifest)
     return manifest, df
 
@@ -247,16 +258,35 @@ def _ingest_job(job: dict) -> dict:
     return ingest_unit(job)[0]
 
 
-def ingest_work(lay: Layout, params: dict, state: State, unit: str, paths: list[Path]) -> Work:
-    """One run's ingest: key of its recordings (SHA-256) and ``fit.drop_nan``."""
-    inputs = [{"path": str(p), "sha256": state.file_sha(p)} for p in paths]
-    key = ingest_key(inputs, params)
+def ingest_work(lay: Layout, params: dict, state: State, unit: str, paths: list[Path],
+                hashed: bool = True, manifest=READ) -> Work:
+    """One run's ingest: key of its recordings (SHA-256) and ``fit.drop_nan``.
+
+    ``hashed=False``: a recording whose SHA-256 is not cached (new or changed) is not
+    read here; its ``sha256`` and the key are None, for the job to hash (calibrate's
+    worker, :func:`ingest_inputs_hashed`).  ``manifest``: the run's manifest when the
+    caller has read it (None: absent or unreadable)."""
+    sha = state.file_sha if hashed else state.cached_sha
+    inputs = [{"path": str(p), "sha256": sha(p)} for p in paths]
+    key = ingest_key(inputs, params) if all(i["sha256"] for i in inputs) else None
     out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
     return Work(unit, key, [man],
                 {"paths": [str(p) for p in paths], "inputs": inputs, "out": str(out),
-                 "manifest": str(man), "recorded_utc": _recorded_utc(lay.raw, unit, paths),
+                 "manifest": str(man), "raw": str(lay.raw),
                  "drop_nan": bool(params["fit"].get("drop_nan"))},
-                check=lambda: _samples_of(man).exists())
+                check=lambda: _samples_of(man, manifest).exists())
+
+
+def ingest_inputs_hashed(job: dict, params: dict) -> tuple[dict, dict]:
+    """An ingest job whose inputs were not all hashed (``ingest_work(hashed=False)``) with
+    their SHA-256 and its key; and the new SHA-256 cache entries ({path: entry})."""
+    entries, inputs = {}, []
+    for i in job["inputs"]:
+        if not i["sha256"]:
+            entries[i["path"]] = sha_entry(Path(i["path"]))
+            i = {**i, "sha256": entries[i["path"]][2]}
+        inputs.append(i)
+    return {**job, "inputs": inputs, "key": ingest_key(inputs, params)}, entries
 
 
 def _plan_ingest(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
@@ -278,12 +308,21 @@ def _finish_ingest(lay: Layout, params: dict, results: dict, plan: Plan) -> list
             for run, m in sorted(results.items()) if m["unit_id"] != run]
 
 
-def _samples_of(manifest: Path) -> Path:
-    """The samples table a unit's ingest manifest points to."""
+def _samples_of(manifest: Path, man=READ) -> Path:
+    """The samples table a unit's ingest manifest points to (``man``: its contents when the
+    caller has read them, None when absent or unreadable)."""
+    if man is READ:
+        man = read_manifest(manifest)
+    return Path(man["samples"]) if man and "samples" in man else manifest.with_suffix(".parquet")
+
+
+def read_manifest(path: Path) -> dict | None:
+    """A run's ingest manifest (None when absent or unreadable)."""
     try:
-        return Path(json.loads(manifest.read_text())["samples"])
-    except (OSError, KeyError, json.JSONDecodeError):
-        return manifest.with_suffix(".parquet")
+        man = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return man if isinstance(man, dict) else None
 
 def read_unit_samples(path: str | Path) -> pd.DataFrame:
     """One unit's samples (validated at ingest); 'recording' column when several were joined."""
@@ -297,10 +336,7 @@ def _cal_units(lay: Layout) -> list[str]:
 
 def _manifests_of(lay: Layout, run: str) -> dict:
     """The ingest manifest of one run ({} when absent or unreadable)."""
-    try:
-        return json.loads((lay.samples / f"{run}.json").read_text())
-    except (OSError, ValueError):
-        return {}
+    return read_manifest(lay.samples / f"{run}.json") or {}
 
 def _manifests(lay: Layout) -> dict[str, dict]:
     out = {}
@@ -456,12 +492,13 @@ def metrics_table(lay: Layout) -> dict:
             "units": units}
 
 def validate_work(lay: Layout, params: dict, unit: str, cal_sha: str, mode: str,
-                  figures: bool, sha) -> Work:
-    """One run's validation; ``sha(path)``: the (cached) SHA-256 of a file."""
+                  figures: bool, sha, man=READ, val: list[Path] | None = None) -> Work:
+    """One run's validation; ``sha(path)``: the (cached) SHA-256 of a file; ``man``: the
+    run's manifest and ``val``: its validation recordings when the caller has them."""
     cal_p = lay.cal / f"{unit}.json"
-    val = validation_recordings(lay, unit)
+    val = validation_recordings(lay, unit) if val is None else val
     truth = [t for t in map(truth_path, val) if t.exists()]
-    sweep_truth = _sweep_truth(lay, unit) if figures and mode != "none" else {}
+    sweep_truth = _sweep_truth(lay, unit, man) if figures and mode != "none" else {}
     key = validate_key(cal_sha, [sha(v) for v in val + truth], params, mode, figures,
                        {k: sha(Path(v)) for k, v in sweep_truth.items()})
     outs = [lay.validate / f"{unit}.json", lay.plots / "bias" / f"{unit}_x.csv",
@@ -470,7 +507,7 @@ def validate_work(lay: Layout, params: dict, unit: str, cal_sha: str, mode: str,
     if figures and mode == "all":
         outs.append(data_p)
     return Work(unit, key, outs,
-                {"cal": str(cal_p), "samples": str(_samples_of(lay.samples / f"{unit}.json")),
+                {"cal": str(cal_p), "samples": str(_samples_of(lay.samples / f"{unit}.json", man)),
                  "validation": [str(v) for v in val], "params": params,
                  "out": str(outs[0]), "bias_plot": str(lay.plots / "bias"),
                  "heading_plot": str(lay.plots / "heading" / f"{unit}.csv"),
@@ -515,9 +552,12 @@ def _export_job(job: dict) -> dict:
                     run=job["run"], allow_fail=job["allow_fail"], sources=False)
     return {"key": job["key"], "summary": s}
 
-def run_info(lay: Layout, run: str, doc: dict | None = None) -> dict:
+def run_info(lay: Layout, run: str, doc: dict | None = None, seen: dict | None = None
+             ) -> dict:
     """One run of a unit: its name, unit id, times, pass/fail (validate stage, else fit QC).
-    ``doc``: its calibration file's contents when the caller has read them."""
+    ``doc``: its calibration file's contents when the caller has read them; ``seen``:
+    ``{"metrics": validate file contents or None, "manifest": ingest manifest or {}}``
+    when the caller has read those (the fleet stage)."""
     from .fleet import run_id_of
 
     path = lay.cal / f"{run}.json"
@@ -528,31 +568,31 @@ def run_info(lay: Layout, run: str, doc: dict | None = None) -> dict:
         raise ValueError(f"{path}: unreadable calibration ({type(exc).__name__}: {exc}); "
                          "re-run the fit stage with --force") from None
     prov = cal.get("provenance") or {}
-    man = {}
-    with_man = lay.samples / f"{run}.json"
-    if with_man.exists():
-        try:
-            man = json.loads(with_man.read_text())
-        except ValueError:
-            man = {}
+    man = seen["manifest"] if seen is not None else _manifests_of(lay, run)
     qc = cal.get("qc") or {}
     ok, reasons = qc_passed(qc), list(qc.get("reasons") or [])
-    vp = lay.validate / f"{run}.json"
-    if vp.exists():
-        try:
-            m = json.loads(vp.read_text())
-            ok, reasons = bool(m.get("pass")), list(m.get("reasons") or [])
-        except ValueError:
-            pass
+    m = seen["metrics"] if seen is not None else _validation_of(lay, run)
+    if m is not None:
+        ok, reasons = bool(m.get("pass")), list(m.get("reasons") or [])
     return {"name": run, "unit_id": uid, "run_id": run_id_of(cal),
             "recorded_utc": man.get("recorded_utc") or prov.get("created_utc") or "",
             "fitted_utc": prov.get("created_utc") or "", "pass": ok, "reasons": reasons,
             "cal": str(path)}
 
-def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None
-                 ) -> tuple[dict[str, list[dict]], dict]:
+def _validation_of(lay: Layout, run: str) -> dict | None:
+    """A run's validate-stage metrics (None when absent or unreadable)."""
+    vp = lay.validate / f"{run}.json"
+    try:
+        return json.loads(vp.read_text()) if vp.exists() else None
+    except ValueError:
+        return None
+
+
+def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
+                 seen: dict | None = None) -> tuple[dict[str, list[dict]], dict]:
     """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations;
-    ``docs``: {run: calibration file contents} already read.
+    ``docs``: {run: calibration file contents} already read; ``seen``: {run: its
+    validate metrics and manifest} already read (:func:`run_info`).
 
     Oldest by recording time, then by run name: never by fitting time (runs are fitted in
     parallel, in any order)."""
@@ -560,7 +600,7 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None
     bad = {}
     for run in runs:
         try:
-            info = run_info(lay, run, (docs or {}).get(run))
+            info = run_info(lay, run, (docs or {}).get(run), (seen or {}).get(run))
         except ValueError as exc:
             bad[run] = str(exc)
             continue
@@ -644,11 +684,12 @@ def _report_job(job: dict) -> dict:
     write_unit_report(data, job["out"], pdf) if pdf else write_unit_report(data, job["out"])
     return {"key": job["key"]}
 
-def _sweep_truth(lay: Layout, unit: str) -> dict[str, str]:
-    """{recording file name: its ``<stem>.truth.json``} for the unit's recordings."""
-    try:
-        man = json.loads((lay.samples / f"{unit}.json").read_text())
-    except (OSError, json.JSONDecodeError):
+def _sweep_truth(lay: Layout, unit: str, man=READ) -> dict[str, str]:
+    """{recording file name: its ``<stem>.truth.json``} for the unit's recordings
+    (``man``: the run's manifest when the caller has read it)."""
+    if man is READ:
+        man = read_manifest(lay.samples / f"{unit}.json")
+    if man is None:
         return {}
     out = {}
     for i in man.get("inputs", []):
@@ -771,18 +812,19 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
     store = FleetStore(Path(fp.get("store") or lay.fleet), setting(params, "fleet", "partition"))
     cals = sorted(p for p in lay.cal.glob("*.json") if not p.name.startswith(".")) \
         if lay.cal.exists() else []
-    rows, docs = [], {}
+    rows, docs, seen = [], {}, {}
     for p in cals:
         cal = docs[p.stem] = json.loads(p.read_text())
         vp = lay.validate / p.name
         metrics = json.loads(vp.read_text()) if vp.exists() else None
+        man = _manifests_of(lay, p.stem)
+        seen[p.stem] = {"metrics": metrics, "manifest": man}
         flat = None
         if metrics:
             flat = {"pass": metrics.get("pass"), "reasons": metrics.get("reasons", [])}
             for where in ("self", "validation"):
                 for k, v in (metrics.get(where) or {}).items():
                     flat[f"{where}_{k}" if where == "self" else k] = v
-        man = _manifests_of(lay, p.stem)
         rows.append(flatten_calibration(cal, flat, batch=str(fp.get("batch") or ""),
                                         run={"name": p.stem,
                                              "recorded_utc": man.get("recorded_utc")}))
@@ -802,15 +844,17 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
     summary["rows_added"] = added
     summary["rows_updated"] = store.last_replaced
     write_json_atomic(lay.out / "fleet_summary.json", _json_safe(summary))
-    _fleet_report(lay, params, cals, docs)
+    _fleet_report(lay, params, cals, docs, seen)
     print(f"fleet: {added} new row(s), {store.last_replaced} updated in {store.root} "
           f"({n} rows in {lay.out / 'fleet.csv'}); "
           f"{summary['n_pass']}/{summary['n_units']} units pass")
     return {"computed": [], "skipped": [], "failed": failed, "summary": summary}
 
-def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None = None) -> None:
+def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None = None,
+                  seen: dict | None = None) -> None:
     """out/fleet_report.html (thermocal.reports.fleet_report); a short placeholder when disabled.
-    ``docs``: {run: calibration file contents} the fleet stage has read (not read again)."""
+    ``docs``: {run: calibration file contents}, ``seen``: {run: its validate metrics and
+    manifest} the fleet stage has read (not read again)."""
     from thermocal.acquisition.samples import write_text_atomic
 
     path = lay.out / "fleet_report.html"
@@ -831,7 +875,7 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None
     from thermocal.models.calibration import Calibration
 
     docs = docs or {}
-    units, _ = runs_by_unit(lay, [p.stem for p in cals], docs)   # unreadable: said by export
+    units, _ = runs_by_unit(lay, [p.stem for p in cals], docs, seen)   # unreadable: said by export
     judged = [chosen_run(runs) or runs[-1] for runs in units.values()]
     items = []
     for r in judged:
