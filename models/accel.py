@@ -29,6 +29,7 @@ import numpy as np
 from scipy.linalg import polar
 
 from . import ROW_BLOCK, FitError, finite_rows, qc_result, row_blocks
+from .compiled import fma, jit, pairwise_sum
 from .constants import GRAVITY
 from .segmentation import run_edges, segment_medians, split_runs
 from . import jsonable as _jsonable, median as _median, polyval, row_norm
@@ -50,29 +51,15 @@ class AccelCalibration:
     qc: dict[str, Any] = field(default_factory=dict)
 
     def correct(self, accel, temp_c=None) -> np.ndarray:
-        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s².
-
-        Long inputs are corrected block by block (every step works row by row: the same
-        values, with the temporaries of one block)."""
-        a = np.atleast_2d(np.asarray(accel, float))
-        if len(a) > ROW_BLOCK:
-            T = None if temp_c is None else np.asarray(temp_c, float)
-            out = np.empty((len(a), 3))
-            for i, j in row_blocks(len(a)):
-                out[i:j] = self._correct(a[i:j], None if T is None else T[i:j])
-            return out
-        return self._correct(a, temp_c)
-
-    def _correct(self, a, temp_c) -> np.ndarray:
+        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s²
+        (row by row: :func:`_corrected`)."""
+        a = np.ascontiguousarray(np.atleast_2d(np.asarray(accel, float)))
         dT = self._dT(temp_c, len(a))
-        b = polyval(np.asarray(self.bias_coeffs, float), dT)
-        f = np.subtract(a, b, out=b) @ np.asarray(self.matrix, float).T
-        sc = np.asarray(self.scale_coeffs, float)
-        if sc.size:
-            s = polyval(np.concatenate([np.zeros((3, 1)), sc], axis=1), dT)
-            s += 1.0
-            f /= s                                  # f / (1 + s), in place
-        return f
+        sc = np.asarray(self.scale_coeffs, float)      # s(ΔT) has no constant term
+        sc = np.concatenate([np.zeros((3, 1)), sc], axis=1) if sc.size else np.zeros((3, 0))
+        return _corrected(a, np.ascontiguousarray(dT, float),
+                          np.ascontiguousarray(self.bias_coeffs, float),
+                          np.ascontiguousarray(self.matrix, float), sc)
 
     def _dT(self, temp_c, n):
         if temp_c is None:
@@ -105,6 +92,76 @@ class AccelCalibration:
                    method=str(d.get("method", "symmetric")),
                    gravity=float(d.get("gravity", GRAVITY)), stats=dict(d.get("stats", {})),
                    qc=dict(d.get("qc", {})))
+
+
+@jit
+def _corrected(a, dT, bias, C, scale):
+    """f = C (a − b(ΔT)) / (1 + s(ΔT)) row by row, in numpy's float order: the polynomials
+    by Horner's rule from zero (as :func:`thermocal.models.polyval`), the matrix product as
+    numpy's matmul sums it (fused multiply-adds from zero; numpy's one-row product took
+    another order, so a row's value no longer depends on how many rows come with it).
+    ``scale`` (3, k) with its zero constant term, or (3, 0): no scale change."""
+    n = len(a)
+    out = np.empty((n, 3))
+    x = np.empty(3)
+    kb, ks = bias.shape[1], scale.shape[1]
+    for i in range(n):
+        d = dT[i]
+        for j in range(3):
+            acc = 0.0
+            for k in range(kb - 1, -1, -1):
+                acc = acc * d + bias[j, k]
+            x[j] = a[i, j] - acc
+        for c in range(3):
+            f = 0.0
+            for k in range(3):
+                f = fma(x[k], C[c, k], f)
+            if ks:
+                acc = 0.0
+                for k in range(ks - 1, -1, -1):
+                    acc = acc * d + scale[c, k]
+                f /= acc + 1.0
+            out[i, c] = f
+    return out
+
+
+@jit
+def _gravity_residuals(pts, Vb, Vs, sw, X, g, bo, so, prior, prior_w):
+    """(|C (p − b(ΔT)) / (1 + s(ΔT))| − g) · √w over the points p for each parameter vector
+    (row of X: C's six entries, b's and s's coefficients per axis), then the scale-change
+    prior terms x / prior · prior_w; numpy's float order (matmul's fused multiply-adds
+    from zero, einsum's (x² + z²) + y²).  ``Vb``, ``Vs``: the powers of ΔT (``np.vander``)."""
+    n_p, m = X.shape[0], len(pts)
+    nb = 3 * (bo + 1)
+    out = np.empty((n_p, m + 3 * so))
+    C = np.empty((3, 3))
+    x, f = np.empty(3), np.empty(3)
+    for p in range(n_p):
+        C[0, 0], C[1, 1], C[2, 2] = X[p, 0], X[p, 1], X[p, 2]
+        C[0, 1] = C[1, 0] = X[p, 3]
+        C[0, 2] = C[2, 0] = X[p, 4]
+        C[1, 2] = C[2, 1] = X[p, 5]
+        for i in range(m):
+            for j in range(3):
+                acc = 0.0
+                for k in range(bo + 1):
+                    acc = fma(Vb[i, k], X[p, 6 + j * (bo + 1) + k], acc)
+                x[j] = pts[i, j] - acc
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc = fma(x[k], C[c, k], acc)
+                f[c] = acc
+            if so:
+                for j in range(3):
+                    acc = 0.0
+                    for k in range(so):
+                        acc = fma(Vs[i, k], X[p, 6 + nb + j * so + k], acc)
+                    f[j] = f[j] / (1 + acc)
+            out[p, i] = (np.sqrt((f[0] * f[0] + f[2] * f[2]) + f[1] * f[1]) - g) * sw[i]
+        for t in range(3 * so):
+            out[p, m + t] = X[p, 6 + nb + t] / prior * prior_w
+    return out
 
 
 def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 500,
@@ -313,43 +370,20 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):
         s = x[6 + nb:].reshape(3, so) if so else np.zeros((3, 0))
         return C, b, s
 
-    Vb = np.vander(dT, bo + 1, increasing=True)              # (m, bo+1)
-    Vs = np.vander(dT, so + 1, increasing=True)[:, 1:]        # (m, so)
-
-    def resid(x):
-        C, b, s = unpack(x)
-        f = (pts - Vb @ b.T) @ C.T
-        if so:
-            f = f / (1 + Vs @ s.T)
-        r = (np.sqrt(np.einsum("ij,ij->i", f, f)) - g) * sw
-        if so:
-            r = np.concatenate([r, x[6 + nb:] / prior * prior_w[0]])
-        return r
+    Vb = np.vander(dT, bo + 1, increasing=True)                        # (m, bo+1)
+    Vs = np.ascontiguousarray(np.vander(dT, so + 1, increasing=True)[:, 1:])   # (m, so)
+    pts_c = np.ascontiguousarray(pts, float)
 
     def resid_many(X):
-        """resid of each row of X (P, n_params) → (P, n_residuals): the same operations
-        on each parameter vector (stacked products: the same BLAS call per slice)."""
-        P = len(X)
-        C = np.empty((P, 3, 3))
-        for (i, j), k in _SYM6.items():
-            C[:, i, j] = X[:, k]
-        b = X[:, 6:6 + nb].reshape(P, 3, bo + 1)
-        f = (pts[None] - Vb[None] @ b.transpose(0, 2, 1)) @ C.transpose(0, 2, 1)
-        if so:
-            s = X[:, 6 + nb:].reshape(P, 3, so)
-            f = f / (1 + Vs[None] @ s.transpose(0, 2, 1))
-        r = (np.sqrt(np.einsum("pij,pij->pi", f, f)) - g) * sw
-        if so:
-            r = np.concatenate([r, X[:, 6 + nb:] / prior * prior_w[0]], axis=1)
-        return r
+        """The residuals of each parameter vector (row of X) at once: (P, n_residuals)."""
+        return _gravity_residuals(pts_c, Vb, Vs, sw, np.ascontiguousarray(X, float), g, bo,
+                                  so, prior, prior_w[0])
 
-    x, fun, _ = _robust_lm(resid, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15,
-                           fun_many=resid_many)
+    x, fun, _ = _robust_lm(resid_many, x0, f_scale=3 * noise, n_data=len(pts), max_iter=15)
     r0 = fun[:len(pts)]
     noise = max(1e-4, 1.4826 * float(np.median(np.abs(r0 - np.median(r0)))))
     prior_w[0] = noise * np.sqrt(len(pts)) * prior_gain
-    x, fun, jac = _robust_lm(resid, x, f_scale=3 * noise, n_data=len(pts),
-                             fun_many=resid_many)
+    x, fun, jac = _robust_lm(resid_many, x, f_scale=3 * noise, n_data=len(pts))
     C, b, s = unpack(x)
     stats = {}
     try:
@@ -368,44 +402,31 @@ def _fit_symmetric(pts, dT, w, bo, so, t_ref_c, g, prior, prior_gain):
                             scale_coeffs=s.tolist(), stats=stats)
 
 
-def _robust_lm(fun, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
-               tol: float = 1e-9, fun_many=None):
+def _robust_lm(fun_many, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
+               tol: float = 1e-9):
     """Levenberg–Marquardt with soft-L1 IRLS weights on the first ``n_data`` residuals.
 
-    Returns x, residuals at x and the (unweighted) forward-difference Jacobian.
-    ``fun_many(X)``: ``fun`` of each row of X at once (the same values), for the
-    Jacobian's perturbed parameter vectors.
+    ``fun_many(X)``: the residuals of each row of X (parameter vectors), so the
+    forward-difference Jacobian's perturbed vectors are one evaluation.  Returns x, the
+    residuals at x and the (unweighted) forward-difference Jacobian.
     """
     x = np.asarray(x0, float).copy()
     lam = 1e-3
 
+    def fun(x):
+        return fun_many(x[None])[0]
+
     def cost_w(r):
-        z = (r[:n_data] / f_scale) ** 2
-        rho = 2 * f_scale ** 2 * (np.sqrt(1 + z) - 1)
-        return float(np.sum(rho) + np.sum(r[n_data:] ** 2)), 1.0 / np.sqrt(np.sqrt(1 + z))
+        return _soft_l1_cost(r, n_data, f_scale, 2 * f_scale ** 2)
 
     r = fun(x)
     cost, sw = cost_w(r)
     J = None
     for _ in range(max_iter):
         h = 1e-7 * np.maximum(1.0, np.abs(x))
-        if fun_many is not None:     # every perturbed vector in one evaluation
-            X = np.tile(x, (len(x), 1))
-            X[np.arange(len(x)), np.arange(len(x))] += h
-            # C order, as the loop fills it (the sums over its rows below depend on it)
-            J = np.ascontiguousarray(((fun_many(X) - r) / h[:, None]).T)
-        else:
-            J = np.empty((len(r), len(x)))
-            for i in range(len(x)):
-                xp = x.copy()
-                xp[i] += h[i]
-                J[:, i] = (fun(xp) - r) / h[i]
-        wv = np.concatenate([sw, np.ones(len(r) - n_data)])
-        Jw, rw = J * wv[:, None], r * wv
-        d = np.sqrt(np.sum(Jw * Jw, axis=0)) + 1e-300
-        Js = Jw / d                                    # column-scaled normal equations
-        H = np.einsum("ij,ik->jk", Js, Js)
-        gr = np.einsum("ij,i->j", Js, rw)
+        X = np.tile(x, (len(x), 1))
+        X[np.arange(len(x)), np.arange(len(x))] += h
+        J, d, H, gr = _lm_system(fun_many(X), r, h, sw)
         improved = False
         for _ in range(12):
             try:
@@ -427,6 +448,59 @@ def _robust_lm(fun, x0, *, f_scale: float, n_data: int, max_iter: int = 40,
         if not improved or rel < tol:
             break
     return x, r, J
+
+
+@jit
+def _soft_l1_cost(r, n_data, f_scale, c2):
+    """Soft-L1 cost Σ c2 (√(1 + z) − 1), z = (r / f_scale)², over the first ``n_data``
+    residuals plus Σ r² over the rest (``c2`` = 2 f_scale²), and the IRLS weights
+    (1 + z)^(-1/4); the sums in numpy's pairwise order."""
+    rho = np.empty(n_data)
+    sw = np.empty(n_data)
+    for i in range(n_data):
+        q = r[i] / f_scale
+        z = q * q
+        rho[i] = c2 * (np.sqrt(1 + z) - 1)
+        sw[i] = 1.0 / np.sqrt(np.sqrt(1 + z))
+    rest = np.empty(len(r) - n_data)
+    for i in range(len(rest)):
+        rest[i] = r[n_data + i] * r[n_data + i]
+    return pairwise_sum(rho, 0, n_data) + pairwise_sum(rest, 0, len(rest)), sw
+
+
+@jit
+def _lm_system(F, r, h, sw):
+    """One LM iteration's linear system from the perturbed residuals F (parameters ×
+    residuals): the forward-difference Jacobian J[i, p] = (F[p, i] − r[i]) / h[p] (C
+    order), the rows weighted by ``sw`` (1 past it: the prior terms), the columns scaled
+    to unit length, d = |weighted column| + 1e-300, and the normal equations H = Jsᵀ Js,
+    g = Jsᵀ (r · weight).  Sums over the residuals in order, as numpy's axis-0 sum and
+    einsum add them."""
+    k, m = F.shape
+    J, Js = np.empty((m, k)), np.empty((m, k))
+    rw = np.empty(m)
+    d = np.zeros(k)
+    for i in range(m):
+        wi = sw[i] if i < len(sw) else 1.0
+        rw[i] = r[i] * wi
+        for p in range(k):
+            J[i, p] = (F[p, i] - r[i]) / h[p]
+            Js[i, p] = J[i, p] * wi
+            d[p] += Js[i, p] * Js[i, p]
+    for p in range(k):
+        d[p] = np.sqrt(d[p]) + 1e-300
+    H, g = np.zeros((k, k)), np.zeros(k)
+    for i in range(m):
+        for p in range(k):
+            Js[i, p] /= d[p]
+        for p in range(k):
+            g[p] += Js[i, p] * rw[i]
+            for q in range(p, k):
+                H[p, q] += Js[i, p] * Js[i, q]
+    for p in range(k):
+        for q in range(p):
+            H[p, q] = H[q, p]
+    return J, d, H, g
 
 
 def _fit_six(pts, lab, centres, g, t_ref_c):

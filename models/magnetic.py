@@ -118,10 +118,11 @@ class MagCalibration:
 
     def correct(self, mag: np.ndarray, temp_c=None) -> np.ndarray:
         """Raw mag (n,3) → field (n,3) in the body frame [µT]; temp_c (n,) °C or None (= t_ref)."""
-        m = _as_n3(mag, "mag")
+        m = np.ascontiguousarray(_as_n3(mag, "mag"))
         dT = self._dT(temp_c, len(m))
-        v = m - _poly_eval(np.asarray(self.offset_poly, float), dT)
-        return (v @ np.asarray(self.matrix, float).T) / (1.0 + self.sens_tc_per_c * dT)[:, None]
+        return _corrected(m, np.ascontiguousarray(dT, float),
+                          np.ascontiguousarray(self.offset_poly, float),
+                          np.ascontiguousarray(self.matrix, float), float(self.sens_tc_per_c))
 
     def raw_from_body(self, b_body: np.ndarray, temp_c=None) -> np.ndarray:
         """Inverse of :meth:`correct`: body field (n,3) → raw readings (n,3)."""
@@ -150,6 +151,32 @@ class MagCalibration:
             if kw.get(k) is None:
                 kw[k] = float("nan")
         return cls(**kw)
+
+
+@jit
+def _corrected(m, dT, offset_poly, A, s):
+    """b = A (m − h(ΔT)) / (1 + s ΔT) row by row, in numpy's float order: h by Horner's
+    rule from zero (as :func:`thermocal.models.polyval`), the matrix product as numpy's
+    matmul sums it (fused multiply-adds from zero; numpy's one-row product took another
+    order, so a row's value no longer depends on how many rows come with it)."""
+    n = len(m)
+    out = np.empty((n, 3))
+    v = np.empty(3)
+    ko = offset_poly.shape[1]
+    for i in range(n):
+        d = dT[i]
+        for j in range(3):
+            acc = 0.0
+            for k in range(ko - 1, -1, -1):
+                acc = acc * d + offset_poly[j, k]
+            v[j] = m[i, j] - acc
+        q = 1.0 + s * d
+        for c in range(3):
+            f = 0.0
+            for k in range(3):
+                f = fma(v[k], A[c, k], f)
+            out[i, c] = f / q
+    return out
 
 
 # ============================================================================ helpers

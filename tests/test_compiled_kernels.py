@@ -219,3 +219,144 @@ def test_mag_clipped_axes_equal_numpy(case):
     assert _clipped_axes(m) == _ref_clipped_axes(m)
     if case in ("clipped", "nan"):
         assert _clipped_axes(m)
+
+
+# ------------------------------------------------------------------ corrections
+def _ref_accel_correct(cal, a, temp_c):
+    """AccelCalibration._correct as numpy code (before the kernel)."""
+    from thermocal.models import polyval
+
+    dT = cal._dT(temp_c, len(a))
+    b = polyval(np.asarray(cal.bias_coeffs, float), dT)
+    f = np.subtract(a, b, out=b) @ np.asarray(cal.matrix, float).T
+    sc = np.asarray(cal.scale_coeffs, float)
+    if sc.size:
+        s = polyval(np.concatenate([np.zeros((3, 1)), sc], axis=1), dT)
+        s += 1.0
+        f /= s
+    return f
+
+
+def _ref_mag_correct(cal, m, temp_c):
+    from thermocal.models import polyval
+
+    dT = cal._dT(temp_c, len(m))
+    v = m - polyval(np.asarray(cal.offset_poly, float), dT)
+    return (v @ np.asarray(cal.matrix, float).T) / (1.0 + cal.sens_tc_per_c * dT)[:, None]
+
+
+@pytest.mark.parametrize("n", [2, 3, 24, 2047, 2048, 5000])
+@pytest.mark.parametrize("orders", [(0, 0), (1, 0), (2, 1), (3, 2)])
+def test_corrections_equal_numpy(n, orders):
+    from thermocal.models.accel import AccelCalibration
+    from thermocal.models.magnetic import MagCalibration
+
+    bo, so = orders
+    rng = np.random.default_rng(n + bo)
+    M = np.eye(3) + rng.normal(scale=0.01, size=(3, 3))
+    acal = AccelCalibration(t_ref_c=25.0, matrix=((M + M.T) / 2).tolist(),
+                            bias_coeffs=rng.normal(scale=0.01, size=(3, bo + 1)).tolist(),
+                            scale_coeffs=rng.normal(scale=1e-4, size=(3, so)).tolist(),
+                            t_min_c=-10.0, t_max_c=60.0)
+    mcal = MagCalibration(method="accel_dot", matrix=M.tolist(),
+                          offset_poly=rng.normal(scale=10, size=(3, bo + 1)).tolist(),
+                          sens_tc_per_c=1e-4 * so, t_ref_c=25.0, t_min_c=-10.0, t_max_c=60.0)
+    a = rng.normal(scale=9.81, size=(n, 3))
+    T = rng.uniform(-30, 80, n)
+    T[::17] = np.nan
+    for temp in (None, T):
+        assert np.array_equal(acal.correct(a, temp), _ref_accel_correct(acal, a, temp))
+        assert np.array_equal(mcal.correct(a, temp), _ref_mag_correct(mcal, a, temp))
+    # one row: the value it has among others (numpy's one-row product summed otherwise)
+    assert np.array_equal(acal.correct(a[:1], T[:1]), acal.correct(a, T)[:1])
+    assert np.array_equal(mcal.correct(a[:1], T[:1]), mcal.correct(a, T)[:1])
+
+
+# ------------------------------------------------------------------ accelerometer
+def _ref_gravity_residuals(pts, dT, w, bo, so, g, prior, prior_w):
+    """accel._fit_symmetric's resid and resid_many as numpy code (before the kernel)."""
+    from thermocal.models.accel import _SYM6, _sym_from6
+
+    nb = 3 * (bo + 1)
+    sw = np.sqrt(w)
+    Vb = np.vander(dT, bo + 1, increasing=True)
+    Vs = np.vander(dT, so + 1, increasing=True)[:, 1:]
+
+    def resid(x):
+        C = _sym_from6(x[:6])
+        b = x[6:6 + nb].reshape(3, bo + 1)
+        s = x[6 + nb:].reshape(3, so) if so else np.zeros((3, 0))
+        f = (pts - Vb @ b.T) @ C.T
+        if so:
+            f = f / (1 + Vs @ s.T)
+        r = (np.sqrt(np.einsum("ij,ij->i", f, f)) - g) * sw
+        if so:
+            r = np.concatenate([r, x[6 + nb:] / prior * prior_w])
+        return r
+
+    def resid_many(X):
+        P = len(X)
+        C = np.empty((P, 3, 3))
+        for (i, j), k in _SYM6.items():
+            C[:, i, j] = X[:, k]
+        b = X[:, 6:6 + nb].reshape(P, 3, bo + 1)
+        f = (pts[None] - Vb[None] @ b.transpose(0, 2, 1)) @ C.transpose(0, 2, 1)
+        if so:
+            s = X[:, 6 + nb:].reshape(P, 3, so)
+            f = f / (1 + Vs[None] @ s.transpose(0, 2, 1))
+        r = (np.sqrt(np.einsum("pij,pij->pi", f, f)) - g) * sw
+        if so:
+            r = np.concatenate([r, X[:, 6 + nb:] / prior * prior_w], axis=1)
+        return r
+
+    return resid, resid_many
+
+
+@pytest.mark.parametrize("m", [12, 37, 300])
+@pytest.mark.parametrize("orders", [(0, 0), (1, 1), (2, 1), (2, 2)])
+def test_accel_gravity_residuals_equal_numpy(m, orders):
+    from thermocal.models.accel import _gravity_residuals
+
+    bo, so = orders
+    rng = np.random.default_rng(m + 10 * bo + so)
+    pts = rng.normal(size=(m, 3))
+    pts *= 9.81 / np.linalg.norm(pts, axis=1)[:, None]
+    dT = rng.uniform(-20, 30, m)
+    w = rng.uniform(0.5, 2, m)
+    resid, resid_many = _ref_gravity_residuals(pts, dT, w, bo, so, 9.81, 3e-4, 123.0)
+    npar = 6 + 3 * (bo + 1) + 3 * so
+    X = np.tile(np.r_[[1.01, 0.99, 1.0], [0.002, -0.001, 0.003], np.zeros(npar - 6)], (npar, 1))
+    X[:, 6:] += rng.normal(scale=1e-3, size=(npar, npar - 6))
+    Vb = np.vander(dT, bo + 1, increasing=True)
+    Vs = np.ascontiguousarray(np.vander(dT, so + 1, increasing=True)[:, 1:])
+    got = _gravity_residuals(pts, Vb, Vs, np.sqrt(w), X, 9.81, bo, so, 3e-4, 123.0)
+    assert np.array_equal(got, resid_many(X))
+    for p in range(npar):
+        assert np.array_equal(got[p], resid(X[p]))
+
+
+@pytest.mark.parametrize("m", [12, 37, 364])
+def test_accel_lm_system_and_cost_equal_numpy(m):
+    from thermocal.models.accel import _lm_system, _soft_l1_cost
+
+    rng = np.random.default_rng(m)
+    k, n_data, f_scale = 18, m - 3, 0.03
+    r = rng.normal(scale=0.05, size=m)
+    F = r + rng.normal(scale=1e-8, size=(k, m))
+    h = 1e-7 * np.maximum(1.0, np.abs(rng.normal(size=k)))
+    # the numpy code before the kernels (accel._robust_lm)
+    z = (r[:n_data] / f_scale) ** 2
+    rho = 2 * f_scale ** 2 * (np.sqrt(1 + z) - 1)
+    cost0, sw0 = float(np.sum(rho) + np.sum(r[n_data:] ** 2)), 1.0 / np.sqrt(np.sqrt(1 + z))
+    J0 = np.ascontiguousarray(((F - r) / h[:, None]).T)
+    wv = np.concatenate([sw0, np.ones(len(r) - n_data)])
+    Jw, rw = J0 * wv[:, None], r * wv
+    d0 = np.sqrt(np.sum(Jw * Jw, axis=0)) + 1e-300
+    Js = Jw / d0
+    H0, g0 = np.einsum("ij,ik->jk", Js, Js), np.einsum("ij,i->j", Js, rw)
+    cost, sw = _soft_l1_cost(r, n_data, f_scale, 2 * f_scale ** 2)
+    assert cost == cost0 and np.array_equal(sw, sw0)
+    J, d, H, g = _lm_system(F, r, h, sw)
+    for got, want in ((J, J0), (d, d0), (H, H0), (g, g0)):
+        assert np.array_equal(got, want)
+    assert J.flags.c_contiguous
