@@ -96,11 +96,12 @@ class AccelCalibration:
 
 @jit
 def _corrected(a, dT, bias, C, scale):
-    """f = C (a − b(ΔT)) / (1 + s(ΔT)) row by row, in numpy's float order: the polynomials
-    by Horner's rule from zero (as :func:`thermocal.models.polyval`), the matrix product as
-    numpy's matmul sums it (fused multiply-adds from zero; numpy's one-row product took
-    another order, so a row's value no longer depends on how many rows come with it).
-    ``scale`` (3, k) with its zero constant term, or (3, 0): no scale change."""
+    """f = C (a − b(ΔT)) / (1 + s(ΔT)) row by row (the accelerometer's and the
+    magnetometer's correction), in numpy's float order: the polynomials by Horner's rule
+    from zero (as :func:`thermocal.models.polyval`), the matrix product as numpy's matmul
+    sums it (fused multiply-adds from zero; numpy's one-row product took another order, so
+    a row's value no longer depends on how many rows come with it).  ``scale`` (3, k) per
+    output axis with its zero constant term, or (3, 0): no scale change."""
     n = len(a)
     out = np.empty((n, 3))
     x = np.empty(3)

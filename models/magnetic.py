@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from . import FitError, finite_rows, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
+from .accel import _corrected
 from .compiled import fma, jit, pairwise_sum
 from .heading import tilt_compensated_heading, wrap180
 from .segmentation import run_edges, split_runs
@@ -120,9 +121,11 @@ class MagCalibration:
         """Raw mag (n,3) → field (n,3) in the body frame [µT]; temp_c (n,) °C or None (= t_ref)."""
         m = np.ascontiguousarray(_as_n3(mag, "mag"))
         dT = self._dT(temp_c, len(m))
+        s = float(self.sens_tc_per_c)       # 1 + s ΔT: the polynomial [0, s] per axis
+        scale = np.array([[0.0, s]] * 3) if s else np.zeros((3, 0))
         return _corrected(m, np.ascontiguousarray(dT, float),
                           np.ascontiguousarray(self.offset_poly, float),
-                          np.ascontiguousarray(self.matrix, float), float(self.sens_tc_per_c))
+                          np.ascontiguousarray(self.matrix, float), scale)
 
     def raw_from_body(self, b_body: np.ndarray, temp_c=None) -> np.ndarray:
         """Inverse of :meth:`correct`: body field (n,3) → raw readings (n,3)."""
@@ -151,32 +154,6 @@ class MagCalibration:
             if kw.get(k) is None:
                 kw[k] = float("nan")
         return cls(**kw)
-
-
-@jit
-def _corrected(m, dT, offset_poly, A, s):
-    """b = A (m − h(ΔT)) / (1 + s ΔT) row by row, in numpy's float order: h by Horner's
-    rule from zero (as :func:`thermocal.models.polyval`), the matrix product as numpy's
-    matmul sums it (fused multiply-adds from zero; numpy's one-row product took another
-    order, so a row's value no longer depends on how many rows come with it)."""
-    n = len(m)
-    out = np.empty((n, 3))
-    v = np.empty(3)
-    ko = offset_poly.shape[1]
-    for i in range(n):
-        d = dT[i]
-        for j in range(3):
-            acc = 0.0
-            for k in range(ko - 1, -1, -1):
-                acc = acc * d + offset_poly[j, k]
-            v[j] = m[i, j] - acc
-        q = 1.0 + s * d
-        for c in range(3):
-            f = 0.0
-            for k in range(3):
-                f = fma(v[k], A[c, k], f)
-            out[i, c] = f / q
-    return out
 
 
 # ============================================================================ helpers
