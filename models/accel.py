@@ -551,55 +551,124 @@ def quasi_static_mask(time_s, accel, gyro=None, *, gravity: float | None = None,
     with a gyro, |ω| below ``max_gyro_rad_s``.  Returns {"mask", "n_kept",
     "criteria"}.
     """
-    a = np.asarray(accel, float)
-    t = np.asarray(time_s, float)
+    a = np.ascontiguousarray(accel, float)
+    t = np.ascontiguousarray(time_s, float)
     n = len(a)
-    nrm = row_norm(a)                 # np.linalg.norm(a, axis=1), the same sums
-    ok = np.isfinite(nrm) & (nrm > 0)
-    g = _median(np.compress(ok, nrm)) if gravity is None and ok.any() else \
+    nrm, ok_norms, cos, dt = _neighbour_cosines(a, t)
+    g = _median(ok_norms) if gravity is None and len(ok_norms) else \
         float(gravity or GRAVITY)           # (models.median: np.median's value, faster)
-    keep = ok & (np.abs(nrm - g) <= norm_tol_frac * g)
-    # unit vectors and the neighbours' cosines column by column (numpy's loops over rows
-    # of 3 are slow): the same divisions, products and sums in the same order
-    den = np.where(ok, nrm, 1.0)
-    u = [np.where(ok, a[:, j] / den, np.nan) for j in range(3)]
-    turn = np.full(n, np.inf)
-    if n > 1:
-        dt = np.maximum(np.diff(t), 1e-9)
-        cos = u[0][1:] * u[0][:-1]
-        cos += u[1][1:] * u[1][:-1]
-        cos += u[2][1:] * u[2][:-1]
-        ang = np.arccos(np.clip(cos, -1, 1)) / dt
-        ang = np.where(np.isfinite(ang), ang, np.inf)
-        turn[:-1] = ang
-        turn[1:] = np.minimum(turn[1:], ang) if n > 2 else ang
-        turn[1:-1] = np.maximum(ang[:-1], ang[1:])
-    keep &= turn <= max_turn_rad_s
+    ang = np.arccos(np.clip(cos, -1, 1)) / dt    # numpy's arccos (its SIMD one, not libm's)
+    w = np.zeros((0, 3)) if gyro is None else np.ascontiguousarray(gyro, float)
+    keep = _quasi_static_keep(nrm, ang, g, norm_tol_frac * g, max_turn_rad_s, w,
+                              max_gyro_rad_s)
     crit = {"gravity": g, "norm_tol_frac": norm_tol_frac, "max_turn_rad_s": max_turn_rad_s}
     if gyro is not None:
-        w = row_norm(np.asarray(gyro, float))
-        keep &= np.isfinite(w) & (w <= max_gyro_rad_s)
         crit["max_gyro_rad_s"] = max_gyro_rad_s
-    return {"mask": keep, "n_kept": int(keep.sum()), "n_samples": int(n), "criteria": crit}
+    return {"mask": keep, "n_kept": int(np.count_nonzero(keep)), "n_samples": int(n),
+            "criteria": crit}
 
 
-def gravity_spread_deg(accel) -> float:
-    """Largest angle (°) of the accelerometer directions from their mean direction."""
-    a = np.asarray(accel, float)
-    ok = finite_rows(a)
-    if not ok.all():
-        a = np.compress(ok, a, axis=0)
-    if not len(a):
-        return 0.0
-    # unit vectors column by column (the same divisions; numpy's broadcast over rows of 3
-    # is slow), into an (n, 3) array as before for the mean and the product below
-    den = np.maximum(row_norm(a), 1e-300)     # row_norm: np.linalg.norm's sums
-    u = np.empty((len(a), 3))
-    for j in range(3):
-        np.divide(a[:, j], den, out=u[:, j])
-    mean = u.mean(axis=0)
-    mean = mean / max(float(np.linalg.norm(mean)), 1e-12)
-    return float(np.degrees(np.arccos(np.clip(u @ mean, -1, 1))).max())
+@jit
+def _neighbour_cosines(a, t):
+    """|a| of every row (the norm's sum (x² + y²) + z²), the norms that are finite and > 0,
+    the cosine between neighbouring rows' directions ((x + y) + z of the products; NaN
+    next to a row without a direction) and the time steps (at least 1e-9 s; NaN stays)."""
+    n = len(a)
+    nrm, ok_norms = np.empty(n), np.empty(n)
+    cos, dt = np.empty(max(n - 1, 0)), np.empty(max(n - 1, 0))
+    k = 0
+    p0 = p1 = p2 = 0.0
+    for i in range(n):
+        x, y, z = a[i, 0], a[i, 1], a[i, 2]
+        v = np.sqrt((x * x + y * y) + z * z)
+        nrm[i] = v
+        if np.isfinite(v) and v > 0:
+            ok_norms[k] = v
+            k += 1
+            u0, u1, u2 = x / v, y / v, z / v
+        else:
+            u0 = u1 = u2 = np.nan
+        if i:
+            cos[i - 1] = (u0 * p0 + u1 * p1) + u2 * p2
+            d = t[i] - t[i - 1]
+            dt[i - 1] = d if (d > 1e-9 or np.isnan(d)) else 1e-9
+        p0, p1, p2 = u0, u1, u2
+    return nrm, ok_norms[:k], cos, dt
+
+
+@jit
+def _quasi_static_keep(nrm, ang, g, tol, max_turn, gyro, max_gyro):
+    """The quasi-static rows: |a| finite, > 0 and within ``tol`` of g; the faster of the
+    turn rates ``ang`` to and from the neighbours (non-finite: inf) at most ``max_turn``;
+    |ω| (``gyro`` rows; none: not checked) finite and at most ``max_gyro``."""
+    n = len(nrm)
+    keep = np.empty(n, np.bool_)
+    for i in range(n):
+        v = nrm[i]
+        ok = np.isfinite(v) and v > 0 and abs(v - g) <= tol
+        turn = np.inf
+        if n > 1:
+            before = ang[i - 1] if i else -np.inf
+            after = ang[i] if i < n - 1 else -np.inf
+            if i and not np.isfinite(before):
+                before = np.inf
+            if i < n - 1 and not np.isfinite(after):
+                after = np.inf
+            turn = max(before, after)
+        ok = ok and turn <= max_turn
+        if len(gyro):
+            x, y, z = gyro[i, 0], gyro[i, 1], gyro[i, 2]
+            w = np.sqrt((x * x + y * y) + z * z)
+            ok = ok and np.isfinite(w) and w <= max_gyro
+        keep[i] = ok
+    return keep
+
+
+def gravity_spread_deg(accel, mask=None) -> float:
+    """Largest angle (°) of the accelerometer directions from their mean direction, over
+    the rows with every value finite (``mask``: of those, only its rows); 0 without any.
+    Used for the hand-turned check, the attitude spread of shots and the orientation
+    check before a magnetometer fit."""
+    a = np.ascontiguousarray(accel, float)
+    sel = np.zeros(0, bool) if mask is None else np.ascontiguousarray(mask, bool)
+    cmin = _smallest_cosine_to_mean(a, sel)
+    return 0.0 if np.isnan(cmin) else float(np.degrees(np.arccos(np.clip(cmin, -1, 1))))
+
+
+@jit
+def _smallest_cosine_to_mean(a, mask):
+    """The smallest cosine between a row's direction and the rows' mean direction (the
+    largest angle: arccos decreases), over the finite rows (and ``mask``, unless empty);
+    NaN without rows.  numpy's order: the directions a / max(|a|, 1e-300) summed row
+    after row, the mean over its norm (a dot product's fused multiply-adds) at least
+    1e-12, the cosines as the matrix-vector product sums them (y, then x, then z)."""
+    use_mask = len(mask) > 0
+    u = np.empty((3, len(a)))         # the directions of the rows used, column by column
+    s0 = s1 = s2 = 0.0
+    count = 0
+    for i in range(len(a)):
+        if use_mask and not mask[i]:
+            continue
+        x, y, z = a[i, 0], a[i, 1], a[i, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
+        u[0, count], u[1, count], u[2, count] = x / den, y / den, z / den
+        s0 += u[0, count]
+        s1 += u[1, count]
+        s2 += u[2, count]
+        count += 1
+    if count == 0:
+        return np.nan
+    m0, m1, m2 = s0 / count, s1 / count, s2 / count
+    nm = max(np.sqrt(fma(m2, m2, fma(m1, m1, m0 * m0))), 1e-12)
+    m0, m1, m2 = m0 / nm, m1 / nm, m2 / nm
+    cmin = np.inf
+    for i in range(count):
+        c = fma(u[2, i], m2, fma(u[0, i], m0, u[1, i] * m1))
+        if c < cmin:
+            cmin = c
+    return cmin
 
 
 def fit_accel_points(accel, *, t_ref_c: float = 25.0, gravity: float = GRAVITY,

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import (ROW_BLOCK, FitError, qc_passed, qc_result, row_blocks, row_norm, time_memo,
+from . import (ROW_BLOCK, FitError, qc_passed, qc_result, row_blocks, time_memo,
                unique_labels)
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
@@ -258,7 +258,7 @@ def _holds_and_quasi_static(time_s, gyro, accel, sensor: dict, p: dict,
         and not sensor.get("shots")
     qs = quasi_static_mask(time_s, accel, gyro) if few_holds else None
     if qs is not None and (qs["n_kept"] < MIN_ACCEL_STATIC
-                           or gravity_spread_deg(np.compress(qs["mask"], accel, axis=0))
+                           or gravity_spread_deg(accel, qs["mask"])
                            < HAND_MIN_SPREAD_DEG):
         qs = None                     # not turned about: a still unit, or too short
     return static, qs
@@ -396,32 +396,7 @@ def orientation_problem(accel_body: np.ndarray | None, mask: np.ndarray,
     """
     if accel_body is None or min_deg <= 0:
         return None
-    sel = mask if np.count_nonzero(mask) >= 10 else None
-    blocks = row_blocks(len(accel_body))
-
-    def unit_vectors(a, b):
-        if sel is None:
-            return accel_body[a:b] / row_norm(accel_body[a:b])[:, None]
-        u = np.compress(sel[a:b], accel_body[a:b], axis=0)
-        nrm = row_norm(u)
-        for j in range(u.shape[1]):            # in place (the copy is ours), column by
-            u[:, j] /= nrm                     # column: the same divisions, faster
-        return u
-
-    # u.mean(axis=0) block by block: numpy sums the rows in order, so the running sum
-    # continued over each block (its first row) gives the same value
-    total, count = None, 0
-    for a, b in blocks:
-        u = unit_vectors(a, b)
-        if len(u):
-            total = np.add.reduce(u if total is None else np.vstack([total[None], u]), axis=0)
-            count += len(u)
-    mean = total / count
-    mean /= np.linalg.norm(mean)
-    # the largest angle is the arccos of the smallest cosine (arccos decreases): one arccos
-    again = (unit_vectors(a, b) for a, b in blocks) if len(blocks) > 1 else [u]
-    cmin = min(float(np.min(v @ mean)) for v in again if len(v))
-    spread = float(np.degrees(np.arccos(np.clip(cmin, -1, 1))))
+    spread = gravity_spread_deg(accel_body, mask if np.count_nonzero(mask) >= 10 else None)
     if spread < min_deg:
         return (f"not calibrated: the unit held one orientation (gravity direction within "
                 f"{spread:.1f}° of its mean, fit.min_orientation_deg = {min_deg:g}); rotate it "

@@ -360,3 +360,73 @@ def test_accel_lm_system_and_cost_equal_numpy(m):
     for got, want in ((J, J0), (d, d0), (H, H0), (g, g0)):
         assert np.array_equal(got, want)
     assert J.flags.c_contiguous
+
+
+def _ref_quasi_static_mask(time_s, accel, gyro, norm_tol_frac=0.03, max_turn_rad_s=3.0,
+                           max_gyro_rad_s=3.0):
+    """accel.quasi_static_mask's mask as numpy code (before the kernels)."""
+    from thermocal.models import median, row_norm
+
+    a, t, n = accel, time_s, len(accel)
+    nrm = row_norm(a)
+    ok = np.isfinite(nrm) & (nrm > 0)
+    g = median(np.compress(ok, nrm))
+    keep = ok & (np.abs(nrm - g) <= norm_tol_frac * g)
+    den = np.where(ok, nrm, 1.0)
+    u = [np.where(ok, a[:, j] / den, np.nan) for j in range(3)]
+    turn = np.full(n, np.inf)
+    if n > 1:
+        dt = np.maximum(np.diff(t), 1e-9)
+        cos = u[0][1:] * u[0][:-1]
+        cos += u[1][1:] * u[1][:-1]
+        cos += u[2][1:] * u[2][:-1]
+        ang = np.arccos(np.clip(cos, -1, 1)) / dt
+        ang = np.where(np.isfinite(ang), ang, np.inf)
+        turn[:-1] = ang
+        turn[1:] = np.minimum(turn[1:], ang) if n > 2 else ang
+        turn[1:-1] = np.maximum(ang[:-1], ang[1:])
+    keep &= turn <= max_turn_rad_s
+    if gyro is not None:
+        w = row_norm(gyro)
+        keep &= np.isfinite(w) & (w <= max_gyro_rad_s)
+    return keep, g
+
+
+def _ref_gravity_spread_deg(a):
+    from thermocal.models import finite_rows, row_norm
+
+    a = np.compress(finite_rows(a), a, axis=0)
+    if not len(a):
+        return 0.0
+    den = np.maximum(row_norm(a), 1e-300)
+    u = np.empty((len(a), 3))
+    for j in range(3):
+        np.divide(a[:, j], den, out=u[:, j])
+    mean = u.mean(axis=0)
+    mean = mean / max(float(np.linalg.norm(mean)), 1e-12)
+    return float(np.degrees(np.arccos(np.clip(u @ mean, -1, 1))).max())
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 50, 3000])
+@pytest.mark.parametrize("case", ["turning", "nan rows", "zero rows", "no gyro"])
+def test_quasi_static_mask_and_gravity_spread_equal_numpy(n, case):
+    from thermocal.models.accel import gravity_spread_deg, quasi_static_mask
+
+    rng = np.random.default_rng(n)
+    t = np.arange(n) * 0.02
+    ang = np.cumsum(rng.normal(scale=0.05, size=n))
+    a = 9.81 * np.column_stack([np.sin(ang), np.cos(ang) * 0.3, np.cos(ang)])
+    a += rng.normal(scale=0.2, size=(n, 3))
+    gyro = rng.normal(scale=2.0, size=(n, 3))
+    if case == "nan rows" and n > 2:
+        a[rng.integers(0, n, max(1, n // 20)), 1] = np.nan
+    if case == "zero rows" and n > 2:
+        a[rng.integers(0, n, max(1, n // 20))] = 0.0
+    g = None if case == "no gyro" else gyro
+    qs = quasi_static_mask(t, a, g)
+    keep, g_med = _ref_quasi_static_mask(t, a, g)
+    assert np.array_equal(qs["mask"], keep) and qs["criteria"]["gravity"] == g_med
+    assert gravity_spread_deg(a) == _ref_gravity_spread_deg(a)
+    if n >= 3:
+        sel = np.arange(n) % 3 == 0
+        assert gravity_spread_deg(a, sel) == _ref_gravity_spread_deg(a[sel])
