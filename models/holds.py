@@ -31,19 +31,36 @@ def add_hold_sums(sums: np.ndarray, labels: np.ndarray, values: np.ndarray) -> N
     then go into ``sums`` (what ``sums[:, c] += np.bincount(labels, values[:, c])`` did
     per column, in one pass)."""
     lab = np.ascontiguousarray(labels, np.int64)
-    if len(lab) != len(values) or (len(lab) and (lab.min() < 0 or lab.max() >= len(sums))):
+    if len(lab) != len(values) or not _add_hold_sums(sums, lab, np.ascontiguousarray(values,
+                                                                                        float)):
         raise ValueError(f"hold sums: {len(lab)} labels in [0, {len(sums)}) for "
                          f"{len(values)} rows")
-    _add_hold_sums(sums, lab, np.ascontiguousarray(values, float))
 
 
 @jit
 def _add_hold_sums(sums, labels, values):
-    block = np.zeros(sums.shape)
+    """False (nothing added) when a label is out of range.  A run of rows with one label
+    is summed in registers, the running sums stored when the label changes and taken up
+    again when it comes back: the same additions, in the same order, as bincount's."""
+    n_lab = sums.shape[0]
     for i in range(labels.shape[0]):
-        j = labels[i]
-        for c in range(3):
-            block[j, c] += values[i, c]
-    for j in range(sums.shape[0]):
+        if labels[i] < 0 or labels[i] >= n_lab:
+            return False
+    block = np.zeros(sums.shape)
+    j = -1
+    s0 = s1 = s2 = 0.0
+    for i in range(labels.shape[0]):
+        if labels[i] != j:
+            if j >= 0:
+                block[j, 0], block[j, 1], block[j, 2] = s0, s1, s2
+            j = labels[i]
+            s0, s1, s2 = block[j, 0], block[j, 1], block[j, 2]
+        s0 += values[i, 0]
+        s1 += values[i, 1]
+        s2 += values[i, 2]
+    if j >= 0:
+        block[j, 0], block[j, 1], block[j, 2] = s0, s1, s2
+    for j in range(n_lab):
         for c in range(3):
             sums[j, c] += block[j, c]
+    return True
