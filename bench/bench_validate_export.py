@@ -1,0 +1,187 @@
+"""Validate and export per unit: CPU time on one core, old and new code in one process.
+
+The two steps as ``thermocal calibrate``'s one pass runs them on each unit
+(``pipeline/onepass.py``): ``validate_samples`` on the samples ingest read and the
+fit's static holds (``report.units: none``, as ``bench/bench_fleet.py`` runs it), and
+the export of a unit's only run (``run_info`` + the export job: read the
+calibration, compute every file, write them).  The units are the ones
+``bench_fleet.py`` simulates (150,000 samples each, seeds 1000, 1001, …), fitted once
+(ingest + fit of ``calibrate``) before the timings.  CPU time is
+``time.process_time`` (user + system), BLAS on one thread; each step is timed
+``--repeat`` times per unit and version and the minimum kept (the machine is shared).
+
+``--before REV``: the package as it was at git revision REV (``git archive``) is
+loaded beside this one as ``thermocal_before`` (its ``thermocal.`` imports renamed)
+and run on the same units and the same calibrations, the two versions interleaved
+step by step so both see the same load, each writing its own output folder; every
+file the two wrote is then compared byte for byte (``same`` or the differing files).
+
+    .venv/bin/python bench/bench_validate_export.py [--units 3] [--repeat 7]
+        [--before 1f6c6c4] [--keep DIR]
+"""
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import filecmp  # noqa: E402
+import importlib  # noqa: E402
+import io  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tarfile  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+STEPS = ("validate", "export")
+_IMPORT = re.compile(r"\bthermocal(?=\.(?:models|pipeline|acquisition|reports)\b)")
+
+
+def package_at(rev: str, tmp: Path) -> str:
+    """The package at git revision ``rev`` importable as ``thermocal_before``."""
+    data = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True,
+                          capture_output=True).stdout
+    dest = tmp / "before" / "thermocal_before"
+    dest.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(dest, filter="data")
+    for py in dest.rglob("*.py"):
+        text = py.read_text(encoding="utf-8")
+        new = _IMPORT.sub("thermocal_before", text)
+        if new != text:
+            py.write_text(new, encoding="utf-8")
+    sys.path.insert(0, str(dest.parent))
+    return "thermocal_before"
+
+
+def simulate(raw: Path, n: int) -> None:
+    from thermocal.acquisition.samples import write_samples
+    from thermocal.acquisition.sim.simulator import simulate_unit
+
+    for k in range(n):
+        uid = f"B{k + 1:04d}"
+        if not (raw / uid / "sweep.parquet").exists():
+            df, _ = simulate_unit({"unit_id": uid}, seed=1000 + k)
+            write_samples(df, raw / uid / "sweep.parquet")
+
+
+def fitted(raw: Path, out: Path, params: dict) -> None:
+    """ingest + fit of every unit under ``raw`` into ``out`` (this version's code)."""
+    from thermocal.pipeline.onepass import calibrate_project
+    from thermocal.pipeline.stages import Layout
+
+    lay = Layout(raw, raw.parent / "validation", out)
+    with contextlib.redirect_stdout(io.StringIO()):
+        res = calibrate_project(lay, params, {"workers": 1, "scheduler": None},
+                                stages=("ingest", "fit"))
+    if res["fit"]["failed"] or res["ingest"]["failed"]:
+        raise SystemExit(f"fit failed: {res['fit']['failed'] or res['ingest']['failed']}")
+
+
+def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
+    """{unit: {step: callable}} of package ``pkg`` writing under ``out``."""
+    S = importlib.import_module(f"{pkg}.pipeline.stages")
+    V = importlib.import_module(f"{pkg}.pipeline.validation")
+    C = importlib.import_module(f"{pkg}.pipeline.config")
+    E = importlib.import_module(f"{pkg}.pipeline.engine")
+    shutil.copytree(fit_out, out)
+    lay = E.Layout(raw, raw.parent / "validation", out)
+    units = {}
+    for u in sorted(p.name for p in raw.iterdir()):
+        df = S.read_recordings([S._samples_of(lay.samples / f"{u}.json")], drop_nan=False)
+        if "recording" in df.columns:
+            del df["recording"]
+        static = V.static_mask(df, params)
+        sha = C.file_sha256(lay.cal / f"{u}.json")
+        w = S.validate_work(lay, params, u, sha, "none", False, C.file_sha256)
+        job = {**w.job, "unit": u, "key": w.key}
+
+        def validate(job=job, df=df, static=static):
+            S.validate_samples(job, df, static)
+
+        def export(u=u, sha=sha):
+            info = S.run_info(lay, u)
+            w = S.export_work(lay, params, u, info, [info], sha)
+            S._export_job({**w.job, "unit": u, "key": w.key})
+        units[u] = {"validate": validate, "export": export}
+    return units
+
+
+def differing(a: Path, b: Path) -> list[str]:
+    """Files under ``a`` and ``b`` (each version's outputs) that differ or exist in one."""
+    names = {p.relative_to(a) for p in a.rglob("*") if p.is_file()} | \
+        {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
+    return sorted(str(n) for n in names if not ((a / n).is_file() and (b / n).is_file()
+                                                and filecmp.cmp(a / n, b / n, shallow=False)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--units", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=7, help="calls per unit, step and version")
+    ap.add_argument("--before", metavar="REV", help="also run the package at git revision REV")
+    ap.add_argument("--keep", help="keep the simulated units here (reused when present)")
+    args = ap.parse_args(argv)
+
+    from thermocal.pipeline.config import load_params
+    from thermocal.pipeline.process import keep_freed_memory
+    keep_freed_memory()
+    params = load_params(None)
+    params["report"] = {"fleet": False, "units": "none"}     # as bench_fleet.py
+    work = Path(args.keep or tempfile.mkdtemp(prefix="thermocal-bench-valexp-"))
+    tmp = Path(tempfile.mkdtemp(prefix="thermocal-bench-valexp-out-"))
+    try:
+        raw = work / "raw"
+        simulate(raw, args.units)
+        for extra in sorted(raw.iterdir())[args.units:]:
+            raise SystemExit(f"{work}: holds more units than --units ({extra.name})")
+        fitted(raw, tmp / "fitted", params)
+        versions = {"after": steps("thermocal", raw, tmp / "fitted", tmp / "after", params)}
+        if args.before:
+            pkg = package_at(args.before, tmp)
+            versions = {"before": steps(pkg, raw, tmp / "fitted", tmp / "before_out", params),
+                        **versions}
+        best: dict = {}
+        for rep in range(args.repeat + 1):          # the first round warms up (compiles)
+            for u in versions["after"]:
+                for s in STEPS:
+                    for v, units in versions.items():
+                        c0 = time.process_time()
+                        units[u][s]()
+                        t = time.process_time() - c0
+                        if rep:
+                            best[v, s, u] = min(best.get((v, s, u), t), t)
+        print(f"{args.units} units of 150,000 samples; CPU ms per unit (minimum of "
+              f"{args.repeat}); load average {os.getloadavg()[0]:.1f}")
+        print(f"{'step':<9}" + "".join(f"{v:>10}" for v in versions)
+              + ("  per unit" if len(versions) == 1 else "  ratio  per unit (before / after)"))
+        for s in STEPS:
+            mean = {v: 1e3 * sum(best[v, s, u] for u in versions["after"]) / args.units
+                    for v in versions}
+            per = " ".join(" / ".join(f"{1e3 * best[v, s, u]:.1f}" for v in versions)
+                           for u in versions["after"])
+            ratio = f"  {mean['before'] / mean['after']:5.2f}" if args.before else ""
+            print(f"{s:<9}" + "".join(f"{mean[v]:>10.1f}" for v in versions) + ratio
+                  + f"  {per}")
+        if args.before:
+            diff = differing(tmp / "before_out", tmp / "after")
+            print("outputs (validation JSON, plots, metrics, tables, firmware files): "
+                  + ("the same bytes" if not diff else f"{len(diff)} files differ: "
+                     + ", ".join(diff[:10])))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
