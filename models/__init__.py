@@ -140,59 +140,6 @@ def median_dt(time_s) -> float:
                     lambda t: float(np.median(np.diff(np.asarray(t, float)))))
 
 
-def gradient(f, t) -> np.ndarray:
-    """``np.gradient(f, t)`` of a 1-D float series over 1-D float times (the same values:
-    numpy's formulas, first-order edges).  The spacing coefficients depend on ``t`` only:
-    inside :func:`time_memo` they are computed once per time array of up to
-    ``GRADIENT_MEMO_MAX`` samples; longer series are done block by block (three arrays of
-    their length are not worth keeping in memory for the time they save)."""
-    f = np.asarray(f)
-    t = np.asarray(t)
-    if (f.ndim != 1 or t.shape != f.shape or len(f) < 3 or f.dtype != np.float64
-            or t.dtype != np.float64):
-        return np.gradient(f, t)
-    out = np.empty_like(f)
-    if len(t) <= GRADIENT_MEMO_MAX:
-        coef = memoised("gradient", t, _gradient_coefficients)
-        if len(coef) == 1:              # constant spacing: numpy's scalar case
-            dx0 = dxn = coef[0]
-            out[1:-1] = (f[2:] - f[:-2]) / (2. * dx0)
-        else:
-            a, b, c, dx0, dxn = coef
-            out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
-    else:
-        n = len(t)
-        dx = np.diff(t)
-        uniform = bool((dx == dx[0]).all())
-        dx0, dxn = (dx[0], dx[0]) if uniform else (dx[0], dx[-1])
-        for i in range(1, n - 1, GRADIENT_MEMO_MAX):   # interior points i … j − 1
-            j = min(n - 1, i + GRADIENT_MEMO_MAX)
-            if uniform:
-                out[i:j] = (f[i + 1:j + 1] - f[i - 1:j - 1]) / (2. * dx0)
-            else:
-                a, b, c, _, _ = _gradient_coefficients(t[i - 1:j + 1], uniform=False)
-                out[i:j] = a * f[i - 1:j - 1] + b * f[i:j] + c * f[i + 1:j + 1]
-        del dx
-    out[0] = (f[1] - f[0]) / dx0
-    out[-1] = (f[-1] - f[-2]) / dxn
-    return out
-
-
-GRADIENT_MEMO_MAX = 1 << 19
-
-
-def _gradient_coefficients(t: np.ndarray, uniform: bool | None = None) -> tuple:
-    """numpy's spacing coefficients of ``t`` (or its constant spacing when uniform)."""
-    dx = np.diff(t)
-    if uniform is None:
-        uniform = bool((dx == dx[0]).all())
-    if uniform:
-        return (dx[0],)
-    dx1, dx2 = dx[0:-1], dx[1:]
-    return (-(dx2) / (dx1 * (dx1 + dx2)), (dx2 - dx1) / (dx1 * dx2),
-            dx1 / (dx2 * (dx1 + dx2)), dx[0], dx[-1])
-
-
 _MEMO = threading.local()
 
 

@@ -28,9 +28,8 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 
-from . import (FitError, gradient, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
+from . import (FitError, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
                quantile as _quantile, time_memo, ROW_BLOCK)
 from .compiled import jit
 from .constants import AXES, MG_PER_MS2, RAD2DEG
@@ -48,9 +47,10 @@ DISPLAY = {"rad/s": (RAD2DEG, "deg/s"), "m/s^2": (MG_PER_MS2, "mg"),
 # selection is 2-4x faster than a compiled quickselect); the kernels lay the values
 # out so that one partition call covers many of them.
 @jit
-def _count_labels(key, max_span):
+def _count_labels(key, max_span, inverse):
     """np.unique(key, return_inverse=True, return_counts=True) of int64 keys by counting,
-    when max − min < ``max_span`` (else ``ok`` False and empty arrays)."""
+    when max − min < ``max_span`` (else ``ok`` False and empty arrays); the inverse left
+    empty unless ``inverse``."""
     n = len(key)
     if n == 0:
         return False, key[:0].copy(), key[:0].copy(), key[:0].copy()
@@ -77,9 +77,10 @@ def _count_labels(key, max_span):
         if full[i]:
             uk[label[i]] = i + lo
             cnt[label[i]] = full[i]
-    inv = np.empty(n, np.int64)
-    for i in range(n):
-        inv[i] = label[key[i] - lo]
+    inv = np.empty(n if inverse else 0, np.int64)
+    if inverse:
+        for i in range(n):
+            inv[i] = label[key[i] - lo]
     return True, uk, inv, cnt
 
 
@@ -171,27 +172,35 @@ def _chunk_blocks(V, starts, L):
 
 
 @jit
-def _smoothed_slope(t, T, w):
-    """dT/dt of one contiguous recording and |dT/dt|: T smoothed by scipy's
-    uniform_filter1d(T, w, mode="nearest") (its running sum: the same additions), the
-    derivative by np.gradient's formulas (numpy's, first-order edges)."""
+def _running_mean(T, w):
+    """scipy's uniform_filter1d(T, w, mode="nearest"): its running sum over the line with
+    ``w // 2`` copies of the first value before it and the rest of the window's copies of
+    the last after it (the same additions and divisions, in its order)."""
     n = len(T)
     s1 = w // 2
-    ext = np.empty(n + w - 1)                  # the line with its "nearest" padding
+    ext = np.empty(n + w - 1)
     for i in range(s1):
         ext[i] = T[0]
     for i in range(n):
         ext[s1 + i] = T[i]
     for i in range(s1 + n, n + w - 1):
         ext[i] = T[n - 1]
-    Ts = np.empty(n)
+    out = np.empty(n)
     tmp = 0.0
     for i in range(w):
         tmp += ext[i]
-    Ts[0] = tmp / w
+    out[0] = tmp / w
     for i in range(1, n):
         tmp += ext[i + w - 1] - ext[i - 1]
-        Ts[i] = tmp / w
+        out[i] = tmp / w
+    return out
+
+
+@jit
+def _slope(t, f):
+    """np.gradient(f, t) of 1-D float series (n ≥ 2): numpy's formulas (its constant-spacing
+    case when every step equals the first), first-order edges."""
+    n = len(f)
     d = np.empty(n)
     dx0 = t[1] - t[0]
     dxn = t[n - 1] - t[n - 2]
@@ -203,7 +212,7 @@ def _smoothed_slope(t, T, w):
     if uniform:
         dxn = dx0
         for i in range(1, n - 1):
-            d[i] = (Ts[i + 1] - Ts[i - 1]) / (2. * dx0)
+            d[i] = (f[i + 1] - f[i - 1]) / (2. * dx0)
     else:
         for i in range(1, n - 1):
             dx1 = t[i] - t[i - 1]
@@ -211,13 +220,25 @@ def _smoothed_slope(t, T, w):
             a = -(dx2) / (dx1 * (dx1 + dx2))
             b = (dx2 - dx1) / (dx1 * dx2)
             c = dx1 / (dx2 * (dx1 + dx2))
-            d[i] = a * Ts[i - 1] + b * Ts[i] + c * Ts[i + 1]
-    d[0] = (Ts[1] - Ts[0]) / dx0
-    d[n - 1] = (Ts[n - 1] - Ts[n - 2]) / dxn
-    ad = np.empty(n)
-    for i in range(n):
-        ad[i] = np.abs(d[i])
-    return d, ad
+            d[i] = a * f[i - 1] + b * f[i] + c * f[i + 1]
+    d[0] = (f[1] - f[0]) / dx0
+    d[n - 1] = (f[n - 1] - f[n - 2]) / dxn
+    return d
+
+
+@jit
+def _first_order_lag(T, a):
+    """scipy's lfilter([1 − a], [1, −a], T, zi=[a T[0]]) (direct form II transposed: the
+    same products and sums)."""
+    b0, a1 = 1 - a, -a
+    y = np.empty(len(T))
+    z = a * T[0]
+    for i in range(len(T)):
+        x = T[i]
+        yi = z + b0 * x
+        z = x * 0.0 - yi * a1
+        y[i] = yi
+    return y
 
 
 @jit
@@ -229,6 +250,75 @@ def _sign_codes(d, thr):
             out[i] = 1.0
         elif d[i] < -thr:
             out[i] = 2.0
+    return out
+
+
+@jit
+def _time_cuts(t, max_step):
+    """Where a new recording starts: i + 1 for each step t[i + 1] − t[i] that is not
+    positive or exceeds ``max_step``; and the number of steps that are not positive."""
+    cut = np.empty(len(t), np.int64)
+    nc = 0
+    n_back = 0
+    for i in range(len(t) - 1):
+        d = t[i + 1] - t[i]
+        back = d <= 0
+        n_back += back
+        if back or d > max_step:
+            cut[nc] = i + 1
+            nc += 1
+    return cut[:nc].copy(), n_back
+
+
+@jit
+def _midpoint_interpolation(t, T):
+    """np.interp(t, tm, vm) with tm, vm the midpoints (0.5 (a + b)) of the times and the
+    readings either side of every change of T (T itself when it never changes): numpy's
+    slopes, its rule at a midpoint hit exactly, its NaN retry; the ends held.  t rising
+    (one recording)."""
+    n = len(T)
+    tm = np.empty(max(n - 1, 0))
+    vm = np.empty(max(n - 1, 0))
+    m = 0
+    for i in range(n - 1):
+        if T[i + 1] - T[i] != 0:
+            tm[m] = 0.5 * (t[i] + t[i + 1])
+            vm[m] = 0.5 * (T[i] + T[i + 1])
+            m += 1
+    out = np.empty(n)
+    if m == 0:
+        for i in range(n):
+            out[i] = T[i]
+        return out
+    slopes = np.empty(max(m - 1, 0))
+    for p in range(m - 1):
+        slopes[p] = (vm[p + 1] - vm[p]) / (tm[p + 1] - tm[p])
+    j = 0
+    for i in range(n):
+        x = t[i]
+        if np.isnan(x):
+            out[i] = vm[0] if m == 1 else x      # (numpy's one-point case compares only)
+            continue
+        if x < tm[0]:
+            out[i] = vm[0]
+            continue
+        if x >= tm[m - 1]:
+            out[i] = vm[m - 1]             # at the last midpoint, or beyond it
+            continue
+        if x < tm[j]:
+            j = 0
+        while tm[j + 1] <= x:              # tm[j] <= x < tm[j + 1]
+            j += 1
+        if tm[j] == x:
+            out[i] = vm[j]
+            continue
+        sl = slopes[j]
+        y = sl * (x - tm[j]) + vm[j]
+        if np.isnan(y):
+            y = sl * (x - tm[j + 1]) + vm[j + 1]
+            if np.isnan(y) and vm[j] == vm[j + 1]:
+                y = vm[j]
+        out[i] = y
     return out
 
 
@@ -300,24 +390,21 @@ def _grid_levels(T, use, min_quantum_c):
     empty = np.zeros(0, np.int64)
     if n < 10 or q == np.inf or q < min_quantum_c:
         return n, 0.0, False, empty
-    lo, hi = np.inf, -np.inf
+    levels = np.empty(n, np.int64)
+    j = 0
+    big = False
     for i in range(len(T)):
         if use[i] and np.isfinite(T[i]):
             r = T[i] / q
             k = np.rint(r)
             if np.abs(r - k) > 0.01:
                 return n, q, False, empty
-            lo = min(lo, k)
-            hi = max(hi, k)
-    if max(abs(lo), abs(hi)) >= 2.0 ** 52:
-        return n, q, True, empty
-    levels = np.empty(n, np.int64)
-    j = 0
-    for i in range(len(T)):
-        if use[i] and np.isfinite(T[i]):
-            levels[j] = np.int64(np.rint(T[i] / q))
-            j += 1
-    return n, q, True, levels
+            if np.abs(k) >= 2.0 ** 52:
+                big = True
+            elif not big:
+                levels[j] = np.int64(k)
+                j += 1
+    return n, q, True, empty if big else levels
 
 
 # ----------------------------------------------------------------------------- model
@@ -431,13 +518,13 @@ def _pieces(t: np.ndarray, gap_factor: float = 5.0) -> list[tuple[int, int]]:
 def _find_pieces(t: np.ndarray, gap_factor: float = 5.0) -> tuple[tuple[int, int], ...]:
     if len(t) < 3:
         return ((0, len(t)),)
-    d = np.diff(t)
-    pos = d > 0
-    if pos.all():         # np.median(d): the memoised median_dt of this array (the same value)
-        dt = median_dt(t)
-    else:
+    t = np.ascontiguousarray(t, float)
+    cut, n_back = _time_cuts(t, gap_factor * median_dt(t))
+    if n_back:            # steps back: the median step of the forward ones
+        d = np.diff(t)
+        pos = d > 0
         dt = float(np.median(d[pos])) if pos.any() else 1.0
-    cut = np.flatnonzero((d <= 0) | (d > gap_factor * dt)) + 1
+        cut, _ = _time_cuts(t, gap_factor * dt)
     edges = [0] + cut.tolist() + [len(t)]
     return tuple(zip(edges[:-1], edges[1:]))
 
@@ -472,7 +559,7 @@ def detect_quantum(temp_c, min_quantum_c: float = 0.05, mask=None) -> float:
     if not on_grid:
         return 0.0
     if len(levels) == n:
-        n_levels = len(_unique_counts(levels)[0])
+        n_levels = len(_unique_counts(levels, inverse=False)[0])
     else:                                     # levels beyond 2⁵²: np.unique of the floats
         n_levels = np.unique(np.rint(T[use & np.isfinite(T)] / q)).size
     if n_levels > n / 5:
@@ -480,12 +567,13 @@ def detect_quantum(temp_c, min_quantum_c: float = 0.05, mask=None) -> float:
     return round(q, 6)
 
 
-def _unique_counts(key) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _unique_counts(key, inverse: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``np.unique(key, return_inverse=True, return_counts=True)`` of int64 keys (the same
     sorted keys, labels and counts), by counting (:func:`_count_labels`) when they span
-    fewer than 4 n + 1024 values (temperature bins, levels)."""
+    fewer than 4 n + 1024 values (temperature bins, levels).  ``inverse=False``: the
+    labels are not needed (returned empty when counted)."""
     key = np.ascontiguousarray(key, np.int64).reshape(-1)
-    ok, uk, inv, cnt = _count_labels(key, 4 * len(key) + 1024)
+    ok, uk, inv, cnt = _count_labels(key, 4 * len(key) + 1024, inverse)
     if ok:
         return uk, inv, cnt
     return np.unique(key, return_inverse=True, return_counts=True)
@@ -501,17 +589,12 @@ def dequantise(time_s, temp_c, quantum_c: float) -> np.ndarray:
     removes the staircase.  Each contiguous recording (split at time gaps) is
     handled separately, as in :func:`lag_filter`.
     """
-    t = np.asarray(time_s, float)
-    T = np.asarray(temp_c, float)
+    t = np.ascontiguousarray(time_s, float)
+    T = np.ascontiguousarray(temp_c, float)
     if not quantum_c:
         return T.copy()
-    ch = np.flatnonzero(np.diff(T) != 0)
-    if ch.size == 0:
-        return T.copy()
-    tm = 0.5 * (t[ch] + t[ch + 1])
-    vm = 0.5 * (T[ch] + T[ch + 1])
     # dithering: several changes around one crossing -> average them in time
-    return np.interp(t, tm, vm)
+    return _midpoint_interpolation(t, T)
 
 
 @_piecewise
@@ -528,16 +611,14 @@ def lag_filter(time_s, temp_c, tau_s: float, smooth_s: float | None = None) -> n
     if not tau_s or len(T) < 3:
         return T.copy()
     dt = median_dt(t)
+    T = np.ascontiguousarray(T)
     if tau_s > 0:
-        a = np.exp(-dt / tau_s)
-        from scipy.signal import lfilter     # here: scipy.signal costs ~0.5 s to import
-        y, _ = lfilter([1 - a], [1, -a], T, zi=[a * T[0]])
-        return y
+        return _first_order_lag(T, float(np.exp(-dt / tau_s)))
     tau = -float(tau_s)
     sm = max(tau, 5.0) if smooth_s is None else float(smooth_s)
     w = max(3, int(round(sm / dt)) | 1)
-    Ts = uniform_filter1d(T, w, mode="nearest")
-    dT = gradient(Ts, t)
+    Ts = _running_mean(T, w)
+    dT = _slope(np.ascontiguousarray(t), Ts)
     # the moving average's edge effects: hold the derivative at the edges
     h = w // 2
     if len(T) > 2 * h + 2:
@@ -903,13 +984,15 @@ def _dequantised(t, T, quantum_c):
     """Step 2: temperature readings on a coarse grid → a smooth temperature (and the
     preparation record ``{"quantum_c", "lag_tau_s"}``)."""
     temperature = {"quantum_c": 0.0, "lag_tau_s": 0.0}
-    Tm = T.copy()
+    q = 0.0
     if t is not None:
         q = detect_quantum(T) if quantum_c is None else float(quantum_c)   # (finite ones)
-        if q:
-            Tm = dequantise(t, np.where(np.isfinite(T), T, np.nanmedian(T)), q)
-            temperature["quantum_c"] = q
-    return Tm, temperature
+    if not q:
+        return T.copy(), temperature
+    finite = np.isfinite(T)
+    temperature["quantum_c"] = q
+    return dequantise(t, T if finite.all() else np.where(finite, T, np.nanmedian(T)), q), \
+        temperature
 
 
 def _usable_orders(span, orders, span_per_order_c, Tu, what):
@@ -1071,8 +1154,8 @@ def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
     w = max(3, int(round(smooth_s / dt)) | 1)
     if len(T) < 2:
         return np.zeros(len(T))
-    d, ad = _smoothed_slope(np.ascontiguousarray(t), np.ascontiguousarray(T), w)
-    thr = max(1e-4, 0.05 * _quantile(ad, 0.9, overwrite=True))
+    d = _slope(np.ascontiguousarray(t), _running_mean(np.ascontiguousarray(T), w))
+    thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9, overwrite=True))
     return _sign_codes(d, thr)
 
 

@@ -155,9 +155,9 @@ def _ref_runs(mask):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_run_helpers_equal_the_plain_loops(seed):
-    """runs / run_edges / split_runs / gradient / finite_rows / unique_labels give what the
+    """runs / run_edges / split_runs / finite_rows / unique_labels give what the
     plain numpy code they replaced gives."""
-    from thermocal.models import finite_rows, gradient, unique_labels
+    from thermocal.models import finite_rows, unique_labels
     from thermocal.models.segmentation import run_edges, split_runs
 
     rng = np.random.default_rng(seed)
@@ -170,10 +170,6 @@ def test_run_helpers_equal_the_plain_loops(seed):
     want = [np.linspace(a, b, max(1, int(np.ceil((b - a) / 5))) + 1) for a, b in zip(s, e)]
     assert np.array_equal(lo, np.concatenate([w[:-1] for w in want] or [np.zeros(0)]))
     assert np.array_equal(hi, np.concatenate([w[1:] for w in want] or [np.zeros(0)]))
-    if n >= 3:
-        t = np.cumsum(rng.random(n)) if seed % 2 else np.arange(n) * 0.02
-        f = rng.normal(size=n)
-        assert np.array_equal(gradient(f, t), np.gradient(f, t))
     x = rng.normal(size=(n, 3))
     assert np.array_equal(finite_rows(x), np.all(np.isfinite(x), axis=1))
     x[n // 2, 1] = np.nan

@@ -399,16 +399,20 @@ def test_bin_by_temperature_equals_one_median_per_bin(case):
     np.testing.assert_array_equal(no_mad["v"], want["v"])
 
 
+def _heating_and_cooling(seed, n, uniform):
+    """Times (a constant 0.02 s step, or jittered) and a noisy heating/cooling temperature."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.02 if uniform else np.cumsum(rng.uniform(0.015, 0.025, n))
+    return t, 20 + 10 * np.sin(t / 150) + rng.normal(0, 0.02, n)
+
+
 @pytest.mark.parametrize("uniform", [True, False])
 def test_branch_codes_equal_the_numpy_steps(uniform):
     from scipy.ndimage import uniform_filter1d
 
     from thermocal.models.thermal import _branches
 
-    rng = np.random.default_rng(3)
-    n = 40_000
-    t = np.arange(n) * 0.02 if uniform else np.cumsum(rng.uniform(0.015, 0.025, n))
-    T = 20 + 10 * np.sin(t / 150) + rng.normal(0, 0.02, n)
+    t, T = _heating_and_cooling(3, 40_000, uniform)
     w = max(3, int(round(30.0 / np.median(np.diff(t)))) | 1)
     d = np.gradient(uniform_filter1d(T, w, mode="nearest"), t)
     thr = max(1e-4, 0.05 * np.quantile(np.abs(d), 0.9))
@@ -454,3 +458,45 @@ def test_static_rows_checked_in_one_pass():
     V[:, 1] = 0.25
     with pytest.raises(FitError, match="axis y is stuck at 0.25"):
         _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
+
+
+def _ref_lag_filter(t, T, tau):
+    """lag_filter of one recording as numpy and scipy computed it."""
+    from scipy.ndimage import uniform_filter1d
+    from scipy.signal import lfilter
+
+    dt = float(np.median(np.diff(t)))
+    if tau > 0:
+        a = np.exp(-dt / tau)
+        return lfilter([1 - a], [1, -a], T, zi=[a * T[0]])[0]
+    w = max(3, int(round(max(-tau, 5.0) / dt)) | 1)
+    Ts = uniform_filter1d(T, w, mode="nearest")
+    dT = np.gradient(Ts, t)
+    h = w // 2
+    if len(T) > 2 * h + 2:
+        dT[:h] = dT[h]
+        dT[-h:] = dT[-h - 1]
+    return Ts + -tau * dT
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_lag_filter_and_dequantise_equal_scipy_and_numpy(uniform):
+    from thermocal.models.thermal import _pieces
+
+    n = 30_000
+    t, T = _heating_and_cooling(8, n, uniform)
+    for tau in (-240.0, -30.0, -5.0, 7.5, 60.0, 240.0):
+        assert np.array_equal(lag_filter(t, T, tau), _ref_lag_filter(t, T, tau)), tau
+    Tq = np.round(T)
+    ch = np.flatnonzero(np.diff(Tq) != 0)
+    want = np.interp(t, 0.5 * (t[ch] + t[ch + 1]), 0.5 * (Tq[ch] + Tq[ch + 1]))
+    assert np.array_equal(dequantise(t, Tq, 1.0), want)
+    assert np.array_equal(dequantise(t, np.full(n, 21.0), 1.0), np.full(n, 21.0))
+    one = np.where(np.arange(n) < n // 2, 20.0, 21.0)       # one change: one midpoint
+    assert np.array_equal(dequantise(t, one, 1.0), np.full(n, 20.5))
+    # recordings: cut where time steps back or jumps by more than 5 median steps
+    t2 = np.concatenate([t[:1000], t[1000:2000] + 100.0, t[2000:3000] - 50.0, t[3000:4000]])
+    d = np.diff(t2)
+    cut = np.flatnonzero((d <= 0) | (d > 5 * np.median(d[d > 0]))) + 1
+    edges = [0] + cut.tolist() + [len(t2)]
+    assert _pieces(t2) == list(zip(edges[:-1], edges[1:])) and len(edges) == 5
