@@ -1150,13 +1150,21 @@ def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
 
 @_piecewise
 def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
-    dt = median_dt(t)
-    w = max(3, int(round(smooth_s / dt)) | 1)
     if len(T) < 2:
         return np.zeros(len(T))
-    d = _slope(np.ascontiguousarray(t), _running_mean(np.ascontiguousarray(T), w))
+    d = temperature_rate(t, T, smooth_s)
     thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9, overwrite=True))
     return _sign_codes(d, thr)
+
+
+def temperature_rate(time_s, temp_c, smooth_s: float = 30.0) -> np.ndarray:
+    """dT/dt (°C/s) of one recording (≥ 2 samples): the temperature smoothed by a centred
+    moving mean over ``smooth_s`` (an odd number of samples, at least 3; scipy's
+    uniform_filter1d, mode "nearest"), differentiated by np.gradient's formulas: the
+    same values, in two compiled passes (:func:`_running_mean`, :func:`_slope`)."""
+    t = np.ascontiguousarray(time_s, float)
+    w = max(3, int(round(smooth_s / median_dt(t))) | 1)
+    return _slope(t, _running_mean(np.ascontiguousarray(temp_c, float), w))
 
 
 def _static_chunks(t, m, V, chunk_s: float = 2.0):

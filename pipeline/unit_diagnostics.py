@@ -51,7 +51,7 @@ import numpy as np
 import pandas as pd
 
 from thermocal.acquisition.samples import write_text_atomic
-from thermocal.models import (ROW_BLOCK, FitError, gradient, qc_passed, row_blocks,
+from thermocal.models import (ROW_BLOCK, FitError, qc_passed, row_blocks,
                               unique_labels)
 from thermocal.models.constants import AXES, GRAVITY, MG_PER_MS2, RAD2DEG
 from thermocal.models import heading as mheading
@@ -649,11 +649,7 @@ def acquisition_section(df: pd.DataFrame, t_st: np.ndarray, mask: np.ndarray | N
             sel = slice(None) if len(names) == 1 else recs == name
             tt, TT = t_st[sel], T[sel]
             if len(tt) > 3:
-                dt = float(np.median(np.diff(tt)))
-                w = max(3, int(round(30.0 / dt)) | 1)
-                from scipy.ndimage import uniform_filter1d
-
-                g = gradient(uniform_filter1d(TT, w, mode="nearest"), tt)  # np.gradient's
+                g = mthermal.temperature_rate(tt, TT, 30.0)        # °C/s, 30 s smoothing
                 g *= 60.0
                 if isinstance(sel, slice):
                     rate = g[sub]

@@ -410,7 +410,7 @@ def _heating_and_cooling(seed, n, uniform):
 def test_branch_codes_equal_the_numpy_steps(uniform):
     from scipy.ndimage import uniform_filter1d
 
-    from thermocal.models.thermal import _branches
+    from thermocal.models.thermal import _branches, temperature_rate
 
     t, T = _heating_and_cooling(3, 40_000, uniform)
     w = max(3, int(round(30.0 / np.median(np.diff(t)))) | 1)
@@ -418,6 +418,7 @@ def test_branch_codes_equal_the_numpy_steps(uniform):
     thr = max(1e-4, 0.05 * np.quantile(np.abs(d), 0.9))
     want = np.where(d > thr, 1, np.where(d < -thr, 2, 0))
     assert np.array_equal(_branches(t, T), want)
+    assert np.array_equal(temperature_rate(t, T), d)
     assert (want == 1).any() and (want == 2).any()
 
 
