@@ -176,34 +176,72 @@ def row_medians(v: np.ndarray, overwrite: bool = False) -> np.ndarray:
 # (numpy's slopes), np.clip / np.maximum, np.cumsum (sequential additions).
 
 @jit
+def _plus_sample(s1, s2, u):
+    """The sums of c and c² with the sample u added."""
+    return s1 + u, s2 + u * u
+
+
+@jit
+def _moved(s1, s2, new, old):
+    """The window sums of c and c² as the window moves on: scipy's running update
+    ``sum += new − old`` (of c² too: ``+= new² − old²``)."""
+    return s1 + (new - old), s2 + (new * new - old * old)
+
+
+@jit
+def _moving_variance(s1, s2, w, centred):
+    """The moving mean of c² from the window's sums of c and c² (``centred``: minus the
+    squared moving mean, negative values set to 0: the moving variance)."""
+    v = s2 / w
+    if centred:
+        m = s1 / w
+        v = v - m * m
+        if v < 0.0:
+            v = 0.0
+    return v
+
+
+@jit
+def _winsorised(c, s1, w, lim):
+    """c clipped to ±lim about the moving mean m = s1 / w: m + clip(c − m, −lim, lim)."""
+    m = s1 / w
+    d = c - m
+    if d < -lim:
+        d = -lim
+    if d > lim:
+        d = lim
+    return d + m
+
+
+@jit
 def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, out, rank):
-    """One pass over a sensor's samples, c = each column minus its baseline
+    """One pass over a 3-axis sensor's samples, c = each column minus its baseline
     (np.interp(i, centres, levels[j]) at sample i, numpy's formula: the level at a
     centre hit exactly, else slope · (i − centre) + level; no centres: none), with the
-    moving mean m over w samples as scipy's uniform_filter1d(mode="nearest") makes it (a
-    running sum that adds the entering and drops the leaving sample, ``sum += new − old``,
-    each output ``sum / w``; the ends held).  The last w + 1 rows of c are kept in a
-    ring, so memory does not grow with the recording.
+    moving sums s1, s2 of c and c² over w samples as scipy's uniform_filter1d
+    (mode="nearest") keeps them (``sum += new − old`` as the window moves; the ends
+    held) and the moving mean s1 / w.  The last w + 1 rows of c are kept in a ring, so
+    memory does not grow with the recording; the three axes are worked on side by side.
 
-    ``hold`` False: stat = Σ over the columns, in order, of the moving mean of c²
-    (``centred``: minus m², negative values set to 0: the moving variance).
-    ``hold`` True: the running sums of y, y² and i·y per column, y = m + clip(c − m,
-    ±lim) (c winsorised about m), read at the sample positions i where flag[i]:
-    out[0|1|2, e, j] = the sum over the samples before i (np.cumsum's sequential
+    ``hold`` False: stat = the three axes' moving mean of c² (``centred``: their moving
+    variance), added in axis order.
+    ``hold`` True: the running sums of y, y² and i·y per axis, y = c winsorised to ±lim
+    about its moving mean, read at the sample positions i where flag[i]:
+    out[0|1|2, e, axis] = the sum over the samples before i (np.cumsum's sequential
     additions), e = rank[i] = 0, 1, … in order of i."""
-    n, k = x.shape
+    n = x.shape[0]
     half = w // 2
     nb = len(centres)
     size = 1
     while size <= w + 1:
         size *= 2
     mask = size - 1
-    ring = np.empty((size, k))
-    s1 = np.zeros(k)
-    s2 = np.zeros(k)
-    sy = np.full(k, -0.0)                       # −0.0 + y is y: the first sum is y[0]
-    syy = np.full(k, -0.0)
-    siy = np.full(k, -0.0)
+    ring = np.empty((size, 3))
+    a0 = a1 = a2 = 0.0                          # the window sums of c
+    b0 = b1 = b2 = 0.0                          # … and of c²
+    y0 = y1 = y2 = -0.0                         # the running sums of y, y², i·y: −0.0 + y
+    q0 = q1 = q2 = -0.0                         # is y, so the first sum is y[0]
+    r0 = r1 = r2 = -0.0
     e = 0
     if hold and flag[0]:
         out[:, 0, :] = 0.0
@@ -212,75 +250,62 @@ def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, 
     p = 0
     for q in range(n + half):                   # q: the sample entering the window
         if q < n:                               # c(q) into the ring
-            r = q & mask
             xq = float(q)
             if nb == 0:
-                for j in range(k):
-                    ring[r, j] = x[q, j]
+                c0 = c1 = c2 = 0.0
             elif xq < centres[0]:
-                for j in range(k):
-                    ring[r, j] = x[q, j] - levels[j, 0]
+                c0, c1, c2 = levels[0, 0], levels[1, 0], levels[2, 0]
             elif xq >= centres[nb - 1]:
-                for j in range(k):
-                    ring[r, j] = x[q, j] - levels[j, nb - 1]
+                c0, c1, c2 = levels[0, nb - 1], levels[1, nb - 1], levels[2, nb - 1]
             else:
                 while centres[p + 1] <= xq:
                     p += 1
                 if centres[p] == xq:
-                    for j in range(k):
-                        ring[r, j] = x[q, j] - levels[j, p]
+                    c0, c1, c2 = levels[0, p], levels[1, p], levels[2, p]
                 else:
                     d = xq - centres[p]
-                    for j in range(k):
-                        ring[r, j] = x[q, j] - (slopes[j, p] * d + levels[j, p])
+                    c0 = slopes[0, p] * d + levels[0, p]
+                    c1 = slopes[1, p] * d + levels[1, p]
+                    c2 = slopes[2, p] * d + levels[2, p]
+            r = q & mask
+            ring[r, 0] = x[q, 0] - c0
+            ring[r, 1] = x[q, 1] - c1
+            ring[r, 2] = x[q, 2] - c2
         i = q - half                            # the sample whose window is complete
         if i < 0:
             continue
         if i == 0:                              # the first window: c(0) held before
             for t in range(w):
-                a = min(max(t - half, 0), n - 1) & mask
-                for j in range(k):
-                    v = ring[a, j]
-                    s1[j] += v
-                    s2[j] += v * v
+                s = min(max(t - half, 0), n - 1) & mask
+                a0, b0 = _plus_sample(a0, b0, ring[s, 0])
+                a1, b1 = _plus_sample(a1, b1, ring[s, 1])
+                a2, b2 = _plus_sample(a2, b2, ring[s, 2])
         else:
-            new = min(q, n - 1) & mask
-            old = max(i - 1 - half, 0) & mask
-            for j in range(k):
-                a = ring[new, j]
-                b = ring[old, j]
-                s1[j] += a - b
-                s2[j] += a * a - b * b
+            s = min(q, n - 1) & mask
+            o = max(i - 1 - half, 0) & mask
+            a0, b0 = _moved(a0, b0, ring[s, 0], ring[o, 0])
+            a1, b1 = _moved(a1, b1, ring[s, 1], ring[o, 1])
+            a2, b2 = _moved(a2, b2, ring[s, 2], ring[o, 2])
         if not hold:
-            tot = 0.0
-            for j in range(k):
-                v = s2[j] / w
-                if centred:
-                    m = s1[j] / w
-                    v = v - m * m
-                    if v < 0.0:
-                        v = 0.0
-                tot = v if j == 0 else tot + v
-            stat[i] = tot
+            stat[i] = ((_moving_variance(a0, b0, w, centred)
+                        + _moving_variance(a1, b1, w, centred))
+                       + _moving_variance(a2, b2, w, centred))
             continue
-        now = i & mask
+        s = i & mask
         fi = float(i)
-        for j in range(k):
-            m = s1[j] / w
-            d = ring[now, j] - m
-            if d < -lim:
-                d = -lim
-            if d > lim:
-                d = lim
-            y = d + m
-            sy[j] += y
-            syy[j] += y * y
-            siy[j] += fi * y
+        u0 = _winsorised(ring[s, 0], a0, w, lim)
+        u1 = _winsorised(ring[s, 1], a1, w, lim)
+        u2 = _winsorised(ring[s, 2], a2, w, lim)
+        y0, q0 = _plus_sample(y0, q0, u0)
+        y1, q1 = _plus_sample(y1, q1, u1)
+        y2, q2 = _plus_sample(y2, q2, u2)
+        r0 += fi * u0
+        r1 += fi * u1
+        r2 += fi * u2
         if flag[i + 1]:
-            for j in range(k):
-                out[0, e, j] = sy[j]
-                out[1, e, j] = syy[j]
-                out[2, e, j] = siy[j]
+            out[0, e, 0], out[0, e, 1], out[0, e, 2] = y0, y1, y2
+            out[1, e, 0], out[1, e, 1], out[1, e, 2] = q0, q1, q2
+            out[2, e, 0], out[2, e, 1], out[2, e, 2] = r0, r1, r2
             rank[i + 1] = e
             e += 1
 
@@ -472,11 +497,11 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
 
     sensors: dict[str, _Sensor] = {}
     if accel is not None:
-        sensors["accel"] = _Sensor.raw(_readonly(_finite_or_median(accel)))
+        sensors["accel"] = _Sensor.raw(_samples(accel, "accel", n))
     if gyro is not None:        # minus the slowly drifting bias
         blk = max(w, int(round(1.0 / dt)))
         sensors["gyro"] = _running_median_baseline(
-            _readonly(_finite_or_median(gyro)), blk, max(3, int(baseline_s / (blk * dt))))
+            _samples(gyro, "gyro", n), blk, max(3, int(baseline_s / (blk * dt))))
     # accel: the summed per-axis moving variance; gyro: the summed moving mean of
     # (g − baseline)², so a steady rotation counts as motion
     stats = np.empty((len(sensors), n))
@@ -533,12 +558,16 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
                           threshold=_jsonable(evidence))
 
 
-def _finite_or_median(x) -> np.ndarray:
-    """x as floats, a non-finite value replaced by its column's median (np.nanmedian)."""
+def _samples(x, name: str, n: int) -> np.ndarray:
+    """A sensor's (n, 3) samples as the passes read them (:func:`_readonly`), a
+    non-finite value replaced by its column's median (np.nanmedian)."""
     x = np.asarray(x, float)
+    if x.shape != (n, 3):
+        raise FitError(f"detect_static: {name} must be an (n, 3) array of the {n} samples' "
+                       f"three axes, not of shape {x.shape}")
     if not np.isfinite(np.sum(x)):           # a sum is finite only if every value is
         x = np.where(np.isfinite(x), x, np.nanmedian(x, axis=0))
-    return x
+    return _readonly(x)
 
 
 def _candidate_holds(stats: np.ndarray, quiet: np.ndarray, multiples, min_hold: int):

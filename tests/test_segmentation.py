@@ -86,3 +86,7 @@ def test_errors():
         detect_static(np.arange(100.0))
     with pytest.raises(FitError, match="at least 20"):
         detect_static(np.arange(5.0), gyro=np.zeros((5, 3)))
+    with pytest.raises(FitError, match=r"accel must be an \(n, 3\) array .* \(100, 2\)"):
+        detect_static(np.arange(100.0), accel=np.zeros((100, 2)))
+    with pytest.raises(FitError, match="gyro must be an"):
+        detect_static(np.arange(100.0), gyro=np.zeros((99, 3)))
