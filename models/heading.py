@@ -202,7 +202,11 @@ def _compass_kernel(a, m, f, u_dev, sin_switch):
     vector, east = unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond
     the switch, then h·east and h·north; f·m / (|f| |m|) and |m|), in one pass.
     ``np.divide``: IEEE division (±inf, NaN for a zero vector, as numpy gives), no
-    ZeroDivisionError."""
+    ZeroDivisionError.  sin p = up·f summed left to right equals numpy's ``up @ f`` for
+    every axis-aligned f (the 24 mountings); for an oblique f (a fitted pointing axis)
+    OpenBLAS's matrix-vector order can differ in the last bit, which only matters for a
+    sample within one rounding of the switch angle (never at ``heading_of_axis``'s
+    default 90°)."""
     n = a.shape[0]
     sin_p = np.empty(n)
     y = np.empty(n)
