@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import polar
 
-from . import ROW_BLOCK, FitError, finite_rows, qc_result, row_blocks
+from . import FitError, qc_result
 from .compiled import fma, jit, pairwise_sum
 from .constants import GRAVITY
 from .segmentation import run_edges, segment_medians, split_runs
@@ -184,24 +184,46 @@ def static_points(accel, temp_c, mask, *, bin_c: float = 1.0, max_chunk: int = 5
 
 
 def _orientations(points: np.ndarray, tol_deg: float = 10.0):
-    """Greedy clustering of point directions; returns cluster centres (unit vectors), labels."""
-    u = points / row_norm(points)[:, None]
-    ct = np.cos(np.deg2rad(tol_deg))
-    # same as a greedy pass in order (each point joins the first earlier centre within
-    # tol, else starts a new one), one centre at a time over the remaining points
-    lab = np.full(len(u), -1)
-    centres = []
-    free = np.arange(len(u))
-    while free.size:
+    """Greedy clustering of point directions; returns cluster centres (unit vectors), labels.
+
+    In order: each point joins the first earlier centre within ``tol_deg``, else starts
+    a new one (:func:`_greedy_clusters`)."""
+    u = np.ascontiguousarray(points / row_norm(points)[:, None])
+    lab, first = _greedy_clusters(u, float(np.cos(np.deg2rad(tol_deg))))
+    return np.take(u, first, axis=0).reshape(-1, 3), lab
+
+
+@jit
+def _greedy_clusters(u, ct):
+    """Labels of the unit vectors u (n, 3) and each cluster's first member: a centre takes
+    every still free vector whose cosine to it exceeds ``ct``, then the next free vector
+    starts a centre.  The cosines as numpy's ``u[free] @ centre`` summed them (the
+    matrix-vector product's order; one row: the dot product's)."""
+    n = len(u)
+    lab = np.full(n, -1, np.int64)
+    first = np.empty(n, np.int64)
+    free = np.arange(n)
+    n_free, j = n, 0
+    while n_free:
         k = free[0]
-        j = len(centres)
-        centres.append(u[k])
+        first[j] = k
         lab[k] = j
-        rest = free[1:]
-        hit = (u[rest] @ u[k]) > ct
-        lab[rest[hit]] = j
-        free = rest[~hit]
-    return np.array(centres).reshape(-1, 3), lab
+        c0, c1, c2 = u[k, 0], u[k, 1], u[k, 2]
+        kept = 0
+        for q in range(1, n_free):
+            i = free[q]
+            if n_free - 1 == 1:
+                c = fma(u[i, 2], c2, fma(u[i, 1], c1, u[i, 0] * c0))
+            else:
+                c = fma(u[i, 2], c2, fma(u[i, 0], c0, u[i, 1] * c1))
+            if c > ct:
+                lab[i] = j
+            else:
+                free[kept] = i
+                kept += 1
+        n_free = kept
+        j += 1
+    return lab, first[:j]
 
 
 def _is_six_position(centres: np.ndarray) -> bool:
@@ -240,35 +262,19 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     if a.ndim != 2 or a.shape[1] != 3:
         raise FitError("accel fit: accel must be (n, 3) m/s² (accel_x/y/z columns)")
     n = len(a)
-    mask = np.ones(n, bool) if static_mask is None else np.asarray(static_mask, bool).copy()
-    mask &= finite_rows(a)
-    T = None
-    if temp_c is not None:
-        T = np.asarray(temp_c, float)
-        if not np.isfinite(T).any():
-            T = None
-        else:
-            mask &= np.isfinite(T)
-    if mask.sum() < 50:
-        raise FitError(f"accel fit: only {int(mask.sum())} static samples; need at least 50 "
+    a = np.ascontiguousarray(a)
+    T = None if temp_c is None else np.ascontiguousarray(temp_c, float)
+    if T is not None and not np.isfinite(T).any():
+        T = None
+    sel = np.zeros(0, bool) if static_mask is None else np.ascontiguousarray(static_mask, bool)
+    mask, norms, hi, lo, first = _static_rows(a, np.zeros(0) if T is None else T, sel)
+    if len(norms) < 50:
+        raise FitError(f"accel fit: only {len(norms)} static samples; need at least 50 "
                        "(record static holds)")
-    short = n <= ROW_BLOCK         # the static rows' columns kept for |a| (long: made again)
-    cols = np.empty((3, int(np.count_nonzero(mask)))) if short else None
     for k, name in enumerate("xyz"):           # static values, one axis at a time
-        col = np.compress(mask, a[:, k], out=cols[k] if short else None)
-        if np.max(col) == np.min(col):
-            raise FitError(f"accel fit: axis {name} is stuck at {col[0]:.6g} m/s² "
+        if hi[k] == lo[k]:
+            raise FitError(f"accel fit: axis {name} is stuck at {first[k]:.6g} m/s² "
                            "(constant output); check the sensor")
-    del col
-    if short:          # |a| of the static rows: row_norm's sum, on contiguous columns
-        norms = np.sqrt(cols[0] * cols[0] + cols[1] * cols[1] + cols[2] * cols[2])
-        del cols
-    else:
-        norms, pos = np.empty(int(np.count_nonzero(mask))), 0     # |a| of the static rows,
-        for i, j in row_blocks(n):                                 # block by block
-            nb = row_norm(np.compress(mask[i:j], a[i:j], axis=0))
-            norms[pos:pos + len(nb)] = nb
-            pos += len(nb)
     med = _median(norms)
     del norms
     if med < 3.0:
@@ -329,6 +335,36 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     cal.stats = _jsonable({**info, **cal.stats})
     cal.qc = _jsonable(check_accel_limits(cal, limits or {}))
     return cal
+
+
+@jit
+def _static_rows(a, T, sel):
+    """The rows the accelerometer fit uses — in ``sel`` (empty: every row), every value
+    finite, the temperature too (``T`` empty: none) — and of those: |a| ((x² + y²) + z², as
+    row_norm), each axis's largest, smallest and first value."""
+    n = len(a)
+    keep = np.empty(n, np.bool_)
+    norms = np.empty(n)
+    hi, lo, first = np.full(3, -np.inf), np.full(3, np.inf), np.zeros(3)
+    k = 0
+    for i in range(n):
+        x, y, z = a[i, 0], a[i, 1], a[i, 2]
+        ok = (len(sel) == 0 or sel[i]) and np.isfinite(x) and np.isfinite(y) \
+            and np.isfinite(z) and (len(T) == 0 or np.isfinite(T[i]))
+        keep[i] = ok
+        if not ok:
+            continue
+        if k == 0:
+            first[0], first[1], first[2] = x, y, z
+        for j in range(3):
+            v = a[i, j]
+            if v > hi[j]:
+                hi[j] = v
+            if v < lo[j]:
+                lo[j] = v
+        norms[k] = np.sqrt((x * x + y * y) + z * z)
+        k += 1
+    return keep, norms[:k], hi, lo, first
 
 
 def check_accel_limits(cal: AccelCalibration, limits: dict) -> dict:

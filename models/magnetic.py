@@ -629,38 +629,40 @@ def _residual_kernel(m, dT, a, w, A, H, s, cst, matrix, constraint, sens, unit, 
             uh[c] = u[c] / nu
         sw = np.sqrt(w[i])
         r[i] = (nu - 1.0) * sw
+        nw = 0.0
         if constraint:
             for c in range(3):
                 y[c] = uh[c] if unit else u[c]    # the constrained vector
             if constraint == 1:
                 rc = ((y[0] * a[i, 0] + y[2] * a[i, 2]) + y[1] * a[i, 1]) - cst
-                for c in range(3):
-                    g[c] = a[i, c]
             else:
                 wv[0] = y[1] * a[i, 2] - y[2] * a[i, 1]
                 wv[1] = y[2] * a[i, 0] - y[0] * a[i, 2]
                 wv[2] = y[0] * a[i, 1] - y[1] * a[i, 0]
                 nw = np.sqrt((wv[0] * wv[0] + wv[2] * wv[2]) + wv[1] * wv[1])
-                if constraint == 2:
-                    rc = nw - cst
-                    den = max(nw, 1e-12)
-                    for c in range(3):
-                        y[c] = wv[c] / den
-                    g[0] = a[i, 1] * y[2] - a[i, 2] * y[1]
-                    g[1] = a[i, 2] * y[0] - a[i, 0] * y[2]
-                    g[2] = a[i, 0] * y[1] - a[i, 1] * y[0]
-                else:
-                    rc = nw * nw - cst
-                    g[0] = 2 * (a[i, 1] * wv[2] - a[i, 2] * wv[1])
-                    g[1] = 2 * (a[i, 2] * wv[0] - a[i, 0] * wv[2])
-                    g[2] = 2 * (a[i, 0] * wv[1] - a[i, 1] * wv[0])
+                rc = nw - cst if constraint == 2 else nw * nw - cst
+            r[n + i] = (rc * sw) * weight_c
+        if not want_jac:
+            continue
+        if constraint:                           # the constraint's gradient g in u (or û)
+            if constraint == 1:
+                for c in range(3):
+                    g[c] = a[i, c]
+            elif constraint == 2:
+                den = max(nw, 1e-12)
+                for c in range(3):
+                    y[c] = wv[c] / den
+                g[0] = a[i, 1] * y[2] - a[i, 2] * y[1]
+                g[1] = a[i, 2] * y[0] - a[i, 0] * y[2]
+                g[2] = a[i, 0] * y[1] - a[i, 1] * y[0]
+            else:
+                g[0] = 2 * (a[i, 1] * wv[2] - a[i, 2] * wv[1])
+                g[1] = 2 * (a[i, 2] * wv[0] - a[i, 0] * wv[2])
+                g[2] = 2 * (a[i, 0] * wv[1] - a[i, 1] * wv[0])
             if unit:                             # chain rule through û = u / |u|
                 e = (uh[0] * g[0] + uh[2] * g[2]) + uh[1] * g[1]
                 for c in range(3):
                     g[c] = (g[c] - uh[c] * e) / nu
-            r[n + i] = (rc * sw) * weight_c
-        if not want_jac:
-            continue
         for bi in range(nb):
             row = bi * n + i
             wq = (q * sw) * (weight_c if bi == 1 else 1.0)

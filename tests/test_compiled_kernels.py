@@ -430,3 +430,58 @@ def test_quasi_static_mask_and_gravity_spread_equal_numpy(n, case):
     if n >= 3:
         sel = np.arange(n) % 3 == 0
         assert gravity_spread_deg(a, sel) == _ref_gravity_spread_deg(a[sel])
+
+
+def _ref_orientations(points, tol_deg=10.0):
+    from thermocal.models import row_norm
+
+    u = points / row_norm(points)[:, None]
+    ct = np.cos(np.deg2rad(tol_deg))
+    lab = np.full(len(u), -1)
+    centres = []
+    free = np.arange(len(u))
+    while free.size:
+        k = free[0]
+        j = len(centres)
+        centres.append(u[k])
+        lab[k] = j
+        rest = free[1:]
+        hit = (u[rest] @ u[k]) > ct
+        lab[rest[hit]] = j
+        free = rest[~hit]
+    return np.array(centres).reshape(-1, 3), lab
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 40, 361])
+def test_accel_orientation_clusters_equal_numpy(n):
+    from thermocal.models.accel import _orientations
+
+    rng = np.random.default_rng(n)
+    poses = rng.normal(size=(7, 3))
+    pts = poses[rng.integers(0, 7, n)] + rng.normal(scale=0.08, size=(n, 3))
+    c, lab = _orientations(pts * 9.81)
+    c0, lab0 = _ref_orientations(pts * 9.81)
+    assert np.array_equal(c, c0) and np.array_equal(lab, lab0)
+
+
+def test_accel_static_rows_refuse_as_before():
+    """fit_accel's checks of the static rows (one pass now): too few, a stuck axis, g."""
+    from thermocal.models import FitError
+    from thermocal.models.accel import fit_accel
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(scale=0.01, size=(400, 3)) + [0.0, 0.0, 9.81]
+    mask = np.ones(400, bool)
+    a[:360, 0] = np.nan                       # 40 finite static rows left
+    with pytest.raises(FitError, match="only 40 static samples"):
+        fit_accel(a, None, mask)
+    a[:, 0] = 0.25
+    with pytest.raises(FitError, match="axis x is stuck at 0.25"):
+        fit_accel(a, None, mask)
+    a = rng.normal(scale=0.01, size=(400, 3)) + [0.0, 0.0, 9.81]
+    with pytest.raises(FitError, match="static .accel. is 1"):
+        fit_accel(a / 9.81, None, mask)      # in g
+    T = np.full(400, np.nan)
+    T[:45] = 20.0                            # the rows without a temperature left out
+    with pytest.raises(FitError, match="only 45 static samples"):
+        fit_accel(a, T, mask)
