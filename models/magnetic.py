@@ -192,7 +192,7 @@ def axis_map_name(P: np.ndarray) -> str:
     return s
 
 
-def mounting_matrix(cal: MagCalibration) -> np.ndarray:
+def mag_to_body_matrix(cal: MagCalibration) -> np.ndarray:
     """Body = P · magnetometer axes, from an accelerometer-aided fit's ``axis_map``
     (identity without one).  Raw readings and magnetometer-only fits, which know no
     body frame, are compared with body-frame headings through it."""
@@ -1611,7 +1611,7 @@ def compare_methods(mag, temp_c=None, accel_body=None, static_mask=None, *,
     # Methods without an accelerometer correct into the magnetometer's own axes; they are
     # scored in the body frame through the reference's axis map (the sensor mounting),
     # as 'raw' is, so a mounting such as -Y-X-Z is not counted as their heading error.
-    mount = mounting_matrix(ref)
+    mount = mag_to_body_matrix(ref)
     dip_assumed = ref.dip_deg is None
     dip = 60.0 if dip_assumed else ref.dip_deg          # no accelerometer: a typical dip
     F = ref.field_ut

@@ -481,7 +481,7 @@ def heading_section(cal: Calibration, df, T, mag, acc, mask, params: dict, truth
                    "the true heading. Lines: median over 20° of heading.")
     items = [("raw", None)] + [(k, cals.get(k)) for k, _ in HEADING_METHODS]
     items.append((chosen_label, cal.mag))
-    mount = mmag.mounting_matrix(cal.mag)    # raw and mag-only fits are in the mag's axes
+    mount = mmag.mag_to_body_matrix(cal.mag)    # raw and mag-only fits are in the mag's axes
     for name, mc in items:
         if mc is None and name != "raw":
             out["methods"][name] = {"error": errors.get(name, "not fitted"), "heading_deg": [],
