@@ -22,25 +22,33 @@ class FitError(ValueError):
 
 
 POLYVAL_COLUMNS_MIN = 2048    # from this many values on, polyval works one axis at a time
+POLYVAL_BLOCK = 1 << 15       # ... on blocks of this many values (they stay in the cache)
 
 
 def polyval(coeffs, dT) -> np.ndarray:
     """Per-axis polynomials: coeffs (n_axes, k) low order first, dT (n,) → (n, n_axes).
 
-    Long inputs are evaluated one axis at a time on contiguous buffers (the same
-    operations on every value: numpy's loops over a row of 3 are slow)."""
+    Horner's rule from zero, in place.  Long inputs are evaluated block by block and
+    one axis at a time on a contiguous buffer, the last term added straight into the
+    output column (the same operations on every value: numpy's loops over a row of 3
+    are slow, and a block's passes stay in the cache)."""
     c = np.asarray(coeffs, float)
     dT = np.asarray(dT, float)
-    out = np.zeros((len(dT), c.shape[0]))
     if len(dT) >= POLYVAL_COLUMNS_MIN and dT.ndim == 1:
-        acc = np.empty(len(dT))
-        for j in range(c.shape[0]):
-            acc.fill(0.0)
-            for k in range(c.shape[1] - 1, -1, -1):    # Horner, in place
-                acc *= dT
-                acc += c[j, k]
-            out[:, j] = acc
+        n = len(dT)
+        out = np.empty((n, c.shape[0]))
+        buf = np.empty(min(n, POLYVAL_BLOCK))
+        for a in range(0, n, POLYVAL_BLOCK):
+            d = dT[a:a + POLYVAL_BLOCK]
+            acc = buf[:len(d)]
+            for j in range(c.shape[0]):
+                np.multiply(d, 0.0, out=acc)             # 0 · dT, the first step from zero
+                for k in range(c.shape[1] - 1, 0, -1):
+                    acc += c[j, k]
+                    acc *= d
+                np.add(acc, c[j, 0], out=out[a:a + len(d), j])
         return out
+    out = np.zeros((len(dT), c.shape[0]))
     d = dT[:, None]
     for k in range(c.shape[1] - 1, -1, -1):        # Horner, in place
         out *= d

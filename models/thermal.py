@@ -349,24 +349,23 @@ def _static_columns(V, m, n_used):
     all those values are equal (a stuck axis)."""
     k = V.shape[1]
     out = np.empty((k, n_used))
+    lo = np.empty(k)
+    hi = np.empty(k)
     j = 0
     for i in range(len(m)):
         if m[i]:
             for c in range(k):
-                out[c, j] = V[i, c]
+                x = V[i, c]
+                out[c, j] = x
+                if j == 0 or x < lo[c]:
+                    lo[c] = x
+                if j == 0 or x > hi[c]:
+                    hi[c] = x
             j += 1
     stuck = np.zeros(k, np.bool_)
-    for c in range(k):
-        if n_used:
-            lo = out[c, 0]
-            hi = lo
-            for i in range(1, n_used):
-                x = out[c, i]
-                if x < lo:
-                    lo = x
-                elif x > hi:
-                    hi = x
-            stuck[c] = lo == hi
+    if n_used:
+        for c in range(k):
+            stuck[c] = lo[c] == hi[c]
     return out, stuck
 
 

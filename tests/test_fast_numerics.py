@@ -148,6 +148,23 @@ def test_polyval_horner():
     assert np.allclose(polyval(c, dT), want, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [2048, 32768, 32769, 150000])
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_polyval_long_inputs_in_blocks_equal_the_row_by_row_horner(n, k):
+    """Long inputs (block by block, axis by axis) give the short inputs' values bit for
+    bit: the same Horner steps from zero, NaN, inf and the sign of zero included."""
+    rng = np.random.default_rng(n + k)
+    dT = rng.uniform(-30, 30, n)
+    dT[[5, 7, 9]] = np.nan, np.inf, -0.0
+    c = rng.normal(size=(3, k))
+    c[1, 0], c[2] = -0.0, 0.0
+    with np.errstate(invalid="ignore"):             # inf · 0
+        want = np.concatenate([polyval(c, dT[a:a + 1000]) for a in range(0, n, 1000)])
+        got = polyval(c, dT)
+    assert np.array_equal(got, want, equal_nan=True) and got.flags.c_contiguous
+    assert np.array_equal(np.signbit(got), np.signbit(want))
+
+
 def _ref_runs(mask):
     d = np.diff(np.concatenate([[0], np.asarray(mask, np.int8), [0]]))
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
