@@ -105,43 +105,64 @@ def _label_means(inv, cnt, x, V):
 
 @jit
 def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1):
-    """The samples bin by bin (a counting sort by label): bin b's values of columns
-    j0 … j1 − 1 (column k = X's column count means T) as one C-ordered (j1 − j0, cnt[b])
-    block of the returned flat buffer, at offset (j1 − j0) · start[b]; start (nb + 1,);
-    and (nb, j1 − j0) whether a block row holds a NaN (np.median's rule: its median is
-    NaN).  X holds the values as (k, n) when ``axes_rows`` else (n, k)."""
+    """The samples bin by bin (a counting sort by label, in sample order): bin b's values
+    of columns j0 … j1 − 1 (column k = X's column count means T) as one C-ordered
+    (j1 − j0, cnt[b]) block of the returned flat buffer, at offset (j1 − j0) · start[b];
+    start (nb + 1,); and (nb, j1 − j0) whether a block row holds a NaN (np.median's rule:
+    its median is NaN).  X holds the values as (k, n) when ``axes_rows`` else (n, k)."""
     nb, n = len(cnt), len(inv)
     k = X.shape[0] if axes_rows else X.shape[1]
+    r = j1 - j0
     start = np.empty(nb + 1, np.int64)
     start[0] = 0
     for b in range(nb):
         start[b + 1] = start[b] + cnt[b]
-    pos = start[:nb].copy()
-    order = np.empty(n, np.int64)
-    for i in range(n):
-        order[pos[inv[i]]] = i
-        pos[inv[i]] += 1
-    r = j1 - j0
+    row0 = np.empty(nb, np.int64)              # where each bin's block starts, then fills
+    for b in range(nb):
+        row0[b] = r * start[b]
     out = np.empty(r * n)
     nan = np.zeros((nb, r), np.bool_)
-    for b in range(nb):
-        a0, c = start[b], cnt[b]
+    for i in range(n):
+        b = inv[i]
+        o = row0[b]
+        c = cnt[b]
         for jj in range(r):
             j = j0 + jj
-            o = r * a0 + jj * c
-            for q in range(c):
-                i = order[a0 + q]
-                if j == k:
-                    out[o + q] = T[i]
-                elif axes_rows:
-                    out[o + q] = X[j, i]
-                else:
-                    out[o + q] = X[i, j]
-            for q in range(c):
-                if np.isnan(out[o + q]):
-                    nan[b, jj] = True
-                    break
+            if j == k:
+                x = T[i]
+            elif axes_rows:
+                x = X[j, i]
+            else:
+                x = X[i, j]
+            out[o + jj * c] = x
+            if np.isnan(x):
+                nan[b, jj] = True
+        row0[b] = o + 1
     return out, start, nan
+
+
+@jit
+def _block_medians(buf, start, r):
+    """Per bin, the medians of the first ``r`` rows of its (rows, cnt) block of
+    :func:`_bin_blocks`, each row partitioned at cnt // 2 (numpy's ``partition``): the
+    middle value, or the mean of it and the largest value before it (np.median's)."""
+    nb = len(start) - 1
+    rows = len(buf) // start[-1] if start[-1] else 0
+    out = np.empty((nb, r))
+    for b in range(nb):
+        a0, c = start[b], start[b + 1] - start[b]
+        h = c // 2
+        for j in range(r):
+            o = rows * a0 + j * c
+            if c % 2:
+                out[b, j] = buf[o + h]
+            else:
+                lower = buf[o]
+                for q in range(1, h):
+                    if buf[o + q] > lower:
+                        lower = buf[o + q]
+                out[b, j] = (lower + buf[o + h]) / 2.0
+    return out
 
 
 @jit
@@ -673,16 +694,17 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     for j0, j1 in ([(0, k + 1)] if len(T) <= ROW_BLOCK else [(j, j + 1) for j in range(k + 1)]):
         buf, start, nan = _bin_blocks(inv, cnt, X, rows, T, j0, j1)
         r = j1 - j0
-        for i in range(nb):
-            med[i, j0:j1] = row_medians(buf[r * start[i]:r * start[i + 1]].reshape(r, -1),
-                                        overwrite=True)
+        for i in range(nb):                    # numpy's partition: its vectorised select
+            buf[r * start[i]:r * start[i + 1]].reshape(r, -1).partition(cnt[i] // 2, axis=-1)
+        med[:, j0:j1] = _block_medians(buf, start, r)
         med[:, j0:j1][nan] = np.nan
         if mad and j0 < k:                     # |v − bin median| (the partitioned rows)
             rv = min(j1, k) - j0
             _abs_deviations(buf, start, rv, np.ascontiguousarray(med[:, j0:j0 + rv]))
             for i in np.flatnonzero(keep):
-                blk = buf[r * start[i]:r * start[i + 1]].reshape(r, -1)[:rv]
-                mads[i, j0:j0 + rv] = row_medians(blk, overwrite=True)
+                buf[r * start[i]:r * start[i + 1]].reshape(r, -1)[:rv].partition(
+                    cnt[i] // 2, axis=-1)
+            mads[keep, j0:j0 + rv] = _block_medians(buf, start, rv)[keep]
         del buf
     return {"t": med[keep, k], "v": med[keep, :k], "count": cnt[keep].astype(float),
             "mad": 1.4826 * mads[keep], "group": (uk[keep] % 4).astype(int)}
