@@ -331,10 +331,11 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
 
 def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     """The Parquet file as a frame (and its schema metadata), read column by column into
-    one block each (the x, y, z columns of a sensor are strided views of one (n, 3) array,
-    which the fit then uses without a copy: ``thermocal.models.calibration.sensor_array``),
-    so the peak is the frame plus one column (``pd.read_parquet`` holds the whole Arrow
-    table, its decode buffers and a consolidated copy at once).  Other float columns
+    one block each (the x, y, z columns of a sensor, decoded together, are strided views
+    of one (n, 3) array, which the fit then uses without a copy:
+    ``thermocal.models.calibration.sensor_array``), so the peak is the frame plus three
+    columns (``pd.read_parquet`` holds the whole Arrow table, its decode buffers and a
+    consolidated copy at once).  Other float columns
     without nulls are the decoded Arrow buffers themselves (read-only, as ``to_pandas``
     gives them); a dictionary-encoded text column (``unit_id``) is built from its
     dictionary, one Python string per distinct value.  Files with a stored pandas index
@@ -342,54 +343,68 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    schema = pq.read_schema(path)
+    pf = pq.ParquetFile(path)
+    schema = pf.schema_arrow
     meta = dict(schema.metadata or {})
     pandas_meta = json.loads(meta.get(b"pandas", b"{}") or b"{}")
     if any(isinstance(c, str) for c in pandas_meta.get("index_columns", [])):
-        table = pq.ParquetFile(path).read()
+        table = pf.read()
         return table.to_pandas(split_blocks=True, self_destruct=True), meta
     names = schema.names
     text = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-    pf = pq.ParquetFile(path, read_dictionary=text)
+    if text:
+        pf = pq.ParquetFile(path, read_dictionary=text)
     n = pf.metadata.num_rows
     groups = {}                   # sensor columns x, y, z land in one (n, 3) array each
     for cols in SENSORS.values():
         if all(c in names for c in cols) and all(
                 pa.types.is_float64(schema.field(c).type) for c in cols):
             arr = np.empty((n, 3))
-            groups.update({c: (arr, i) for i, c in enumerate(cols)})
-    frame = {}
+            groups.update({c: (arr, i, cols) for i, c in enumerate(cols)})
+    frame, ready = {}, {}
     for name in names:
-        table = pf.read(columns=[name], use_threads=False)
-        col = table.column(0)
-        values = None
-        if name in groups and col.null_count == 0:
-            arr, i = groups[name]
-            pos = 0
-            for chunk in col.chunks:
-                arr[pos:pos + len(chunk), i] = chunk.to_numpy(zero_copy_only=False)
-                pos += len(chunk)
-            values = arr[:, i]
-        elif col.num_chunks == 1 and col.null_count == 0:
-            chunk = col.chunk(0)
-            if pa.types.is_float64(chunk.type):
-                values = chunk.to_numpy()            # the Arrow buffer, read-only
-            elif pa.types.is_dictionary(chunk.type) and name in text:
-                words = np.empty(len(chunk.dictionary), dtype=object)
-                words[:] = chunk.dictionary.to_pylist()
-                values = words[chunk.indices.to_numpy(zero_copy_only=False)]
-        if values is not None:
-            frame[name] = pd.Series(values, name=name, copy=False)
-        else:
-            if pa.types.is_dictionary(col.type):
-                table = table.cast(pa.schema([schema.field(name)]))   # back to plain text
-            frame[name] = table.to_pandas(split_blocks=True, self_destruct=True)[name]
-        del table, col
+        if name not in ready:     # a sensor's three columns are decoded in one call
+            cols = list(groups[name][2]) if name in groups else [name]
+            table = pf.read(columns=cols, use_threads=False)
+            for c in cols:
+                ready[c] = _column_series(table, c, schema.field(c), groups.get(c), text)
+            del table
+        frame[name] = ready.pop(name)
     # the decode buffers go back to the system after a long file; a short file's are kept
     # for the next read (giving them back costs fresh page faults on every file)
     if n > RELEASE_DECODE_ROWS:
         pa.default_memory_pool().release_unused()
     return pd.DataFrame(frame, copy=False), meta
+
+
+def _column_series(table, name: str, field, slot, text) -> pd.Series:
+    """One column of a decoded Arrow table as a Series (see :func:`_read_parquet_frame`);
+    ``slot``: the (n, 3) array and index its values are copied into, if any."""
+    import pyarrow as pa
+
+    col = table.column(name)
+    values = None
+    if slot is not None and col.null_count == 0:
+        arr, i, _ = slot
+        pos = 0
+        for chunk in col.chunks:
+            arr[pos:pos + len(chunk), i] = chunk.to_numpy(zero_copy_only=False)
+            pos += len(chunk)
+        values = arr[:, i]
+    elif col.num_chunks == 1 and col.null_count == 0:
+        chunk = col.chunk(0)
+        if pa.types.is_float64(chunk.type):
+            values = chunk.to_numpy()            # the Arrow buffer, read-only
+        elif pa.types.is_dictionary(chunk.type) and name in text:
+            words = np.empty(len(chunk.dictionary), dtype=object)
+            words[:] = chunk.dictionary.to_pylist()
+            values = words[chunk.indices.to_numpy(zero_copy_only=False)]
+    if values is not None:
+        return pd.Series(values, name=name, copy=False)
+    one = table.select([name])
+    if pa.types.is_dictionary(col.type):
+        one = one.cast(pa.schema([field]))       # back to plain text
+    return one.to_pandas(split_blocks=True, self_destruct=True)[name]
 
 
 def _apply_sensor(df: pd.DataFrame, sensor, path: Path, **kw) -> pd.DataFrame:
@@ -537,7 +552,7 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
     # one finiteness pass per column (a sensor's three at once); only columns with NaN or
     # inf are looked at again
     finite = _finite_groups(df, present)
-    unfinite = [c for c in numeric if c not in finite and not np.isfinite(df[c].to_numpy()).all()]
+    unfinite = [c for c in numeric if c not in finite and not _all_finite(df[c].to_numpy())]
     del finite
     n_inf = {}                             # inf is treated like NaN (a missing reading)
     for col in unfinite:                   # column by column: no 2-D copy of the table
@@ -562,11 +577,14 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             raise SampleError(f"{source}: every row has NaN in '{nan_cols[0]}'")
     t = df["time_s"].to_numpy()
     dt = np.diff(t)
-    if (dt <= 0).any():
+    if len(dt) and dt.min() <= 0:
         i = int(np.argmax(dt <= 0)) + 1
         raise SampleError(f"{source}: column 'time_s' is not strictly increasing at row {i} "
                           f"({t[i-1]:.6g} then {t[i]:.6g} s); sort the samples or fix the clock")
-    check_plausible_time(t, source, dt)
+    # the median step is inside the plausible range when the smallest and largest are
+    lo, hi = RATE_RANGE_HZ
+    if len(dt) and not (1.0 / dt.max() >= lo and 1.0 / dt.min() <= hi):
+        check_plausible_time(t, source, dt)
     del dt
     if "temp_c" in df.columns:
         check_plausible_temperature(df["temp_c"].to_numpy(), source, "temp_c")
@@ -576,17 +594,19 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             raise SampleError(f"{source}: column '{col}' is stored in '{unit}', the contract "
                               f"needs '{COLUMNS[col][1]}'; convert it")
     if "accel" in present:
-        norm = np.zeros(len(df))              # |a| column by column: no (n, 3) copies
-        for c in SENSORS["accel"]:
-            x = df[c].to_numpy()
-            norm += x * x
-        np.sqrt(norm, out=norm)
-        n = len(norm)
+        n = len(df)
         # fewer than half the rows at or below 5 and at or above 20 m/s²: the median is
         # inside (5, 20) and both checks pass without sorting; otherwise it is computed
-        if 2 * max(np.count_nonzero(norm <= 5.0), np.count_nonzero(norm >= 20.0)) >= n - 2:
+        from thermocal.models.contract import norm_counts
+
+        if 2 * max(norm_counts(_group(df, SENSORS["accel"]), 5.0, 20.0)) >= n - 2:
+            norm = np.zeros(n)              # |a| column by column: no (n, 3) copies
+            for c in SENSORS["accel"]:
+                x = df[c].to_numpy()
+                norm += x * x
+            np.sqrt(norm, out=norm)
             _check_accel_median(float(np.median(norm, overwrite_input=True)), n, source)
-        del norm
+            del norm
     if "gyro" in present:
         # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s.  The 99.9th
         # percentile of |rate| is computed only when the largest |rate| exceeds the limit.
@@ -614,14 +634,28 @@ def _group_base(df: pd.DataFrame, cols) -> np.ndarray | None:
     return a if a is not None and a.flags.c_contiguous else None
 
 
+def _group(df: pd.DataFrame, cols) -> np.ndarray:
+    """The (n, 3) C-contiguous float array of a sensor's columns: the frame's own when
+    :func:`read_samples` built them so, else a copy."""
+    a = _group_base(df, cols)
+    return a if a is not None else np.column_stack([df[c].to_numpy(np.float64) for c in cols])
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """Every value finite: one sum (finite only when every value is: NaN and inf
+    propagate), the values looked at only when it is not (or overflowed)."""
+    with np.errstate(over="ignore"):
+        return bool(np.isfinite(np.add.reduce(x.reshape(-1))) or np.isfinite(x).all())
+
+
 def _finite_groups(df: pd.DataFrame, present) -> set[str]:
-    """Columns of the sensor groups whose (n, 3) array is finite everywhere, found with one
-    sum of each contiguous array (a sum is finite only when every value is: NaN and inf
-    propagate); a group whose sum is not finite is left to the column-by-column check."""
+    """Columns of the sensor groups whose (n, 3) array is finite everywhere, each
+    contiguous array checked at once (:func:`_all_finite`); a group not in one array is left
+    to the column-by-column check."""
     out = set()
     for g in present:
         a = _group_base(df, SENSORS[g])
-        if a is not None and np.isfinite(np.add.reduce(a.reshape(-1))):
+        if a is not None and _all_finite(a):
             out.update(SENSORS[g])
     return out
 
@@ -722,6 +756,10 @@ def check_plausible_time(t: np.ndarray, source: str, steps: np.ndarray | None = 
 
 def check_plausible_temperature(temp: np.ndarray, source: str, col: str = "temp_c") -> None:
     """Temperatures outside −100…200 °C are kelvin or °F, not °C."""
+    # NaN-skipping extremes first: inside the range, every finite value is (no copy)
+    if temp.size and (np.fmin.reduce(temp) >= TEMP_RANGE_C[0]
+                      and np.fmax.reduce(temp) <= TEMP_RANGE_C[1]):
+        return
     v = temp[np.isfinite(temp)]
     if not v.size:
         return

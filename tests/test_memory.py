@@ -25,6 +25,8 @@ def rss(key):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
 import pyarrow.parquet, thermocal.acquisition.logs, thermocal.acquisition.unit_ids  # loaded
+import numpy, thermocal.models.contract  # the contract checks' compiled pass: its machine
+thermocal.models.contract.norm_counts(numpy.ones((3, 3)), 5.0, 20.0)  # code, not data
 params = load_params(None)
 before = rss("VmRSS:")
 df = read_recordings([sys.argv[1]])

@@ -1,0 +1,71 @@
+"""The samples contract's checks in fewer passes (issue 14) decide as the numpy code did."""
+import numpy as np
+import pytest
+
+from thermocal.acquisition.samples import SampleError, validate_samples
+from thermocal.models.contract import norm_counts
+
+
+def _numpy_counts(a, lo, hi):
+    """What validate_samples computed before: |a| column by column, then two counts."""
+    norm = np.zeros(len(a))
+    for c in range(3):
+        x = a[:, c]
+        norm += x * x
+    np.sqrt(norm, out=norm)
+    return int(np.count_nonzero(norm <= lo)), int(np.count_nonzero(norm >= hi))
+
+
+def test_norm_counts_equal_numpy_at_and_around_the_limits():
+    rng = np.random.default_rng(7)
+    rows = [rng.normal(0, 8, (5000, 3)), np.zeros((3, 3)), np.full((2, 3), -1e-300)]
+    for r in (5.0, 20.0):                 # norms exactly at, one ulp under and over a limit
+        for v in (r, np.nextafter(r, 0), np.nextafter(r, 40)):
+            rows.append(np.array([[v, 0, 0], [0, -v, 0], [0, 0, v]]))
+            u = rng.normal(size=(200, 3))
+            rows.append(u / np.linalg.norm(u, axis=1, keepdims=True) * v)
+    a = np.ascontiguousarray(np.vstack(rows))
+    assert norm_counts(a, 5.0, 20.0) == _numpy_counts(a, 5.0, 20.0)
+    for part in rows:
+        part = np.ascontiguousarray(part)
+        assert norm_counts(part, 5.0, 20.0) == _numpy_counts(part, 5.0, 20.0)
+
+
+def _frame(n=400, accel=9.81, dt=0.02):
+    import pandas as pd
+
+    rng = np.random.default_rng(1)
+    up = rng.normal(size=(n, 3))
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    df = pd.DataFrame({"time_s": np.arange(n) * dt, "unit_id": "U1",
+                       "temp_c": np.linspace(-10, 60, n)})
+    for i, c in enumerate("xyz"):
+        df[f"accel_{c}"] = up[:, i] * accel
+        df[f"gyro_{c}"] = rng.normal(0, 0.01, n)
+    return df
+
+
+@pytest.mark.parametrize("accel, said", [(9.81, None), (1.0, "look like g"),
+                                         (30.0, "median |a| = 30"), (4.0, "median |a| = 4")])
+def test_accelerometer_unit_decided_as_before(accel, said):
+    df = _frame(accel=accel)
+    if said is None:
+        validate_samples(df, "f")
+    else:
+        with pytest.raises(SampleError, match=said.replace("|", r"\|")):
+            validate_samples(df, "f")
+
+
+@pytest.mark.parametrize("dt, said", [(0.02, None), (200.0, "milliseconds"),
+                                      (1e-5, "above 10000 Hz")])
+def test_sample_rate_checked_by_the_median_step_when_the_extremes_leave_doubt(dt, said):
+    df = _frame(dt=dt)
+    if said is None:
+        validate_samples(df, "f")
+    else:
+        with pytest.raises(SampleError, match=said):
+            validate_samples(df, "f")
+    # one long pause among regular steps: the extremes are out of range, the median is not
+    df = _frame()
+    df.loc[200:, "time_s"] += 1000.0
+    validate_samples(df, "f")
