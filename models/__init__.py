@@ -69,11 +69,16 @@ def unique_labels(values) -> np.ndarray:
     """``pd.unique`` of a label column (the same values, in order of appearance), in one
     comparison pass when every row holds the same text (one unit's recording)."""
     a = np.asarray(values)
-    # list.count compares with ==, as the element-wise test would, after an identity
-    # check (a reader gives every row the same string object): 3x faster than a == a[0]
-    if len(a) and a.dtype == object and isinstance(a[0], str) and \
-            a.tolist().count(a[0]) == len(a):
-        return a[:1].copy()
+    if len(a) and a.dtype == object and isinstance(a[0], str):
+        # a reader gives every row the same string object: its pointers compared at once
+        # (the array's own references, read, not taken); else list.count compares with ==,
+        # as the element-wise test would, after an identity check: 3x faster than a == a[0]
+        if a.ndim == 1 and a.flags.c_contiguous:
+            ptrs = np.frombuffer(a, np.uintp)
+            if not np.count_nonzero(ptrs != ptrs[0]):
+                return a[:1].copy()
+        if a.tolist().count(a[0]) == len(a):
+            return a[:1].copy()
     import pandas as pd
     return pd.unique(a)
 

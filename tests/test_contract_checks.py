@@ -69,3 +69,24 @@ def test_sample_rate_checked_by_the_median_step_when_the_extremes_leave_doubt(dt
     df = _frame()
     df.loc[200:, "time_s"] += 1000.0
     validate_samples(df, "f")
+
+
+def test_unit_ids_of_a_reader_column_found_by_their_references():
+    """A Parquet reader gives every row the same string object: one comparison of the
+    references finds the one id; a single other row (or an equal string that is another
+    object) is still seen as pandas sees it."""
+    import pandas as pd
+
+    from thermocal.models import unique_labels
+
+    words = np.empty(2, dtype=object)
+    words[:] = ["U7", "U8"]
+    ids = words[np.zeros(100_000, np.intp)]
+    assert list(unique_labels(ids)) == ["U7"]
+    for row in (0, 50_000, 99_999):
+        other = ids.copy()
+        other[row] = "U8"
+        assert list(unique_labels(other)) == list(pd.unique(other))
+        other[row] = "".join(["U", "7"])      # equal text, another object
+        assert list(unique_labels(other)) == ["U7"]
+    assert list(unique_labels(ids[::3])) == ["U7"]          # a strided view
