@@ -8,9 +8,10 @@ summed in order:
 
 * ``fastmath=False`` (numba's default, stated here): no reassociation, no
   contraction of ``a * b + c`` into a fused multiply-add, IEEE NaN handling;
-* ``cache=True``: the machine code is kept beside the module (``__pycache__``,
-  or numba's user cache when that is read-only), so a process pays the
-  compilation once per source change, not once per start;
+* cached on disk (numba's ``cache=True``, with two changes, see :func:`jit`): the
+  machine code is kept beside the module (``__pycache__``; numba's user cache
+  ``~/.cache/numba`` when that is read-only; ``$NUMBA_CACHE_DIR`` before both when
+  set), so a process pays the compilation once per source change, not once per start;
 * ``nogil=True``: a kernel releases the GIL (a Dask worker's threads);
 * no ``parallel``: one process is one core (the pool gives the parallelism,
   ``pipeline/process.py`` pins BLAS to one thread for the same reason).
@@ -22,18 +23,127 @@ live beside the numpy code they replace.  numpy's own float orders, for kernels
 that must give its numbers bit for bit: :func:`pairwise_sum` (``np.sum``, ``mean``,
 ``np.add.reduceat``) and :func:`fma` (the matrix product's fused multiply-adds).
 
-Caching caveat: numba keys a cached kernel on its own source file only, so a kernel
-that calls a helper of this module keeps the helper's old machine code after this
-file changes (wrong numbers, or a crash).  After editing a helper here, delete the
-caches (``find . -name '*.nb[ic]' -delete``); a fresh clone or install has none.
+A cached kernel is valid for the source it was compiled from: numba checks the
+kernel's own file (a content hash); :func:`jit` adds the files of the compiled
+functions it calls (this module's helpers, a kernel of another module), so a
+changed helper recompiles its callers instead of leaving them with its old
+machine code.  Several processes may compile the same kernel at once (pool
+workers, CLI subprocesses, Dask workers on a cold cache): each compiles it, and
+the cache files are read and written under a lock (:class:`_Cache`).
 """
 from __future__ import annotations
 
-import numba
-import numpy as np
-import numba.extending
+import contextlib
+import hashlib
+import inspect
+import os
+import types
+import warnings
 
-jit = numba.njit(cache=True, nogil=True, fastmath=False)
+import numba
+import numba.extending
+import numpy as np
+from numba.core import caching
+from numba.core.dispatcher import Dispatcher
+
+_OPTIONS = {"nogil": True, "fastmath": False}
+_PACKAGE = __name__.partition(".")[0] + "."        # thermocal.
+
+
+def _calls(py_func) -> tuple[str, ...]:
+    """Source files, besides its own, of what ``py_func`` calls that numba compiles
+    into it: kernels and helpers (and what they call), numba intrinsics, modules of
+    this package used as ``module.name``."""
+    own = inspect.getfile(py_func)
+    files: set[str] = set()
+    for name in py_func.__code__.co_names:
+        obj = py_func.__globals__.get(name)
+        if isinstance(obj, Dispatcher):
+            files.add(inspect.getfile(obj.py_func))
+            files.update(getattr(obj.py_func, "_thermocal_calls", ()))
+        elif isinstance(getattr(obj, "_defn", None), types.FunctionType):   # an intrinsic
+            files.add(inspect.getfile(obj._defn))
+        elif isinstance(obj, types.ModuleType) and obj.__name__.startswith(_PACKAGE):
+            files.add(obj.__file__)
+    files.discard(own)
+    return tuple(sorted(files))
+
+
+def _file_hash(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+class _WithCalls:
+    """A cache locator whose stamp is the kernel's file and the files it calls."""
+
+    def __init__(self, py_func, py_file):
+        super().__init__(py_func, py_file)
+        self._calls = getattr(py_func, "_thermocal_calls", ())
+
+    def get_source_stamp(self):
+        return super().get_source_stamp(), tuple(_file_hash(p) for p in self._calls)
+
+
+class _CacheImpl(caching.CompileResultCacheImpl):
+    _locator_classes = [type(c.__name__, (_WithCalls, c), {}) for c in (
+        caching.UserProvidedCacheLocator, caching.InTreeCacheLocator,
+        caching.UserWideCacheLocator)]
+
+
+class _Cache(caching.FunctionCache):
+    """numba's per-function disk cache, read and written under a lock.  numba writes
+    the index (signature -> data file) and then the data file, each renamed into
+    place; two processes compiling two signatures of one kernel at once could pair
+    one's index entry with the other's machine code, and a reader could pair a new
+    index with an old data file.  An exclusive lock around the write and a shared
+    one around the read keep index and data together."""
+    _impl_class = _CacheImpl
+
+    @contextlib.contextmanager
+    def _lock(self, exclusive: bool):
+        try:
+            import fcntl              # POSIX; Windows keeps numba's own renames only
+            f = open(os.path.join(self._cache_path, "thermocal-cache.lock"), "a+b")
+        except (ImportError, OSError):   # no folder yet (nothing to read), not writable
+            yield
+            return
+        with f:
+            fcntl.flock(f, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+            yield
+
+    def load_overload(self, sig, target_context):
+        with self._lock(exclusive=False):
+            return super().load_overload(sig, target_context)
+
+    def save_overload(self, sig, data):
+        with contextlib.suppress(OSError):
+            self._impl.locator.ensure_cache_path()
+        with self._lock(exclusive=True):
+            super().save_overload(sig, data)
+
+
+def jit(py_func):
+    """``numba.njit(cache=True, nogil=True, fastmath=False)``, with a cache that is
+    also stale when a function the kernel calls changed (numba only checks the
+    kernel's own file), and that is left out, with one warning, when no folder is
+    writable (read-only install, no writable home, no ``NUMBA_CACHE_DIR``: numba's
+    own ``cache=True`` stops the import with RuntimeError) — then each process
+    compiles its kernels once."""
+    py_func._thermocal_calls = _calls(py_func)
+    disp = numba.njit(**_OPTIONS)(py_func)
+    try:
+        disp._cache = _Cache(py_func)        # what njit(cache=True) does, with our stamp
+    except RuntimeError as exc:              # numba: "no locator available"
+        if not _uncached:                    # one warning per process
+            warnings.warn(f"thermocal: compiled kernels are not cached on disk ({exc}); "
+                          "set NUMBA_CACHE_DIR to a writable folder", RuntimeWarning,
+                          stacklevel=2)
+        _uncached.append(py_func.__qualname__)
+    return disp
+
+
+_uncached: list[str] = []      # kernels compiled in memory only (no writable cache folder)
 
 
 # ------------------------------------------------------------ numpy's own float orders

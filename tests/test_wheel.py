@@ -112,3 +112,59 @@ def test_demo_runs_from_the_wheel(wheel_env):
     rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("SIM0001")]
     assert rows and " pass " in rows[-1], proc.stdout[-2000:]
     assert (wheel_env["cwd"] / "demo" / "out" / "cal" / "SIM0001.json").exists()
+
+
+def _read_only(folder: Path):
+    """A command prefix that runs a command with ``folder`` read-only (a read-only bind
+    mount in a private mount namespace: root ignores permission bits), or None."""
+    if os.geteuid() != 0:
+        return []                         # the caller removes the write bits instead
+    if not shutil.which("unshare"):
+        return None
+    probe = subprocess.run(["unshare", "-m", "true"], capture_output=True)
+    if probe.returncode != 0:
+        return None
+    return ["unshare", "-m", "sh", "-c", 'mount --bind "$1" "$1" && mount -o remount,bind,ro '
+            '"$1" && shift && exec "$@"', "sh", str(folder)]
+
+
+def test_fit_runs_from_a_read_only_install(wheel_env, tmp_path):
+    """A magnetometer fit's compiled kernels from a read-only site-packages: numba's user cache (~/.cache/numba)
+    takes the machine code; with no writable folder at all they are compiled in memory
+    (one warning line) — the fit runs either way and nothing is written into the package."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "NUMBA_CACHE_DIR")}
+    env["PATH"] = os.pathsep.join([str(wheel_env["bin"]), str(Path(sys.executable).parent),
+                                   env.get("PATH", "")])
+    exe = str(wheel_env["bin"] / "thermocal")
+    import numpy as np      # a magnetometer's x y z text file: the fit compiles a few kernels
+
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(600, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    soft = np.array([[1.05, 0.02, 0.0], [0.02, 0.97, 0.01], [0.0, 0.01, 1.0]])
+    np.savetxt(tmp_path / "mag.txt", v @ soft.T * 48.0 + [12.0, -7.0, 3.0], fmt="%.4f")
+    samples = str(tmp_path / "mag.txt")
+    pkg = wheel_env["site"] / "thermocal"
+    prefix = _read_only(pkg)
+    if prefix is None:
+        pytest.skip("cannot make the package folder read-only here (no mount namespace)")
+    home = tmp_path / "home"
+    home.mkdir()
+    locked = [pkg] if prefix == [] else []
+    try:
+        for p in locked:                       # not root: take the write bits away
+            for d, _, _ in os.walk(p):
+                os.chmod(d, 0o555)
+        for case, h in (("user cache", home), ("nothing writable", pkg)):
+            out = tmp_path / f"{case.replace(' ', '-')}.json"
+            proc = _run(prefix + [exe, "fit", samples, "-o", str(out)], cwd=tmp_path,
+                        env={**env, "HOME": str(h)}, timeout=600)
+            assert out.exists() and "PASS" in proc.stdout, (case, proc.stdout[-2000:])
+            warned = "not cached on disk" in proc.stderr
+            assert warned == (case == "nothing writable"), (case, proc.stderr[-2000:])
+    finally:
+        for p in locked:
+            for d, _, _ in os.walk(p):
+                os.chmod(d, 0o755)
+    assert not list(pkg.rglob("*.nb[ic]")), "cache files written into the package"
+    assert list((home / ".cache" / "numba").rglob("*.nbi")), "nothing in the user cache"
