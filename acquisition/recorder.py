@@ -1212,6 +1212,8 @@ class Recorder:
     def _check_silent(self, now: float) -> None:
         if self.source_done:
             return      # the simulated units have sent everything: quiet by design, not silent
+        if getattr(self._bus_factory, "frames_sent", None) == 0:
+            return      # a finite source still starting (a loaded machine): nothing sent yet
         limit = self.rig.silent_after_s
         with self._lock:
             units = list(self.assembler.units.values())

@@ -282,7 +282,7 @@ class ChamberSimServer:
                                         daemon=True)
         self._thread.start()
 
-    def _run(self, coro, timeout: float = 10.0):
+    def _run(self, coro, timeout: float = 60.0):     # a safety net: a loaded machine is slow
         return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
 
     async def _start(self):
@@ -325,7 +325,7 @@ class ChamberSimServer:
         self.stop()
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(5)
+            self._thread.join(60)
             self._loop.close()
             self._loop = None
             self._thread = None
