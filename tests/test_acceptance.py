@@ -245,25 +245,27 @@ def test_sweep_rig_wrong_type_names_the_setting(tmp_path, text, named):
 
 
 def test_ctrl_c_during_parallel_units_stops_promptly(tmp_path):
-    """SIGINT reaches the parent and its worker processes; the pool must not hang."""
+    """SIGINT reaches the parent and its worker processes; the pool must not hang: the
+    units would sleep 6 x 600 s on 2 workers, the run ends at the Ctrl-C (the 120 s
+    timeout is a safety net, not a threshold)."""
     import subprocess
     import sys
-    import time
     from pathlib import Path
     code = (
         "import os, signal, threading, time\n"
-        "from pipeline.parallel import run_units\n"
+        # a shell's background job inherits SIGINT ignored: Python then installs no
+        # KeyboardInterrupt handler (the test is about the pool, not the shell)
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+        "from thermocal.pipeline.parallel import run_units\n"
         "threading.Timer(1.0, lambda: os.killpg(0, signal.SIGINT)).start()\n"
         "try:\n"
-        "    run_units(time.sleep, [3, 3, 3, 3, 3, 3], workers=2)\n"
+        "    run_units(time.sleep, [600] * 6, workers=2)\n"
         "except KeyboardInterrupt:\n"
         "    print('interrupted')\n")
-    t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=60, cwd=Path(__file__).resolve().parents[1],
+                          timeout=120, cwd=Path(__file__).resolve().parents[1],
                           start_new_session=True)
     assert "interrupted" in proc.stdout, proc.stderr
-    assert time.monotonic() - t0 < 20
 
 
 def test_fleet_show_and_export_of_a_missing_store_are_errors(tmp_path, capsys):
