@@ -150,6 +150,7 @@ def test_fit_runs_from_a_read_only_install(wheel_env, tmp_path):
         pytest.skip("cannot make the package folder read-only here (no mount namespace)")
     home = tmp_path / "home"
     home.mkdir()
+    before = sorted(pkg.rglob("*.nb[ic]"))     # the demo test's run cached its kernels here
     locked = [pkg] if prefix == [] else []
     try:
         for p in locked:                       # not root: take the write bits away
@@ -166,5 +167,5 @@ def test_fit_runs_from_a_read_only_install(wheel_env, tmp_path):
         for p in locked:
             for d, _, _ in os.walk(p):
                 os.chmod(d, 0o755)
-    assert not list(pkg.rglob("*.nb[ic]")), "cache files written into the package"
+    assert sorted(pkg.rglob("*.nb[ic]")) == before, "cache files written into the package"
     assert list((home / ".cache" / "numba").rglob("*.nbi")), "nothing in the user cache"
