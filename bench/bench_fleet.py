@@ -6,9 +6,11 @@ process, as the command runs it (``pipeline.onepass.calibrate_project``): one
 pool for the whole run, each unit's per-unit steps in one worker task, then the
 stage engine's bookkeeping and the fleet stage.  Printed per run: the wall time,
 units/min, CPU per unit (this process and the workers), and the split —
-the per-unit steps' CPU summed over the units (in the workers), ``pass`` the
-wall time of the one pass, ``stages`` the wall time of the stage engine after it
-(recording, metrics table, firmware sources) and ``fleet`` the fleet stage.
+the per-unit steps' CPU summed over the units (in the workers; ``ingest`` includes
+hashing a recording not hashed before), ``pass`` the wall time of the one pass,
+``stages`` the wall time of the stage engine after it (recording, metrics table,
+firmware sources) and ``fleet`` the fleet stage; per unit also the parent's own CPU
+(planning, the pool's messages, the stage engine, the fleet stage).
 
 1. units per minute with 1 and 2 worker processes, and the scaling ratio;
 2. wall time versus the number of units (10, 50, 200) with 2 workers.
@@ -69,11 +71,12 @@ def run_pipeline(raw: Path, out: Path, workers: int, params: dict,
                  stages: tuple = STAGES) -> dict:
     lay = Layout(raw, raw.parent / "validation", out)
     ex = {"workers": workers, "scheduler": None}
-    c0 = _cpu()
+    c0, p0 = _cpu(), _cpu(own=True)
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):   # the stages' own one-line summaries
         res = calibrate_project(lay, params, ex, stages=stages)
-    times = {"total": time.perf_counter() - t0, "cpu": _cpu() - c0}
+    times = {"total": time.perf_counter() - t0, "cpu": _cpu() - c0,
+             "parent": _cpu(own=True) - p0}
     for name in stages:
         if res[name]["failed"]:
             raise SystemExit(f"{name}: units failed: {res[name]['failed']}")
@@ -104,15 +107,18 @@ def _cols(t: dict) -> str:
 
 
 def _per_unit_ms(t: dict, n: int) -> str:
-    """The per-unit steps' CPU per unit (ms), the fleet stage's wall per unit (ms)."""
+    """The per-unit steps' CPU per unit (ms), the parent's own CPU per unit (ms: with
+    worker processes, what it does beside them), the fleet stage's wall per unit (ms)."""
     return ("per unit: " + ", ".join(f"{s} {1000 * t[s] / n:.0f}" for s in _per_unit())
-            + f" ms CPU; fleet stage {1000 * t['fleet'] / n:.1f} ms wall")
+            + f" ms CPU; parent {1000 * t['parent'] / n:.1f} ms CPU; "
+            f"fleet stage {1000 * t['fleet'] / n:.1f} ms wall")
 
 
-def _cpu() -> float:
-    """CPU seconds of this process and its finished children (the worker processes)."""
+def _cpu(own: bool = False) -> float:
+    """CPU seconds of this process and its finished children (the worker processes);
+    ``own``: of this process alone."""
     t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    return t.user + t.system + (0.0 if own else t.children_user + t.children_system)
 
 
 def main() -> int:

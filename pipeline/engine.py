@@ -234,6 +234,8 @@ class Done:
     results: dict = field(default_factory=dict)
     failed: dict = field(default_factory=dict)
     files: dict = field(default_factory=dict)     # SHA-256 cache entries already computed
+    inputs: dict | None = None                    # the inputs as listed there (ingest: the
+                                                  # recordings by run), not listed again
 
 
 @dataclass

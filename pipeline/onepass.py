@@ -253,8 +253,10 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
 def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool = False,
              units: dict | None = None) -> tuple[dict[str, Done], dict]:
     """Run every run's task on the run's pool; ({stage: Done}, {stage: [wall, CPU] summed})."""
+    units = recordings_by_unit(lay.raw) if units is None else units
     tasks, files = plan_pass(lay, params, stages, force, units)
     done = {s: Done() for s in PER_UNIT}
+    done["ingest"].inputs = units           # the ingest stage plans what the pass saw
     # SHA-256 cache entries: the recordings' in the ingest state, the calibration and
     # validation files' in the fit state (the one the later stages' planners read)
     done["ingest"].files, done["fit"].files = files["ingest"], files["validate"]

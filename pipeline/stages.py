@@ -72,6 +72,7 @@ from . import engine
 from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
 from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
+from .filetext import json_text
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
                      key_hash, remove_paths, rel_path, sha_entry)
 from .validation import (acceptance, bias_curve, bias_plot_csv, heading_curve, heading_plot_csv,
@@ -290,7 +291,7 @@ def ingest_inputs_hashed(job: dict, params: dict) -> tuple[dict, dict]:
 
 
 def _plan_ingest(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
-    units = recordings_by_unit(lay.raw)
+    units = recordings_by_unit(lay.raw) if opt.done.inputs is None else opt.done.inputs
     lay.validation.mkdir(parents=True, exist_ok=True)   # optional, but a dvc.yaml dependency
     work = [ingest_work(lay, params, state, unit, paths) for unit, paths in units.items()]
     notes = []
@@ -369,7 +370,7 @@ def fit_samples(job: dict, df: pd.DataFrame | None = None, detected: dict | None
     prov = provenance([], job["params"])
     prov["inputs"] = job["inputs"]
     cal.provenance = prov
-    write_json_atomic(job["out"], cal.to_dict())
+    write_text_atomic(job["out"], json_text(cal.to_dict()) + "\n")   # write_json_atomic's text
     return {"key": job["key"], "pass": qc_passed(cal.qc)}
 
 
