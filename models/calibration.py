@@ -105,8 +105,8 @@ def _arr(df: pd.DataFrame, sensor: str) -> np.ndarray | None:
 
 def sensor_array(df: pd.DataFrame, cols, copy: bool = True) -> np.ndarray | None:
     """The (n, 3) float array of ``cols`` — read-only and without a copy when the frame's
-    columns are views of one such array (as ``read_samples`` builds them), else a copy
-    (``copy=False``: else None)."""
+    columns are views of one such array (as ``read_samples`` builds them), else a
+    C-ordered copy (``copy=False``: else None)."""
     views = [df[c].to_numpy() for c in cols]
     base = views[0].base
     while base is not None and getattr(base, "base", None) is not None and base.ndim != 2:
@@ -120,7 +120,12 @@ def sensor_array(df: pd.DataFrame, cols, copy: bool = True) -> np.ndarray | None
         out = base.view()
         out.flags.writeable = False       # the frame's own data: never changed in place
         return out
-    return df[list(cols)].to_numpy(dtype=float) if copy else None
+    if not copy:
+        return None
+    out = np.empty((len(df), len(cols)))      # C order, as read_samples lays it out (the
+    for j, c in enumerate(cols):               # kernels read rows; a frame's to_numpy is
+        out[:, j] = df[c].to_numpy(dtype=float)    # column-major)
+    return out
 
 
 MIN_STATIC_HOLDS = 12       # fewer holds: accel-aided mag fits use quasi-static samples

@@ -485,3 +485,23 @@ def test_accel_static_rows_refuse_as_before():
     T[:45] = 20.0                            # the rows without a temperature left out
     with pytest.raises(FitError, match="only 45 static samples"):
         fit_accel(a, T, mask)
+
+
+def test_sensor_array_of_a_plain_frame_is_row_ordered():
+    """Frames not laid out by read_samples (concatenated recordings, a caller's own frame)
+    give the fit a C-ordered copy (the kernels read rows: no further copies), the values
+    of to_numpy; read_samples' frames their own read-only array, no copy."""
+    import pandas as pd
+
+    from thermocal.models.calibration import sensor_array
+
+    rng = np.random.default_rng(0)
+    df = pd.DataFrame(rng.normal(size=(50, 4)), columns=["a", "b", "c", "d"])
+    df = pd.concat([df, df], ignore_index=True)
+    got = sensor_array(df, ["a", "b", "c"])
+    assert got.flags.c_contiguous and np.array_equal(got, df[["a", "b", "c"]].to_numpy())
+    base = rng.normal(size=(30, 3))
+    framed = pd.DataFrame({k: base[:, j] for j, k in enumerate("xyz")}, copy=False)
+    view = sensor_array(framed, list("xyz"))
+    if np.shares_memory(view, base):
+        assert not view.flags.writeable
