@@ -730,12 +730,12 @@ def _lm(spec: _Spec, p0, d: _Data, *, max_iter=100, ftol=1e-12, xtol=1e-10, gtol
         dcost = cost - cn
         p, cost = pn, cn
         mu = max(mu / 10, 1e-15)
-        r, J = _residuals(spec, p, d, True)
         small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(p) + xtol)
         if dcost <= ftol * max(cost, 1e-300) or small_step:
             info.update(converged=True, reason="small step" if small_step else "cost change",
                         iterations=it)
             break
+        r, J = _residuals(spec, p, d, True)      # the next iteration's (not after the last)
     info["cost"] = cost
     info["iterations"] = info["iterations"] or max_iter
     return p, info
