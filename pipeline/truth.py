@@ -12,9 +12,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from thermocal.acquisition.sim.simulator import poly_eval, true_state  # noqa: F401 (re-exported)
-
 TRUTH_SUFFIX = ".truth.json"
+
+
+def __getattr__(name: str):
+    """``poly_eval`` and ``true_state``: the simulator's, imported when first used (the
+    simulator loads scipy.signal, ~0.5 s that every stage process paid at start-up for
+    recordings that mostly have no truth)."""
+    if name in ("poly_eval", "true_state"):
+        from thermocal.acquisition.sim import simulator
+
+        return getattr(simulator, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def truth_path(recording: str | Path) -> Path:
