@@ -104,12 +104,14 @@ def _label_means(inv, cnt, x, V):
 
 
 @jit
-def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1):
+def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1, rows):
     """The samples bin by bin (a counting sort by label, in sample order): bin b's values
     of columns j0 … j1 − 1 (column k = X's column count means T) as one C-ordered
     (j1 − j0, cnt[b]) block of the returned flat buffer, at offset (j1 − j0) · start[b];
     start (nb + 1,); and (nb, j1 − j0) whether a block row holds a NaN (np.median's rule:
-    its median is NaN).  X holds the values as (k, n) when ``axes_rows`` else (n, k)."""
+    its median is NaN).  X holds the values as (k, n) when ``axes_rows`` else (n, k);
+    ``rows`` (n,) bool: only those samples are binned (``inv`` labels them in order), or
+    empty: all."""
     nb, n = len(cnt), len(inv)
     k = X.shape[0] if axes_rows else X.shape[1]
     r = j1 - j0
@@ -122,8 +124,13 @@ def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1):
         row0[b] = r * start[b]
     out = np.empty(r * n)
     nan = np.zeros((nb, r), np.bool_)
-    for i in range(n):
-        b = inv[i]
+    every = len(rows) == 0
+    s = 0
+    for i in range(len(T)):
+        if not every and not rows[i]:
+            continue
+        b = inv[s]
+        s += 1
         o = row0[b]
         c = cnt[b]
         for jj in range(r):
@@ -346,48 +353,43 @@ def _midpoint_interpolation(t, T):
 @jit
 def _usable_rows(T, V, m):
     """``m &= isfinite(T) & all(isfinite(V), axis=1)`` in place; returns the number of
-    finite temperatures and of rows left in ``m``."""
+    finite temperatures and of rows left in ``m``, the first of those rows (−1: none) and
+    per column whether all its values there are equal (a stuck axis)."""
+    k = V.shape[1]
+    lo = np.zeros(k)
+    hi = np.zeros(k)
     n_t = 0
     n_used = 0
+    first = -1
     for i in range(len(T)):
         ok = np.isfinite(T[i])
         if ok:
             n_t += 1
-            for j in range(V.shape[1]):
+            for j in range(k):
                 if not np.isfinite(V[i, j]):
                     ok = False
                     break
         if not ok:
             m[i] = False
         elif m[i]:
+            if n_used == 0:
+                first = i
+                for j in range(k):
+                    lo[j] = V[i, j]
+                    hi[j] = V[i, j]
+            else:
+                for j in range(k):
+                    x = V[i, j]
+                    if x < lo[j]:
+                        lo[j] = x
+                    elif x > hi[j]:
+                        hi[j] = x
             n_used += 1
-    return n_t, n_used
-
-
-@jit
-def _static_columns(V, m, n_used):
-    """(k, n_used) the rows of V (n, k) where m, column by column; and per column whether
-    all those values are equal (a stuck axis)."""
-    k = V.shape[1]
-    out = np.empty((k, n_used))
-    lo = np.empty(k)
-    hi = np.empty(k)
-    j = 0
-    for i in range(len(m)):
-        if m[i]:
-            for c in range(k):
-                x = V[i, c]
-                out[c, j] = x
-                if j == 0 or x < lo[c]:
-                    lo[c] = x
-                if j == 0 or x > hi[c]:
-                    hi[c] = x
-            j += 1
     stuck = np.zeros(k, np.bool_)
     if n_used:
-        for c in range(k):
-            stuck[c] = lo[c] == hi[c]
-    return out, stuck
+        for j in range(k):
+            stuck[j] = lo[j] == hi[j]
+    return n_t, n_used, first, stuck
 
 
 @jit
@@ -662,37 +664,42 @@ def prepare_temperature(time_s, temp_c, quantum_c: float = 0.0, lag_tau_s: float
 
 # ----------------------------------------------------------------------------- binning
 def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
-                       groups: np.ndarray | None = None, *,
-                       mad: bool = True) -> dict[str, np.ndarray]:
+                       groups: np.ndarray | None = None, *, mad: bool = True,
+                       rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Robust bins: median temperature and per-axis median value per bin (and group).
 
     Returns t (nb,), v (nb, k), count (nb,), mad (nb, k) (scaled MAD of values; NaN
     with ``mad=False``, which skips computing it), group (nb,) (the group label, 0 when
-    not grouped).  Bins of fewer than ``min_count`` samples are left out.  The samples
+    not grouped).  Bins of fewer than ``min_count`` samples are left out.  ``rows`` (n,)
+    bool: only those samples are binned (``groups`` then holds their labels only),
+    without copying them out first.  The samples
     are laid out bin by bin (:func:`_bin_blocks`, a counting sort), so each bin's medians
     of all columns are one partition.
     """
     T = np.ascontiguousarray(temp_c, float).reshape(-1)
     V = np.asarray(values, float)
     k = V.shape[1]
-    if len(T) == 0:
+    sel = np.zeros(0, bool) if rows is None else np.ascontiguousarray(rows, bool)
+    Tb = T if rows is None else T[sel]          # the binned temperatures
+    if len(Tb) == 0:
         return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
                 "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
-    key = np.floor(T / bin_c).astype(np.int64) * 4
+    key = np.floor(Tb / bin_c).astype(np.int64) * 4
+    del Tb
     if groups is not None:
         key += np.asarray(groups, np.int64)
     uk, inv, cnt = _unique_counts(key)
     del key
-    rows = V.T.flags.c_contiguous             # a (k, n) array seen as (n, k): read as it is
-    X = V.T if rows else np.ascontiguousarray(V)
+    axes_rows = V.T.flags.c_contiguous        # a (k, n) array seen as (n, k): read as it is
+    X = V.T if axes_rows else np.ascontiguousarray(V)
     keep = cnt >= min_count
     nb = len(cnt)
     med = np.empty((nb, k + 1))                # the values' medians, then the temperature's
     mads = np.full((nb, k), np.nan)
     # all k + 1 columns in one buffer (one partition per bin); long inputs one column at
     # a time (buffers of n, not (k + 1) × n: the same values)
-    for j0, j1 in ([(0, k + 1)] if len(T) <= ROW_BLOCK else [(j, j + 1) for j in range(k + 1)]):
-        buf, start, nan = _bin_blocks(inv, cnt, X, rows, T, j0, j1)
+    for j0, j1 in ([(0, k + 1)] if len(inv) <= ROW_BLOCK else [(j, j + 1) for j in range(k + 1)]):
+        buf, start, nan = _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1, sel)
         r = j1 - j0
         for i in range(nb):                    # numpy's partition: its vectorised select
             buf[r * start[i]:r * start[i + 1]].reshape(r, -1).partition(cnt[i] // 2, axis=-1)
@@ -897,7 +904,8 @@ def _cv_score(dT, y, w, order, blocks):
 # ----------------------------------------------------------------------------- main fit
 def _check_inputs(temp_c, values, mask, what: str):
     """(T, V (n, k) C-ordered, mask of the rows with a finite temperature and finite values
-    where ``mask``, the number of those rows); one compiled pass (:func:`_usable_rows`)."""
+    where ``mask``, (the number of those rows, the first of them, per column whether it
+    is constant on them)); one compiled pass (:func:`_usable_rows`)."""
     if temp_c is None:
         raise FitError(f"{what}: temperature missing; the samples need a temp_c column (°C)")
     T = np.ascontiguousarray(temp_c, float).reshape(-1)
@@ -910,11 +918,11 @@ def _check_inputs(temp_c, values, mask, what: str):
     if m.shape != T.shape:
         raise FitError(f"{what}: mask has {m.size} samples, expected {T.size}")
     V = np.ascontiguousarray(V)
-    n_finite_t, n_used = _usable_rows(T, V, m)
+    n_finite_t, n_used, first, stuck = _usable_rows(T, V, m)
     if n_finite_t == 0:
         raise FitError(f"{what}: temperature missing (temp_c is all NaN); record the unit's "
                        "temperature sensor")
-    return T, V, m, n_used
+    return T, V, m, (n_used, first, stuck)
 
 
 def required_span_c(order: int, span_per_order_c: float = 5.0) -> float:
@@ -952,7 +960,7 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
               n_blocks, min_samples, span_per_order_c, lag, lag_grid_s, quantum_c, limits,
               axes) -> ThermalFit:
     what = "thermal fit"
-    T, V, m, axes, Vm = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
+    T, V, m, axes = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
     t = None if time_s is None else np.asarray(time_s, float)
     Tm, temperature = _dequantised(t, T, quantum_c)
     Tu = Tm[m]
@@ -966,7 +974,7 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
                                     chunks=chunks)
     if Tl is not Tm:
         Tm, Tu = Tl, Tl[m]
-    b, w = _temperature_bins(Tu, Vm, bin_c, max(orders), what)
+    b, w = _temperature_bins(Tm, V, m, bin_c, max(orders), what)
     fits, scores, nbk = _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks,
                                     t_min=float(np.min(Tu)), t_max=float(np.max(Tu)))
     chosen, sel = _select_order(scores, orders, selection, nbk, skipped, what)
@@ -982,23 +990,19 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
 
 
 def _checked_samples(temp_c, values, mask, axes, unit, min_samples, what):
-    """Step 1: finite inputs, enough static samples, no stuck axis → (T, V, mask, axes,
-    V's static rows)."""
-    T, V, m, n_used = _check_inputs(temp_c, values, mask, what)
+    """Step 1: finite inputs, enough static samples, no stuck axis → (T, V, mask, axes)."""
+    T, V, m, (n_used, first, stuck) = _check_inputs(temp_c, values, mask, what)
     k = V.shape[1]
     axes = list(axes) if axes is not None else (list(AXES[:k]) if k <= 3 else
                                                 [str(i) for i in range(k)])
     if n_used < min_samples:
         raise FitError(f"{what}: only {n_used} static samples with finite values; need at "
                        f"least {min_samples} (record longer static holds)")
-    # the static rows once, each column contiguous (an (n, k) view of a (k, n) array: the
-    # binning reads it as it is)
-    Vm, stuck = _static_columns(V, m, n_used)
     if stuck.any():
         j = int(np.flatnonzero(stuck)[0])
-        raise FitError(f"{what}: axis {axes[j]} is stuck at {Vm[j, 0]:.6g} {unit} (constant "
+        raise FitError(f"{what}: axis {axes[j]} is stuck at {V[first, j]:.6g} {unit} (constant "
                        "output); check the sensor or its wiring")
-    return T, V, m, axes, Vm.T
+    return T, V, m, axes
 
 
 def _dequantised(t, T, quantum_c):
@@ -1064,9 +1068,9 @@ def _lag_compensated(t, Tm, V, m, lag, temperature, *, t_ref_c, bin_c, order, gr
     return Tm, lag_info
 
 
-def _temperature_bins(Tu, Vu, bin_c, max_order, what):
-    """Step 6: robust temperature bins of the static samples and their weights."""
-    b = bin_by_temperature(Tu, Vu, bin_c)
+def _temperature_bins(T, V, m, bin_c, max_order, what):
+    """Step 6: robust temperature bins of the static samples (``m``) and their weights."""
+    b = bin_by_temperature(T, V, bin_c, rows=m)
     nb = len(b["t"])
     if nb < max_order + 3:
         raise FitError(f"{what}: only {nb} populated {bin_c:.2f} °C temperature bins; need at least "

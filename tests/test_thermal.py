@@ -397,6 +397,12 @@ def test_bin_by_temperature_equals_one_median_per_bin(case):
     no_mad = bin_by_temperature(T, V, 0.25, groups=groups, mad=False)
     assert np.isnan(no_mad["mad"]).all()
     np.testing.assert_array_equal(no_mad["v"], want["v"])
+    rows = rng.random(n) < 0.7                 # only these samples, not copied out first
+    g = None if groups is None else groups[rows]
+    got = bin_by_temperature(T, V, 0.25, groups=g, rows=rows)
+    want = _ref_bins(T[rows], V[rows], 0.25, groups=g)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
 
 
 def _heating_and_cooling(seed, n, uniform):
@@ -452,11 +458,11 @@ def test_static_rows_checked_in_one_pass():
     V = rng.normal(size=(1000, 3))
     T[5], V[7, 2], V[9, 0] = np.nan, np.inf, np.nan
     mask = rng.random(1000) < 0.8
-    _, _, m, axes, Vm = _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
+    _, _, m, axes = _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
     want = mask & np.isfinite(T) & np.isfinite(V).all(axis=1)
     assert np.array_equal(m, want) and axes == ["x", "y", "z"]
-    assert np.array_equal(Vm, V[want]) and not m[5] and not m[7] and not m[9]
-    V[:, 1] = 0.25
+    assert not m[5] and not m[7] and not m[9]
+    V[want, 1] = 0.25                       # constant on the static rows only: stuck
     with pytest.raises(FitError, match="axis y is stuck at 0.25"):
         _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
 
