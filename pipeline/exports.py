@@ -573,13 +573,11 @@ def _worst_error(form: dict, err_fn, scale: float, *, norm: bool, extra_t=()) ->
 
     The error is affine in the direction at each temperature (:func:`_affine_at`), so the
     2006 × 41+ points cost one matrix product, not three sensor models per point."""
+    from thermocal.models.worst_case import worst_affine_error
+
     T = _test_temps(form, extra_t=extra_t)
     W = _affine_at(form, err_fn, scale, T)                     # (nT, 4, 3)
-    D = _directions()
-    E = [D @ W[:, :, j].T for j in range(3)]                   # (directions, nT) per axis
-    if norm:
-        return float(np.sqrt(np.max(E[0] * E[0] + E[1] * E[1] + E[2] * E[2])))
-    return max(float(np.max(np.abs(e))) for e in E)
+    return max(worst_affine_error(_directions(), W, norm))     # over directions × T
 
 
 def _raw_from_body(form: dict, y: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -652,6 +650,8 @@ def _heading_error(form_mag: dict, apply_fn) -> float:
     each attitude made through the full model, corrected by ``apply_fn``, and the
     tilt-compensated heading compared with the true one — computed as one affine map per
     temperature (:func:`_affine_at`) and one matrix product (:func:`_heading_basis`)."""
+    from thermocal.models.worst_case import largest_tangent
+
     F = form_mag.get("field_ut") or 50.0
     F = F if math.isfinite(F) else 50.0
     dip = math.radians(form_mag.get("dip_deg", 60.0))   # the field the unit saw
@@ -663,15 +663,25 @@ def _heading_error(form_mag: dict, apply_fn) -> float:
     n = len(K) // 2
     sc = K @ coef
     sin_e, cos_e = sc[:n], sc[n:]
-    if np.all(cos_e > 0):          # errors under 90°: the largest tangent is the largest error
-        return math.degrees(math.atan(float(np.max(np.abs(sin_e) / cos_e))))
+    tan = largest_tangent(sin_e, cos_e)
+    if tan is not None:            # errors under 90°: the largest tangent is the largest error
+        return math.degrees(math.atan(tan))
     return math.degrees(float(np.max(np.arctan2(np.abs(sin_e), cos_e))))
 
 
 def _mag_symmetric(form: dict) -> tuple[np.ndarray, np.ndarray, float]:
-    """A = U P (polar): the symmetric part P autopilots store and the dropped rotation."""
+    """A = U P (polar): the symmetric part P autopilots store and the dropped rotation
+    (the PX4 and the ArduPilot file of one export share it: computed once)."""
     A = np.asarray(form["matrix"], float)
+    return _polar_parts(A.tobytes(), A.shape)    # the bytes: -0.0 and NaN are kept apart
+
+
+@functools.lru_cache(maxsize=4)
+def _polar_parts(matrix: bytes, shape: tuple) -> tuple[np.ndarray, np.ndarray, float]:
+    A = np.frombuffer(matrix).reshape(shape)
     U, P = polar(A)   # A = U @ P, U orthogonal, P symmetric positive
+    U.setflags(write=False)
+    P.setflags(write=False)
     ang = math.degrees(math.acos(np.clip((np.trace(U) - 1) / 2, -1, 1))) \
         if np.linalg.det(U) > 0 else float("nan")
     return P, U, ang

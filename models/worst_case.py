@@ -1,0 +1,82 @@
+"""Worst cases of an error that is affine in the reading, over fixed test points.
+
+The export states how far each autopilot parameter file strays from the full
+model (``pipeline/exports.py``: ``_worst_error``, ``_heading_error``).  At a fixed
+temperature the error is an affine map of the reading, so over ``n`` test points
+and ``nT`` temperatures it is a matrix product; these compiled passes take the
+largest value of it without storing the (n, nT) products and their squares (the
+numpy expressions cost five to seven full passes over ≈ 82,000 or 132,000 values).
+
+The same numbers as the numpy expressions they replace, bit for bit: numpy's
+matrix product sums from zero in fused multiply-adds (:func:`~.compiled.fma`), the
+squares are added left to right as the elementwise expression did, and every
+maximum propagates NaN as ``np.max`` does (tests/test_worst_case.py).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .compiled import fma, jit
+
+
+def worst_affine_error(points: np.ndarray, W: np.ndarray, norm: bool) -> tuple[float, ...]:
+    """The largest error over ``points`` (n, 4: a reading in units of the scale, then 1)
+    and the temperatures of ``W`` (nT, 4, 3: the error = ``points @ W[t]``).
+
+    ``norm``: ``(max |e|,)`` over every point and temperature, the Euclidean norm of the
+    3 components — ``np.sqrt(np.max(E0*E0 + E1*E1 + E2*E2))`` with ``Ej = points @
+    W[:, :, j].T``; else the 3 axes' ``np.max(np.abs(Ej))``."""
+    out = _worst_affine_kernel(np.ascontiguousarray(points, dtype=np.float64),
+                               np.ascontiguousarray(W, dtype=np.float64), bool(norm))
+    return (math.sqrt(out[0]),) if norm else (float(out[0]), float(out[1]), float(out[2]))
+
+
+@jit
+def _nan_max(best, v):
+    """max(best, v) as np.max keeps it: a NaN, once seen, is the result."""
+    if not v <= best and (v != v or best == best):
+        return v
+    return best
+
+
+@jit
+def _worst_affine_kernel(P, W, norm):
+    n, nT = P.shape[0], W.shape[0]
+    b0 = b1 = b2 = -np.inf
+    for d in range(n):
+        p0, p1, p2, p3 = P[d, 0], P[d, 1], P[d, 2], P[d, 3]
+        for t in range(nT):
+            e0 = fma(p3, W[t, 3, 0], fma(p2, W[t, 2, 0], fma(p1, W[t, 1, 0],
+                                                              fma(p0, W[t, 0, 0], 0.0))))
+            e1 = fma(p3, W[t, 3, 1], fma(p2, W[t, 2, 1], fma(p1, W[t, 1, 1],
+                                                              fma(p0, W[t, 0, 1], 0.0))))
+            e2 = fma(p3, W[t, 3, 2], fma(p2, W[t, 2, 2], fma(p1, W[t, 1, 2],
+                                                              fma(p0, W[t, 0, 2], 0.0))))
+            if norm:
+                b0 = _nan_max(b0, e0 * e0 + e1 * e1 + e2 * e2)
+            else:
+                b0 = _nan_max(b0, abs(e0))
+                b1 = _nan_max(b1, abs(e1))
+                b2 = _nan_max(b2, abs(e2))
+    return b0, b1, b2
+
+
+def largest_tangent(sin_e: np.ndarray, cos_e: np.ndarray) -> float | None:
+    """``np.max(np.abs(sin_e) / cos_e)`` when every ``cos_e > 0`` (the angles all under
+    90°: the largest tangent is the largest angle), else None (the caller takes the
+    angles themselves)."""
+    ok, m = _largest_tangent_kernel(np.ascontiguousarray(sin_e, dtype=np.float64).ravel(),
+                                    np.ascontiguousarray(cos_e, dtype=np.float64).ravel())
+    return float(m) if ok else None
+
+
+@jit
+def _largest_tangent_kernel(s, c):
+    best = -np.inf
+    for i in range(s.shape[0]):
+        if not c[i] > 0:
+            return False, 0.0
+        best = _nan_max(best, abs(s[i]) / c[i])
+    return True, best
