@@ -12,6 +12,7 @@ year, so the date partitions hold about 820 rows each.
 Then, on the full store:
 
 * add one new unit (``FleetStore.append`` of one row), median and worst of 20;
+* ``thermocal fleet add STORE CAL.json`` of a new unit (in-process CLI call), median of 5;
 * ``thermocal fleet show STORE UNIT`` (in-process CLI call), median of 5;
 * drift of one unit (``thermocal drift STORE --unit U --no-cross-apply``), median of 5;
 * ``thermocal fleet export STORE -o fleet.csv``;
@@ -178,6 +179,15 @@ def main(argv=None) -> int:
             r = gen.row(args.units + k[0], 0, args.units)
             store.append([r])
         results.append(("add one unit", *timed(add_one, 20), "≤ 0.05 s"))
+        cal_file = tmp / "add.json"
+
+        def fleet_add(k=[0]):         # the CLI: read, check, flatten, look up, append
+            k[0] += 1
+            cal = json.loads(gen.row(args.units + 100 + k[0], 0, args.units)["calibration_json"])
+            cal["unit_id"] = f"FA{k[0]:06d}"
+            cal_file.write_text(json.dumps(cal))
+            cli(["fleet", "add", str(root), str(cal_file)])
+        results.append(("fleet add CAL.json (one new unit, CLI)", *timed(fleet_add, 5), ""))
         results.append((f"fleet show STORE {unit}",
                         *timed(lambda: cli(["fleet", "show", str(root), unit]), 5), "≤ 0.5 s"))
         results.append((f"drift --unit {unit} (no cross-apply: no recordings)",

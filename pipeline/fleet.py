@@ -446,16 +446,6 @@ class FleetStore:
                 self._ensure_index()
         return int(sum(self._index_bucket(b)["unit_id"].nunique() for b in range(N_BUCKETS)))
 
-    def keys(self) -> dict[tuple[str, str], tuple[str, Path]]:
-        """{(unit_id, run_id): (content_sha256, file)} of the stored rows."""
-        keys: dict = {}
-        for f in self.files():
-            k = _read_part(f, columns=[*KEY, "content_sha256"])
-            for u, r, c in zip(k["unit_id"].astype(str), k["run_id"].astype(str),
-                               k["content_sha256"].astype(str)):
-                keys.setdefault((u, r), (c, f))
-        return keys
-
     # ---------------------------------------------------------------- key index
     @property
     def _index_dir(self) -> Path:
@@ -718,16 +708,27 @@ class FleetStore:
         return out.sort_values("unit_id", kind="stable").reset_index(drop=True)
 
 
+def run_order(recorded, name, fitted, run_id) -> tuple:
+    """The order of a unit's runs, oldest first — the one rule for the stages' exports
+    (``stages.runs_by_unit``) and the fleet store (``latest``, drift): by when the
+    recording was made (without a recording time: when it was fitted), then run name,
+    then fitting time and run id (the same recording fitted again, added by separate
+    ``fleet add`` calls).  Never by file or completion order: runs are fitted in
+    parallel and come in any order.  Values, or columns (:func:`in_run_order`)."""
+    return recorded, name, fitted, run_id
+
+
 def in_run_order(df: pd.DataFrame) -> pd.DataFrame:
-    """Store rows oldest run first: by ``recorded_utc`` (rows without it by ``time_utc``),
-    then run name (the stages' rule), fitting time, run id.  Never by file order: runs
-    fitted in parallel, or added by separate ``fleet add`` calls, come in any order."""
-    t = df["time_utc"].astype(str)
+    """Store rows in :func:`run_order` (``recorded_utc``, ``run_name``, ``time_utc``,
+    ``run_id``; a column the rows lack is left out)."""
+    fitted = df["time_utc"].astype(str)
+    rec = fitted
     if "recorded_utc" in df.columns:
-        rec = df["recorded_utc"].astype(str)
-        t = rec.where(df["recorded_utc"].notna() & (rec != "") & (rec != "nan"), t)
-    keys = ["_order"] + [c for c in ("run_name", "time_utc", "run_id") if c in df.columns]
-    return df.assign(_order=t).sort_values(keys, kind="stable").drop(columns="_order")
+        r = df["recorded_utc"].astype(str)
+        rec = r.where(df["recorded_utc"].notna() & (r != "") & (r != "nan"), fitted)
+    keys = run_order(rec, df.get("run_name"), df["time_utc"], df.get("run_id"))
+    cols = {f"_order{i}": k for i, k in enumerate(keys) if k is not None}
+    return df.assign(**cols).sort_values(list(cols), kind="stable").drop(columns=list(cols))
 
 
 def _with_key(columns: list[str]) -> list[str]:
@@ -1003,21 +1004,21 @@ def _store_from(args) -> FleetStore:
     return FleetStore(args.store, getattr(args, "partition", "date") or "date")
 
 
-def _stored_run(store: FleetStore, stored: dict, unit_id: str, run_id: str) -> dict | None:
-    """{"name", "recorded_utc"} of a run already in the store (None if it is not)."""
-    if (unit_id, run_id) not in stored:
+def _stored_run(store: FleetStore, unit_id: str, run_id: str) -> dict | None:
+    """{"name", "recorded_utc"} of a run already in the store (None if it is not),
+    found through the key index (only the unit's own part files are read)."""
+    if not store.root.exists():
         return None
     df = store.unit_runs(unit_id, columns=[*KEY, "run_name", "recorded_utc"])
     df = df[df["run_id"].astype(str) == run_id]
     if df.empty:
-        return {}
+        return None
     r = df.iloc[0]
     return {"name": r.get("run_name") or "", "recorded_utc": r.get("recorded_utc") or ""}
 
 
 def cmd_fleet_add(args) -> int:
     store = _store_from(args)
-    stored = store.keys() if store.root.exists() else {}
     rows, kept = [], 0
     for p in args.calibrations:
         p = Path(p)
@@ -1038,7 +1039,7 @@ def cmd_fleet_add(args) -> int:
         # a run already stored (e.g. by the fleet stage) keeps its verdict, validation
         # metrics and recording (run name, recorded_utc) unless --metrics gives new ones:
         # the calibration file alone holds only the fit's QC
-        run = _stored_run(store, stored, str(cal["unit_id"]), run_id_of(cal))
+        run = _stored_run(store, str(cal["unit_id"]), run_id_of(cal))
         if run is not None and metrics is None:
             kept += 1
             continue

@@ -595,8 +595,10 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
     ``docs``: {run: calibration file contents} already read; ``seen``: {run: its
     validate metrics and manifest} already read (:func:`run_info`).
 
-    Oldest by recording time, then by run name: never by fitting time (runs are fitted in
-    parallel, in any order)."""
+    Oldest first, by :func:`thermocal.pipeline.fleet.run_order`: recording time, run name
+    (never by fitting time first: runs are fitted in parallel, in any order)."""
+    from .fleet import run_order
+
     units: dict[str, list[dict]] = {}
     bad = {}
     for run in runs:
@@ -607,7 +609,8 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
             continue
         units.setdefault(info["unit_id"], []).append(info)
     for infos in units.values():
-        infos.sort(key=lambda r: (r["recorded_utc"], r["name"]))
+        infos.sort(key=lambda r: run_order(r["recorded_utc"], r["name"], r["fitted_utc"],
+                                           r["run_id"]))
     return units, bad
 
 def chosen_run(runs: list[dict]) -> dict | None:
