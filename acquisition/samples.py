@@ -366,8 +366,13 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
         if name not in ready:     # a sensor's three columns are decoded in one call
             cols = list(groups[name][2]) if name in groups else [name]
             table = pf.read(columns=cols, use_threads=False)
-            for c in cols:
-                ready[c] = _column_series(table, c, schema.field(c), groups.get(c), text)
+            if name in groups and _interleaved(table, cols, groups[name][0]):
+                arr = groups[name][0]
+                ready.update({c: pd.Series(arr[:, i], name=c, copy=False)
+                              for i, c in enumerate(cols)})
+            else:
+                for c in cols:
+                    ready[c] = _column_series(table, c, schema.field(c), groups.get(c), text)
             del table
         frame[name] = ready.pop(name)
     # the decode buffers go back to the system after a long file; a short file's are kept
@@ -375,6 +380,23 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     if n > RELEASE_DECODE_ROWS:
         pa.default_memory_pool().release_unused()
     return pd.DataFrame(frame, copy=False), meta
+
+
+def _interleaved(table, cols, arr: np.ndarray) -> bool:
+    """A sensor's three decoded columns copied into its (n, 3) array in one pass, when none
+    has a null and their chunks line up (one per row group); False: left to
+    :func:`_column_series`, column by column."""
+    columns = [table.column(c) for c in cols]
+    if any(c.null_count for c in columns) or len({tuple(map(len, c.chunks))
+                                                   for c in columns}) != 1:
+        return False
+    from thermocal.models.contract import interleave
+
+    pos = 0
+    for chunks in zip(*(c.chunks for c in columns)):
+        interleave(*(ch.to_numpy() for ch in chunks), arr, pos)
+        pos += len(chunks[0])
+    return True
 
 
 def _column_series(table, name: str, field, slot, text) -> pd.Series:

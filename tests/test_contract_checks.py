@@ -90,3 +90,28 @@ def test_unit_ids_of_a_reader_column_found_by_their_references():
         other[row] = "".join(["U", "7"])      # equal text, another object
         assert list(unique_labels(other)) == ["U7"]
     assert list(unique_labels(ids[::3])) == ["U7"]          # a strided view
+
+
+def test_sensor_columns_read_into_one_array_across_row_groups(tmp_path):
+    """The reader lays a sensor's three columns out as one (n, 3) array in one pass, row
+    group after row group; a column with nulls is read column by column: the same values
+    as pandas reads either way."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from thermocal.acquisition.samples import _read_parquet_frame
+    from thermocal.models.calibration import sensor_array
+
+    df = _frame(n=2500)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    path = tmp_path / "groups.parquet"
+    pq.write_table(table, path, row_group_size=1000)           # three row groups
+    got, _ = _read_parquet_frame(path)
+    pd.testing.assert_frame_equal(got, pd.read_parquet(path), check_dtype=False)
+    acc = sensor_array(got, ["accel_x", "accel_y", "accel_z"], copy=False)
+    assert acc.flags.c_contiguous and np.shares_memory(acc, got["accel_y"].to_numpy())
+    df.loc[1700, "gyro_y"] = np.nan                              # nulls: column by column
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), path, row_group_size=1000)
+    got, _ = _read_parquet_frame(path)
+    pd.testing.assert_frame_equal(got, pd.read_parquet(path), check_dtype=False)
