@@ -4,7 +4,8 @@ The two steps as ``thermocal calibrate``'s one pass runs them on each unit
 (``pipeline/onepass.py``): ``validate_samples`` on the samples ingest read and the
 fit's static holds (``report.units: none``, as ``bench/bench_fleet.py`` runs it), and
 the export of a unit's only run (``run_info`` + the export job: read the
-calibration, compute every file, write them).  The units are the ones
+calibration — once for both where the pass hands it over —, compute every file,
+write them).  The units are the ones
 ``bench_fleet.py`` simulates (150,000 samples each, seeds 1000, 1001, …), fitted once
 (ingest + fit of ``calibrate``) before the timings.  CPU time is
 ``time.process_time`` (user + system), BLAS on one thread; each step is timed
@@ -92,6 +93,8 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
     V = importlib.import_module(f"{pkg}.pipeline.validation")
     C = importlib.import_module(f"{pkg}.pipeline.config")
     E = importlib.import_module(f"{pkg}.pipeline.engine")
+    O = importlib.import_module(f"{pkg}.pipeline.onepass")
+    hand_over = hasattr(O, "_calibration_doc")   # the pass reads the calibration once
     shutil.copytree(fit_out, out)
     lay = E.Layout(raw, raw.parent / "validation", out)
     units = {}
@@ -108,9 +111,10 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
             S.validate_samples(job, df, static)
 
         def export(u=u, sha=sha):
-            info = S.run_info(lay, u)
+            doc = O._calibration_doc(lay.cal / f"{u}.json") if hand_over else None
+            info = S.run_info(lay, u, doc)
             w = S.export_work(lay, params, u, info, [info], sha)
-            S._export_job({**w.job, "unit": u, "key": w.key})
+            S._export_job({**w.job, "unit": u, "key": w.key}, *((doc,) if hand_over else ()))
         units[u] = {"validate": validate, "export": export}
     return units
 

@@ -105,6 +105,12 @@ def load_calibration(path: str | Path) -> Calibration:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: not valid JSON ({exc}); the file is corrupt") from None
+    return calibration_of(data, path)
+
+
+def calibration_of(data, path: str | Path) -> Calibration:
+    """The :class:`Calibration` in the parsed contents ``data`` of the calibration file
+    ``path`` (checked as :func:`load_calibration` checks a file it reads)."""
     from .calfile import validate_calibration
 
     validate_calibration(data, str(path))      # the whole file, once, before any use

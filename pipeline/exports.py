@@ -1246,13 +1246,13 @@ def write_export(files: dict[str, str], out: Path, sources: bool = True) -> list
                 made += reversed(new)
             fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
             pending.append((Path(tmp), dest))
-            if isinstance(data, bytes):
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(data)
-            else:
-                with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-                    fh.write(data)
-            os.chmod(tmp, 0o644)
+            try:                    # the bytes as they are (no newline translation)
+                os.fchmod(fd, 0o644)
+                view = memoryview(data if isinstance(data, bytes) else data.encode("utf-8"))
+                while view:
+                    view = view[os.write(fd, view):]
+            finally:
+                os.close(fd)
         done = []
         while pending:              # everything is written: now rename into place
             tmp, dest = pending[0]

@@ -152,14 +152,23 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
 
 def _export_solo(job, lay, params, run, cal_sha, out, steps) -> None:
     """Export the run when it is its unit's only run (else the export stage chooses)."""
-    info = steps("export", run_info, lay, run)
+    doc = steps("export", _calibration_doc, lay.cal / f"{run}.json")   # read once for both
+    info = steps("export", run_info, lay, run, doc)
     if info["unit_id"] != job["solo_uid"] or not (info["pass"] or job["allow_fail"]):
         return      # another unit id than expected, or a withdrawal: the export stage decides
     name = unit_filename(info["unit_id"])
     w = export_work(lay, params, name, info, [info], cal_sha)
     if _stale(job, "export", w):
         out["export"] = (name, steps("export", _export_job, {**w.job, "unit": name,
-                                                             "key": w.key}))
+                                                             "key": w.key}, doc))
+
+
+def _calibration_doc(path: Path) -> dict | None:
+    """A calibration file's contents, None when unreadable (:func:`run_info` says why)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
 
 
 def _report_one(job, lay, params, run, cal_sha, out, steps) -> None:

@@ -69,7 +69,7 @@ from thermocal.models import QC_PASS, jsonable as _json_safe, qc_passed, unique_
 from thermocal.acquisition.unit_ids import unit_filename
 
 from . import engine
-from .commands import RECORDING_SUFFIXES, load_calibration, read_recordings
+from .commands import RECORDING_SUFFIXES, calibration_of, load_calibration, read_recordings
 from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .filetext import json_text
@@ -545,10 +545,11 @@ def _ensure_plot_dirs(lay: Layout) -> None:
         d.mkdir(parents=True, exist_ok=True)
 
 # ============================================================================ export
-def _export_job(job: dict) -> dict:
+def _export_job(job: dict, doc: dict | None = None) -> dict:
+    """``doc``: the calibration file's contents when the caller has read them."""
     from .exports import export_unit
 
-    cal = load_calibration(job["cal"])
+    cal = load_calibration(job["cal"]) if doc is None else calibration_of(doc, job["cal"])
     s = export_unit(cal, Path(job["out"]), job["params"], acceptance=job["acceptance"],
                     run=job["run"], allow_fail=job["allow_fail"], sources=False)
     return {"key": job["key"], "summary": s}
