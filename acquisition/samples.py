@@ -170,10 +170,13 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 def to_arrow(df: pd.DataFrame, metadata: dict | None = None):
     """Arrow table with the contract's units (and ``metadata`` as ``thermocal.source``)
-    in the schema metadata."""
+    in the schema metadata; the frame's float64 columns in non-nullable fields
+    (:func:`_required_floats`)."""
     import pyarrow as pa
 
     table = pa.Table.from_pandas(df, preserve_index=False)
+    table = _required_floats(table, [f.name for f, dtype in zip(table.schema, df.dtypes)
+                                     if dtype == np.float64 and pa.types.is_float64(f.type)])
     units = {c: COLUMNS[c][1] for c in df.columns if c in COLUMNS}
     meta = dict(table.schema.metadata or {})
     meta[UNITS_METADATA_KEY] = json.dumps(units).encode()
@@ -181,6 +184,29 @@ def to_arrow(df: pd.DataFrame, metadata: dict | None = None):
     if metadata:
         meta[SOURCE_METADATA_KEY] = json.dumps(metadata, allow_nan=False).encode()
     return table.replace_schema_metadata(meta)
+
+
+def _required_floats(table, names):
+    """``table`` with its float64 columns ``names`` in non-nullable (Parquet: required)
+    fields, a missing value stored as NaN: ``from_pandas`` makes pandas' NaN a null, read
+    back as NaN.  A required column has no definition levels to decode (the read's
+    costliest part after the copies, docs/performance.md); the frame read back is the
+    same (a NaN is a NaN)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not names:
+        return table
+    names = set(names)
+    cols, fields = [], []
+    for field, col in zip(table.schema, table.columns):
+        if field.name in names:
+            if col.null_count:
+                col = pc.fill_null(col, float("nan"))
+            field = field.with_nullable(False)
+        cols.append(col)
+        fields.append(field)
+    return pa.Table.from_arrays(cols, schema=pa.schema(fields, metadata=table.schema.metadata))
 
 
 def write_samples(df: pd.DataFrame, path: str | os.PathLike,
@@ -193,13 +219,13 @@ def write_samples(df: pd.DataFrame, path: str | os.PathLike,
 
 
 def _compression(schema) -> dict[str, str]:
-    """Per column: float columns other than ``time_s`` uncompressed (snappy finds nothing
-    in sensor noise: 0.01 % smaller, and their decode took 1.6 times as long), the rest
-    snappy (regular time steps, text)."""
+    """Per column: float columns uncompressed, the rest (text) snappy.  Snappy finds
+    nothing in sensor noise (0.01 % smaller, and their decode took 1.6 times as long);
+    it halves ``time_s`` (its regular steps), but that is 4 % of a samples file and its
+    decompression was a fifth of the file's read (docs/performance.md, fifth session)."""
     import pyarrow as pa
 
-    return {f.name: "none" if pa.types.is_float64(f.type) and f.name != "time_s"
-            else "snappy" for f in schema}
+    return {f.name: "none" if pa.types.is_float64(f.type) else "snappy" for f in schema}
 
 
 def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None = None) -> Path:
@@ -231,8 +257,11 @@ def write_samples_chunks(frames, path: str | os.PathLike, metadata: dict | None 
                             if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
                     writer = pq.ParquetWriter(tmp, table.schema, use_dictionary=text,
                                               compression=_compression(table.schema))
-                else:
-                    table = pa.Table.from_pandas(part, schema=writer.schema, preserve_index=False)
+                else:                 # the first frame's types; its float64 fields required
+                    nullable = pa.schema([f.with_nullable(True) for f in writer.schema])
+                    table = _required_floats(
+                        pa.Table.from_pandas(part, schema=nullable, preserve_index=False),
+                        [f.name for f in writer.schema if not f.nullable])
                 writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
                 del table, part
         finally:
@@ -330,16 +359,17 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
 
 
 def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
-    """The Parquet file as a frame (and its schema metadata), read column by column into
-    one block each (the x, y, z columns of a sensor, decoded together, are strided views
-    of one (n, 3) array, which the fit then uses without a copy:
-    ``thermocal.models.calibration.sensor_array``), so the peak is the frame plus three
-    columns (``pd.read_parquet`` holds the whole Arrow table, its decode buffers and a
-    consolidated copy at once).  Other float columns
-    without nulls are the decoded Arrow buffers themselves (read-only, as ``to_pandas``
-    gives them); a dictionary-encoded text column (``unit_id``) is built from its
-    dictionary, one Python string per distinct value.  Files with a stored pandas index
-    are read whole (the index restored as ``pd.read_parquet`` does)."""
+    """The Parquet file as a frame (and its schema metadata), read in a few decodes: the
+    columns outside the sensor groups in one (each float column without nulls is its
+    decoded Arrow buffer itself, read-only, as ``to_pandas`` gives it), then each sensor
+    group's x, y, z together, interleaved into one (n, 3) array whose strided views are
+    the frame's columns (the fit uses that array without a copy:
+    ``thermocal.models.calibration.sensor_array``).  The peak is the frame plus one
+    sensor group's decode buffers (``pd.read_parquet`` holds the whole Arrow table, its
+    decode buffers and a consolidated copy at once).  A dictionary-encoded text column
+    (``unit_id``) is built from its dictionary, one Python string per distinct value.
+    Files with a stored pandas index are read whole (the index restored as
+    ``pd.read_parquet`` does)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -352,29 +382,25 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
         return table.to_pandas(split_blocks=True, self_destruct=True), meta
     names = schema.names
     text = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
-    if text:
-        pf = pq.ParquetFile(path, read_dictionary=text)
+    if text:                      # the footer as read: not parsed again
+        pf = pq.ParquetFile(path, read_dictionary=text, metadata=pf.metadata)
     n = pf.metadata.num_rows
-    groups = {}                   # sensor columns x, y, z land in one (n, 3) array each
-    for cols in SENSORS.values():
-        if all(c in names for c in cols) and all(
-                pa.types.is_float64(schema.field(c).type) for c in cols):
-            arr = np.empty((n, 3))
-            groups.update({c: (arr, i, cols) for i, c in enumerate(cols)})
-    frame, ready = {}, {}
-    for name in names:
-        if name not in ready:     # a sensor's three columns are decoded in one call
-            cols = list(groups[name][2]) if name in groups else [name]
-            table = pf.read(columns=cols, use_threads=False)
-            if name in groups and _interleaved(table, cols, groups[name][0]):
-                arr = groups[name][0]
-                ready.update({c: pd.Series(arr[:, i], name=c, copy=False)
-                              for i, c in enumerate(cols)})
-            else:
-                for c in cols:
-                    ready[c] = _column_series(table, c, schema.field(c), groups.get(c), text)
-            del table
-        frame[name] = ready.pop(name)
+    groups = [list(cols) for cols in SENSORS.values()
+              if all(c in names for c in cols)
+              and all(pa.types.is_float64(schema.field(c).type) for c in cols)]
+    grouped = {c for cols in groups for c in cols}
+    ready = {}
+    for cols in [[c for c in names if c not in grouped]] + groups:
+        if not cols:
+            continue
+        table = pf.read(columns=cols, use_threads=False)
+        if cols[0] in grouped:
+            ready.update(_sensor_series(table, cols, n))
+        else:
+            ready.update((c, _column_series(table, c, schema.field(c), text)) for c in cols)
+        del table
+    frame = {name: ready[name] for name in names}
+    del ready
     # the decode buffers go back to the system after a long file; a short file's are kept
     # for the next read (giving them back costs fresh page faults on every file)
     if n > RELEASE_DECODE_ROWS:
@@ -382,38 +408,31 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     return pd.DataFrame(frame, copy=False), meta
 
 
-def _interleaved(table, cols, arr: np.ndarray) -> bool:
-    """A sensor's three decoded columns copied into its (n, 3) array in one pass, when none
-    has a null and their chunks line up (one per row group); False: left to
-    :func:`_column_series`, column by column."""
-    columns = [table.column(c) for c in cols]
-    if any(c.null_count for c in columns) or len({tuple(map(len, c.chunks))
-                                                   for c in columns}) != 1:
-        return False
+def _sensor_series(table, cols, n: int) -> dict[str, pd.Series]:
+    """A sensor group's three decoded columns as strided views of one (n, 3) array (see
+    :func:`_read_parquet_frame`); a column with nulls (NaN), or a group spread over
+    chunks that do not line up, is left to :func:`_column_series` and copied."""
     from thermocal.models.contract import interleave
 
+    chunked = [table.column(c) for c in cols]
+    bounds = [[len(ch) for ch in col.chunks] for col in chunked]
+    if any(col.null_count for col in chunked) or bounds.count(bounds[0]) != 3:
+        return {c: _column_series(table, c, table.schema.field(c), []) for c in cols}
+    arr = np.empty((n, 3))
     pos = 0
-    for chunks in zip(*(c.chunks for c in columns)):
-        interleave(*(ch.to_numpy() for ch in chunks), arr, pos)
-        pos += len(chunks[0])
-    return True
+    for parts in zip(*(col.chunks for col in chunked)):
+        interleave(*(p.to_numpy() for p in parts), arr, pos)
+        pos += len(parts[0])
+    return {c: pd.Series(arr[:, i], name=c, copy=False) for i, c in enumerate(cols)}
 
 
-def _column_series(table, name: str, field, slot, text) -> pd.Series:
-    """One column of a decoded Arrow table as a Series (see :func:`_read_parquet_frame`);
-    ``slot``: the (n, 3) array and index its values are copied into, if any."""
+def _column_series(table, name: str, field, text) -> pd.Series:
+    """One column of a decoded Arrow table as a Series (see :func:`_read_parquet_frame`)."""
     import pyarrow as pa
 
     col = table.column(name)
     values = None
-    if slot is not None and col.null_count == 0:
-        arr, i, _ = slot
-        pos = 0
-        for chunk in col.chunks:
-            arr[pos:pos + len(chunk), i] = chunk.to_numpy(zero_copy_only=False)
-            pos += len(chunk)
-        values = arr[:, i]
-    elif col.num_chunks == 1 and col.null_count == 0:
+    if col.num_chunks == 1 and col.null_count == 0:
         chunk = col.chunk(0)
         if pa.types.is_float64(chunk.type):
             values = chunk.to_numpy()            # the Arrow buffer, read-only

@@ -115,3 +115,19 @@ def test_sensor_columns_read_into_one_array_across_row_groups(tmp_path):
     pq.write_table(pa.Table.from_pandas(df, preserve_index=False), path, row_group_size=1000)
     got, _ = _read_parquet_frame(path)
     pd.testing.assert_frame_equal(got, pd.read_parquet(path), check_dtype=False)
+
+
+def test_interleave_copies_the_values_as_they_are():
+    """The interleave copies bits: NaN, inf and -0.0 land in their rows; only the rows
+    from ``start`` are written; no rows is nothing."""
+    from thermocal.models.contract import interleave
+
+    rng = np.random.default_rng(4)
+    x, y, z = (rng.normal(size=1001) for _ in range(3))
+    x[7], y[8], z[9] = np.nan, np.inf, -0.0
+    out = np.full((1500, 3), 5.0)
+    interleave(x, y, z, out, 300)
+    np.testing.assert_array_equal(out[300:1301], np.column_stack([x, y, z]))
+    assert (out[:300] == 5.0).all() and (out[1301:] == 5.0).all()
+    assert np.signbit(out[309, 2])
+    interleave(x[:0], y[:0], z[:0], out, 1500)

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -80,7 +81,8 @@ def test_bad_input_one_line_error(case, small, tmp_path, capsys):
     assert not (tmp_path / "cal.json").exists()
 
 
-@pytest.mark.parametrize("layout", ["pandas", "row groups", "numeric unit id", "nulls"])
+@pytest.mark.parametrize("layout", ["pandas", "row groups", "numeric unit id", "nulls",
+                                    "sensor nulls", "sensor nulls, row groups"])
 def test_parquet_reader_gives_what_pandas_gives(layout, small, tmp_path):
     """The column-by-column reader (dictionary text, Arrow buffers) returns the frame that
     pd.read_parquet + validation returns, whatever the file's layout."""
@@ -93,10 +95,13 @@ def test_parquet_reader_gives_what_pandas_gives(layout, small, tmp_path):
         df = df.assign(unit_id=7)
     if layout == "nulls":
         df.loc[[5, 9], "chamber_c"] = np.nan
+    if layout.startswith("sensor nulls"):      # a null in one of a sensor's columns
+        df.loc[[5, 1500], "gyro_y"] = np.nan
     path = tmp_path / "a.parquet"
     table = pa.Table.from_pandas(df, preserve_index=False)
-    pq.write_table(table, path, row_group_size=700 if layout != "pandas" else None)
-    drop = layout == "nulls"
+    pq.write_table(table, path, row_group_size=700 if layout not in ("pandas", "sensor nulls")
+                   else None)
+    drop = "nulls" in layout
     got = read_samples(path, drop_nan=drop)
     want = validate_samples(pd.read_parquet(path), drop_nan=drop)
     pd.testing.assert_frame_equal(got, want, check_exact=True)
@@ -139,3 +144,56 @@ def test_atomic_output_leaves_nothing_on_failure(tmp_path):
             raise RuntimeError("boom")
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_written_float_columns_are_required_and_keep_nan(small, tmp_path):
+    """write_samples stores float columns as required Parquet fields (no definition levels
+    to decode), a NaN as a NaN (from_pandas would make it a null); text stays optional.
+    The frame read back is the frame written, NaN included, also when only a later chunk
+    of write_samples_chunks has NaN; and pandas reads it as it read the nullable files."""
+    from thermocal.acquisition.samples import write_samples_chunks
+
+    df = small.assign(chamber_c=20.0)
+    df.loc[[3, 700], "mag_x"] = np.nan
+    df.loc[[9], "chamber_c"] = np.inf
+    path = write_samples(df, tmp_path / "a.parquet")
+    fields = {f.name: f for f in pq.read_schema(path)}
+    assert all(not fields[c].nullable for c in df.columns if c != "unit_id")
+    assert fields["unit_id"].nullable
+    pq_schema = pq.ParquetFile(path).schema
+    assert pq_schema.column(list(df.columns).index("mag_x")).max_definition_level == 0
+    back = read_samples(path, validate=False)
+    pd.testing.assert_frame_equal(back, df, check_exact=True)
+    pd.testing.assert_frame_equal(pd.read_parquet(path), df, check_exact=True)
+    old = tmp_path / "old.parquet"             # what the nullable writer gave
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), old)
+    pd.testing.assert_frame_equal(read_samples(old, validate=False), back, check_exact=True)
+    pd.testing.assert_frame_equal(read_samples(old, drop_nan=True),
+                                  read_samples(path, drop_nan=True), check_exact=True)
+
+    clean = small.copy()                        # NaN only in the second chunk
+    parts = [clean.iloc[:1000], df[clean.columns].iloc[1000:]]
+    parts[1].loc[[1200], "accel_z"] = np.nan
+    chunked = write_samples_chunks(iter(parts), tmp_path / "c.parquet")
+    want = pd.concat(parts, ignore_index=True)
+    pd.testing.assert_frame_equal(read_samples(chunked, validate=False), want,
+                                  check_exact=True)
+    assert not any(f.nullable for f in pq.read_schema(chunked) if f.name != "unit_id")
+
+
+def test_sensor_columns_read_as_views_of_one_array(small, tmp_path):
+    """A sensor's three columns come back as strided views of one C-contiguous (n, 3)
+    array (the fit takes it without a copy), in a file of several row groups too."""
+    import pyarrow as pa
+
+    from thermocal.models.calibration import sensor_array
+
+    path = tmp_path / "g.parquet"
+    pq.write_table(pa.Table.from_pandas(small, preserve_index=False), path, row_group_size=999)
+    for p in (path, write_samples(small, tmp_path / "w.parquet")):
+        back = read_samples(p)
+        for cols in (["gyro_x", "gyro_y", "gyro_z"], ["accel_x", "accel_y", "accel_z"],
+                     ["mag_x", "mag_y", "mag_z"]):
+            a = sensor_array(back, cols, copy=False)
+            assert a is not None and a.flags.c_contiguous
+            np.testing.assert_array_equal(a, small[cols].to_numpy())
