@@ -125,6 +125,8 @@ def test_interleave_copies_the_values_as_they_are():
     rng = np.random.default_rng(4)
     x, y, z = (rng.normal(size=1001) for _ in range(3))
     x[7], y[8], z[9] = np.nan, np.inf, -0.0
+    for col in (x, y, z):
+        col.flags.writeable = False        # as the reader passes them: one signature
     out = np.full((1500, 3), 5.0)
     interleave(x, y, z, out, 300)
     np.testing.assert_array_equal(out[300:1301], np.column_stack([x, y, z]))
