@@ -8,6 +8,12 @@ machine is shared: the load average is printed).  The reference size is the
 samples' numeric columns in memory (rows × 11 float64 columns); the target is
 a peak of at most 3× that.
 
+The recording is simulated in a child process of its own: on Linux an exec'd
+child's ``ru_maxrss`` starts from its forking parent's resident size, so a bench
+that had just simulated 5 M rows in this process reported its own 2.27 GB as
+every child's peak (the same figure at the fifth session's start and end code;
+read by a parent that had not simulated, the same fit peaked at 1.14 GB).
+
 ``calibrate`` runs on a recordings folder holding that one recording (a hard
 link) with ``--workers 1``.
 
@@ -36,6 +42,12 @@ N_NUMERIC = 11       # time, temp, chamber, gyro×3, accel×3, mag×3 (unit_id a
 
 
 def make(path: Path, rows: int) -> Path:
+    """Simulate and write the recording in a child process (this one stays small)."""
+    subprocess.run([sys.executable, __file__, "--make", str(path), str(rows)], check=True)
+    return path
+
+
+def _simulate(path: Path, rows: int) -> Path:
     df, _ = simulate_unit({"unit_id": "MEM1", "duration_s": rows / RATE_HZ,
                            "rate_hz": RATE_HZ}, seed=1)
     return write_samples(df, path)
@@ -109,4 +121,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--make"]:
+        _simulate(Path(sys.argv[2]), int(sys.argv[3]))
+        sys.exit(0)
     sys.exit(main())
