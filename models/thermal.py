@@ -1207,12 +1207,6 @@ def _static_chunks(t, m, V, chunk_s: float = 2.0):
     return starts, L, row_medians(blocks, overwrite=True).T.copy()
 
 
-def _chunk_temperature(t, T, starts, L, tau: float = 0.0, decimate_s: float = 1.0):
-    """Mean (lag-filtered) temperature of each chunk; the filter runs on a ~1 Hz series,
-    each contiguous recording separately."""
-    return _ChunkTemperature(t, T, starts, L, decimate_s)(tau)
-
-
 def _chunk_temperatures(t, T, starts, L) -> "_ChunkTemperature":
     """:class:`_ChunkTemperature` of these chunks of ``T``, inside ``models.time_memo``
     made once (the lag search and the hysteresis of the same temperature share it)."""
@@ -1221,7 +1215,8 @@ def _chunk_temperatures(t, T, starts, L) -> "_ChunkTemperature":
 
 
 class _ChunkTemperature:
-    """:func:`_chunk_temperature` for many tau: the ~1 Hz series is made once."""
+    """Mean (lag-filtered) temperature of each chunk, for any tau (``self(tau)``): the
+    filter runs on a ~1 Hz series, each contiguous recording separately, made once."""
 
     def __init__(self, t, T, starts, L, decimate_s: float = 1.0):
         dt = median_dt(t)

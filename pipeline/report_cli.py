@@ -57,6 +57,7 @@ def _write_json(args, data: dict) -> None:
 
 
 def cmd_unit(args) -> int:
+    from thermocal.models import unique_labels
     from thermocal.reports.unit_report import write_unit_report
 
     from .commands import check_read_like_fit, sensor_arg, load_calibration, read_recordings
@@ -69,7 +70,8 @@ def cmd_unit(args) -> int:
     df = read_recordings(args.samples, drop_nan=args.drop_nan, sensor=sensor_arg(args),
                          fmt=args.format)
     check_read_like_fit(cal, df, ", ".join(map(str, args.samples)), args.calibration)
-    ids = sorted(df["unit_id"].astype(str).unique())
+    # the distinct ids as unit_report_data finds them (not a new string per row)
+    ids = sorted(str(i) for i in unique_labels(df["unit_id"].to_numpy()))
     if cal.unit_id not in ids:              # name the files (the report data cannot)
         raise ValueError(f"{', '.join(map(str, args.samples))}: recordings of unit "
                          f"{', '.join(ids[:3])}, but {args.calibration} is the calibration of "
