@@ -101,28 +101,35 @@ def _corrected(a, dT, bias, C, scale):
     from zero (as :func:`thermocal.models.polyval`), the matrix product as numpy's matmul
     sums it (fused multiply-adds from zero; numpy's one-row product took another order, so
     a row's value no longer depends on how many rows come with it).  ``scale`` (3, k) per
-    output axis with its zero constant term, or (3, 0): no scale change."""
+    output axis with its zero constant term, or (3, 0): no scale change.  The matrix's
+    entries are read once, each row's values kept in registers."""
     n = len(a)
     out = np.empty((n, 3))
-    x = np.empty(3)
     kb, ks = bias.shape[1], scale.shape[1]
+    c00, c01, c02 = C[0, 0], C[0, 1], C[0, 2]
+    c10, c11, c12 = C[1, 0], C[1, 1], C[1, 2]
+    c20, c21, c22 = C[2, 0], C[2, 1], C[2, 2]
     for i in range(n):
         d = dT[i]
-        for j in range(3):
-            acc = 0.0
-            for k in range(kb - 1, -1, -1):
-                acc = acc * d + bias[j, k]
-            x[j] = a[i, j] - acc
-        for c in range(3):
-            f = 0.0
-            for k in range(3):
-                f = fma(x[k], C[c, k], f)
-            if ks:
-                acc = 0.0
-                for k in range(ks - 1, -1, -1):
-                    acc = acc * d + scale[c, k]
-                f /= acc + 1.0
-            out[i, c] = f
+        b0 = b1 = b2 = 0.0
+        for k in range(kb - 1, -1, -1):
+            b0 = b0 * d + bias[0, k]
+            b1 = b1 * d + bias[1, k]
+            b2 = b2 * d + bias[2, k]
+        x0, x1, x2 = a[i, 0] - b0, a[i, 1] - b1, a[i, 2] - b2
+        f0 = fma(x2, c02, fma(x1, c01, fma(x0, c00, 0.0)))
+        f1 = fma(x2, c12, fma(x1, c11, fma(x0, c10, 0.0)))
+        f2 = fma(x2, c22, fma(x1, c21, fma(x0, c20, 0.0)))
+        if ks:
+            s0 = s1 = s2 = 0.0
+            for k in range(ks - 1, -1, -1):
+                s0 = s0 * d + scale[0, k]
+                s1 = s1 * d + scale[1, k]
+                s2 = s2 * d + scale[2, k]
+            f0 /= s0 + 1.0
+            f1 /= s1 + 1.0
+            f2 /= s2 + 1.0
+        out[i, 0], out[i, 1], out[i, 2] = f0, f1, f2
     return out
 
 
@@ -131,35 +138,36 @@ def _gravity_residuals(pts, Vb, Vs, sw, X, g, bo, so, prior, prior_w):
     """(|C (p − b(ΔT)) / (1 + s(ΔT))| − g) · √w over the points p for each parameter vector
     (row of X: C's six entries, b's and s's coefficients per axis), then the scale-change
     prior terms x / prior · prior_w; numpy's float order (matmul's fused multiply-adds
-    from zero, einsum's (x² + z²) + y²).  ``Vb``, ``Vs``: the powers of ΔT (``np.vander``)."""
+    from zero, einsum's (x² + z²) + y²).  ``Vb``, ``Vs``: the powers of ΔT (``np.vander``).
+    Each vector's matrix entries read once, each point's values kept in registers."""
     n_p, m = X.shape[0], len(pts)
     nb = 3 * (bo + 1)
     out = np.empty((n_p, m + 3 * so))
-    C = np.empty((3, 3))
-    x, f = np.empty(3), np.empty(3)
     for p in range(n_p):
-        C[0, 0], C[1, 1], C[2, 2] = X[p, 0], X[p, 1], X[p, 2]
-        C[0, 1] = C[1, 0] = X[p, 3]
-        C[0, 2] = C[2, 0] = X[p, 4]
-        C[1, 2] = C[2, 1] = X[p, 5]
+        c00, c11, c22 = X[p, 0], X[p, 1], X[p, 2]
+        c01, c02, c12 = X[p, 3], X[p, 4], X[p, 5]
         for i in range(m):
-            for j in range(3):
-                acc = 0.0
-                for k in range(bo + 1):
-                    acc = fma(Vb[i, k], X[p, 6 + j * (bo + 1) + k], acc)
-                x[j] = pts[i, j] - acc
-            for c in range(3):
-                acc = 0.0
-                for k in range(3):
-                    acc = fma(x[k], C[c, k], acc)
-                f[c] = acc
+            b0 = b1 = b2 = 0.0
+            for k in range(bo + 1):
+                v = Vb[i, k]
+                b0 = fma(v, X[p, 6 + k], b0)
+                b1 = fma(v, X[p, 6 + (bo + 1) + k], b1)
+                b2 = fma(v, X[p, 6 + 2 * (bo + 1) + k], b2)
+            x0, x1, x2 = pts[i, 0] - b0, pts[i, 1] - b1, pts[i, 2] - b2
+            f0 = fma(x2, c02, fma(x1, c01, fma(x0, c00, 0.0)))    # C symmetric
+            f1 = fma(x2, c12, fma(x1, c11, fma(x0, c01, 0.0)))
+            f2 = fma(x2, c22, fma(x1, c12, fma(x0, c02, 0.0)))
             if so:
-                for j in range(3):
-                    acc = 0.0
-                    for k in range(so):
-                        acc = fma(Vs[i, k], X[p, 6 + nb + j * so + k], acc)
-                    f[j] = f[j] / (1 + acc)
-            out[p, i] = (np.sqrt((f[0] * f[0] + f[2] * f[2]) + f[1] * f[1]) - g) * sw[i]
+                s0 = s1 = s2 = 0.0
+                for k in range(so):
+                    v = Vs[i, k]
+                    s0 = fma(v, X[p, 6 + nb + k], s0)
+                    s1 = fma(v, X[p, 6 + nb + so + k], s1)
+                    s2 = fma(v, X[p, 6 + nb + 2 * so + k], s2)
+                f0 = f0 / (1 + s0)
+                f1 = f1 / (1 + s1)
+                f2 = f2 / (1 + s2)
+            out[p, i] = (np.sqrt((f0 * f0 + f2 * f2) + f1 * f1) - g) * sw[i]
         for t in range(3 * so):
             out[p, m + t] = X[p, 6 + nb + t] / prior * prior_w
     return out
@@ -234,10 +242,6 @@ def _is_six_position(centres: np.ndarray) -> bool:
             if not np.any(sgn * centres[:, k] > np.cos(np.deg2rad(20))):
                 return False
     return True
-
-
-_SYM6 = {(0, 0): 0, (1, 1): 1, (2, 2): 2, (0, 1): 3, (1, 0): 3, (0, 2): 4, (2, 0): 4,
-         (1, 2): 5, (2, 1): 5}     # _sym_from6's layout: matrix entry → parameter
 
 
 def _sym_from6(p):

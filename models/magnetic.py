@@ -43,6 +43,7 @@ Pure numerics: no I/O.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import time
@@ -51,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from . import FitError, finite_rows, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
+from . import FitError, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
 from .accel import _corrected
 from .compiled import fma, jit, pairwise_sum
 from .heading import tilt_compensated_heading, wrap180
@@ -172,7 +173,14 @@ def _sqrtm_sym(M: np.ndarray) -> np.ndarray:
 
 
 def signed_permutations() -> list[np.ndarray]:
-    """The 48 signed permutation matrices (24 proper, 24 improper)."""
+    """The 48 signed permutation matrices (24 proper, 24 improper), read-only."""
+    return list(_permutation_table()[0])
+
+
+@functools.cache
+def _permutation_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The signed permutations (48, 3, 3), made once: P, and per row i of each P the raw
+    axis it takes (``perm``) and its sign (body axis i = sign × raw axis perm[i])."""
     out = []
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1.0, -1.0), repeat=3):
@@ -180,7 +188,11 @@ def signed_permutations() -> list[np.ndarray]:
             for i, (j, s) in enumerate(zip(perm, signs)):
                 P[i, j] = s
             out.append(P)
-    return out
+    Ps = np.stack(out)
+    perm = np.argmax(np.abs(Ps), axis=2)
+    sign = np.ascontiguousarray(np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0])
+    Ps.flags.writeable = False       # (perm and sign stay writable: the kernel's types)
+    return Ps, perm, sign
 
 
 def axis_map_name(P: np.ndarray) -> str:
@@ -226,6 +238,7 @@ class _Data:
     kind: str                # "static_means" / "samples"
     noise_ut: float | None   # per-sample mag noise from static holds (if any)
     n_spikes: int = 0        # samples dropped inside static runs before averaging
+    clipped: list = field(default_factory=list)   # of all samples: see _clipped_axes
 
 
 def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
@@ -248,34 +261,37 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     lens = stops - starts
     m = np.ascontiguousarray(m, float)
     no_weights = np.zeros(0)
-    mm, msq = _run_means(m, no_weights, starts, lens)
+    mm, msq = _run_means(m, no_weights, starts, lens, True)
     dev = _run_deviations(m, mm, starts, lens)          # run after run, each sample's |m − mean|
     spikes = dev > 6.0 * (1.4826 * _median(dev) + 1e-12)
     n_spikes = int(np.count_nonzero(spikes))
     wt = no_weights
     if n_spikes:                 # weight 0 on the spikes (their sample positions), 1 elsewhere
         pos = np.flatnonzero(spikes)
-        run = np.searchsorted(np.cumsum(lens), pos, "right")
+        ends = np.cumsum(lens)                          # each run's end in ``dev``
+        run = np.searchsorted(ends, pos, "right")
         wt = np.ones(len(m))
-        wt[starts[run] + pos - (np.cumsum(lens) - lens)[run]] = 0.0
-        mm, msq = _run_means(m, wt, starts, lens)
+        wt[starts[run] + pos - (ends - lens)[run]] = 0.0
+        mm, msq = _run_means(m, wt, starts, lens, True)
     var = msq - mm * mm
     noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
     Tm = None if T is None else _run_means(
-        np.ascontiguousarray(T, float).reshape(-1, 1), wt, starts, lens)[0][:, 0]
+        np.ascontiguousarray(T, float).reshape(-1, 1), wt, starts, lens, False)[0][:, 0]
     am = None if acc is None else _run_means(np.ascontiguousarray(acc, float), wt, starts,
-                                             lens)[0]
+                                             lens, False)[0]
     return mm, Tm, am, noise, n_spikes
 
 
 @jit
-def _run_means(x, wt, starts, lens):
-    """Weighted means of the columns of ``x`` (n, c) and of their squares over each run
-    [starts[g], starts[g] + lens[g]): Σ x·w / max(Σ w, 1e-300) (``wt`` empty: every
-    weight 1), summed as ``np.add.reduceat`` sums a segment (its first value, then the
-    rest in numpy's pairwise order)."""
+def _run_means(x, wt, starts, lens, squares):
+    """Weighted means of the columns of ``x`` (n, c) and, with ``squares``, of their
+    squares (else an empty array) over each run [starts[g], starts[g] + lens[g]):
+    Σ x·w / max(Σ w, 1e-300) (``wt`` empty: every weight 1), summed as
+    ``np.add.reduceat`` sums a segment (its first value, then the rest in numpy's
+    pairwise order)."""
     g_n, c_n = len(starts), x.shape[1]
-    mean, meansq = np.empty((g_n, c_n)), np.empty((g_n, c_n))
+    mean = np.empty((g_n, c_n))
+    meansq = np.empty((g_n, c_n)) if squares else np.empty((0, c_n))
     weighted = len(wt) > 0
     buf, bsq, bw = np.empty(0), np.empty(0), np.empty(0)
     for g in range(g_n):
@@ -288,15 +304,23 @@ def _run_means(x, wt, starts, lens):
                 bw[i] = wt[s + i]
             cnt = max(bw[0] + pairwise_sum(bw, 1, ln - 1), 1e-300)
         for j in range(c_n):
-            for i in range(ln):
-                v = x[s + i, j]
-                if weighted:
-                    buf[i] = v * bw[i]
-                    bsq[i] = (v * v) * bw[i]
-                else:
-                    buf[i] = v
-                    bsq[i] = v * v
+            if weighted:
+                for i in range(ln):
+                    buf[i] = x[s + i, j] * bw[i]
+            else:
+                for i in range(ln):
+                    buf[i] = x[s + i, j]
             mean[g, j] = (buf[0] + pairwise_sum(buf, 1, ln - 1)) / cnt
+            if not squares:
+                continue
+            if weighted:
+                for i in range(ln):
+                    v = x[s + i, j]
+                    bsq[i] = (v * v) * bw[i]
+            else:
+                for i in range(ln):
+                    v = x[s + i, j]
+                    bsq[i] = v * v
             meansq[g, j] = (bsq[0] + pairwise_sum(bsq, 1, ln - 1)) / cnt
     return mean, meansq
 
@@ -355,11 +379,7 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         acc = _as_n3(accel, "accel_body")
         if len(acc) != n:
             raise ValueError(f"mag fit: accel_body has {len(acc)} rows for {n} mag samples")
-    ok = finite_rows(m)
-    if T is not None:
-        ok &= np.isfinite(T)
-    if acc is not None:
-        ok &= finite_rows(acc)
+    ok, extremes = _usable_rows(m, T, acc)
     noise, n_spikes = None, 0
     if use_static and static_mask is not None:
         mask = np.asarray(static_mask, bool).reshape(-1)
@@ -389,7 +409,7 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         am = am / nrm[:, None]
     dT = np.zeros(len(mm)) if Tm is None else Tm
     return _Data(m=mm, dT=dT, a=am, w=np.ones(len(mm)), n_in=n, kind=kind, noise_ut=noise,
-                 n_spikes=n_spikes)
+                 n_spikes=n_spikes, clipped=_clipped_axes(extremes))
 
 
 # ============================================================================ closed forms
@@ -598,7 +618,8 @@ def _residual_kernel(m, dT, a, w, A, H, s, cst, matrix, constraint, sens, unit, 
     when not ``unit``) minus the constant, · √w · ``weight_c``.  Sums of three products
     in numpy's einsum order ((x + z) + y).  ``matrix`` 0 scalar, 1 symmetric, 2 full;
     ``constraint`` 0 none, 1 dot, 2 cross, 3 det.  Returns r and the Jacobian transposed
-    (parameters × residuals; (0, 0) without ``want_jac``)."""
+    (parameters × residuals; (0, 0) without ``want_jac``).  The 3-vectors are scalars
+    (kept in registers), the matrix's entries read once."""
     n = len(m)
     no = H.shape[1]
     km = 1 if matrix == 0 else (6 if matrix == 1 else 9)
@@ -607,88 +628,96 @@ def _residual_kernel(m, dT, a, w, A, H, s, cst, matrix, constraint, sens, unit, 
     r = np.empty(n * nb)
     jt = np.empty((npar, n * nb)) if want_jac else np.empty((0, 0))
     pw = np.empty(no)
-    v, u, uh, g, G = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    wv, y = np.empty(3), np.empty(3)
+    a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
+    a10, a11, a12 = A[1, 0], A[1, 1], A[1, 2]
+    a20, a21, a22 = A[2, 0], A[2, 1], A[2, 2]
+    ax = ay = az = 0.0
+    g0 = g1 = g2 = 0.0
     for i in range(n):
+        d = dT[i]
         pw[0] = 1.0
         for k in range(1, no):
-            pw[k] = pw[k - 1] * dT[i]
-        for c in range(3):                       # v = m − powers @ Hᵀ
-            acc = 0.0
-            for k in range(no):
-                acc = fma(pw[k], H[c, k], acc)
-            v[c] = m[i, c] - acc
-        q = 1.0 / (1.0 + s * dT[i])
-        for c in range(3):                       # u = q (v @ Aᵀ)
-            acc = 0.0
-            for k in range(3):
-                acc = fma(v[k], A[c, k], acc)
-            u[c] = q * acc
-        nu = np.sqrt((u[0] * u[0] + u[2] * u[2]) + u[1] * u[1])
-        for c in range(3):
-            uh[c] = u[c] / nu
+            pw[k] = pw[k - 1] * d
+        h0 = h1 = h2 = 0.0                       # v = m − powers @ Hᵀ
+        for k in range(no):
+            h0 = fma(pw[k], H[0, k], h0)
+            h1 = fma(pw[k], H[1, k], h1)
+            h2 = fma(pw[k], H[2, k], h2)
+        v0, v1, v2 = m[i, 0] - h0, m[i, 1] - h1, m[i, 2] - h2
+        q = 1.0 / (1.0 + s * d)                  # u = q (v @ Aᵀ)
+        u0 = q * fma(v2, a02, fma(v1, a01, fma(v0, a00, 0.0)))
+        u1 = q * fma(v2, a12, fma(v1, a11, fma(v0, a10, 0.0)))
+        u2 = q * fma(v2, a22, fma(v1, a21, fma(v0, a20, 0.0)))
+        nu = np.sqrt((u0 * u0 + u2 * u2) + u1 * u1)
+        uh0, uh1, uh2 = u0 / nu, u1 / nu, u2 / nu
         sw = np.sqrt(w[i])
         r[i] = (nu - 1.0) * sw
         nw = 0.0
+        wv0 = wv1 = wv2 = 0.0
         if constraint:
-            for c in range(3):
-                y[c] = uh[c] if unit else u[c]    # the constrained vector
-            if constraint == 1:
-                rc = ((y[0] * a[i, 0] + y[2] * a[i, 2]) + y[1] * a[i, 1]) - cst
+            ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
+            if unit:                             # the constrained vector
+                y0, y1, y2 = uh0, uh1, uh2
             else:
-                wv[0] = y[1] * a[i, 2] - y[2] * a[i, 1]
-                wv[1] = y[2] * a[i, 0] - y[0] * a[i, 2]
-                wv[2] = y[0] * a[i, 1] - y[1] * a[i, 0]
-                nw = np.sqrt((wv[0] * wv[0] + wv[2] * wv[2]) + wv[1] * wv[1])
+                y0, y1, y2 = u0, u1, u2
+            if constraint == 1:
+                rc = ((y0 * ax + y2 * az) + y1 * ay) - cst
+            else:
+                wv0 = y1 * az - y2 * ay
+                wv1 = y2 * ax - y0 * az
+                wv2 = y0 * ay - y1 * ax
+                nw = np.sqrt((wv0 * wv0 + wv2 * wv2) + wv1 * wv1)
                 rc = nw - cst if constraint == 2 else nw * nw - cst
             r[n + i] = (rc * sw) * weight_c
         if not want_jac:
             continue
         if constraint:                           # the constraint's gradient g in u (or û)
             if constraint == 1:
-                for c in range(3):
-                    g[c] = a[i, c]
+                g0, g1, g2 = ax, ay, az
             elif constraint == 2:
                 den = max(nw, 1e-12)
-                for c in range(3):
-                    y[c] = wv[c] / den
-                g[0] = a[i, 1] * y[2] - a[i, 2] * y[1]
-                g[1] = a[i, 2] * y[0] - a[i, 0] * y[2]
-                g[2] = a[i, 0] * y[1] - a[i, 1] * y[0]
+                y0, y1, y2 = wv0 / den, wv1 / den, wv2 / den
+                g0 = ay * y2 - az * y1
+                g1 = az * y0 - ax * y2
+                g2 = ax * y1 - ay * y0
             else:
-                g[0] = 2 * (a[i, 1] * wv[2] - a[i, 2] * wv[1])
-                g[1] = 2 * (a[i, 2] * wv[0] - a[i, 0] * wv[2])
-                g[2] = 2 * (a[i, 0] * wv[1] - a[i, 1] * wv[0])
+                g0 = 2 * (ay * wv2 - az * wv1)
+                g1 = 2 * (az * wv0 - ax * wv2)
+                g2 = 2 * (ax * wv1 - ay * wv0)
             if unit:                             # chain rule through û = u / |u|
-                e = (uh[0] * g[0] + uh[2] * g[2]) + uh[1] * g[1]
-                for c in range(3):
-                    g[c] = (g[c] - uh[c] * e) / nu
+                e = (uh0 * g0 + uh2 * g2) + uh1 * g1
+                g0, g1, g2 = (g0 - uh0 * e) / nu, (g1 - uh1 * e) / nu, (g2 - uh2 * e) / nu
         for bi in range(nb):
             row = bi * n + i
-            wq = (q * sw) * (weight_c if bi == 1 else 1.0)
-            for c in range(3):
-                G[c] = (uh[c] if bi == 0 else g[c]) * wq
-            if matrix == 0:
-                jt[0, row] = (G[0] * v[0] + G[2] * v[2]) + G[1] * v[1]
-            elif matrix == 1:
-                for c in range(3):
-                    jt[c, row] = G[c] * v[c]
-                jt[3, row] = G[0] * v[1] + G[1] * v[0]
-                jt[4, row] = G[0] * v[2] + G[2] * v[0]
-                jt[5, row] = G[1] * v[2] + G[2] * v[1]
+            if bi == 0:
+                wq = (q * sw) * 1.0
+                G0, G1, G2 = uh0 * wq, uh1 * wq, uh2 * wq
             else:
-                for a_ in range(3):
-                    for b_ in range(3):
-                        jt[3 * a_ + b_, row] = G[a_] * v[b_]
-            for c in range(3):                   # −(G @ A) times each power of ΔT
-                acc = 0.0
-                for k in range(3):
-                    acc = fma(G[k], A[k, c], acc)
-                for k in range(no):
-                    jt[km + 3 * k + c, row] = -acc * pw[k]
+                wq = (q * sw) * weight_c
+                G0, G1, G2 = g0 * wq, g1 * wq, g2 * wq
+            if matrix == 0:
+                jt[0, row] = (G0 * v0 + G2 * v2) + G1 * v1
+            elif matrix == 1:
+                jt[0, row] = G0 * v0
+                jt[1, row] = G1 * v1
+                jt[2, row] = G2 * v2
+                jt[3, row] = G0 * v1 + G1 * v0
+                jt[4, row] = G0 * v2 + G2 * v0
+                jt[5, row] = G1 * v2 + G2 * v1
+            else:
+                jt[0, row], jt[1, row], jt[2, row] = G0 * v0, G0 * v1, G0 * v2
+                jt[3, row], jt[4, row], jt[5, row] = G1 * v0, G1 * v1, G1 * v2
+                jt[6, row], jt[7, row], jt[8, row] = G2 * v0, G2 * v1, G2 * v2
+            t0 = fma(G2, a20, fma(G1, a10, fma(G0, a00, 0.0)))   # −(G @ A) × each power
+            t1 = fma(G2, a21, fma(G1, a11, fma(G0, a01, 0.0)))
+            t2 = fma(G2, a22, fma(G1, a12, fma(G0, a02, 0.0)))
+            for k in range(no):
+                jt[km + 3 * k, row] = -t0 * pw[k]
+                jt[km + 3 * k + 1, row] = -t1 * pw[k]
+                jt[km + 3 * k + 2, row] = -t2 * pw[k]
             j = km + 3 * no
             if sens:
-                jt[j, row] = -dT[i] * ((G[0] * u[0] + G[2] * u[2]) + G[1] * u[1])
+                jt[j, row] = -d * ((G0 * u0 + G2 * u2) + G1 * u1)
                 j += 1
             if constraint:
                 jt[j, row] = 0.0 if bi == 0 else -sw * weight_c
@@ -909,7 +938,7 @@ def _auto_mag_only(mag, temp_c, static_mask, o: FitOptions) -> MagCalibration:
         raise FitError(next(iter(errors.values())))
     pts = _as_n3(mag, "mag")
     T = None if temp_c is None else np.asarray(temp_c, float).reshape(-1)
-    ok = finite_rows(pts) & (np.isfinite(T) if T is not None else True)
+    ok = _usable_rows(pts, T, None)[0]
     idx = np.flatnonzero(ok)
     if len(idx) > o.max_points:
         idx = idx[np.linspace(0, len(idx) - 1, o.max_points).round().astype(int)]
@@ -971,7 +1000,7 @@ def _fit_method(method: str, mag, temp_c, accel_body, static_mask,
     _diagnostics(cal, d, sol, u0, temp_c is not None, o.t_ref_c)
     cal.stats = _fit_stats(cal, d, sol, plan, span, fit_s, order_sel, axis_scan, pstd, t0)
     cal.stats.update(field_found)
-    cal.stats["clipped"] = _clipped_axes(_as_n3(mag, "mag"))
+    cal.stats["clipped"] = d.clipped
     if o.selection:
         cal.stats["selection"] = dict(o.selection)
     if method == "iterative12":
@@ -1367,12 +1396,13 @@ def _sqrtm_inv_sym(M):
 def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: bool):
     """Pick the signed permutation P making (P u)·up most constant (48 candidates)."""
     un = u / np.linalg.norm(u, axis=1)[:, None]
-    cands = signed_permutations() if detect else [np.eye(3)]
-    Ps = np.stack(cands)
-    perm = np.argmax(np.abs(Ps), axis=2)                 # body axis i ← raw axis perm[i]
-    sign = np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0]
+    if detect:
+        Ps, perm, sign = _permutation_table()            # body axis i ← raw axis perm[i]
+        cands = list(Ps)
+    else:
+        cands, perm, sign = [np.eye(3)], np.array([[0, 1, 2]]), np.ones((1, 3))
     sd, mu = _axis_scores(np.ascontiguousarray(un), np.ascontiguousarray(up, float),
-                          np.ascontiguousarray(w, float), perm, np.ascontiguousarray(sign))
+                          np.ascontiguousarray(w, float), perm, sign)
     scores = [(float(a), float(b), P) for a, b, P in zip(sd, mu, cands)]
     scores.sort(key=lambda t: t[0])
     best_sd = scores[0][0]
@@ -1389,10 +1419,11 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
                         "(southern hemisphere?); set dip_sign to confirm")
     else:
         pick = scores[0]
-    nxt = [t for t in scores if not np.array_equal(np.abs(t[2]), np.abs(pick[2]))]
-    sep = nxt[0][0] / max(pick[0], 1e-12) if nxt else float("inf")
+    pick_abs = np.abs(pick[2])       # the best candidate that is not ±pick (nor pick)
+    nxt = next((t for t in scores if not np.array_equal(np.abs(t[2]), pick_abs)), None)
+    sep = nxt[0] / max(pick[0], 1e-12) if nxt else float("inf")
     rep = {"axis_map": axis_map_name(pick[2]), "spread": float(pick[0]),
-           "next_spread": float(nxt[0][0]) if nxt else None, "separation": float(sep),
+           "next_spread": float(nxt[0]) if nxt else None, "separation": float(sep),
            "proper": bool(np.linalg.det(pick[2]) > 0)}
     if detect and sep < 2.0:
         note = (f"axis mapping {rep['axis_map']} only {sep:.1f}× better than the next "
@@ -1425,11 +1456,11 @@ def _axis_scores(un, up, w, perm, sign):
     return sd, mu
 
 
-def _clipped_axes(m: np.ndarray, min_frac: float = 0.03, min_count: int = 5) -> list[dict]:
+def _clipped_axes(extremes, min_frac: float = 0.03, min_count: int = 5) -> list[dict]:
     """Axes whose readings pile up at their extreme value (stuck at the part's full scale),
-    over the rows with every value finite."""
+    over the rows with every value finite: ``extremes`` as :func:`_row_checks` finds them."""
     out = []
-    n, hi, lo, n_hi, n_lo = _column_extremes(np.ascontiguousarray(m, float))
+    n, hi, lo, n_hi, n_lo = extremes
     if n < 10:
         return out
     for j, ax in enumerate("xyz"):
@@ -1439,33 +1470,59 @@ def _clipped_axes(m: np.ndarray, min_frac: float = 0.03, min_count: int = 5) -> 
     return out
 
 
+def _usable_rows(m, T, acc):
+    """:func:`_row_checks` of the raw magnetometer (n, 3), the temperatures (n,) and the
+    accelerometer (n, 3) (either may be None)."""
+    return _row_checks(np.ascontiguousarray(m, float),
+                       np.zeros(0) if T is None else np.ascontiguousarray(T, float),
+                       np.zeros((0, 3)) if acc is None else np.ascontiguousarray(acc, float))
+
+
 @jit
-def _column_extremes(m):
-    """Over the rows of ``m`` (n, c) with every value finite: their number, each column's
-    largest and smallest value and how many rows hold each."""
-    n, c = m.shape
-    hi, lo = np.full(c, -np.inf), np.full(c, np.inf)
-    n_hi, n_lo = np.zeros(c, np.int64), np.zeros(c, np.int64)
+def _track_extremes(v, hi, n_hi, lo, n_lo):
+    """The largest and smallest value so far and how many times each came, after ``v``."""
+    if v > hi:
+        hi, n_hi = v, 1
+    elif v == hi:
+        n_hi += 1
+    if v < lo:
+        lo, n_lo = v, 1
+    elif v == lo:
+        n_lo += 1
+    return hi, n_hi, lo, n_lo
+
+
+@jit
+def _row_checks(m, T, acc):
+    """One pass over the rows: which have every value finite — the magnetometer's (n, 3),
+    the temperature (``T`` empty: none) and the accelerometer's (``acc`` empty: none) —
+    and, over the rows whose magnetometer values are all finite, their number, each
+    axis's largest and smallest value and how many rows hold each (the clipping check)."""
+    n = len(m)
+    ok = np.empty(n, np.bool_)
+    use_t, use_a = len(T) > 0, len(acc) > 0
+    hi0 = hi1 = hi2 = -np.inf
+    lo0 = lo1 = lo2 = np.inf
+    nh0 = nh1 = nh2 = nl0 = nl1 = nl2 = 0
     rows = 0
     for i in range(n):
-        ok = True
-        for j in range(c):
-            if not np.isfinite(m[i, j]):
-                ok = False
-        if not ok:
+        x, y, z = m[i, 0], m[i, 1], m[i, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            ok[i] = False
             continue
         rows += 1
-        for j in range(c):
-            v = m[i, j]
-            if v > hi[j]:
-                hi[j], n_hi[j] = v, 1
-            elif v == hi[j]:
-                n_hi[j] += 1
-            if v < lo[j]:
-                lo[j], n_lo[j] = v, 1
-            elif v == lo[j]:
-                n_lo[j] += 1
-    return rows, hi, lo, n_hi, n_lo
+        hi0, nh0, lo0, nl0 = _track_extremes(x, hi0, nh0, lo0, nl0)
+        hi1, nh1, lo1, nl1 = _track_extremes(y, hi1, nh1, lo1, nl1)
+        hi2, nh2, lo2, nl2 = _track_extremes(z, hi2, nh2, lo2, nl2)
+        good = True
+        if use_t and not np.isfinite(T[i]):
+            good = False
+        if use_a and not (np.isfinite(acc[i, 0]) and np.isfinite(acc[i, 1])
+                          and np.isfinite(acc[i, 2])):
+            good = False
+        ok[i] = good
+    return ok, (rows, np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]),
+                np.array([nh0, nh1, nh2]), np.array([nl0, nl1, nl2]))
 
 
 def _acceptance(cal: MagCalibration, lim: dict, warnings: list[str], info: dict,

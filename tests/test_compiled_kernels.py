@@ -202,7 +202,7 @@ def _ref_clipped_axes(m, min_frac=0.03, min_count=5):
 
 @pytest.mark.parametrize("case", ["clean", "clipped", "nan", "few", "constant"])
 def test_mag_clipped_axes_equal_numpy(case):
-    from thermocal.models.magnetic import _clipped_axes
+    from thermocal.models.magnetic import _clipped_axes, _usable_rows
 
     rng = np.random.default_rng(11)
     m = np.round(rng.normal(scale=40, size=(3000, 3)))
@@ -216,9 +216,18 @@ def test_mag_clipped_axes_equal_numpy(case):
         m = m[:9]
     if case == "constant":
         m[:, 0] = 3.0
-    assert _clipped_axes(m) == _ref_clipped_axes(m)
+    ok, extremes = _usable_rows(m, None, None)
+    assert _clipped_axes(extremes) == _ref_clipped_axes(m)
+    assert np.array_equal(ok, np.all(np.isfinite(m), axis=1))
     if case in ("clipped", "nan"):
-        assert _clipped_axes(m)
+        assert _clipped_axes(extremes)
+    T, acc = rng.normal(size=len(m)), rng.normal(size=(len(m), 3))
+    if case == "nan":
+        T[rng.integers(0, len(m), 20)] = np.inf
+        acc[rng.integers(0, len(m), 20), rng.integers(0, 3, 20)] = np.nan
+    ok2, extremes2 = _usable_rows(m, T, acc)     # the extremes are the magnetometer's alone
+    assert np.array_equal(ok2, ok & np.isfinite(T) & np.all(np.isfinite(acc), axis=1))
+    assert _clipped_axes(extremes2) == _clipped_axes(extremes)
 
 
 # ------------------------------------------------------------------ corrections
@@ -275,7 +284,7 @@ def test_corrections_equal_numpy(n, orders):
 # ------------------------------------------------------------------ accelerometer
 def _ref_gravity_residuals(pts, dT, w, bo, so, g, prior, prior_w):
     """accel._fit_symmetric's resid and resid_many as numpy code (before the kernel)."""
-    from thermocal.models.accel import _SYM6, _sym_from6
+    from thermocal.models.accel import _sym_from6
 
     nb = 3 * (bo + 1)
     sw = np.sqrt(w)
@@ -296,9 +305,7 @@ def _ref_gravity_residuals(pts, dT, w, bo, so, g, prior, prior_w):
 
     def resid_many(X):
         P = len(X)
-        C = np.empty((P, 3, 3))
-        for (i, j), k in _SYM6.items():
-            C[:, i, j] = X[:, k]
+        C = np.stack([_sym_from6(x[:6]) for x in X])     # each vector's symmetric matrix
         b = X[:, 6:6 + nb].reshape(P, 3, bo + 1)
         f = (pts[None] - Vb[None] @ b.transpose(0, 2, 1)) @ C.transpose(0, 2, 1)
         if so:
