@@ -41,24 +41,27 @@ def add_hold_sums(sums: np.ndarray, labels: np.ndarray, values: np.ndarray) -> N
 def _add_hold_sums(sums, labels, values):
     """False (nothing added) when a label is out of range.  A run of rows with one label
     is summed in registers, the running sums stored when the label changes and taken up
-    again when it comes back: the same additions, in the same order, as bincount's."""
+    again when it comes back: the same additions, in the same order, as bincount's.  A
+    label is checked where it starts a run (each row is read once)."""
     n_lab = sums.shape[0]
-    for i in range(labels.shape[0]):
-        if labels[i] < 0 or labels[i] >= n_lab:
-            return False
+    n = labels.shape[0]
     block = np.zeros(sums.shape)
-    j = -1
-    s0 = s1 = s2 = 0.0
-    for i in range(labels.shape[0]):
-        if labels[i] != j:
-            if j >= 0:
+    if n:
+        j = labels[0]
+        if j < 0 or j >= n_lab:
+            return False
+        s0 = s1 = s2 = 0.0
+        for i in range(n):
+            k = labels[i]
+            if k != j:
+                if k < 0 or k >= n_lab:
+                    return False
                 block[j, 0], block[j, 1], block[j, 2] = s0, s1, s2
-            j = labels[i]
-            s0, s1, s2 = block[j, 0], block[j, 1], block[j, 2]
-        s0 += values[i, 0]
-        s1 += values[i, 1]
-        s2 += values[i, 2]
-    if j >= 0:
+                j = k
+                s0, s1, s2 = block[j, 0], block[j, 1], block[j, 2]
+            s0 += values[i, 0]
+            s1 += values[i, 1]
+            s2 += values[i, 2]
         block[j, 0], block[j, 1], block[j, 2] = s0, s1, s2
     for j in range(n_lab):
         for c in range(3):

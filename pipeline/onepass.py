@@ -40,7 +40,8 @@ from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _samp
                      check_layout, export_work, fit_samples, fit_work, ingest_inputs_hashed,
                      ingest_unit, ingest_work, read_manifest, read_unit_samples,
                      recordings_by_unit, report_mode, report_wanted, report_work, run_info,
-                     run_stage, validate_samples, validate_work, validation_recordings)
+                     run_stage, validate_samples, validate_work, validation_of,
+                     validation_recordings)
 from .truth import truth_path
 
 log = logging.getLogger("thermocal")
@@ -182,8 +183,7 @@ def _report_one(job, lay, params, run, cal_sha, out, steps) -> None:
         if "validate" in out:
             val_pass = out["validate"]["metrics"]["pass"]
         else:
-            vp = lay.validate / f"{run}.json"
-            val_pass = (json.loads(vp.read_text()) if vp.exists() else {}).get("pass")
+            val_pass = (validation_of(lay, run) or {}).get("pass")
         return report_wanted(job["mode"], qc_pass, val_pass)
 
     if not steps("report", wanted):

@@ -472,13 +472,21 @@ def validation_recordings(lay: Layout, unit: str) -> list[Path]:
     return sorted(p for p in d.iterdir() if p.suffix.lower() in RECORDING_SUFFIXES
                   and not p.name.startswith("."))
 
-def metrics_table(lay: Layout) -> dict:
-    """``out/metrics.json``: fleet counts plus each unit's numeric metrics (dvc metrics show)."""
+def metrics_table(lay: Layout, unreadable: list | None = None) -> dict:
+    """``out/metrics.json``: fleet counts plus each unit's numeric metrics (dvc metrics show).
+    A unit whose validate file is unreadable is left out, its line added to ``unreadable``."""
     units = {}
     for p in sorted(lay.validate.glob("*.json")) if lay.validate.exists() else []:
         if p.name.startswith("."):
             continue
-        m = json.loads(p.read_text())
+        try:
+            m = validation_of(lay, p.stem)
+        except ValueError as exc:
+            if unreadable is not None:
+                unreadable.append(str(exc))
+            continue
+        if m is None:                     # removed meanwhile
+            continue
         flat = {"pass": bool(m.get("pass"))}
         for where in ("self", "validation"):
             for k, v in (m.get(where) or {}).items():
@@ -529,14 +537,15 @@ def _plan_validate(lay: Layout, params: dict, state: State, opt: Options) -> Pla
 
 def _finish_validate(lay: Layout, params: dict, results: dict, plan: Plan) -> list[str]:
     _ensure_plot_dirs(lay)
-    table = metrics_table(lay)
+    unreadable: list[str] = []
+    table = metrics_table(lay, unreadable)
     for unit, flat in table["units"].items():
         p = lay.metrics / f"{unit}.json"
         if not p.exists() or json.loads(p.read_text()) != flat:
             write_json_atomic(p, flat)
     write_json_atomic(lay.out / "metrics.json", {k: v for k, v in table.items()
                                                  if k != "units"})
-    return []
+    return unreadable
 
 
 def _ensure_plot_dirs(lay: Layout) -> None:
@@ -573,7 +582,7 @@ def run_info(lay: Layout, run: str, doc: dict | None = None, seen: dict | None =
     man = seen["manifest"] if seen is not None else _manifests_of(lay, run)
     qc = cal.get("qc") or {}
     ok, reasons = qc_passed(qc), list(qc.get("reasons") or [])
-    m = seen["metrics"] if seen is not None else _validation_of(lay, run)
+    m = seen["metrics"] if seen is not None else validation_of(lay, run)
     if m is not None:
         ok, reasons = bool(m.get("pass")), list(m.get("reasons") or [])
     return {"name": run, "unit_id": uid, "run_id": run_id_of(cal),
@@ -581,13 +590,23 @@ def run_info(lay: Layout, run: str, doc: dict | None = None, seen: dict | None =
             "fitted_utc": prov.get("created_utc") or "", "pass": ok, "reasons": reasons,
             "cal": str(path)}
 
-def _validation_of(lay: Layout, run: str) -> dict | None:
-    """A run's validate-stage metrics (None when absent or unreadable)."""
+def validation_of(lay: Layout, run: str) -> dict | None:
+    """A run's validate-stage metrics (``out/validate/<run>.json``), None when the run has
+    none.  The one reader of those files, with one rule: a file that cannot be read or is
+    not a JSON object raises ``ValueError`` naming it and what to do (its verdict is never
+    guessed, e.g. from the fit's QC); each caller decides what that costs (that run only)."""
     vp = lay.validate / f"{run}.json"
-    try:
-        return json.loads(vp.read_text()) if vp.exists() else None
-    except ValueError:
+    if not vp.exists():
         return None
+    try:
+        m = json.loads(vp.read_text(encoding="utf-8"))
+        if not isinstance(m, dict):
+            raise ValueError(f"a JSON {type(m).__name__}, not an object")
+    except (OSError, ValueError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ValueError(f"{vp}: unreadable validation results ({why}); re-run the "
+                         "validate stage with --force") from None
+    return m
 
 
 def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
@@ -770,8 +789,7 @@ def report_units(lay: Layout, units, setting) -> tuple[set, str]:
     for u in units:
         try:
             cal = json.loads((lay.cal / f"{u}.json").read_text())
-            vp = lay.validate / f"{u}.json"
-            val = json.loads(vp.read_text()) if vp.exists() else {}
+            val = validation_of(lay, u) or {}
         except (OSError, ValueError):
             failed.add(u)                 # unreadable: worth a look
             continue
@@ -817,11 +835,14 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
     store = FleetStore(Path(fp.get("store") or lay.fleet), setting(params, "fleet", "partition"))
     cals = sorted(p for p in lay.cal.glob("*.json") if not p.name.startswith(".")) \
         if lay.cal.exists() else []
-    rows, docs, seen = [], {}, {}
+    rows, docs, seen, unreadable = [], {}, {}, {}
     for p in cals:
+        try:            # no row for a run whose verdict cannot be read (said below)
+            metrics = validation_of(lay, p.stem)
+        except ValueError as exc:
+            unreadable[p.stem] = f"validate: {exc}"
+            continue
         cal = docs[p.stem] = json.loads(p.read_text())
-        vp = lay.validate / p.name
-        metrics = json.loads(vp.read_text()) if vp.exists() else None
         man = _manifests_of(lay, p.stem)
         seen[p.stem] = {"metrics": metrics, "manifest": man}
         flat = None
@@ -844,12 +865,14 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
                           ("report", lay.reports)):
         for unit, why in State(folder, stage).failed.items():
             failed.setdefault(unit, f"{stage}: {why}")
+    for unit, why in unreadable.items():
+        failed.setdefault(unit, why)
     summary["unit_errors"] = failed
     summary["n_unit_errors"] = len(failed)
     summary["rows_added"] = added
     summary["rows_updated"] = store.last_replaced
     write_json_atomic(lay.out / "fleet_summary.json", _json_safe(summary))
-    _fleet_report(lay, params, cals, docs, seen)
+    _fleet_report(lay, params, [p for p in cals if p.stem not in unreadable], docs, seen)
     print(f"fleet: {added} new row(s), {store.last_replaced} updated in {store.root} "
           f"({n} rows in {lay.out / 'fleet.csv'}); "
           f"{summary['n_pass']}/{summary['n_units']} units pass")

@@ -105,6 +105,15 @@ def test_hold_sums_are_the_bincount_sums_block_by_block():
     assert np.array_equal(np.bincount(labels, minlength=nh + 1)[:nh], lengths)
     with pytest.raises(ValueError, match="labels"):
         add_hold_sums(got, labels[:10] + nh + 1, values[:10])
+    # a label out of range where a run starts (first row, mid-block, negative): refused,
+    # nothing added
+    before = got.copy()
+    for bad_at, bad in ((0, nh + 1), (500, nh + 1), (500, -1), (len(labels) - 1, -1)):
+        lab = labels.copy()
+        lab[bad_at] = bad
+        with pytest.raises(ValueError, match="labels"):
+            add_hold_sums(got, lab, values)
+        assert np.array_equal(got, before)
 
 
 def test_plot_files_are_what_pandas_wrote():
