@@ -17,8 +17,16 @@ and run on the same units and the same calibrations, the two versions interleave
 step by step so both see the same load, each writing its own output folder; every
 file the two wrote is then compared byte for byte (``same`` or the differing files).
 
+The real recordings (``/work/shared/data/real``, found as the tests find them) are
+exported too, row ``export-real`` (CPU per calibration): each of the 7 SAP6 runs and
+``mag_counts/mag_out.txt`` fitted on its own (``thermocal fit``; mag_out fails its
+acceptance and is exported with ``allow_fail``), the six-position session
+(gyro + accel) and the session with SAP6 BB's magnetometer beside it (gyro + accel +
+mag) — fitted once with this version's code, exported by each version
+(``export_unit``) and compared byte for byte as the simulated units are.
+
     .venv/bin/python bench/bench_validate_export.py [--units 3] [--repeat 7]
-        [--before 1f6c6c4] [--keep DIR]
+        [--before 1f6c6c4] [--keep DIR] [--no-real]
 """
 from __future__ import annotations
 
@@ -42,6 +50,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
 STEPS = ("validate", "export")
 _IMPORT = re.compile(r"\bthermocal(?=\.(?:models|pipeline|acquisition|reports)\b)")
 
@@ -119,6 +128,54 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
     return units
 
 
+def real_calibrations(dest: Path) -> list[Path]:
+    """The real recordings fitted (this version's code): one calibration file each."""
+    import json
+
+    import numpy as np
+    import pandas as pd
+
+    from thermocal.acquisition.samples import write_samples
+    from thermocal.pipeline.cli import main as cli
+
+    dest.mkdir(parents=True)
+    sap = REAL / "cave_survey_mag_grav" / "SAP6"
+    recs = {p.stem: p for p in sorted(sap.glob("*.json"))}
+    recs["mag_out"] = REAL / "mag_counts" / "mag_out.txt"
+    raw = pd.read_csv(REAL / "imu_six_position" / "session.csv")
+    df = pd.DataFrame({"time_s": raw["n_samples"] / 204.8, "unit_id": "IMUCAL"})
+    for a in "xyz":
+        df[f"gyro_{a}"] = np.radians(raw[f"gyr_{a}"])
+    for a in "xyz":
+        df[f"accel_{a}"] = raw[f"acc_{a}"]
+    recs["session"] = write_samples(df, dest / "session.parquet")
+    out = []
+    for name, rec in recs.items():
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            rc = cli(["fit", str(rec), "-o", str(dest / f"{name}.json")])
+        if rc not in (0, 4):            # 4: fitted, failed acceptance (mag_out)
+            raise SystemExit(f"fit {rec}: exit status {rc}")
+        out.append(dest / f"{name}.json")
+    both = json.loads((dest / "session.json").read_text())   # gyro + accel + mag
+    both["mag"] = json.loads((dest / "BB.json").read_text())["mag"]
+    both["unit_id"] = "IMUCAL-BB"
+    (dest / "session_bb.json").write_text(json.dumps(both, indent=2))
+    return out + [dest / "session_bb.json"]
+
+
+def real_exports(pkg: str, cals: list[Path], out: Path, params: dict) -> dict:
+    """{calibration: export callable} of package ``pkg`` writing under ``out``."""
+    X = importlib.import_module(f"{pkg}.pipeline.exports")
+    C = importlib.import_module(f"{pkg}.pipeline.commands")
+    jobs = {}
+    for p in cals:
+        def export(p=p):
+            cal = C.load_calibration(p)
+            X.export_unit(cal, out / p.stem, params, allow_fail=True, sources=False)
+        jobs[p.stem] = export
+    return jobs
+
+
 def differing(a: Path, b: Path) -> list[str]:
     """Files under ``a`` and ``b`` (each version's outputs) that differ or exist in one."""
     names = {p.relative_to(a) for p in a.rglob("*") if p.is_file()} | \
@@ -133,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=7, help="calls per unit, step and version")
     ap.add_argument("--before", metavar="REV", help="also run the package at git revision REV")
     ap.add_argument("--keep", help="keep the simulated units here (reused when present)")
+    ap.add_argument("--no-real", action="store_true",
+                    help="skip the real recordings' exports (row export-real)")
     args = ap.parse_args(argv)
 
     from thermocal.pipeline.config import load_params
@@ -153,11 +212,21 @@ def main(argv=None) -> int:
             pkg = package_at(args.before, tmp)
             versions = {"before": steps(pkg, raw, tmp / "fitted", tmp / "before_out", params),
                         **versions}
+        outs = {"after": tmp / "after"}
+        if args.before:
+            outs = {"before": tmp / "before_out", **outs}
+        steps_of = {v: dict(units) for v, units in versions.items()}
+        real = [] if args.no_real or not REAL.is_dir() else \
+            real_calibrations(tmp / "real-cal")
+        for v in versions:
+            for name, job in real_exports("thermocal" if v == "after" else pkg, real,
+                                          outs[v] / "real", params).items():
+                steps_of[v][f"real {name}"] = {"export-real": job}
         best: dict = {}
         for rep in range(args.repeat + 1):          # the first round warms up (compiles)
-            for u in versions["after"]:
-                for s in STEPS:
-                    for v, units in versions.items():
+            for u in steps_of["after"]:
+                for s in steps_of["after"][u]:
+                    for v, units in steps_of.items():
                         c0 = time.process_time()
                         units[u][s]()
                         t = time.process_time() - c0
@@ -167,17 +236,19 @@ def main(argv=None) -> int:
               f"{args.repeat}); load average {os.getloadavg()[0]:.1f}")
         print(f"{'step':<9}" + "".join(f"{v:>10}" for v in versions)
               + ("  per unit" if len(versions) == 1 else "  ratio  per unit (before / after)"))
-        for s in STEPS:
-            mean = {v: 1e3 * sum(best[v, s, u] for u in versions["after"]) / args.units
-                    for v in versions}
+        for s in STEPS + (("export-real",) if real else ()):
+            us = [u for u in steps_of["after"] if s in steps_of["after"][u]]
+            mean = {v: 1e3 * sum(best[v, s, u] for u in us) / len(us) for v in versions}
             per = " ".join(" / ".join(f"{1e3 * best[v, s, u]:.1f}" for v in versions)
-                           for u in versions["after"])
+                           for u in us)
             ratio = f"  {mean['before'] / mean['after']:5.2f}" if args.before else ""
             print(f"{s:<9}" + "".join(f"{mean[v]:>10.1f}" for v in versions) + ratio
                   + f"  {per}")
         if args.before:
             diff = differing(tmp / "before_out", tmp / "after")
-            print("outputs (validation JSON, plots, metrics, tables, firmware files): "
+            n = sum(1 for p in (tmp / "after").rglob("*") if p.is_file())
+            print(f"outputs ({n} files: validation JSON, plots, metrics, tables, firmware "
+                  f"files; {len(real)} real calibrations' exports under real/): "
                   + ("the same bytes" if not diff else f"{len(diff)} files differ: "
                      + ", ".join(diff[:10])))
     finally:

@@ -57,7 +57,7 @@ from thermocal.models.constants import GRAVITY, SENSOR_GROUPS as SENSORS, SENSOR
 from thermocal.models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 from .config import DEFAULT_PARAMS
-from .filetext import csv_text, float_text, json_text
+from .filetext import csv_text, float_rows, json_text
 
 UNITS = SENSOR_UNITS
 TABLE_FORMAT = "thermocal.compensation-table"
@@ -293,23 +293,15 @@ TABLE_COLUMNS = ["sensor", "temp_c", "bias_x", "bias_y", "bias_z", "scale_x", "s
                  "scale_z", "bias_unit"]
 
 
-def _table_columns(doc: dict, fmt: str) -> list[list]:
-    """The table CSV's columns (one row per sensor and grid temperature), numbers as
-    ``fmt`` text (:func:`~thermocal.pipeline.filetext.float_text`)."""
-    cols: list[list] = [[] for _ in TABLE_COLUMNS]
-
-    def num(v):
-        return float_text(v, fmt)
-    for name, t in doc["sensors"].items():
-        n = len(t["temp_c"])
-        b, k = np.asarray(t["bias"], float), np.asarray(t["scale"], float)
-        cols[0] += [name] * n
-        cols[1] += num(t["temp_c"])
-        for j in range(3):
-            cols[2 + j] += num(b[:, j])
-            cols[5 + j] += num(k[:, j])
-        cols[8] += [t["unit"]] * n
-    return cols
+def _table_columns(doc: dict) -> list:
+    """The table CSV's columns (one row per sensor and grid temperature): text, or numbers
+    for :func:`~thermocal.pipeline.filetext.csv_text` to format."""
+    sensors = doc["sensors"].values()
+    rows = np.concatenate([np.column_stack([t["temp_c"], t["bias"], t["scale"]])
+                           for t in sensors]) if sensors else np.zeros((0, 7))
+    names = [n for n, t in doc["sensors"].items() for _ in t["temp_c"]]
+    units = [t["unit"] for t in sensors for _ in t["temp_c"]]
+    return [names, *rows.T, units]
 
 
 def tables_csv_text(doc: dict) -> str:
@@ -324,7 +316,8 @@ def tables_csv_text(doc: dict) -> str:
                      f"M = {json.dumps(t['matrix'])}; bias coeffs (dT = T - {t['t_ref_c']}) "
                      f"{json.dumps(t['bias_coeffs'])}; scale coeffs {json.dumps(t['scale_coeffs'])}")
     lines += [f"# {h}" for h in doc.get("header_lines", [])]
-    return "\n".join(lines) + "\n" + csv_text(TABLE_COLUMNS, _table_columns(doc, "%.10g"))
+    return "\n".join(lines) + "\n" + csv_text(TABLE_COLUMNS, _table_columns(doc),
+                                              [None] + ["%.10g"] * 7 + [None])
 
 
 def read_tables_csv(path) -> pd.DataFrame:
@@ -456,32 +449,6 @@ VECTOR_COLUMNS = ["sensor", "mode", "temp_c", "x", "y", "z", "expected_x", "expe
                   "expected_z", "clamped"]
 
 
-def _vector_columns(cal, doc: dict, n: int, seed: int, fmt: str) -> list[list]:
-    """The test vectors' columns (:func:`test_vectors_csv`), numbers as ``fmt`` text."""
-    rng = np.random.default_rng(seed)
-    cols: list[list] = [[] for _ in VECTOR_COLUMNS]
-
-    def num(v):
-        return float_text(v, fmt)
-    scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
-    for name, t in doc["sensors"].items():
-        T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
-        T[:3] = [t["t_min_c"], t["t_max_c"], t["t_ref_c"]]
-        x = rng.normal(0.0, scale[name], (n, 3))
-        exact = model_correct(cal, name, x, T)
-        table = apply_table(t, x, T)
-        clamped = ((T < t["t_min_c"]) | (T > t["t_max_c"])).astype(int)
-        for mode, y in (("p", exact), ("t", table)):
-            cols[0] += [name] * n
-            cols[1] += [mode] * n
-            cols[2] += num(T)
-            for j in range(3):
-                cols[3 + j] += num(x[:, j])
-                cols[6 + j] += num(y[:, j])
-            cols[9] += [str(v) for v in clamped.tolist()]
-    return cols
-
-
 def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
     """Raw inputs → expected outputs for the C implementation (and any other port), as
     the ``<unit>_vectors.csv`` text (numbers with 17 digits).
@@ -492,7 +459,21 @@ def test_vectors_csv(cal, doc: dict, n: int = 40, seed: int = 0) -> str:
     """
     if not doc["sensors"]:
         return "\n"
-    return csv_text(VECTOR_COLUMNS, _vector_columns(cal, doc, n, seed, "%.17g"))
+    rng = np.random.default_rng(seed)
+    lines = [",".join(VECTOR_COLUMNS)]          # names, numbers: nothing to quote
+    scale = {"gyro": 0.5, "accel": GRAVITY, "mag": 50.0}
+    for name, t in doc["sensors"].items():
+        T = rng.uniform(t["t_min_c"] - 5.0, t["t_max_c"] + 5.0, n)
+        T[:3] = [t["t_min_c"], t["t_max_c"], t["t_ref_c"]]
+        x = rng.normal(0.0, scale[name], (n, 3))
+        exact = model_correct(cal, name, x, T)
+        table = apply_table(t, x, T)
+        clamped = ((T < t["t_min_c"]) | (T > t["t_max_c"])).astype(int).tolist()
+        inputs = float_rows(np.column_stack([T, x]), "%.17g")    # the same for both modes
+        for mode, y in (("p", exact), ("t", table)):
+            lines += [f"{name},{mode},{i},{o},{c}"
+                      for i, o, c in zip(inputs, float_rows(y, "%.17g"), clamped)]
+    return "\n".join(lines) + "\n"
 
 
 # ============================================================================ autopilot formats

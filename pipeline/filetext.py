@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from json.encoder import encode_basestring_ascii as _json_str
 
 import numpy as np
@@ -25,19 +26,69 @@ def float_text(values, fmt: str) -> list[str]:
     return [fmt % v if v == v else "" for v in np.asarray(values, float).ravel().tolist()]
 
 
-def csv_text(names: list[str], columns: list[list]) -> str:
-    """CSV of text columns with a header line, '\\n' line ends and minimal quoting: what
-    ``DataFrame.to_csv(index=False, lineterminator="\\n")`` writes."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    w.writerows(zip(*columns))
-    return buf.getvalue()
+def csv_text(names: list[str], columns: list, formats: list | None = None) -> str:
+    """CSV with a header line, '\\n' line ends and minimal quoting: what
+    ``DataFrame.to_csv(index=False, lineterminator="\\n", float_format=fmt)`` writes.
+
+    ``columns``: text columns (lists of str), or with ``formats`` (one per column) a
+    column of numbers where its format is a ``%`` float format (``"%.17g"``; NaN as
+    the empty string, as :func:`float_text`) and of text where it is None.  The rows
+    are formatted by one ``%`` template, a number straight from its float (no
+    per-value call)."""
+    formats = formats or [None] * len(columns)
+    specs, cols = [], []
+    for col, fmt in zip(columns, formats):
+        if fmt is None:
+            cols.append(_csv_field(list(col), len(columns)))
+            specs.append("%s")
+            continue
+        a = np.asarray(col, float).ravel()
+        if np.isnan(a).any():               # a NaN is written empty, not 'nan'
+            cols.append(float_text(a, fmt))
+            specs.append("%s")
+        else:
+            cols.append(a.tolist())
+            specs.append(fmt)
+    head = ",".join(_csv_field(list(names), len(names))) + "\n"
+    row = ",".join(specs)
+    return head + "".join([row % r + "\n" for r in zip(*cols)])
+
+
+def float_rows(rows, fmt: str) -> list[str]:
+    """The rows of a 2-D array of numbers as CSV fields, ``fmt`` each, comma-separated (NaN
+    empty, as :func:`float_text`): ``["1.5,2,3", …]``."""
+    a = np.asarray(rows, float)
+    if a.ndim != 2:
+        raise ValueError(f"float_rows: a 2-D array, not {a.ndim}-D")
+    if not a.shape[1]:
+        return [""] * len(a)
+    if np.isnan(a).any():
+        return [",".join(r) for r in zip(*(float_text(c, fmt) for c in a.T))]
+    row = ",".join([fmt] * a.shape[1])
+    return [row % tuple(r) for r in a.tolist()]
+
+
+_CSV_SPECIAL = re.compile(r'[,"\r\n]')       # what the csv writer may quote
+
+
+def _csv_field(texts: list[str], n_fields: int) -> list[str]:
+    """Text fields as the ``csv`` writer's minimal quoting writes them (the few that
+    may need quotes written by it: one with a comma, quote or line end; an empty one
+    alone on its line)."""
+    bad = {t for t in set(texts) if _CSV_SPECIAL.search(t) or (n_fields == 1 and t == "")}
+    if not bad:
+        return texts
+    quoted = {}
+    for t in bad:       # alone on a line, as it is quoted among others (empty: only alone)
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow([t])
+        quoted[t] = buf.getvalue()[:-1]
+    return [quoted.get(t, t) for t in texts]
 
 
 def float_csv(columns: dict, fmt: str) -> str:
     """CSV of float columns ``{name: values}``, each number written with ``fmt``."""
-    return csv_text(list(columns), [float_text(v, fmt) for v in columns.values()])
+    return csv_text(list(columns), list(columns.values()), [fmt] * len(columns))
 
 
 def json_text(obj) -> str:

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from thermocal.pipeline.filetext import csv_text, float_csv, float_text, json_text
+from thermocal.pipeline.filetext import csv_text, float_csv, float_rows, float_text, json_text
 
 
 def test_json_text_is_json_dumps_with_indent_2():
@@ -46,3 +46,49 @@ def test_csv_text_is_what_pandas_writes():
     text = csv_text(["s", "x"], [["a,b", 'q"', ""], float_text([1.0, np.nan, 2.0], "%.3g")])
     assert text == pd.DataFrame({"s": ["a,b", 'q"', ""], "x": [1.0, np.nan, 2.0]}).to_csv(
         index=False, float_format="%.3g", lineterminator="\n")
+
+
+def test_csv_text_quotes_and_numbers_as_the_csv_writer_and_pandas():
+    """Text fields the csv writer quotes (comma, quote, line ends; an empty one alone on
+    its line) and number columns formatted by one row template, NaN empty."""
+    import csv
+    import io
+
+    rng = np.random.default_rng(2)
+    texts = ["a", "a,b", 'q"', "", "x\ny", "c\rd", " s", "t\tu", "nan", "%s", "é"]
+    col = [texts[i] for i in rng.integers(0, len(texts), 60)]
+    nums = rng.normal(size=60) * 10.0 ** rng.integers(-300, 300, 60)
+    nums[[3, 7]] = np.nan
+    nums[[5, 9, 11]] = [np.inf, -np.inf, -0.0]
+    ints = rng.integers(-5, 5, 60).astype(float)
+    for fmt in ("%.17g", "%.10g", "%r"):
+        got = csv_text(["s", "x", "i"], [col, nums, ints], [None, fmt, fmt])
+        want = pd.DataFrame({"s": col, "x": nums, "i": ints}).to_csv(
+            index=False, float_format=fmt if fmt != "%r" else "%.17g", lineterminator="\n")
+        if fmt != "%r":
+            assert got == want
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["s", "x", "i"])
+        w.writerows(zip(col, float_text(nums, fmt), float_text(ints, fmt)))
+        assert got == buf.getvalue()
+    for one in ([""], ["a", ""], ["a,b"]):        # a single column: an empty field is ""
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows([["h,1"]] + [[t] for t in one])
+        assert csv_text(["h,1"], [one]) == buf.getvalue()
+    assert csv_text(["a", "b"], [[], []], ["%.3g", None]) == "a,b\n"
+
+
+def test_float_rows_are_the_rows_float_text_writes():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(30, 4)) * 10.0 ** rng.integers(-20, 20, (30, 4))
+    for fmt in ("%.17g", "%.6g"):
+        want = [",".join(r) for r in zip(*(float_text(c, fmt) for c in a.T))]
+        assert float_rows(a, fmt) == want
+    a[4, 2], a[7, 0] = np.nan, np.inf
+    assert float_rows(a, "%.17g")[4].split(",")[2] == "" and \
+        float_rows(a, "%.17g")[7].startswith("inf,")
+    assert float_rows(np.zeros((2, 0)), "%g") == ["", ""] and float_rows(np.zeros((0, 3)),
+                                                                          "%g") == []
+    with pytest.raises(ValueError, match="2-D"):
+        float_rows([1.0, 2.0], "%g")
