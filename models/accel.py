@@ -345,30 +345,32 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
 def _static_rows(a, T, sel):
     """The rows the accelerometer fit uses — in ``sel`` (empty: every row), every value
     finite, the temperature too (``T`` empty: none) — and of those: |a| ((x² + y²) + z², as
-    row_norm), each axis's largest, smallest and first value."""
+    row_norm), each axis's largest, smallest and first value.  A value is finite when
+    value · 0 is 0 (inf and NaN give NaN): no branch per value."""
     n = len(a)
     keep = np.empty(n, np.bool_)
     norms = np.empty(n)
-    hi, lo, first = np.full(3, -np.inf), np.full(3, np.inf), np.zeros(3)
+    use_sel, use_t = len(sel) > 0, len(T) > 0
+    hi0 = hi1 = hi2 = -np.inf
+    lo0 = lo1 = lo2 = np.inf
+    first = np.zeros(3)
     k = 0
     for i in range(n):
         x, y, z = a[i, 0], a[i, 1], a[i, 2]
-        ok = (len(sel) == 0 or sel[i]) and np.isfinite(x) and np.isfinite(y) \
-            and np.isfinite(z) and (len(T) == 0 or np.isfinite(T[i]))
+        e = (x * 0.0 + y * 0.0) + z * 0.0
+        if use_t:
+            e += T[i] * 0.0
+        ok = e == 0.0 and (not use_sel or sel[i])
         keep[i] = ok
         if not ok:
             continue
         if k == 0:
             first[0], first[1], first[2] = x, y, z
-        for j in range(3):
-            v = a[i, j]
-            if v > hi[j]:
-                hi[j] = v
-            if v < lo[j]:
-                lo[j] = v
+        hi0, hi1, hi2 = max(hi0, x), max(hi1, y), max(hi2, z)
+        lo0, lo1, lo2 = min(lo0, x), min(lo1, y), min(lo2, z)
         norms[k] = np.sqrt((x * x + y * y) + z * z)
         k += 1
-    return keep, norms[:k], hi, lo, first
+    return keep, norms[:k], np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]), first
 
 
 def check_accel_limits(cal: AccelCalibration, limits: dict) -> dict:

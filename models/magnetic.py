@@ -1480,15 +1480,18 @@ def _usable_rows(m, T, acc):
 
 @jit
 def _track_extremes(v, hi, n_hi, lo, n_lo):
-    """The largest and smallest value so far and how many times each came, after ``v``."""
-    if v > hi:
-        hi, n_hi = v, 1
-    elif v == hi:
-        n_hi += 1
-    if v < lo:
-        lo, n_lo = v, 1
-    elif v == lo:
-        n_lo += 1
+    """The largest and smallest value so far and how many times each came, after ``v``
+    (the rarely taken branches outside: a new extreme or a tie is rare)."""
+    if v >= hi:
+        if v > hi:
+            hi, n_hi = v, 1
+        else:
+            n_hi += 1
+    if v <= lo:
+        if v < lo:
+            lo, n_lo = v, 1
+        else:
+            n_lo += 1
     return hi, n_hi, lo, n_lo
 
 
@@ -1497,7 +1500,8 @@ def _row_checks(m, T, acc):
     """One pass over the rows: which have every value finite — the magnetometer's (n, 3),
     the temperature (``T`` empty: none) and the accelerometer's (``acc`` empty: none) —
     and, over the rows whose magnetometer values are all finite, their number, each
-    axis's largest and smallest value and how many rows hold each (the clipping check)."""
+    axis's largest and smallest value and how many rows hold each (the clipping check).
+    A value is finite when value · 0 is 0 (inf and NaN give NaN): no branch per value."""
     n = len(m)
     ok = np.empty(n, np.bool_)
     use_t, use_a = len(T) > 0, len(acc) > 0
@@ -1507,20 +1511,19 @@ def _row_checks(m, T, acc):
     rows = 0
     for i in range(n):
         x, y, z = m[i, 0], m[i, 1], m[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        if (x * 0.0 + y * 0.0) + z * 0.0 != 0.0:
             ok[i] = False
             continue
         rows += 1
         hi0, nh0, lo0, nl0 = _track_extremes(x, hi0, nh0, lo0, nl0)
         hi1, nh1, lo1, nl1 = _track_extremes(y, hi1, nh1, lo1, nl1)
         hi2, nh2, lo2, nl2 = _track_extremes(z, hi2, nh2, lo2, nl2)
-        good = True
-        if use_t and not np.isfinite(T[i]):
-            good = False
-        if use_a and not (np.isfinite(acc[i, 0]) and np.isfinite(acc[i, 1])
-                          and np.isfinite(acc[i, 2])):
-            good = False
-        ok[i] = good
+        e = 0.0
+        if use_t:
+            e += T[i] * 0.0
+        if use_a:
+            e += (acc[i, 0] * 0.0 + acc[i, 1] * 0.0) + acc[i, 2] * 0.0
+        ok[i] = e == 0.0
     return ok, (rows, np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]),
                 np.array([nh0, nh1, nh2]), np.array([nl0, nl1, nl2]))
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from . import ROW_BLOCK, FitError, median as _median, median_dt, quantile as _quantile
+from . import FitError, median as _median, median_dt, quantile as _quantile
 from .compiled import jit
 from .constants import GRAVITY
 from . import jsonable as _jsonable
@@ -111,46 +111,114 @@ def segment_medians(x: np.ndarray, starts, stops) -> np.ndarray:
     """Median of ``x[a:b]`` along axis 0 for each (a, b) in zip(starts, stops) (b > a).
 
     x (n,) or (n, k); returns (m,) or (m, k), the same values as one np.median per
-    segment.  Segments are grouped by length (within a factor 2, same parity) and
-    each group padded to its longest with equal numbers of −inf and +inf, which
-    leaves the middle order statistics, so one partition covers the group.
+    segment (NaN in a segment: NaN, numpy's rule), found by :func:`_segment_medians`.
     """
     x = np.asarray(x, float)
-    starts = np.asarray(starts, np.int64)
-    lengths = np.asarray(stops, np.int64) - starts
-    out = np.empty((len(starts),) + x.shape[1:], float)
-    if len(starts) == 0:
-        return out
-    if x.ndim > 1 and x.shape[0] > ROW_BLOCK:    # long: one column at a time (less memory)
-        for j in range(x.shape[1]):
-            out[:, j] = segment_medians(x[:, j], starts, starts + lengths)
-        return out
-    if np.isnan(x).any():                   # np.median's NaN rule: one median per segment
-        for i in range(len(starts)):
-            out[i] = np.median(x[starts[i]:starts[i] + lengths[i]], axis=0)
-        return out
-    # rows (k, n + 2): the samples, then −inf and +inf for the padding
-    xt = np.empty((x.shape[1] if x.ndim > 1 else 1, len(x) + 2))
-    xt[:, :-2] = x.T if x.ndim > 1 else x
-    xt[:, -2], xt[:, -1] = -np.inf, np.inf
-    long = np.flatnonzero(lengths > 256)    # long segments: one partition each is as fast
-    for i in long:
-        med = row_medians(xt[:, starts[i]:starts[i] + lengths[i]])
-        out[i] = med if x.ndim > 1 else med[0]
-    group = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64) * 2 + lengths % 2
-    group[long] = -1
-    for gval in np.unique(group[group >= 0]):
-        sel = np.flatnonzero(group == gval)
-        L = lengths[sel][:, None]
-        Lmax = int(L.max())
-        j = np.arange(Lmax)[None, :]
-        idx = starts[sel, None] + j
-        if Lmax != L.min():
-            half = (Lmax - L) // 2
-            idx = np.where(j < L, idx, np.where(j < L + half, len(x), len(x) + 1))
-        med = row_medians(xt[:, idx], overwrite=True)      # (k, m)
-        out[sel] = med.T if x.ndim > 1 else med[0]
+    starts = np.ascontiguousarray(starts, np.int64)
+    stops = np.ascontiguousarray(stops, np.int64)
+    out = _segment_medians(np.ascontiguousarray(x.reshape(len(x), -1)), starts, stops)
+    return out if x.ndim > 1 else out[:, 0]
+
+
+@jit
+def _segment_medians(x, starts, stops):
+    """Each column's median over each segment [starts[g], stops[g]) of x (n, k): an order
+    statistic (the middle value, or the mean of the two middle values as np.median
+    takes it), so any exact selection gives numpy's value.  Per segment and column, the
+    values within 0.15 standard deviations of their mean are gathered while those below
+    are counted; when the middle ranks fall among the gathered (nearly always: the
+    median of a hold's noise lies near its mean) only they are selected from, else all
+    values are (:func:`_select`)."""
+    k_n = x.shape[1]
+    g_n = len(starts)
+    out = np.empty((g_n, k_n))
+    longest = 0
+    for g in range(g_n):
+        longest = max(longest, stops[g] - starts[g])
+    every, near = np.empty(longest), np.empty(longest)
+    for g in range(g_n):
+        s, ln = starts[g], stops[g] - starts[g]
+        for j in range(k_n):
+            out[g, j] = _median_of(x, s, ln, j, every, near)
     return out
+
+
+@jit
+def _median_of(x, s, ln, j, every, near):
+    """np.median of x[s : s + ln, j] (``every``, ``near``: work buffers of ≥ ln values)."""
+    h = ln // 2
+    s0 = s1 = s2 = s3 = q0 = q1 = q2 = q3 = 0.0       # a rough mean and spread
+    i = 0
+    while i + 4 <= ln:
+        v0, v1, v2, v3 = x[s + i, j], x[s + i + 1, j], x[s + i + 2, j], x[s + i + 3, j]
+        s0, s1, s2, s3 = s0 + v0, s1 + v1, s2 + v2, s3 + v3
+        q0, q1, q2, q3 = q0 + v0 * v0, q1 + v1 * v1, q2 + v2 * v2, q3 + v3 * v3
+        i += 4
+    while i < ln:
+        v = x[s + i, j]
+        s0, q0 = s0 + v, q0 + v * v
+        i += 1
+    mu = ((s0 + s1) + (s2 + s3)) / ln
+    half = 0.15 * np.sqrt(max(((q0 + q1) + (q2 + q3)) / ln - mu * mu, 0.0))
+    lo, hi = mu - half, mu + half
+    below = n_near = n_nan = 0
+    for i in range(ln):
+        v = x[s + i, j]
+        every[i] = v
+        near[n_near] = v
+        below += v < lo
+        n_near += (v >= lo) & (v <= hi)
+        n_nan += v != v
+    if n_nan:
+        return np.nan
+    first = h if ln % 2 else h - 1                  # the lower middle rank
+    if below <= first and below + n_near > h:       # both middle ranks among the near ones
+        return _middle(near, n_near, h - below, ln % 2 == 1)
+    return _middle(every, ln, h, ln % 2 == 1)
+
+
+@jit
+def _middle(b, n, k, odd):
+    """The k-th smallest of b[:n] (``odd``), else its mean with the (k − 1)-th (b reordered)."""
+    _select(b, n, k)
+    if odd:
+        return b[k]
+    below = b[0]                     # the largest of the k smaller values left of b[k]
+    for i in range(1, k):
+        if b[i] > below:
+            below = b[i]
+    return (below + b[k]) / 2.0
+
+
+@jit
+def _select(b, n, k):
+    """Reorder b[:n] so that b[k] is its k-th smallest value, the smaller ones left of it
+    and the larger ones right (quickselect: Hoare partitions about a median of three)."""
+    lo, hi = 0, n - 1
+    while hi > lo:
+        a0, a1, a2 = b[lo], b[(lo + hi) >> 1], b[hi]
+        if a1 < a0:
+            a0, a1 = a1, a0
+        if a2 < a1:
+            a1 = a2
+            if a1 < a0:
+                a1 = a0
+        i, j = lo, hi
+        while i <= j:
+            while b[i] < a1:
+                i += 1
+            while b[j] > a1:
+                j -= 1
+            if i <= j:
+                b[i], b[j] = b[j], b[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return
 
 
 def row_medians(v: np.ndarray, overwrite: bool = False) -> np.ndarray:

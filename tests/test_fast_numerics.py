@@ -42,6 +42,27 @@ def test_segment_medians_equal_per_segment_median():
     assert np.isnan(got[0, 1]) and np.isfinite(got[1:, 1]).all()
 
 
+@pytest.mark.parametrize("kind", ["normal", "ties", "outliers", "constant", "inf", "skewed"])
+def test_segment_medians_equal_numpy_on_awkward_values(kind):
+    """The selection gathers the values near the segment's mean: ties (quantised
+    readings), outliers that pull the mean away from the median, ±inf, a constant and a
+    skewed segment (the fallback over every value) give np.median's values too."""
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 7, 8, 64, 255, 256, 257, 499, 500, 1001):
+        x = {"normal": lambda: rng.normal(size=(n, 3)),
+             "ties": lambda: np.round(rng.normal(scale=2.0, size=(n, 3))),
+             "outliers": lambda: rng.standard_cauchy(size=(n, 3)),
+             "constant": lambda: np.full((n, 3), -2.5),
+             "inf": lambda: np.where(rng.random((n, 3)) < 0.05, np.inf, rng.normal(size=(n, 3))),
+             "skewed": lambda: rng.exponential(size=(n, 3)) ** 3}[kind]()
+        if kind == "inf":
+            x[::5, 2] = -np.inf
+        cuts = np.unique(rng.integers(1, n, 4)) if n > 1 else np.zeros(0, int)
+        starts, stops = np.concatenate([[0], cuts]), np.concatenate([cuts, [n]])
+        want = np.array([np.median(x[a:b], axis=0) for a, b in zip(starts, stops)])
+        assert np.array_equal(segment_medians(x, starts, stops), want, equal_nan=True), n
+
+
 def _numpy_baseline_free(x, block):
     """x minus the gyro baseline as the numpy code made it (None: x itself)."""
     from scipy.ndimage import median_filter
