@@ -333,16 +333,16 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
     suffix = path.suffix.lower()
     try:
         if suffix in (".parquet", ".pq"):
-            df, meta = _read_parquet_frame(path)
+            df, meta, known = _read_parquet_frame(path)
             units = _units_of(meta)
             df.attrs = {}
             stored = _source_of(meta).get(SENSOR_ATTR)
             if stored:                    # ingested from an outside format: keep its story
                 df.attrs[SENSOR_ATTR] = stored
             if sensor is not None:
-                df = _apply_sensor(df, sensor, path)
+                df, known = _apply_sensor(df, sensor, path), {}
         else:
-            df, units = _read_text_samples(path, sensor, fmt), {}
+            df, units, known = _read_text_samples(path, sensor, fmt), {}, {}
     except SampleError:
         raise
     except pd.errors.EmptyDataError:
@@ -353,23 +353,24 @@ def read_samples(path: str | os.PathLike, *, drop_nan: bool = False,
                           "or truncated, re-export it") from None
     if validate:
         attrs = dict(df.attrs)
-        df = validate_samples(df, str(path), drop_nan=drop_nan, units=units, copy=False)
+        df = validate_samples(df, str(path), drop_nan=drop_nan, units=units, copy=False,
+                              known=known)
         df.attrs.update(attrs)
     return df
 
 
-def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
-    """The Parquet file as a frame (and its schema metadata), read in a few decodes: the
-    columns outside the sensor groups in one (each float column without nulls is its
-    decoded Arrow buffer itself, read-only, as ``to_pandas`` gives it), then each sensor
-    group's x, y, z together, interleaved into one (n, 3) array whose strided views are
-    the frame's columns (the fit uses that array without a copy:
+def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict, dict]:
+    """The Parquet file as a frame, its schema metadata, and what the decode learnt of the
+    sensor groups' values (:func:`_sensor_series`), read in a few decodes: the columns
+    outside the sensor groups in one (each float column without nulls is its decoded
+    Arrow buffer itself, read-only, as ``to_pandas`` gives it), then each sensor group's
+    x, y, z together, interleaved into one (n, 3) array whose strided views are the
+    frame's columns (the fit uses that array without a copy:
     ``thermocal.models.calibration.sensor_array``).  The peak is the frame plus one
     sensor group's decode buffers (``pd.read_parquet`` holds the whole Arrow table, its
-    decode buffers and a consolidated copy at once).  A dictionary-encoded text column
-    (``unit_id``) is built from its dictionary, one Python string per distinct value.
-    Files with a stored pandas index are read whole (the index restored as
-    ``pd.read_parquet`` does)."""
+    decode buffers and a consolidated copy at once).  A dictionary-encoded text column (``unit_id``) is
+    built from its dictionary, one Python string per distinct value.  Files with a stored
+    pandas index are read whole (the index restored as ``pd.read_parquet`` does)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -379,23 +380,26 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     pandas_meta = json.loads(meta.get(b"pandas", b"{}") or b"{}")
     if any(isinstance(c, str) for c in pandas_meta.get("index_columns", [])):
         table = pf.read()
-        return table.to_pandas(split_blocks=True, self_destruct=True), meta
+        return table.to_pandas(split_blocks=True, self_destruct=True), meta, {}
     names = schema.names
     text = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
     if text:                      # the footer as read: not parsed again
         pf = pq.ParquetFile(path, read_dictionary=text, metadata=pf.metadata)
     n = pf.metadata.num_rows
-    groups = [list(cols) for cols in SENSORS.values()
+    groups = {g: list(cols) for g, cols in SENSORS.items()
               if all(c in names for c in cols)
-              and all(pa.types.is_float64(schema.field(c).type) for c in cols)]
-    grouped = {c for cols in groups for c in cols}
-    ready = {}
-    for cols in [[c for c in names if c not in grouped]] + groups:
+              and all(pa.types.is_float64(schema.field(c).type) for c in cols)}
+    grouped = {c for cols in groups.values() for c in cols}
+    ready, known = {}, {}
+    for g, cols in [(None, [c for c in names if c not in grouped]), *groups.items()]:
         if not cols:
             continue
         table = pf.read(columns=cols, use_threads=False)
-        if cols[0] in grouped:
-            ready.update(_sensor_series(table, cols, n))
+        if g is not None:
+            columns, facts = _sensor_series(table, cols, n)
+            ready.update(columns)
+            if facts is not None:
+                known[g] = facts
         else:
             ready.update((c, _column_series(table, c, schema.field(c), text)) for c in cols)
         del table
@@ -405,43 +409,48 @@ def _read_parquet_frame(path: Path) -> tuple[pd.DataFrame, dict]:
     # for the next read (giving them back costs fresh page faults on every file)
     if n > RELEASE_DECODE_ROWS:
         pa.default_memory_pool().release_unused()
-    return pd.DataFrame(frame, copy=False), meta
+    return pd.DataFrame(frame, copy=False), meta, known
 
 
-def _sensor_series(table, cols, n: int) -> dict[str, pd.Series]:
+def _sensor_series(table, cols, n: int) -> tuple[dict, tuple[bool, float] | None]:
     """A sensor group's three decoded columns as strided views of one (n, 3) array (see
-    :func:`_read_parquet_frame`); a column with nulls (NaN), or a group spread over
-    chunks that do not line up, is left to :func:`_column_series` and copied."""
+    :func:`_read_parquet_frame`), and (every value finite, largest ``|value|``) as the
+    interleave found them (``models.contract.interleave``); a column with nulls (NaN), or
+    a group spread over chunks that do not line up, is left to :func:`_column_series` and
+    copied (and nothing is known of its values: None)."""
     from thermocal.models.contract import interleave
 
     chunked = [table.column(c) for c in cols]
     bounds = [[len(ch) for ch in col.chunks] for col in chunked]
     if any(col.null_count for col in chunked) or bounds.count(bounds[0]) != 3:
-        return {c: _column_series(table, c, table.schema.field(c), []) for c in cols}
+        return {c: _column_series(table, c, table.schema.field(c), []) for c in cols}, None
     arr = np.empty((n, 3))
-    pos = 0
+    pos, finite, peak = 0, True, 0.0
     for parts in zip(*(col.chunks for col in chunked)):
-        interleave(*(p.to_numpy() for p in parts), arr, pos)
+        ok, top = interleave(*(p.to_numpy() for p in parts), arr, pos)
+        finite, peak = finite and ok, max(peak, top)
         pos += len(parts[0])
-    return {c: pd.Series(arr[:, i], name=c, copy=False) for i, c in enumerate(cols)}
+    return {c: arr[:, i] for i, c in enumerate(cols)}, (finite, peak)
 
 
-def _column_series(table, name: str, field, text) -> pd.Series:
-    """One column of a decoded Arrow table as a Series (see :func:`_read_parquet_frame`)."""
+def _column_series(table, name: str, field, text) -> pd.Series | np.ndarray:
+    """One column of a decoded Arrow table as an array (a Series when pandas converts it;
+    see :func:`_read_parquet_frame`)."""
     import pyarrow as pa
 
     col = table.column(name)
-    values = None
     if col.num_chunks == 1 and col.null_count == 0:
         chunk = col.chunk(0)
         if pa.types.is_float64(chunk.type):
-            values = chunk.to_numpy()            # the Arrow buffer, read-only
-        elif pa.types.is_dictionary(chunk.type) and name in text:
+            return chunk.to_numpy()              # the Arrow buffer, read-only
+        if pa.types.is_dictionary(chunk.type) and name in text:
             words = np.empty(len(chunk.dictionary), dtype=object)
             words[:] = chunk.dictionary.to_pylist()
-            values = words[chunk.indices.to_numpy(zero_copy_only=False)]
-    if values is not None:
-        return pd.Series(values, name=name, copy=False)
+            if len(words) == 1:                  # one unit's file: every row that string
+                values = np.empty(len(chunk), dtype=object)
+                values[:] = words[0]
+                return values
+            return words[chunk.indices.to_numpy(zero_copy_only=False)]
     one = table.select([name])
     if pa.types.is_dictionary(col.type):
         one = one.cast(pa.schema([field]))       # back to plain text
@@ -548,11 +557,14 @@ def _checked_unit_ids(ids: pd.Series, source: str) -> pd.Series:
 
 
 def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: bool = False,
-                     units: dict[str, str] | None = None, copy: bool = True) -> pd.DataFrame:
+                     units: dict[str, str] | None = None, copy: bool = True,
+                     known: dict[str, tuple[bool, float]] | None = None) -> pd.DataFrame:
     """Check a samples frame against the contract; return it with canonical dtypes.
 
     ``copy=False``: the caller owns ``df`` and it may be changed in place (no second
-    copy of a large recording)."""
+    copy of a large recording).  ``known``: {sensor group: (every value finite, largest
+    |value|)} of ``df``'s columns as the reader found them while decoding them
+    (:func:`read_samples`); those values are not read again for the same answers."""
     if len(df) == 0:
         raise SampleError(f"{source}: no rows; record or simulate data first")
     check_lookalike_columns(df, source)
@@ -592,7 +604,9 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
             df[col] = df[col].astype("float64")
     # one finiteness pass per column (a sensor's three at once); only columns with NaN or
     # inf are looked at again
-    finite = _finite_groups(df, present)
+    known = known or {}
+    finite = _finite_groups(df, [g for g in present if g not in known])
+    finite.update(c for g in present if known.get(g, (False,))[0] for c in SENSORS[g])
     unfinite = [c for c in numeric if c not in finite and not _all_finite(df[c].to_numpy())]
     del finite
     n_inf = {}                             # inf is treated like NaN (a missing reading)
@@ -614,6 +628,7 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
                               f"column '{col}'){infs}; remove them, or pass --drop-nan "
                               "(fit.drop_nan: true in params.yaml for the pipeline)")
         df = df.loc[~mask].reset_index(drop=True)
+        known = {}                          # rows dropped: the peaks are of other rows
         if len(df) == 0:
             raise SampleError(f"{source}: every row has NaN in '{nan_cols[0]}'")
     t = df["time_s"].to_numpy()
@@ -640,7 +655,10 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
         # inside (5, 20) and both checks pass without sorting; otherwise it is computed
         from thermocal.models.contract import norm_counts
 
-        if 2 * max(norm_counts(_group(df, SENSORS["accel"]), 5.0, 20.0)) >= n - 2:
+        a = _group_base(df, SENSORS["accel"])       # the (n, 3) array, else column by column
+        if 2 * max(norm_counts(a if a is not None else [df[c].to_numpy(np.float64)
+                                                          for c in SENSORS["accel"]],
+                               5.0, 20.0)) >= n - 2:
             norm = np.zeros(n)              # |a| column by column: no (n, 3) copies
             for c in SENSORS["accel"]:
                 x = df[c].to_numpy()
@@ -651,9 +669,14 @@ def validate_samples(df: pd.DataFrame, source: str = "samples", *, drop_nan: boo
     if "gyro" in present:
         # MEMS gyros saturate near 2000 °/s = 35 rad/s: larger rates mean deg/s.  The 99.9th
         # percentile of |rate| is computed only when the largest |rate| exceeds the limit.
-        g = _group_base(df, SENSORS["gyro"])     # the (n, 3) array of the columns, if any
-        xs = [g.reshape(-1)] if g is not None else [df[c].to_numpy() for c in SENSORS["gyro"]]
-        if max(max(float(x.max()), -float(x.min())) for x in xs) > 35.0:
+        if "gyro" in known and known["gyro"][0]:   # the reader's peak of these very values
+            top = known["gyro"][1]
+        else:
+            g = _group_base(df, SENSORS["gyro"])     # the (n, 3) array of the columns, if any
+            xs = [g.reshape(-1)] if g is not None else [df[c].to_numpy()
+                                                        for c in SENSORS["gyro"]]
+            top = max(max(float(x.max()), -float(x.min())) for x in xs)
+        if top > 35.0:
             rates = np.empty((len(df), 3))
             for i, c in enumerate(SENSORS["gyro"]):
                 np.abs(df[c].to_numpy(), out=rates[:, i])
@@ -673,13 +696,6 @@ def _group_base(df: pd.DataFrame, cols) -> np.ndarray | None:
 
     a = sensor_array(df, cols, copy=False)
     return a if a is not None and a.flags.c_contiguous else None
-
-
-def _group(df: pd.DataFrame, cols) -> np.ndarray:
-    """The (n, 3) C-contiguous float array of a sensor's columns: the frame's own when
-    :func:`read_samples` built them so, else a copy."""
-    a = _group_base(df, cols)
-    return a if a is not None else np.column_stack([df[c].to_numpy(np.float64) for c in cols])
 
 
 def _all_finite(x: np.ndarray) -> bool:

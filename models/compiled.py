@@ -37,6 +37,7 @@ import contextlib
 import hashlib
 import inspect
 import os
+import time
 import types
 import warnings
 
@@ -70,8 +71,33 @@ def _calls(py_func) -> tuple[str, ...]:
 
 
 def _file_hash(path: str) -> str:
+    """SHA-256 of a file's content (every kernel cache load stamps the files it calls),
+    hashed once per process while the file's inode, size, modification and change times
+    stay what they were.  A file changed less than :data:`_SETTLED_NS` before it was
+    hashed is hashed again at each call (as git treats a "racily clean" file): an edit
+    within the file system's timestamp granularity, keeping the size, would otherwise
+    leave the times as they were."""
+    try:
+        st = os.stat(path)
+        key = (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    except OSError:
+        key = None
+    hit = _hashes.get(path)
+    if key is not None and hit is not None and hit[0] == key:
+        return hit[1]
+    now = time.time_ns()
     with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
+        digest = hashlib.sha256(f.read()).hexdigest()
+    if key is not None and now - max(key[2], key[3]) > _SETTLED_NS:
+        _hashes[path] = (key, digest)
+    return digest
+
+
+_hashes: dict[str, tuple[tuple, str]] = {}     # path -> (stat key, SHA-256): _file_hash
+_SETTLED_NS = 2_000_000_000                    # changed longer ago: its hash is kept
+
+
+_hashes: dict[str, tuple[tuple, str]] = {}     # path -> (stat key, SHA-256): _file_hash
 
 
 class _WithCalls:

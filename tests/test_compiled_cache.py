@@ -99,3 +99,27 @@ def test_no_writable_cache_folder_warns_and_still_compiles(monkeypatch):
         warnings.simplefilter("error")
         assert kernel(np.arange(4.0)) == 12.0
     assert kernel.stats.cache_path is None                # compiled in memory only
+
+
+def test_called_files_hashed_once_per_process_until_changed(tmp_path, monkeypatch):
+    import hashlib
+
+    from thermocal.models import compiled
+
+    def sha(text):
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    f = tmp_path / "helper.py"
+    f.write_text("a = 1\n")
+    monkeypatch.setattr(compiled, "_hashes", {})
+    assert compiled._file_hash(str(f)) == sha("a = 1\n")
+    assert str(f) not in compiled._hashes       # just written: hashed again at each call
+    f.write_text("a = 2\n")                     # the same size, perhaps the same times
+    assert compiled._file_hash(str(f)) == sha("a = 2\n")
+    monkeypatch.setattr(compiled, "_SETTLED_NS", -10 ** 12)     # every file settled
+    assert compiled._file_hash(str(f)) == sha("a = 2\n")
+    key, _ = compiled._hashes[str(f)]
+    compiled._hashes[str(f)] = (key, "kept")
+    assert compiled._file_hash(str(f)) == "kept"                # not read again
+    f.write_text("a = 33\n")                                    # changed: read again
+    assert compiled._file_hash(str(f)) == sha("a = 33\n")

@@ -29,6 +29,10 @@ def test_norm_counts_equal_numpy_at_and_around_the_limits():
     for part in rows:
         part = np.ascontiguousarray(part)
         assert norm_counts(part, 5.0, 20.0) == _numpy_counts(part, 5.0, 20.0)
+    # a frame's separate columns (CSV, joined recordings): counted column by column
+    cols = [np.ascontiguousarray(a[:, j]) for j in range(3)]
+    assert norm_counts(cols, 5.0, 20.0) == _numpy_counts(a, 5.0, 20.0)
+    assert norm_counts(np.asfortranarray(a), 5.0, 20.0) == _numpy_counts(a, 5.0, 20.0)
 
 
 def _frame(n=400, accel=9.81, dt=0.02):
@@ -107,13 +111,13 @@ def test_sensor_columns_read_into_one_array_across_row_groups(tmp_path):
     table = pa.Table.from_pandas(df, preserve_index=False)
     path = tmp_path / "groups.parquet"
     pq.write_table(table, path, row_group_size=1000)           # three row groups
-    got, _ = _read_parquet_frame(path)
+    got, _, _ = _read_parquet_frame(path)
     pd.testing.assert_frame_equal(got, pd.read_parquet(path), check_dtype=False)
     acc = sensor_array(got, ["accel_x", "accel_y", "accel_z"], copy=False)
     assert acc.flags.c_contiguous and np.shares_memory(acc, got["accel_y"].to_numpy())
     df.loc[1700, "gyro_y"] = np.nan                              # nulls: column by column
     pq.write_table(pa.Table.from_pandas(df, preserve_index=False), path, row_group_size=1000)
-    got, _ = _read_parquet_frame(path)
+    got, _, _ = _read_parquet_frame(path)
     pd.testing.assert_frame_equal(got, pd.read_parquet(path), check_dtype=False)
 
 
@@ -128,8 +132,61 @@ def test_interleave_copies_the_values_as_they_are():
     for col in (x, y, z):
         col.flags.writeable = False        # as the reader passes them: one signature
     out = np.full((1500, 3), 5.0)
-    interleave(x, y, z, out, 300)
+    assert interleave(x, y, z, out, 300)[0] is False           # NaN and inf: not finite
     np.testing.assert_array_equal(out[300:1301], np.column_stack([x, y, z]))
     assert (out[:300] == 5.0).all() and (out[1301:] == 5.0).all()
     assert np.signbit(out[309, 2])
-    interleave(x[:0], y[:0], z[:0], out, 1500)
+    assert interleave(x[:0], y[:0], z[:0], out, 1500) == (True, 0.0)
+
+
+def test_interleave_finds_finiteness_and_peak_as_numpy_does():
+    """What the reader hands the contract's checks: every value finite, and the largest
+    |value| (max(x.max(), -x.min()) over the three columns) — NaN, +inf, -inf anywhere
+    make the columns not finite."""
+    from thermocal.models.contract import interleave
+
+    rng = np.random.default_rng(5)
+    cols = [rng.normal(0, 3, 777) for _ in range(3)]
+    cols[1][400] = -41.5
+    for c in cols:
+        c.flags.writeable = False
+    out = np.empty((777, 3))
+    assert interleave(*cols, out, 0) == (True, max(max(c.max(), -c.min()) for c in cols))
+    assert interleave(*cols, out, 0)[1] == 41.5
+    for bad in (np.nan, np.inf, -np.inf):
+        for j, i in ((0, 0), (2, 776), (1, 300)):
+            c = [x.copy() for x in cols]
+            c[j][i] = bad
+            for x in c:
+                x.flags.writeable = False
+            assert interleave(*c, out, 0)[0] is False
+
+
+def test_reader_facts_are_the_columns_facts(tmp_path):
+    """The reader's finiteness and peak of each sensor group are those of the frame it
+    returns; the contract's checks then decide as on a frame built another way (deg/s
+    gyro refused, NaN rows refused or dropped)."""
+    import pandas as pd
+
+    from thermocal.acquisition.samples import _read_parquet_frame, read_samples, write_samples
+
+    df = _frame(n=3000)
+    df["gyro_y"] *= 4000.0                       # deg/s-like: the 99.9th percentile > 35
+    path = write_samples(df, tmp_path / "f.parquet")
+    got, _, known = _read_parquet_frame(path)
+    for g in ("gyro", "accel"):
+        a = got[[f"{g}_{c}" for c in "xyz"]].to_numpy()
+        assert known[g] == (True, float(np.abs(a).max()))
+    with pytest.raises(SampleError, match="look like deg/s") as from_file:
+        read_samples(path)
+    with pytest.raises(SampleError, match="look like deg/s") as from_frame:
+        validate_samples(df, str(path))
+    assert str(from_file.value) == str(from_frame.value)
+    df = _frame(n=3000)
+    df.loc[[7, 2000], "accel_z"] = np.nan
+    path = write_samples(df, tmp_path / "n.parquet")
+    assert _read_parquet_frame(path)[2]["accel"][0] is False
+    with pytest.raises(SampleError, match="2 rows have NaN"):
+        read_samples(path)
+    pd.testing.assert_frame_equal(read_samples(path, drop_nan=True),
+                                  validate_samples(df, "f", drop_nan=True))
