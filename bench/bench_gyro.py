@@ -14,7 +14,10 @@ thread, freed memory kept for reuse as the CLI and the pool's workers run.  Also
 ``--before REV``: the ``models`` package as it was at git revision REV is loaded beside
 this one (as ``_models_before``, from ``git archive``) and timed in the same process,
 the two versions interleaved call by call, so both see the same machine load; every
-result is compared (``ThermalFit.to_dict()`` and polyval's values: equal, not just close).
+result is compared: the largest relative change of any number of ``ThermalFit.to_dict()``
+(0 = bit for bit; every text, flag and count must be equal, and the decisions — the
+order chosen, the lag, the QC verdict — too; the exit status is 1 when one differs or a
+number moved by more than 1e-9) and polyval's values.
 
     .venv/bin/python bench/bench_gyro.py [--units 3] [--seed 0] [--repeat 9]
         [--motion swing still lag] [--before 1f6c6c4]
@@ -85,6 +88,27 @@ def _gyro_inputs(path: Path):
     return seen["call"]
 
 
+def _largest_change(a, b) -> float:
+    """The largest relative change of any number between two results (0: identical);
+    inf when anything that is not a float differs (a text, a flag, a count, a key)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return max([_largest_change(a[k], b[k]) for k in a] or [0.0]) if a.keys() == b.keys() \
+            else float("inf")
+    if isinstance(a, list) and isinstance(b, list):
+        return max([_largest_change(x, y) for x, y in zip(a, b)] or [0.0]) \
+            if len(a) == len(b) else float("inf")
+    if isinstance(a, float) and isinstance(b, float) and a != b:
+        return abs(a - b) / max(abs(a), abs(b)) if np.isfinite(a - b) else float("inf")
+    return 0.0 if a == b else float("inf")
+
+
+def _decisions(fit: dict) -> tuple:
+    """What the fit decided: the order, the lag applied, the QC verdict, hysteresis."""
+    return (fit["model"]["order"], fit["temperature"]["lag_tau_s"],
+            fit["temperature"]["quantum_c"], fit["qc"].get("pass"),
+            fit["hysteresis"].get("available"), fit["hysteresis"]["lag"].get("used"))
+
+
 def _runner(models, thermal):
     def run(a, k):
         with models.time_memo():
@@ -122,25 +146,29 @@ def main(argv=None) -> int:
         rows = []
         for motion in args.motion:
             per = {v: [] for v in fits}
-            same = True
+            change, same = 0.0, True
             for s in range(args.seed, args.seed + args.units):
                 sim, _ = simulate_unit(_motion(motion, s), seed=s)
                 path = write_samples(sim, tmp / f"{motion}{s}.parquet")
                 del sim
                 a, k = _gyro_inputs(path)
                 results = {v: fn(a, k).to_dict() for v, fn in fits.items()}    # warm-up
-                same &= all(r == results["after"] for r in results.values())
+                change = max([change] + [_largest_change(r, results["after"])
+                                         for r in results.values()])
+                same &= all(_decisions(r) == _decisions(results["after"])
+                            for r in results.values())
                 times = {v: [] for v in fits}
                 for _ in range(args.repeat):
                     for v, fn in fits.items():                # interleaved call by call
                         times[v].append(_cpu(fn, a, k)[0])
                 for v in fits:
                     per[v].append(float(np.median(times[v])))
-            rows.append((motion, len(a[0]), per, same))
+            rows.append((motion, len(a[0]), per, (change, same)))
         rng = np.random.default_rng(args.seed)
         c, dT = rng.normal(size=(3, 4)), rng.uniform(-40.0, 40.0, 150_000)
         pv = {v: [] for v in polyvals}
-        same_pv = all(np.array_equal(f(c, dT), models.polyval(c, dT)) for f in polyvals.values())
+        same_pv = (0.0 if all(np.array_equal(f(c, dT), models.polyval(c, dT))
+                              for f in polyvals.values()) else float("inf"), True)
         for _ in range(10 * args.repeat):
             for v, f in polyvals.items():
                 pv[v].append(_cpu(f, c, dT)[0])
@@ -153,7 +181,7 @@ def main(argv=None) -> int:
     rows.append(("polyval 150,000 × 3, cubic", 150_000,
                  {v: [float(np.median(x))] for v, x in pv.items()}, same_pv))
     _table(rows, list(fits))
-    return 0 if all(r[3] for r in rows) else 1
+    return 0 if all(r[3][1] and r[3][0] <= 1e-9 for r in rows) else 1
 
 
 def _table(rows, versions) -> None:
@@ -161,13 +189,13 @@ def _table(rows, versions) -> None:
     after / before and whether the results were equal."""
     both = len(versions) == 2
     print("| sweep | samples | " + " | ".join(f"{v} [ms] (worst)" for v in versions) +
-          (" | after / before | same result |" if both else " |"))
-    print("|---" * (2 + len(versions) + 2 * both) + "|")
-    for name, n, per, same in rows:
+          (" | after / before | largest relative change | same decisions |" if both else " |"))
+    print("|---" * (2 + len(versions) + 3 * both) + "|")
+    for name, n, per, (change, same) in rows:
         ms = [f"{1e3 * np.median(per[v]):.2f} ({1e3 * max(per[v]):.2f})" for v in versions]
         if both:
             ms += [f"{np.median(per['after']) / np.median(per['before']):.2f}",
-                   "yes" if same else "NO"]
+                   f"{change:.1e}" if change else "0 (identical)", "yes" if same else "NO"]
         print(f"| {name} | {n} | " + " | ".join(ms) + " |")
 
 

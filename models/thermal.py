@@ -725,60 +725,224 @@ def _bin_weights(count: np.ndarray, mad: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- WLS
+# The small Huber fits (the three orders, the CV folds, the lag candidates, the two
+# hysteresis branches) in compiled code: each problem's design scaled to |x| <= 1, a
+# Householder QR per axis and Huber pass, the residual median, the covariance from the
+# QR of the final weights.  The same method as numpy's/LAPACK's batched QR before, in a
+# different floating-point order (the coefficients agree to rounding, ~1e-14 relative:
+# docs/performance.md, "Sixth session: gyro fit").
+@jit
+def _qr_solve(A, z, p, col_norm):
+    """Least squares A[:, :p] c ≈ z by Householder reflections, A and z overwritten (R in
+    A's upper triangle); returns (c (p,), False when a diagonal of R is at most
+    1e-12 × the largest column norm ``col_norm``: rank-deficient)."""
+    n = A.shape[0]
+    c = np.zeros(p)
+    for q in range(p):
+        s = 0.0
+        for i in range(q, n):
+            s += A[i, q] * A[i, q]
+        nrm = np.sqrt(s)
+        if not nrm > 1e-12 * col_norm:
+            return c, False
+        alpha = -nrm if A[q, q] >= 0 else nrm
+        v0 = A[q, q] - alpha
+        den = -alpha * v0                       # vᵀv / 2 = nrm (nrm + |x0|) > 0
+        for j in range(q + 1, p):
+            d = v0 * A[q, j]
+            for i in range(q + 1, n):
+                d += A[i, q] * A[i, j]
+            f = d / den
+            A[q, j] -= f * v0
+            for i in range(q + 1, n):
+                A[i, j] -= f * A[i, q]
+        d = v0 * z[q]
+        for i in range(q + 1, n):
+            d += A[i, q] * z[i]
+        f = d / den
+        z[q] -= f * v0
+        for i in range(q + 1, n):
+            z[i] -= f * A[i, q]
+        A[q, q] = alpha
+    for q in range(p - 1, -1, -1):
+        s = z[q]
+        for j in range(q + 1, p):
+            s -= A[q, j] * c[j]
+        c[q] = s / A[q, q]
+    return c, True
+
+
+@jit
+def _huber_fits(D, Y, W, off, orders, iters, want_cov, huber):
+    """Huber-reweighted weighted polynomial least squares of many small problems, every
+    axis apart: problem b is rows off[b]:off[b + 1] of D (N,) (ΔT), Y, W (N, k), of order
+    orders[b] with iters[b] Huber passes (the residual scale 1.4826 × the median absolute
+    residual; weight 1 up to ``huber`` scales, then scale/|r|).
+
+    Returns the coefficients (B, k, P) low order first (P = the largest order + 1, zero
+    beyond a problem's order), and where want_cov[b] the covariance (B, k, P, P) and the
+    residual variance (B, k) (Σ w r² / (n − p) with the last pass's weights), and per
+    problem ``bad``: rank-deficient design or too few rows (solved elsewhere).  A
+    residual that is not finite leaves that axis's numbers NaN."""
+    B, k = len(off) - 1, Y.shape[1]
+    P = 1
+    for b in range(B):
+        P = max(P, orders[b] + 1)
+    C = np.zeros((B, k, P))
+    COV = np.full((B, k, P, P), np.nan)
+    S2 = np.full((B, k), np.nan)
+    bad = np.zeros(B, np.bool_)
+    for b in range(B):
+        a0, n, p = off[b], off[b + 1] - off[b], orders[b] + 1
+        if n < p:
+            bad[b] = True
+            continue
+        sc = 0.0
+        for i in range(n):
+            sc = max(sc, np.abs(D[a0 + i]))
+        sc = max(sc, 1e-300)
+        pw = np.empty(p)                        # scale^q: the scaled coefficients' divisors
+        pw[0] = 1.0
+        for q in range(1, p):
+            pw[q] = pw[q - 1] * sc
+        X = np.empty((n, p))                    # the design in x = ΔT / scale
+        for i in range(n):
+            x = D[a0 + i] / sc
+            X[i, 0] = 1.0
+            for q in range(1, p):
+                X[i, q] = X[i, q - 1] * x
+        A = np.empty((n, p))
+        z = np.empty(n)
+        ar = np.empty(n)
+        rw = np.empty(n)
+        cn = np.empty(p)
+        c = np.zeros(p)
+        for j in range(k):
+            rw[:] = 1.0
+            finite = True
+            for _ in range(iters[b]):
+                for q in range(p):
+                    cn[q] = 0.0
+                for i in range(n):
+                    s = np.sqrt(W[a0 + i, j] * rw[i])
+                    for q in range(p):
+                        A[i, q] = X[i, q] * s
+                        cn[q] += A[i, q] * A[i, q]
+                    z[i] = Y[a0 + i, j] * s
+                cs, ok = _qr_solve(A, z, p, np.sqrt(cn.max()))
+                if not ok:
+                    bad[b] = True
+                    break
+                for q in range(p):
+                    c[q] = cs[q] / pw[q]
+                for i in range(n):              # residuals (Horner in ΔT)
+                    d = D[a0 + i]
+                    acc = 0.0
+                    for q in range(p - 1, -1, -1):
+                        acc = acc * d + c[q]
+                    ar[i] = Y[a0 + i, j] - acc
+                    if not np.isfinite(ar[i]):
+                        finite = False
+                if not finite:
+                    break
+                med = np.median(np.abs(ar))
+                s = 1.4826 * med + 1e-300
+                for i in range(n):
+                    u = np.abs(ar[i]) / (huber * s)
+                    rw[i] = 1.0 if u <= 1 else 1.0 / max(u, 1e-12)
+            if bad[b]:
+                break
+            if not finite:
+                C[b, j, :] = np.nan
+                continue
+            C[b, j, :p] = c
+            if not want_cov[b]:
+                continue
+            s2 = 0.0                            # the covariance: R of the final weights
+            for q in range(p):
+                cn[q] = 0.0
+            for i in range(n):
+                ww = W[a0 + i, j] * rw[i]
+                s2 += ww * ar[i] * ar[i]
+                s = np.sqrt(ww)
+                for q in range(p):
+                    A[i, q] = X[i, q] * s
+                    cn[q] += A[i, q] * A[i, q]
+                z[i] = 0.0
+            _, ok = _qr_solve(A, z, p, np.sqrt(cn.max()))
+            if not ok:
+                bad[b] = True
+                break
+            Ri = np.zeros((p, p))               # R⁻¹ (upper), then R⁻¹ R⁻ᵀ = (Xᵀ W X)⁻¹
+            for q in range(p - 1, -1, -1):
+                Ri[q, q] = 1.0 / A[q, q]
+                for m in range(q + 1, p):
+                    s = 0.0
+                    for l in range(q + 1, m + 1):
+                        s += A[q, l] * Ri[l, m]
+                    Ri[q, m] = -s / A[q, q]
+            S2[b, j] = s2 / max(1, n - p)
+            for q in range(p):
+                for m in range(p):
+                    s = 0.0
+                    for l in range(max(q, m), p):
+                        s += Ri[q, l] * Ri[m, l]
+                    COV[b, j, q, m] = S2[b, j] * s / (pw[q] * pw[m])
+    return C, COV, S2, bad
+
+
 def _design(dT: np.ndarray, order: int) -> np.ndarray:
     return np.vander(dT, order + 1, increasing=True)
 
 
+def _wls_stack(D, Y, W, off, orders, iters, want_cov, huber: float = 2.5):
+    """:func:`_huber_fits` of a stack of problems (arrays as it takes them); a problem it
+    cannot solve (rank-deficient design) is solved by :func:`_wls_loop` (per-axis
+    minimum-norm least squares).  Returns C (B, k, P), COV (B, k, P, P), S2 (B, k)."""
+    D = np.ascontiguousarray(D, float)
+    Y = np.ascontiguousarray(Y, float)
+    W = np.ascontiguousarray(W, float)
+    off = np.ascontiguousarray(off, np.int64)
+    orders = np.ascontiguousarray(orders, np.int64)
+    C, COV, S2, bad = _huber_fits(D, Y, W, off, orders, np.ascontiguousarray(iters, np.int64),
+                                  np.ascontiguousarray(want_cov, np.bool_), float(huber))
+    for i in np.flatnonzero(bad):
+        a, b, o = off[i], off[i + 1], int(orders[i])
+        c, cov, s2 = _wls_loop(_design(D[a:b], o), Y[a:b], W[a:b], o, huber, int(iters[i]))
+        C[i] = 0.0
+        C[i, :, :o + 1] = c
+        COV[i] = np.nan
+        COV[i, :, :o + 1, :o + 1] = cov
+        S2[i] = s2
+    return C, COV, S2
+
+
 def _wls(dT, y, w, order, huber: float = 2.5, iters: int = 3, cov: bool = True):
-    """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov.
+    """Weighted LS per axis with Huber re-weighting. y, w (nb, k). Returns coeffs (k, p), cov
+    (k, p, p) and the residual variances (k,) (None, None with ``cov=False``).
 
-    All axes are solved together (batched QR); a rank-deficient design falls back to
-    per-axis least squares (minimum-norm solution).  ``cov=False``: the covariance and
-    residual variance are not computed (returned as None; the coefficients are the same).
-    """
-    X = _design(dT, order)
-    try:
-        return _wls_batched(X, y, w, order, huber, iters, cov)
-    except np.linalg.LinAlgError:
-        return _wls_loop(X, y, w, order, huber, iters)
-
-
-def _wls_batched(X, y, w, order, huber, iters, want_cov=True):
-    y = np.asarray(y, float)
-    wT = np.asarray(w, float).T                          # (k, nb)
-    yT = y.T
-    rw = np.ones_like(wT)
-    for _ in range(iters):
-        sw = np.sqrt(wT * rw)
-        Q, R = np.linalg.qr(X[None, :, :] * sw[:, :, None])       # (k, nb, p), (k, p, p)
-        if np.any(np.abs(np.diagonal(R, axis1=1, axis2=2)) <=
-                  1e-12 * np.abs(R).max(axis=(1, 2))[:, None]):
-            raise np.linalg.LinAlgError("rank-deficient design")
-        c = np.linalg.solve(R, np.einsum("knp,kn->kp", Q, yT * sw)[:, :, None])[:, :, 0]
-        r = yT - c @ X.T                                  # (k, nb)
-        ar = np.abs(r)
-        # np.median(ar, axis=1) (the same values for finite residuals, less overhead)
-        med = row_medians(ar) if np.isfinite(r).all() else np.median(ar, axis=1)
-        s = 1.4826 * med[:, None] + 1e-300
-        u = ar / (huber * s)
-        rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
-    if not want_cov:
-        return c, None, None
-    ww = wT * rw
-    dof = max(1, len(y) - (order + 1))
-    s2s = np.sum(ww * r ** 2, axis=1) / dof
-    covs = s2s[:, None, None] * np.linalg.inv(np.einsum("np,kn,nq->kpq", X, ww, X))
-    return c, covs, s2s
+    Compiled (:func:`_huber_fits`); a rank-deficient design falls back to per-axis least
+    squares (minimum-norm solution)."""
+    dT = np.asarray(dT, float)
+    C, COV, S2 = _wls_stack(dT, y, w, [0, len(dT)], [order], [iters], [cov], huber)
+    return (C[0], COV[0], S2[0]) if cov else (C[0], None, None)
 
 
 def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
-    """:func:`_wls` (``cov=False``) of many small problems at once: ``problems`` a list
-    of (dT (n_i,), y (n_i, k), w (n_i, k)); returns a list of coeffs (k, p).
+    """The lag search's Huber fits (:func:`estimate_lag`): :func:`_wls` (``cov=False``) of
+    many small problems at once: ``problems`` a list of (dT (n_i,), y (n_i, k), w (n_i, k));
+    returns a list of coeffs (k, p).
+
+    Kept in numpy, bit for bit as before the compiled fits: the lag's time constant is
+    the vertex of a parabola through three of these fits' misfits and becomes every later
+    fit's temperature (the effective temperature), and the accelerometer's robust fit
+    turns a change of one unit in the 16th digit of the time constant into ~5e-9
+    relative in its coefficients (docs/performance.md, "Sixth session: gyro fit").
 
     The problems are padded with zero-weight rows to one stack and each Huber pass
     solves the normal equations of all of them at once (the design scaled to
     |dT| <= 1, so they stay well conditioned: the coefficients agree with
-    :func:`_wls_batched`'s QR to rounding, ~1e-13 relative); the residual median of
+    :func:`_wls`'s QR to rounding, ~1e-13 relative); the residual median of
     each problem is taken over its own rows.  A problem whose design is rank-deficient is solved by
     :func:`_wls` on its own (its least-squares fallback); when a residual is not finite,
     every problem is.
@@ -880,9 +1044,21 @@ def _cv_blocks(t: np.ndarray, n_blocks: int) -> np.ndarray:
     return lab
 
 
+def _order_fits(dT, y, w, orders):
+    """Each order's Huber fit over all bins (3 passes, with covariance), all orders in one
+    compiled call (:func:`_wls_stack`): {order: (coeffs (k, p), cov (k, p, p))}."""
+    n, B = len(dT), len(orders)
+    C, COV, _ = _wls_stack(np.tile(dT, B), np.tile(y, (B, 1)), np.tile(w, (B, 1)),
+                           n * np.arange(B + 1), orders, [3] * B, [True] * B)
+    return {o: (C[i, :, :o + 1], COV[i, :, :o + 1, :o + 1]) for i, o in enumerate(orders)}
+
+
 def _cv_score(dT, y, w, order, blocks):
     """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean).
-    The folds' fits are solved together (:func:`_wls_many`)."""
+    The folds' fits are solved together (:func:`_wls_many`, numpy's normal equations:
+    these scores choose the order, and they stay bit for bit what they were — a
+    cubic's folds on a narrow sweep far from t_ref are ill-conditioned enough that
+    another solver moves them by up to ~2e-7 relative)."""
     labels = np.unique(blocks)
     trains = [blocks != b for b in labels]
     if any(tr.sum() < order + 2 for tr in trains):
@@ -1086,8 +1262,9 @@ def _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks, *, t_min, t_max):
     blocks = _cv_blocks(b["t"], nbk)
     fits: dict[int, PolyModel] = {}
     scores = {}
+    fitted = _order_fits(dT, b["v"], w, orders)
     for o in orders:
-        c, cov, s2 = _wls(dT, b["v"], w, o)
+        c, cov = fitted[o]
         r = b["v"] - polyval(c, dT)
         cv, cv_blocks = _cv_score(dT, b["v"], w, o, blocks)
         wn = w / w.sum(axis=0, keepdims=True)
@@ -1166,11 +1343,11 @@ def _model_stats(pm: PolyModel, b, w, r, cov, unit) -> dict:
 # ----------------------------------------------------------------------------- hysteresis / lag
 def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
     """0 = steady, 1 = heating, 2 = cooling (sign of the smoothed dT/dt); inside
-    ``models.time_memo`` found once per (time, temperature) pair of arrays (the lag
-    search and the hysteresis of the same temperature share them: read only)."""
-    if smooth_s != 30.0:
-        return _branch_codes(t, T, smooth_s).astype(int)
-    return memoised("branches", (t, T), lambda tT: _branch_codes(*tT).astype(int))
+    ``models.time_memo`` found once per (time, temperature) pair of arrays and
+    ``smooth_s`` (the lag search and the hysteresis of the same temperature share them:
+    read only)."""
+    return memoised(("branches", float(smooth_s)), (t, T),
+                    lambda tT: _branch_codes(*tT, smooth_s).astype(int))
 
 
 @_piecewise
@@ -1277,16 +1454,14 @@ def branch_difference(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=2, chunk_s=2
     br = (_branches(t, T) if branches is None else branches)[starts + L // 2]
     Tc = _chunk_temperatures(t, T, starts, L)(0.0)
     tb, vb, cnt, gb = _bin_means(Tc, Vc, bin_c, br)
-    fits = {}
-    for g, name in ((1, "heating"), (2, "cooling")):
-        sel = (gb == g) & (cnt >= 2)
-        if sel.sum() >= order + 3:
-            c, _, _ = _wls(tb[sel] - t_ref_c, vb[sel], np.ones((sel.sum(), vb.shape[1])), order,
-                           cov=False)
-            fits[name] = (c, float(tb[sel].min()), float(tb[sel].max()))
-    if len(fits) < 2:
+    sel = [(gb == g) & (cnt >= 2) for g in (1, 2)]          # heating, cooling
+    if min(s.sum() for s in sel) < order + 3:
         return {"available": False, "reason": "needs both heating and cooling samples"}
-    (ch, lh, hh), (cc, lc, hc) = fits["heating"], fits["cooling"]
+    rows = np.concatenate([np.flatnonzero(s) for s in sel])
+    C, _, _ = _wls_stack(tb[rows] - t_ref_c, vb[rows], np.ones((len(rows), vb.shape[1])),
+                         [0, sel[0].sum(), len(rows)], [order] * 2, [3] * 2, [False] * 2)
+    (ch, lh, hh), (cc, lc, hc) = [(c, float(tb[s].min()), float(tb[s].max()))
+                                  for c, s in zip(C, sel)]
     lo, hi = max(lh, lc), min(hh, hc)
     if hi - lo < 2 * bin_c:
         return {"available": False, "reason": "heating and cooling ranges do not overlap"}
@@ -1348,7 +1523,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
 
     sc = scores(grid)
     i = int(np.argmin(sc))
-    tau = float(grid[i])
+    tau, s_best = float(grid[i]), float(sc[i])
     if 0 < i < len(grid) - 1 and np.all(np.isfinite(sc[i - 1:i + 2])):
         x0, x1, x2 = grid[i - 1:i + 2]
         y0, y1, y2 = sc[i - 1:i + 2]
@@ -1358,10 +1533,9 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         if A > 0:
             cand = float(np.clip(-B / (2 * A), x0, x2))
             s_c = score(cand)
-            if s_c < sc[i]:
-                tau = cand
+            if s_c < s_best:
+                tau, s_best = cand, s_c
     s0 = float(sc[grid == 0][0]) if (grid == 0).any() else score(0.0)
-    s_best = min(float(sc[i]), s_c if tau != float(grid[i]) else float(sc[i]))
     use = bool(s_best < (1 - min_gain) * s0)
     info = {"method": "auto", "grid_s": grid.tolist(), "scores": sc.tolist(),
             "tau_best_s": tau, "score_at_0": s0, "score_best": s_best, "used": use,

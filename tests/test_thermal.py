@@ -334,10 +334,69 @@ def test_order_selection_by_blocked_cv(true, order):
     assert fit.selection["scores"]["3"]["bic"]
 
 
+def _numpy_huber_wls(dT, y, w, order, iters, huber=2.5):
+    """The Huber fit as numpy/LAPACK solved it before the compiled one (per axis: lstsq of
+    the weighted design, residual median scale, weights; then s² (Xᵀ W X)⁻¹)."""
+    X = np.vander(dT, order + 1, increasing=True)
+    cs, covs = [], []
+    for j in range(y.shape[1]):
+        rw = np.ones(len(dT))
+        for _ in range(iters):
+            sw = np.sqrt(w[:, j] * rw)
+            c = np.linalg.lstsq(X * sw[:, None], y[:, j] * sw, rcond=None)[0]
+            r = y[:, j] - X @ c
+            u = np.abs(r) / (huber * (1.4826 * np.median(np.abs(r)) + 1e-300))
+            rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+        ww = w[:, j] * rw
+        s2 = np.sum(ww * r ** 2) / max(1, len(dT) - order - 1)
+        cs.append(c)
+        covs.append(s2 * np.linalg.inv((X * ww[:, None]).T @ X))
+    return np.array(cs), np.array(covs)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_compiled_huber_fits_equal_lapack_to_rounding(order):
+    """The compiled Huber fits (Householder QR of the scaled design, ``_huber_fits``) give
+    LAPACK's least-squares coefficients and covariance to rounding (1e-11 relative, far
+    inside the 1e-9 promise), all problems and orders of one stack in one call; a
+    rank-deficient problem is solved by per-axis lstsq (its minimum-norm solution); a
+    NaN leaves only its axis NaN."""
+    from thermocal.models.thermal import _wls_stack
+
+    rng = np.random.default_rng(order)
+    probs = []
+    for n, lo, hi in ((12, -35.0, 40.0), (60, -40.0, 45.0), (130, 5.0, 70.0), (9, -3.0, 2.0)):
+        dT = np.sort(rng.uniform(lo, hi, n))
+        y = np.stack([1e-3 + 2e-5 * dT - 3e-7 * dT ** 2 + 4e-9 * dT ** 3 + 1e-6 * j
+                      for j in range(3)], 1) + 1e-6 * rng.standard_normal((n, 3))
+        y[n // 2, 1] += 1e-3                                # an outlier for Huber
+        probs.append((dT, y, rng.uniform(0.5, 1.0, (n, 3))))
+    probs.append((np.full(6, 5.0), np.ones((6, 3)), np.ones((6, 3))))    # rank 1
+    nan = probs[0][1].copy()
+    nan[3, 2] = np.nan
+    probs.append((probs[0][0], nan, probs[0][2]))
+    off = np.cumsum([0] + [len(d) for d, _, _ in probs])
+    C, COV, S2 = _wls_stack(*(np.concatenate([p[i] for p in probs]) for i in range(3)), off,
+                            [order] * len(probs), [3] * len(probs), [True] * len(probs))
+    p = order + 1
+    for i, (dT, y, w) in enumerate(probs[:4]):
+        want_c, want_cov = _numpy_huber_wls(dT, y, w, order, 3)
+        np.testing.assert_allclose(C[i, :, :p], want_c, rtol=1e-11,
+                                   atol=1e-13 * np.abs(want_c).max())
+        np.testing.assert_allclose(COV[i, :, :p, :p], want_cov, rtol=1e-10,
+                                   atol=1e-12 * np.abs(want_cov).max())
+    flat = np.linalg.lstsq(np.vander(np.full(6, 5.0), p, increasing=True), np.ones(6),
+                           rcond=None)[0]
+    np.testing.assert_allclose(C[4, :, :p], np.tile(flat, (3, 1)), rtol=1e-12)
+    assert np.isnan(C[5, 2]).all() and np.isnan(COV[5, 2]).all()
+    np.testing.assert_array_equal(C[5, :2], C[0, :2])
+    np.testing.assert_array_equal(COV[5, :2], COV[0, :2])
+
+
 def test_wls_many_agrees_with_one_fit_per_problem():
-    """The stacked Huber fits of the lag search and the CV folds (``_wls_many``, normal
-    equations of a scaled design) give each problem's ``_wls`` coefficients to rounding,
-    problems of different lengths padded; a rank-deficient problem falls back to ``_wls``."""
+    """The stacked Huber fits of the lag search and the CV folds (``_wls_many``: one
+    compiled call) give each problem's ``_wls`` coefficients, problems of different
+    lengths stacked; a rank-deficient problem falls back to per-axis lstsq."""
     from thermocal.models.thermal import _wls, _wls_many
 
     rng = np.random.default_rng(7)
