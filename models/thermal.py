@@ -31,7 +31,7 @@ import numpy as np
 
 from . import (FitError, jsonable as _jsonable, median_dt, memoised, polyval, qc_result,
                quantile as _quantile, time_memo, ROW_BLOCK)
-from .compiled import jit
+from .compiled import jit, pairwise_sum
 from .constants import AXES, MG_PER_MS2, RAD2DEG
 from .segmentation import row_medians
 
@@ -427,6 +427,154 @@ def _grid_levels(T, use, min_quantum_c):
                 levels[j] = np.int64(k)
                 j += 1
     return n, q, True, empty if big else levels
+
+
+@jit
+def _unit_grid_interp(x, fp):
+    """np.interp(x, np.arange(len(fp)), fp) of one value (len(fp) ≥ 2): numpy's rules
+    (NaN stays NaN, the ends held, a grid point exactly hit gives its value, its NaN
+    retry); its slope (fp[j + 1] − fp[j]) / 1.0 is the difference itself."""
+    m = len(fp)
+    if np.isnan(x):
+        return x
+    if x > m - 1:
+        return fp[m - 1]
+    if x < 0:
+        return fp[0]
+    j = int(np.floor(x))
+    if j == m - 1 or float(j) == x:
+        return fp[j]
+    slope = fp[j + 1] - fp[j]
+    y = slope * (x - j) + fp[j]
+    if np.isnan(y):
+        y = slope * (x - (j + 1)) + fp[j + 1]
+        if np.isnan(y) and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
+@jit
+def _chunk_temps(kind, par, win, base, td, Td, pc, part_pc, qoff, pos, idx):
+    """The chunk temperatures for each candidate time constant i (:class:`_ChunkTemperature`):
+    ``base`` (the chunks of short recordings), then per ~1 Hz recording p (pieces
+    part_pc[p] … part_pc[p + 1] − 1 of ``td``/``Td``, rows pc[q]:pc[q + 1]) the reading
+    lag-filtered piece by piece (:func:`lag_filter`'s steps: kind[i] 0 none, 1 first-order
+    lag with a = par[i, q], 2 lead by |tau| = par[i, q] over a win[i, q]-sample mean; a
+    piece of fewer than 3 samples as it is) and interpolated at its chunks' positions
+    pos[j] (np.interp on the sample index) into out[i, idx[j]], j in qoff[p] … qoff[p + 1] − 1."""
+    m, nc = len(kind), len(base)
+    out = np.empty((m, nc))
+    Te = np.empty(len(Td))
+    for i in range(m):
+        for c in range(nc):
+            out[i, c] = base[c]
+        for p in range(len(part_pc) - 1):
+            p0 = pc[part_pc[p]]
+            for q in range(part_pc[p], part_pc[p + 1]):
+                a, b = pc[q], pc[q + 1]
+                if kind[i] == 0 or b - a < 3:
+                    for r in range(a, b):
+                        Te[r] = Td[r]
+                elif kind[i] == 1:
+                    y = _first_order_lag(Td[a:b].copy(), par[i, q])
+                    for r in range(a, b):
+                        Te[r] = y[r - a]
+                else:
+                    w = win[i, q]
+                    Ts = _running_mean(Td[a:b].copy(), w)
+                    d = _slope(td[a:b].copy(), Ts)
+                    h = w // 2
+                    n = b - a
+                    if n > 2 * h + 2:
+                        for r in range(h):
+                            d[r] = d[h]
+                        for r in range(n - h, n):
+                            d[r] = d[n - h - 1]
+                    tau = par[i, q]
+                    for r in range(n):
+                        Te[a + r] = Ts[r] + tau * d[r]
+            fp = Te[p0:pc[part_pc[p + 1]]]
+            for j in range(qoff[p], qoff[p + 1]):
+                out[i, idx[j]] = _unit_grid_interp(pos[j], fp)
+    return out
+
+
+@jit
+def _bin_means_kernel(Tc, Vc, bin_c, groups):
+    """:func:`_bin_means`: the keys floor(Tc / bin_c) · 4 + group (numpy's int64 cast:
+    INT64_MIN for a NaN or out-of-range value, the product wrapping), labelled as
+    np.unique labels them (by counting, or sorted when they span too far), the means in
+    np.bincount's order (:func:`_label_means`).  Returns (t, v, count, key)."""
+    n = len(Tc)
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        q = np.floor(Tc[i] / bin_c)
+        kq = (np.int64(q) if -9.223372036854775808e18 <= q < 9.223372036854775808e18
+              else np.int64(-9223372036854775808))
+        key[i] = kq * np.int64(4) + groups[i]
+    ok, uk, inv, cnt = _count_labels(key, 4 * n + 1024, True)
+    if not ok:
+        uk = np.unique(key)
+        inv = np.searchsorted(uk, key)
+        cnt = np.zeros(len(uk), np.int64)
+        for i in range(n):
+            cnt[inv[i]] += 1
+    tb, vb = _label_means(inv, cnt, Tc, Vc)
+    return tb, vb, cnt, uk
+
+
+@jit
+def _lag_bins(Tcs, Vc, groups, bin_c, t_ref_c, min_bins):
+    """For each candidate's chunk temperatures Tcs[i] the branch bins' means
+    (:func:`_bin_means_kernel`) of at least 2 chunks, when there are ``min_bins`` of them:
+    stacked as problem rows D (ΔT = t − t_ref_c), Y (values), problem b = rows
+    off[b]:off[b + 1], of candidate which[b]."""
+    m, k = Tcs.shape[0], Vc.shape[1]
+    D = np.empty(m * Tcs.shape[1])
+    Y = np.empty((m * Tcs.shape[1], k))
+    off = np.zeros(m + 1, np.int64)
+    which = np.empty(m, np.int64)
+    B, N = 0, 0
+    for i in range(m):
+        tb, vb, cnt, _ = _bin_means_kernel(Tcs[i], Vc, bin_c, groups)
+        nok = 0
+        for b in range(len(cnt)):
+            nok += cnt[b] >= 2
+        if nok < min_bins:
+            continue
+        for b in range(len(cnt)):
+            if cnt[b] >= 2:
+                D[N] = tb[b] - t_ref_c
+                for j in range(k):
+                    Y[N, j] = vb[b, j]
+                N += 1
+        which[B] = i
+        B += 1
+        off[B] = N
+    return D[:N].copy(), Y[:N].copy(), off[:B + 1].copy(), which[:B].copy()
+
+
+@jit
+def _rms_misfits(D, Y, off, C):
+    """Per problem b (rows off[b]:off[b + 1]) sqrt(mean((Y − polyval(C[b], D))²)) over all
+    its values: polyval's Horner steps from zero, the mean numpy's pairwise sum of the
+    squares in row order."""
+    B, k, p = C.shape
+    out = np.empty(B)
+    for b in range(B):
+        a, n = off[b], off[b + 1] - off[b]
+        sq = np.empty(n * k)
+        for i in range(n):
+            d = D[a + i]
+            for j in range(k):
+                acc = 0.0
+                for q in range(p - 1, -1, -1):
+                    acc = acc * d
+                    acc = acc + C[b, j, q]
+                r = Y[a + i, j] - acc
+                sq[i * k + j] = r * r
+        out[b] = np.sqrt(pairwise_sum(sq, 0, n * k) / (n * k))
+    return out
 
 
 # ----------------------------------------------------------------------------- model
@@ -951,7 +1099,6 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
     if B == 0:
         return []
     k = problems[0][1].shape[1]
-    p = order + 1
     n = np.array([len(d) for d, _, _ in problems])
     nmax = int(n.max())
     D = np.zeros((B, nmax))
@@ -961,6 +1108,17 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
         D[i, :n[i]] = d
         Y[i, :, :n[i]] = np.asarray(y, float).T
         W[i, :, :n[i]] = np.asarray(w, float).T
+    return _wls_padded(D, Y, W, n, order, huber, iters)
+
+
+def _wls_padded(D, Y, W, n, order, huber, iters):
+    """:func:`_wls_many` of its padded stack: D (B, nmax), Y, W (B, k, nmax), problem i
+    in the first n[i] columns (zeros after)."""
+    B, p = len(n), order + 1
+    nmax = D.shape[1]
+
+    def problem(i):
+        return D[i, :n[i]], Y[i, :, :n[i]].T, W[i, :, :n[i]].T
     X = np.empty((B, nmax, p))                      # :func:`_design` of every problem
     X[..., 0] = 1.0
     for j in range(1, p):
@@ -997,15 +1155,14 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
         med = (np.take_along_axis(srt, lo[:, None, None], 2) +
                np.take_along_axis(srt, hi[:, None, None], 2)) / 2.0     # (B, k, 1)
         if not np.all(np.isfinite(med)):      # non-finite residuals: one fit at a time
-            return [_wls(d, y, w, order, huber=huber, iters=iters, cov=False)[0]
-                    for d, y, w in problems]
+            return [_wls(*problem(i), order, huber=huber, iters=iters, cov=False)[0]
+                    for i in range(B)]
         s = 1.4826 * med + 1e-300
         u = np.where(valid, np.abs(r), 0.0) / (huber * s)
         rw = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
     out = list(c)
     for i in np.flatnonzero(bad):
-        d, y, w = problems[i]
-        out[i] = _wls(d, y, w, order, huber=huber, iters=iters, cov=False)[0]
+        out[i] = _wls(*problem(i), order, huber=huber, iters=iters, cov=False)[0]
     return out
 
 
@@ -1392,47 +1549,78 @@ def _chunk_temperatures(t, T, starts, L) -> "_ChunkTemperature":
 
 
 class _ChunkTemperature:
-    """Mean (lag-filtered) temperature of each chunk, for any tau (``self(tau)``): the
-    filter runs on a ~1 Hz series, each contiguous recording separately, made once."""
+    """Mean (lag-filtered) temperature of each chunk, for any tau (``self(tau)``; several
+    at once: ``self.many(taus)``, in compiled passes: :func:`_chunk_temps`): the filter
+    runs on a ~1 Hz series, each contiguous recording separately, made once."""
 
     def __init__(self, t, T, starts, L, decimate_s: float = 1.0):
         dt = median_dt(t)
         D = max(1, int(round(decimate_s / dt)))
         centre = starts + 0.5 * (L - 1)
-        self.n = len(starts)
-        self.parts = []          # (sel, fixed values) or (sel, td, Td, pos)
+        self.base = np.zeros(len(starts))    # chunks of recordings too short to decimate
+        tds, Tds, pos, idx = [], [], [], []
+        pc, part_pc, qoff = [0], [0], [0]     # :func:`_chunk_temps`'s bounds
+        self.dts = []          # lag_filter's median step per piece (None: under 3 samples)
         for a, b in _pieces(t):
             sel = (centre >= a) & (centre < b)
             if not sel.any():
                 continue
             n = (b - a) // D * D
             if n < 2 * D:
-                self.parts.append((sel, np.interp(centre[sel], np.arange(a, b), T[a:b])))
+                self.base[sel] = np.interp(centre[sel], np.arange(a, b), T[a:b])
                 continue
             Td = T[a:a + n].reshape(-1, D).mean(axis=1)
             td = t[a:a + n].reshape(-1, D).mean(axis=1)
-            pos = (centre[sel] - a - 0.5 * (D - 1)) / D
-            self.parts.append((sel, td, Td, pos))
+            pieces = _pieces(td)              # lag_filter's own split (one, as a rule)
+            p0 = pc[-1]
+            for pa, pb in pieces:
+                pc.append(p0 + pb)
+                self.dts.append(None if pb - pa < 3 else
+                                median_dt(td if len(pieces) == 1 else td[pa:pb]))
+            part_pc.append(len(pc) - 1)
+            tds.append(td)
+            Tds.append(Td)
+            pos.append((centre[sel] - a - 0.5 * (D - 1)) / D)
+            idx.append(np.flatnonzero(sel))
+            qoff.append(qoff[-1] + len(idx[-1]))
+        cat = (lambda xs, dtype: np.ascontiguousarray(np.concatenate(xs), dtype) if xs
+               else np.zeros(0, dtype))
+        self.td, self.Td, self.pos = cat(tds, float), cat(Tds, float), cat(pos, float)
+        self.idx = cat(idx, np.int64)
+        self.pc, self.part_pc, self.qoff = (np.array(x, np.int64) for x in (pc, part_pc, qoff))
 
     def __call__(self, tau: float = 0.0) -> np.ndarray:
-        out = np.empty(self.n)
-        for part in self.parts:
-            if len(part) == 2:
-                out[part[0]] = part[1]
+        return self.many([tau])[0]
+
+    def many(self, taus) -> np.ndarray:
+        """(len(taus), chunks): :func:`lag_filter`'s settings of each tau per piece (a =
+        exp(−dt/tau) when lagging; when leading |tau| and the window), then one pass."""
+        m, npc = len(taus), len(self.dts)
+        kind = np.zeros(m, np.int64)
+        par = np.zeros((m, npc))
+        win = np.zeros((m, npc), np.int64)
+        for i, tau in enumerate(taus):
+            if not tau:
                 continue
-            sel, td, Td, pos = part
-            Te = lag_filter(td, Td, tau) if tau else Td
-            out[sel] = np.interp(pos, np.arange(len(Te)), Te)
-        return out
+            kind[i] = 1 if tau > 0 else 2
+            for q, dt in enumerate(self.dts):
+                if dt is None:
+                    continue
+                if tau > 0:
+                    par[i, q] = float(np.exp(-dt / tau))
+                else:
+                    par[i, q] = -float(tau)
+                    win[i, q] = max(3, int(round(max(-float(tau), 5.0) / dt)) | 1)
+        return _chunk_temps(kind, par, win, self.base, self.td, self.Td, self.pc,
+                            self.part_pc, self.qoff, self.pos, self.idx)
 
 
 def _bin_means(Tc, Vc, bin_c, groups):
     """Mean chunk temperature and values per (temperature bin, branch): (t, v, count,
-    branch) in the order of the bin keys (np.bincount's sums, :func:`_label_means`)."""
-    key = np.floor(Tc / bin_c).astype(np.int64) * 4 + groups
-    uk, inv, cnt = _unique_counts(key)
-    tb, vb = _label_means(inv, cnt, np.ascontiguousarray(Tc, float),
-                          np.ascontiguousarray(Vc, float))
+    branch) in the order of the bin keys (one compiled pass, :func:`_bin_means_kernel`)."""
+    tb, vb, cnt, uk = _bin_means_kernel(np.ascontiguousarray(Tc, float),
+                                        np.ascontiguousarray(Vc, float), float(bin_c),
+                                        np.ascontiguousarray(groups, np.int64))
     return tb, vb, cnt, (uk % 4).astype(int)
 
 
@@ -1501,21 +1689,25 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         return 0.0, {"method": "auto", "tau_s": 0.0, "reason": "too few static chunks"}
     bc = br[starts + L // 2]
     chunk_temp = _chunk_temperatures(t, T, starts, L)
+    Vc, bc = np.ascontiguousarray(Vc, float), np.ascontiguousarray(bc, np.int64)
 
     def scores(taus):
-        """The branch misfit of each tau (the candidates' fits solved together)."""
+        """The branch misfit of each tau: the candidates' branch bins in compiled passes
+        (:func:`_lag_bins`), their fits solved together (:func:`_wls_padded`)."""
         out = np.full(len(taus), np.inf)
-        probs, where = [], []
-        for i, tau in enumerate(taus):
-            tb, vb, cnt, _ = _bin_means(chunk_temp(tau), Vc, bin_c, bc)
-            ok = cnt >= 2
-            if ok.sum() >= order + 3:
-                probs.append((tb[ok] - t_ref_c, vb[ok], np.ones((ok.sum(), Vc.shape[1]))))
-                where.append(i)
-        cs = _wls_many(probs, order, iters=2)
-        for i, (d, v, _), c in zip(where, probs, cs):
-            r = v - polyval(c, d)
-            out[i] = float(np.sqrt(np.mean(r ** 2)))
+        D, Y, off, which = _lag_bins(chunk_temp.many(taus), Vc, bc, float(bin_c),
+                                     float(t_ref_c), order + 3)
+        if len(which):
+            n = np.diff(off)
+            B, nmax, k = len(n), int(n.max()), Y.shape[1]
+            rows = np.repeat(np.arange(B), n)
+            cols = np.arange(len(D)) - np.repeat(off[:-1], n)
+            Dp, Yp, Wp = np.zeros((B, nmax)), np.zeros((B, k, nmax)), np.zeros((B, k, nmax))
+            Dp[rows, cols] = D
+            Yp[rows, :, cols] = Y
+            Wp[rows, :, cols] = 1.0
+            cs = _wls_padded(Dp, Yp, Wp, n, order, 2.5, 2)
+            out[which] = _rms_misfits(D, Y, off, np.ascontiguousarray(cs, float))
         return out
 
     def score(tau):

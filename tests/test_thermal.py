@@ -566,3 +566,83 @@ def test_lag_filter_and_dequantise_equal_scipy_and_numpy(uniform):
     cut = np.flatnonzero((d <= 0) | (d > 5 * np.median(d[d > 0]))) + 1
     edges = [0] + cut.tolist() + [len(t2)]
     assert _pieces(t2) == list(zip(edges[:-1], edges[1:])) and len(edges) == 5
+
+
+def _ref_chunk_temperature(t, T, starts, L, tau, decimate_s=1.0):
+    """The chunk temperatures as numpy computed them before the compiled pass: per
+    recording the ~1 Hz means, ``lag_filter`` of them, ``np.interp`` at the chunk centres."""
+    from thermocal.models import median_dt
+    from thermocal.models.thermal import _pieces
+
+    D = max(1, int(round(decimate_s / median_dt(t))))
+    centre = starts + 0.5 * (L - 1)
+    out = np.full(len(starts), np.nan)
+    for a, b in _pieces(t):
+        sel = (centre >= a) & (centre < b)
+        n = (b - a) // D * D
+        if not sel.any():
+            continue
+        if n < 2 * D:
+            out[sel] = np.interp(centre[sel], np.arange(a, b), T[a:b])
+            continue
+        Td = T[a:a + n].reshape(-1, D).mean(axis=1)
+        td = t[a:a + n].reshape(-1, D).mean(axis=1)
+        Te = lag_filter(td, Td, tau) if tau else Td
+        out[sel] = np.interp((centre[sel] - a - 0.5 * (D - 1)) / D, np.arange(len(Te)), Te)
+    return out
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_lag_search_passes_equal_the_numpy_steps(uniform):
+    """The lag search's compiled passes give the numpy steps' values bit for bit: the
+    chunk temperatures of every candidate (three recordings, one too short to decimate,
+    lag and lead filters and none), the branch bins' means (a NaN temperature too:
+    numpy's int64 cast) and the misfits (polyval, the mean of the squares)."""
+    from thermocal.models import polyval
+    from thermocal.models.thermal import (_bin_means, _chunk_temperatures, _lag_bins,
+                                          _rms_misfits, _unique_counts)
+
+    t, T = _heating_and_cooling(5, 60_000, uniform)
+    t = np.concatenate([t[:30_000], t[30_000:59_930] + 500.0, t[59_930:] + 900.0])
+    starts = np.concatenate([np.arange(0, 29_800, 150), np.arange(30_000, 59_700, 130),
+                             [59_935, 59_950]]).astype(np.int64)
+    L = 40
+    ct = _chunk_temperatures(t, T, starts, L)
+    assert len(ct.dts) == 2 and ct.base[-1] > 0           # the short recording: fixed
+    taus = [0.0, -240.0, -45.0, -5.0, -2.5, 3.0, 60.0, 180.0, 17.3]
+    many = ct.many(taus)
+    for tau, got in zip(taus, many):
+        want = _ref_chunk_temperature(t, T, starts, L, tau)
+        assert np.array_equal(got, want), tau
+        assert np.array_equal(ct(tau), want)
+
+    rng = np.random.default_rng(2)
+    Vc = rng.normal(0, 1e-3, (len(starts), 3))
+    bc = rng.integers(0, 3, len(starts))
+    D, Y, off, which = _lag_bins(many, Vc, bc, 0.5, 25.0, 6)
+    got_i = 0
+    for i, Tc in enumerate(many):
+        key = np.floor(Tc / 0.5).astype(np.int64) * 4 + bc
+        uk, inv, c = _unique_counts(key)
+        tb, vb, cnt, gb = _bin_means(Tc, Vc, 0.5, bc)
+        assert np.array_equal(cnt, c) and np.array_equal(gb, uk % 4)
+        assert np.array_equal(tb, np.bincount(inv, Tc) / c)
+        ok = cnt >= 2
+        if ok.sum() >= 6:
+            a, b = off[got_i], off[got_i + 1]
+            assert which[got_i] == i
+            assert np.array_equal(D[a:b], tb[ok] - 25.0) and np.array_equal(Y[a:b], vb[ok])
+            got_i += 1
+    assert got_i == len(which) > 3
+    C = rng.normal(0, 1e-3, (len(which), 3, 4))
+    want = [np.sqrt(np.mean((Y[a:b] - polyval(c, D[a:b])) ** 2))
+            for c, a, b in zip(C, off[:-1], off[1:])]
+    assert np.array_equal(_rms_misfits(D, Y, off, C), want)
+    Tn = many[1].copy()
+    Tn[[3, 7]] = np.nan                              # numpy's cast: INT64_MIN, × 4 wraps
+    with np.errstate(invalid="ignore"):
+        key = np.floor(Tn / 0.5).astype(np.int64) * 4 + bc
+    uk, inv, c = np.unique(key, return_inverse=True, return_counts=True)
+    tb, vb, cnt, gb = _bin_means(Tn, Vc, 0.5, bc)
+    assert np.array_equal(cnt, c) and np.array_equal(gb, uk % 4)
+    assert np.array_equal(vb, np.stack([np.bincount(inv, Vc[:, j]) / c for j in range(3)], 1))
