@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import (ROW_BLOCK, FitError, qc_passed, qc_result, row_blocks, time_memo,
+from . import (FitError, qc_passed, qc_result, row_blocks, time_memo,
                unique_labels)
 from .constants import AXES, SENSOR_GROUPS, SENSORS  # noqa: F401 (AXES re-exported)
 from .accel import (AccelCalibration, fit_accel, fit_accel_points, gravity_spread_deg,
                     quasi_static_mask)
 from .magnetic import MagCalibration, fit_magnetic
+from .compiled import jit
 from .heading import mounting_matrix, mounting_name
 from .segmentation import StaticSegments, detect_static, runs
 from .thermal import PolyModel, ThermalFit, fit_bias_vs_temperature
@@ -476,28 +477,6 @@ def apply_calibration_chunks(cal: Calibration, samples: pd.DataFrame,
     return plan["summary"], chunks()
 
 
-def apply_calibration_rows(cal: Calibration, samples: pd.DataFrame, rows,
-                           block: int | None = None):
-    """``(summary, blocks)``: :func:`apply_calibration` of the rows ``rows`` only (sorted
-    row positions), as an iterator of ``(positions, {sensor: calibrated (k, 3)})`` blocks of
-    about ``block`` rows (default ``ROW_BLOCK``), each calibrated when it is asked for.  Each row's values are the
-    ones :func:`apply_calibration` gives it (every step works row by row; the effective
-    temperature, which needs the whole series, is made once); no frame is built."""
-    plan = _apply_plan(cal, samples)
-    rows = np.asarray(rows, np.int64)
-
-    def blocks():
-        for a, b in row_blocks(len(rows), block or ROW_BLOCK):
-            idx = rows[a:b]
-            pick = idx if len(idx) > 1 else np.repeat(idx, 2)   # never a one-row product
-            t_eff = None if plan["t_eff"] is None else np.take(plan["t_eff"], pick)
-            yield idx, {s: _calibrated(cal, s, np.take(raw, pick, axis=0), t_eff,
-                                       plan["rot"])[:len(idx)]
-                        for s, raw in plan["raw"].items()}
-
-    return plan["summary"], blocks()
-
-
 def _apply_plan(cal: Calibration, samples: pd.DataFrame) -> dict:
     """What applying ``cal`` to ``samples`` takes: the summary, the effective temperature,
     the out-of-range flags, the mounting rotation and the raw (n, 3) array of each sensor
@@ -529,11 +508,51 @@ def _apply_plan(cal: Calibration, samples: pd.DataFrame) -> dict:
 
 def _calibrated(cal: Calibration, sensor: str, raw: np.ndarray, t_eff, rot) -> np.ndarray:
     """One sensor's calibrated (n, 3) values (body frame, or device axes with a mounting)."""
-    if sensor == "gyro":
-        t = t_eff if t_eff is not None else np.full(len(raw), cal.t_ref_c)
-        corrected = raw - cal.gyro.model.evaluate(t, clamp=True)
+    if sensor == "gyro":          # raw − model.evaluate(t, clamp=True)
+        corrected = _gyro_rows(cal.gyro.model, raw, t_eff if t_eff is not None else
+                               np.full(len(raw), float(cal.t_ref_c)), None)
     else:
         corrected = getattr(cal, sensor).correct(raw, t_eff)
     if rot is not None:            # body → device axes (right, forward, up)
         corrected = corrected @ rot
     return corrected
+
+
+def _gyro_rows(model: PolyModel, raw: np.ndarray, temp: np.ndarray, rows) -> np.ndarray:
+    """``raw[rows] − model.evaluate(temp[rows], clamp=True)`` (:func:`_gyro_corrected`)."""
+    raw = np.ascontiguousarray(raw, float)
+    temp = np.ascontiguousarray(temp, float)
+    c = np.ascontiguousarray(np.atleast_2d(np.asarray(model.coeffs, float)))
+    rows = np.arange(len(raw), dtype=np.int64) if rows is None else \
+        np.ascontiguousarray(rows, np.int64)
+    if raw.ndim != 2 or c.shape[0] != raw.shape[1] or c.shape[1] < 1 or \
+            len(temp) != len(raw) or (len(rows) and not 0 <= rows.min() <= rows.max() < len(raw)):
+        raise ValueError(f"gyro model: {c.shape} coefficients, raw {raw.shape}, "
+                         f"temperature {temp.shape}, rows in [0, {len(raw)}) expected")
+    return _gyro_corrected(raw, rows, temp, c, float(model.t_min_c), float(model.t_max_c),
+                           float(model.t_ref_c))
+
+
+@jit
+def _gyro_corrected(raw, rows, temp, coeffs, t_min, t_max, t_ref):
+    """``raw[rows] − PolyModel.evaluate(temp[rows], clamp=True)`` row by row, in numpy's
+    float order: the temperature clipped as ``np.clip`` does (max then min, each keeping
+    a NaN operand: (a > b) ? a : b), ΔT = T − t_ref, the polynomial of each axis by
+    Horner's rule from zero as :func:`thermocal.models.polyval` (0·ΔT, + c_k, × ΔT, …,
+    + c_0), then the difference."""
+    n, na, kc = rows.shape[0], coeffs.shape[0], coeffs.shape[1]
+    out = np.empty((n, na))
+    for i in range(n):
+        r = rows[i]
+        T = temp[r]
+        if not np.isnan(T):
+            T = T if T > t_min else t_min
+        if not np.isnan(T):
+            T = T if T < t_max else t_max
+        d = T - t_ref
+        for j in range(na):
+            acc = 0.0 * d
+            for k in range(kc - 1, 0, -1):
+                acc = (acc + coeffs[j, k]) * d
+            out[i, j] = raw[r, j] - (acc + coeffs[j, 0])
+    return out

@@ -198,15 +198,7 @@ def _compass_terms(accel_body, mag_body, forward, up_face, switch_pitch_deg: flo
 
 @jit
 def _compass_kernel(a, m, f, u_dev, sin_switch):
-    """Per sample, the operations the numpy version did in the same order (unit up
-    vector, east = unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond
-    the switch, then h·east and h·north; f·m / (|f| |m|) and |m|), in one pass.
-    ``np.divide``: IEEE division (±inf, NaN for a zero vector, as numpy gives), no
-    ZeroDivisionError.  sin p = up·f summed left to right equals numpy's ``up @ f`` for
-    every axis-aligned f (the 24 mountings); for an oblique f (a fitted pointing axis)
-    OpenBLAS's matrix-vector order can differ in the last bit, which only matters for a
-    sample within one rounding of the switch angle (never at ``heading_of_axis``'s
-    default 90°)."""
+    """Per sample, :func:`_compass_row`'s terms in one pass."""
     n = a.shape[0]
     sin_p = np.empty(n)
     y = np.empty(n)
@@ -215,29 +207,57 @@ def _compass_kernel(a, m, f, u_dev, sin_switch):
     cos_am = np.empty(n)
     field = np.empty(n)
     for i in range(n):
-        a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
-        m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
-        na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        u0, u1, u2 = np.divide(a0, na), np.divide(a1, na), np.divide(a2, na)
-        c0, c1, c2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0
-        nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        e0, e1, e2 = np.divide(c0, nc), np.divide(c1, nc), np.divide(c2, nc)
-        n0, n1, n2 = u1 * e2 - u2 * e1, u2 * e0 - u0 * e2, u0 * e1 - u1 * e0
-        s = u0 * f[0] + u1 * f[1] + u2 * f[2]
-        sw = np.abs(s) > sin_switch
-        if sw:
-            g = -np.sign(s)
-            h0, h1, h2 = g * u_dev[0], g * u_dev[1], g * u_dev[2]
-        else:
-            h0, h1, h2 = f[0], f[1], f[2]
-        sin_p[i] = s
-        y[i] = h0 * e0 + h1 * e1 + h2 * e2
-        x[i] = h0 * n0 + h1 * n1 + h2 * n2
-        switched[i] = sw
-        nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-        cos_am[i] = np.divide(a0 * m0 + a1 * m1 + a2 * m2, na * nm)
-        field[i] = nm
+        sin_p[i], y[i], x[i], switched[i], cos_am[i], field[i] = _compass_row(
+            a[i, 0], a[i, 1], a[i, 2], m[i, 0], m[i, 1], m[i, 2], f, u_dev, sin_switch)
     return sin_p, y, x, switched, cos_am, field
+
+
+@jit
+def _compass_row(a0, a1, a2, m0, m1, m2, f, u_dev, sin_switch):
+    """One sample's (sin p, h·east, h·north, switched, cos(accel, field), |field|): the
+    operations the numpy version did, in the same order (unit up vector, east =
+    unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond the switch, then
+    h·east and h·north; f·m / (|f| |m|) and |m|).  ``np.divide``: IEEE division (±inf,
+    NaN for a zero vector, as numpy gives), no ZeroDivisionError.  sin p = up·f summed
+    left to right equals numpy's ``up @ f`` for every axis-aligned f (the 24 mountings);
+    for an oblique f (a fitted pointing axis) OpenBLAS's matrix-vector order can differ
+    in the last bit, which only matters for a sample within one rounding of the switch
+    angle (never at ``heading_of_axis``'s default 90°)."""
+    na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    u0, u1, u2 = np.divide(a0, na), np.divide(a1, na), np.divide(a2, na)
+    c0, c1, c2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0
+    nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    e0, e1, e2 = np.divide(c0, nc), np.divide(c1, nc), np.divide(c2, nc)
+    n0, n1, n2 = u1 * e2 - u2 * e1, u2 * e0 - u0 * e2, u0 * e1 - u1 * e0
+    s = u0 * f[0] + u1 * f[1] + u2 * f[2]
+    sw = np.abs(s) > sin_switch
+    if sw:
+        g = -np.sign(s)
+        h0, h1, h2 = g * u_dev[0], g * u_dev[1], g * u_dev[2]
+    else:
+        h0, h1, h2 = f[0], f[1], f[2]
+    nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    return (s, h0 * e0 + h1 * e1 + h2 * e2, h0 * n0 + h1 * n1 + h2 * n2, sw,
+            np.divide(a0 * m0 + a1 * m1 + a2 * m2, na * nm), nm)
+
+
+LEVEL_MARGIN = 1e-12    # relative: |sin p| this close to sin(limit) is decided by arcsin
+
+
+def level_bounds(max_pitch_deg: float) -> tuple[float, float]:
+    """(lo, hi): |sin p| < lo is surely |pitch| < ``max_pitch_deg`` (0 < it < 90) and
+    |sin p| > hi surely not, as :func:`pitch_deg` computes pitch (arcsin is monotonic; its
+    rounding moves the angle by ~1e-16 relative, the margin by ~1e-12); in between (and
+    NaN) :func:`below_pitch` decides."""
+    if not 0.0 < max_pitch_deg < 90.0:
+        raise ValueError(f"max_pitch_deg {max_pitch_deg:g} must be in (0, 90)")
+    lim = float(np.sin(np.deg2rad(max_pitch_deg)))
+    return lim * (1.0 - LEVEL_MARGIN), lim * (1.0 + LEVEL_MARGIN)
+
+
+def below_pitch(sin_p: np.ndarray, max_pitch_deg: float) -> np.ndarray:
+    """(n,) bool: |pitch| < ``max_pitch_deg``, pitch as :func:`pitch_deg` takes it from sin p."""
+    return np.abs(_asin_deg(np.asarray(sin_p, float))) < max_pitch_deg
 
 
 def wrap180(deg: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ def static_mask(df: pd.DataFrame, params: dict) -> np.ndarray:
 @dataclass
 class StaticPass:
     """What validation takes from one pass over a recording's static rows, calibrated a
-    block at a time (a calibrated copy of the recording is never made).
+    few hundred at a time (a calibrated copy of the recording is never made).
 
     ``summary``: :func:`~thermocal.models.calibration.apply_calibration`'s summary;
     ``n_static``; ``means``: per calibrated sensor the mean of each static hold of at
@@ -54,58 +54,32 @@ MAX_PITCH_DEG = 60.0    # heading points: steeper attitudes are left out
 
 def static_pass(cal, df: pd.DataFrame, static, *, compass: bool = False, truth=None,
                 min_len: int = MIN_HOLD) -> StaticPass:
-    """Calibrate the static rows of ``df`` block by block and keep what validation uses
-    (:class:`StaticPass`).  ``compass``: collect the heading points; ``truth``: the
-    simulator truth of ``df`` (its true heading the reference, its moving samples left
-    out of the heading points)."""
-    from thermocal.models.calibration import apply_calibration_rows, sensor_array
-    from thermocal.models.heading import compass_points
-    from thermocal.models.holds import add_hold_sums, hold_labels
+    """Calibrate the static rows of ``df`` and keep what validation uses
+    (:class:`StaticPass`), in one compiled pass
+    (:func:`~thermocal.models.holds.static_holds_pass`).  ``compass``: collect the heading
+    points; ``truth``: the simulator truth of ``df`` (its true heading the reference, its
+    moving samples left out of the heading points)."""
+    from thermocal.models.calibration import sensor_array
+    from thermocal.models.heading import tilt_compensated_heading
+    from thermocal.models.holds import static_holds_pass
 
-    st = np.asarray(static, bool)
-    rows = np.flatnonzero(st)
-    labels, lengths = hold_labels(st, min_len)
-    nh = len(lengths)
-    summary, blocks = apply_calibration_rows(cal, df, rows)
-    have = list(summary["calibrated"])
-    sums = {s: np.zeros((nh + 1, 3)) for s in have}     # the last row: short holds
-    compass = compass and "accel" in have and "mag" in have
+    have = {s for s in ("accel", "mag") if getattr(cal, s) is not None}
+    compass = compass and have == {"accel", "mag"}
     ref, still = _heading_reference(truth, len(df)) if compass else (None, None)
-    raw = (sensor_array(df, ACCEL), sensor_array(df, MAG)) if ref is not None else None
-    parts: dict = {}
-    pos = 0
-    for idx, values in blocks:
-        lab = labels[pos:pos + len(idx)]
-        pos += len(idx)
-        for s, v in values.items():
-            add_hold_sums(sums[s], lab, v)
-        if compass:
-            _heading_points(values["accel"], values["mag"], idx, still, ref, raw, parts,
-                            compass_points)
-    means = {s: v[:nh] / lengths[:, None] for s, v in sums.items()}
+    got = static_holds_pass(cal, df, static, min_len, compass=compass, keep=still,
+                            max_pitch_deg=MAX_PITCH_DEG)
     heading = None
-    if compass:
-        keys = ["heading_deg", "dip_deg", "field_ut"] + (
-            ["error_deg", "raw_error_deg"] if ref is not None else [])
-        heading = {k: np.concatenate(parts[k]) if parts.get(k) else np.zeros(0) for k in keys}
-    return StaticPass(summary, int(len(rows)), means, heading)
-
-
-def _heading_points(A, B, idx, still, ref, raw, parts: dict, points) -> None:
-    """One block's heading points (calibrated accel ``A``, mag ``B`` of rows ``idx``)."""
-    pts = points(A, B)
-    keep = np.abs(pts["pitch_deg"]) < MAX_PITCH_DEG
-    if still is not None:
-        keep &= still[idx]
-    at = idx[keep]
-    h = pts["heading_deg"][keep]
-    got = {"heading_deg": h, "dip_deg": pts["dip_deg"][keep], "field_ut": pts["field"][keep]}
-    if ref is not None:
-        got["error_deg"] = (h - ref[at] + 180.0) % 360.0 - 180.0
-        raw_h = points(np.take(raw[0], at, axis=0), np.take(raw[1], at, axis=0))["heading_deg"]
-        got["raw_error_deg"] = (raw_h - ref[at] + 180.0) % 360.0 - 180.0
-    for k, v in got.items():
-        parts.setdefault(k, []).append(v)
+    pts = got["points"]
+    if pts is not None:
+        heading = {"heading_deg": pts["heading_deg"], "dip_deg": pts["dip_deg"],
+                   "field_ut": pts["field"]}
+        if ref is not None:
+            at = pts["rows"]
+            raw_h = tilt_compensated_heading(np.take(sensor_array(df, ACCEL), at, axis=0),
+                                             np.take(sensor_array(df, MAG), at, axis=0))
+            heading["error_deg"] = (pts["heading_deg"] - ref[at] + 180.0) % 360.0 - 180.0
+            heading["raw_error_deg"] = (raw_h - ref[at] + 180.0) % 360.0 - 180.0
+    return StaticPass(got["summary"], got["n_static"], got["means"], heading)
 
 
 def _heading_reference(truth: dict | None, n: int):

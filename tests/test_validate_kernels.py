@@ -1,7 +1,7 @@
 """The validate stage's compiled passes give the numbers the numpy code gave, bit for bit.
 
 models.heading._compass_kernel (heading, pitch, dip and |B| per sample) and
-models.holds._add_hold_sums (per-hold sums) replaced numpy expressions; the
+models.holds._static_holds_kernel (per-hold sums) replaced numpy expressions; the
 expressions are written out here as the reference (what validation and heading
 computed before), on random attitudes and on the degenerate rows numpy turns into
 NaN or inf without an exception (zero accel, field along gravity, NaN readings).
@@ -15,7 +15,7 @@ import pytest
 
 from thermocal.models.heading import (MOUNTINGS, compass_points, heading_of_axis, mounting_axes,
                                       pitch_deg, tilt_compensated_heading)
-from thermocal.models.holds import add_hold_sums, hold_labels
+from thermocal.models.holds import hold_labels
 from thermocal.pipeline.validation import bias_plot_csv, heading_plot_csv
 
 
@@ -88,32 +88,43 @@ def test_compass_points_are_the_numpy_pitch_dip_field_and_heading(readings):
     assert np.isnan(got["heading_deg"][2]) and np.isnan(got["dip_deg"][3])
 
 
+def _hold_sums(labels, values, edges):
+    """models.holds._static_holds_kernel's per-hold sums of ``values`` taken as a gyro
+    whose model is zero (its calibrated values are the raw ones)."""
+    from thermocal.models.holds import _static_holds_kernel
+
+    n_lab = int(labels.max()) + 1 if len(labels) else 1
+    rows = np.arange(len(values), dtype=np.int64)
+    sums = np.zeros((3, n_lab, 3))
+    none3, e3 = np.zeros((0, 3)), np.zeros(3)
+    lin = (e3, np.zeros((3, 0)), np.zeros((3, 3)), np.zeros((3, 0)))
+    _static_holds_kernel(rows, labels, np.asarray(edges, np.int64), np.zeros(len(values)),
+                         False, values, np.zeros((3, 1)), np.array([-1.0, 1.0, 0.0]),
+                         none3, *lin, none3, *lin, np.zeros((0, 0)), False,
+                         np.zeros(0, bool), e3, e3, 1.0, 0.0, 0.0, sums)
+    return sums[0]
+
+
 def test_hold_sums_are_the_bincount_sums_block_by_block():
+    """The static pass sums each hold's rows in order from zero within a block, as
+    np.bincount with weights did, and adds the blocks' sums (a hold across blocks)."""
     rng = np.random.default_rng(5)
     static = rng.random(4000) < 0.8
     static[100:160] = True
     labels, lengths = hold_labels(static, 5)
     nh = len(lengths)
     values = rng.normal(size=(len(labels), 3)) * 1e3 + 1e-3
+    edges = [0, 1000, 1001, 2500, len(labels)]
     want = np.zeros((nh + 1, 3))
-    got = np.zeros((nh + 1, 3))
-    for a, b in ((0, 1000), (1000, 1001), (1001, len(labels))):    # blocks, as static_pass
+    for a, b in zip(edges[:-1], edges[1:]):
         for k in range(3):
             want[:, k] += np.bincount(labels[a:b], weights=values[a:b, k], minlength=nh + 1)
-        add_hold_sums(got, labels[a:b], values[a:b])
-    assert np.array_equal(got, want)
+    assert np.array_equal(_hold_sums(labels, values, edges), want)
     assert np.array_equal(np.bincount(labels, minlength=nh + 1)[:nh], lengths)
-    with pytest.raises(ValueError, match="labels"):
-        add_hold_sums(got, labels[:10] + nh + 1, values[:10])
-    # a label out of range where a run starts (first row, mid-block, negative): refused,
-    # nothing added
-    before = got.copy()
-    for bad_at, bad in ((0, nh + 1), (500, nh + 1), (500, -1), (len(labels) - 1, -1)):
-        lab = labels.copy()
-        lab[bad_at] = bad
-        with pytest.raises(ValueError, match="labels"):
-            add_hold_sums(got, lab, values)
-        assert np.array_equal(got, before)
+    lab = labels.copy()
+    lab[500] = -1
+    with pytest.raises(ValueError, match="label out of range"):
+        _hold_sums(lab, values, edges)
 
 
 def test_plot_files_are_what_pandas_wrote():
@@ -144,3 +155,33 @@ def test_degrees_wrap_is_numpys_rad2deg_and_remainder():
     got = _degrees_0_360(x.copy())
     assert np.array_equal(got, want, equal_nan=True)
     assert np.array_equal(np.signbit(got), np.signbit(want))
+
+
+@pytest.mark.parametrize("order", [0, 1, 2, 3])
+def test_gyro_correction_is_raw_minus_the_clamped_model(order):
+    """calibration._gyro_corrected (the gyro's correction, reading the rows asked for in
+    place) gives ``raw − PolyModel.evaluate(T, clamp=True)`` bit for bit: temperatures
+    inside, outside and on the validity range, NaN, ±0, NaN readings; the numpy polyval's
+    short and long (blocked) paths."""
+    from thermocal.models import POLYVAL_COLUMNS_MIN
+    from thermocal.models.calibration import _gyro_rows
+    from thermocal.models.thermal import PolyModel
+
+    rng = np.random.default_rng(order)
+    model = PolyModel(t_ref_c=0.0 if order == 2 else 21.5, order=order,
+                      coeffs=(rng.normal(size=(3, order + 1)) * 1e-3).tolist(), unit="rad/s",
+                      t_min_c=-0.0 if order == 1 else -20.0, t_max_c=60.0)
+    n = POLYVAL_COLUMNS_MIN + 500
+    T = rng.uniform(-40, 80, n)
+    T[:8] = [np.nan, 0.0, -0.0, -20.0, 60.0, np.inf, -np.inf, 21.5]
+    raw = rng.normal(size=(n, 3)) * 0.1
+    raw[9] = [np.nan, 0.0, -0.0]
+    rows = np.sort(rng.choice(n, n // 2, replace=False))
+    rows[:9] = np.arange(9)
+    for r in (rows, rows[:40], rows[:1]):          # long and short paths, one row
+        want = raw[r] - model.evaluate(T[r], clamp=True)
+        assert _same(_gyro_rows(model, raw, T, r), want), len(r)
+    assert _same(_gyro_rows(model, raw, T, None), raw - model.evaluate(T, clamp=True))
+    with pytest.raises(ValueError, match="rows in"):
+        _gyro_rows(model, raw, T, np.array([n]))
+

@@ -41,26 +41,106 @@ def test_static_shots_are_not_handed_over(unit):
     assert static_samples(shots, params.get("segmentation")).mask.sum() < len(shots)
 
 
-def test_calibrated_rows_equal_the_whole_frames_rows(unit):
-    """apply_calibration_rows gives each row the values apply_calibration gives it, in
-    blocks of any size (one-row blocks included)."""
-    from thermocal.models.calibration import apply_calibration, apply_calibration_rows
+def _reference_pass(cal, df, st, keep=None, block=None):
+    """What the static pass must give, the numpy way: the calibrated copy of the recording
+    (apply_calibration), the hold sums of its static rows by np.bincount a block of rows
+    at a time, and compass_points of every static row kept where |pitch| < 60°."""
+    from thermocal.models import ROW_BLOCK, row_blocks
+    from thermocal.models.calibration import apply_calibration
     from thermocal.models.constants import SENSORS
+    from thermocal.models.heading import compass_points
+    from thermocal.models.holds import hold_labels
+
+    whole, summary = apply_calibration(cal, df)
+    rows = np.flatnonzero(st)
+    labels, lengths = hold_labels(st, 5)
+    nh = len(lengths)
+    means = {}
+    for sensor in summary["calibrated"]:
+        v = whole[SENSORS[sensor]].to_numpy()[rows]
+        sums = np.zeros((nh + 1, 3))
+        for a, b in row_blocks(len(rows), block or ROW_BLOCK):
+            for k in range(3):
+                sums[:, k] += np.bincount(labels[a:b], weights=v[a:b, k], minlength=nh + 1)
+        means[sensor] = sums[:nh] / lengths[:, None]
+    pts = None
+    if {"accel", "mag"} <= set(summary["calibrated"]):
+        full = compass_points(whole[SENSORS["accel"]].to_numpy()[rows],
+                              whole[SENSORS["mag"]].to_numpy()[rows])
+        ok = np.abs(full["pitch_deg"]) < 60.0
+        if keep is not None:
+            ok &= keep[rows]
+        pts = {"rows": rows[ok], **{k: full[k][ok] for k in ("heading_deg", "dip_deg",
+                                                               "field")}}
+    return summary, means, pts
+
+
+def _same(a, b):
+    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+
+
+@pytest.mark.parametrize("case", ["plain", "mounting", "no temperature", "blocks", "keep",
+                                  "gyro only"])
+def test_static_pass_is_the_calibrated_copys_numbers(unit, monkeypatch, case):
+    """The one compiled pass over the static rows gives, bit for bit, the hold means and
+    heading points of the calibrated copy of the recording (apply_calibration, the
+    numpy order of the sums): with a mounting, without a temperature column, with the
+    rows summed in several blocks, with the truth's not-moving mask, with a gyro only."""
+    import thermocal.models.holds as mh
+    from thermocal.models.holds import static_holds_pass
 
     df, params = unit
     cal = fit_unit(df, params)
-    whole, summary = apply_calibration(cal, df)
-    rows = np.flatnonzero(static_samples(df, params.get("segmentation")).mask)
-    for block in (2, 1000, 1 << 18):
-        s, blocks = apply_calibration_rows(cal, df, rows, block)
-        assert s == summary
-        got = list(blocks)
-        assert np.array_equal(np.concatenate([i for i, _ in got]), rows)
-        for sensor in summary["calibrated"]:
-            v = np.concatenate([b[sensor] for _, b in got])
-            assert np.array_equal(v, whole[SENSORS[sensor]].to_numpy()[rows]), (block, sensor)
-    (idx, one), = apply_calibration_rows(cal, df, rows[:1])[1]
-    assert np.array_equal(one["mag"], whole[SENSORS["mag"]].to_numpy()[rows[:1]])
+    st = static_samples(df, params.get("segmentation")).mask
+    keep, block = None, None
+    if case == "mounting":
+        cal.mounting = "down=+x,forward=-z"
+    elif case == "no temperature":
+        df = df.drop(columns=["temp_c"])
+    elif case == "blocks":
+        block = 1001
+        monkeypatch.setattr(mh, "ROW_BLOCK", block)
+    elif case == "keep":
+        keep = np.random.default_rng(3).random(len(df)) < 0.7
+    elif case == "gyro only":
+        cal.accel = cal.mag = None
+    summary, means, pts = _reference_pass(cal, df, st, keep, block)
+    got = static_holds_pass(cal, df, st, 5, compass=True, keep=keep)
+    assert got["summary"] == summary and got["n_static"] == int(st.sum())
+    assert sorted(got["means"]) == sorted(summary["calibrated"])
+    for sensor, m in means.items():
+        assert _same(got["means"][sensor], m), sensor
+    if pts is None:
+        assert got["points"] is None
+    else:
+        assert len(pts["rows"]) > 1000
+        for k, v in pts.items():
+            assert _same(got["points"][k], v), k
+
+
+def test_heading_points_on_the_pitch_limit_are_decided_as_numpy_decides(unit):
+    """Samples whose pitch is within a few roundings of the 60° limit (decided by arcsin,
+    not by sin p) go where |pitch_deg| < 60 puts them."""
+    from thermocal.models.holds import static_holds_pass
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    cal.accel.matrix = np.eye(3).tolist()          # calibrated accel = raw − bias: steer it
+    cal.accel.scale_coeffs = []
+    df = df.copy()
+    st = np.zeros(len(df), bool)
+    st[:300] = True
+    p = np.deg2rad(60.0) + (np.arange(300) - 150) * 1.6e-15
+    bias = cal.accel.bias(df["temp_c"].to_numpy()[:300])
+    g = 9.8
+    df.loc[:299, "accel_x"] = bias[:, 0]
+    df.loc[:299, "accel_y"] = g * np.sin(p) * np.where(np.arange(300) % 2, 1, -1) + bias[:, 1]
+    df.loc[:299, "accel_z"] = g * np.cos(p) + bias[:, 2]
+    _, _, pts = _reference_pass(cal, df, st)
+    got = static_holds_pass(cal, df, st, 5, compass=True)["points"]
+    assert 0 < len(pts["rows"]) < 300                 # both sides of the limit are there
+    for k, v in pts.items():
+        assert _same(got[k], v), k
 
 
 def test_hold_means_are_the_exact_means_of_the_calibrated_holds(unit):
@@ -89,8 +169,9 @@ def test_hold_means_are_the_exact_means_of_the_calibrated_holds(unit):
 
 
 def test_validate_never_calibrates_more_rows_than_the_static_ones(unit, tmp_path, monkeypatch):
-    """Memory (issue 11 item 13): validate calibrates the static rows only, a block at a
-    time, and never builds a calibrated copy of the recording (counted, not timed)."""
+    """Memory (issue 11 item 13): validate calibrates the static rows only (a few hundred
+    at a time inside the compiled pass, models/holds.py), never a calibrated copy of the
+    recording nor a whole sensor's values."""
     import json
 
     import thermocal.models.calibration as mc
@@ -99,17 +180,9 @@ def test_validate_never_calibrates_more_rows_than_the_static_ones(unit, tmp_path
     df, params = unit
     cal = fit_unit(df, params)
     (tmp_path / "cal.json").write_text(json.dumps(cal.to_dict()))
-    seen = []
-    real = mc._calibrated
-
-    def counting(c, sensor, raw, *a):
-        seen.append(len(raw))
-        return real(c, sensor, raw, *a)
-
-    monkeypatch.setattr(mc, "_calibrated", counting)
-    monkeypatch.setattr(mc, "ROW_BLOCK", 4096)
-    monkeypatch.setattr(mc, "apply_calibration",
-                        lambda *a, **k: pytest.fail("validate made a calibrated copy"))
+    for name in ("apply_calibration", "apply_calibration_chunks", "_calibrated"):
+        monkeypatch.setattr(mc, name, lambda *a, **k: pytest.fail("validate calibrated a "
+                                                                  "whole sensor or copy"))
     st = static_samples(df, params.get("segmentation")).mask
     job = {"cal": str(tmp_path / "cal.json"), "validation": [], "params": params,
            "out": str(tmp_path / "m.json"), "bias_plot": str(tmp_path),
@@ -117,8 +190,6 @@ def test_validate_never_calibrates_more_rows_than_the_static_ones(unit, tmp_path
            "report_mode": "none", "truth": {}, "unit": "V1", "key": "k"}
     m = stages.validate_samples(job, df, st)["metrics"]
     assert m["self"]["n_static"] == int(st.sum()) and m["self"]["n_holds"] >= 12
-    assert sum(seen) == 3 * int(st.sum())       # gyro, accel, mag: each static row once
-    assert max(seen) <= 4096 < len(df)
 
 
 def test_report_data_is_the_same_calibrated_a_block_at_a_time(unit, monkeypatch):
