@@ -103,7 +103,8 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
     C = importlib.import_module(f"{pkg}.pipeline.config")
     E = importlib.import_module(f"{pkg}.pipeline.engine")
     O = importlib.import_module(f"{pkg}.pipeline.onepass")
-    hand_over = hasattr(O, "_calibration_doc")   # the pass reads the calibration once
+    read_doc = getattr(S, "calibration_doc", None) or getattr(O, "_calibration_doc", None)
+    hand_over = read_doc is not None          # the pass reads the calibration once
     shutil.copytree(fit_out, out)
     lay = E.Layout(raw, raw.parent / "validation", out)
     units = {}
@@ -120,7 +121,7 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
             S.validate_samples(job, df, static)
 
         def export(u=u, sha=sha):
-            doc = O._calibration_doc(lay.cal / f"{u}.json") if hand_over else None
+            doc = read_doc(lay.cal / f"{u}.json") if hand_over else None
             info = S.run_info(lay, u, doc)
             w = S.export_work(lay, params, u, info, [info], sha)
             S._export_job({**w.job, "unit": u, "key": w.key}, *((doc,) if hand_over else ()))

@@ -213,6 +213,20 @@ def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = 
     return row
 
 
+def run_row(cal: dict, metrics: dict | None, *, run: str, recorded_utc, batch: str = "") -> dict:
+    """The store row of one run of a project (the fleet stage's): its calibration file's
+    contents, its validate metrics (``out/validate/<run>.json``, None without), its run
+    name and when it was recorded (the ingest manifest's ``recorded_utc``)."""
+    flat = None
+    if metrics:
+        flat = {"pass": metrics.get("pass"), "reasons": metrics.get("reasons", [])}
+        for where in ("self", "validation"):
+            for k, v in (metrics.get(where) or {}).items():
+                flat[f"{where}_{k}" if where == "self" else k] = v
+    return flatten_calibration(cal, flat, batch=batch,
+                               run={"name": run, "recorded_utc": recorded_utc})
+
+
 # ============================================================================ store
 @contextlib.contextmanager
 def _exclusive(fh):
@@ -432,7 +446,7 @@ class FleetStore:
             with self._lock():
                 self._ensure_index()
         idx = self._index_bucket(_bucket(unit_id))
-        parts = sorted(set(idx.loc[idx["unit_id"] == str(unit_id), "part"]))
+        parts = sorted({p for u, p in zip(idx["unit_id"], idx["part"]) if u == str(unit_id)})
         df = _retrying(lambda: self._frames(
             [f for part in parts for f in _part_files(self.root / part)],
             _with_key(columns) if columns else None,
@@ -444,7 +458,7 @@ class FleetStore:
         if not self._index_current():
             with self._lock():
                 self._ensure_index()
-        return int(sum(self._index_bucket(b)["unit_id"].nunique() for b in range(N_BUCKETS)))
+        return sum(len(set(self._index_bucket(b)["unit_id"])) for b in range(N_BUCKETS))
 
     # ---------------------------------------------------------------- key index
     @property
@@ -463,11 +477,13 @@ class FleetStore:
             out.append([str(f.relative_to(self.root)), st.st_size, st.st_mtime_ns])
         return out
 
-    def _index_bucket(self, b: int) -> pd.DataFrame:
+    def _index_bucket(self, b: int) -> dict[str, list[str]]:
+        """One shard of the key index: {column: values} (INDEX_COLS; none when empty)."""
         p = self._index_path(b)
         if not p.exists():
-            return pd.DataFrame({c: pd.Series(dtype=str) for c in INDEX_COLS})
-        return _read_part(p)
+            return {c: [] for c in INDEX_COLS}
+        t = _read_table(p)
+        return {c: [str(v) for v in t[c].to_pylist()] for c in INDEX_COLS}
 
     def _index_current(self, files: list[str] | None = None) -> bool:
         try:
@@ -498,20 +514,23 @@ class FleetStore:
         full = set()
         if len(df):
             for k, grp in df.groupby(df["unit_id"].map(_bucket), sort=True):
-                self._write_bucket(int(k), grp)
+                self._write_bucket(int(k), {c: grp[c].tolist() for c in INDEX_COLS})
                 full.add(int(k))
         for k in range(N_BUCKETS):           # an empty shard is no file (a new store: none)
             if k not in full:
                 self._index_path(k).unlink(missing_ok=True)
         self._write_meta(files)
 
-    def _write_bucket(self, b: int, df: pd.DataFrame) -> None:
+    def _write_bucket(self, b: int, cols: dict[str, list[str]]) -> None:
+        """One shard of the key index ({column: str values}), a small Parquet file (a few
+        hundred bytes a key: uncompressed, no dictionary or statistics to build)."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        t = pa.table({c: pa.array(df[c].astype(str).tolist(), pa.string()) for c in INDEX_COLS})
+        t = pa.table({c: pa.array(cols[c], pa.string()) for c in INDEX_COLS})
         with atomic_output(self._index_path(b)) as tmp:
-            pq.write_table(t, tmp, compression="zstd")
+            pq.write_table(t, tmp, compression="none", use_dictionary=False,
+                           write_statistics=False)
 
     def _write_meta(self, files: list[list]) -> None:
         have = set(os.listdir(self._index_dir))
@@ -540,15 +559,15 @@ class FleetStore:
         with self._lock():
             self._ensure_index()
             files = self._file_list()
-            buckets: dict[int, pd.DataFrame] = {}
+            buckets: dict[int, dict[str, list[str]]] = {}
             for r in rows:
                 b = _bucket(str(r["unit_id"]))
                 if b not in buckets:
                     buckets[b] = self._index_bucket(b)
             have = {}
-            for df in buckets.values():
-                for u, r, c, part in zip(df["unit_id"], df["run_id"], df["content_sha256"],
-                                         df["part"]):
+            for idx in buckets.values():
+                for u, r, c, part in zip(idx["unit_id"], idx["run_id"], idx["content_sha256"],
+                                         idx["part"]):
                     have.setdefault((u, r), (c, part))
             new, seen, replace = [], set(), {}
             for r in rows:
@@ -582,17 +601,22 @@ class FleetStore:
                 path = self.root / pdir / _part_name(grp)
                 _write_part(grp.drop(columns=drop), path)
                 written.add(pdir)
-            # key index: the new keys (a replaced key keeps its row, with the new hash)
-            df["_b"] = [_bucket(str(u)) for u in df["unit_id"]]
-            for b, grp in df.groupby("_b"):
-                old = buckets[int(b)]
-                add = pd.DataFrame({"unit_id": grp["unit_id"].astype(str),
-                                    "run_id": grp["run_id"].astype(str),
-                                    "content_sha256": grp["content_sha256"].astype(str),
-                                    "part": grp["_part"]})
-                merged = add if old.empty else pd.concat([add, old], ignore_index=True) \
-                    .drop_duplicates(subset=list(KEY), keep="first")   # new keys are unique
-                self._write_bucket(int(b), merged)
+            # key index: the new keys first, then the shard's other keys (a replaced key
+            # keeps its row, with the new hash)
+            add: dict[int, dict[str, list[str]]] = {}
+            for r, pdir in zip(new, df["_part"]):
+                cols = add.setdefault(_bucket(str(r["unit_id"])), {c: [] for c in INDEX_COLS})
+                for c, v in zip(INDEX_COLS, (r["unit_id"], r["run_id"], r["content_sha256"],
+                                             pdir)):
+                    cols[c].append(str(v))
+            for b, cols in sorted(add.items()):
+                old, taken = buckets[b], set(zip(cols["unit_id"], cols["run_id"]))
+                for i, k in enumerate(zip(old["unit_id"], old["run_id"])):
+                    if k not in taken:
+                        taken.add(k)
+                        for c in INDEX_COLS:
+                            cols[c].append(old[c][i])
+                self._write_bucket(b, cols)
             for pdir in written:
                 self._compact(self.root / pdir)
             self._write_meta(self._file_list() if (replace or written) else files)

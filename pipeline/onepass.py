@@ -37,10 +37,10 @@ from .engine import Done, Layout, Options, State, Work, sha_entry
 from .parallel import UnitPool, _reason
 from .progress import step
 from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _samples_of,
-                     check_layout, export_work, fit_samples, fit_work, ingest_inputs_hashed,
-                     ingest_unit, ingest_work, read_manifest, read_unit_samples,
+                     calibration_doc, check_layout, export_work, fit_samples, fit_work,
+                     fleet_row_of, ingest_inputs_hashed, ingest_unit, ingest_work, read_manifest, read_unit_samples,
                      recordings_by_unit, report_mode, report_wanted, report_work, run_info,
-                     run_stage, validate_samples, validate_work, validation_of,
+                     run_stage, stats_of, validate_samples, validate_work, validation_of,
                      validation_recordings)
 from .truth import truth_path
 
@@ -145,30 +145,39 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
             out["validate"] = steps("validate", lambda: validate_samples(
                 {**w.job, "unit": run, "key": w.key}, samples(), static))
     df = fitted = None                         # the samples are not needed any more
+    doc = None                                 # (stats, contents) of the calibration file
     if "export" in job["stages"] and job["solo_uid"] is not None:
-        _export_solo(job, lay, params, run, cal_sha, out, steps)
+        doc = _export_solo(job, lay, params, run, cal_sha, out, steps)
     if "report" in job["stages"]:
         _report_one(job, lay, params, run, cal_sha, out, steps)
+    if job["fleet"]:
+        out["fleet"] = steps("fleet", _fleet_row, lay, params, run, doc)
 
 
-def _export_solo(job, lay, params, run, cal_sha, out, steps) -> None:
-    """Export the run when it is its unit's only run (else the export stage chooses)."""
-    doc = steps("export", _calibration_doc, lay.cal / f"{run}.json")   # read once for both
-    info = steps("export", run_info, lay, run, doc)
+def _export_solo(job, lay, params, run, cal_sha, out, steps) -> tuple:
+    """Export the run when it is its unit's only run (else the export stage chooses);
+    the calibration file as read, with its stats (read once for the export, its run's
+    information and the fleet row)."""
+    cal_p = lay.cal / f"{run}.json"
+    doc = steps("export", lambda: (stats_of([str(cal_p)]), calibration_doc(cal_p)))
+    info = steps("export", run_info, lay, run, doc[1])
     if info["unit_id"] != job["solo_uid"] or not (info["pass"] or job["allow_fail"]):
-        return      # another unit id than expected, or a withdrawal: the export stage decides
+        return doc  # another unit id than expected, or a withdrawal: the export stage decides
     name = unit_filename(info["unit_id"])
     w = export_work(lay, params, name, info, [info], cal_sha)
     if _stale(job, "export", w):
         out["export"] = (name, steps("export", _export_job, {**w.job, "unit": name,
-                                                             "key": w.key}, doc))
+                                                             "key": w.key}, doc[1]))
+    return doc
 
 
-def _calibration_doc(path: Path) -> dict | None:
-    """A calibration file's contents, None when unreadable (:func:`run_info` says why)."""
+def _fleet_row(lay, params, run, doc) -> dict | None:
+    """The run's fleet-store row (:func:`~.stages.fleet_row_of`); None when it cannot be
+    made here — the fleet stage then reads the run's files itself and says what is wrong."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        return fleet_row_of(lay, params, run, doc)
+    except Exception:  # noqa: BLE001 - said by the fleet stage, which makes the row again
+        log.debug("fleet row of %s not made in the pass:\n%s", run, traceback.format_exc())
         return None
 
 
@@ -208,11 +217,12 @@ def _unit_ids_of_other_runs(lay: Layout, runs: set) -> set:
     return ids
 
 
-def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None = None
-              ) -> tuple[list[dict], dict]:
+def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None = None,
+              fleet: bool = False) -> tuple[list[dict], dict]:
     """The per-run task of every run under RAW (``units``: its recordings, when the caller
     has listed them); (tasks, {stage: SHA-256 cache entries}).  Recordings whose SHA-256
-    is not cached are hashed by the run's task (in the workers), not here."""
+    is not cached are hashed by the run's task (in the workers), not here.  ``fleet``:
+    each task makes its run's fleet-store row too (the fleet stage follows)."""
     units = recordings_by_unit(lay.raw) if units is None else units
     lay.validation.mkdir(parents=True, exist_ok=True)
     states = {"ingest": State(lay.samples, "ingest"), "fit": State(lay.cal, "fit"),
@@ -253,18 +263,19 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
             "ingest": None if fresh else {**iw.job, "unit": run, "key": iw.key},
             "prior": {**{s: states[s].key(run) for s in ("ingest", "fit", "validate", "report")},
                       "export": states["export"].key(unit_filename(uid))},
-            "solo_uid": uid if solo else None,
+            "solo_uid": uid if solo else None, "fleet": fleet,
             "allow_fail": bool(setting(params, "tables", "allow_fail"))})
     return tasks, {"ingest": states["ingest"].data["files"],
                    "validate": states["fit"].data["files"]}
 
 
 def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool = False,
-             units: dict | None = None) -> tuple[dict[str, Done], dict]:
-    """Run every run's task on the run's pool; ({stage: Done}, {stage: [wall, CPU] summed})."""
+             units: dict | None = None, fleet: bool = False) -> tuple[dict[str, Done], dict]:
+    """Run every run's task on the run's pool; ({stage: Done}, {stage: [wall, CPU] summed});
+    ``fleet``: the tasks make the runs' fleet-store rows too (``done["fleet"]``)."""
     units = recordings_by_unit(lay.raw) if units is None else units
-    tasks, files = plan_pass(lay, params, stages, force, units)
-    done = {s: Done() for s in PER_UNIT}
+    tasks, files = plan_pass(lay, params, stages, force, units, fleet)
+    done = {s: Done() for s in STAGES}
     done["ingest"].inputs = units           # the ingest stage plans what the pass saw
     # SHA-256 cache entries: the recordings' in the ingest state, the calibration and
     # validation files' in the fit state (the one the later stages' planners read)
@@ -278,6 +289,8 @@ def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool =
         for s in ("ingest", "fit", "validate", "report"):
             if s in r:
                 done[s].results[run] = r[s]
+        if r.get("fleet") is not None:
+            done["fleet"].results[run] = r["fleet"]
         if "export" in r:
             name, er = r["export"]
             done["export"].results[name] = er
@@ -304,7 +317,8 @@ def calibrate_project(lay: Layout, params: dict, ex: dict, force: bool = False,
         per_unit = [s for s in stages if s in PER_UNIT]
         t0 = time.perf_counter()
         with step(f"one pass over the units ({', '.join(per_unit)})"):
-            done, times = one_pass(lay, params, ex, per_unit, force, units)
+            done, times = one_pass(lay, params, ex, per_unit, force, units,
+                                   fleet="fleet" in stages)
         if times:
             log.info("per-unit steps (wall / CPU in the workers, summed over units): " +
                      ", ".join(f"{s} {w:.1f} / {c:.1f} s" for s, (w, c) in times.items()))

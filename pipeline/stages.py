@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -826,17 +827,24 @@ STAGES_BY_NAME: dict[str, Stage] = {s.name: s for s in (
 
 # ============================================================================ fleet
 def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
-                prune: bool = False) -> dict:
-    """Append one row per run to the fleet store (never pruned: it is the history)."""
-    from .fleet import FleetStore, fleet_summary, flatten_calibration
+                prune: bool = False, done: Done | None = None) -> dict:
+    """Append one row per run to the fleet store (never pruned: it is the history).
+    ``done``: the rows ``calibrate``'s one pass made in its workers (:func:`fleet_row_of`),
+    each used when the files it was made from are still the ones there."""
+    from .fleet import FleetStore, fleet_summary, run_row
 
     _require(lay.cal, "calibrations", "fit")
     fp = params.get("fleet") or {}
     store = FleetStore(Path(fp.get("store") or lay.fleet), setting(params, "fleet", "partition"))
     cals = sorted(p for p in lay.cal.glob("*.json") if not p.name.startswith(".")) \
         if lay.cal.exists() else []
+    made = done.results if done is not None else {}
     rows, docs, seen, unreadable = [], {}, {}, {}
     for p in cals:
+        pre = made.get(p.stem)
+        if pre is not None and pre["stats"] == stats_of(pre["stats"]):
+            rows.append(pre["row"])
+            continue
         try:            # no row for a run whose verdict cannot be read (said below)
             metrics = validation_of(lay, p.stem)
         except ValueError as exc:
@@ -845,15 +853,8 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
         cal = docs[p.stem] = json.loads(p.read_text())
         man = _manifests_of(lay, p.stem)
         seen[p.stem] = {"metrics": metrics, "manifest": man}
-        flat = None
-        if metrics:
-            flat = {"pass": metrics.get("pass"), "reasons": metrics.get("reasons", [])}
-            for where in ("self", "validation"):
-                for k, v in (metrics.get(where) or {}).items():
-                    flat[f"{where}_{k}" if where == "self" else k] = v
-        rows.append(flatten_calibration(cal, flat, batch=str(fp.get("batch") or ""),
-                                        run={"name": p.stem,
-                                             "recorded_utc": man.get("recorded_utc")}))
+        rows.append(run_row(cal, metrics, run=p.stem, recorded_utc=man.get("recorded_utc"),
+                            batch=str(fp.get("batch") or "")))
     store.root.mkdir(parents=True, exist_ok=True)
     added = store.append(rows)
     n = store.export_csv(lay.out / "fleet.csv")
@@ -877,6 +878,54 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
           f"({n} rows in {lay.out / 'fleet.csv'}); "
           f"{summary['n_pass']}/{summary['n_units']} units pass")
     return {"computed": [], "skipped": [], "failed": failed, "summary": summary}
+
+def stats_of(paths) -> dict:
+    """{path: [inode, size, mtime_ns] or None when absent}: a file rewritten since (every
+    output is written, then renamed: a new inode) or changed in place shows."""
+    out = {}
+    for p in paths:
+        try:
+            st = os.stat(p)
+        except FileNotFoundError:
+            out[p] = None
+            continue
+        out[p] = [st.st_ino, st.st_size, st.st_mtime_ns]
+    return out
+
+
+def fleet_row_of(lay: Layout, params: dict, run: str, doc: tuple | None = None) -> dict | None:
+    """One run's fleet-store row, made where its files were just written (``calibrate``'s
+    pass, in the worker), with the stats of the files it comes from (:func:`stats_of`; the
+    fleet stage uses the row only while they are unchanged); None when its calibration or
+    validate results cannot be read (the fleet stage says why).  ``doc``: ``(stats, the
+    calibration file's contents)`` when the caller has read it (stats taken first)."""
+    cal_p, man_p = lay.cal / f"{run}.json", lay.samples / f"{run}.json"
+    paths = [str(cal_p), str(lay.validate / f"{run}.json"), str(man_p)]
+    stats = stats_of(paths[1:])
+    if doc is None:
+        doc = (stats_of(paths[:1]), calibration_doc(cal_p))
+    stats.update(doc[0])
+    try:
+        metrics = validation_of(lay, run)
+    except ValueError:
+        return None
+    if doc[1] is None:
+        return None
+    man = read_manifest(man_p) or {}
+    batch = str((params.get("fleet") or {}).get("batch") or "")
+    from .fleet import run_row
+
+    return {"row": run_row(doc[1], metrics, run=run, recorded_utc=man.get("recorded_utc"),
+                           batch=batch), "stats": {p: stats[p] for p in paths}}
+
+
+def calibration_doc(path: Path) -> dict | None:
+    """A calibration file's contents, None when unreadable (:func:`run_info` says why)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
 
 def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None = None,
                   seen: dict | None = None) -> None:
@@ -930,7 +979,7 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None
 def run_stage(name: str, lay: Layout, params: dict, ex: dict, force: bool = False,
               prune: bool = False, done: Done | None = None) -> dict:
     if name == "fleet":
-        return stage_fleet(lay, params, ex, force, prune)
+        return stage_fleet(lay, params, ex, force, prune, done)
     return engine.run(STAGES_BY_NAME[name], lay, params, ex, force, prune, done)
 
 

@@ -202,3 +202,66 @@ def test_fleet_report_judges_each_unit_by_the_exports_run_not_the_fitting_time(
                 if c["name"] == "gyro_bias_x")
     assert got == want
     assert "latest passing run by recording time" in seen["run_rule"]
+
+
+def test_the_pass_makes_the_fleet_rows_the_fleet_stage_makes_from_the_files(project, capsys,
+                                                                          monkeypatch):
+    """calibrate's workers make each run's fleet-store row where its files were just
+    written; the fleet stage stores those rows (it does not read and flatten the files
+    again), and they are the rows it makes from the files: ``stage fleet`` afterwards
+    finds every row stored with the same content hash (nothing added, nothing updated)."""
+    from thermocal.pipeline import fleet
+
+    made = []
+    real = fleet.run_row
+
+    def counted(*a, **k):
+        made.append(k["run"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(fleet, "run_row", counted)
+    out = project / "rows"
+    common = ["--params", str(project / "p.yaml"), "--workers", "1"]
+    assert main(["calibrate", str(project / "raw"), "-o", str(out), *common]) == 1
+    runs = ["P1", "P1-second", "P2", "P3", "P4"]
+    assert sorted(made) == runs, made          # once each, in the pass
+    assert "fleet: 5 new row(s), 0 updated" in capsys.readouterr().out
+    assert main(["stage", "fleet", "--raw", str(project / "raw"), "--out", str(out),
+                 *common]) == 1                  # BAD's ingest error, said again
+    assert "fleet: 0 new row(s), 0 updated" in capsys.readouterr().out
+    assert sorted(made) == sorted(runs * 2)    # the stage alone: made from the files
+
+
+def test_the_fleet_stage_remakes_a_row_whose_files_changed_after_the_pass(project, capsys):
+    """A row made in the pass is used only while the calibration, validate and manifest
+    files it was made from are the ones there (inode, size, mtime); otherwise the fleet
+    stage makes the row from the files."""
+    from thermocal.pipeline.config import load_params
+    from thermocal.pipeline.engine import Done, Layout
+    from thermocal.pipeline.fleet import FleetStore
+    from thermocal.pipeline.stages import fleet_row_of, stage_fleet
+
+    out = project / "remade"
+    assert main(["calibrate", str(project / "raw"), "-o", str(out), "--workers", "1",
+                 "--params", str(project / "p.yaml")]) == 1
+    capsys.readouterr()
+    lay = Layout(project / "raw", project / "validation", out)
+    params = load_params(str(project / "p.yaml"))
+    pre = fleet_row_of(lay, params, "P4")
+    assert pre["row"]["run_name"] == "P4" and all(pre["stats"].values())
+    shutil.rmtree(out / "fleet")
+    marked = {**pre, "row": {**pre["row"], "reasons": "made in the pass",
+                             "content_sha256": "0" * 64}}
+    stage_fleet(lay, params, {}, done=Done(results={"P4": marked}))     # files unchanged
+    rows = FleetStore(out / "fleet").read(columns=["reasons"])
+    assert rows.loc[rows["unit_id"] == "P4", "reasons"].tolist() == ["made in the pass"]
+    v = out / "validate" / "P4.json"                  # rewritten (write, then rename)
+    text = v.read_text()
+    v.unlink()
+    v.write_text(text)
+    shutil.rmtree(out / "fleet")
+    stage_fleet(lay, params, {}, done=Done(results={"P4": marked}))
+    rows = FleetStore(out / "fleet").read(columns=["reasons", "content_sha256"])
+    p4 = rows[rows["unit_id"] == "P4"]
+    assert p4["content_sha256"].tolist() == [pre["row"]["content_sha256"]]
+    assert "made in the pass" not in p4["reasons"].tolist()
