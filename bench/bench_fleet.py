@@ -18,13 +18,21 @@ firmware sources) and ``fleet`` the fleet stage; per unit also the parent's own 
 With ``--reports all|failed|auto`` the report stage (per-unit reports chosen by
 ``report.units``) and the fleet report are run and timed too.
 
+``--before REV``: the package at git revision REV (``git archive``, loaded beside this
+one as ``thermocal_before``, as ``bench_validate_export.py`` does) runs every
+measurement too, just before this version's (the two interleaved: the machine is
+shared), rows marked ``before`` / ``after``; both versions first calibrate 2 units
+untimed (each compiles its kernels once).  ``rows`` in the per-unit line: the CPU
+of the fleet-store rows made in the workers (this version's pass makes them).
+
 Usage:  .venv/bin/python bench/bench_fleet.py [--units 10 50 200] [--scaling-units 10]
-        [--reports none|all|failed|auto]
+        [--reports none|all|failed|auto] [--before 0fc9cda]
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import io
 import os
 import shutil
@@ -34,6 +42,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from thermocal.acquisition.samples import write_samples  # noqa: E402
 from thermocal.acquisition.sim.simulator import simulate_unit  # noqa: E402
@@ -68,13 +77,16 @@ def subset(src: Path, dst: Path, n: int) -> None:
 
 
 def run_pipeline(raw: Path, out: Path, workers: int, params: dict,
-                 stages: tuple = STAGES) -> dict:
+                 stages: tuple = STAGES, pkg: str = "thermocal") -> dict:
+    """``calibrate_project`` of package ``pkg`` (``thermocal`` or ``thermocal_before``)."""
     lay = Layout(raw, raw.parent / "validation", out)
     ex = {"workers": workers, "scheduler": None}
+    run = calibrate_project if pkg == "thermocal" else \
+        importlib.import_module(f"{pkg}.pipeline.onepass").calibrate_project
     c0, p0 = _cpu(), _cpu(own=True)
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):   # the stages' own one-line summaries
-        res = calibrate_project(lay, params, ex, stages=stages)
+        res = run(lay, params, ex, stages=stages)
     times = {"total": time.perf_counter() - t0, "cpu": _cpu() - c0,
              "parent": _cpu(own=True) - p0}
     for name in stages:
@@ -82,6 +94,7 @@ def run_pipeline(raw: Path, out: Path, workers: int, params: dict,
             raise SystemExit(f"{name}: units failed: {res[name]['failed']}")
     for name in stages:                                # CPU of each step in the workers
         times[name] = res["times"].get(name, [0.0, 0.0])[1]
+    times["rows"] = res["times"].get("fleet", [0.0, 0.0])[1]   # the store rows (workers)
     times["pass"] = res["walls"]["pass"]
     times["stages"] = sum(w for k, w in res["walls"].items() if k not in ("pass", "fleet"))
     times["fleet"] = res["walls"].get("fleet", 0.0)
@@ -110,7 +123,8 @@ def _per_unit_ms(t: dict, n: int) -> str:
     """The per-unit steps' CPU per unit (ms), the parent's own CPU per unit (ms: with
     worker processes, what it does beside them), the fleet stage's wall per unit (ms)."""
     return ("per unit: " + ", ".join(f"{s} {1000 * t[s] / n:.0f}" for s in _per_unit())
-            + f" ms CPU; parent {1000 * t['parent'] / n:.1f} ms CPU; "
+            + f", rows {1000 * t['rows'] / n:.1f} ms CPU; parent {1000 * t['parent'] / n:.1f}"
+            " ms CPU; "
             f"fleet stage {1000 * t['fleet'] / n:.1f} ms wall")
 
 
@@ -129,6 +143,8 @@ def main() -> int:
     ap.add_argument("--reports", choices=["none", "all", "failed", "auto"], default="none",
                     help="also run the report stage with this report.units (and the fleet "
                     "report); its time is printed as its own column")
+    ap.add_argument("--before", metavar="REV",
+                    help="also run the package at git revision REV, interleaved")
     args = ap.parse_args()
     limit_blas_threads(1)      # 1 worker = 1 core (workers get the same in their initializer)
     params = load_params(None)
@@ -147,47 +163,63 @@ def main() -> int:
         n_samples = make_units(pool, n_max)
         print(f"simulated {n_max} units of {n_samples} samples in "
               f"{time.perf_counter() - t:.0f} s (not part of the timings)")
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fleet_before_"))
     try:
-        rows = []
+        versions = {"after": "thermocal"}
+        if args.before:
+            from bench_validate_export import package_at
+
+            versions = {"before": package_at(args.before, tmp), **versions}
+            for v, pkg in versions.items():          # each compiles its kernels, untimed
+                d = work / f"warm_{v}"
+                shutil.rmtree(d, ignore_errors=True)
+                subset(pool, d / "raw", 2)
+                run_pipeline(d / "raw", d / "out", 2, params, STAGES, pkg)
+                shutil.rmtree(d, ignore_errors=True)
+        mark = (lambda v: f" {v}") if args.before else (lambda v: "")
+        rows: dict = {v: [] for v in versions}
         print(f"\n## Scaling: {args.scaling_units} units, 150,000 samples each")
         print(f"load average before: {os.getloadavg()[0]:.1f} (2 cores; others share them)")
         print(_legend())
         print(f"{'workers':>7} {'time (s)':>9} {'units/min':>10} {'CPU s/unit':>10} " +
               _head())
-        base = None
         for w in (1, 2):
-            d = work / f"scale_w{w}"
-            shutil.rmtree(d, ignore_errors=True)
-            subset(pool, d / "raw", args.scaling_units)
-            t = run_pipeline(d / "raw", d / "out", w, params, STAGES)
-            upm = args.scaling_units / t["total"] * 60
-            base = base or upm
-            rows.append((w, t, upm))
-            print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} "
-                  f"{t['cpu'] / args.scaling_units:>10.2f} " + _cols(t))
-            shutil.rmtree(d, ignore_errors=True)
-        print(f"scaling ratio (2 workers / 1 worker): {rows[1][2] / rows[0][2]:.2f}; "
-              f"2 free cores at the measured CPU cost would give "
-              f"{2 * 60 / (rows[1][1]['cpu'] / args.scaling_units):.0f} units/min")
+            for v, pkg in versions.items():
+                d = work / f"scale_w{w}"
+                shutil.rmtree(d, ignore_errors=True)
+                subset(pool, d / "raw", args.scaling_units)
+                t = run_pipeline(d / "raw", d / "out", w, params, STAGES, pkg)
+                upm = args.scaling_units / t["total"] * 60
+                rows[v].append((w, t, upm))
+                print(f"{w:>7} {t['total']:>9.1f} {upm:>10.1f} "
+                      f"{t['cpu'] / args.scaling_units:>10.2f} " + _cols(t) + mark(v))
+                shutil.rmtree(d, ignore_errors=True)
+        for v, r in rows.items():
+            print(f"scaling ratio (2 workers / 1 worker): {r[1][2] / r[0][2]:.2f}; "
+                  f"2 free cores at the measured CPU cost would give "
+                  f"{2 * 60 / (r[1][1]['cpu'] / args.scaling_units):.0f} units/min" + mark(v))
         print("\n## Time versus number of units (2 workers)")
         print(f"{'units':>6} {'time (s)':>9} {'s/unit':>7} {'units/min':>10} {'CPU s/unit':>10} "
               f"{'load':>5} " + _head())
         for n in args.units:
-            d = work / f"n{n}"
-            shutil.rmtree(d, ignore_errors=True)
-            subset(pool, d / "raw", n)
-            load = os.getloadavg()[0]
-            t = run_pipeline(d / "raw", d / "out", 2, params, STAGES)
-            print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} {n / t['total'] * 60:>10.1f} "
-                  f"{t['cpu'] / n:>10.2f} {load:>5.1f} "
-                  + _cols(t))
-            print(f"{'':>6} {_per_unit_ms(t, n)}")
-            # re-run: nothing changed, every unit up to date
-            if n == args.units[0]:
-                t2 = run_pipeline(d / "raw", d / "out", 2, params, STAGES)
-                print(f"{'':>6} re-run with nothing changed: {t2['total']:.1f} s")
-            shutil.rmtree(d, ignore_errors=True)
+            for v, pkg in versions.items():
+                d = work / f"n{n}"
+                shutil.rmtree(d, ignore_errors=True)
+                subset(pool, d / "raw", n)
+                load = os.getloadavg()[0]
+                t = run_pipeline(d / "raw", d / "out", 2, params, STAGES, pkg)
+                print(f"{n:>6} {t['total']:>9.1f} {t['total'] / n:>7.2f} "
+                      f"{n / t['total'] * 60:>10.1f} {t['cpu'] / n:>10.2f} {load:>5.1f} "
+                      + _cols(t) + mark(v))
+                print(f"{'':>6} {_per_unit_ms(t, n)}")
+                # re-run: nothing changed, every unit up to date
+                if n == args.units[0]:
+                    t2 = run_pipeline(d / "raw", d / "out", 2, params, STAGES, pkg)
+                    print(f"{'':>6} re-run with nothing changed: {t2['total']:.1f} s"
+                          + mark(v))
+                shutil.rmtree(d, ignore_errors=True)
     finally:
+        shutil.rmtree(tmp, ignore_errors=True)
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
     return 0
