@@ -178,9 +178,10 @@ def signed_permutations() -> list[np.ndarray]:
 
 
 @functools.cache
-def _permutation_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The signed permutations (48, 3, 3), made once: P, and per row i of each P the raw
-    axis it takes (``perm``) and its sign (body axis i = sign × raw axis perm[i])."""
+def _permutation_table() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The signed permutations (48, 3, 3), made once: P, per row i of each P the raw axis
+    it takes (``perm``) and its sign (body axis i = sign × raw axis perm[i]), and the
+    index of −P when it comes earlier (``mirror``, else −1)."""
     out = []
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1.0, -1.0), repeat=3):
@@ -191,8 +192,11 @@ def _permutation_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Ps = np.stack(out)
     perm = np.argmax(np.abs(Ps), axis=2)
     sign = np.ascontiguousarray(np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0])
-    Ps.flags.writeable = False       # (perm and sign stay writable: the kernel's types)
-    return Ps, perm, sign
+    flat = Ps.reshape(len(Ps), 9)
+    mirror = np.array([next((q for q in range(p) if np.array_equal(flat[q], -flat[p])), -1)
+                       for p in range(len(Ps))], np.int64)
+    Ps.flags.writeable = False       # (perm, sign, mirror stay writable: the kernel's types)
+    return Ps, perm, sign, mirror
 
 
 def axis_map_name(P: np.ndarray) -> str:
@@ -247,7 +251,7 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
 
     Samples far from their run's mean (6 robust σ over all runs) are spikes: the runs are
     averaged again without them.  The sums are numpy's (``np.add.reduceat`` order), read in
-    place by :func:`_run_means` and :func:`_run_deviations` (no copies of the samples).
+    place by :func:`_run_stats` (no copies of the samples).
     The runs lie inside ``mask``, so every sample in them is used."""
     s, e = run_edges(mask)
     cut = e - s > 2 * trim + 2                          # trimmed runs
@@ -261,87 +265,83 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     lens = stops - starts
     m = np.ascontiguousarray(m, float)
     no_weights = np.zeros(0)
-    mm, msq = _run_means(m, no_weights, starts, lens, True)
-    dev = _run_deviations(m, mm, starts, lens)          # run after run, each sample's |m − mean|
+    Tc = np.zeros(0) if T is None else np.ascontiguousarray(T, float).reshape(-1)
+    ac = np.zeros((0, 3)) if acc is None else np.ascontiguousarray(acc, float)
+    # each sample's |m − its run's mean| (run after run) comes with the plain means
+    mm, msq, Tm, am, dev = _run_stats(m, Tc, ac, np.zeros(0), starts, lens)
     spikes = dev > 6.0 * (1.4826 * _median(dev) + 1e-12)
     n_spikes = int(np.count_nonzero(spikes))
-    wt = no_weights
     if n_spikes:                 # weight 0 on the spikes (their sample positions), 1 elsewhere
         pos = np.flatnonzero(spikes)
         ends = np.cumsum(lens)                          # each run's end in ``dev``
         run = np.searchsorted(ends, pos, "right")
         wt = np.ones(len(m))
         wt[starts[run] + pos - (ends - lens)[run]] = 0.0
-        mm, msq = _run_means(m, wt, starts, lens, True)
+        mm, msq, Tm, am, _ = _run_stats(m, Tc, ac, wt, starts, lens)
     var = msq - mm * mm
-    noise = float(np.sqrt(np.median(np.clip(var, 0, None).mean(axis=1))))
-    Tm = None if T is None else _run_means(
-        np.ascontiguousarray(T, float).reshape(-1, 1), wt, starts, lens, False)[0][:, 0]
-    am = None if acc is None else _run_means(np.ascontiguousarray(acc, float), wt, starts,
-                                             lens, False)[0]
-    return mm, Tm, am, noise, n_spikes
+    noise = float(np.sqrt(_median(np.clip(var, 0, None).mean(axis=1))))
+    return mm, None if T is None else Tm, None if acc is None else am, noise, n_spikes
 
 
 @jit
-def _run_means(x, wt, starts, lens, squares):
-    """Weighted means of the columns of ``x`` (n, c) and, with ``squares``, of their
-    squares (else an empty array) over each run [starts[g], starts[g] + lens[g]):
-    Σ x·w / max(Σ w, 1e-300) (``wt`` empty: every weight 1), summed as
-    ``np.add.reduceat`` sums a segment (its first value, then the rest in numpy's
-    pairwise order)."""
-    g_n, c_n = len(starts), x.shape[1]
-    mean = np.empty((g_n, c_n))
-    meansq = np.empty((g_n, c_n)) if squares else np.empty((0, c_n))
-    weighted = len(wt) > 0
-    buf, bsq, bw = np.empty(0), np.empty(0), np.empty(0)
+def _run_stats(m, T, acc, wt, starts, lens):
+    """Per run [starts[g], starts[g] + lens[g]), in one pass over its samples: the
+    weighted means of the magnetometer's columns (n, 3) and of their squares, of the
+    temperature (``T`` empty: none) and of the accelerometer's columns (``acc`` empty:
+    none) — Σ x·w / max(Σ w, 1e-300), ``wt`` empty: every weight 1 — and, without
+    weights, each sample's |m − its run's mean| (run after run; the row norm's sum in
+    numpy's einsum order: x² + z², then + y²).  The sums as ``np.add.reduceat`` sums a
+    segment: its first value, then the rest in numpy's pairwise order."""
+    g_n = len(starts)
+    weighted, use_t, use_a = len(wt) > 0, len(T) > 0, len(acc) > 0
+    mean, meansq = np.empty((g_n, 3)), np.empty((g_n, 3))
+    t_mean = np.empty(g_n if use_t else 0)
+    a_mean = np.empty((g_n if use_a else 0, 3))
+    total = 0
+    longest = 0
+    for g in range(g_n):
+        total += lens[g]
+        longest = max(longest, lens[g])
+    dev = np.empty(0 if weighted else total)
+    buf, bsq, bw = np.empty(longest), np.empty(longest), np.empty(longest)
+    k = 0
     for g in range(g_n):
         s, ln = starts[g], lens[g]
-        if len(buf) < ln:
-            buf, bsq, bw = np.empty(ln), np.empty(ln), np.empty(ln)
         cnt = float(ln)
         if weighted:
             for i in range(ln):
                 bw[i] = wt[s + i]
             cnt = max(bw[0] + pairwise_sum(bw, 1, ln - 1), 1e-300)
-        for j in range(c_n):
-            if weighted:
+        for j in range(3):
+            for i in range(ln):
+                v = m[s + i, j]
+                buf[i] = v * bw[i] if weighted else v
+                bsq[i] = (v * v) * bw[i] if weighted else v * v
+            mean[g, j] = _run_sum(buf, ln) / cnt
+            meansq[g, j] = _run_sum(bsq, ln) / cnt
+        if use_t:
+            for i in range(ln):
+                buf[i] = T[s + i] * bw[i] if weighted else T[s + i]
+            t_mean[g] = _run_sum(buf, ln) / cnt
+        if use_a:
+            for j in range(3):
                 for i in range(ln):
-                    buf[i] = x[s + i, j] * bw[i]
-            else:
-                for i in range(ln):
-                    buf[i] = x[s + i, j]
-            mean[g, j] = (buf[0] + pairwise_sum(buf, 1, ln - 1)) / cnt
-            if not squares:
-                continue
-            if weighted:
-                for i in range(ln):
-                    v = x[s + i, j]
-                    bsq[i] = (v * v) * bw[i]
-            else:
-                for i in range(ln):
-                    v = x[s + i, j]
-                    bsq[i] = v * v
-            meansq[g, j] = (bsq[0] + pairwise_sum(bsq, 1, ln - 1)) / cnt
-    return mean, meansq
+                    buf[i] = acc[s + i, j] * bw[i] if weighted else acc[s + i, j]
+                a_mean[g, j] = _run_sum(buf, ln) / cnt
+        if weighted:
+            continue
+        m0, m1, m2 = mean[g, 0], mean[g, 1], mean[g, 2]
+        for i in range(s, s + ln):
+            d0, d1, d2 = m[i, 0] - m0, m[i, 1] - m1, m[i, 2] - m2
+            dev[k] = np.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
+            k += 1
+    return mean, meansq, t_mean, a_mean, dev
 
 
 @jit
-def _run_deviations(m, mean, starts, lens):
-    """|m − its run's mean| of every sample of every run, run after run (the row norm's
-    sum in numpy's einsum order: x² + z², then + y²)."""
-    total = 0
-    for g in range(len(starts)):
-        total += lens[g]
-    dev = np.empty(total)
-    k = 0
-    for g in range(len(starts)):
-        for i in range(starts[g], starts[g] + lens[g]):
-            d0 = m[i, 0] - mean[g, 0]
-            d1 = m[i, 1] - mean[g, 1]
-            d2 = m[i, 2] - mean[g, 2]
-            dev[k] = np.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
-            k += 1
-    return dev
+def _run_sum(buf, ln):
+    """Σ buf[:ln] as ``np.add.reduceat`` sums a segment (the first value + the pairwise rest)."""
+    return buf[0] + pairwise_sum(buf, 1, ln - 1)
 
 
 def _sphere_cells(u: np.ndarray, n_bands: int = 8) -> tuple[np.ndarray, int]:
@@ -1397,12 +1397,13 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
     """Pick the signed permutation P making (P u)·up most constant (48 candidates)."""
     un = u / np.linalg.norm(u, axis=1)[:, None]
     if detect:
-        Ps, perm, sign = _permutation_table()            # body axis i ← raw axis perm[i]
+        Ps, perm, sign, mirror = _permutation_table()    # body axis i ← raw axis perm[i]
         cands = list(Ps)
     else:
         cands, perm, sign = [np.eye(3)], np.array([[0, 1, 2]]), np.ones((1, 3))
+        mirror = np.array([-1])
     sd, mu = _axis_scores(np.ascontiguousarray(un), np.ascontiguousarray(up, float),
-                          np.ascontiguousarray(w, float), perm, sign)
+                          np.ascontiguousarray(w, float), perm, sign, mirror)
     scores = [(float(a), float(b), P) for a, b, P in zip(sd, mu, cands)]
     scores.sort(key=lambda t: t[0])
     best_sd = scores[0][0]
@@ -1433,15 +1434,21 @@ def _scan_axes(u: np.ndarray, up: np.ndarray, w: np.ndarray, dip_sign, detect: b
 
 
 @jit
-def _axis_scores(un, up, w, perm, sign):
+def _axis_scores(un, up, w, perm, sign, mirror):
     """Spread and weighted mean of (P û)·up over the points for each signed permutation P
     (row p: body axis i = sign[p, i] × raw axis perm[p, i]), as np.average gives them: the
-    weighted sums over the points in numpy's pairwise order, over the weights' sum."""
+    weighted sums over the points in numpy's pairwise order, over the weights' sum.
+    ``mirror[p]``: the row of −P when it comes before p (else −1): −P's values are
+    P's negated, so its spread is P's and its mean P's negated (exactly: rounding is
+    symmetric), not computed again."""
     k, n_p = len(un), len(perm)
     wsum = pairwise_sum(w, 0, k)
     c, buf = np.empty(k), np.empty(k)
     sd, mu = np.empty(n_p), np.empty(n_p)
     for p in range(n_p):
+        if mirror[p] >= 0:
+            sd[p], mu[p] = sd[mirror[p]], -mu[mirror[p]]
+            continue
         for i in range(k):
             acc = 0.0
             for j in range(3):

@@ -171,15 +171,15 @@ def _ref_axis_scores(u, up, w):
 
 @pytest.mark.parametrize("n", [10, 24, 347, 1293])
 def test_mag_axis_scores_equal_numpy(n):
-    from thermocal.models.magnetic import _axis_scores, signed_permutations
+    from thermocal.models.magnetic import _axis_scores, _permutation_table
 
     d = _mag_points(n, n + 1)
     u = d.m - 10.0
     un = u / np.linalg.norm(u, axis=1)[:, None]
-    Ps = np.stack(signed_permutations())
-    perm = np.argmax(np.abs(Ps), axis=2)
-    sign = np.ascontiguousarray(np.take_along_axis(Ps, perm[:, :, None], axis=2)[:, :, 0])
-    sd, mu = _axis_scores(un, d.a, d.w, perm, sign)
+    Ps, perm, sign, mirror = _permutation_table()
+    assert (mirror >= 0).sum() == 24 and np.array_equal(Ps[mirror[mirror >= 0]],
+                                                        -Ps[mirror >= 0])
+    sd, mu = _axis_scores(un, d.a, d.w, perm, sign, mirror)
     sd0, mu0 = _ref_axis_scores(u, d.a, d.w)
     assert np.array_equal(sd, sd0) and np.array_equal(mu, mu0)
 
