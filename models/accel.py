@@ -51,13 +51,13 @@ class AccelCalibration:
     qc: dict[str, Any] = field(default_factory=dict)
 
     def correct(self, accel, temp_c=None) -> np.ndarray:
-        """Raw accel (n,3) m/s² (+ temp_c (n,) °C) → body-frame specific force (n,3) m/s²
-        (row by row: :func:`_corrected`)."""
+        """Raw accel (n,3) m/s² (+ temp_c (n,) °C, or one value) → body-frame specific force
+        (n,3) m/s² (row by row: :func:`_corrected`)."""
         a = np.ascontiguousarray(np.atleast_2d(np.asarray(accel, float)))
-        dT = self._dT(temp_c, len(a))
         sc = np.asarray(self.scale_coeffs, float)      # s(ΔT) has no constant term
         sc = np.concatenate([np.zeros((3, 1)), sc], axis=1) if sc.size else np.zeros((3, 0))
-        return _corrected(a, np.ascontiguousarray(dT, float),
+        return _corrected(a, temperatures(temp_c, len(a), "accel"), float(self.t_ref_c),
+                          *clamp_range(self.t_min_c, self.t_max_c),
                           np.ascontiguousarray(self.bias_coeffs, float),
                           np.ascontiguousarray(self.matrix, float), sc)
 
@@ -65,10 +65,8 @@ class AccelCalibration:
         if temp_c is None:
             return np.zeros(n)
         T = np.asarray(temp_c, float)
-        lo = -np.inf if self.t_min_c is None else self.t_min_c
-        hi = np.inf if self.t_max_c is None else self.t_max_c
-        T = np.where(np.isfinite(T), T, self.t_ref_c)
-        return np.clip(T, lo, hi) - self.t_ref_c
+        return _delta_ts(np.ascontiguousarray(T.reshape(-1)), T.size, float(self.t_ref_c),
+                         *clamp_range(self.t_min_c, self.t_max_c)).reshape(T.shape)
 
     def bias(self, temp_c) -> np.ndarray:
         """Bias b(T) (n,3) m/s² at the (clamped) temperatures."""
@@ -94,23 +92,63 @@ class AccelCalibration:
                    qc=dict(d.get("qc", {})))
 
 
+def temperatures(temp_c, n: int, what: str) -> np.ndarray:
+    """The (n,) temperatures [°C] a correction of n rows uses: ``temp_c`` (n values, or one
+    for every row), empty for None (every row at t_ref)."""
+    if temp_c is None:
+        return np.zeros(0)
+    T = np.asarray(temp_c, float).reshape(-1)
+    if T.size == 1 and n != 1:
+        T = np.full(n, float(T[0]))
+    if T.size != n:
+        raise ValueError(f"{what} correct: temp_c has {T.size} values for {n} samples")
+    return np.ascontiguousarray(T)
+
+
+def clamp_range(t_min_c, t_max_c) -> tuple[float, float]:
+    """The temperatures a calibration is clamped to (None: unbounded)."""
+    return (-np.inf if t_min_c is None else float(t_min_c),
+            np.inf if t_max_c is None else float(t_max_c))
+
+
 @jit
-def _corrected(a, dT, bias, C, scale):
+def _delta_t(t, t_ref, lo, hi):
+    """ΔT of one temperature: t (t_ref when not finite) clamped to [lo, hi], minus t_ref
+    (np.clip's value: the larger of t and lo, then the smaller of that and hi)."""
+    if not np.isfinite(t):
+        t = t_ref
+    return min(max(t, lo), hi) - t_ref
+
+
+@jit
+def _delta_ts(T, n, t_ref, lo, hi):
+    """:func:`_delta_t` of each of the n temperatures T (T empty: n zeros, t_ref)."""
+    out = np.zeros(n)
+    if len(T):
+        for i in range(n):
+            out[i] = _delta_t(T[i], t_ref, lo, hi)
+    return out
+
+
+@jit
+def _corrected(a, T, t_ref, lo, hi, bias, C, scale):
     """f = C (a − b(ΔT)) / (1 + s(ΔT)) row by row (the accelerometer's and the
-    magnetometer's correction), in numpy's float order: the polynomials by Horner's rule
-    from zero (as :func:`thermocal.models.polyval`), the matrix product as numpy's matmul
-    sums it (fused multiply-adds from zero; numpy's one-row product took another order, so
-    a row's value no longer depends on how many rows come with it).  ``scale`` (3, k) per
-    output axis with its zero constant term, or (3, 0): no scale change.  The matrix's
-    entries are read once, each row's values kept in registers."""
+    magnetometer's correction), ΔT = :func:`_delta_t` of each row's temperature T (T
+    empty: 0), in numpy's float order: the polynomials by Horner's rule from zero (as
+    :func:`thermocal.models.polyval`), the matrix product as numpy's matmul sums it (fused
+    multiply-adds from zero; numpy's one-row product took another order, so a row's value
+    no longer depends on how many rows come with it).  ``scale`` (3, k) per output axis
+    with its zero constant term, or (3, 0): no scale change.  The matrix's entries are
+    read once, each row's values kept in registers."""
     n = len(a)
     out = np.empty((n, 3))
     kb, ks = bias.shape[1], scale.shape[1]
+    use_t = len(T) > 0
     c00, c01, c02 = C[0, 0], C[0, 1], C[0, 2]
     c10, c11, c12 = C[1, 0], C[1, 1], C[1, 2]
     c20, c21, c22 = C[2, 0], C[2, 1], C[2, 2]
     for i in range(n):
-        d = dT[i]
+        d = _delta_t(T[i], t_ref, lo, hi) if use_t else 0.0
         b0 = b1 = b2 = 0.0
         for k in range(kb - 1, -1, -1):
             b0 = b0 * d + bias[0, k]
@@ -268,10 +306,13 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     n = len(a)
     a = np.ascontiguousarray(a)
     T = None if temp_c is None else np.ascontiguousarray(temp_c, float)
-    if T is not None and not np.isfinite(T).any():
-        T = None
     sel = np.zeros(0, bool) if static_mask is None else np.ascontiguousarray(static_mask, bool)
-    mask, norms, hi, lo, first = _static_rows(a, np.zeros(0) if T is None else T, sel)
+    mask, norms, n_low, hi, lo, first, t_seen = _static_rows(
+        a, np.zeros(0) if T is None else T, sel, MIN_STATIC_NORM)
+    if T is not None and not t_seen:            # no finite temperature: fitted without
+        T = None
+        mask, norms, n_low, hi, lo, first, _ = _static_rows(a, np.zeros(0), sel,
+                                                            MIN_STATIC_NORM)
     if len(norms) < 50:
         raise FitError(f"accel fit: only {len(norms)} static samples; need at least 50 "
                        "(record static holds)")
@@ -279,11 +320,13 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
         if hi[k] == lo[k]:
             raise FitError(f"accel fit: axis {name} is stuck at {first[k]:.6g} m/s² "
                            "(constant output); check the sensor")
-    med = _median(norms)
+    h = len(norms) // 2          # the median is below the limit when more than h norms
+    if n_low > h or (n_low == h and len(norms) % 2 == 0):   # are (equal h, even: maybe)
+        med = _median(norms)
+        if med < MIN_STATIC_NORM:
+            raise FitError(f"accel fit: static |accel| is {med:.3g}; expected about 9.81 "
+                           "m/s² (is the accelerometer in g? convert to m/s²)")
     del norms
-    if med < 3.0:
-        raise FitError(f"accel fit: static |accel| is {med:.3g}; expected about 9.81 m/s² "
-                       "(is the accelerometer in g? convert to m/s²)")
     pts, tp, cnt = static_points(a, T, mask, bin_c=bin_c)
     if len(pts) < 1:
         raise FitError("accel fit: no static chunk of at least 5 samples; record static holds")
@@ -341,11 +384,15 @@ def fit_accel(accel, temp_c=None, static_mask=None, *, t_ref_c: float = 25.0,
     return cal
 
 
+MIN_STATIC_NORM = 3.0    # m/s²: a median static |a| below it is an accelerometer in g
+
+
 @jit
-def _static_rows(a, T, sel):
+def _static_rows(a, T, sel, low):
     """The rows the accelerometer fit uses — in ``sel`` (empty: every row), every value
     finite, the temperature too (``T`` empty: none) — and of those: |a| ((x² + y²) + z², as
-    row_norm), each axis's largest, smallest and first value.  A value is finite when
+    row_norm), how many are below ``low``, each axis's largest, smallest and first value;
+    and whether any temperature (of every row) is finite.  A value is finite when
     value · 0 is 0 (inf and NaN give NaN): no branch per value."""
     n = len(a)
     keep = np.empty(n, np.bool_)
@@ -354,12 +401,14 @@ def _static_rows(a, T, sel):
     hi0 = hi1 = hi2 = -np.inf
     lo0 = lo1 = lo2 = np.inf
     first = np.zeros(3)
-    k = 0
+    k = n_low = t_finite = 0
     for i in range(n):
         x, y, z = a[i, 0], a[i, 1], a[i, 2]
         e = (x * 0.0 + y * 0.0) + z * 0.0
         if use_t:
-            e += T[i] * 0.0
+            et = T[i] * 0.0
+            t_finite += et == 0.0
+            e += et
         ok = e == 0.0 and (not use_sel or sel[i])
         keep[i] = ok
         if not ok:
@@ -368,9 +417,12 @@ def _static_rows(a, T, sel):
             first[0], first[1], first[2] = x, y, z
         hi0, hi1, hi2 = max(hi0, x), max(hi1, y), max(hi2, z)
         lo0, lo1, lo2 = min(lo0, x), min(lo1, y), min(lo2, z)
-        norms[k] = np.sqrt((x * x + y * y) + z * z)
+        v = np.sqrt((x * x + y * y) + z * z)
+        norms[k] = v
+        n_low += v < low
         k += 1
-    return keep, norms[:k], np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]), first
+    return (keep, norms[:k], n_low, np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]),
+            first, t_finite > 0)
 
 
 def check_accel_limits(cal: AccelCalibration, limits: dict) -> dict:

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from . import FitError, jsonable as _jsonable, median as _median, polyval as _poly_eval, qc_result
-from .accel import _corrected
+from .accel import _corrected, _delta_ts, clamp_range, temperatures
 from .compiled import fma, jit, pairwise_sum
 from .heading import tilt_compensated_heading, wrap180
 from .segmentation import run_edges, split_runs
@@ -101,17 +101,8 @@ class MagCalibration:
 
     # ------------------------------------------------------------------ apply
     def _dT(self, temp_c, n: int) -> np.ndarray:
-        if temp_c is None:
-            return np.zeros(n)
-        T = np.asarray(temp_c, float).reshape(-1)
-        if T.size == 1:
-            T = np.full(n, float(T[0]))
-        if T.size != n:
-            raise ValueError(f"mag correct: temp_c has {T.size} values for {n} samples")
-        lo = -np.inf if self.t_min_c is None else self.t_min_c
-        hi = np.inf if self.t_max_c is None else self.t_max_c
-        T = np.where(np.isfinite(T), T, self.t_ref_c)
-        return np.clip(T, lo, hi) - self.t_ref_c
+        return _delta_ts(temperatures(temp_c, n, "mag"), n, float(self.t_ref_c),
+                         *clamp_range(self.t_min_c, self.t_max_c))
 
     def offsets(self, temp_c=None, n: int | None = None) -> np.ndarray:
         """Hard-iron offsets h (n,3) [µT] at ``temp_c`` (t_ref when None)."""
@@ -121,10 +112,10 @@ class MagCalibration:
     def correct(self, mag: np.ndarray, temp_c=None) -> np.ndarray:
         """Raw mag (n,3) → field (n,3) in the body frame [µT]; temp_c (n,) °C or None (= t_ref)."""
         m = np.ascontiguousarray(_as_n3(mag, "mag"))
-        dT = self._dT(temp_c, len(m))
         s = float(self.sens_tc_per_c)       # 1 + s ΔT: the polynomial [0, s] per axis
         scale = np.array([[0.0, s]] * 3) if s else np.zeros((3, 0))
-        return _corrected(m, np.ascontiguousarray(dT, float),
+        return _corrected(m, temperatures(temp_c, len(m), "mag"), float(self.t_ref_c),
+                          *clamp_range(self.t_min_c, self.t_max_c),
                           np.ascontiguousarray(self.offset_poly, float),
                           np.ascontiguousarray(self.matrix, float), scale)
 

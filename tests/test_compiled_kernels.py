@@ -231,11 +231,22 @@ def test_mag_clipped_axes_equal_numpy(case):
 
 
 # ------------------------------------------------------------------ corrections
+def _ref_dT(cal, temp_c, n):
+    """The calibrations' ΔT as numpy code (before the kernel): t_ref for a non-finite
+    temperature, clipped to the fitted range, minus t_ref."""
+    if temp_c is None:
+        return np.zeros(n)
+    T = np.asarray(temp_c, float)
+    lo = -np.inf if cal.t_min_c is None else cal.t_min_c
+    hi = np.inf if cal.t_max_c is None else cal.t_max_c
+    return np.clip(np.where(np.isfinite(T), T, cal.t_ref_c), lo, hi) - cal.t_ref_c
+
+
 def _ref_accel_correct(cal, a, temp_c):
     """AccelCalibration._correct as numpy code (before the kernel)."""
     from thermocal.models import polyval
 
-    dT = cal._dT(temp_c, len(a))
+    dT = _ref_dT(cal, temp_c, len(a))
     b = polyval(np.asarray(cal.bias_coeffs, float), dT)
     f = np.subtract(a, b, out=b) @ np.asarray(cal.matrix, float).T
     sc = np.asarray(cal.scale_coeffs, float)
@@ -249,7 +260,7 @@ def _ref_accel_correct(cal, a, temp_c):
 def _ref_mag_correct(cal, m, temp_c):
     from thermocal.models import polyval
 
-    dT = cal._dT(temp_c, len(m))
+    dT = _ref_dT(cal, temp_c, len(m))
     v = m - polyval(np.asarray(cal.offset_poly, float), dT)
     return (v @ np.asarray(cal.matrix, float).T) / (1.0 + cal.sens_tc_per_c * dT)[:, None]
 
@@ -273,9 +284,16 @@ def test_corrections_equal_numpy(n, orders):
     a = rng.normal(scale=9.81, size=(n, 3))
     T = rng.uniform(-30, 80, n)
     T[::17] = np.nan
+    T[1::19] = np.inf
     for temp in (None, T):
         assert np.array_equal(acal.correct(a, temp), _ref_accel_correct(acal, a, temp))
         assert np.array_equal(mcal.correct(a, temp), _ref_mag_correct(mcal, a, temp))
+        for cal in (acal, mcal):
+            assert np.array_equal(cal._dT(temp, n), _ref_dT(cal, temp, n))
+    unbounded = AccelCalibration(t_ref_c=20.0, matrix=acal.matrix,
+                                 bias_coeffs=acal.bias_coeffs, scale_coeffs=acal.scale_coeffs)
+    assert np.array_equal(unbounded.correct(a, T), _ref_accel_correct(unbounded, a, T))
+    assert np.array_equal(acal.correct(a, 31.5), acal.correct(a, np.full(n, 31.5)))
     # one row: the value it has among others (numpy's one-row product summed otherwise)
     assert np.array_equal(acal.correct(a[:1], T[:1]), acal.correct(a, T)[:1])
     assert np.array_equal(mcal.correct(a[:1], T[:1]), mcal.correct(a, T)[:1])
@@ -492,6 +510,18 @@ def test_accel_static_rows_refuse_as_before():
     T[:45] = 20.0                            # the rows without a temperature left out
     with pytest.raises(FitError, match="only 45 static samples"):
         fit_accel(a, T, mask)
+    T[:] = np.nan                            # no temperature at all: fitted without one
+    assert fit_accel(a, T, mask).to_dict() == fit_accel(a, None, mask).to_dict()
+    # the g check counts the norms below 3 m/s²; half of an even count: the median decides
+    u = a / np.linalg.norm(a, axis=1)[:, None]
+    for low, high, refused in ((2.9, 3.05, True), (2.9, 3.2, False), (2.0, 2.5, True)):
+        b = u * np.where(np.arange(400) < 200, low, high)[:, None]
+        try:
+            fit_accel(b, None, mask)
+            got = False
+        except FitError as exc:
+            got = "is the accelerometer in g" in str(exc)
+        assert got == refused, (low, high)
 
 
 def test_sensor_array_of_a_plain_frame_is_row_ordered():
