@@ -105,6 +105,9 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
     O = importlib.import_module(f"{pkg}.pipeline.onepass")
     read_doc = getattr(S, "calibration_doc", None) or getattr(O, "_calibration_doc", None)
     hand_over = read_doc is not None          # the pass reads the calibration once
+    # the content digest (pipeline/digest.py; a revision before it: config.file_sha256)
+    hash_file = getattr(C, "file_sha256", None) or importlib.import_module(
+        f"{pkg}.pipeline.digest").file_digest
     shutil.copytree(fit_out, out)
     lay = E.Layout(raw, raw.parent / "validation", out)
     units = {}
@@ -113,8 +116,8 @@ def steps(pkg: str, raw: Path, fit_out: Path, out: Path, params: dict) -> dict:
         if "recording" in df.columns:
             del df["recording"]
         static = V.static_mask(df, params)
-        sha = C.file_sha256(lay.cal / f"{u}.json")
-        w = S.validate_work(lay, params, u, sha, "none", False, C.file_sha256)
+        sha = hash_file(lay.cal / f"{u}.json")
+        w = S.validate_work(lay, params, u, sha, "none", False, hash_file)
         job = {**w.job, "unit": u, "key": w.key}
 
         def validate(job=job, df=df, static=static):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import hashlib
 import json
 from datetime import datetime, timezone
 from importlib import metadata
@@ -13,6 +12,8 @@ from typing import Any
 
 from thermocal.acquisition.samples import read_yaml_file
 from thermocal.models.calibration import FIT_DEFAULTS
+
+from .digest import file_digest, input_record
 
 _NUM, _BOOL, _STR, _ANY, _MAP = "number", "true/false", "text", "any", "mapping"
 
@@ -316,20 +317,13 @@ def _check_limits(section: str, limits: dict, source: str) -> None:
         _check_type(v, _NUM, where, source)
 
 
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def provenance(inputs: list[str | Path], params: dict) -> dict:
-    """Who/what/when made an output: input hashes, software version, time, params."""
+    """Who/what/when made an output: input digests (:mod:`.digest`), software version,
+    time, params."""
     return {
         "software": "thermocal", "software_version": software_version(),
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="microseconds"),  # orders runs
-        "inputs": [{"path": str(p), "sha256": file_sha256(p)} for p in inputs],
+        "inputs": [input_record(p, file_digest(p)) for p in inputs],
         "params": json.loads(json.dumps(params, default=str)),
     }
 

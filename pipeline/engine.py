@@ -9,7 +9,8 @@ renamed) and its **outputs** (what ``--prune`` may remove).  The engine does
 the rest, the same for every stage:
 
 * the state file ``<stage folder>/.thermocal-state.json`` (per unit the key of
-  its outputs; SHA-256 of input files cached on size + mtime);
+  its outputs; the content digests of input files, :mod:`thermocal.pipeline.digest`,
+  cached on size + mtime);
 * skip-if-fresh: a unit is recomputed only when its key changed, an output is
   missing, or ``--force``;
 * running the stale units' jobs: serially, in a process pool or on a Dask
@@ -36,7 +37,7 @@ from typing import Callable
 
 from thermocal.acquisition.samples import write_json_atomic
 
-from .config import file_sha256
+from .digest import cache_entry
 
 STATE_NAME = ".thermocal-state.json"
 
@@ -55,13 +56,6 @@ class Layout:
                     "fleet", "metrics"):
             return self.out / name
         raise AttributeError(name)
-
-
-def sha_entry(path: Path) -> list:
-    """A file's entry in a state's SHA-256 cache: ``[size, mtime_ns, sha256]`` (stat, then
-    hash: a file changed meanwhile is hashed again next time)."""
-    st = Path(path).stat()
-    return [st.st_size, st.st_mtime_ns, file_sha256(path)]
 
 
 def key_hash(*parts) -> str:
@@ -96,21 +90,26 @@ class State:
     def drop(self, unit: str) -> None:
         self.data["units"].pop(unit, None)
 
-    def file_sha(self, path: Path) -> str:
-        """SHA-256 of a file, cached on (size, mtime)."""
-        sha = self.cached_sha(path)
-        if sha is None:
-            entry = sha_entry(path)
+    def file_digest(self, path: Path) -> str:
+        """The content digest of a file, cached on (size, mtime)."""
+        d = self.cached_digest(path)
+        if d is None:
+            entry = cache_entry(path, self.was(path))
             self.data["files"][str(path)] = entry
-            sha = entry[2]
-        return sha
+            d = entry[2]
+        return d
 
-    def cached_sha(self, path: Path) -> str | None:
-        """The cached SHA-256 of a file when its size and mtime are those cached, else None
+    def cached_digest(self, path: Path) -> str | None:
+        """The cached digest of a file when its size and mtime are those cached, else None
         (the file is not read)."""
         st = path.stat()
         c = self.data["files"].get(str(path))
         return c[2] if c and c[0] == st.st_size and c[1] == st.st_mtime_ns else None
+
+    def was(self, path: Path) -> str | None:
+        """The digest cached for a path whatever its size and mtime now (None: none)."""
+        c = self.data["files"].get(str(path))
+        return c[2] if c else None
 
     def save(self, computed, skipped, failed: dict, removed=()) -> None:
         self.data["last_run"] = {"computed": sorted(computed), "skipped": sorted(skipped),
@@ -233,7 +232,7 @@ class Done:
     """Units a stage computed elsewhere (``calibrate``'s one pass): results and failures."""
     results: dict = field(default_factory=dict)
     failed: dict = field(default_factory=dict)
-    files: dict = field(default_factory=dict)     # SHA-256 cache entries already computed
+    files: dict = field(default_factory=dict)     # digest cache entries already computed
     inputs: dict | None = None                    # the inputs as listed there (ingest: the
                                                   # recordings by run), not listed again
 

@@ -52,6 +52,8 @@ from thermocal.acquisition.samples import atomic_output, write_json_atomic
 from thermocal.models import qc_passed
 from thermocal.models.constants import AXES, GRAVITY, RAD2DEG, SENSORS
 
+from .digest import LEGACY, algorithm, file_matches, input_digest, shown_digest
+
 log = logging.getLogger("thermocal")
 
 MAT = ("xx", "xy", "xz", "yx", "yy", "yz", "zx", "zy", "zz")
@@ -68,9 +70,9 @@ def _canon(obj) -> str:
 
 
 def run_id_of(cal_dict: dict) -> str:
-    """Stable id of a calibration run: unit, input hashes, fit settings, software version."""
+    """Stable id of a calibration run: unit, input digests, fit settings, software version."""
     prov = cal_dict.get("provenance") or {}
-    inputs = sorted(str(i.get("sha256")) for i in prov.get("inputs") or [])
+    inputs = sorted(str(input_digest(i)) for i in prov.get("inputs") or [])
     if inputs:
         params = prov.get("params") or {}
         basis = {"unit": cal_dict.get("unit_id"), "inputs": inputs,
@@ -81,6 +83,17 @@ def run_id_of(cal_dict: dict) -> str:
     else:  # no provenance: the calibration content itself (minus creation time)
         basis = {k: v for k, v in cal_dict.items() if k != "provenance"}
     return hashlib.sha256(_canon(basis).encode()).hexdigest()[:16]
+
+
+def _inputs_digests(inputs: list[dict]) -> dict:
+    """A run's input digests column: ``inputs_digest`` (comma-separated, each with its
+    algorithm, :mod:`.digest`).  A run whose inputs were all hashed by SHA-256 (by a release
+    before the digests named their algorithm) keeps that release's ``inputs_sha256``
+    column as it was (bare hex), so its stored row is unchanged and not rewritten."""
+    digests = [input_digest(i) for i in inputs]
+    if all(d is None or algorithm(d) == LEGACY for d in digests):
+        return {"inputs_sha256": ",".join(str(i.get(LEGACY)) for i in inputs)}
+    return {"inputs_digest": ",".join(shown_digest(d) for d in digests)}
 
 
 def _get(d, *path, default=None):
@@ -139,7 +152,7 @@ def flatten_calibration(cal: dict, metrics: dict | None = None, *, batch: str = 
         "time_utc": str(created), "date": str(created)[:10], "batch": str(batch or ""),
         "software_version": str(prov.get("software_version") or ""),
         "inputs": _canon([i.get("path") for i in prov.get("inputs") or []]),
-        "inputs_sha256": ",".join(str(i.get("sha256")) for i in prov.get("inputs") or []),
+        **_inputs_digests(prov.get("inputs") or []),
         "run_name": str((run or {}).get("name") or ""),
         "recorded_utc": str((run or {}).get("recorded_utc") or created),
         "t_ref_c": float(cal.get("t_ref_c", float("nan"))),
@@ -855,27 +868,31 @@ def parameter_drift(runs: pd.DataFrame) -> list[dict]:
 
 
 def _resolve(path: str, sha: str | None, bases: list[Path]) -> Path | None:
-    """The file recorded as ``path`` with content ``sha``: as is, or under one of ``bases``.
-
-    A file at that path whose SHA-256 differs (a newer run's recording) is not used.
-    """
-    from .config import file_sha256
-
+    """The file recorded as ``path`` with content digest ``sha``: as is, or under one of
+    ``bases``.  A file at that path whose digest differs (a newer run's recording) is not
+    used."""
     p = Path(path)
     cands = [p] if p.is_absolute() else [b / p for b in bases]
     if p.is_absolute():
         cands += [b / p.name for b in bases]
     for c in cands:
-        if c.is_file() and (not sha or file_sha256(c) == sha):
+        if c.is_file() and (not sha or file_matches(c, sha)):
             return c
     return None
+
+
+def _present(row, column: str) -> str | None:
+    """A text column's value in a store row (None: absent, empty or NaN in a mixed store)."""
+    v = row.get(column)
+    return v if isinstance(v, str) and v else None
 
 
 def _load_run_data(row, bases: list[Path]):
     from .commands import read_recordings
 
     paths = json.loads(row["inputs"]) if isinstance(row.get("inputs"), str) else []
-    shas = str(row.get("inputs_sha256") or "").split(",")
+    # the digests (a store written before the digests carried their algorithm: SHA-256)
+    shas = str(_present(row, "inputs_digest") or _present(row, "inputs_sha256") or "").split(",")
     shas = shas if len(shas) == len(paths) else [None] * len(paths)
     found = [_resolve(p, s, bases) for p, s in zip(paths, shas)]
     if not paths or any(f is None for f in found):

@@ -32,13 +32,14 @@ from thermocal.acquisition.unit_ids import unit_filename
 from thermocal.models import qc_passed
 
 from .process import LONG_RECORDING_ROWS, release_freed_memory
-from .config import file_sha256, load_params, setting
-from .engine import Done, Layout, Options, State, Work, sha_entry
+from .config import load_params, setting
+from .digest import cache_entry, file_digest
+from .engine import Done, Layout, Options, State, Work
 from .parallel import UnitPool, _reason
 from .progress import step
-from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _samples_of,
-                     calibration_doc, check_layout, export_work, fit_samples, fit_work,
-                     fleet_row_of, ingest_inputs_hashed, ingest_unit, ingest_work, read_manifest, read_unit_samples,
+from .stages import (_cal_units, _exec, _export_job, _report, _report_job, calibration_doc,
+                     check_layout, export_work, fit_samples, fit_work, fleet_row_of, ingest_check,
+                     ingest_inputs_hashed, ingest_unit, ingest_work, read_manifest, read_unit_samples,
                      recordings_by_unit, report_mode, report_wanted, report_work, run_info,
                      run_stage, stats_of, validate_samples, validate_work, validation_of,
                      validation_recordings)
@@ -104,17 +105,17 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
     lay = Layout(*job["layout"])
     params, run = job["params"], job["unit"]
     shas = job["shas"]
-    files = out["files"] = {"ingest": {}, "fit": {}}     # new SHA-256 cache entries
+    files = out["files"] = {"ingest": {}, "fit": {}}     # new digest cache entries
 
     def sha(p):
-        return shas.get(str(p)) or file_sha256(p)
+        return shas.get(str(p)) or file_digest(p)
 
     df, man, ingest = None, job["manifest"], job["ingest"]
     if ingest is not None and ingest["key"] is None:     # recordings new or changed: hashed
         ingest, files["ingest"] = steps("ingest", ingest_inputs_hashed, ingest, params)
-        if not _stale(job, "ingest", Work(run, ingest["key"], [Path(ingest["manifest"])], {},
-                                          check=lambda: _samples_of(Path(ingest["manifest"]),
-                                                                    man).exists())):
+        man_p = Path(ingest["manifest"])
+        if not _stale(job, "ingest", Work(run, ingest["key"], [man_p], {},
+                                          check=ingest_check(man_p, man))):
             ingest = None                                 # the same bytes as last ingested
     if ingest is not None:
         man, df = steps("ingest", ingest_unit, ingest)
@@ -135,8 +136,11 @@ def _unit_pass(job: dict, out: dict, steps: _Steps) -> None:
         out["fit"] = steps("fit", lambda: fit_samples({**w.job, "unit": run, "key": w.key},
                                                       samples(), fitted))
     cal_p = lay.cal / f"{run}.json"
-    files["fit"][str(cal_p)] = entry = sha_entry(cal_p)
-    cal_sha = entry[2]
+    cal_sha = None if "fit" in out else job["cal_digest"]   # as cached when planned
+    if cal_sha is None:
+        files["fit"][str(cal_p)] = entry = cache_entry(
+            cal_p, None if "fit" in out else job["cal_was"])
+        cal_sha = entry[2]
     if "validate" in job["stages"]:
         w = validate_work(lay, params, run, cal_sha, job["mode"], job["figures"], sha, man,
                           [Path(v) for v in job["validation"]])
@@ -198,8 +202,14 @@ def _report_one(job, lay, params, run, cal_sha, out, steps) -> None:
     if not steps("report", wanted):
         return
     data_p = lay.report_data / f"{run}.json"
-    w = report_work(lay, params, run, cal_sha,
-                    file_sha256(data_p) if job["figures"] and data_p.exists() else None)
+    data_sha = None
+    if job["figures"] and data_p.exists():
+        data_sha = None if "validate" in out else job["data_digest"]   # as cached when planned
+        if data_sha is None:
+            out["files"]["fit"][str(data_p)] = entry = cache_entry(
+                data_p, None if "validate" in out else job["data_was"])
+            data_sha = entry[2]
+    w = report_work(lay, params, run, cal_sha, data_sha)
     if _stale(job, "report", w):
         out["report"] = steps("report", _report_job, {**w.job, "unit": run, "key": w.key})
 
@@ -217,12 +227,22 @@ def _unit_ids_of_other_runs(lay: Layout, runs: set) -> set:
     return ids
 
 
+def _cached(state: State, path: Path) -> tuple[str | None, str | None]:
+    """(the digest cached for a file when its size and time are those cached, the digest
+    cached for its path whatever they are); (None, None) when the file does not exist."""
+    try:
+        return state.cached_digest(path), state.was(path)
+    except FileNotFoundError:
+        return None, None
+
+
 def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None = None,
               fleet: bool = False) -> tuple[list[dict], dict]:
     """The per-run task of every run under RAW (``units``: its recordings, when the caller
-    has listed them); (tasks, {stage: SHA-256 cache entries}).  Recordings whose SHA-256
-    is not cached are hashed by the run's task (in the workers), not here.  ``fleet``:
-    each task makes its run's fleet-store row too (the fleet stage follows)."""
+    has listed them); (tasks, {stage: digest cache entries}).  Recordings (and calibration
+    files, report data) whose digest is not cached are hashed by the run's task (in the
+    workers), not here.  ``fleet``: each task makes its run's fleet-store row too (the
+    fleet stage follows)."""
     units = recordings_by_unit(lay.raw) if units is None else units
     lay.validation.mkdir(parents=True, exist_ok=True)
     states = {"ingest": State(lay.samples, "ingest"), "fit": State(lay.cal, "fit"),
@@ -242,7 +262,7 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
     counts: dict = {}
     for uid in guess.values():
         counts[uid] = counts.get(uid, 0) + 1
-    fsha = states["fit"].file_sha
+    fsha = states["fit"].file_digest
     tasks = []
     opt = Options(force)
     for run, paths in units.items():
@@ -255,6 +275,8 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
             files += [truth_path(p) for p in paths if truth_path(p).exists()]
         uid = guess[run]
         solo = uid not in others and counts[uid] == 1
+        cal_digest, cal_was = _cached(states["fit"], lay.cal / f"{run}.json")
+        data_digest, data_was = _cached(states["fit"], lay.report_data / f"{run}.json")
         tasks.append({
             "unit": run, "layout": (str(lay.raw), str(lay.validation), str(lay.out)),
             "params": params, "stages": tuple(stages), "force": force, "mode": mode,
@@ -263,6 +285,8 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
             "ingest": None if fresh else {**iw.job, "unit": run, "key": iw.key},
             "prior": {**{s: states[s].key(run) for s in ("ingest", "fit", "validate", "report")},
                       "export": states["export"].key(unit_filename(uid))},
+            "cal_digest": cal_digest, "cal_was": cal_was,       # hashed by the task when
+            "data_digest": data_digest, "data_was": data_was,   # not cached (or rewritten)
             "solo_uid": uid if solo else None, "fleet": fleet,
             "allow_fail": bool(setting(params, "tables", "allow_fail"))})
     return tasks, {"ingest": states["ingest"].data["files"],
@@ -277,7 +301,7 @@ def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool =
     tasks, files = plan_pass(lay, params, stages, force, units, fleet)
     done = {s: Done() for s in STAGES}
     done["ingest"].inputs = units           # the ingest stage plans what the pass saw
-    # SHA-256 cache entries: the recordings' in the ingest state, the calibration and
+    # digest cache entries: the recordings' in the ingest state, the calibration and
     # validation files' in the fit state (the one the later stages' planners read)
     done["ingest"].files, done["fit"].files = files["ingest"], files["validate"]
     results, lost = ex["pool"].run(unit_pass, tasks, key=lambda t: t["unit"])

@@ -22,12 +22,13 @@ fleet      out/cal, out/validate                  out/fleet/ (Parquet store), ou
 
 Every per-unit stage is a :class:`~thermocal.pipeline.engine.Stage` run by the
 stage engine (:mod:`thermocal.pipeline.engine`): its key function (``_plan_*``:
-per unit, a key hashing exactly what that unit's output depends on — input file
-SHA-256s, the params sections used, the software version — its outputs and its
-job), its job function (``_*_job``: one unit) and its outputs (what ``--prune``
-removes).  DVC reruns a stage when any of its dependencies changes (a new unit's
-recording changes ``data/raw``), but the outputs are ``persist: true`` and the
-engine recomputes only the units whose key changed.  Outputs of units a run did
+per unit, a key hashing exactly what that unit's output depends on — input files'
+content digests (:mod:`thermocal.pipeline.digest`), the params sections used, the
+software version — its outputs and its job), its job function (``_*_job``: one
+unit) and its outputs (what ``--prune`` removes).  DVC reruns a stage when any of
+its dependencies changes (a new unit's recording changes ``data/raw``), but the
+outputs are ``persist: true`` and the engine recomputes only the units whose key
+changed.  Outputs of units a run did
 not see (their recordings moved or deleted, another batch calibrated into the
 same folder) are kept: they are removed only with ``--prune``, which lists what
 it removes.  A unit that fails keeps its previous outputs (it is retried next
@@ -58,7 +59,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -74,8 +75,9 @@ from .commands import RECORDING_SUFFIXES, calibration_of, load_calibration, read
 from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .filetext import json_text
+from .digest import cache_entry, input_digest, input_record
 from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
-                     key_hash, remove_paths, rel_path, sha_entry)
+                     key_hash, remove_paths, rel_path)
 from .validation import (acceptance, bias_curve, bias_plot_csv, heading_curve, heading_plot_csv,
                          residual_metrics, static_mask, static_pass)
 from .truth import truth_beside, truth_path
@@ -262,31 +264,40 @@ def _ingest_job(job: dict) -> dict:
 
 def ingest_work(lay: Layout, params: dict, state: State, unit: str, paths: list[Path],
                 hashed: bool = True, manifest=READ) -> Work:
-    """One run's ingest: key of its recordings (SHA-256) and ``fit.drop_nan``.
+    """One run's ingest: key of its recordings (content digests) and ``fit.drop_nan``.
 
-    ``hashed=False``: a recording whose SHA-256 is not cached (new or changed) is not
-    read here; its ``sha256`` and the key are None, for the job to hash (calibrate's
-    worker, :func:`ingest_inputs_hashed`).  ``manifest``: the run's manifest when the
-    caller has read it (None: absent or unreadable)."""
-    sha = state.file_sha if hashed else state.cached_sha
-    inputs = [{"path": str(p), "sha256": sha(p)} for p in paths]
-    key = ingest_key(inputs, params) if all(i["sha256"] for i in inputs) else None
+    ``hashed=False``: a recording whose digest is not cached (new or changed) is not
+    read here; its digest and the key are None, for the job to hash (calibrate's
+    worker, :func:`ingest_inputs_hashed`; ``was``: the digests cached before for those
+    paths).  ``manifest``: the run's manifest when the caller has read it (None:
+    absent or unreadable)."""
+    digests = [(state.file_digest if hashed else state.cached_digest)(p) for p in paths]
+    inputs = [input_record(p, d) if d else {"path": str(p), "digest": None}
+              for p, d in zip(paths, digests)]
+    key = ingest_key(inputs, params) if all(digests) else None
     out, man = lay.samples / f"{unit}.parquet", lay.samples / f"{unit}.json"
     return Work(unit, key, [man],
                 {"paths": [str(p) for p in paths], "inputs": inputs, "out": str(out),
                  "manifest": str(man), "raw": str(lay.raw),
-                 "drop_nan": bool(params["fit"].get("drop_nan"))},
-                check=lambda: _samples_of(man, manifest).exists())
+                 "drop_nan": bool(params["fit"].get("drop_nan")),
+                 "was": {str(p): state.was(p) for p, d in zip(paths, digests) if not d}},
+                check=ingest_check(man, manifest))
+
+
+def ingest_check(man_path: Path, man=READ) -> Callable[[], bool]:
+    """Ingest's freshness condition beside its key: the samples table that the run's
+    manifest (``man``: its contents when the caller has read them) names exists."""
+    return lambda: _samples_of(man_path, man).exists()
 
 
 def ingest_inputs_hashed(job: dict, params: dict) -> tuple[dict, dict]:
     """An ingest job whose inputs were not all hashed (``ingest_work(hashed=False)``) with
-    their SHA-256 and its key; and the new SHA-256 cache entries ({path: entry})."""
+    their digests and its key; and the new digest cache entries ({path: entry})."""
     entries, inputs = {}, []
     for i in job["inputs"]:
-        if not i["sha256"]:
-            entries[i["path"]] = sha_entry(Path(i["path"]))
-            i = {**i, "sha256": entries[i["path"]][2]}
+        if not input_digest(i):
+            e = entries[i["path"]] = cache_entry(i["path"], job["was"].get(i["path"]))
+            i = input_record(i["path"], e[2])
         inputs.append(i)
     return {**job, "inputs": inputs, "key": ingest_key(inputs, params)}, entries
 
@@ -503,7 +514,7 @@ def metrics_table(lay: Layout, unreadable: list | None = None) -> dict:
 
 def validate_work(lay: Layout, params: dict, unit: str, cal_sha: str, mode: str,
                   figures: bool, sha, man=READ, val: list[Path] | None = None) -> Work:
-    """One run's validation; ``sha(path)``: the (cached) SHA-256 of a file; ``man``: the
+    """One run's validation; ``sha(path)``: the (cached) content digest of a file; ``man``: the
     run's manifest and ``val``: its validation recordings when the caller has them."""
     cal_p = lay.cal / f"{unit}.json"
     val = validation_recordings(lay, unit) if val is None else val
@@ -531,8 +542,8 @@ def _plan_validate(lay: Layout, params: dict, state: State, opt: Options) -> Pla
     fstate = State(lay.cal, "fit")
     mode, _ = report_mode(setting(params, "report", "units"), len(cals))
     figures = bool(setting(params, "report", "figures"))
-    work = [validate_work(lay, params, unit, fstate.file_sha(lay.cal / f"{unit}.json"), mode,
-                          figures, fstate.file_sha) for unit in cals]
+    work = [validate_work(lay, params, unit, fstate.file_digest(lay.cal / f"{unit}.json"), mode,
+                          figures, fstate.file_digest) for unit in cals]
     return Plan(work, set(cals))
 
 
@@ -680,7 +691,7 @@ def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
             state.drop(name)
             continue
         run = run or runs[-1]
-        w = export_work(lay, params, name, run, runs, fstate.file_sha(Path(run["cal"])))
+        w = export_work(lay, params, name, run, runs, fstate.file_digest(Path(run["cal"])))
         if len(runs) > 1 and opt.stale(state, w):
             notes.append(f"unit {uid}: exporting run {run['name']} ({_choice_text(run, runs)})")
         work.append(w)
@@ -725,7 +736,7 @@ def _sweep_truth(lay: Layout, unit: str, man=READ) -> dict[str, str]:
     return out
 
 def report_work(lay: Layout, params: dict, unit: str, cal_sha: str, data_sha) -> Work:
-    """One run's report; ``data_sha``: SHA-256 of its saved report data (None: none used)."""
+    """One run's report; ``data_sha``: the content digest of its saved report data (None: none used)."""
     figures = bool(setting(params, "report", "figures"))
     out = lay.reports / f"{unit}.html"
     return Work(unit, report_key(cal_sha, data_sha, params), [out],
@@ -746,8 +757,8 @@ def _plan_report(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
         if unit not in wanted:
             continue
         data_p = lay.report_data / f"{unit}.json"     # saved by the validate stage
-        work.append(report_work(lay, params, unit, fstate.file_sha(lay.cal / f"{unit}.json"),
-                                fstate.file_sha(data_p) if figures and data_p.exists()
+        work.append(report_work(lay, params, unit, fstate.file_digest(lay.cal / f"{unit}.json"),
+                                fstate.file_digest(data_p) if figures and data_p.exists()
                                 else None))
     return Plan(work, set(cals))
 

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import xxhash
 
 from thermocal.acquisition.samples import read_samples, write_samples
 from thermocal.acquisition.sim.simulator import true_state
@@ -62,7 +63,9 @@ def test_cli_fit_apply_end_to_end(sim_unit, tmp_path, capsys):
     data = json.loads(cal_path.read_text())
     assert data["version"] == 1 and data["units"]["gyro"] == "rad/s"
     prov = data["provenance"]
-    assert prov["inputs"][0]["sha256"] and prov["software_version"] and prov["created_utc"]
+    assert prov["inputs"] == [{"path": str(sweep), "digest": "xxh3_128:"
+                               + xxhash.xxh3_128(sweep.read_bytes()).hexdigest()}]
+    assert prov["software_version"] and prov["created_utc"]
     assert "fit" in prov["params"]
     out_path = tmp_path / "out.parquet"
     assert main(["apply", str(cal_path), str(val), "-o", str(out_path)]) == 0

@@ -365,7 +365,8 @@ def test_a_retest_is_a_second_run_and_exports_use_the_latest_passing(real_frame,
     runs = store[store["unit_id"] == "SIM0001"]
     assert len(runs) == 2 and runs["run_id"].nunique() == 2
     assert sorted(runs["run_name"]) == ["SIM0001", "SIM0001_retest"]
-    assert runs["inputs_sha256"].nunique() == 2 and runs["recorded_utc"].notna().all()
+    assert runs["inputs_digest"].str.fullmatch(r"xxh3_128:[0-9a-f]{32}").all()
+    assert runs["inputs_digest"].nunique() == 2 and runs["recorded_utc"].notna().all()
     s = json.loads((out / "fleet_summary.json").read_text())
     assert s["n_units"] == 1 and s["n_runs"] == 2 and s["n_pass"] == 1
     # the retest is replaced by a failing one: the exports go back to the passing run

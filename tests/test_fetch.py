@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import fsspec
+import xxhash
 import pytest
 
 from thermocal.acquisition.samples import write_samples
@@ -53,7 +54,8 @@ def test_fetch_from_memory_url_then_calibrate(memfs, tmp_path, capsys):
     assert "notes.txt: exists with other content" in err and "Traceback" not in err
     assert (raw / "M1" / "notes.txt").read_text() == "edited here\n"
     assert not (raw / "M2").exists()
-    # the copy calibrates like any folder, and the provenance has the remote file's SHA-256
+    # the copy calibrates like any folder; the provenance has the digest of the remote
+    # file's bytes (XXH3-128, as `xxhsum -H2` prints it), the fetch record their SHA-256
     params = tmp_path / "params.yaml"
     params.write_text("report: {fleet: false, units: none}\n")
     (raw / "M1" / "notes.txt").unlink()
@@ -61,7 +63,9 @@ def test_fetch_from_memory_url_then_calibrate(memfs, tmp_path, capsys):
     assert main(["calibrate", str(raw), "-o", str(out), "--params", str(params),
                  "--validation", str(tmp_path / "none"), "--workers", "1"]) == 0
     cal = json.loads((out / "cal" / "M1.json").read_text())
-    assert [i["sha256"] for i in cal["provenance"]["inputs"]] == [_sha(blob)]
+    assert cal["provenance"]["inputs"] == [
+        {"path": str(raw / "M1" / "sweep.parquet"),
+         "digest": "xxh3_128:" + xxhash.xxh3_128(blob).hexdigest()}]
 
 
 @pytest.mark.skipif(not (REAL / "imu_six_position").is_dir(), reason="real data not present")
