@@ -114,10 +114,12 @@ def clamp_range(t_min_c, t_max_c) -> tuple[float, float]:
 @jit
 def _delta_t(t, t_ref, lo, hi):
     """ΔT of one temperature: t (t_ref when not finite) clamped to [lo, hi], minus t_ref
-    (np.clip's value: the larger of t and lo, then the smaller of that and hi)."""
+    (np.clip's comparisons: (t > lo) ? t : lo, then (t < hi) ? t : hi)."""
     if not np.isfinite(t):
         t = t_ref
-    return min(max(t, lo), hi) - t_ref
+    t = t if t > lo else lo
+    t = t if t < hi else hi
+    return t - t_ref
 
 
 @jit

@@ -125,19 +125,6 @@ def _linear_terms(c, sensor: str):
 
 
 @jit
-def _delta_t(T, lim):
-    """ΔT of one temperature as the accel's and mag's ``_dT`` take it: a non-finite one is
-    t_ref, then ``np.clip`` to [lo, hi] (max then min, (a > b) ? a : b), minus t_ref."""
-    if not np.isfinite(T):
-        T = lim[0]
-    if not np.isnan(T):
-        T = T if T > lim[1] else lim[1]
-    if not np.isnan(T):
-        T = T if T < lim[2] else lim[2]
-    return T - lim[0]
-
-
-@jit
 def _rotated(v, rot):
     """``v @ rot`` in place, row by row, as numpy's matrix product sums it (fused
     multiply-adds from zero); ``rot`` (0, 0): no mounting."""
@@ -151,16 +138,17 @@ def _rotated(v, rot):
 
 @jit
 def _chunk(raw, rows, a, b, temp, has_t, lin_lim, bias, mat, scale):
-    """The accel or mag rows ``rows[a:b]`` calibrated (:func:`_corrected`), (b − a, 3)."""
+    """The accel or mag rows ``rows[a:b]`` calibrated (:func:`_corrected`, which takes
+    each row's ΔT from its temperature: ``lin_lim`` = t_ref, lo, hi), (b − a, 3)."""
     m = b - a
     buf = np.empty((m, 3))
-    dT = np.zeros(m)
+    tb = np.empty(m if has_t else 0)
     for i in range(m):
         r = rows[a + i]
         buf[i, 0], buf[i, 1], buf[i, 2] = raw[r, 0], raw[r, 1], raw[r, 2]
         if has_t:
-            dT[i] = _delta_t(temp[r], lin_lim)
-    return _corrected(buf, dT, bias, mat, scale)
+            tb[i] = temp[r]
+    return _corrected(buf, tb, lin_lim[0], lin_lim[1], lin_lim[2], bias, mat, scale)
 
 
 @jit
