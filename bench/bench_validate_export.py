@@ -23,7 +23,11 @@ exported too, row ``export-real`` (CPU per calibration): each of the 7 SAP6 runs
 acceptance and is exported with ``allow_fail``), the six-position session
 (gyro + accel) and the session with SAP6 BB's magnetometer beside it (gyro + accel +
 mag) — fitted once with this version's code, exported by each version
-(``export_unit``) and compared byte for byte as the simulated units are.
+(``export_unit``) and compared byte for byte as the simulated units are.  They are
+validated too, row ``validate-real`` (CPU per run): the 7 SAP6 runs and mag_out as
+``thermocal ingest`` turns them into samples, and the six-position session, each
+ingested and fitted as ``calibrate`` does it (this version), validated by each version
+as the simulated units are.
 
     .venv/bin/python bench/bench_validate_export.py [--units 3] [--repeat 7]
         [--before 1f6c6c4] [--keep DIR] [--no-real]
@@ -136,9 +140,6 @@ def real_calibrations(dest: Path) -> list[Path]:
     """The real recordings fitted (this version's code): one calibration file each."""
     import json
 
-    import numpy as np
-    import pandas as pd
-
     from thermocal.acquisition.samples import write_samples
     from thermocal.pipeline.cli import main as cli
 
@@ -146,13 +147,7 @@ def real_calibrations(dest: Path) -> list[Path]:
     sap = REAL / "cave_survey_mag_grav" / "SAP6"
     recs = {p.stem: p for p in sorted(sap.glob("*.json"))}
     recs["mag_out"] = REAL / "mag_counts" / "mag_out.txt"
-    raw = pd.read_csv(REAL / "imu_six_position" / "session.csv")
-    df = pd.DataFrame({"time_s": raw["n_samples"] / 204.8, "unit_id": "IMUCAL"})
-    for a in "xyz":
-        df[f"gyro_{a}"] = np.radians(raw[f"gyr_{a}"])
-    for a in "xyz":
-        df[f"accel_{a}"] = raw[f"acc_{a}"]
-    recs["session"] = write_samples(df, dest / "session.parquet")
+    recs["session"] = write_samples(session_samples(), dest / "session.parquet")
     out = []
     for name, rec in recs.items():
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
@@ -165,6 +160,38 @@ def real_calibrations(dest: Path) -> list[Path]:
     both["unit_id"] = "IMUCAL-BB"
     (dest / "session_bb.json").write_text(json.dumps(both, indent=2))
     return out + [dest / "session_bb.json"]
+
+
+def real_units(raw: Path) -> Path:
+    """The real recordings as ``calibrate``'s recordings folder (``raw/<run>/…``): the 7
+    SAP6 runs and mag_out through ``thermocal ingest``, the six-position session's
+    samples (time from its sample counter at 204.8 Hz, gyro in rad/s)."""
+    from thermocal.acquisition.samples import write_samples
+    from thermocal.pipeline.cli import main as cli
+
+    files = [str(p) for p in sorted((REAL / "cave_survey_mag_grav" / "SAP6").glob("*.json"))]
+    files.append(str(REAL / "mag_counts" / "mag_out.txt"))
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        rc = cli(["ingest", *files, "-o", str(raw)])
+    if rc:
+        raise SystemExit(f"ingest of the real recordings: exit status {rc}")
+    write_samples(session_samples(), raw / "IMUCAL" / "session.parquet")
+    return raw
+
+
+def session_samples():
+    """The real six-position session as samples: time from its sample counter at
+    204.8 Hz, gyro in rad/s, accel in m/s²."""
+    import numpy as np
+    import pandas as pd
+
+    raw = pd.read_csv(REAL / "imu_six_position" / "session.csv")
+    df = pd.DataFrame({"time_s": raw["n_samples"] / 204.8, "unit_id": "IMUCAL"})
+    for a in "xyz":
+        df[f"gyro_{a}"] = np.radians(raw[f"gyr_{a}"])
+    for a in "xyz":
+        df[f"accel_{a}"] = raw[f"acc_{a}"]
+    return df
 
 
 def real_exports(pkg: str, cals: list[Path], out: Path, params: dict) -> dict:
@@ -226,6 +253,14 @@ def main(argv=None) -> int:
             for name, job in real_exports("thermocal" if v == "after" else pkg, real,
                                           outs[v] / "real", params).items():
                 steps_of[v][f"real {name}"] = {"export-real": job}
+        if real:
+            real_raw = real_units(tmp / "real-raw")
+            fitted(real_raw, tmp / "real-fitted", params)
+            for v in versions:
+                for name, job in steps("thermocal" if v == "after" else pkg, real_raw,
+                                       tmp / "real-fitted", outs[v] / "real-validate",
+                                       params).items():
+                    steps_of[v][f"real-v {name}"] = {"validate-real": job["validate"]}
         best: dict = {}
         for rep in range(args.repeat + 1):          # the first round warms up (compiles)
             for u in steps_of["after"]:
@@ -238,21 +273,22 @@ def main(argv=None) -> int:
                             best[v, s, u] = min(best.get((v, s, u), t), t)
         print(f"{args.units} units of 150,000 samples; CPU ms per unit (minimum of "
               f"{args.repeat}); load average {os.getloadavg()[0]:.1f}")
-        print(f"{'step':<9}" + "".join(f"{v:>10}" for v in versions)
+        print(f"{'step':<13}" + "".join(f"{v:>10}" for v in versions)
               + ("  per unit" if len(versions) == 1 else "  ratio  per unit (before / after)"))
-        for s in STEPS + (("export-real",) if real else ()):
+        for s in STEPS + (("export-real", "validate-real") if real else ()):
             us = [u for u in steps_of["after"] if s in steps_of["after"][u]]
             mean = {v: 1e3 * sum(best[v, s, u] for u in us) / len(us) for v in versions}
             per = " ".join(" / ".join(f"{1e3 * best[v, s, u]:.1f}" for v in versions)
                            for u in us)
             ratio = f"  {mean['before'] / mean['after']:5.2f}" if args.before else ""
-            print(f"{s:<9}" + "".join(f"{mean[v]:>10.1f}" for v in versions) + ratio
+            print(f"{s:<13}" + "".join(f"{mean[v]:>10.1f}" for v in versions) + ratio
                   + f"  {per}")
         if args.before:
             diff = differing(tmp / "before_out", tmp / "after")
             n = sum(1 for p in (tmp / "after").rglob("*") if p.is_file())
             print(f"outputs ({n} files: validation JSON, plots, metrics, tables, firmware "
-                  f"files; {len(real)} real calibrations' exports under real/): "
+                  f"files; {len(real)} real calibrations' exports under real/, the real "
+                  "recordings' validation under real-validate/): "
                   + ("the same bytes" if not diff else f"{len(diff)} files differ: "
                      + ", ".join(diff[:10])))
     finally:
