@@ -130,19 +130,37 @@ def test_recover_after_kill_9_of_a_can_sweep_marks_the_run_interrupted(main, tmp
 def test_virtual_sweep_killed_with_9_keeps_all_but_the_last_second(main, tmp_path, capsys,
                                                                     long_virtual_sweep,
                                                                     run_until_killed):
+    """What a kill loses is measured against what the simulated recorder had generated
+    (status.json's received_time_s), in run time, not against the wall clock: at --speed 20
+    the 0.5 s flush interval is 10 s of run time, whatever the load on the machine."""
     rig, prof = long_virtual_sweep(2)
     out = tmp_path / "v"
+    speed, bound = 20.0, 20.0 * 0.5          # run seconds per wall second; run seconds at risk
+    seen = []                                 # every status.json the test read
 
     def ready():
-        return len(list((out / "chunks").glob("chunk-*.parquet"))) >= 4 if \
-            (out / "chunks").is_dir() else False
-    killed_at = run_until_killed(["sweep", "--virtual", "--speed", "20", "--rig", str(rig),
-                                   "--profile", str(prof), "-o", str(out), "--progress", "off"],
-                                  ready)
-    chunks = sorted((out / "chunks").glob("chunk-*.parquet"))
-    assert killed_at - max(p.stat().st_mtime for p in chunks) <= 1.0   # was: only run.json
+        st = _json(out / "status.json")
+        if not st:
+            return False
+        if not seen or st != seen[-1]:
+            seen.append(st)
+        return st["chunks_written"] >= 4 and (st["received_time_s"] or 0.0) > 2 * bound
+    run_until_killed(["sweep", "--virtual", "--speed", str(speed), "--rig", str(rig),
+                      "--profile", str(prof), "-o", str(out), "--progress", "off"], ready)
+    last = _json(out / "status.json")         # the newest before the kill
+    assert last["speed"] == speed and last["running"]
     data = read_recording(out)
     assert sorted(data) == ["SIM0001", "SIM0002"]
+    for uid, df in data.items():
+        assert np.all(np.diff(df["time_s"]) > 0)
+        assert df["time_s"].iloc[-1] >= last["units"][uid]["last_time_s"]   # written is there
+        lost = last["received_time_s"] - df["time_s"].iloc[-1]
+        assert lost <= bound, f"{uid}: lost {lost:.1f} run s of what the recorder had generated"
+    for st in seen:   # at no time was more than one flush interval generated but not written
+        for uid, u in st["units"].items():
+            if u["last_time_s"] is not None:
+                lag = st["received_time_s"] - u["last_time_s"]
+                assert lag <= bound, f"{uid}: {lag:.1f} run s generated but not written ({st})"
     assert main(["acquire", "--recover", "-o", str(out)]) == 0
     for uid, df in data.items():
         got = read_samples(out / "samples" / f"{uid}.parquet")

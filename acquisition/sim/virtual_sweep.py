@@ -38,7 +38,13 @@ class SimulatedRecorder:
     :class:`VirtualClock`) and, as the CAN recorder does, written as crash-safe
     ``chunks/chunk-NNNNNN.parquet`` at least every ``flush_interval_s`` wall
     seconds (a background thread on a wall clock), so a ``kill -9`` loses at most
-    that and ``thermocal acquire --recover`` merges the rest.
+    that and ``thermocal acquire --recover`` merges the rest.  On a wall clock,
+    ``status.json`` says after each take what a kill would lose, as the CAN
+    recorder's does: ``received_time_s`` (the newest sample generated),
+    ``received_samples``, each unit's ``last_time_s`` (the newest written to a
+    chunk), ``chunks_written``; a take that leaves more than ``flush_interval_s``
+    times the clock's speed unwritten is flushed at once, so the run time at risk
+    is bounded by the run clock, whatever the load on the machine.
     ``stop()`` merges them into one samples file per unit (``samples/<unit_id>.parquet``,
     the samples contract, with ``chamber_c``) and
     returns their paths and each unit's truth (seed, thermal lag, the
@@ -74,6 +80,9 @@ class SimulatedRecorder:
         self._chunk_no, self._last_flush = 0, time.monotonic()
         self._stop_flusher = threading.Event()
         self._thread = None
+        self._received = 0                                  # samples generated (taken)
+        self._received_t: float | None = None               # the newest of them
+        self._written_t: list[float | None] = [None] * len(self.unit_ids)   # in chunks
 
     #: wall seconds between chunk files (as the CAN recorder's flush_interval_s)
     flush_interval_s = 0.5
@@ -84,6 +93,41 @@ class SimulatedRecorder:
                 self._chunks[k].append(chunks[uid])
                 self._last[k] = chunks[uid]
                 self._unflushed[k].append(chunks[uid])
+                t = chunks[uid]["time_s"]
+                if len(t):
+                    self._received += len(t)
+                    last = float(t[-1])
+                    self._received_t = last if self._received_t is None else \
+                        max(self._received_t, last)
+
+    def _at_risk_s(self) -> float:
+        """Run seconds generated but not written to a chunk yet (what a kill would lose)."""
+        if self._received_t is None:
+            return 0.0
+        written = [t for t in self._written_t if t is not None]
+        return self._received_t - (min(written) if len(written) == len(self._written_t)
+                                   else -math.inf)
+
+    def _flush_due(self) -> bool:
+        """A flush interval passed on the wall clock, or more than one interval of run
+        time (at the clock's speed) is unwritten."""
+        return (time.monotonic() - self._last_flush >= self.flush_interval_s
+                or self._at_risk_s() > self.flush_interval_s * self._speed())
+
+    def _speed(self) -> float:
+        """Run seconds per wall second (a virtual clock: infinite)."""
+        return float(getattr(self.live.clock, "speed", math.inf))
+
+    def _write_status(self) -> None:
+        """``status.json`` (wall-clock runs): what is generated, what is written."""
+        from ..samples import write_json_atomic
+
+        write_json_atomic(self.out_dir / "status.json", {
+            "running": self.running, "received_samples": self._received,
+            "received_time_s": self._received_t, "chunks_written": self._chunk_no,
+            "flush_interval_s": self.flush_interval_s, "speed": self._speed(),
+            "units": {uid: {"last_time_s": t} for uid, t in zip(self.unit_ids,
+                                                                 self._written_t)}})
 
     def _frame(self, uid: str, parts: list[dict]):
         import pandas as pd
@@ -109,6 +153,9 @@ class SimulatedRecorder:
         if frames:
             self._chunk_no += 1
             write_chunk(self.out_dir, self._chunk_no, pd.concat(frames, ignore_index=True))
+            for k in range(len(self.unit_ids)):
+                if self._last[k] is not None and len(self._last[k]["time_s"]):
+                    self._written_t[k] = float(self._last[k]["time_s"][-1])
 
     def _flusher(self) -> None:
         while not self._stop_flusher.wait(self.flush_interval_s):
@@ -116,6 +163,7 @@ class SimulatedRecorder:
                 if self.running:
                     self._take(self.live.advance())
                     self._flush()
+                    self._write_status()
 
     def start(self) -> None:
         self._last_flush = time.monotonic()
@@ -130,8 +178,10 @@ class SimulatedRecorder:
         with self._lock:
             if self.running:
                 self._take(self.live.advance())
-                if time.monotonic() - self._last_flush >= self.flush_interval_s:
+                if self._flush_due():
                     self._flush()
+                if self._thread is not None:
+                    self._write_status()
             out = {}
             for k, uid in enumerate(self.unit_ids):
                 last = self._last[k]
@@ -152,6 +202,8 @@ class SimulatedRecorder:
                 self._take(self.live.advance())
                 self._flush()
             self.running = False
+            if self._thread is not None:
+                self._write_status()
         counts = {uid: sum(len(c["k"]) for c in self._chunks[k])
                   for k, uid in enumerate(self.unit_ids)}
         files = {uid: str(p) for uid, p in finalize_recording(self.out_dir).items()}
