@@ -238,28 +238,29 @@ class _Data:
 
 def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
     """Mean of mag/temp/accel over each static run (long runs split into ≤ max_run chunks),
-    the mag noise (per-sample scatter within runs) and the number of spike samples left out.
+    the mag noise (per-sample scatter within runs), the number of spike samples left out
+    and the magnetometer's column extremes over all its finite rows (:func:`_clipped_axes`).
 
     Samples far from their run's mean (6 robust σ over all runs) are spikes: the runs are
     averaged again without them.  The sums are numpy's (``np.add.reduceat`` order), read in
-    place by :func:`_run_stats` (no copies of the samples).
-    The runs lie inside ``mask``, so every sample in them is used."""
-    s, e = run_edges(mask)
-    cut = e - s > 2 * trim + 2                          # trimmed runs
-    s, e = np.where(cut, s + trim, s), np.where(cut, e - trim, e)
-    s, e = s[e - s >= 2], e[e - s >= 2]
-    lo, hi = split_runs(s, e, max_run)                  # runs of <= max_run samples
-    lo, hi = lo.round().astype(np.int64), hi.round().astype(np.int64)
-    starts, stops = lo[hi - lo >= 2], hi[hi - lo >= 2]
-    if not len(starts):
-        return None
-    lens = stops - starts
+    place by :func:`_run_stats` (no copies of the samples).  The runs lie inside ``mask``;
+    a masked row with a value that is not finite (mag, temperature or accel) is left out
+    (the runs are then found again without such rows)."""
     m = np.ascontiguousarray(m, float)
-    no_weights = np.zeros(0)
     Tc = np.zeros(0) if T is None else np.ascontiguousarray(T, float).reshape(-1)
     ac = np.zeros((0, 3)) if acc is None else np.ascontiguousarray(acc, float)
+    mask = np.ascontiguousarray(mask, bool)
+    starts, lens = _static_runs(mask, max_run, trim)
+    no_weights = np.zeros(0)
     # each sample's |m − its run's mean| (run after run) comes with the plain means
-    mm, msq, Tm, am, dev = _run_stats(m, Tc, ac, np.zeros(0), starts, lens)
+    extremes, finite, mm, msq, Tm, am, dev = _run_stats(m, Tc, ac, mask, no_weights, starts,
+                                                        lens)
+    if not finite:
+        mask = mask & _row_checks(m, Tc, ac)[0]
+        starts, lens = _static_runs(mask, max_run, trim)
+        _, _, mm, msq, Tm, am, dev = _run_stats(m, Tc, ac, mask, no_weights, starts, lens)
+    if not len(starts):
+        return None
     spikes = dev > 6.0 * (1.4826 * _median(dev) + 1e-12)
     n_spikes = int(np.count_nonzero(spikes))
     if n_spikes:                 # weight 0 on the spikes (their sample positions), 1 elsewhere
@@ -268,65 +269,114 @@ def _static_means(m, T, acc, mask, *, max_run: int, trim: int):
         run = np.searchsorted(ends, pos, "right")
         wt = np.ones(len(m))
         wt[starts[run] + pos - (ends - lens)[run]] = 0.0
-        mm, msq, Tm, am, _ = _run_stats(m, Tc, ac, wt, starts, lens)
+        _, _, mm, msq, Tm, am, _ = _run_stats(m, Tc, ac, mask, wt, starts, lens)
     var = msq - mm * mm
     noise = float(np.sqrt(_median(np.clip(var, 0, None).mean(axis=1))))
-    return mm, None if T is None else Tm, None if acc is None else am, noise, n_spikes
+    return mm, None if T is None else Tm, None if acc is None else am, noise, n_spikes, extremes
+
+
+def _static_runs(mask, max_run: int, trim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and lengths of the runs averaged: the runs of ``mask`` trimmed by ``trim`` at
+    each end (when long enough), split into chunks of ≤ ``max_run``, each ≥ 2 samples."""
+    s, e = run_edges(mask)
+    cut = e - s > 2 * trim + 2                          # trimmed runs
+    s, e = np.where(cut, s + trim, s), np.where(cut, e - trim, e)
+    s, e = s[e - s >= 2], e[e - s >= 2]
+    lo, hi = split_runs(s, e, max_run)                  # runs of <= max_run samples
+    lo, hi = lo.round().astype(np.int64), hi.round().astype(np.int64)
+    starts, stops = lo[hi - lo >= 2], hi[hi - lo >= 2]
+    return starts, stops - starts
 
 
 @jit
-def _run_stats(m, T, acc, wt, starts, lens):
-    """Per run [starts[g], starts[g] + lens[g]), in one pass over its samples: the
-    weighted means of the magnetometer's columns (n, 3) and of their squares, of the
-    temperature (``T`` empty: none) and of the accelerometer's columns (``acc`` empty:
-    none) — Σ x·w / max(Σ w, 1e-300), ``wt`` empty: every weight 1 — and, without
-    weights, each sample's |m − its run's mean| (run after run; the row norm's sum in
-    numpy's einsum order: x² + z², then + y²).  The sums as ``np.add.reduceat`` sums a
-    segment: its first value, then the rest in numpy's pairwise order."""
-    g_n = len(starts)
+def _run_stats(m, T, acc, mask, wt, starts, lens):
+    """One pass over the rows.  Of every row: the magnetometer's (n, 3) column extremes
+    over its finite rows (as :func:`_row_checks`), and whether every masked row has every
+    value finite — the magnetometer's, the temperature's (``T`` empty: none), the
+    accelerometer's (``acc`` empty: none).  Per run [starts[g], starts[g] + lens[g]) (sorted,
+    inside ``mask``): the weighted means of the magnetometer's columns and of their
+    squares, of the temperature and of the accelerometer's columns — Σ x·w / max(Σ w,
+    1e-300), ``wt`` empty: every weight 1 — and, without weights, each sample's |m − its
+    run's mean| (run after run; the row norm's sum in numpy's einsum order: x² + z², then
+    + y²).  The sums as ``np.add.reduceat`` sums a segment: its first value, then the rest
+    in numpy's pairwise order (each run's values gathered as the rows pass)."""
+    n, g_n = len(m), len(starts)
     weighted, use_t, use_a = len(wt) > 0, len(T) > 0, len(acc) > 0
     mean, meansq = np.empty((g_n, 3)), np.empty((g_n, 3))
     t_mean = np.empty(g_n if use_t else 0)
     a_mean = np.empty((g_n if use_a else 0, 3))
-    total = 0
-    longest = 0
+    total = longest = 0
     for g in range(g_n):
         total += lens[g]
         longest = max(longest, lens[g])
     dev = np.empty(0 if weighted else total)
-    buf, bsq, bw = np.empty(longest), np.empty(longest), np.empty(longest)
-    k = 0
-    for g in range(g_n):
-        s, ln = starts[g], lens[g]
-        cnt = float(ln)
-        if weighted:
-            for i in range(ln):
-                bw[i] = wt[s + i]
-            cnt = max(bw[0] + pairwise_sum(bw, 1, ln - 1), 1e-300)
-        for j in range(3):
-            for i in range(ln):
-                v = m[s + i, j]
-                buf[i] = v * bw[i] if weighted else v
-                bsq[i] = (v * v) * bw[i] if weighted else v * v
-            mean[g, j] = _run_sum(buf, ln) / cnt
-            meansq[g, j] = _run_sum(bsq, ln) / cnt
+    vals = np.empty((10, longest))       # a run's values: m, m², T, acc (weighted)
+    bw = np.empty(longest)               # and their weights
+    hi0 = hi1 = hi2 = -np.inf
+    lo0 = lo1 = lo2 = np.inf
+    nh0 = nh1 = nh2 = nl0 = nl1 = nl2 = 0
+    rows = 0
+    finite = True
+    g, k = 0, 0
+    nxt = starts[0] if g_n else n        # the current (or next) run's first row
+    for i in range(n):
+        x, y, z = m[i, 0], m[i, 1], m[i, 2]
+        e = (x * 0.0 + y * 0.0) + z * 0.0                # NaN: a value inf or NaN
+        if e == 0.0:
+            rows += 1
+            hi0, nh0, lo0, nl0 = _track_extremes(x, hi0, nh0, lo0, nl0)
+            hi1, nh1, lo1, nl1 = _track_extremes(y, hi1, nh1, lo1, nl1)
+            hi2, nh2, lo2, nl2 = _track_extremes(z, hi2, nh2, lo2, nl2)
+        if not mask[i]:
+            continue
         if use_t:
-            for i in range(ln):
-                buf[i] = T[s + i] * bw[i] if weighted else T[s + i]
-            t_mean[g] = _run_sum(buf, ln) / cnt
+            e += T[i] * 0.0
+        if use_a:
+            e += (acc[i, 0] * 0.0 + acc[i, 1] * 0.0) + acc[i, 2] * 0.0
+        if e != 0.0:
+            finite = False
+        if i < nxt:
+            continue
+        o = i - nxt                              # row i is sample o of run g
+        if weighted:
+            w = wt[i]
+            bw[o] = w
+            vals[0, o], vals[1, o], vals[2, o] = x * w, y * w, z * w
+            vals[3, o], vals[4, o], vals[5, o] = (x * x) * w, (y * y) * w, (z * z) * w
+            if use_t:
+                vals[6, o] = T[i] * w
+            if use_a:
+                vals[7, o], vals[8, o], vals[9, o] = acc[i, 0] * w, acc[i, 1] * w, acc[i, 2] * w
+        else:
+            vals[0, o], vals[1, o], vals[2, o] = x, y, z
+            vals[3, o], vals[4, o], vals[5, o] = x * x, y * y, z * z
+            if use_t:
+                vals[6, o] = T[i]
+            if use_a:
+                vals[7, o], vals[8, o], vals[9, o] = acc[i, 0], acc[i, 1], acc[i, 2]
+        ln = lens[g]
+        if o < ln - 1:
+            continue
+        cnt = max(_run_sum(bw, ln), 1e-300) if weighted else float(ln)   # the run is complete
+        for j in range(3):
+            mean[g, j] = _run_sum(vals[j], ln) / cnt
+            meansq[g, j] = _run_sum(vals[3 + j], ln) / cnt
+        if use_t:
+            t_mean[g] = _run_sum(vals[6], ln) / cnt
         if use_a:
             for j in range(3):
-                for i in range(ln):
-                    buf[i] = acc[s + i, j] * bw[i] if weighted else acc[s + i, j]
-                a_mean[g, j] = _run_sum(buf, ln) / cnt
-        if weighted:
-            continue
-        m0, m1, m2 = mean[g, 0], mean[g, 1], mean[g, 2]
-        for i in range(s, s + ln):
-            d0, d1, d2 = m[i, 0] - m0, m[i, 1] - m1, m[i, 2] - m2
-            dev[k] = np.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
-            k += 1
-    return mean, meansq, t_mean, a_mean, dev
+                a_mean[g, j] = _run_sum(vals[7 + j], ln) / cnt
+        if not weighted:
+            m0, m1, m2 = mean[g, 0], mean[g, 1], mean[g, 2]
+            for q in range(ln):
+                d0, d1, d2 = vals[0, q] - m0, vals[1, q] - m1, vals[2, q] - m2
+                dev[k] = np.sqrt((d0 * d0 + d2 * d2) + d1 * d1)
+                k += 1
+        g += 1
+        nxt = starts[g] if g < g_n else n
+    extremes = (rows, np.array([hi0, hi1, hi2]), np.array([lo0, lo1, lo2]),
+                np.array([nh0, nh1, nh2]), np.array([nl0, nl1, nl2]))
+    return extremes, finite, mean, meansq, t_mean, a_mean, dev
 
 
 @jit
@@ -370,19 +420,19 @@ def _prepare(mag, temp_c, accel, static_mask, *, use_static: bool, max_points: i
         acc = _as_n3(accel, "accel_body")
         if len(acc) != n:
             raise ValueError(f"mag fit: accel_body has {len(acc)} rows for {n} mag samples")
-    ok, extremes = _usable_rows(m, T, acc)
     noise, n_spikes = None, 0
     if use_static and static_mask is not None:
         mask = np.asarray(static_mask, bool).reshape(-1)
         if mask.size != n:
             raise ValueError(f"mag fit: static_mask has {mask.size} values for {n} samples")
-        res = _static_means(m, T, acc, mask & ok, max_run=max_run, trim=trim)
+        res = _static_means(m, T, acc, mask, max_run=max_run, trim=trim)
         if res is None:
             raise FitError("mag fit: static_mask marks no static run of ≥ 2 samples; "
                            "record holds at several attitudes")
-        mm, Tm, am, noise, n_spikes = res
+        mm, Tm, am, noise, n_spikes, extremes = res
         kind = "static_means"
     else:
+        ok, extremes = _usable_rows(m, T, acc)
         idx = np.flatnonzero(ok)
         if len(idx) > max_points:
             idx = idx[np.linspace(0, len(idx) - 1, max_points).round().astype(int)]

@@ -259,9 +259,12 @@ def _ref_static_means(m, T, acc, mask, max_run, trim):
     return mm, seg_mean(T, wt), seg_mean(acc, wt), noise, int(spikes.sum())
 
 
-@pytest.mark.parametrize("case", ["clean", "spikes", "nan rows"])
+@pytest.mark.parametrize("case", ["clean", "spikes", "nan rows", "nan rows in the mask"])
 def test_mag_static_means_equal_the_packed_copy(case):
-    from thermocal.models.magnetic import _static_means
+    """The run means as the plain numpy code made them; masked rows with a value that is
+    not finite (magnetometer, temperature, accelerometer) are left out of the runs, and
+    the magnetometer's column extremes are those of its finite rows."""
+    from thermocal.models.magnetic import _static_means, _usable_rows
 
     rng = np.random.default_rng(3)
     n = 20000
@@ -271,13 +274,20 @@ def test_mag_static_means_equal_the_packed_copy(case):
     acc = rng.normal(size=(n, 3))
     if case == "spikes":
         m[rng.integers(0, n, 40)] += 50.0
-    if case == "nan rows":
-        bad = rng.integers(0, n, 30)
-        m[bad, 0] = np.nan
-        mask = mask & np.isfinite(m).all(axis=1)   # as _prepare hands it over
+    given = mask
+    if case.startswith("nan rows"):
+        m[rng.integers(0, n, 30), 0] = np.nan
+        T[rng.integers(0, n, 10)] = np.inf
+        acc[rng.integers(0, n, 10), 2] = np.nan
+        mask = mask & np.isfinite(m).all(axis=1) & np.isfinite(T) & np.isfinite(acc).all(axis=1)
+        if case == "nan rows":
+            given = mask                   # the finite rows only: the same runs
     want = _ref_static_means(m, T, acc, mask, 100, 1)
-    got = _static_means(m, T, acc, mask, max_run=100, trim=1)
-    for g, w in zip(got, want):
+    got = _static_means(m, T, acc, given, max_run=100, trim=1)
+    for g, w in zip(got[:5], want):
+        assert np.array_equal(g, w)
+    assert got[5][0] == _usable_rows(m, None, None)[1][0]
+    for g, w in zip(got[5][1:], _usable_rows(m, None, None)[1][1:]):
         assert np.array_equal(g, w)
     if case == "spikes":
         assert want[4] > 0
