@@ -218,8 +218,14 @@ def axis_map_matrix(name: str) -> np.ndarray:
 
 
 def nearest_signed_permutation(M: np.ndarray) -> np.ndarray:
-    best = max(signed_permutations(), key=lambda P: float(np.sum(P * M)))
-    return best
+    """The signed permutation P with the largest Σ P·M (the first of equals), each sum as
+    np.sum of the 3 × 3 products adds them (pairwise: 8 in pairs, then the ninth), all
+    48 at once."""
+    Ps = _permutation_table()[0]
+    V = Ps.reshape(len(Ps), 9) * np.asarray(M, float).reshape(9)
+    score = ((V[:, 0] + V[:, 1]) + (V[:, 2] + V[:, 3])) + \
+        ((V[:, 4] + V[:, 5]) + (V[:, 6] + V[:, 7])) + V[:, 8]
+    return Ps[int(np.argmax(score))]
 
 
 # ============================================================================ data prep

@@ -542,3 +542,18 @@ def test_sensor_array_of_a_plain_frame_is_row_ordered():
     view = sensor_array(framed, list("xyz"))
     if np.shares_memory(view, base):
         assert not view.flags.writeable
+
+
+def test_nearest_signed_permutation_as_one_sum_per_candidate():
+    """All 48 scores at once give the candidate the per-candidate np.sum(P * M) picked
+    (the first of the largest), on random matrices of many scales and on ties."""
+    from thermocal.models.magnetic import nearest_signed_permutation, signed_permutations
+
+    rng = np.random.default_rng(2)
+    cands = signed_permutations()
+    for k in range(300):
+        M = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-3, 3)
+        if k % 50 == 0:
+            M = np.eye(3)[[1, 0, 2]] * 0.5          # several candidates tie
+        want = max(cands, key=lambda P: float(np.sum(P * M)))
+        assert np.array_equal(nearest_signed_permutation(M), want)
