@@ -225,15 +225,27 @@ def row_medians(v: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """Median along the last axis, equal to np.median(v, axis=-1) for finite v.
 
     Works on a copy unless ``overwrite`` (then v, C-contiguous float, is reordered).
+    Rows of up to ``SORT_ROW_MAX`` values are sorted (numpy's vectorised sort of short
+    rows is faster than its partition, which is called row by row); longer rows are
+    partitioned.  Either way the middle order statistics are exact, so the median is
+    np.median's: the middle value, or (the lower + the upper middle value) / 2.
     """
     if not (overwrite and v.flags.c_contiguous and v.dtype == float):
         v = np.array(v, dtype=float, order="C", copy=True)
     L = v.shape[-1]
     h = L // 2
+    if L <= SORT_ROW_MAX:
+        v.sort(axis=-1)
+        if L % 2:
+            return v[..., h].copy()
+        return (v[..., h - 1] + v[..., h]) / 2.0
     v.partition(h, axis=-1)     # one index: numpy's two-index partition is ~4x slower
     if L % 2:
         return v[..., h].copy()
     return (v[..., :h].max(axis=-1) + v[..., h]) / 2.0
+
+
+SORT_ROW_MAX = 256      # row_medians: rows up to this long are sorted, longer partitioned
 
 
 # ------------------------------------------------------------------ compiled per-sample passes

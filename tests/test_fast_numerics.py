@@ -21,11 +21,17 @@ def test_median_and_quantile_equal_numpy(n):
 
 def test_row_medians_equal_numpy_and_keep_input():
     rng = np.random.default_rng(0)
-    for L in (1, 2, 5, 50, 51):
-        v = rng.normal(size=(3, 40, L))
-        keep = v.copy()
-        assert np.array_equal(row_medians(v), np.median(v, axis=-1))
-        assert np.array_equal(v, keep)
+    for L in (1, 2, 5, 50, 51, 255, 256, 257, 258, 600):    # sorted up to 256, then partitioned
+        for v in (rng.normal(size=(3, 40, L)), np.round(rng.normal(size=(2, 30, L)) * 2),
+                  rng.choice([-0.0, 0.0, 1.0, np.inf, -np.inf], size=(4, L))):   # ties, ±0, ±inf
+            keep = v.copy()
+            with np.errstate(invalid="ignore"):
+                want = np.median(v, axis=-1)
+                assert np.array_equal(row_medians(v), want, equal_nan=True)
+            assert np.array_equal(v, keep)
+            w = np.ascontiguousarray(v.copy())
+            with np.errstate(invalid="ignore"):
+                assert np.array_equal(row_medians(w, overwrite=True), want, equal_nan=True)
 
 
 def test_segment_medians_equal_per_segment_median():
