@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from . import FitError, median as _median, median_dt, quantile as _quantile
+from . import FitError, median_dt, quantile as _quantile
 from .compiled import jit
 from .constants import GRAVITY
 from . import jsonable as _jsonable
@@ -602,8 +602,11 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     for i in range(1, len(holds)):
         if same[i]:
             holds[i] = holds[i - 1]            # same holds as the previous multiple
-    # the quiet samples' typical level (for the slack below)
-    typical = {k: _median(row) / quiet[k] for k, row in zip(sensors, below)}
+    # the quiet samples' typical level (for the slack below); ``below`` is this call's
+    # own buffer, its rows finite (a NaN or inf ratio is below no multiple): reordered
+    # in place, np.median's value (models.median's partition, without its copy)
+    typical = {k: (float(row_medians(row[None, :], overwrite=True)[0]) if len(row)
+                   else float("nan")) / quiet[k] for k, row in zip(sensors, below)}
     del below
     distinct = [i for i, s in enumerate(same) if not s]
     found = _residuals([holds[i] for i in distinct], sensors, quiet, w, chunk)
