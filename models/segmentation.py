@@ -262,10 +262,16 @@ def _plus_sample(s1, s2, u):
 
 
 @jit
-def _moved(s1, s2, new, old):
-    """The window sums of c and c² as the window moves on: scipy's running update
-    ``sum += new − old`` (of c² too: ``+= new² − old²``)."""
-    return s1 + (new - old), s2 + (new * new - old * old)
+def _moved_sum(s1, new, old):
+    """The window sum of c as the window moves on: scipy's running update
+    ``sum += new − old``."""
+    return s1 + (new - old)
+
+
+@jit
+def _moved_square_sum(s2, new, old):
+    """The window sum of c² as the window moves on: ``sum += new² − old²``."""
+    return s2 + (new * new - old * old)
 
 
 @jit
@@ -294,8 +300,33 @@ def _winsorised(c, s1, w, lim):
 
 
 @jit
-def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, out, rank):
-    """One pass over a 3-axis sensor's samples, c = each column minus its baseline
+def _baseline(xq, centres, levels, slopes, p):
+    """(c0, c1, c2, p): np.interp(xq, centres, levels[j]) of the three columns, numpy's
+    formula (the level at a centre hit exactly, else slope · (xq − centre) + level; the
+    end levels held; no centres: 0), p the interval found (searched on from p: the
+    samples come in order)."""
+    nb = len(centres)
+    if nb == 0:
+        return 0.0, 0.0, 0.0, p
+    if xq < centres[0]:
+        return levels[0, 0], levels[1, 0], levels[2, 0], p
+    if xq >= centres[nb - 1]:
+        return levels[0, nb - 1], levels[1, nb - 1], levels[2, nb - 1], p
+    while centres[p + 1] <= xq:
+        p += 1
+    if centres[p] == xq:
+        return levels[0, p], levels[1, p], levels[2, p], p
+    d = xq - centres[p]
+    return (slopes[0, p] * d + levels[0, p], slopes[1, p] * d + levels[1, p],
+            slopes[2, p] * d + levels[2, p], p)
+
+
+@jit
+def _sensor_pass(x, centres, levels, slopes, x2, centres2, levels2, slopes2, two, w, hold,
+                 centred, centred2, lim, lim2, flag, stat, out, out2, rank):
+    """One pass over one 3-axis sensor's samples (``two``: over two sensors' side by
+    side, the second's arguments suffixed 2: one loop does both, the same operations on
+    each, so the numbers do not depend on ``two``), c = each column minus its baseline
     (np.interp(i, centres, levels[j]) at sample i, numpy's formula: the level at a
     centre hit exactly, else slope · (i − centre) + level; no centres: none), with the
     moving sums s1, s2 of c and c² over w samples as scipy's uniform_filter1d
@@ -303,22 +334,25 @@ def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, 
     held) and the moving mean s1 / w.  The last w + 1 rows of c are kept in a ring, so
     memory does not grow with the recording; the three axes are worked on side by side.
 
-    ``hold`` False: stat = the three axes' moving mean of c² (``centred``: their moving
-    variance), added in axis order.
-    ``hold`` True: the running sums of y, y² and i·y per axis, y = c winsorised to ±lim
-    about its moving mean, read at the sample positions i where flag[i]:
-    out[0|1|2, e, axis] = the sum over the samples before i (np.cumsum's sequential
-    additions), e = rank[i] = 0, 1, … in order of i."""
+    ``hold`` False: stat[0] (stat[1]: the second sensor's) = the three axes' moving mean
+    of c² (``centred``: their moving variance), added in axis order.
+    ``hold`` True (one sensor: two sensors' running sums side by side outgrow the
+    registers and run slower than two passes): the running sums of y, y² and i·y per
+    axis, y = c winsorised to ±lim about its moving mean, read at the sample positions i
+    where flag[i]: out[0|1|2, e, axis] = the sum over the samples before i (np.cumsum's
+    sequential additions), e = rank[i] = 0, 1, … in order of i."""
     n = x.shape[0]
     half = w // 2
-    nb = len(centres)
+    two = two and not hold
     size = 1
     while size <= w + 1:
         size *= 2
     mask = size - 1
     ring = np.empty((size, 3))
+    ring2 = np.empty((size if two else 1, 3))
     a0 = a1 = a2 = 0.0                          # the window sums of c
     b0 = b1 = b2 = 0.0                          # … and of c²
+    g0 = g1 = g2 = h0 = h1 = h2 = 0.0           # the second sensor's
     y0 = y1 = y2 = -0.0                         # the running sums of y, y², i·y: −0.0 + y
     q0 = q1 = q2 = -0.0                         # is y, so the first sum is y[0]
     r0 = r1 = r2 = -0.0
@@ -327,30 +361,20 @@ def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, 
         out[:, 0, :] = 0.0
         rank[0] = 0
         e = 1
-    p = 0
+    p = p2 = 0
     for q in range(n + half):                   # q: the sample entering the window
         if q < n:                               # c(q) into the ring
             xq = float(q)
-            if nb == 0:
-                c0 = c1 = c2 = 0.0
-            elif xq < centres[0]:
-                c0, c1, c2 = levels[0, 0], levels[1, 0], levels[2, 0]
-            elif xq >= centres[nb - 1]:
-                c0, c1, c2 = levels[0, nb - 1], levels[1, nb - 1], levels[2, nb - 1]
-            else:
-                while centres[p + 1] <= xq:
-                    p += 1
-                if centres[p] == xq:
-                    c0, c1, c2 = levels[0, p], levels[1, p], levels[2, p]
-                else:
-                    d = xq - centres[p]
-                    c0 = slopes[0, p] * d + levels[0, p]
-                    c1 = slopes[1, p] * d + levels[1, p]
-                    c2 = slopes[2, p] * d + levels[2, p]
             r = q & mask
+            c0, c1, c2, p = _baseline(xq, centres, levels, slopes, p)
             ring[r, 0] = x[q, 0] - c0
             ring[r, 1] = x[q, 1] - c1
             ring[r, 2] = x[q, 2] - c2
+            if two:
+                c0, c1, c2, p2 = _baseline(xq, centres2, levels2, slopes2, p2)
+                ring2[r, 0] = x2[q, 0] - c0
+                ring2[r, 1] = x2[q, 1] - c1
+                ring2[r, 2] = x2[q, 2] - c2
         i = q - half                            # the sample whose window is complete
         if i < 0:
             continue
@@ -360,16 +384,37 @@ def _sensor_pass(x, centres, levels, slopes, w, hold, centred, lim, flag, stat, 
                 a0, b0 = _plus_sample(a0, b0, ring[s, 0])
                 a1, b1 = _plus_sample(a1, b1, ring[s, 1])
                 a2, b2 = _plus_sample(a2, b2, ring[s, 2])
-        else:
+                if two:
+                    g0, h0 = _plus_sample(g0, h0, ring2[s, 0])
+                    g1, h1 = _plus_sample(g1, h1, ring2[s, 1])
+                    g2, h2 = _plus_sample(g2, h2, ring2[s, 2])
+        else:                                   # the sums a result reads, moved on
             s = min(q, n - 1) & mask
             o = max(i - 1 - half, 0) & mask
-            a0, b0 = _moved(a0, b0, ring[s, 0], ring[o, 0])
-            a1, b1 = _moved(a1, b1, ring[s, 1], ring[o, 1])
-            a2, b2 = _moved(a2, b2, ring[s, 2], ring[o, 2])
+            if hold or centred:                 # c's: the moving mean
+                a0 = _moved_sum(a0, ring[s, 0], ring[o, 0])
+                a1 = _moved_sum(a1, ring[s, 1], ring[o, 1])
+                a2 = _moved_sum(a2, ring[s, 2], ring[o, 2])
+            if not hold:                        # c²'s: the moving mean square
+                b0 = _moved_square_sum(b0, ring[s, 0], ring[o, 0])
+                b1 = _moved_square_sum(b1, ring[s, 1], ring[o, 1])
+                b2 = _moved_square_sum(b2, ring[s, 2], ring[o, 2])
+            if two:
+                if centred2:
+                    g0 = _moved_sum(g0, ring2[s, 0], ring2[o, 0])
+                    g1 = _moved_sum(g1, ring2[s, 1], ring2[o, 1])
+                    g2 = _moved_sum(g2, ring2[s, 2], ring2[o, 2])
+                h0 = _moved_square_sum(h0, ring2[s, 0], ring2[o, 0])
+                h1 = _moved_square_sum(h1, ring2[s, 1], ring2[o, 1])
+                h2 = _moved_square_sum(h2, ring2[s, 2], ring2[o, 2])
         if not hold:
-            stat[i] = ((_moving_variance(a0, b0, w, centred)
-                        + _moving_variance(a1, b1, w, centred))
-                       + _moving_variance(a2, b2, w, centred))
+            stat[0, i] = ((_moving_variance(a0, b0, w, centred)
+                           + _moving_variance(a1, b1, w, centred))
+                          + _moving_variance(a2, b2, w, centred))
+            if two:
+                stat[1, i] = ((_moving_variance(g0, h0, w, centred2)
+                               + _moving_variance(g1, h1, w, centred2))
+                              + _moving_variance(g2, h2, w, centred2))
             continue
         s = i & mask
         fi = float(i)
@@ -438,7 +483,7 @@ def _candidate_runs(stats, quiet, multiples, min_hold, starts, stops, counts, be
     return nbelow
 
 
-_NO_FLAGS, _NO_STAT = np.zeros(0, bool), np.zeros(0)       # the arguments a pass does
+_NO_FLAGS, _NO_STATS = np.zeros(0, bool), np.zeros((0, 0))  # the arguments a pass does
 _NO_SUMS, _NO_RANKS = np.zeros((3, 0, 0)), np.zeros(0, np.int64)   # not use
 
 
@@ -470,13 +515,30 @@ class _Sensor:
 
     def window_statistic(self, w: int, centred: bool, stat) -> None:
         """stat = the summed moving (centred: variance) mean square (:func:`_sensor_pass`)."""
-        _sensor_pass(self.x, self.centres, self.levels, self.slopes, w, False, centred, 0.0,
-                     _NO_FLAGS, stat, _NO_SUMS, _NO_RANKS)
+        _window_statistics([self], w, [centred], stat.reshape(1, -1))
 
     def hold_sums(self, w: int, lim: float, flag, out, rank) -> None:
         """out, rank = the winsorised running sums at the flagged edges (:func:`_sensor_pass`)."""
-        _sensor_pass(self.x, self.centres, self.levels, self.slopes, w, True, False, lim,
-                     flag, _NO_STAT, out, rank)
+        _sensor_pass(*_pair([self]), w, True, False, False, lim, lim, flag, _NO_STATS,
+                     out, out, rank)
+
+
+def _pair(sensors: list) -> tuple:
+    """:func:`_sensor_pass`'s sensor arguments for one or two sensors (one: the second
+    slot repeats the first, unread)."""
+    if not 1 <= len(sensors) <= 2:
+        raise ValueError(f"a pass reads one or two sensors, not {len(sensors)}")
+    first = sensors[0]
+    second = sensors[1] if len(sensors) > 1 else first
+    return (first.x, first.centres, first.levels, first.slopes,
+            second.x, second.centres, second.levels, second.slopes, len(sensors) > 1)
+
+
+def _window_statistics(sensors: list, w: int, centred: list, stats) -> None:
+    """stats[k] = sensor k's summed moving (centred[k]: variance) mean square, one or two
+    sensors of the same samples in one pass (:func:`_sensor_pass`)."""
+    _sensor_pass(*_pair(sensors), w, False, centred[0], centred[-1], 0.0, 0.0, _NO_FLAGS,
+                 stats, _NO_SUMS, _NO_SUMS, _NO_RANKS)
 
 
 @jit
@@ -585,8 +647,7 @@ def detect_static(time_s, gyro=None, accel=None, *, window_s: float | None = Non
     # accel: the summed per-axis moving variance; gyro: the summed moving mean of
     # (g − baseline)², so a steady rotation counts as motion
     stats = np.empty((len(sensors), n))
-    for row, (k, s) in zip(stats, sensors.items()):
-        s.window_statistic(w, k == "accel", row)
+    _window_statistics(list(sensors.values()), w, [k == "accel" for k in sensors], stats)
     quiet: dict[str, float] = {}
     for k, row in zip(sensors, stats):
         q = _quantile(row, quiet_quantile)
@@ -692,7 +753,7 @@ def _residuals(holds, sensors: dict, quiet, w, chunk) -> list[dict]:
     samples of each hold, relative to the quiet level (about 1.3 when quiet);
     gravity_residual_ms2: RMS misfit of an axis-aligned ellipsoid through the hold means.
     The samples are winsorised about the window mean (±5 σ); the chunk sums are
-    differences of running sums of x, x² and i·x (one pass per column, read at every
+    differences of running sums of x, x² and i·x (one pass per sensor, read at every
     candidate's hold and chunk edges).  All candidates' holds and chunks are worked on
     together, each candidate's rows a contiguous block.
     """
@@ -714,13 +775,15 @@ def _residuals(holds, sensors: dict, quiet, w, chunk) -> list[dict]:
         suu = nn * (nn * nn - 1) / 12.0
         dof = nn - 2
         length = (b_s - a_s)[:, None]
+        edges = int(np.count_nonzero(flag))
     for name, s in (sensors.items() if live else ()):
         k = s.x.shape[1]
         lim = float(5.0 * np.sqrt(quiet[name] / k))
-        sums = np.empty((3, int(np.count_nonzero(flag)), k))   # S1, S2, SI at the edges
+        sums = np.empty((3, edges, k))                 # S1, S2, SI at the edges
         s.hold_sums(w, lim, flag, sums, rank)
         S1, S2, SI = sums
-        i0, i1 = np.take(rank, c0), np.take(rank, c1)
+        if name == next(iter(sensors)):                # the edges' ranks: the same for both
+            i0, i1 = np.take(rank, c0), np.take(rank, c1)
         sy, syy = S1[i1] - S1[i0], S2[i1] - S2[i0]
         suy = (SI[i1] - SI[i0]) - ctr * sy
         rss = syy - sy * sy / nn - suy * suy / np.maximum(suu, 1e-12)

@@ -118,6 +118,25 @@ def test_sensor_pass_gives_scipys_moving_means(n, w, block):
 
 
 @pytest.mark.parametrize("n,w,block", CASES)
+def test_two_sensors_in_one_pass_give_each_ones_statistic(n, w, block):
+    """detect_static's accelerometer and gyro statistics in one pass: the bits of one
+    pass per sensor, either order, either sensor with or without a baseline."""
+    rng = np.random.default_rng(n * w)
+    x = seg._readonly(rng.normal(size=(n, 3)) * [1.0, 0.01, 3.0])
+    y = seg._readonly(rng.standard_t(3, size=(n, 3)) + [0.0, 9.8, -2.0])
+    sx = seg._Sensor.raw(x) if block is None else seg._running_median_baseline(x, block, 7)
+    sy = seg._running_median_baseline(y, block or 10, 5) if n >= 30 else seg._Sensor.raw(y)
+    for a, b in ((sx, sy), (sy, sx)):
+        for ca, cb in ((True, False), (False, True), (True, True)):
+            one = np.empty((2, n))
+            a.window_statistic(w, ca, one[0])
+            b.window_statistic(w, cb, one[1])
+            both = np.full((2, n), np.nan)
+            seg._window_statistics([a, b], w, [ca, cb], both)
+            assert np.array_equal(both, one)
+
+
+@pytest.mark.parametrize("n,w,block", CASES)
 def test_sensor_pass_hold_sums_are_cumulative_sums_at_the_edges(n, w, block):
     """The compiled hold sums: np.cumsum of the samples winsorised about their window
     mean, their squares and i·y, read at the flagged positions (the first sum 0)."""
