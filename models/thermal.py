@@ -126,6 +126,26 @@ def _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1, rows):
     nan = np.zeros((nb, r), np.bool_)
     every = len(rows) == 0
     s = 0
+    if r == 4 and k == 3 and j0 == 0 and not axes_rows:     # the fit's (n, 3) values and T
+        for i in range(len(T)):
+            if not every and not rows[i]:
+                continue
+            b = inv[s]
+            s += 1
+            o = row0[b]
+            c = cnt[b]
+            x0, x1, x2, x3 = X[i, 0], X[i, 1], X[i, 2], T[i]
+            out[o] = x0
+            out[o + c] = x1
+            out[o + 2 * c] = x2
+            out[o + 3 * c] = x3
+            if np.isnan(x0 + x1 + x2 + x3):
+                nan[b, 0] |= np.isnan(x0)
+                nan[b, 1] |= np.isnan(x1)
+                nan[b, 2] |= np.isnan(x2)
+                nan[b, 3] |= np.isnan(x3)
+            row0[b] = o + 1
+        return out, start, nan
     for i in range(len(T)):
         if not every and not rows[i]:
             continue
@@ -193,10 +213,121 @@ def _chunk_blocks(V, starts, L):
     out = np.empty((k, len(starts), L))
     for i in range(len(starts)):
         s = starts[i]
-        for q in range(L):
-            for j in range(k):
-                out[j, i, q] = V[s + q, j]
+        if k == 3:                             # (the usual three axes: twice as fast)
+            for q in range(L):
+                out[0, i, q] = V[s + q, 0]
+                out[1, i, q] = V[s + q, 1]
+                out[2, i, q] = V[s + q, 2]
+        else:
+            for q in range(L):
+                for j in range(k):
+                    out[j, i, q] = V[s + q, j]
     return out
+
+
+@jit
+def _block_means(x, a, n, D):
+    """x[a:a + n].reshape(-1, D).mean(axis=1): each block's numpy pairwise sum / D."""
+    out = np.empty(n // D)
+    for r in range(n // D):
+        out[r] = pairwise_sum(x, a + r * D, D) / D
+    return out
+
+
+@jit
+def _masked_range(x, m):
+    """(min, max, count) of x where m: np.min / np.max of x[m] (NaN when one is NaN;
+    NaN, NaN, 0 when none)."""
+    lo, hi = np.inf, -np.inf
+    n = 0
+    nan = False
+    for i in range(len(x)):
+        if m[i]:
+            v = x[i]
+            n += 1
+            if np.isnan(v):
+                nan = True
+            else:
+                if v < lo:
+                    lo = v
+                if v > hi:
+                    hi = v
+    if nan or n == 0:
+        return np.nan, np.nan, n
+    return lo, hi, n
+
+
+@jit
+def _heats_and_cools(codes, m):
+    """Whether the rows where m hold both a heating (1) and a cooling (2) code."""
+    heat = cool = False
+    for i in range(len(codes)):
+        if m[i]:
+            heat |= codes[i] == 1
+            cool |= codes[i] == 2
+            if heat and cool:
+                return True
+    return False
+
+
+@jit
+def _held_out_errors(dT, y, w, held, hoff, C):
+    """The CV's held-out errors: for fold f (rows held[hoff[f]:hoff[f + 1]], coefficients
+    C[f] (k, p)) e = Σ w (y − polyval)² and Σ w per axis (numpy's axis-0 sums: row by
+    row), summed over the folds; returns (sqrt(Σ e / Σ w) per axis, mean(e / Σ w) per
+    fold: numpy's pairwise mean)."""
+    F, k, p = C.shape
+    err = np.zeros(k)
+    wsum = np.zeros(k)
+    per_block = np.empty(F)
+    e = np.empty(k)
+    ws = np.empty(k)
+    ratio = np.empty(k)
+    for f in range(F):
+        e[:] = 0.0
+        ws[:] = 0.0
+        for ii in range(hoff[f], hoff[f + 1]):
+            i = held[ii]
+            d = dT[i]
+            for j in range(k):
+                acc = 0.0
+                for q in range(p - 1, -1, -1):
+                    acc = acc * d
+                    acc = acc + C[f, j, q]
+                r = y[i, j] - acc
+                e[j] += w[i, j] * (r * r)
+                ws[j] += w[i, j]
+        for j in range(k):
+            err[j] += e[j]
+            wsum[j] += ws[j]
+            ratio[j] = e[j] / ws[j]
+        per_block[f] = pairwise_sum(ratio, 0, k) / k
+    out = np.empty(k)
+    for j in range(k):
+        out[j] = np.sqrt(err[j] / wsum[j])
+    return out, per_block
+
+
+@jit
+def _bin_keys(T, bin_c, rows):
+    """np.floor(T[rows] / bin_c).astype(np.int64) * 4 in one pass (``rows`` (n,) bool, or
+    empty: all): numpy's int64 cast (INT64_MIN for NaN or out of range), the product
+    wrapping as numpy's does."""
+    every = len(rows) == 0
+    n = len(T) if every else 0
+    if not every:
+        for i in range(len(T)):
+            n += rows[i]
+    key = np.empty(n, np.int64)
+    s = 0
+    for i in range(len(T)):
+        if every or rows[i]:
+            q = np.floor(T[i] / bin_c)
+            kq = (np.int64(q) if -9.223372036854775808e18 <= q < 9.223372036854775808e18
+                  else np.int64(-9223372036854775808))
+            key[s] = kq * np.int64(4)
+            s += 1
+    return key
 
 
 @jit
@@ -271,13 +402,13 @@ def _first_order_lag(T, a):
 
 @jit
 def _sign_codes(d, thr):
-    """1.0 where d > thr, 2.0 where d < −thr, else 0.0."""
-    out = np.zeros(len(d))
+    """1 where d > thr, 2 where d < −thr, else 0 (int64)."""
+    out = np.zeros(len(d), np.int64)
     for i in range(len(d)):
         if d[i] > thr:
-            out[i] = 1.0
+            out[i] = 1
         elif d[i] < -thr:
-            out[i] = 2.0
+            out[i] = 2
     return out
 
 
@@ -395,21 +526,24 @@ def _usable_rows(T, V, m):
 @jit
 def _grid_levels(T, use, min_quantum_c):
     """detect_quantum's passes over the finite readings where ``use``: the smallest step
-    above 1e-9 (q; 0 when under ``min_quantum_c`` or none), whether every reading lies
+    above 1e-9 (q; 0 when under ``min_quantum_c`` or none: the scan stops at the first
+    step under it, and the count n is then of the readings seen), whether every reading lies
     within 1 % of q of the grid k·q, and the levels k as int64 (empty when |k| ≥ 2⁵²:
     then np.unique of the rounded readings counts them)."""
     n = 0
     q = np.inf
     prev = 0.0
+    empty = np.zeros(0, np.int64)
     for i in range(len(T)):
         if use[i] and np.isfinite(T[i]):
             if n:
                 s = np.abs(T[i] - prev)
                 if s > 1e-9 and s < q:
                     q = s
+                    if q < min_quantum_c:      # finer than any quantum: no grid (q only falls)
+                        return n, 0.0, False, empty
             prev = T[i]
             n += 1
-    empty = np.zeros(0, np.int64)
     if n < 10 or q == np.inf or q < min_quantum_c:
         return n, 0.0, False, empty
     levels = np.empty(n, np.int64)
@@ -827,13 +961,13 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     T = np.ascontiguousarray(temp_c, float).reshape(-1)
     V = np.asarray(values, float)
     k = V.shape[1]
-    sel = np.zeros(0, bool) if rows is None else np.ascontiguousarray(rows, bool)
-    Tb = T if rows is None else T[sel]          # the binned temperatures
-    if len(Tb) == 0:
+    sel = np.zeros(0, bool) if rows is None else np.ascontiguousarray(rows, bool).reshape(-1)
+    if rows is not None and len(sel) != len(T):
+        raise IndexError(f"rows has {len(sel)} values for {len(T)} temperatures")
+    key = _bin_keys(T, float(bin_c), sel)        # the binned temperatures' bins, × 4
+    if len(key) == 0:
         return {"t": np.zeros(0), "v": np.zeros((0, k)), "count": np.zeros(0),
                 "mad": np.zeros((0, k)), "group": np.zeros(0, int)}
-    key = np.floor(Tb / bin_c).astype(np.int64) * 4
-    del Tb
     if groups is not None:
         key += np.asarray(groups, np.int64)
     uk, inv, cnt = _unique_counts(key)
@@ -1111,6 +1245,20 @@ def _wls_many(problems, order, huber: float = 2.5, iters: int = 2):
     return _wls_padded(D, Y, W, n, order, huber, iters)
 
 
+def _padded(D, Y, W, off):
+    """Stacked problems (rows off[i]:off[i + 1] of D (N,), Y, W (N, k)) as
+    :func:`_wls_padded` takes them: (B, nmax), (B, k, nmax) zero-padded, and n (B,)."""
+    n = np.diff(off)
+    B, nmax, k = len(n), int(n.max()), Y.shape[1]
+    rows = np.repeat(np.arange(B), n)
+    cols = np.arange(len(D)) - np.repeat(off[:-1], n)
+    Dp, Yp, Wp = np.zeros((B, nmax)), np.zeros((B, k, nmax)), np.zeros((B, k, nmax))
+    Dp[rows, cols] = D
+    Yp[rows, :, cols] = Y
+    Wp[rows, :, cols] = W
+    return Dp, Yp, Wp, n
+
+
 def _wls_padded(D, Y, W, n, order, huber, iters):
     """:func:`_wls_many` of its padded stack: D (B, nmax), Y, W (B, k, nmax), problem i
     in the first n[i] columns (zeros after)."""
@@ -1210,28 +1358,32 @@ def _order_fits(dT, y, w, orders):
     return {o: (C[i, :, :o + 1], COV[i, :, :o + 1, :o + 1]) for i, o in enumerate(orders)}
 
 
-def _cv_score(dT, y, w, order, blocks):
-    """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean).
-    The folds' fits are solved together (:func:`_wls_many`, numpy's normal equations:
-    these scores choose the order, and they stay bit for bit what they were — a
-    cubic's folds on a narrow sweep far from t_ref are ill-conditioned enough that
-    another solver moves them by up to ~2e-7 relative)."""
+def _cv_folds(blocks):
+    """The leave-one-block-out folds of the block labels: (the training rows of every
+    fold in turn, their offsets, the held-out rows of every fold in turn, their offsets),
+    rows in order, folds in label order."""
     labels = np.unique(blocks)
-    trains = [blocks != b for b in labels]
-    if any(tr.sum() < order + 2 for tr in trains):
-        return np.full(y.shape[1], np.inf), np.full(len(labels), np.inf)
-    cs = _wls_many([(dT[tr], y[tr], w[tr]) for tr in trains], order, iters=2)
-    err = np.zeros(y.shape[1])
-    wsum = np.zeros(y.shape[1])
-    per_block = []
-    for tr, c in zip(trains, cs):
-        r = y[~tr] - polyval(c, dT[~tr])
-        e = np.sum(w[~tr] * r ** 2, axis=0)
-        ws = np.sum(w[~tr], axis=0)
-        err += e
-        wsum += ws
-        per_block.append(float(np.mean(e / ws)))
-    return np.sqrt(err / wsum), np.array(per_block)
+    train = [np.flatnonzero(blocks != lab) for lab in labels]
+    held = [np.flatnonzero(blocks == lab) for lab in labels]
+    toff, hoff = (np.zeros(len(labels) + 1, np.int64) for _ in range(2))
+    np.cumsum([len(x) for x in train], out=toff[1:])
+    np.cumsum([len(x) for x in held], out=hoff[1:])
+    return np.concatenate(train), toff, np.concatenate(held), hoff
+
+
+def _cv_score(dT, y, w, order, folds):
+    """Leave-one-block-out prediction error: per-axis weighted RMS, per-block MSE (axes mean).
+    ``folds``: :func:`_cv_folds`.  The folds' fits are solved together (:func:`_wls_padded`,
+    numpy's normal equations: these scores choose the order, and they stay bit for bit
+    what they were — a cubic's folds on a narrow sweep far from t_ref are ill-conditioned
+    enough that another solver moves them by up to ~2e-7 relative); the held-out errors
+    in one compiled pass (:func:`_held_out_errors`)."""
+    train, toff, held, hoff = folds
+    if np.diff(toff).min() < order + 2:
+        return np.full(y.shape[1], np.inf), np.full(len(toff) - 1, np.inf)
+    cs = _wls_padded(*_padded(dT[train], y[train], w[train], toff), order, 2.5, 2)
+    return _held_out_errors(dT, np.ascontiguousarray(y, float), np.ascontiguousarray(w, float),
+                            held, hoff, np.ascontiguousarray(cs, float))
 
 
 # ----------------------------------------------------------------------------- main fit
@@ -1296,9 +1448,9 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
     T, V, m, axes = _checked_samples(temp_c, values, mask, axes, unit, min_samples, what)
     t = None if time_s is None else np.asarray(time_s, float)
     Tm, temperature = _dequantised(t, T, quantum_c)
-    Tu = Tm[m]
-    span = float(np.ptp(Tu))
-    orders, skipped = _usable_orders(span, orders, span_per_order_c, Tu, what)
+    lo, hi, _ = _masked_range(Tm, m)                 # of the static temperatures
+    span = float(hi - lo)
+    orders, skipped = _usable_orders(span, orders, span_per_order_c, Tm, m, what)
     if bin_c is None:
         bin_c = _default_bin_width(span, T, m, temperature["quantum_c"])
     chunks = _static_chunks(t, m, V) if t is not None else None     # shared by lag and hysteresis
@@ -1306,10 +1458,11 @@ def _fit_bias(temp_c, values, mask, *, t_ref_c, unit, orders, time_s, bin_c, sel
                                     bin_c=bin_c, order=max(orders), grid_s=lag_grid_s,
                                     chunks=chunks)
     if Tl is not Tm:
-        Tm, Tu = Tl, Tl[m]
+        Tm = Tl
+        lo, hi, _ = _masked_range(Tm, m)
     b, w = _temperature_bins(Tm, V, m, bin_c, max(orders), what)
     fits, scores, nbk = _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks,
-                                    t_min=float(np.min(Tu)), t_max=float(np.max(Tu)))
+                                    t_min=float(lo), t_max=float(hi))
     chosen, sel = _select_order(scores, orders, selection, nbk, skipped, what)
     hyst = branch_difference(t, Tm, V, m, t_ref_c=t_ref_c, bin_c=bin_c, order=min(2, chosen),
                              chunks=chunks) if t is not None else {}
@@ -1353,11 +1506,11 @@ def _dequantised(t, T, quantum_c):
         temperature
 
 
-def _usable_orders(span, orders, span_per_order_c, Tu, what):
-    """Step 3: the orders the temperature span (of the static temperatures ``Tu``)
+def _usable_orders(span, orders, span_per_order_c, Tm, m, what):
+    """Step 3: the orders the temperature span (of the static temperatures ``Tm[m]``)
     supports (1 and 2 required) and the skipped."""
     if span < 1e-6:
-        raise FitError(f"{what}: temperature is constant ({np.median(Tu):.2f} °C); sweep the "
+        raise FitError(f"{what}: temperature is constant ({np.median(Tm[m]):.2f} °C); sweep the "
                        "temperature (at least "
                        f"{required_span_c(2, span_per_order_c):.0f} °C for a parabolic fit)")
     for o in (1, 2):
@@ -1416,14 +1569,14 @@ def _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks, *, t_min, t_max):
     nb = len(b["t"])
     dT = b["t"] - t_ref_c
     nbk = int(max(3, min(n_blocks, nb // (max(orders) + 2))))
-    blocks = _cv_blocks(b["t"], nbk)
+    folds = _cv_folds(_cv_blocks(b["t"], nbk))
     fits: dict[int, PolyModel] = {}
     scores = {}
     fitted = _order_fits(dT, b["v"], w, orders)
     for o in orders:
         c, cov = fitted[o]
         r = b["v"] - polyval(c, dT)
-        cv, cv_blocks = _cv_score(dT, b["v"], w, o, blocks)
+        cv, cv_blocks = _cv_score(dT, b["v"], w, o, folds)
         wn = w / w.sum(axis=0, keepdims=True)
         rss = np.sum(wn * r ** 2, axis=0) * nb
         bic = nb * np.log(rss / nb + 1e-300) + (o + 1) * np.log(nb)
@@ -1504,13 +1657,15 @@ def _branches(t, T, smooth_s: float = 30.0) -> np.ndarray:
     ``smooth_s`` (the lag search and the hysteresis of the same temperature share them:
     read only)."""
     return memoised(("branches", float(smooth_s)), (t, T),
-                    lambda tT: _branch_codes(*tT, smooth_s).astype(int))
+                    lambda tT: _branch_codes(*tT, smooth_s).astype(np.int64, copy=False))
 
 
 @_piecewise
 def _branch_codes(t, T, smooth_s: float = 30.0) -> np.ndarray:
+    """The codes of one recording (int64; several recordings: :func:`_piecewise`'s float
+    array of them)."""
     if len(T) < 2:
-        return np.zeros(len(T))
+        return np.zeros(len(T), np.int64)
     d = temperature_rate(t, T, smooth_s)
     thr = max(1e-4, 0.05 * _quantile(np.abs(d), 0.9, overwrite=True))
     return _sign_codes(d, thr)
@@ -1554,6 +1709,7 @@ class _ChunkTemperature:
     runs on a ~1 Hz series, each contiguous recording separately, made once."""
 
     def __init__(self, t, T, starts, L, decimate_s: float = 1.0):
+        t, T = np.ascontiguousarray(t, float), np.ascontiguousarray(T, float)
         dt = median_dt(t)
         D = max(1, int(round(decimate_s / dt)))
         centre = starts + 0.5 * (L - 1)
@@ -1569,8 +1725,8 @@ class _ChunkTemperature:
             if n < 2 * D:
                 self.base[sel] = np.interp(centre[sel], np.arange(a, b), T[a:b])
                 continue
-            Td = T[a:a + n].reshape(-1, D).mean(axis=1)
-            td = t[a:a + n].reshape(-1, D).mean(axis=1)
+            Td = _block_means(T, a, n, D)     # T[a:a + n].reshape(-1, D).mean(axis=1)
+            td = _block_means(t, a, n, D)
             pieces = _pieces(td)              # lag_filter's own split (one, as a rule)
             p0 = pc[-1]
             for pa, pb in pieces:
@@ -1680,7 +1836,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
     t = np.asarray(t, float)
     grid = np.array(DEFAULT_LAG_GRID if grid_s is None else grid_s, float)
     br = _branches(t, T)
-    if not ((br[m] == 1).any() and (br[m] == 2).any()):
+    if not _heats_and_cools(br, np.ascontiguousarray(m, bool)):
         return 0.0, {"method": "auto", "tau_s": 0.0,
                      "reason": "needs both heating and cooling to estimate the lag"}
     # equal-length chunks of static runs: median value per chunk (spike-robust), once
@@ -1698,15 +1854,7 @@ def estimate_lag(t, T, V, m, *, t_ref_c=25.0, bin_c=1.0, order=3, grid_s=None,
         D, Y, off, which = _lag_bins(chunk_temp.many(taus), Vc, bc, float(bin_c),
                                      float(t_ref_c), order + 3)
         if len(which):
-            n = np.diff(off)
-            B, nmax, k = len(n), int(n.max()), Y.shape[1]
-            rows = np.repeat(np.arange(B), n)
-            cols = np.arange(len(D)) - np.repeat(off[:-1], n)
-            Dp, Yp, Wp = np.zeros((B, nmax)), np.zeros((B, k, nmax)), np.zeros((B, k, nmax))
-            Dp[rows, cols] = D
-            Yp[rows, :, cols] = Y
-            Wp[rows, :, cols] = 1.0
-            cs = _wls_padded(Dp, Yp, Wp, n, order, 2.5, 2)
+            cs = _wls_padded(*_padded(D, Y, 1.0, off), order, 2.5, 2)
             out[which] = _rms_misfits(D, Y, off, np.ascontiguousarray(cs, float))
         return out
 
