@@ -521,6 +521,12 @@ def test_static_rows_checked_in_one_pass():
     want = mask & np.isfinite(T) & np.isfinite(V).all(axis=1)
     assert np.array_equal(m, want) and axes == ["x", "y", "z"]
     assert not m[5] and not m[7] and not m[9]
+    V[11] = [1e308, 1e308, -1e308]          # finite, though their sum is not: usable
+    _, _, m, _ = _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
+    assert np.array_equal(m, want) and m[11] == mask[11]
+    _, _, m2, axes = _checked_samples(T, V[:, :2], mask, None, "rad/s", 10, "fit")
+    assert np.array_equal(m2, mask & np.isfinite(T) & np.isfinite(V[:, :2]).all(axis=1))
+    assert axes == ["x", "y"]
     V[want, 1] = 0.25                       # constant on the static rows only: stuck
     with pytest.raises(FitError, match="axis y is stuck at 0.25"):
         _checked_samples(T, V, mask, None, "rad/s", 10, "fit")
@@ -646,3 +652,45 @@ def test_lag_search_passes_equal_the_numpy_steps(uniform):
     tb, vb, cnt, gb = _bin_means(Tn, Vc, 0.5, bc)
     assert np.array_equal(cnt, c) and np.array_equal(gb, uk % 4)
     assert np.array_equal(vb, np.stack([np.bincount(inv, Vc[:, j]) / c for j in range(3)], 1))
+
+
+def test_cv_and_decimation_passes_equal_numpy():
+    """The CV's held-out errors (``_cv_score`` with ``_held_out_errors``), the ~1 Hz
+    decimation's means (``_block_means``) and the static range (``_masked_range``) give
+    the numpy steps' values bit for bit."""
+    from thermocal.models import polyval
+    from thermocal.models.thermal import (_block_means, _cv_blocks, _cv_folds, _cv_score,
+                                          _masked_range, _wls_many)
+
+    rng = np.random.default_rng(9)
+    x = np.cumsum(rng.normal(size=20_000)) * 1e-3 + 20.0
+    for D in (1, 7, 50, 100, 205, 300):
+        a, n = 13, (19_000 // D) * D
+        assert np.array_equal(_block_means(x, a, n, D), x[a:a + n].reshape(-1, D).mean(axis=1))
+    m = rng.random(len(x)) < 0.5
+    assert _masked_range(x, m) == (x[m].min(), x[m].max(), m.sum())
+    x[np.flatnonzero(m)[3]] = np.nan
+    assert np.isnan(_masked_range(x, m)[:2]).all()
+
+    nb = 64
+    t = np.sort(rng.uniform(-20, 60, nb))
+    dT = t - 25.0
+    y = np.stack([1e-3 + 2e-5 * dT - 3e-7 * dT ** 2 + 1e-6 * j for j in range(3)], 1)
+    y += 1e-6 * rng.standard_normal((nb, 3))
+    w = rng.uniform(0.5, 1.0, (nb, 3))
+    blocks = _cv_blocks(t, 5)
+    for order in (1, 2, 3):
+        trains = [blocks != b for b in np.unique(blocks)]
+        cs = _wls_many([(dT[tr], y[tr], w[tr]) for tr in trains], order, iters=2)
+        err, wsum, per_block = np.zeros(3), np.zeros(3), []
+        for tr, c in zip(trains, cs):
+            r = y[~tr] - polyval(c, dT[~tr])
+            e = np.sum(w[~tr] * r ** 2, axis=0)
+            ws = np.sum(w[~tr], axis=0)
+            err += e
+            wsum += ws
+            per_block.append(float(np.mean(e / ws)))
+        cv, blk = _cv_score(dT, y, w, order, _cv_folds(blocks))
+        assert np.array_equal(cv, np.sqrt(err / wsum)) and np.array_equal(blk, per_block)
+    cv, blk = _cv_score(dT[:6], y[:6], w[:6], 3, _cv_folds(_cv_blocks(t[:6], 5)))
+    assert np.isinf(cv).all() and np.isinf(blk).all() and len(blk) == 5
