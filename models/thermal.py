@@ -1594,16 +1594,21 @@ def _fit_orders(b, w, orders, t_ref_c, unit, axes, n_blocks, *, t_min, t_max):
     fits: dict[int, PolyModel] = {}
     scores = {}
     fitted = _order_fits(dT, b["v"], w, orders)
+    wn = w / w.sum(axis=0, keepdims=True)               # the same for every order
+    grid = np.linspace(t_min, t_max, 101)               # the models' statistics' grid:
+    g_val = np.clip(grid, t_min, t_max) - float(t_ref_c)    # PolyModel.evaluate's ΔT
+    g_der = grid - float(t_ref_c)                           # PolyModel.derivative's
     for o in orders:
         c, cov = fitted[o]
         r = b["v"] - polyval(c, dT)
         cv, cv_blocks = _cv_score(dT, b["v"], w, o, folds)
-        wn = w / w.sum(axis=0, keepdims=True)
-        rss = np.sum(wn * r ** 2, axis=0) * nb
+        wr2 = np.sum(wn * r ** 2, axis=0)
+        rss = wr2 * nb
         bic = nb * np.log(rss / nb + 1e-300) + (o + 1) * np.log(nb)
         pm = PolyModel(t_ref_c=float(t_ref_c), order=o, coeffs=c.tolist(), unit=unit,
                        t_min_c=t_min, t_max_c=t_max, axes=axes)
-        pm.stats = _model_stats(pm, b, w, r, cov, unit)
+        deriv = polyval(c[:, 1:] * np.arange(1, o + 1)[None, :], g_der)
+        pm.stats = _model_stats(pm, b, r, cov, unit, wr2, polyval(c, g_val), deriv)
         fits[o] = pm
         scores[o] = {"cv_rms": cv.tolist(), "cv_total": float(np.sqrt(np.mean(cv ** 2))),
                      "cv_block_mse": cv_blocks.tolist(),
@@ -1649,24 +1654,24 @@ def _jsonable_fit(fit: ThermalFit) -> ThermalFit:
     return fit
 
 
-def _model_stats(pm: PolyModel, b, w, r, cov, unit) -> dict:
-    """Per-axis residual RMS/max (over bins), tempco and coefficient standard errors."""
+def _model_stats(pm: PolyModel, b, r, cov, unit, wr2, vals, deriv) -> dict:
+    """Per-axis residual RMS/max (over bins), tempco and coefficient standard errors.
+    ``wr2``: Σ of the normalised weights × r² per axis; ``vals``, ``deriv``: the model
+    and its derivative on 101 temperatures over [t_min_c, t_max_c] (``pm.evaluate``,
+    ``pm.derivative`` of ``np.linspace``)."""
     fac, lab = DISPLAY.get(unit, (1.0, unit))
-    grid = np.linspace(pm.t_min_c, pm.t_max_c, 101)
-    vals = pm.evaluate(grid)
-    deriv = pm.derivative(grid)
-    wn = w / w.sum(axis=0, keepdims=True)
-    out = {"residual_rms": np.sqrt(np.sum(wn * r ** 2, axis=0)).tolist(),
+    rms = np.sqrt(wr2)
+    span = max(pm.t_max_c - pm.t_min_c, 1e-9)
+    out = {"residual_rms": rms.tolist(),
            "residual_max": np.max(np.abs(r), axis=0).tolist(),
-           "tempco_mean": ((vals[-1] - vals[0]) / max(pm.t_max_c - pm.t_min_c, 1e-9)).tolist(),
+           "tempco_mean": ((vals[-1] - vals[0]) / span).tolist(),
            "tempco_max": np.max(np.abs(deriv), axis=0).tolist(),
            "swing": np.ptp(vals, axis=0).tolist(),
-           "coeff_se": [np.sqrt(np.clip(np.diag(c), 0, None)).tolist() for c in cov],
+           "coeff_se": np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None)).tolist(),
            "unit": unit, "tempco_unit": f"{unit}/degC",
            "display": {"unit": lab, "factor": fac,
-                       "tempco_mean": (fac * (vals[-1] - vals[0]) /
-                                       max(pm.t_max_c - pm.t_min_c, 1e-9)).tolist(),
-                       "residual_rms": (fac * np.sqrt(np.sum(wn * r ** 2, axis=0))).tolist()},
+                       "tempco_mean": (fac * (vals[-1] - vals[0]) / span).tolist(),
+                       "residual_rms": (fac * rms).tolist()},
            "n_bins": int(len(b["t"]))}
     return out
 

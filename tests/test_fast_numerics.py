@@ -350,3 +350,32 @@ def test_detect_quantum_blockwise_equals_the_plain_version(case):
          "off grid": np.round(T) + np.where(rng.random(n) < 0.001, 0.3, 0.0),
          "long": np.round(T * 16) / 16}[case]
     assert thermal.detect_quantum(T) == _ref_detect_quantum(T)
+
+
+def test_jsonable_lists_of_floats_as_before():
+    """``jsonable``'s quick path for lists of finite Python floats gives what the
+    element-by-element conversion gives; anything else (NaN, inf, an overflowing sum,
+    numpy floats, bools, ints, nested lists) still goes element by element."""
+    import math
+
+    from thermocal.models import jsonable
+
+    def slow(x):
+        if isinstance(x, (list, tuple)):
+            return [slow(v) for v in x]
+        if isinstance(x, (bool, np.bool_)):
+            return bool(x)
+        if isinstance(x, np.integer):
+            return int(x)
+        if isinstance(x, (float, np.floating)):
+            return float(x) if math.isfinite(float(x)) else None
+        return x
+
+    cases = [[1.5, -2.0, 3e-300], [1.0, float("nan")], [float("inf"), 1.0],
+             [1e308, 1e308], [np.float64(2.5), 1.0], [True, 1.0], [1, 2.0], (0.5, 0.25),
+             [[1.0, 2.0], [3.0, float("-inf")]], [], [-0.0, 0.0]]
+    for c in cases:
+        got = jsonable(c)
+        assert got == slow(c) and [type(v) for v in got] == [type(v) for v in slow(c)], c
+        assert got is not c
+    assert math.copysign(1.0, jsonable([-0.0, 1.0])[0]) == -1.0
