@@ -69,19 +69,35 @@ def algorithm(digest: str) -> str:
     return name
 
 
+def is_sha256(digest) -> bool:
+    """Whether a digest is a SHA-256 one (bare 64 hex or ``sha256:``); False for anything
+    else, also what is no digest at all (never raises)."""
+    try:
+        return algorithm(digest) == LEGACY
+    except ValueError:
+        return False
+
+
 def hex_of(digest: str) -> str:
     """The hex digits of a digest (without its algorithm)."""
     return str(digest).rpartition(":")[2]
 
 
 def shown_digest(digest: str | None) -> str:
-    """A digest as a table shows it: always with its algorithm (``""`` for none)."""
-    return "" if not digest else f"{algorithm(digest)}:{hex_of(digest)}"
+    """A digest as a table shows it: always with its algorithm (``""`` for none; what is no
+    known digest, as it is)."""
+    if not digest:
+        return ""
+    return f"{LEGACY}:{hex_of(digest)}" if is_sha256(digest) else str(digest)
 
 
 def file_matches(path: str | Path, digest: str) -> bool:
-    """Whether a file's content has ``digest`` (hashed by the digest's own algorithm)."""
-    h = _HASHERS[algorithm(digest)]()
+    """Whether a file's content has ``digest`` (hashed by the digest's own algorithm); False
+    for what is no known digest."""
+    try:
+        h = _HASHERS[algorithm(digest)]()
+    except ValueError:
+        return False
     _read(path, (h,))
     return h.hexdigest() == hex_of(digest)
 
@@ -93,7 +109,7 @@ def cache_entry(path: str | Path, was: str | None = None) -> list:
     in the same read and kept when the content is the same."""
     st = os.stat(path)
     h = xxhash.xxh3_128()
-    if was is not None and algorithm(was) == LEGACY:
+    if is_sha256(was):
         old = hashlib.sha256()
         _read(path, (h, old))
         if old.hexdigest() == hex_of(was):
@@ -106,7 +122,7 @@ def cache_entry(path: str | Path, was: str | None = None) -> list:
 def input_record(path: str | Path, digest: str) -> dict:
     """How an input file is listed (manifests, calibration provenance): its path and digest;
     a SHA-256 digest as the previous release listed it (``sha256``: the bare hex)."""
-    if algorithm(digest) == LEGACY:
+    if is_sha256(digest):
         return {"path": str(path), LEGACY: hex_of(digest)}
     return {"path": str(path), "digest": digest}
 

@@ -52,7 +52,7 @@ from thermocal.acquisition.samples import atomic_output, write_json_atomic
 from thermocal.models import qc_passed
 from thermocal.models.constants import AXES, GRAVITY, RAD2DEG, SENSORS
 
-from .digest import LEGACY, algorithm, file_matches, input_digest, shown_digest
+from .digest import LEGACY, file_matches, input_digest, is_sha256, shown_digest
 
 log = logging.getLogger("thermocal")
 
@@ -91,7 +91,7 @@ def _inputs_digests(inputs: list[dict]) -> dict:
     before the digests named their algorithm) keeps that release's ``inputs_sha256``
     column as it was (bare hex), so its stored row is unchanged and not rewritten."""
     digests = [input_digest(i) for i in inputs]
-    if all(d is None or algorithm(d) == LEGACY for d in digests):
+    if all(d is None or is_sha256(d) for d in digests):
         return {"inputs_sha256": ",".join(str(i.get(LEGACY)) for i in inputs)}
     return {"inputs_digest": ",".join(shown_digest(d) for d in digests)}
 

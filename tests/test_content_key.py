@@ -53,6 +53,11 @@ def test_digest_is_xxh3_128_of_the_bytes_and_names_its_algorithm(tmp_path):
     assert D.input_record("r.parquet", _xxh3(p)) == {"path": "r.parquet", "digest": _xxh3(p)}
     assert D.input_record("r.parquet", _sha256(p)) == {"path": "r.parquet", "sha256": _sha256(p)}
     assert D.shown_digest(_sha256(p)) == "sha256:" + _sha256(p)
+    # what is no known digest (a hand-edited file, a later release's algorithm) is never
+    # matched and never stops a run: the file is hashed again / the row keeps it as it is
+    assert not D.file_matches(p, "blake3:00") and not D.file_matches(p, None)
+    assert D.shown_digest("blake3:00") == "blake3:00" and not D.is_sha256("blake3:00")
+    assert D.cache_entry(p, "junk")[2] == _xxh3(p)
 
 
 def test_xxhsum_prints_the_same_digest(tmp_path):
