@@ -26,22 +26,25 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import threading
 from pathlib import Path
 
 import xxhash
 
 ALGORITHM = "xxh3_128"
 LEGACY = "sha256"                  # the bare 64-hex digests of earlier releases
-CHUNK = 256 << 10                  # bytes per read into one reused buffer per process (the
+CHUNK = 256 << 10                  # bytes per read into one reused buffer per thread (the
                                    # hash reads them while they are in the CPU cache)
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 _HASHERS = {ALGORITHM: xxhash.xxh3_128, LEGACY: hashlib.sha256}
-_buffer = bytearray(CHUNK)
+_local = threading.local()        # one buffer per thread (a Dask worker runs several)
 
 
 def _read(path: str | Path, hashers) -> None:
-    """Every byte of a file, read into this process's one buffer, fed to ``hashers``."""
-    view = memoryview(_buffer)
+    """Every byte of a file, read into this thread's one buffer, fed to ``hashers``."""
+    view = getattr(_local, "view", None)
+    if view is None:
+        view = _local.view = memoryview(bytearray(CHUNK))
     with open(path, "rb", buffering=0) as f:
         while n := f.readinto(view):
             chunk = view[:n] if n < CHUNK else view

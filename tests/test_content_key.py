@@ -60,6 +60,21 @@ def test_digest_is_xxh3_128_of_the_bytes_and_names_its_algorithm(tmp_path):
     assert D.cache_entry(p, "junk")[2] == _xxh3(p)
 
 
+def test_threads_hashing_at_once_get_each_file_s_own_digest(tmp_path):
+    """A Dask worker runs several tasks in threads of one process: each thread reads into
+    a buffer of its own."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    files = []
+    for k in range(8):
+        p = tmp_path / f"r{k}.bin"
+        p.write_bytes(os.urandom(3 * D.CHUNK + 1000 * k))
+        files.append(p)
+    with ThreadPoolExecutor(8) as ex:
+        got = list(ex.map(D.file_digest, files * 8))   # one shared buffer: 3 of 32 wrong
+    assert got == [_xxh3(p) for p in files * 8]
+
+
 def test_xxhsum_prints_the_same_digest(tmp_path):
     """The way docs/data-safety.md tells a user to check a digest."""
     if shutil.which("xxhsum") is None:
