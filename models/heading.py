@@ -214,22 +214,36 @@ def _compass_kernel(a, m, f, u_dev, sin_switch):
 
 @jit
 def _compass_row(a0, a1, a2, m0, m1, m2, f, u_dev, sin_switch):
-    """One sample's (sin p, h·east, h·north, switched, cos(accel, field), |field|): the
-    operations the numpy version did, in the same order (unit up vector, east =
-    unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond the switch, then
-    h·east and h·north; f·m / (|f| |m|) and |m|).  ``np.divide``: IEEE division (±inf,
-    NaN for a zero vector, as numpy gives), no ZeroDivisionError.  sin p = up·f summed
-    left to right equals numpy's ``up @ f`` for every axis-aligned f (the 24 mountings);
-    for an oblique f (a fitted pointing axis) OpenBLAS's matrix-vector order can differ
-    in the last bit, which only matters for a sample within one rounding of the switch
-    angle (never at ``heading_of_axis``'s default 90°)."""
+    """One sample's (sin p, h·east, h·north, switched, cos(accel, field), |field|):
+    :func:`_compass_up`, then :func:`_compass_rest`."""
+    na, u0, u1, u2, s = _compass_up(a0, a1, a2, f)
+    return (s,) + _compass_rest(a0, a1, a2, m0, m1, m2, na, u0, u1, u2, s, f, u_dev,
+                                sin_switch)
+
+
+@jit
+def _compass_up(a0, a1, a2, f):
+    """|accel|, the unit up vector and sin p = up·f (summed left to right: numpy's
+    ``up @ f`` for every axis-aligned f, the 24 mountings; for an oblique f — a fitted
+    pointing axis — OpenBLAS's matrix-vector order can differ in the last bit, which
+    only matters for a sample within one rounding of the switch angle, never at
+    ``heading_of_axis``'s default 90°).  ``np.divide``: IEEE division (±inf, NaN for a
+    zero vector, as numpy gives), no ZeroDivisionError."""
     na = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     u0, u1, u2 = np.divide(a0, na), np.divide(a1, na), np.divide(a2, na)
+    return na, u0, u1, u2, u0 * f[0] + u1 * f[1] + u2 * f[2]
+
+
+@jit
+def _compass_rest(a0, a1, a2, m0, m1, m2, na, u0, u1, u2, s, f, u_dev, sin_switch):
+    """(h·east, h·north, switched, cos(accel, field), |field|) of one sample from
+    :func:`_compass_up`'s terms: the operations the numpy version did, in the same order
+    (east = unit(m × up), north = up × east, h = f or −sign(sin p)·u_dev beyond the
+    switch, then h·east and h·north; f·m / (|f| |m|) and |m|)."""
     c0, c1, c2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0
     nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
     e0, e1, e2 = np.divide(c0, nc), np.divide(c1, nc), np.divide(c2, nc)
     n0, n1, n2 = u1 * e2 - u2 * e1, u2 * e0 - u0 * e2, u0 * e1 - u1 * e0
-    s = u0 * f[0] + u1 * f[1] + u2 * f[2]
     sw = np.abs(s) > sin_switch
     if sw:
         g = -np.sign(s)
@@ -237,7 +251,7 @@ def _compass_row(a0, a1, a2, m0, m1, m2, f, u_dev, sin_switch):
     else:
         h0, h1, h2 = f[0], f[1], f[2]
     nm = np.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-    return (s, h0 * e0 + h1 * e1 + h2 * e2, h0 * n0 + h1 * n1 + h2 * n2, sw,
+    return (h0 * e0 + h1 * e1 + h2 * e2, h0 * n0 + h1 * n1 + h2 * n2, sw,
             np.divide(a0 * m0 + a1 * m1 + a2 * m2, na * nm), nm)
 
 

@@ -21,8 +21,8 @@ from . import ROW_BLOCK, row_blocks
 from .accel import _corrected
 from .calibration import _apply_plan, _gyro_corrected
 from .compiled import fma, jit
-from .heading import (_asin_deg, _compass_row, _heading_deg, below_pitch, level_bounds,
-                      mounting_axes)
+from .heading import (_asin_deg, _compass_rest, _compass_up, _heading_deg, below_pitch,
+                      level_bounds, mounting_axes)
 from .segmentation import run_edges
 
 
@@ -55,7 +55,7 @@ def static_holds_pass(cal, samples, static: np.ndarray, min_len: int, *, compass
     (as :func:`~thermocal.models.heading.compass_points` gives them, default mounting);
     None without.  Every value is the one the calibrated copy of ``samples`` gives."""
     st = np.asarray(static, bool)
-    rows = np.flatnonzero(st).astype(np.int64)
+    rows = np.ascontiguousarray(np.flatnonzero(st), np.int64)
     labels, lengths = hold_labels(st, min_len)
     nh = len(lengths)
     plan = _apply_plan(cal, samples)
@@ -161,9 +161,9 @@ def _static_holds_kernel(rows, labels, edges, temp, has_t, g_raw, g_coef, g_lim,
     :func:`_corrected`; then the mounting), summed per hold into ``sums`` (3 sensors,
     n_labels, 3) — within each block ``edges[k]:edges[k + 1]`` the sums start at zero
     and add the rows in order, a run of one label in registers, then go into ``sums`` —
-    and, with ``compass``, each row's :func:`_compass_row` terms kept where
-    |sin p| <= ``hi`` (and ``keep``): (positions in ``rows``, sin p, h·east, h·north,
-    cos(accel, field), |field|)."""
+    and, with ``compass``, each row's heading terms (:func:`_compass_up`, then — for
+    the rows kept, |sin p| <= ``hi`` (and ``keep``) — :func:`_compass_rest`): (positions
+    in ``rows``, sin p, h·east, h·north, cos(accel, field), |field|)."""
     n = rows.shape[0]
     n_lab = sums.shape[1]
     use_g, use_a, use_m = g_raw.shape[0] > 0, a_raw.shape[0] > 0, m_raw.shape[0] > 0
@@ -219,10 +219,12 @@ def _static_holds_kernel(rows, labels, edges, temp, has_t, g_raw, g_coef, g_lim,
                     b1 += M[i, 1]
                     b2 += M[i, 2]
                 if compass and (not use_k or keep[a + i]):
-                    sp, hy, hx, _, ca, fm = _compass_row(A[i, 0], A[i, 1], A[i, 2], M[i, 0],
-                                                         M[i, 1], M[i, 2], f, u_dev,
-                                                         sin_switch)
-                    if not np.abs(sp) > hi:
+                    p0, p1, p2 = A[i, 0], A[i, 1], A[i, 2]
+                    na, u0, u1, u2, sp = _compass_up(p0, p1, p2, f)
+                    if not np.abs(sp) > hi:         # steeper: the rest is not needed
+                        hy, hx, _, ca, fm = _compass_rest(p0, p1, p2, M[i, 0], M[i, 1],
+                                                          M[i, 2], na, u0, u1, u2, sp, f,
+                                                          u_dev, sin_switch)
                         pos[k_out], s_p[k_out], y[k_out], x[k_out] = a + i, sp, hy, hx
                         c[k_out], fld[k_out] = ca, fm
                         k_out += 1
