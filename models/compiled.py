@@ -97,9 +97,6 @@ _hashes: dict[str, tuple[tuple, str]] = {}     # path -> (stat key, SHA-256): _f
 _SETTLED_NS = 2_000_000_000                    # changed longer ago: its hash is kept
 
 
-_hashes: dict[str, tuple[tuple, str]] = {}     # path -> (stat key, SHA-256): _file_hash
-
-
 class _WithCalls:
     """A cache locator whose stamp is the kernel's file and the files it calls."""
 

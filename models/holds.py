@@ -55,6 +55,8 @@ def static_holds_pass(cal, samples, static: np.ndarray, min_len: int, *, compass
     (as :func:`~thermocal.models.heading.compass_points` gives them, default mounting);
     None without.  Every value is the one the calibrated copy of ``samples`` gives."""
     st = np.asarray(static, bool)
+    if st.shape != (len(samples),):     # the kernel reads rows unchecked: one mask row per sample
+        raise ValueError(f"static mask: {st.shape} rows for {len(samples)} samples")
     rows = np.ascontiguousarray(np.flatnonzero(st), np.int64)
     labels, lengths = hold_labels(st, min_len)
     nh = len(lengths)

@@ -212,3 +212,16 @@ def test_report_data_is_the_same_calibrated_a_block_at_a_time(unit, monkeypatch)
     assert data() == whole
     assert sum(map(sum, whole["magnetic"]["coverage"]["counts"])) == len(df)
 
+
+
+def test_static_mask_of_another_length_is_refused(unit):
+    """The compiled pass reads rows without bounds checks: a static mask that is not one
+    row per sample is refused with a ValueError instead of reading past the arrays."""
+    from thermocal.models.holds import static_holds_pass
+
+    df, params = unit
+    cal = fit_unit(df, params)
+    st = static_samples(df, params.get("segmentation")).mask
+    for bad in (np.concatenate([st, [True] * 10]), st[:-1]):
+        with pytest.raises(ValueError, match="static mask"):
+            static_holds_pass(cal, df, bad, 5, compass=True)
