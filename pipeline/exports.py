@@ -57,7 +57,7 @@ from thermocal.models.constants import GRAVITY, SENSOR_GROUPS as SENSORS, SENSOR
 from thermocal.models import polyval as _poly   # coeffs (3, k) low first, dT (n,) → (n, 3)
 
 from .config import DEFAULT_PARAMS
-from .filetext import csv_text, float_rows, json_text
+from .filetext import FloatRows, csv_text, float_rows, json_text
 
 UNITS = SENSOR_UNITS
 TABLE_FORMAT = "thermocal.compensation-table"
@@ -249,7 +249,8 @@ def build_table(form: dict, tolerance: dict, max_step_c: float = 1.0) -> dict:
         "bias_coeffs": form["bias_coeffs"],
         "scale_coeffs": form["scale_coeffs"],
         "grid": {"t0_c": float(t0), "step_c": float(dt), "n": int(n)},
-        "temp_c": grid.tolist(), "bias": tab["bias"].tolist(), "scale": tab["scale"].tolist(),
+        "temp_c": grid.tolist(),
+        "bias": FloatRows(tab["bias"]), "scale": FloatRows(tab["scale"]),   # JSON and C
         "interp_error": {"bias_max": eb.tolist(), "scale_rel_max": ek.tolist(),
                          "bias_unit": form["unit"], "tolerance": name_tol,
                          "scale_tolerance": scale_tol, "met": met,
@@ -362,8 +363,13 @@ def _c_numbers(values: list) -> str:
 
 
 def _c_rows(rows) -> str:
-    """The rows of a (n, 3) table as C initialisers, one a line."""
-    return ",\n".join("    {" + _c_numbers(r) + "}" for r in np.asarray(rows, float).tolist())
+    """The rows of a (n, 3) table as C initialisers, one a line (the numbers' texts of a
+    :class:`~thermocal.pipeline.filetext.FloatRows` as the JSON document has them)."""
+    rows = rows if isinstance(rows, FloatRows) else FloatRows(rows)
+    text = ",\n".join(["    {" + ", ".join(r) + "}" for r in rows.texts()])
+    if "n" in text:             # only 'nan' and 'inf' have an n: those are 0.0 in C
+        text = ",\n".join("    {" + _c_numbers(r) + "}" for r in rows)
+    return text
 
 
 def c_header(doc: dict) -> str:

@@ -91,6 +91,33 @@ def float_csv(columns: dict, fmt: str) -> str:
     return csv_text(list(columns), list(columns.values()), [fmt] * len(columns))
 
 
+class FloatRows(list):
+    """Rows of floats (a list of lists, as ``ndarray.tolist()`` gives) that keep the repr
+    text of their numbers, made once on first use (:meth:`texts`): a table several files
+    write (the export's JSON document and C header) formats its numbers once — a float's
+    shortest repr costs about 1 µs.  Read-only once made (the texts would not follow)."""
+
+    __slots__ = ("_texts",)
+
+    def __init__(self, rows):
+        super().__init__(np.asarray(rows, float).tolist())
+        self._texts = None
+
+    def texts(self) -> list[list[str]]:
+        """``float.__repr__`` of every number, row by row (a value repeated in the table is
+        formatted once)."""
+        if self._texts is None:
+            flat = [v for r in self for v in r]
+            memo = dict.fromkeys(flat)
+            if 0.0 in memo or len(memo) == len(flat):       # 0.0 and -0.0: one key
+                self._texts = [list(map(float.__repr__, r)) for r in self]
+            else:
+                for v in memo:
+                    memo[v] = float.__repr__(v)
+                self._texts = [[memo[v] for v in r] for r in self]
+        return self._texts
+
+
 def json_text(obj) -> str:
     """``json.dumps(obj, indent=2, allow_nan=False)``: the same text (dicts with str keys,
     lists, tuples, str, int, float, bool, None; anything else or a NaN/inf raises as
@@ -104,7 +131,12 @@ _INFINITIES = (math.inf, -math.inf)
 
 
 def _json_value(o, out: list, nl: str) -> None:
-    if type(o) is list and _all_floats(o):             # the common cases: numbers, rows
+    if type(o) is FloatRows and o and all(o):         # numbers already formatted
+        inner, inner2 = nl + "  ", nl + "    "
+        row = ("," + inner2).join
+        out.append(_finite("[" + inner + ("," + inner).join(
+            ["[" + inner2 + row(r) + inner + "]" for r in o.texts()]) + nl + "]"))
+    elif type(o) is list and _all_floats(o):           # the common cases: numbers, rows
         inner = nl + "  "
         out.append(_finite("[" + inner + ("," + inner).join(map(float.__repr__, o)) + nl + "]"))
     elif type(o) is list and o and all(type(r) is list and _all_floats(r) for r in o):

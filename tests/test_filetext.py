@@ -92,3 +92,26 @@ def test_float_rows_are_the_rows_float_text_writes():
                                                                           "%g") == []
     with pytest.raises(ValueError, match="2-D"):
         float_rows([1.0, 2.0], "%g")
+
+
+def test_float_rows_write_what_json_dumps_writes_and_keep_their_texts():
+    """A FloatRows table in a document: json_text writes what json.dumps writes for the
+    plain lists (its numbers formatted once, repeated values once, -0.0 kept apart from
+    0.0); a NaN or inf refused as json.dumps refuses it."""
+    from thermocal.pipeline.filetext import FloatRows
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(20, 3))
+    a[4] = [1.0, 1.0, 1.0]
+    cases = [a, np.ones((7, 3)), np.repeat(a[:, :1], 3, axis=1),
+             np.array([[0.0, -0.0, 1.0], [-0.0, 0.0, 1.0]]), np.zeros((0, 3))]
+    for rows in cases:
+        doc = {"t": {"bias": FloatRows(rows), "n": 1}}
+        plain = {"t": {"bias": rows.tolist(), "n": 1}}
+        assert json_text(doc) == json.dumps(plain, indent=2, allow_nan=False)
+        assert doc["t"]["bias"] == rows.tolist()
+        assert [[float(x) for x in r] for r in doc["t"]["bias"].texts()] == rows.tolist()
+    assert FloatRows([[0.0, -0.0]]).texts() == [["0.0", "-0.0"]]
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            json_text({"b": FloatRows([[1.0, bad, 1.0], [1.0, 1.0, 1.0]])})

@@ -77,3 +77,22 @@ def test_largest_tangent_is_the_numpy_expression():
     assert math.isnan(largest_tangent(s2, c)) and math.isnan(_numpy_tangent(s2, c))
     s2[40] = np.inf
     assert largest_tangent(s2, c) == math.inf == _numpy_tangent(s2, c)
+
+
+@pytest.mark.parametrize("norm", [False, True])
+def test_worst_affine_error_skips_temperatures_and_keeps_the_numbers(norm):
+    """As in an export: W varies smoothly over the temperatures (the error grows towards
+    the range's ends), so most temperatures are skipped (their bound is below the maxima
+    found first); the maxima are the numpy expression's, a NaN or inf anywhere kept."""
+    rng = np.random.default_rng(10)
+    D = _directions()
+    for k in range(40):
+        u = np.linspace(-1, 1, 41)[:, None, None]
+        W = sum(rng.normal(size=(1, 4, 3)) * u ** p for p in range(4)) * 10.0 ** (-k % 9)
+        assert max(worst_affine_error(D, W, norm)) == _numpy_worst(D, W, norm)
+        if k % 5 == 0:
+            W[int(rng.integers(41)), int(rng.integers(4)), int(rng.integers(3))] = \
+                (np.nan, np.inf, -np.inf)[k % 3]
+            assert _same(max(worst_affine_error(D, W, norm)), _numpy_worst(D, W, norm))
+    W = np.zeros((5, 4, 3))                    # all zero: 0.0, nothing to skip wrongly
+    assert max(worst_affine_error(D, W, norm)) == 0.0 == _numpy_worst(D, W, norm)
