@@ -29,8 +29,12 @@ validated too, row ``validate-real`` (CPU per run): the 7 SAP6 runs and mag_out 
 ingested and fitted as ``calibrate`` does it (this version), validated by each version
 as the simulated units are.
 
+Each export replaces the files the last call wrote (their rename over an existing
+file costs ext4 here about 0.15 ms of system time, ~1.3 ms for a unit's 9 files; a
+new file's creation costs about as much).  ``--steps export`` times the export only.
+
     .venv/bin/python bench/bench_validate_export.py [--units 3] [--repeat 7]
-        [--before 1f6c6c4] [--keep DIR] [--no-real]
+        [--before 1f6c6c4] [--keep DIR] [--no-real] [--steps validate export]
 """
 from __future__ import annotations
 
@@ -221,6 +225,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=7, help="calls per unit, step and version")
     ap.add_argument("--before", metavar="REV", help="also run the package at git revision REV")
     ap.add_argument("--keep", help="keep the simulated units here (reused when present)")
+    ap.add_argument("--steps", nargs="+", choices=STEPS, default=list(STEPS),
+                    help="time these steps only (the outputs compared are theirs)")
     ap.add_argument("--no-real", action="store_true",
                     help="skip the real recordings' exports (row export-real)")
     args = ap.parse_args(argv)
@@ -264,7 +270,8 @@ def main(argv=None) -> int:
         best: dict = {}
         for rep in range(args.repeat + 1):          # the first round warms up (compiles)
             for u in steps_of["after"]:
-                for s in steps_of["after"][u]:
+                for s in [s for s in steps_of["after"][u]
+                          if s.partition("-")[0] in args.steps]:
                     for v, units in steps_of.items():
                         c0 = time.process_time()
                         units[u][s]()
@@ -275,7 +282,8 @@ def main(argv=None) -> int:
               f"{args.repeat}); load average {os.getloadavg()[0]:.1f}")
         print(f"{'step':<13}" + "".join(f"{v:>10}" for v in versions)
               + ("  per unit" if len(versions) == 1 else "  ratio  per unit (before / after)"))
-        for s in STEPS + (("export-real", "validate-real") if real else ()):
+        for s in [s for s in STEPS + (("export-real", "validate-real") if real else ())
+                  if s.partition("-")[0] in args.steps]:
             us = [u for u in steps_of["after"] if s in steps_of["after"][u]]
             mean = {v: 1e3 * sum(best[v, s, u] for u in us) / len(us) for v in versions}
             per = " ".join(" / ".join(f"{1e3 * best[v, s, u]:.1f}" for v in versions)

@@ -188,7 +188,9 @@ def interp_table(table: dict, temp_c) -> tuple[np.ndarray, np.ndarray]:
     u = (T - t0) / dt
     i = np.clip(np.floor(u).astype(int), 0, n - 2)
     f = (u - i)[:, None]
-    return bias[i] + f * (bias[i + 1] - bias[i]), scale[i] + f * (scale[i + 1] - scale[i])
+    both = np.concatenate([bias, scale], axis=1)    # one gather for the two: b, k side by side
+    y = both[i] + f * (both[1:] - both[:-1])[i]     # the steps: row j + 1 − row j
+    return y[:, :bias.shape[1]], y[:, bias.shape[1]:]
 
 
 def check_form(cal, forms: dict | None = None, n: int = 64, seed: int = 0) -> dict:
@@ -218,7 +220,8 @@ def _interp_error(form: dict, t0: float, dt: float, n: int, sub: int = 16) -> tu
            "scale": form_scale(form, grid)}
     b, k = interp_table(tab, fine)
     eb = np.max(np.abs(b - form_bias(form, fine)), axis=0)
-    ek = np.max(np.abs(k - form_scale(form, fine)) / np.abs(form_scale(form, fine)), axis=0)
+    k_fine = form_scale(form, fine)
+    ek = np.max(np.abs(k - k_fine) / np.abs(k_fine), axis=0)
     return eb, ek, tab
 
 
@@ -542,13 +545,20 @@ def _affine_at(form: dict, fn, scale: float, T: np.ndarray) -> np.ndarray:
     v = np.asarray(fn(raw, Tb), float).reshape(nT, len(basis), 3)
     W = np.concatenate([v[:, 1:4] - v[:, :1], v[:, :1]], axis=1)
     size = max(float(np.max(np.abs(v))), float(np.max(np.abs(raw))), scale)
-    if not np.allclose(np.append(_OBLIQUE, 1.0) @ W, v[:, 4], rtol=0, atol=1e-9 * size):
+    if not _close(np.append(_OBLIQUE, 1.0) @ W, v[:, 4], 1e-9 * size):
         raise RuntimeError("export error check: the format's correction is not affine in "
                            "the raw reading at a fixed temperature")
     return W
 
 
 _OBLIQUE = np.array([0.6, -0.48, 0.64])      # a unit vector off every axis
+
+
+def _close(a: np.ndarray, b: np.ndarray, atol: float) -> bool:
+    """``np.allclose(a, b, rtol=0, atol=atol)``, numpy's expression without the relative
+    term: within ``atol`` where ``b`` is finite, else equal."""
+    with np.errstate(invalid="ignore"):
+        return bool(np.all(((np.abs(a - b) <= atol) & np.isfinite(b)) | (a == b)))
 
 
 def _worst_error(form: dict, err_fn, scale: float, *, norm: bool, extra_t=()) -> float:
