@@ -727,7 +727,8 @@ class FleetStore:
         return t.num_rows
 
     def latest(self, columns: list[str] | None = None) -> pd.DataFrame:
-        """The run each unit is judged by: its latest passing run, else its latest run.
+        """The run each unit is judged by (:func:`judged_run`: its latest passing run, else
+        its latest run), one row per unit, by unit id.
 
         Runs are ordered by ``recorded_utc`` (when the recording was made; rows
         without it by ``time_utc``), the rule the exports follow too.  ``columns``:
@@ -738,11 +739,22 @@ class FleetStore:
         if df.empty:
             return df
         df = in_run_order(df)
-        ok = df["pass"].astype(bool) if "pass" in df.columns else pd.Series(True, df.index)
-        best = df[ok].groupby("unit_id", sort=True).tail(1)
-        rest = df[~df["unit_id"].isin(best["unit_id"])].groupby("unit_id", sort=True).tail(1)
-        out = pd.concat([best, rest])
-        return out.sort_values("unit_id", kind="stable").reset_index(drop=True)
+        passed = (df["pass"].astype(bool).tolist() if "pass" in df.columns
+                  else [True] * len(df))
+        runs: dict[str, list[dict]] = {}
+        for at, (unit, ok) in enumerate(zip(df["unit_id"].tolist(), passed)):
+            runs.setdefault(unit, []).append({"pass": ok, "at": at})
+        return df.iloc[[judged_run(r)["at"] for _, r in sorted(runs.items())]] \
+            .reset_index(drop=True)
+
+
+def judged_run(runs: list) -> dict | None:
+    """The one rule for the run a unit is judged by — the run its exports are made from
+    (``stages``), the fleet report's and summary's (:meth:`FleetStore.latest`): its latest
+    passing run, else its latest run (``runs``: oldest first, :func:`run_order`, each
+    with ``pass``); None without runs."""
+    passing = [r for r in runs if r["pass"]]
+    return passing[-1] if passing else (runs[-1] if runs else None)
 
 
 def run_order(recorded, name, fitted, run_id) -> tuple:

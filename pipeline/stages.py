@@ -645,10 +645,6 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
                                            r["run_id"]))
     return units, bad
 
-def chosen_run(runs: list[dict]) -> dict | None:
-    """The run a unit's exports are made from: its latest passing run (None if none passes)."""
-    passing = [r for r in runs if r["pass"]]
-    return passing[-1] if passing else None
 
 def _choice_text(run: dict, runs: list[dict]) -> str:
     if len(runs) == 1:
@@ -670,6 +666,8 @@ def export_work(lay: Layout, params: dict, name: str, run: dict, runs: list[dict
 
 
 def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
+    from .fleet import judged_run
+
     _require(lay.cal, "calibrations", "fit")
     units, bad = runs_by_unit(lay, _cal_units(lay))
     fstate = State(lay.cal, "fit")
@@ -678,8 +676,8 @@ def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     names = {uid: unit_filename(uid) for uid in units}
     for uid, runs in sorted(units.items()):
         name = names[uid]
-        run = chosen_run(runs)
-        if run is None and not allow_fail:
+        run = judged_run(runs)
+        if not run["pass"] and not allow_fail:
             last = runs[-1]
             notes.append(f"unit {uid} not exported: no passing run (latest {last['name']}: "
                          f"{'; '.join(last['reasons']) or 'failed'}); tables.allow_fail: "
@@ -690,7 +688,6 @@ def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
             remove_paths(old)     # exports of this unit would claim a pass it no longer has
             state.drop(name)
             continue
-        run = run or runs[-1]
         w = export_work(lay, params, name, run, runs, fstate.file_digest(Path(run["cal"])))
         if len(runs) > 1 and opt.stale(state, w):
             notes.append(f"unit {uid}: exporting run {run['name']} ({_choice_text(run, runs)})")
@@ -964,7 +961,9 @@ def _fleet_report(lay: Layout, params: dict, cals: list[Path], docs: dict | None
 
     docs = docs or {}
     units, _ = runs_by_unit(lay, [p.stem for p in cals], docs, seen)   # unreadable: said by export
-    judged = [chosen_run(runs) or runs[-1] for runs in units.values()]
+    from .fleet import judged_run
+
+    judged = [judged_run(runs) for runs in units.values()]
     items = []
     for r in judged:
         doc = docs.get(r["name"])

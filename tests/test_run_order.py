@@ -10,8 +10,8 @@ from thermocal.pipeline.cli import main
 from thermocal.pipeline.commands import fit_files, write_calibration
 from thermocal.pipeline.config import load_params
 from thermocal.pipeline.engine import Layout
-from thermocal.pipeline.fleet import FleetStore, flatten_calibration
-from thermocal.pipeline.stages import chosen_run, runs_by_unit
+from thermocal.pipeline.fleet import FleetStore, flatten_calibration, judged_run
+from thermocal.pipeline.stages import runs_by_unit
 
 SMALL = {"duration_s": 3000.0, "rate_hz": 10.0}
 SAME = "2026-05-01T10:00:00+00:00"
@@ -37,7 +37,7 @@ def test_runs_recorded_together_are_judged_by_name_not_by_which_fit_finished_las
                                                              "recorded_utc": SAME}))
     units, bad = runs_by_unit(lay, ["a", "b"])
     assert not bad and [r["name"] for r in units["U1"]] == ["a", "b"]
-    assert chosen_run(units["U1"])["name"] == "b"
+    assert judged_run(units["U1"])["name"] == "b"
     store = FleetStore(tmp_path / "store")
     for n, (run, t) in enumerate(fitted.items()):          # separate adds: two part files
         store.append([flatten_calibration(_cal("U1", t, n),
@@ -69,3 +69,13 @@ def test_runs_fitted_and_added_one_by_one_within_a_second_keep_their_order(tmp_p
     assert main(["drift", str(store), "--unit", "O1", "-o", str(out), "--no-cross-apply"]) == 0
     runs = json.loads(out.read_text())["runs"]
     assert [r["time"] for r in runs] == [ta, tb]
+
+
+def test_one_rule_judges_a_unit_in_the_exports_and_the_store():
+    """judged_run: the latest passing run, else the latest (the rule the exports, the
+    fleet report and FleetStore.latest apply: the store's case in the test above)."""
+    runs = [{"name": n, "pass": p} for n, p in (("a", True), ("b", False), ("c", True),
+                                                 ("d", False))]
+    assert judged_run(runs)["name"] == "c"
+    assert judged_run([r for r in runs if not r["pass"]])["name"] == "d"
+    assert judged_run([]) is None
