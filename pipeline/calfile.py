@@ -147,7 +147,8 @@ def _gyro(g: dict, problems: list[str]) -> None:
     for k, v in (g.get("temperature") or {}).items():
         if k in ("quantum_c", "lag_tau_s") and v is not None:
             x = _number(v, f"gyro.temperature.{k}", problems)
-            if x is not None and x < 0:
+            # lag_tau_s < 0 is a lead (thermal.lag_filter): any finite value
+            if k == "quantum_c" and x is not None and x < 0:
                 problems.append(f"gyro.temperature.{k} is {x:g}, must be >= 0")
 
 

@@ -285,8 +285,7 @@ def _temperature_input(forms: dict) -> str:
     prep = next(iter(forms.values()), {}).get("temperature_prep") or {}
     parts = []
     if float(prep.get("lag_tau_s") or 0):
-        parts.append(f"the reading passed through a first-order lag of "
-                     f"{float(prep['lag_tau_s']):.2f} s")
+        parts.append(f"the reading passed through {_lag_text(float(prep['lag_tau_s']), 2)}")
     if float(prep.get("quantum_c") or 0):
         parts.append(f"de-quantised ({float(prep['quantum_c']):g} degC steps)")
     return ("the unit's temperature reading, " + " and ".join(parts)) if parts else \
@@ -684,14 +683,22 @@ def _polar_parts(matrix: bytes, shape: tuple) -> tuple[np.ndarray, np.ndarray, f
     return P, U, ang
 
 
+def _lag_text(tau_s: float, digits: int) -> str:
+    """The temperature preparation's time constant in words (thermal.lag_filter: a
+    first-order lag for tau_s > 0, its inverse, a lead, for tau_s < 0)."""
+    if tau_s > 0:
+        return f"a first-order lag of {tau_s:.{digits}f} s"
+    return (f"a first-order lead of {-tau_s:.{digits}f} s (T + {-tau_s:.{digits}f} s × dT/dt, "
+            f"the slope of a centred moving average)")
+
+
 def _prep_notes(forms: dict, who: str) -> list[str]:
     f = next(iter(forms.values()), {})
     out = []
     prep = f.get("temperature_prep") or {}
     if float(prep.get("lag_tau_s") or 0):
-        out.append(f"temperature: the models expect the reading lagged by "
-                   f"{float(prep['lag_tau_s']):.1f} s (first-order filter); {who} uses the "
-                   "raw reading")
+        out.append(f"temperature: the models expect the reading passed through "
+                   f"{_lag_text(float(prep['lag_tau_s']), 1)}; {who} uses the raw reading")
     if float(prep.get("quantum_c") or 0):
         out.append(f"temperature: readings quantised to {float(prep['quantum_c']):g} degC are "
                    f"de-quantised in thermocal; {who} uses the raw steps")

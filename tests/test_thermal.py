@@ -694,3 +694,22 @@ def test_cv_and_decimation_passes_equal_numpy():
         assert np.array_equal(cv, np.sqrt(err / wsum)) and np.array_equal(blk, per_block)
     cv, blk = _cv_score(dT[:6], y[:6], w[:6], 3, _cv_folds(_cv_blocks(t[:6], 5)))
     assert np.isinf(cv).all() and np.isinf(blk).all() and len(blk) == 5
+
+
+def test_a_fitted_lead_is_a_valid_calibration_end_to_end(tmp_path):
+    """A temperature sensor that lags the gyro is fitted as a lead (lag_tau_s < 0, the
+    inverse filter of lag_filter). The calibration file check used to refuse any negative
+    time constant, so such a unit passed the fit and then failed validate and export."""
+    from thermocal.acquisition.samples import write_samples
+    from thermocal.pipeline.cli import main
+
+    df, _ = simulate_unit({"unit_id": "LEAD1", "thermal": {"sensor_lag_s": 30.0}}, seed=1)
+    write_samples(df, tmp_path / "raw" / "LEAD1" / "sweep.parquet")
+    out = tmp_path / "out"
+    assert main(["calibrate", str(tmp_path / "raw"), "-o", str(out), "--workers", "1",
+                 "--validation", str(tmp_path / "none")]) == 0
+    cal = json.loads((out / "cal" / "LEAD1.json").read_text())
+    assert cal["gyro"]["temperature"]["lag_tau_s"] < 0
+    assert json.loads((out / "validate" / "LEAD1.json").read_text())["pass"] is not None
+    notes = "\n".join(p.read_text() for p in (out / "firmware").rglob("*") if p.is_file())
+    assert "first-order lead of" in notes and "lag of -" not in notes
