@@ -997,6 +997,7 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     X = V.T if axes_rows else np.ascontiguousarray(V)
     keep = cnt >= min_count
     nb = len(cnt)
+    counts, kept = cnt.tolist(), np.flatnonzero(keep).tolist()   # (Python ints: the loops)
     med = np.empty((nb, k + 1))                # the values' medians, then the temperature's
     mads = np.full((nb, k), np.nan)
     # all k + 1 columns in one buffer (one partition per bin); long inputs one column at
@@ -1004,16 +1005,17 @@ def bin_by_temperature(temp_c, values, bin_c: float, min_count: int = 5,
     for j0, j1 in ([(0, k + 1)] if len(inv) <= ROW_BLOCK else [(j, j + 1) for j in range(k + 1)]):
         buf, start, nan = _bin_blocks(inv, cnt, X, axes_rows, T, j0, j1, sel)
         r = j1 - j0
-        for i in range(nb):                    # numpy's partition: its vectorised select
-            buf[r * start[i]:r * start[i + 1]].reshape(r, -1).partition(cnt[i] // 2, axis=-1)
+        blocks = [(r * a, r * b, c // 2) for a, b, c in zip(start[:-1].tolist(),
+                                                           start[1:].tolist(), counts)]
+        for a, b, h in blocks:                 # numpy's partition: its vectorised select
+            buf[a:b].reshape(r, -1).partition(h, axis=-1)
         med[:, j0:j1] = _block_medians(buf, start, r)
         med[:, j0:j1][nan] = np.nan
         if mad and j0 < k:                     # |v − bin median| (the partitioned rows)
             rv = min(j1, k) - j0
             _abs_deviations(buf, start, rv, np.ascontiguousarray(med[:, j0:j0 + rv]))
-            for i in np.flatnonzero(keep):
-                buf[r * start[i]:r * start[i + 1]].reshape(r, -1)[:rv].partition(
-                    cnt[i] // 2, axis=-1)
+            for a, b, h in (blocks[i] for i in kept):
+                buf[a:b].reshape(r, -1)[:rv].partition(h, axis=-1)
             mads[keep, j0:j0 + rv] = _block_medians(buf, start, rv)[keep]
         del buf
     return {"t": med[keep, k], "v": med[keep, :k], "count": cnt[keep].astype(float),
