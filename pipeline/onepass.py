@@ -37,8 +37,8 @@ from .digest import cache_entry, file_digest
 from .engine import Done, Layout, Options, State, Work
 from .parallel import UnitPool, _reason
 from .progress import step
-from .stages import (_cal_units, _exec, _export_job, _report, _report_job, calibration_doc,
-                     check_layout, export_work, fit_samples, fit_work, fleet_row_of, ingest_check,
+from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _sweep_truth,
+                     calibration_doc, check_layout, export_work, fit_samples, fit_work, fleet_row_of, ingest_check,
                      ingest_inputs_hashed, ingest_unit, ingest_work, read_manifest, read_unit_samples,
                      recordings_by_unit, report_mode, report_wanted, report_work, run_info,
                      run_stage, stats_of, validate_samples, validate_work, validation_of,
@@ -271,8 +271,9 @@ def plan_pass(lay: Layout, params: dict, stages, force: bool, units: dict | None
         fresh = iw.key is not None and not opt.stale(states["ingest"], iw)
         val = validation_recordings(lay, run)
         files = val + [t for t in map(truth_path, val) if t.exists()]
-        if figures and mode != "none":
-            files += [truth_path(p) for p in paths if truth_path(p).exists()]
+        if figures and mode != "none":      # the recordings' truth as listed, and as the
+            files += [truth_path(p) for p in paths if truth_path(p).exists()]    # manifest
+            files += [Path(t) for t in _sweep_truth(lay, run, mans[run]).values()]  # names it
         uid = guess[run]
         solo = uid not in others and counts[uid] == 1
         cal_digest, cal_was = _cached(states["fit"], lay.cal / f"{run}.json")
