@@ -95,16 +95,6 @@ def row_blocks(n: int, rows: int = ROW_BLOCK) -> list[tuple[int, int]]:
     return list(zip(edges[:-1], edges[1:]))
 
 
-def finite_rows(x) -> np.ndarray:
-    """(n,) bool: rows of an (n, k) array with every value finite —
-    ``np.all(np.isfinite(x), axis=1)``, with one quick pass when all are (the usual case;
-    numpy's row-wise ``all`` of a narrow array is slow)."""
-    x = np.asarray(x)
-    if np.isfinite(x).all():
-        return np.ones(len(x), bool)
-    return np.all(np.isfinite(x), axis=1)
-
-
 def median(x) -> float:
     """np.median of a 1-D array (same value), faster on long arrays of distinct values.
 

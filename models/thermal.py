@@ -309,6 +309,18 @@ def _held_out_errors(dT, y, w, held, hoff, C):
 
 
 @jit
+def _bin_key(x, bin_c):
+    """floor(x / bin_c) · 4 as numpy computes it for an int64 array: the float → int64
+    cast (INT64_MIN for a NaN or an out-of-range value), the product wrapping.  The
+    fit's and the lag search's bins both key by it (:func:`_bin_keys`,
+    :func:`_bin_means_kernel`)."""
+    q = np.floor(x / bin_c)
+    kq = (np.int64(q) if -9.223372036854775808e18 <= q < 9.223372036854775808e18
+          else np.int64(-9223372036854775808))
+    return kq * np.int64(4)
+
+
+@jit
 def _bin_keys(T, bin_c, rows):
     """np.floor(T[rows] / bin_c).astype(np.int64) * 4 in one pass (``rows`` (n,) bool, or
     empty: all): numpy's int64 cast (INT64_MIN for NaN or out of range), the product
@@ -322,10 +334,7 @@ def _bin_keys(T, bin_c, rows):
     s = 0
     for i in range(len(T)):
         if every or rows[i]:
-            q = np.floor(T[i] / bin_c)
-            kq = (np.int64(q) if -9.223372036854775808e18 <= q < 9.223372036854775808e18
-                  else np.int64(-9223372036854775808))
-            key[s] = kq * np.int64(4)
+            key[s] = _bin_key(T[i], bin_c)
             s += 1
     return key
 
@@ -663,10 +672,7 @@ def _bin_means_kernel(Tc, Vc, bin_c, groups):
     n = len(Tc)
     key = np.empty(n, np.int64)
     for i in range(n):
-        q = np.floor(Tc[i] / bin_c)
-        kq = (np.int64(q) if -9.223372036854775808e18 <= q < 9.223372036854775808e18
-              else np.int64(-9223372036854775808))
-        key[i] = kq * np.int64(4) + groups[i]
+        key[i] = _bin_key(Tc[i], bin_c) + groups[i]
     ok, uk, inv, cnt = _count_labels(key, 4 * n + 1024, True)
     if not ok:
         uk = np.unique(key)

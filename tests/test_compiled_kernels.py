@@ -418,9 +418,9 @@ def _ref_quasi_static_mask(time_s, accel, gyro, norm_tol_frac=0.03, max_turn_rad
 
 
 def _ref_gravity_spread_deg(a):
-    from thermocal.models import finite_rows, row_norm
+    from thermocal.models import row_norm
 
-    a = np.compress(finite_rows(a), a, axis=0)
+    a = np.compress(np.all(np.isfinite(a), axis=1), a, axis=0)
     if not len(a):
         return 0.0
     den = np.maximum(row_norm(a), 1e-300)

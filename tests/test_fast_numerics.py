@@ -218,9 +218,9 @@ def _ref_runs(mask):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_run_helpers_equal_the_plain_loops(seed):
-    """runs / run_edges / split_runs / finite_rows / unique_labels give what the
+    """runs / run_edges / split_runs / unique_labels give what the
     plain numpy code they replaced gives."""
-    from thermocal.models import finite_rows, unique_labels
+    from thermocal.models import unique_labels
     from thermocal.models.segmentation import run_edges, split_runs
 
     rng = np.random.default_rng(seed)
@@ -233,10 +233,6 @@ def test_run_helpers_equal_the_plain_loops(seed):
     want = [np.linspace(a, b, max(1, int(np.ceil((b - a) / 5))) + 1) for a, b in zip(s, e)]
     assert np.array_equal(lo, np.concatenate([w[:-1] for w in want] or [np.zeros(0)]))
     assert np.array_equal(hi, np.concatenate([w[1:] for w in want] or [np.zeros(0)]))
-    x = rng.normal(size=(n, 3))
-    assert np.array_equal(finite_rows(x), np.all(np.isfinite(x), axis=1))
-    x[n // 2, 1] = np.nan
-    assert np.array_equal(finite_rows(x), np.all(np.isfinite(x), axis=1))
     ids = np.array(["U7"] * n, dtype=object)
     assert list(unique_labels(ids)) == ["U7"]
     ids[n // 2] = "U8" if n > 1 else "U7"
