@@ -106,20 +106,33 @@ def file_matches(path: str | Path, digest: str) -> bool:
 
 
 def cache_entry(path: str | Path, was: str | None = None) -> list:
-    """A file's entry in a state's digest cache: ``[size, mtime_ns, digest]`` (stat, then
-    read: a file changed meanwhile is hashed again next time).  ``was``: the digest
-    cached before for this path (its size or time changed); a SHA-256 one is checked
-    in the same read and kept when the content is the same."""
+    """A file's entry in a state's digest cache: ``[size, mtime_ns, digest, inode,
+    ctime_ns]`` (stat, then read: a file changed meanwhile is hashed again next time).
+    ``was``: the digest cached before for this path (its size or time changed); a SHA-256
+    one is checked in the same read and kept when the content is the same."""
     st = os.stat(path)
     h = xxhash.xxh3_128()
+    digest = None
     if is_sha256(was):
         old = hashlib.sha256()
         _read(path, (h, old))
         if old.hexdigest() == hex_of(was):
-            return [st.st_size, st.st_mtime_ns, was]
+            digest = was
     else:
         _read(path, (h,))
-    return [st.st_size, st.st_mtime_ns, f"{ALGORITHM}:{h.hexdigest()}"]
+    return [st.st_size, st.st_mtime_ns, digest or f"{ALGORITHM}:{h.hexdigest()}",
+            st.st_ino, st.st_ctime_ns]
+
+
+def entry_matches(entry, st: os.stat_result) -> bool:
+    """Whether a digest cache entry still describes the file ``st`` is the stat of: the same
+    size and modification time, and for entries that hold them (this release's) the same
+    inode and change time — a different file copied in with the same size and its times
+    kept (``cp -p``, ``rsync -t``, an archive's whole-second times) has another change
+    time.  Entries of earlier releases (``[size, mtime_ns, digest]``) match on size and
+    time alone, as those releases matched them."""
+    return bool(entry) and entry[0] == st.st_size and entry[1] == st.st_mtime_ns and (
+        len(entry) < 5 or (entry[3] == st.st_ino and entry[4] == st.st_ctime_ns))
 
 
 def input_record(path: str | Path, digest: str) -> dict:

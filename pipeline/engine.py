@@ -37,7 +37,7 @@ from typing import Callable
 
 from thermocal.acquisition.samples import write_json_atomic
 
-from .digest import cache_entry
+from .digest import cache_entry, entry_matches
 
 STATE_NAME = ".thermocal-state.json"
 
@@ -91,7 +91,8 @@ class State:
         self.data["units"].pop(unit, None)
 
     def file_digest(self, path: Path) -> str:
-        """The content digest of a file, cached on (size, mtime)."""
+        """The content digest of a file, cached on its size, times and inode
+        (:func:`~thermocal.pipeline.digest.entry_matches`)."""
         d = self.cached_digest(path)
         if d is None:
             entry = cache_entry(path, self.was(path))
@@ -100,11 +101,11 @@ class State:
         return d
 
     def cached_digest(self, path: Path) -> str | None:
-        """The cached digest of a file when its size and mtime are those cached, else None
-        (the file is not read)."""
-        st = path.stat()
+        """The cached digest of a file when its stat is the cached one
+        (:func:`~thermocal.pipeline.digest.entry_matches`), else None (the file is not
+        read)."""
         c = self.data["files"].get(str(path))
-        return c[2] if c and c[0] == st.st_size and c[1] == st.st_mtime_ns else None
+        return c[2] if entry_matches(c, path.stat()) else None
 
     def was(self, path: Path) -> str | None:
         """The digest cached for a path whatever its size and mtime now (None: none)."""

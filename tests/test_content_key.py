@@ -110,6 +110,30 @@ def test_a_cached_sha256_digest_is_kept_while_the_content_is_the_same(tmp_path, 
     assert state.file_digest(p) == _xxh3(p) and reads == [2, 2, 1]      # XXH3 only
 
 
+@pytest.mark.parametrize("how", ["in place", "renamed over"])
+def test_another_file_with_the_same_size_and_times_is_hashed_again(tmp_path, how):
+    """A different recording copied over a cached one with its size and modification time
+    kept (cp -p overwrites in place, rsync -t renames a new file over it, an archive's
+    whole-second times) is not taken for the cached one: the entry holds the inode and
+    the change time too, and the file is hashed again."""
+    p = tmp_path / "rec.csv"
+    p.write_bytes(b"1,2,3\n" * 1000)
+    state = State(tmp_path, "ingest")
+    first = state.file_digest(p)
+    st = p.stat()
+    other = b"4,5,6\n" * 1000                       # another recording of the same size
+    if how == "in place":
+        p.write_bytes(other)
+    else:
+        q = tmp_path / "rec.csv.tmp"
+        q.write_bytes(other)
+        os.replace(q, p)
+    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))  # the times kept
+    assert p.stat().st_size == st.st_size and p.stat().st_mtime_ns == st.st_mtime_ns
+    assert state.file_digest(p) == _xxh3(p) != first
+    assert state.file_digest(p) == _xxh3(p)            # and cached again
+
+
 # ---------------------------------------------------------------- a project of the previous release
 def _previous_release(dest: Path) -> Path:
     """The package at revision PREVIOUS, unpacked as ``dest/thermocal`` (git archive)."""
@@ -193,7 +217,8 @@ def test_a_project_of_the_previous_release_is_up_to_date_after_upgrading(
     assert "ingest: 0 computed, 2 up to date" in text and "fit: 0 computed" in text, text
     assert _outputs(out) == before
     entry = _states(out)["ingest"]["files"][str(rec)]
-    assert entry == [rec.stat().st_size, rec.stat().st_mtime_ns, _sha256(rec)]
+    st = rec.stat()
+    assert entry == [st.st_size, st.st_mtime_ns, _sha256(rec), st.st_ino, st.st_ctime_ns]
 
     # 3. a recording changed: that unit only is recomputed, keyed by its XXH3 digest
     df, _ = simulate_unit({"unit_id": "U2", **SHORT}, seed=2)
