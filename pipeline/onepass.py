@@ -164,7 +164,9 @@ def _export_solo(job, lay, params, run, cal_sha, out, steps) -> tuple:
     information and the fleet row)."""
     cal_p = lay.cal / f"{run}.json"
     doc = steps("export", lambda: (stats_of([str(cal_p)]), calibration_doc(cal_p)))
+    seen = stats_of([str(lay.validate / f"{run}.json"), str(lay.samples / f"{run}.json")])
     info = steps("export", run_info, lay, run, doc[1])
+    out["run_info"] = {"info": info, "stats": {**doc[0], **seen}}   # for the export stage
     if info["unit_id"] != job["solo_uid"] or not (info["pass"] or job["allow_fail"]):
         return doc  # another unit id than expected, or a withdrawal: the export stage decides
     name = unit_filename(info["unit_id"])
@@ -319,6 +321,10 @@ def one_pass(lay: Layout, params: dict, ex: dict, stages=PER_UNIT, force: bool =
         if "export" in r:
             name, er = r["export"]
             done["export"].results[name] = er
+        if "run_info" in r:          # the export stage's planner: each run's information
+            if done["export"].inputs is None:
+                done["export"].inputs = {}
+            done["export"].inputs[run] = r["run_info"]
         if "failed" in r:
             stage, why = r["failed"]
             done[stage].failed[unit_filename(solo[run]) if stage == "export" else run] = why

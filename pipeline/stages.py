@@ -622,10 +622,13 @@ def validation_of(lay: Layout, run: str) -> dict | None:
 
 
 def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
-                 seen: dict | None = None) -> tuple[dict[str, list[dict]], dict]:
+                 seen: dict | None = None, known: dict | None = None
+                 ) -> tuple[dict[str, list[dict]], dict]:
     """{unit_id: its runs, oldest first}, {run: error} for unreadable calibrations;
     ``docs``: {run: calibration file contents} already read; ``seen``: {run: its
-    validate metrics and manifest} already read (:func:`run_info`).
+    validate metrics and manifest} already read (:func:`run_info`); ``known``: {run:
+    {"info": its run_info, "stats": of the files it was made from}} (``calibrate``'s
+    pass), each used while those files are unchanged (:func:`stats_of`).
 
     Oldest first, by :func:`thermocal.pipeline.fleet.run_order`: recording time, run name
     (never by fitting time first: runs are fitted in parallel, in any order)."""
@@ -634,8 +637,10 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
     units: dict[str, list[dict]] = {}
     bad = {}
     for run in runs:
+        pre = (known or {}).get(run)
         try:
-            info = run_info(lay, run, (docs or {}).get(run), (seen or {}).get(run))
+            info = pre["info"] if pre is not None and pre["stats"] == stats_of(pre["stats"]) \
+                else run_info(lay, run, (docs or {}).get(run), (seen or {}).get(run))
         except ValueError as exc:
             bad[run] = str(exc)
             continue
@@ -669,7 +674,7 @@ def _plan_export(lay: Layout, params: dict, state: State, opt: Options) -> Plan:
     from .fleet import judged_run
 
     _require(lay.cal, "calibrations", "fit")
-    units, bad = runs_by_unit(lay, _cal_units(lay))
+    units, bad = runs_by_unit(lay, _cal_units(lay), known=opt.done.inputs)   # the pass's
     fstate = State(lay.cal, "fit")
     allow_fail = bool(setting(params, "tables", "allow_fail"))
     work, notes, withdrawn = [], [], []

@@ -265,3 +265,44 @@ def test_the_fleet_stage_remakes_a_row_whose_files_changed_after_the_pass(projec
     p4 = rows[rows["unit_id"] == "P4"]
     assert p4["content_sha256"].tolist() == [pre["row"]["content_sha256"]]
     assert "made in the pass" not in p4["reasons"].tolist()
+
+
+def test_the_export_stage_plans_from_the_run_information_the_pass_read(project, capsys,
+                                                                        monkeypatch):
+    """The pass reads each run's calibration, validate results and manifest for its
+    export (run_info); the export stage's planner after it uses that information (the
+    files unchanged) instead of reading them again, and reads a run whose files changed
+    since."""
+    import inspect
+
+    from thermocal.pipeline import stages
+
+    read = []
+    real = stages.run_info
+
+    def counted(lay, run, *a, **k):
+        if inspect.stack()[2].function == "_plan_export":     # the planner's own reads
+            read.append(run)
+        return real(lay, run, *a, **k)
+
+    monkeypatch.setattr(stages, "run_info", counted)
+    out = project / "planned"
+    assert main(["calibrate", str(project / "raw"), "-o", str(out), "--workers", "1",
+                 "--params", str(project / "p.yaml")]) == 1
+    said = capsys.readouterr().out
+    assert "export: 4 computed" in said, said
+    assert sorted(set(read) - {"P1", "P1-second"}) == [], read
+    from thermocal.pipeline.engine import Layout
+    lay = Layout(project / "raw", project / "validation", out)
+    p2, p3 = (str(out / "validate" / f"{r}.json") for r in ("P2", "P3"))
+    known = {"P2": {"info": {**real(lay, "P2"), "reasons": ["from the pass"]},
+                    "stats": stages.stats_of([p2])},                   # unchanged: used
+             "P3": {"info": {**real(lay, "P3"), "reasons": ["stale"]},
+                    "stats": {p3: [0, 0, 0]}}}                         # changed: read again
+    calls = []
+    monkeypatch.setattr(stages, "run_info", lambda lay, run, *a: calls.append(run) or
+                        real(lay, run, *a))
+    units, bad = stages.runs_by_unit(lay, ["P2", "P3"], known=known)
+    runs = {r["name"]: r for rs in units.values() for r in rs}
+    assert calls == ["P3"] and not bad
+    assert runs["P2"]["reasons"] == ["from the pass"] and runs["P3"]["reasons"] != ["stale"]
