@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import polar
 
-from . import FitError, qc_result
+from . import FitError, ROW_BLOCK, qc_result
 from .compiled import fma, jit, pairwise_sum
 from .constants import GRAVITY
 from .segmentation import run_edges, segment_medians, split_runs
@@ -737,11 +737,15 @@ def _smallest_cosine_to_mean(a, mask):
     largest angle: arccos decreases), over the finite rows (and ``mask``, unless empty);
     NaN without rows.  numpy's order: the directions a / max(|a|, 1e-300) summed row
     after row, the mean over its norm (a dot product's fused multiply-adds) at least
-    1e-12, the cosines as the matrix-vector product sums them (y, then x, then z)."""
+    1e-12, the cosines as the matrix-vector product sums them (y, then x, then z).
+    The directions of the first ``ROW_BLOCK`` rows used are kept for the cosines, those
+    of later rows made again from the rows (the same operations, so the same values):
+    no (3, n) array of them for a long recording (120 MB at 5 M rows)."""
     use_mask = len(mask) > 0
-    u = np.empty((3, len(a)))         # the directions of the rows used, column by column
+    u = np.empty((3, min(len(a), ROW_BLOCK)))   # the first rows' directions, by column
     s0 = s1 = s2 = 0.0
     count = 0
+    rest = len(a)                     # the row after the last direction kept
     for i in range(len(a)):
         if use_mask and not mask[i]:
             continue
@@ -749,10 +753,14 @@ def _smallest_cosine_to_mean(a, mask):
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
             continue
         den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
-        u[0, count], u[1, count], u[2, count] = x / den, y / den, z / den
-        s0 += u[0, count]
-        s1 += u[1, count]
-        s2 += u[2, count]
+        u0, u1, u2 = x / den, y / den, z / den
+        if count < ROW_BLOCK:
+            u[0, count], u[1, count], u[2, count] = u0, u1, u2
+            if count == ROW_BLOCK - 1:
+                rest = i + 1
+        s0 += u0
+        s1 += u1
+        s2 += u2
         count += 1
     if count == 0:
         return np.nan
@@ -760,8 +768,18 @@ def _smallest_cosine_to_mean(a, mask):
     nm = max(np.sqrt(fma(m2, m2, fma(m1, m1, m0 * m0))), 1e-12)
     m0, m1, m2 = m0 / nm, m1 / nm, m2 / nm
     cmin = np.inf
-    for i in range(count):
+    for i in range(min(count, ROW_BLOCK)):
         c = fma(u[2, i], m2, fma(u[0, i], m0, u[1, i] * m1))
+        if c < cmin:
+            cmin = c
+    for i in range(rest, len(a)):
+        if use_mask and not mask[i]:
+            continue
+        x, y, z = a[i, 0], a[i, 1], a[i, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
+        c = fma(z / den, m2, fma(x / den, m0, (y / den) * m1))
         if c < cmin:
             cmin = c
     return cmin

@@ -457,6 +457,25 @@ def test_quasi_static_mask_and_gravity_spread_equal_numpy(n, case):
         assert gravity_spread_deg(a, sel) == _ref_gravity_spread_deg(a[sel])
 
 
+def test_gravity_spread_of_a_long_recording_equals_numpy():
+    """Past ROW_BLOCK rows the directions are made again for the cosines instead of kept
+    (no (3, n) array): the same angle, also when the widest row is among the later ones."""
+    from thermocal.models import ROW_BLOCK
+    from thermocal.models.accel import gravity_spread_deg
+
+    n = ROW_BLOCK + 5000
+    rng = np.random.default_rng(7)
+    a = rng.normal(scale=0.3, size=(n, 3)) + [0.0, 0.0, 9.81]
+    a[rng.integers(0, n, 500), 0] = np.nan
+    for widest in (10, n - 3):
+        b = a.copy()
+        b[widest] = [9.81, 0.0, 0.1]
+        assert gravity_spread_deg(b) == _ref_gravity_spread_deg(b) > 80
+        sel = rng.random(n) < 0.9
+        sel[widest] = True
+        assert gravity_spread_deg(b, sel) == _ref_gravity_spread_deg(b[sel]) > 80
+
+
 def _ref_orientations(points, tol_deg=10.0):
     from thermocal.models import row_norm
 
