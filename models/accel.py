@@ -732,6 +732,16 @@ def gravity_spread_deg(accel, mask=None) -> float:
 
 
 @jit
+def _row_direction(a, i):
+    """Whether row ``i`` is finite, and its direction a / max(|a|, 1e-300)."""
+    x, y, z = a[i, 0], a[i, 1], a[i, 2]
+    if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        return False, 0.0, 0.0, 0.0
+    den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
+    return True, x / den, y / den, z / den
+
+
+@jit
 def _smallest_cosine_to_mean(a, mask):
     """The smallest cosine between a row's direction and the rows' mean direction (the
     largest angle: arccos decreases), over the finite rows (and ``mask``, unless empty);
@@ -749,11 +759,9 @@ def _smallest_cosine_to_mean(a, mask):
     for i in range(len(a)):
         if use_mask and not mask[i]:
             continue
-        x, y, z = a[i, 0], a[i, 1], a[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        ok, u0, u1, u2 = _row_direction(a, i)
+        if not ok:
             continue
-        den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
-        u0, u1, u2 = x / den, y / den, z / den
         if count < ROW_BLOCK:
             u[0, count], u[1, count], u[2, count] = u0, u1, u2
             if count == ROW_BLOCK - 1:
@@ -775,11 +783,10 @@ def _smallest_cosine_to_mean(a, mask):
     for i in range(rest, len(a)):
         if use_mask and not mask[i]:
             continue
-        x, y, z = a[i, 0], a[i, 1], a[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+        ok, u0, u1, u2 = _row_direction(a, i)
+        if not ok:
             continue
-        den = max(np.sqrt((x * x + y * y) + z * z), 1e-300)
-        c = fma(z / den, m2, fma(x / den, m0, (y / den) * m1))
+        c = fma(u2, m2, fma(u0, m0, u1 * m1))
         if c < cmin:
             cmin = c
     return cmin
