@@ -76,8 +76,8 @@ from .process import LONG_RECORDING_ROWS, release_freed_memory
 from .config import load_params, setting, software_version
 from .filetext import json_text
 from .digest import cache_entry, input_digest, input_record
-from .engine import (Done, Layout, Options, Outputs, Plan, Stage, State, Work, absent_units,
-                     key_hash, remove_paths, rel_path)
+from .engine import (STATE_NAME, Done, Layout, Options, Outputs, Plan, Stage, State, Work,
+                     absent_units, key_hash, remove_paths, rel_path)
 from .validation import (acceptance, bias_curve, bias_plot_csv, heading_curve, heading_plot_csv,
                          residual_metrics, static_mask, static_pass)
 from .truth import truth_beside, truth_path
@@ -621,6 +621,17 @@ def validation_of(lay: Layout, run: str) -> dict | None:
     return m
 
 
+def validate_failures(lay: Layout) -> dict[str, str]:
+    """{run: why} for the runs whose validation failed in the validate stage's last run
+    (an unreadable validation recording, a calibration it refused): their verdict is
+    unknown — a validate file left from an earlier run is not it — so they are neither
+    exported nor stored, as a run whose validate file cannot be read."""
+    if not (lay.validate / STATE_NAME).exists():
+        return {}
+    return {run: f"validate failed ({why}); its verdict is unknown: fix that and re-run"
+            for run, why in State(lay.validate, "validate").failed.items()}
+
+
 def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
                  seen: dict | None = None, known: dict | None = None
                  ) -> tuple[dict[str, list[dict]], dict]:
@@ -636,7 +647,11 @@ def runs_by_unit(lay: Layout, runs: list[str], docs: dict | None = None,
 
     units: dict[str, list[dict]] = {}
     bad = {}
+    unjudged = validate_failures(lay)
     for run in runs:
+        if run in unjudged:
+            bad[run] = unjudged[run]
+            continue
         pre = (known or {}).get(run)
         try:
             info = pre["info"] if pre is not None and pre["stats"] == stats_of(pre["stats"]) \
@@ -853,7 +868,11 @@ def stage_fleet(lay: Layout, params: dict, ex: dict, force: bool = False,
         if lay.cal.exists() else []
     made = done.results if done is not None else {}
     rows, docs, seen, unreadable = [], {}, {}, {}
+    unjudged = validate_failures(lay)
     for p in cals:
+        if p.stem in unjudged:      # no row for a run whose validation failed (said below)
+            unreadable[p.stem] = f"validate: {unjudged[p.stem]}"
+            continue
         pre = made.get(p.stem)
         if pre is not None and pre["stats"] == stats_of(pre["stats"]):
             rows.append(pre["row"])

@@ -84,3 +84,42 @@ def test_calibrate_with_a_damaged_validate_file_names_it_and_keeps_the_others(tm
     text = "".join(capsys.readouterr())
     assert f"{damaged}: unreadable validation results" in text
     assert json.loads((out / "metrics" / "Q2.json").read_text()) == good
+
+
+def test_a_run_whose_validation_failed_is_neither_exported_nor_counted_as_passing(tmp_path,
+                                                                                  capsys):
+    """End to end: a unit's validation recording is truncated, so its validate stage fails.
+    Its verdict is unknown — the fit's QC is not it, nor a validate file of an earlier run —
+    so it gets no export and no fleet row, and the other unit is exported and stored as
+    usual; once the recording is mended, the next run exports and stores it."""
+    raw, val = tmp_path / "raw", tmp_path / "val"
+    for k, u in enumerate(("Q1", "Q2")):
+        df, _ = simulate_unit({"unit_id": u, **SHORT}, seed=30 + k)
+        write_samples(df, raw / u / "sweep.parquet")
+    out = tmp_path / "out"
+    (tmp_path / "p.yaml").write_text("report: {units: none, fleet: false}\n")
+    args = ["-o", str(out), "--validation", str(val), "--params", str(tmp_path / "p.yaml"),
+            "--workers", "1"]
+    (val / "Q1").mkdir(parents=True)
+    check = val / "Q1" / "check.parquet"
+    check.write_bytes((raw / "Q1" / "sweep.parquet").read_bytes()[:5000])   # truncated
+    assert main(["calibrate", str(raw), *args]) == 1
+    text = "".join(capsys.readouterr())
+    assert f"{check}: cannot read as parquet" in text and "Traceback" not in text
+    assert "export: 1 computed, 0 up to date, 1 failed" in text, text
+    assert "1/1 units pass" in text, text                      # Q2 only
+    assert not (out / "tables" / "Q1.csv").exists() and (out / "tables" / "Q2.csv").exists()
+    assert set(pd.read_csv(out / "fleet.csv")["unit_id"]) == {"Q2"}
+    summary = json.loads((out / "fleet_summary.json").read_text())
+    assert summary["unit_errors"]["Q1"].startswith("validate: ")
+    # a validate file of an earlier run does not stand in for the failed one
+    (out / "validate" / "Q1.json").write_text(json.dumps({"pass": True, "reasons": []}))
+    assert main(["stage", "export", "--raw", str(raw), "--out", str(out), "--validation",
+                 str(val), "--params", str(tmp_path / "p.yaml")]) == 1
+    assert not (out / "tables" / "Q1.csv").exists()
+    capsys.readouterr()
+    # mended: exported and stored
+    check.write_bytes((raw / "Q1" / "sweep.parquet").read_bytes())
+    assert main(["calibrate", str(raw), *args]) == 0
+    assert (out / "tables" / "Q1.csv").exists()
+    assert set(pd.read_csv(out / "fleet.csv")["unit_id"]) == {"Q1", "Q2"}
