@@ -38,11 +38,11 @@ from .engine import Done, Layout, Options, State, Work
 from .parallel import UnitPool, _reason
 from .progress import step
 from .stages import (_cal_units, _exec, _export_job, _report, _report_job, _sweep_truth,
-                     calibration_doc, check_layout, export_work, fit_samples, fit_work, fleet_row_of, ingest_check,
-                     ingest_inputs_hashed, ingest_unit, ingest_work, read_manifest, read_unit_samples,
-                     recordings_by_unit, report_mode, report_wanted, report_work, run_info,
-                     run_stage, stats_of, validate_samples, validate_work, validation_of,
-                     validation_recordings)
+                     calibration_doc, check_layout, export_work, fit_samples, fit_work,
+                     fleet_row_of, ingest_check, ingest_inputs_hashed, ingest_unit, ingest_work,
+                     read_manifest, read_unit_samples, recordings_by_unit, report_mode,
+                     report_wanted, report_work, run_info, run_stage, stats_of,
+                     validate_samples, validate_work, validation_of, validation_recordings)
 from .truth import truth_path
 
 log = logging.getLogger("thermocal")
